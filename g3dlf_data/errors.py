@@ -1,0 +1,26 @@
+"""Errors that reach users: each names the file, what is wrong with it, and what to do."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class G3dlfError(Exception):
+    """Base class for errors we expect users to see (the CLI prints them without a traceback)."""
+
+
+class InputError(G3dlfError):
+    """A raw input file is unreadable or inconsistent.
+
+    ``str(err)`` reads ``<file>: <problem>. <hint>`` so every message names the file first.
+    """
+
+    def __init__(self, path: str | Path, problem: str, hint: str = "") -> None:
+        self.path = str(path)
+        self.problem = problem
+        self.hint = hint
+        super().__init__(f"{self.path}: {problem}" + (f". {hint}" if hint else ""))
+
+
+class DatasetError(G3dlfError):
+    """An ingested dataset (shards, manifest, catalog) is missing, inconsistent or asked for something absent."""

@@ -1,0 +1,67 @@
+"""Camera and transform math shared by every source (vectorised numpy, OpenCV camera convention)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from g3dlf_data.scene import Intrinsics
+
+
+def transform_points(matrix: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points: ``M @ [p, 1]`` for every row."""
+    xyz = np.asarray(xyz)
+    out = xyz @ matrix[:3, :3].T + matrix[:3, 3]
+    return out.astype(xyz.dtype if xyz.dtype.kind == "f" else np.float64, copy=False)
+
+
+def invert_rigid(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (rotation + translation), cheaper and stabler than inv()."""
+    rot = matrix[:3, :3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = rot.T
+    out[:3, 3] = -rot.T @ matrix[:3, 3]
+    return out
+
+
+def pose_is_valid(matrix: np.ndarray) -> bool:
+    """A pose is usable when every entry is finite (ScanNet marks lost tracking with -inf)."""
+    return bool(np.isfinite(matrix).all())
+
+
+def pixel_rays(intrinsics: Intrinsics, step: int = 1) -> np.ndarray:
+    """(H, W, 3) camera-frame ray directions with z = 1 through pixel centres (every ``step`` pixels)."""
+    u = np.arange(0, intrinsics.width, step, dtype=np.float64) + 0.5 * step - 0.5
+    v = np.arange(0, intrinsics.height, step, dtype=np.float64) + 0.5 * step - 0.5
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)
+
+
+def backproject_depth(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points of every pixel with a depth reading: returns ((M, 3) float64 points, (M,) flat pixel indices)."""
+    rays = pixel_rays(intrinsics).reshape(-1, 3)
+    depth = depth_m.reshape(-1)
+    valid = np.flatnonzero(depth > 0)
+    cam = rays[valid] * depth[valid, None]
+    return transform_points(camera_to_world, cam), valid
+
+
+def project_points(xyz_world: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project world points into a pinhole camera.
+
+    Returns integer pixel (col, row) arrays and the camera z of each point; points behind the
+    camera get z <= 0 and should be masked by the caller (together with the image bounds).
+    """
+    cam = transform_points(invert_rigid(camera_to_world), np.asarray(xyz_world, dtype=np.float64))
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        col = np.floor(intrinsics.fx * cam[:, 0] / z + intrinsics.cx + 0.5)
+        row = np.floor(intrinsics.fy * cam[:, 1] / z + intrinsics.cy + 0.5)
+    col = np.where(np.isfinite(col), col, -1).astype(np.int64)
+    row = np.where(np.isfinite(row), row, -1).astype(np.int64)
+    return col, row, z
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """2x2 rotation by ``yaw`` radians about +z (counter-clockwise seen from above)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
