@@ -1,0 +1,241 @@
+"""`g3dlf-data`: synthesise native-format scenes, ingest them, and query the result.
+
+Thin on purpose: each command parses its arguments, calls one library function and prints.
+Heavy libraries are imported inside the commands so that `g3dlf-data --help` starts fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
+synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
+ingest_app = typer.Typer(no_args_is_help=True, help="Convert raw release files into Parquet shards + a DuckDB catalog.")
+catalog_app = typer.Typer(no_args_is_help=True, help="Manage the DuckDB catalog of a dataset.")
+app.add_typer(synth_app, name="synth")
+app.add_typer(ingest_app, name="ingest")
+app.add_typer(catalog_app, name="catalog")
+
+
+class OutputFormat(str, Enum):
+    table = "table"
+    json = "json"
+    csv = "csv"
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT, got {text!r}") from None
+
+
+# ---- synth ----------------------------------------------------------------------------------------
+@synth_app.command("scannet")
+def synth_scannet(
+    out: Path = typer.Argument(..., help="Folder to write the release tree into (scans/, TSV, splits, ScanRefer/, SceneVerse/)."),
+    scenes: int = typer.Option(2, min=1, help="Number of scenes."),
+    frames: int = typer.Option(40, min=1, help="Frames per scene."),
+    color_size: str = typer.Option("640x480", help="Colour resolution (the real sensor: 1296x968)."),
+    depth_size: str = typer.Option("320x240", help="Depth resolution (the real sensor: 640x480)."),
+    seed: int = typer.Option(0),
+) -> None:
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer and SceneVerse files."""
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=_size(color_size),
+                                    depth_size=_size(depth_size), seed=seed)
+    typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
+    typer.echo(f"  ScanRefer: {release.scanrefer}\n  SceneVerse: {release.sceneverse}")
+
+
+# ---- ingest ---------------------------------------------------------------------------------------
+def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
+                sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
+                workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
+    from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
+
+    if dry_run:
+        total = 0
+        for item in plan(source, root, options, scenes=scenes, split=split):
+            typer.echo(f"{item.scene_id}  (estimated output {item.estimated_output_bytes / 1e6:.1f} MB)")
+            for path, size in item.files:
+                typer.echo(f"  {'MISSING' if size < 0 else f'{size / 1e6:10.2f} MB'}  {path}")
+            total += item.estimated_output_bytes
+        typer.echo(f"estimated output: {total / 1e6:.1f} MB (nothing written)")
+        return
+    if out is None:
+        raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
+    report = ingest(source, root, out, options, language=LanguageInputs(scanrefer, sceneverse), scenes=scenes,
+                    split=split, workers=workers, progress=progress)
+    typer.echo(report.summary())
+    typer.echo(f"report: {out / 'reports' / f'ingest-{source}.json'}")
+    if report.scenes_failed:
+        raise typer.Exit(1)
+
+
+@ingest_app.command("scannet")
+def ingest_scannet(
+    scans_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="The ScanNet release root (holding scans/) or scans/ itself."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Dataset directory to create or extend."),
+    scanrefer: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="ScanRefer_filtered*.json"),
+    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding ScanNet/)."),
+    frame_skip: int = typer.Option(1, min=1, help="Keep every k-th frame of each .sens."),
+    workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
+    split: Optional[str] = typer.Option(None, help="Only scenes of this split (train|val|test)."),
+    scene: Optional[List[str]] = typer.Option(None, help="Only these scene ids (repeatable)."),
+    labels_tsv: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Ingest ScanNet v2 scans (+ ScanRefer / SceneVerse language)."""
+    from pipelines.scannet import Options
+
+    options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
+    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, sceneverse=sceneverse, scenes=scene,
+                split=split, workers=workers, dry_run=dry_run, progress=progress)
+
+
+# ---- catalog / info / validate --------------------------------------------------------------------
+@catalog_app.command("rebuild")
+def catalog_rebuild(dataset: Path = typer.Argument(..., exists=True, file_okay=False)) -> None:
+    """Recreate manifest.json and catalog.duckdb from the shards alone."""
+    from g3dlf_data.catalog import build_catalog
+
+    typer.echo(f"rebuilt {build_catalog(dataset)}")
+
+
+@app.command()
+def info(dataset: Path = typer.Argument(..., exists=True, file_okay=False), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Counts, sizes, sources and conventions of a dataset."""
+    from g3dlf_data.validate import dataset_info
+
+    data = dataset_info(dataset)
+    if as_json:
+        typer.echo(json.dumps(data, indent=1))
+        return
+    typer.echo(f"dataset {data['dataset']}  (schema v{data['schema_version']}, {data['bytes'] / 1e6:.1f} MB)")
+    for source, c in data["sources"].items():
+        typer.echo(f"  {source}: {c['scenes']} scenes, {c['frames']} frames ({c['valid_frames']} with valid pose), "
+                   f"{c['points']} points, {c['instances']} instances, {c['descriptions']} descriptions")
+    for d in data["descriptions"]:
+        typer.echo(f"  {d['count']:>8}  {d['granularity']:<15} {d['source']}")
+    typer.echo("conventions:")
+    for key, value in data["conventions"].items():
+        typer.echo(f"  {key}: {value}")
+    typer.echo(f"scenes: {', '.join(data['scenes'][:20])}{' ...' if len(data['scenes']) > 20 else ''}")
+
+
+@app.command()
+def validate(dataset: Path = typer.Argument(..., exists=True, file_okay=False),
+             checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes).")) -> None:
+    """Check checksums, schemas and referential integrity; exit 1 on any problem."""
+    from g3dlf_data.validate import validate_dataset
+
+    result = validate_dataset(dataset, checksums=checksums)
+    for w in result.warnings:
+        typer.echo(f"warning: {w}")
+    for p in result.problems:
+        typer.echo(f"PROBLEM: {p}")
+    typer.echo(("OK" if result.ok else "FAILED") + ": " + ", ".join(f"{n} {k}" for k, n in result.checked.items()))
+    if not result.ok:
+        raise typer.Exit(1)
+
+
+# ---- query-region ---------------------------------------------------------------------------------
+@app.command("query-region")
+def query_region(
+    dataset: Path = typer.Argument(..., exists=True, file_okay=False),
+    scene: str = typer.Option(..., help="Scene id."),
+    point: Optional[Tuple[float, float, float]] = typer.Option(None, help="Sphere centre X Y Z (world frame, metres)."),
+    radius: float = typer.Option(1.0, help="Sphere radius in metres (with --point)."),
+    box: Optional[Tuple[float, float, float, float, float, float]] = typer.Option(None, help="XMIN YMIN ZMIN XMAX YMAX ZMAX."),
+    frame: Optional[int] = typer.Option(None, help="Frame index: instances visible in that camera view."),
+    bev: Optional[Tuple[float, float]] = typer.Option(None, help="BEV window centre X Y."),
+    size: float = typer.Option(16.8, help="BEV window side in metres."),
+    yaw: float = typer.Option(0.0, help="BEV window rotation in radians."),
+    granularity: Optional[List[str]] = typer.Option(None, help="object_caption | referral | scene_caption (repeatable)."),
+    source: Optional[List[str]] = typer.Option(None, help="Description source, e.g. scanrefer (repeatable)."),
+    min_points: int = typer.Option(1, min=1, help="Points an instance needs inside the region to count."),
+    fmt: OutputFormat = typer.Option(OutputFormat.table, "--format"),
+    max_texts: int = typer.Option(3, help="Descriptions shown per instance in table format."),
+) -> None:
+    """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about them."""
+    chosen = [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
+    if len(chosen) != 1:
+        raise typer.BadParameter("give exactly one of --point, --box, --frame, --bev" + (f" (got {', '.join(chosen)})" if chosen else ""))
+    from g3dlf_data.query import RegionQueries
+
+    filters = dict(granularity=granularity or None, source=source or None, min_points=min_points)
+    with RegionQueries(dataset) as q:
+        if point is not None:
+            result = q.near_point(scene, point, radius, **filters)
+        elif box is not None:
+            result = q.in_box(scene, box[:3], box[3:], **filters)
+        elif frame is not None:
+            result = q.in_view(scene, frame, **filters)
+        else:
+            result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
+    typer.echo(format_result(result, fmt, max_texts))
+
+
+def format_result(result, fmt: OutputFormat, max_texts: int = 3) -> str:
+    if fmt is OutputFormat.json:
+        return json.dumps(result.to_json(), indent=1)
+    if fmt is OutputFormat.csv:
+        import csv
+        import io
+
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(["scene_id", "instance_id", "category", "nyu40_id", "points_in_region", "point_count",
+                         "description_id", "granularity", "source", "text"])
+        for h in result.instances:
+            base = [result.scene_id, h.instance_id, h.category, h.nyu40_id, h.points_in_region, h.point_count]
+            for d in h.descriptions or [None]:
+                writer.writerow(base + ([d["description_id"], d["granularity"], d["source"], d["text"]] if d else ["", "", "", ""]))
+        for d in result.scene_descriptions:
+            writer.writerow([result.scene_id, "", "", "", "", "", d["description_id"], d["granularity"], d["source"], d["text"]])
+        return buf.getvalue().rstrip("\n")
+    lines = [f"{result.scene_id}  {json.dumps(result.region)}  -> {len(result.instances)} instance(s)"]
+    if result.instances:
+        lines.append(f"  {'id':>5}  {'category':<20} {'nyu40':>5}  {'points in region':>16}  texts")
+    for h in result.instances:
+        lines.append(f"  {h.instance_id:>5}  {h.category[:20]:<20} {h.nyu40_id:>5}  {h.points_in_region:>7}/{h.point_count:<8}  {len(h.descriptions)}")
+        for d in h.descriptions[:max_texts]:
+            lines.append(f"         [{d['granularity']}, {d['source']}] {d['text']}")
+    for d in result.scene_descriptions[:max_texts]:
+        lines.append(f"  scene: [{d['source']}] {d['text']}")
+    return "\n".join(lines)
+
+
+# ---- demo -----------------------------------------------------------------------------------------
+@app.command()
+def demo(out: Path = typer.Option(Path("demo_out"), help="Working folder for the demo."),
+         workers: int = typer.Option(2, min=1)) -> None:
+    """Synthesise a small release, ingest it with its language, validate, and run one query of each kind."""
+    from g3dlf_data.demo import run_demo
+
+    run_demo(out, workers=workers, echo=typer.echo)
+
+
+def main() -> None:
+    """Console entry point: our known errors print as one clear line (no traceback) and exit 2."""
+    from g3dlf_data.errors import G3dlfError
+
+    try:
+        app()
+    except G3dlfError as err:
+        typer.echo(f"error: {err}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

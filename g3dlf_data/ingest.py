@@ -1,0 +1,298 @@
+"""The ingest driver: raw release files of one source -> a dataset directory (shards, manifest, catalog, report).
+
+Scenes are independent work units run in parallel worker processes (``spawn``, so it is safe
+with any library state). Each scene is written atomically with a completion marker; a rerun after
+a crash or Ctrl-C skips the scenes already complete (same settings) and redoes the rest, so the
+final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, SceneVerse)
+are read once here, joined to each scene's instances, and every record that names an unknown scene,
+object or anchor is reported.
+"""
+
+from __future__ import annotations
+
+import difflib
+import fcntl
+import hashlib
+import importlib
+import json
+import multiprocessing
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from g3dlf_data.catalog import build_catalog
+from g3dlf_data.errors import DatasetError, G3dlfError
+from g3dlf_data.manifest import read_markers, write_manifest
+from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
+from g3dlf_data.scene import Description, Scene
+from g3dlf_data.shards import write_scene
+
+SOURCES = ("scannet", "structured3d", "hm3d")
+
+
+def pipeline_module(source: str):
+    if source not in SOURCES:
+        raise DatasetError(f"unknown source {source!r}; choose one of {', '.join(SOURCES)}")
+    return importlib.import_module(f"pipelines.{source}")
+
+
+@dataclass
+class LanguageInputs:
+    """Annotation files to join to the scans (any may be absent)."""
+
+    scanrefer: Path | None = None
+    sceneverse: Path | None = None
+
+    def identity(self) -> dict:
+        """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
+        out = {}
+        for name in ("scanrefer", "sceneverse"):
+            path = getattr(self, name)
+            if path is not None:
+                files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+                out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
+        return out
+
+
+def load_language(source: str, language: LanguageInputs, root: Path, options: Any, report: SceneReport) -> dict[str, list[Description]]:
+    """All descriptions of the given annotation files, keyed by our scene id."""
+    by_scene: dict[str, list[Description]] = {}
+    pipeline = pipeline_module(source)
+    if language.scanrefer is not None:
+        if source != "scannet":
+            raise DatasetError("--scanrefer annotates ScanNet scenes only; drop it for this source")
+        from pipelines.scanrefer import read_scanrefer
+
+        for scene_id, items in read_scanrefer(language.scanrefer, report).items():
+            by_scene.setdefault(scene_id, []).extend(items)
+    if language.sceneverse is not None:
+        from pipelines.sceneverse import read_sceneverse_language
+
+        dataset = {"scannet": "ScanNet", "structured3d": "Structured3D", "hm3d": "HM3D"}[source]
+        by_scan = read_sceneverse_language(language.sceneverse, dataset, report)
+        if hasattr(pipeline, "sceneverse_join"):  # sources whose SceneVerse scan/object ids differ from ours
+            by_scan = pipeline.sceneverse_join(by_scan, root, options, report)
+        for scene_id, items in by_scan.items():
+            by_scene.setdefault(scene_id, []).extend(items)
+    return by_scene
+
+
+def join_descriptions(scene: Scene, descriptions: list[Description], report: SceneReport) -> list[Description]:
+    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest."""
+    known = {i.instance_id for i in scene.instances}
+    kept: list[Description] = []
+    seen: set[str] = set()
+    unknown: dict[str, int] = {}
+    for d in descriptions:
+        if d.description_id in seen:
+            report.skip("annotation", "duplicate_description", d.source, detail=d.description_id)
+            continue
+        if d.instance_id is not None and d.instance_id not in known:
+            unknown[d.source] = unknown.get(d.source, 0) + 1
+            continue
+        missing = [a for a in d.anchor_instance_ids if a not in known]
+        if missing:
+            report.flag("annotation", "unknown_anchor", d.source, detail=f"{d.description_id}: anchors {missing} dropped")
+            d.anchor_instance_ids = [a for a in d.anchor_instance_ids if a in known]
+        seen.add(d.description_id)
+        kept.append(d)
+    for source, count in sorted(unknown.items()):
+        report.skip("annotation", "unknown_object", source, count=count,
+                    detail=f"target instance not among the scene's {len(known)} annotated instances")
+    return kept
+
+
+def options_fingerprint(source: str, options: Any, language: LanguageInputs) -> str:
+    settings = {"source": source, "options": asdict(options) if is_dataclass(options) else {}, "language": language.identity()}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass
+class SceneTask:
+    source: str
+    root: str
+    scene_id: str
+    options: Any
+    descriptions: list[Description]
+    out: str
+    fingerprint: str
+    sceneverse: str | None = None
+
+
+@dataclass
+class SceneOutcome:
+    scene_id: str
+    status: str  # "written" | "failed" | "filtered"
+    entries: list[ReportEntry] = field(default_factory=list)
+    message: str = ""
+    frames: int = 0
+
+
+def ingest_scene(task: SceneTask) -> SceneOutcome:
+    """Read, join and write one scene (runs in a worker process)."""
+    report = SceneReport(task.scene_id)
+    pipeline = pipeline_module(task.source)
+    try:
+        scene = pipeline.read_scene(Path(task.root), task.scene_id, task.options, report)
+        scene.descriptions = join_descriptions(scene, task.descriptions, report)
+        if task.sceneverse and task.source == "scannet":
+            check_sceneverse_points(Path(task.sceneverse), scene, report)
+        marker = write_scene(Path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+    except G3dlfError as err:
+        return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
+    frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")
+    return SceneOutcome(task.scene_id, "written", report.entries, frames=frames)
+
+
+def check_sceneverse_points(sceneverse: Path, scene: Scene, report: SceneReport) -> None:
+    """Cross-check SceneVerse's ScanNet point cloud ids and labels against ours (reported, never fatal)."""
+    from pipelines.sceneverse import check_scannet_crosswalk, read_sceneverse_scan
+
+    try:
+        scan = read_sceneverse_scan(sceneverse, "ScanNet", scene.scene_id)
+    except FileNotFoundError:
+        report.flag("scene", "no_sceneverse_scan", sceneverse, detail="no SceneVerse point cloud for this scene")
+        return
+    check_scannet_crosswalk(scan, scene.instances, report, str(sceneverse))
+
+
+@contextmanager
+def dataset_lock(out: Path) -> Iterator[None]:
+    """One ingest at a time per dataset directory (a second one would race on the same scenes)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".ingest.lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DatasetError(f"{out}: another ingest is writing to this dataset; wait for it to finish") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def select_scenes(source: str, root: Path, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
+    pipeline = pipeline_module(source)
+    found = pipeline.discover_scenes(root, options)
+    if not found:
+        raise DatasetError(f"{root}: no {source} scenes found; point the command at the release root (see README, 'Raw files needed')")
+    if scenes:
+        unknown = [s for s in scenes if s not in found]
+        if unknown:
+            near = {s: difflib.get_close_matches(s, found, n=3) for s in unknown}
+            raise DatasetError(f"{root}: scene(s) not found: " + "; ".join(f"{s} (near: {', '.join(m) or 'none'})" for s, m in near.items()))
+        found = [s for s in found if s in scenes]
+    if split:
+        if not hasattr(pipeline, "scene_split"):
+            raise DatasetError(f"--split is not supported for {source}")
+        found = [s for s in found if pipeline.scene_split(root, s, options) == split]
+        if not found:
+            raise DatasetError(f"{root}: no {source} scenes in split {split!r}")
+    return found
+
+
+@dataclass
+class DryRunScene:
+    scene_id: str
+    files: list[tuple[str, int]]  # (path relative to root, bytes)
+    estimated_output_bytes: int
+
+
+def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
+    """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
+    pipeline = pipeline_module(source)
+    plans = []
+    for scene_id in select_scenes(source, root, options, scenes, split):
+        paths = pipeline.required_files(root, scene_id, options)
+        files = [(str(p.relative_to(root)) if p.is_relative_to(root) else str(p), p.stat().st_size if p.exists() else -1) for p in paths]
+        estimate = getattr(pipeline, "estimate_output_bytes", None)
+        total = estimate(root, scene_id, options) if estimate else sum(max(size, 0) for _, size in files)
+        plans.append(DryRunScene(scene_id, files, int(total)))
+    return plans
+
+
+def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, *,
+           language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
+           workers: int = 1, progress: bool = True) -> IngestReport:
+    """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
+
+    Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
+    the run; they are listed in ``report.scenes_failed`` and nothing of those scenes is left behind.
+    """
+    root, out = Path(root), Path(out)
+    pipeline = pipeline_module(source)
+    options = options if options is not None else pipeline.Options()
+    language = language or LanguageInputs()
+    selected = select_scenes(source, root, options, scenes, split)
+    report = IngestReport(source)
+    file_report = SceneReport("")
+    by_scene = load_language(source, language, root, options, file_report)
+    all_found = set(pipeline.discover_scenes(root, options))
+    for scene_id, items in sorted(by_scene.items()):
+        if scene_id not in all_found:
+            near = difflib.get_close_matches(scene_id, sorted(all_found), n=1)
+            sources = sorted({d.source for d in items})
+            file_report.entries.append(ReportEntry(scene_id, "annotation", "skipped", "unknown_scene", ",".join(sources),
+                                                   len(items), f"no such scan under the ingest root (near: {near[0] if near else 'none'})"))
+    report.add(file_report)
+    fingerprint = options_fingerprint(source, options, language)
+
+    with dataset_lock(out):
+        done = read_markers(out)
+        tasks = []
+        for scene_id in selected:
+            marker = done.get(scene_id)
+            if marker is not None and marker.get("fingerprint") == fingerprint and all((out / f["path"]).exists() for f in marker["files"]):
+                report.scenes_resumed.append(scene_id)
+                report.entries.extend(ReportEntry(**e) for e in marker["report"])
+                continue
+            tasks.append(SceneTask(source, str(root), scene_id, options, by_scene.get(scene_id, []), str(out), fingerprint,
+                                   str(language.sceneverse) if language.sceneverse else None))
+        try:
+            for outcome in _run_tasks(tasks, workers, progress):
+                report.entries.extend(outcome.entries)
+                if outcome.status == "written":
+                    report.scenes_written.append(outcome.scene_id)
+                else:
+                    report.scenes_failed[outcome.scene_id] = outcome.message
+        finally:
+            write_manifest(out)
+            build_catalog(out, refresh_manifest=False)
+            report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
+            report.write(out)
+    return report
+
+
+def _run_tasks(tasks: list[SceneTask], workers: int, progress: bool) -> Iterator[SceneOutcome]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), unit="scene", desc="ingest", disable=not progress or not tasks)
+    frames = 0
+    try:
+        if workers <= 1:
+            for task in tasks:
+                outcome = ingest_scene(task)
+                frames += outcome.frames
+                bar.set_postfix(frames=frames)
+                bar.update()
+                yield outcome
+            return
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            pending = {pool.submit(ingest_scene, t) for t in tasks}
+            try:
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        outcome = fut.result()
+                        frames += outcome.frames
+                        bar.set_postfix(frames=frames)
+                        bar.update()
+                        yield outcome
+            except BaseException:
+                for fut in pending:
+                    fut.cancel()
+                raise
+    finally:
+        bar.close()

@@ -1,0 +1,290 @@
+"""Region queries over a dataset: which instances are near a point, inside a box, seen in a camera view
+or inside a BEV window, and what is said about them; plus a batch nearest-instance lookup.
+
+Each query prunes candidate instances by their AABB in SQL (parameter-bound, against the catalog),
+then decides exactly at point level in numpy: an instance counts when at least ``min_points`` of its
+own points fall in the region (views: points that project into the image and agree with the depth).
+Point arrays of recently used scenes stay in memory, so repeated queries cost milliseconds.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from g3dlf_data.catalog import open_catalog
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.geometry import project_points, transform_points
+from g3dlf_data.imaging import decode_depth
+from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
+
+BEV_SIZE_M = 16.8
+
+
+@dataclass
+class InstanceHit:
+    instance_id: int
+    category: str
+    raw_category: str
+    nyu40_id: int
+    points_in_region: int
+    point_count: int
+    descriptions: list[dict] = field(default_factory=list)
+
+    @property
+    def fraction(self) -> float:
+        return self.points_in_region / self.point_count if self.point_count else 0.0
+
+
+@dataclass
+class RegionResult:
+    scene_id: str
+    region: dict
+    instances: list[InstanceHit]
+    scene_descriptions: list[dict] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        for hit, row in zip(self.instances, out["instances"]):
+            row["fraction"] = round(hit.fraction, 4)
+        return out
+
+
+class ScenePoints:
+    """A scene's annotated points sorted by instance id, with per-instance slices and a lazy KD-tree."""
+
+    def __init__(self, xyz: np.ndarray, instance_id: np.ndarray):
+        annotated = instance_id != UNANNOTATED
+        order = np.argsort(instance_id[annotated], kind="stable")
+        self.xyz = np.ascontiguousarray(xyz[annotated][order], dtype=np.float32)
+        self.instance_id = instance_id[annotated][order].astype(np.int32)
+        self.ids, self.starts, self.counts = np.unique(self.instance_id, return_index=True, return_counts=True)
+
+    def indices_of(self, instance_ids: np.ndarray) -> np.ndarray:
+        """Row indices of all points of the given instances (vectorised concatenation of slices)."""
+        pos = np.searchsorted(self.ids, instance_ids)
+        pos = pos[(pos < len(self.ids)) & (self.ids[np.minimum(pos, len(self.ids) - 1)] == instance_ids)]
+        if not len(pos):
+            return np.empty(0, dtype=np.int64)
+        starts, counts = self.starts[pos], self.counts[pos]
+        offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        return np.arange(counts.sum()) + offsets
+
+    @cached_property
+    def tree(self):
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.xyz, balanced_tree=False, compact_nodes=False)
+
+
+class RegionQueries:
+    """Library API for region queries on one dataset (the CLI's ``query-region`` calls this)."""
+
+    def __init__(self, dataset_dir: str | Path, cache_scenes: int = 8):
+        self.dataset_dir = Path(dataset_dir)
+        self.con = open_catalog(self.dataset_dir)
+        self._cache: OrderedDict[str, ScenePoints] = OrderedDict()
+        self._cache_scenes = cache_scenes
+        self._scene_ids = {row[0] for row in self.con.execute("SELECT scene_id FROM scenes").fetchall()}
+
+    def close(self) -> None:
+        self.con.close()
+
+    def __enter__(self) -> "RegionQueries":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- scene access -------------------------------------------------------------------------
+    def check_scene(self, scene_id: str) -> None:
+        if scene_id not in self._scene_ids:
+            near = difflib.get_close_matches(scene_id, sorted(self._scene_ids), n=5, cutoff=0.5)
+            hint = f"near matches: {', '.join(near)}" if near else f"the dataset has {len(self._scene_ids)} scene(s); list them with `g3dlf-data info`"
+            raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; {hint}")
+
+    def points(self, scene_id: str) -> ScenePoints:
+        self.check_scene(scene_id)
+        if scene_id in self._cache:
+            self._cache.move_to_end(scene_id)
+            return self._cache[scene_id]
+        files = [r[0] for r in self.con.execute(
+            "SELECT path FROM files WHERE \"table\" = 'points' AND scene_id = ? ORDER BY path", [scene_id]).fetchall()]
+        tables = [pq.read_table(self.dataset_dir / f, columns=["x", "y", "z", "instance_id"]) for f in files]
+        xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
+        ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
+        entry = ScenePoints(xyz, ids)
+        self._cache[scene_id] = entry
+        if len(self._cache) > self._cache_scenes:
+            self._cache.popitem(last=False)
+        return entry
+
+    def _candidates(self, scene_id: str, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+        rows = self.con.execute(
+            "SELECT instance_id FROM instances WHERE scene_id = ? AND point_count > 0 "
+            "AND xmax >= ? AND xmin <= ? AND ymax >= ? AND ymin <= ? AND zmax >= ? AND zmin <= ? ORDER BY instance_id",
+            [scene_id, float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2])],
+        ).fetchall()
+        return np.array([r[0] for r in rows], dtype=np.int32)
+
+    def _result(self, scene_id: str, region: dict, ids: np.ndarray, counts: np.ndarray, min_points: int,
+                granularity: Sequence[str] | None, source: Sequence[str] | None) -> RegionResult:
+        keep = counts >= min_points
+        ids, counts = ids[keep], counts[keep]
+        for g in granularity or ():
+            if g not in GRANULARITIES:
+                raise DatasetError(f"unknown granularity {g!r}; choose from {', '.join(GRANULARITIES)}")
+        hits: list[InstanceHit] = []
+        if len(ids):
+            rows = self.con.execute(
+                "SELECT instance_id, category, raw_category, nyu40_id, point_count FROM instances "
+                "WHERE scene_id = ? AND list_contains(?::INTEGER[], instance_id) ORDER BY instance_id",
+                [scene_id, ids.tolist()],
+            ).fetchall()
+            in_region = dict(zip(ids.tolist(), counts.tolist()))
+            hits = [InstanceHit(r[0], r[1], r[2], r[3], in_region[r[0]], r[4]) for r in rows]
+        texts = self._descriptions(scene_id, [h.instance_id for h in hits], granularity, source)
+        for hit in hits:
+            hit.descriptions = texts.get(hit.instance_id, [])
+        hits.sort(key=lambda h: (-h.points_in_region, h.instance_id))
+        return RegionResult(scene_id, region, hits, texts.get(None, []))
+
+    def _descriptions(self, scene_id: str, instance_ids: list[int], granularity, source) -> dict:
+        sql = ("SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
+               "FROM descriptions WHERE scene_id = ? AND (instance_id IS NULL OR list_contains(?::INTEGER[], instance_id))")
+        params: list = [scene_id, instance_ids]
+        if granularity:
+            sql += " AND list_contains(?::VARCHAR[], granularity)"
+            params.append(list(granularity))
+        if source:
+            sql += " AND list_contains(?::VARCHAR[], source)"
+            params.append(list(source))
+        out: dict = {}
+        for r in self.con.execute(sql + " ORDER BY description_id", params).fetchall():
+            out.setdefault(r[0], []).append({"description_id": r[1], "granularity": r[2], "source": r[3],
+                                             "target_category": r[4], "anchor_instance_ids": list(r[5]), "text": r[6]})
+        return out
+
+    def _count_inside(self, pts: ScenePoints, candidates: np.ndarray, inside_fn) -> tuple[np.ndarray, np.ndarray]:
+        idx = pts.indices_of(candidates)
+        inside = inside_fn(pts.xyz[idx])
+        ids, counts = np.unique(pts.instance_id[idx][inside], return_counts=True)
+        return ids, counts
+
+    # ---- region kinds -------------------------------------------------------------------------
+    def near_point(self, scene_id: str, center: Sequence[float], radius: float, *, min_points: int = 1,
+                   granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+        """Instances with points within ``radius`` metres of ``center``."""
+        if radius <= 0:
+            raise DatasetError(f"--radius must be positive, got {radius}")
+        c = np.asarray(center, dtype=np.float64)
+        pts = self.points(scene_id)
+        candidates = self._candidates(scene_id, c - radius, c + radius)
+        ids, counts = self._count_inside(pts, candidates, lambda xyz: ((xyz - c) ** 2).sum(1) <= radius * radius)
+        return self._result(scene_id, {"kind": "sphere", "center": c.tolist(), "radius": radius}, ids, counts,
+                            min_points, granularity, source)
+
+    def in_box(self, scene_id: str, lo: Sequence[float], hi: Sequence[float], *, min_points: int = 1,
+               granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+        """Instances with points inside the axis-aligned box [lo, hi]."""
+        lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        if (hi_a < lo_a).any():
+            raise DatasetError(f"--box needs XMIN YMIN ZMIN XMAX YMAX ZMAX with each min <= max, got {list(lo)} {list(hi)}")
+        pts = self.points(scene_id)
+        candidates = self._candidates(scene_id, lo_a, hi_a)
+        ids, counts = self._count_inside(pts, candidates, lambda xyz: ((xyz >= lo_a) & (xyz <= hi_a)).all(1))
+        return self._result(scene_id, {"kind": "box", "min": lo_a.tolist(), "max": hi_a.tolist()}, ids, counts,
+                            min_points, granularity, source)
+
+    def in_bev(self, scene_id: str, x: float, y: float, *, size: float = BEV_SIZE_M, yaw: float = 0.0,
+               z_range: tuple[float, float] | None = None, min_points: int = 1,
+               granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+        """Instances inside a square bird's-eye window of ``size`` metres centred at (x, y), rotated by ``yaw``."""
+        if size <= 0:
+            raise DatasetError(f"--size must be positive, got {size}")
+        half = size / 2
+        c, s = np.cos(yaw), np.sin(yaw)
+        reach = half * (abs(c) + abs(s))
+        z_lo, z_hi = z_range if z_range is not None else (-np.inf, np.inf)
+        pts = self.points(scene_id)
+        candidates = self._candidates(scene_id, (x - reach, y - reach, max(z_lo, -1e30)), (x + reach, y + reach, min(z_hi, 1e30)))
+
+        def inside(xyz: np.ndarray) -> np.ndarray:
+            dx, dy = xyz[:, 0] - x, xyz[:, 1] - y
+            u, v = c * dx + s * dy, -s * dx + c * dy
+            return (np.abs(u) <= half) & (np.abs(v) <= half) & (xyz[:, 2] >= z_lo) & (xyz[:, 2] <= z_hi)
+
+        ids, counts = self._count_inside(pts, candidates, inside)
+        region = {"kind": "bev", "center": [x, y], "size": size, "yaw": yaw}
+        if z_range is not None:
+            region["z_range"] = list(z_range)
+        return self._result(scene_id, region, ids, counts, min_points, granularity, source)
+
+    def frame(self, scene_id: str, frame_index: int, columns: Sequence[str]) -> dict:
+        """One frame's columns, reading only the row group that holds it."""
+        self.check_scene(scene_id)
+        row = self.con.execute(
+            "SELECT file, row_group FROM frame_row_groups WHERE scene_id = ? AND frame_min <= ? AND frame_max >= ? ORDER BY file, row_group",
+            [scene_id, frame_index, frame_index],
+        ).fetchall()
+        for file, group in row:
+            table = pq.ParquetFile(self.dataset_dir / file).read_row_group(group, columns=["frame_index", *columns])
+            hit = np.flatnonzero(table["frame_index"].to_numpy() == frame_index)
+            if len(hit):
+                return {c: table[c][int(hit[0])].as_py() for c in columns}
+        lo, hi = self.con.execute("SELECT min(frame_min), max(frame_max) FROM frame_row_groups WHERE scene_id = ?", [scene_id]).fetchone()
+        raise DatasetError(f"scene {scene_id} has no frame {frame_index} (frames {lo}..{hi}; ingest may have kept every k-th frame)")
+
+    def in_view(self, scene_id: str, frame_index: int, *, depth_tolerance: float = 0.1, min_points: int = 1,
+                granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+        """Instances visible in a frame: points that project into its depth image in front of the camera
+        and agree with the measured depth (within ``depth_tolerance`` metres, or 5 % of the depth)."""
+        cols = ["pose_valid", "camera_to_world", "camera_model", "depth_width", "depth_height", "depth_fx", "depth_fy",
+                "depth_cx", "depth_cy", "depth_encoding", "depth_scale", "depth_kind", "depth"]
+        f = self.frame(scene_id, frame_index, cols)
+        if not f["pose_valid"]:
+            raise DatasetError(f"scene {scene_id} frame {frame_index} has no valid pose (tracking lost); pick another frame")
+        if f["camera_model"] != "pinhole" or f["depth_kind"] != "z":
+            raise DatasetError(f"scene {scene_id} frame {frame_index} is a {f['camera_model']} view; --frame needs a pinhole z-depth view")
+        intr = Intrinsics(f["depth_width"], f["depth_height"], f["depth_fx"], f["depth_fy"], f["depth_cx"], f["depth_cy"])
+        pose = np.asarray(f["camera_to_world"], dtype=np.float64).reshape(4, 4)
+        depth = decode_depth(f["depth"], f["depth_encoding"], intr.width, intr.height).astype(np.float32) / f["depth_scale"]
+        far = float(depth.max()) if depth.size else 0.0
+        pts = self.points(scene_id)
+        if far > 0:
+            corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
+            rays = np.column_stack([(corners[:, 0] - intr.cx) / intr.fx, (corners[:, 1] - intr.cy) / intr.fy, np.ones(4)])
+            frustum = transform_points(pose, np.vstack([np.zeros(3), rays * (far + depth_tolerance)]))
+            candidates = self._candidates(scene_id, frustum.min(0), frustum.max(0))
+        else:
+            candidates = np.empty(0, dtype=np.int32)
+
+        def visible(xyz: np.ndarray) -> np.ndarray:
+            col, row, z = project_points(xyz, intr, pose)
+            ok = (z > 0) & (col >= 0) & (col < intr.width) & (row >= 0) & (row < intr.height)
+            measured = np.zeros_like(z)
+            measured[ok] = depth[row[ok], col[ok]]
+            return ok & (measured > 0) & (np.abs(z - measured) <= np.maximum(depth_tolerance, 0.05 * measured))
+
+        ids, counts = self._count_inside(pts, candidates, visible)
+        return self._result(scene_id, {"kind": "view", "frame_index": frame_index}, ids, counts, min_points, granularity, source)
+
+    def instance_at(self, scene_id: str, points: np.ndarray, max_dist: float) -> np.ndarray:
+        """Nearest instance id for each query point (N, 3), or -1 when no instance point is within ``max_dist``."""
+        pts = self.points(scene_id)
+        query = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        if not len(pts.xyz):
+            return np.full(len(query), UNANNOTATED, dtype=np.int32)
+        dist, idx = pts.tree.query(query, k=1, distance_upper_bound=max_dist, workers=-1)
+        out = np.full(len(query), UNANNOTATED, dtype=np.int32)
+        found = np.isfinite(dist)
+        out[found] = pts.instance_id[idx[found]]
+        return out
+

@@ -1,0 +1,349 @@
+"""Write one `Scene` into a dataset directory as schema-checked Parquet shards, atomically.
+
+Layout of a dataset directory (self-describing; see README "Dataset layout"):
+
+    manifest.json                       schema version, conventions, sources, every file with rows/bytes/sha256
+    <table>/<scene_id>/part-000.parquet one folder per table and scene, so a scene is read without touching others
+    _complete/<scene_id>.json           written last for each scene: its files, checksums and report entries
+    catalog.duckdb                      DuckDB index (rebuildable from the shards: `g3dlf-data catalog rebuild`)
+    reports/ingest-<source>.{json,txt}  what was skipped or flagged, with reasons and counts
+
+Every file is written under a temporary name and renamed when complete; a scene counts as
+ingested only once its `_complete` marker exists, so a crash never leaves a scene that looks done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+import schemas
+from g3dlf_data.atomic import atomic_path, atomic_write_text
+from g3dlf_data.report import ReportEntry
+from g3dlf_data.scene import UNANNOTATED, Frame, Scene
+
+COMPLETE_DIR = "_complete"
+FRAMES_PER_ROW_GROUP = 64
+POINTS_PER_ROW_GROUP = 1 << 18
+MAX_FILE_BYTES = 256 * 1024 * 1024
+_BLOB_COLUMNS = ("color", "depth", "instance")
+
+
+@dataclass
+class ShardFile:
+    path: str  # relative to the dataset directory, POSIX separators
+    table: str
+    scene_id: str
+    rows: int
+    bytes: int
+    sha256: str
+
+
+class _HashingSink:
+    """A write-only file object that hashes what passes through, so checksums cost no second read."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, "wb")
+        self._hash = hashlib.sha256()
+        self.size = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        self._hash.update(view)
+        self.size += view.nbytes
+        return self._file.write(view)
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def tell(self) -> int:
+        return self.size
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def close(self) -> None:
+        self._file.close()
+
+    def hexdigest(self) -> str:
+        return self._hash.hexdigest()
+
+
+class TableShardWriter:
+    """Streams row batches of one table of one scene into size-capped Parquet parts."""
+
+    def __init__(self, dataset_dir: Path, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
+        self.dataset_dir = dataset_dir
+        self.table = table
+        self.scene_id = scene_id
+        self.schema = schemas.table_schema(table)
+        self.row_group_rows = row_group_rows
+        self.max_file_bytes = max_file_bytes
+        self.files: list[ShardFile] = []
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._sink: _HashingSink | None = None
+        self._rows_in_part = 0
+        self._tmp_ctx = None
+        compression = {c.name: ("none" if c.name in _BLOB_COLUMNS else "zstd") for c in self.schema}
+        dictionary = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
+        self._writer_options = dict(compression=compression, use_dictionary=dictionary, write_page_index=True, write_statistics=True)
+
+    def _part_path(self) -> Path:
+        return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.files):03d}.parquet"
+
+    def _open_part(self) -> None:
+        self._tmp_ctx = atomic_path(self._part_path())
+        tmp = self._tmp_ctx.__enter__()
+        self._sink = _HashingSink(tmp)
+        self._writer = pq.ParquetWriter(self._sink, self.schema, **self._writer_options)
+        self._rows_in_part = 0
+
+    def _close_part(self) -> None:
+        assert self._writer is not None and self._sink is not None and self._tmp_ctx is not None
+        self._writer.close()
+        self._sink.close()
+        final = self._part_path()
+        self._tmp_ctx.__exit__(None, None, None)
+        self.files.append(
+            ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
+                      self._rows_in_part, self._sink.size, self._sink.hexdigest())
+        )
+        self._writer = self._sink = self._tmp_ctx = None
+
+    def write(self, batch: pa.Table) -> None:
+        """Queue rows; full row groups are written as soon as they are complete."""
+        schemas.check_table(self.table, batch, where=f"scene {self.scene_id}")
+        self._pending.append(batch)
+        self._pending_rows += batch.num_rows
+        while self._pending_rows >= self.row_group_rows:
+            self._flush_row_group(self.row_group_rows)
+
+    def _flush_row_group(self, rows: int) -> None:
+        combined = pa.concat_tables(self._pending)
+        group, rest = combined.slice(0, rows), combined.slice(rows)
+        self._pending = [rest] if rest.num_rows else []
+        self._pending_rows = rest.num_rows
+        if self._writer is None:
+            self._open_part()
+        self._writer.write_table(group, row_group_size=rows)
+        self._rows_in_part += group.num_rows
+        if self._sink.size >= self.max_file_bytes:
+            self._close_part()
+
+    def close(self) -> list[ShardFile]:
+        """Write what is left; a table with no rows still gets one (empty) part so readers find it."""
+        if self._pending_rows:
+            self._flush_row_group(self._pending_rows)
+        if self._writer is None and not self.files:
+            self._open_part()
+        if self._writer is not None:
+            self._close_part()
+        return self.files
+
+    def abort(self) -> None:
+        if self._tmp_ctx is not None:
+            try:
+                self._writer.close()
+                self._sink.close()
+            finally:
+                self._tmp_ctx.__exit__(RuntimeError, RuntimeError("aborted"), None)
+
+
+def _matrix_list(matrix: np.ndarray) -> list[float]:
+    return np.asarray(matrix, dtype=np.float64).reshape(16).tolist()
+
+
+def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
+    cols: dict[str, list] = {name: [] for name in schemas.table_schema("frames").names}
+    for f in frames:
+        ci, di = f.color_intrinsics, f.depth_intrinsics
+        row = dict(
+            scene_id=scene_id, frame_index=f.frame_index, view_name=f.view_name, timestamp_us=f.timestamp_us,
+            pose_valid=f.pose_valid, camera_to_world=_matrix_list(f.camera_to_world), camera_model=ci.model,
+            color_width=ci.width, color_height=ci.height, color_fx=ci.fx, color_fy=ci.fy, color_cx=ci.cx, color_cy=ci.cy,
+            depth_width=di.width, depth_height=di.height, depth_fx=di.fx, depth_fy=di.fy, depth_cx=di.cx, depth_cy=di.cy,
+            color_encoding=f.color_encoding, depth_encoding=f.depth_encoding, depth_scale=f.depth_scale,
+            depth_kind=f.depth_kind, color=f.color, depth=f.depth, instance=f.instance,
+        )
+        for key, value in row.items():
+            cols[key].append(value)
+    return pa.table(cols, schema=schemas.table_schema("frames"))
+
+
+def points_to_table(scene: Scene) -> pa.Table:
+    p = scene.points
+    n = len(p)
+    minus_one = np.full(n, -1, dtype=np.int32)
+    return pa.table(
+        {
+            "scene_id": pa.array(np.full(n, scene.scene_id, dtype=object), pa.string()),
+            "point_index": np.arange(n, dtype=np.int32),
+            "x": p.xyz[:, 0].astype(np.float32), "y": p.xyz[:, 1].astype(np.float32), "z": p.xyz[:, 2].astype(np.float32),
+            "red": p.rgb[:, 0].astype(np.uint8), "green": p.rgb[:, 1].astype(np.uint8), "blue": p.rgb[:, 2].astype(np.uint8),
+            "instance_id": p.instance_id.astype(np.int32), "nyu40_id": p.nyu40_id.astype(np.int16),
+            "segment_id": minus_one if p.segment_id is None else p.segment_id.astype(np.int32),
+            "room_id": minus_one if p.room_id is None else p.room_id.astype(np.int32),
+        },
+        schema=schemas.table_schema("points"),
+    )
+
+
+def instance_geometry(xyz: np.ndarray, instance_id: np.ndarray, ids: np.ndarray) -> dict[str, np.ndarray]:
+    """Point count, AABB and centroid of each id in ``ids`` (vectorised: one sort, then reduceat); NaN when absent."""
+    annotated = instance_id != UNANNOTATED
+    order = np.argsort(instance_id[annotated], kind="stable")
+    sorted_ids = instance_id[annotated][order]
+    sorted_xyz = xyz[annotated][order].astype(np.float64)
+    present, starts, counts = np.unique(sorted_ids, return_index=True, return_counts=True)
+    lo = np.full((len(ids), 3), np.nan)
+    hi = np.full((len(ids), 3), np.nan)
+    mean = np.full((len(ids), 3), np.nan)
+    count = np.zeros(len(ids), dtype=np.int64)
+    if len(present):
+        pos = np.clip(np.searchsorted(present, ids), 0, len(present) - 1)
+        found = present[pos] == ids
+        pos = pos[found]
+        count[found] = counts[pos]
+        lo[found] = np.minimum.reduceat(sorted_xyz, starts, axis=0)[pos]
+        hi[found] = np.maximum.reduceat(sorted_xyz, starts, axis=0)[pos]
+        mean[found] = (np.add.reduceat(sorted_xyz, starts, axis=0) / counts[:, None])[pos]
+    out = {"point_count": count}
+    for axis, name in enumerate("xyz"):
+        out[f"{name}min"], out[f"{name}max"], out[f"c{name}"] = lo[:, axis], hi[:, axis], mean[:, axis]
+    return out
+
+
+def instances_to_table(scene: Scene) -> pa.Table:
+    ids = np.array([i.instance_id for i in scene.instances], dtype=np.int32)
+    geometry = instance_geometry(scene.points.xyz, scene.points.instance_id, ids)
+    cols = {
+        "scene_id": [scene.scene_id] * len(ids),
+        "instance_id": ids,
+        "raw_category": [i.raw_category for i in scene.instances],
+        "category": [i.category for i in scene.instances],
+        "nyu40_id": np.array([i.nyu40_id for i in scene.instances], dtype=np.int16),
+        "nyu40_class": [i.nyu40_class for i in scene.instances],
+        "scannet_label_id": np.array([i.scannet_label_id for i in scene.instances], dtype=np.int32),
+        "source_instance_id": [i.source_instance_id for i in scene.instances],
+        "room_id": np.array([i.room_id for i in scene.instances], dtype=np.int32),
+        "point_count": geometry["point_count"],
+    }
+    for name in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz"):
+        cols[name] = geometry[name].astype(np.float32)
+    return pa.table(cols, schema=schemas.table_schema("instances"))
+
+
+def descriptions_to_table(scene: Scene) -> pa.Table:
+    d = scene.descriptions
+    return pa.table(
+        {
+            "scene_id": [scene.scene_id] * len(d),
+            "description_id": [x.description_id for x in d],
+            "instance_id": pa.array([x.instance_id for x in d], pa.int32()),
+            "anchor_instance_ids": pa.array([list(x.anchor_instance_ids) for x in d], pa.list_(pa.int32())),
+            "granularity": [x.granularity for x in d],
+            "source": [x.source for x in d],
+            "target_category": [x.target_category for x in d],
+            "text": [x.text for x in d],
+        },
+        schema=schemas.table_schema("descriptions"),
+    )
+
+
+def scene_row(scene: Scene, num_frames: int, num_valid: int) -> pa.Table:
+    transforms = {name: _matrix_list(m) for name, m in sorted(scene.transforms.items())}
+    raw_to_world = scene.transforms.get("raw_to_world", np.eye(4))
+    return pa.table(
+        {
+            "scene_id": [scene.scene_id], "source": [scene.source], "split": [scene.split],
+            "raw_to_world": [_matrix_list(raw_to_world)],
+            "transforms_json": [json.dumps(transforms, sort_keys=True)],
+            "metadata_json": [json.dumps(scene.metadata, sort_keys=True)],
+            "num_frames": [num_frames], "num_valid_frames": [num_valid],
+            "num_points": [len(scene.points)], "num_instances": [len(scene.instances)],
+            "num_descriptions": [len(scene.descriptions)], "raw_files": [sorted(scene.raw_files)],
+        },
+        schema=schemas.table_schema("scenes"),
+    )
+
+
+def _batched(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+    batch: list[Frame] = []
+    for frame in frames:
+        batch.append(frame)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def marker_path(dataset_dir: Path, scene_id: str) -> Path:
+    return dataset_dir / COMPLETE_DIR / f"{scene_id}.json"
+
+
+def clear_scene(dataset_dir: Path, scene_id: str) -> None:
+    """Remove every shard of a scene (leftovers of an interrupted run) before it is rewritten."""
+    marker_path(dataset_dir, scene_id).unlink(missing_ok=True)
+    for table in schemas.TABLES:
+        shutil.rmtree(dataset_dir / table / scene_id, ignore_errors=True)
+
+
+def write_scene(dataset_dir: Path, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
+    """Write all tables of ``scene`` and then its completion marker; returns the marker's content.
+
+    ``report_entries`` is read after the frames have streamed, so frame defects found while
+    reading are included. ``fingerprint`` identifies the ingest settings (a rerun with other
+    settings rewrites the scene instead of resuming it).
+
+    Frames stream through in row groups of ``frames_per_row_group`` (memory does not grow with the
+    number of frames). On any error every part of the scene is removed and the error re-raised.
+    """
+    clear_scene(dataset_dir, scene.scene_id)
+    writers: list[TableShardWriter] = []
+    try:
+        frames_writer = TableShardWriter(dataset_dir, "frames", scene.scene_id, frames_per_row_group, max_file_bytes)
+        writers.append(frames_writer)
+        num_frames = num_valid = 0
+        for batch in _batched(scene.frames(), frames_per_row_group):
+            frames_writer.write(frames_to_table(scene.scene_id, batch))
+            num_frames += len(batch)
+            num_valid += sum(f.pose_valid for f in batch)
+        tables = {
+            "points": (points_to_table(scene), POINTS_PER_ROW_GROUP),
+            "instances": (instances_to_table(scene), 1 << 16),
+            "descriptions": (descriptions_to_table(scene), 1 << 16),
+            "scenes": (scene_row(scene, num_frames, num_valid), 1),
+        }
+        for table, (data, group_rows) in tables.items():
+            w = TableShardWriter(dataset_dir, table, scene.scene_id, group_rows, max_file_bytes)
+            writers.append(w)
+            w.write(data)
+        files = [asdict(f) for w in writers for f in w.close()]
+    except BaseException:
+        for w in writers:
+            w.abort()
+        clear_scene(dataset_dir, scene.scene_id)
+        raise
+    marker = {
+        "scene_id": scene.scene_id,
+        "source": scene.source,
+        "schema_version": schemas.SCHEMA_VERSION,
+        "fingerprint": fingerprint,
+        "files": files,
+        "report": [asdict(e) for e in report_entries],
+    }
+    atomic_write_text(marker_path(dataset_dir, scene.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n")
+    return marker

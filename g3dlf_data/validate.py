@@ -1,0 +1,136 @@
+"""`validate` and `info`: is a dataset intact and consistent, and what is in it.
+
+Validation checks, in order: every manifest file exists with its size and sha256; every shard's
+schema matches the version the manifest declares; the catalog is built from this manifest; and
+referential integrity (every description's instance and anchors exist, every instance has points,
+every point's instance is known). Reading never modifies the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+import schemas
+from g3dlf_data.catalog import open_catalog
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.manifest import MANIFEST, load_manifest
+
+
+@dataclass
+class ValidationResult:
+    dataset: str
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    checked: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+_INTEGRITY_CHECKS = {
+    "descriptions naming an unknown instance": (
+        "SELECT d.scene_id, d.description_id, d.instance_id FROM descriptions d LEFT JOIN instances i "
+        "ON d.scene_id = i.scene_id AND d.instance_id = i.instance_id WHERE d.instance_id IS NOT NULL AND i.instance_id IS NULL"),
+    "descriptions naming an unknown anchor": (
+        "SELECT d.scene_id, d.description_id, a.anchor FROM (SELECT scene_id, description_id, unnest(anchor_instance_ids) AS anchor "
+        "FROM descriptions) a JOIN descriptions d USING (scene_id, description_id) LEFT JOIN instances i "
+        "ON a.scene_id = i.scene_id AND a.anchor = i.instance_id WHERE i.instance_id IS NULL"),
+    "descriptions of an unknown scene": (
+        "SELECT d.scene_id, d.description_id, NULL FROM descriptions d ANTI JOIN scenes s USING (scene_id)"),
+    "instances without points": (
+        "SELECT i.scene_id, i.instance_id, i.point_count FROM instances i LEFT JOIN "
+        "(SELECT scene_id, instance_id, count(*) AS n FROM points WHERE instance_id >= 0 GROUP BY ALL) p "
+        "USING (scene_id, instance_id) WHERE coalesce(p.n, 0) = 0 OR p.n <> i.point_count"),
+    "points naming an unknown instance": (
+        "SELECT p.scene_id, p.instance_id, count(*) FROM points p ANTI JOIN instances i USING (scene_id, instance_id) "
+        "WHERE p.instance_id >= 0 GROUP BY ALL"),
+}
+
+
+def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True) -> ValidationResult:
+    dataset_dir = Path(dataset_dir)
+    result = ValidationResult(str(dataset_dir))
+    manifest = load_manifest(dataset_dir)
+    listed = set()
+    for f in manifest["files"]:
+        path = dataset_dir / f["path"]
+        listed.add(f["path"])
+        if not path.exists():
+            result.problems.append(f"{path}: listed in {MANIFEST} but missing; re-run ingest for scene {f['scene_id']}")
+            continue
+        if path.stat().st_size != f["bytes"]:
+            result.problems.append(f"{path}: {path.stat().st_size} bytes, manifest says {f['bytes']} (truncated or replaced)")
+            continue
+        if checksums and _sha256(path) != f["sha256"]:
+            result.problems.append(f"{path}: sha256 differs from {MANIFEST} (file corrupted or modified)")
+            continue
+        try:
+            schemas.check_table(f["table"], pq.read_schema(path), where=str(path), version=manifest["schema_version"])
+            if pq.ParquetFile(path).metadata.num_rows != f["rows"]:
+                result.problems.append(f"{path}: row count differs from {MANIFEST}")
+        except schemas.SchemaError as err:
+            result.problems.append(str(err))
+    result.checked["files"] = len(manifest["files"])
+    for table in schemas.TABLES:
+        folder = dataset_dir / table
+        if folder.exists():
+            for path in folder.rglob("*"):
+                rel = path.relative_to(dataset_dir).as_posix()
+                if path.is_file() and rel not in listed:
+                    result.warnings.append(f"{path}: not in {MANIFEST} (left over from an interrupted ingest; safe to delete)")
+    try:
+        con = open_catalog(dataset_dir)
+    except DatasetError as err:
+        result.problems.append(str(err))
+        return result
+    try:
+        for name, sql in _INTEGRITY_CHECKS.items():
+            rows = con.execute(sql).fetchall()
+            if rows:
+                sample = ", ".join(f"{r[0]}:{r[1]}" for r in rows[:5])
+                result.problems.append(f"{len(rows)} {name} (e.g. {sample})")
+        for table in ("scenes", "instances", "descriptions", "points", "frames"):
+            result.checked[table] = con.execute(f"SELECT count(*) FROM {table}").fetchone()[0]
+    finally:
+        con.close()
+    return result
+
+
+def dataset_info(dataset_dir: str | Path) -> dict:
+    """Counts, sizes, sources and conventions of a dataset, from its manifest and catalog."""
+    dataset_dir = Path(dataset_dir)
+    manifest = load_manifest(dataset_dir)
+    con = open_catalog(dataset_dir)
+    try:
+        per_source = con.execute(
+            "SELECT source, count(*), sum(num_frames), sum(num_valid_frames), sum(num_points), sum(num_instances), "
+            "sum(num_descriptions) FROM scenes GROUP BY source ORDER BY source").fetchall()
+        language = con.execute(
+            "SELECT granularity, source, count(*) FROM descriptions GROUP BY ALL ORDER BY granularity, source").fetchall()
+        scenes = [r[0] for r in con.execute("SELECT scene_id FROM scenes ORDER BY scene_id").fetchall()]
+    finally:
+        con.close()
+    return {
+        "dataset": str(dataset_dir),
+        "schema_version": manifest["schema_version"],
+        "sources": {r[0]: {"scenes": r[1], "frames": int(r[2] or 0), "valid_frames": int(r[3] or 0), "points": int(r[4] or 0),
+                           "instances": int(r[5] or 0), "descriptions": int(r[6] or 0)} for r in per_source},
+        "descriptions": [{"granularity": g, "source": s, "count": n} for g, s, n in language],
+        "tables": manifest["tables"],
+        "bytes": sum(t["bytes"] for t in manifest["tables"].values()),
+        "conventions": manifest["conventions"],
+        "scenes": scenes,
+    }

@@ -1,0 +1,81 @@
+"""Shared fixtures: a small hand-built scene with known geometry, written through the shard writer."""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from g3dlf_data.catalog import build_catalog
+from g3dlf_data.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
+from g3dlf_data.shards import write_scene
+
+DEPTH_INTRINSICS = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+
+
+def grid_cube(lo, hi, step=0.05) -> np.ndarray:
+    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def camera_looking_plus_y(position) -> np.ndarray:
+    """OpenCV camera at ``position`` looking along world +y, image x = world +x, image y = world -z."""
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=float)
+    pose[:3, 3] = position
+    return pose
+
+
+def chair_front_depth(pose: np.ndarray) -> np.ndarray:
+    """Depth (mm) of the chair's front face y=0, x,z in [0,1], seen from ``pose``; 0 elsewhere."""
+    k = DEPTH_INTRINSICS
+    u, v = np.meshgrid(np.arange(k.width), np.arange(k.height))
+    dist = 0.0 - pose[1, 3]
+    x = pose[0, 3] + (u - k.cx) / k.fx * dist
+    z = pose[2, 3] - (v - k.cy) / k.fy * dist
+    hit = (x >= 0) & (x <= 1) & (z >= 0) & (z <= 1)
+    return np.where(hit, dist * 1000, 0).astype(np.uint16)
+
+
+def make_scene(scene_id: str = "scene0000_00") -> Scene:
+    chair = grid_cube((0, 0, 0), (1, 1, 1))  # id 3
+    hidden_box = grid_cube((0.2, 2.0, 0.2), (0.8, 2.5, 0.8))  # id 5, behind the chair
+    far_table = grid_cube((-3.0, -2.0, 0.0), (-2.0, -1.0, 0.8))  # id 7, negative coordinates
+    clutter = grid_cube((5, 5, 0), (5.5, 5.5, 0.5))  # unannotated
+    xyz = np.concatenate([chair, hidden_box, far_table, clutter]).astype(np.float32)
+    ids = np.concatenate([np.full(len(chair), 3), np.full(len(hidden_box), 5), np.full(len(far_table), 7),
+                          np.full(len(clutter), -1)]).astype(np.int32)
+    nyu = np.select([ids == 3, ids == 5, ids == 7], [5, 29, 7], 0).astype(np.int16)
+    points = PointCloud(xyz, np.full((len(xyz), 3), 128, np.uint8), ids, nyu)
+    poses = [camera_looking_plus_y((0.5, -3.0, 0.5)), np.full((4, 4), np.nan), camera_looking_plus_y((0.5, -2.0, 0.5))]
+    jpeg = bytes.fromhex("ffd8ffe000104a464946") + bytes(32) + bytes.fromhex("ffd9")
+
+    def frames():
+        for i, pose in enumerate(poses):
+            valid = bool(np.isfinite(pose).all())
+            depth = chair_front_depth(pose) if valid else np.zeros((60, 80), np.uint16)
+            yield Frame(i * 10, pose, valid, jpeg, "jpeg", Intrinsics(160, 120, 120.0, 120.0, 79.5, 59.5),
+                        zlib.compress(depth.astype("<u2").tobytes(), 4), "zlib_u16le", DEPTH_INTRINSICS, 1000.0,
+                        timestamp_us=i * 33333)
+
+    instances = [Instance(3, "chair", "chair", 5, "chair", 2, "3"), Instance(5, "box", "box", 29, "box", 26, "5"),
+                 Instance(7, "coffee table", "table", 7, "table", 356, "7")]
+    descriptions = [
+        Description("scanrefer:a", "the chair in front of the box", "referral", "scanrefer", 3, [5], "chair"),
+        Description("sceneverse/ssg_obj_caption_gpt:b", "a grey chair", "object_caption", "sceneverse/ssg_obj_caption_gpt", 3),
+        Description("scanrefer:c", "the low table far from the chair", "referral", "scanrefer", 7, [3], "table"),
+        Description("sceneverse/scene_cap:d", "a small room with a chair", "scene_caption", "sceneverse/scene_cap"),
+    ]
+    transforms = {"raw_to_world": np.eye(4), "raw_to_aligned": np.eye(4)}
+    return Scene(scene_id, "scannet", "train", frames, points, instances, descriptions, transforms, {"sceneType": "Office"})
+
+
+@pytest.fixture()
+def tiny_dataset(tmp_path: Path) -> Path:
+    out = tmp_path / "dataset"
+    for scene_id in ("scene0000_00", "scene0001_00"):
+        write_scene(out, make_scene(scene_id), [])
+    build_catalog(out)
+    return out

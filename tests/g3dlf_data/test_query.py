@@ -1,0 +1,92 @@
+import numpy as np
+import pytest
+
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.query import RegionQueries
+
+
+@pytest.fixture()
+def q(tiny_dataset):
+    with RegionQueries(tiny_dataset) as queries:
+        yield queries
+
+
+def ids(result):
+    return [h.instance_id for h in result.instances]
+
+
+def test_sphere_is_exact_at_point_level(q):
+    # The sphere touches the chair's AABB corner region only where chair points really are.
+    r = q.near_point("scene0000_00", (0.5, 0.5, 0.5), 0.3)
+    assert ids(r) == [3]
+    hit = r.instances[0]
+    assert hit.category == "chair" and hit.point_count == 21 ** 3
+    # Points within 0.3 m of the centre on the 5 cm grid (as stored, float32), counted independently.
+    g = np.arange(0, 1 + 1e-9, 0.05).astype(np.float32).astype(np.float64)
+    xx, yy, zz = np.meshgrid(g, g, g, indexing="ij")
+    expected = int(((xx - 0.5) ** 2 + (yy - 0.5) ** 2 + (zz - 0.5) ** 2 <= 0.09).sum())
+    assert hit.points_in_region == expected
+
+
+def test_sphere_with_negative_coordinates_and_aabb_only_overlap(q):
+    assert ids(q.near_point("scene0000_00", (-2.5, -1.5, 0.4), 0.2)) == [7]
+    # Inside the table's AABB corner gap? The table AABB is full, so use a point between chair and box:
+    # the AABBs of chair (y<=1) and box (y>=2) do not contain y=1.5, and no points are within 0.4 m.
+    assert ids(q.near_point("scene0000_00", (0.5, 1.5, 0.5), 0.4)) == []
+
+
+def test_box_query_counts_points_and_attaches_texts(q):
+    r = q.in_box("scene0000_00", (0.72, 0.92, 0.72), (2.12, 2.12, 2.12))
+    assert ids(r) == [3, 5]  # sorted by points inside
+    chair, box = r.instances
+    assert chair.points_in_region == 6 * 2 * 6 and box.points_in_region == 2 * 3 * 2
+    texts = {d["text"] for d in chair.descriptions}
+    assert texts == {"the chair in front of the box", "a grey chair"}
+    assert [d["text"] for d in r.scene_descriptions] == ["a small room with a chair"]
+
+
+def test_filters_by_granularity_and_source(q):
+    r = q.in_box("scene0000_00", (-5, -5, -5), (5, 5, 5), granularity=["referral"])
+    chair = next(h for h in r.instances if h.instance_id == 3)
+    assert [d["granularity"] for d in chair.descriptions] == ["referral"]
+    assert chair.descriptions[0]["anchor_instance_ids"] == [5]
+    assert r.scene_descriptions == []
+    r = q.in_box("scene0000_00", (-5, -5, -5), (5, 5, 5), source=["sceneverse/ssg_obj_caption_gpt"])
+    assert [d["text"] for h in r.instances for d in h.descriptions] == ["a grey chair"]
+
+
+def test_view_query_uses_depth_for_occlusion(q):
+    r = q.in_view("scene0000_00", 0)
+    # The box behind the chair projects into the image but disagrees with the depth; the table is behind the camera side.
+    assert ids(r) == [3]
+    assert r.instances[0].points_in_region >= 21 * 21 - 2 * 21  # the front face, minus image-border effects
+
+
+def test_view_query_rejects_invalid_pose_and_missing_frame(q):
+    with pytest.raises(DatasetError, match="no valid pose"):
+        q.in_view("scene0000_00", 10)
+    with pytest.raises(DatasetError, match="no frame 11"):
+        q.in_view("scene0000_00", 11)
+
+
+def test_bev_window_with_yaw(q):
+    r = q.in_bev("scene0000_00", 0.5, 0.5, size=1.2)
+    assert ids(r) == [3]
+    # Rotated by 45 degrees the 1.2 m window reaches 0.85 m along the axes: still only the chair.
+    r = q.in_bev("scene0000_00", 0.5, 0.5, size=1.2, yaw=np.pi / 4)
+    assert ids(r) == [3] and r.instances[0].points_in_region < 21 ** 3
+    big = q.in_bev("scene0000_00", 0.0, 0.0, size=16.8)
+    assert sorted(ids(big)) == [3, 5, 7]
+    low = q.in_bev("scene0000_00", 0.0, 0.0, size=16.8, z_range=(0.85, 2.0))
+    assert sorted(ids(low)) == [3]
+
+
+def test_instance_at_nearest_within_distance(q):
+    pts = np.array([[0.5, 0.5, 0.5], [0.5, 2.2, 0.5], [-2.5, -1.5, 0.9], [5.2, 5.2, 0.2], [0.5, 1.4, 0.5]])
+    assert q.instance_at("scene0000_00", pts, 0.2).tolist() == [3, 5, 7, -1, -1]
+    assert q.instance_at("scene0000_00", pts, 0.6).tolist() == [3, 5, 7, -1, 3]
+
+
+def test_unknown_scene_lists_near_matches(q):
+    with pytest.raises(DatasetError, match=r"unknown scene 'scene0000_0'.*scene0000_00"):
+        q.near_point("scene0000_0", (0, 0, 0), 1.0)
