@@ -8,10 +8,11 @@ from g3dlf_data.scene import Intrinsics
 
 
 def transform_points(matrix: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points: ``M @ [p, 1]`` for every row."""
+    """Apply a 4x4 transform to (N, 3) points: ``M @ [p, 1]`` for every row, in the points' float precision."""
     xyz = np.asarray(xyz)
-    out = xyz @ matrix[:3, :3].T + matrix[:3, 3]
-    return out.astype(xyz.dtype if xyz.dtype.kind == "f" else np.float64, copy=False)
+    dtype = xyz.dtype if xyz.dtype in (np.float32, np.float64) else np.float64
+    rotation = np.ascontiguousarray(matrix[:3, :3].T, dtype=dtype)
+    return xyz.astype(dtype, copy=False) @ rotation + matrix[:3, 3].astype(dtype)
 
 
 def invert_rigid(matrix: np.ndarray) -> np.ndarray:
@@ -51,7 +52,7 @@ def project_points(xyz_world: np.ndarray, intrinsics: Intrinsics, camera_to_worl
     Returns integer pixel (col, row) arrays and the camera z of each point; points behind the
     camera get z <= 0 and should be masked by the caller (together with the image bounds).
     """
-    cam = transform_points(invert_rigid(camera_to_world), np.asarray(xyz_world, dtype=np.float64))
+    cam = transform_points(invert_rigid(camera_to_world), xyz_world)
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         col = np.floor(intrinsics.fx * cam[:, 0] / z + intrinsics.cx + 0.5)

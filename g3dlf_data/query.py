@@ -84,13 +84,19 @@ class ScenePoints:
         return cKDTree(self.xyz, balanced_tree=False, compact_nodes=False)
 
 
+@dataclass
+class _SceneCache:
+    points: ScenePoints
+    descriptions: dict  # instance_id (None = scene level) -> list of description dicts
+
+
 class RegionQueries:
     """Library API for region queries on one dataset (the CLI's ``query-region`` calls this)."""
 
     def __init__(self, dataset_dir: str | Path, cache_scenes: int = 8):
         self.dataset_dir = Path(dataset_dir)
         self.con = open_catalog(self.dataset_dir)
-        self._cache: OrderedDict[str, ScenePoints] = OrderedDict()
+        self._cache: OrderedDict[str, _SceneCache] = OrderedDict()
         self._cache_scenes = cache_scenes
         self._scene_ids = {row[0] for row in self.con.execute("SELECT scene_id FROM scenes").fetchall()}
 
@@ -110,7 +116,8 @@ class RegionQueries:
             hint = f"near matches: {', '.join(near)}" if near else f"the dataset has {len(self._scene_ids)} scene(s); list them with `g3dlf-data info`"
             raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; {hint}")
 
-    def points(self, scene_id: str) -> ScenePoints:
+    def _scene(self, scene_id: str) -> _SceneCache:
+        """Points and descriptions of a scene, loaded once from its shards and the catalog, then cached."""
         self.check_scene(scene_id)
         if scene_id in self._cache:
             self._cache.move_to_end(scene_id)
@@ -120,63 +127,69 @@ class RegionQueries:
         tables = [pq.read_table(self.dataset_dir / f, columns=["x", "y", "z", "instance_id"]) for f in files]
         xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
-        entry = ScenePoints(xyz, ids)
+        descriptions: dict = {}
+        for r in self.con.execute(
+                "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
+                "FROM descriptions WHERE scene_id = ? ORDER BY description_id", [scene_id]).fetchall():
+            descriptions.setdefault(r[0], []).append({"description_id": r[1], "granularity": r[2], "source": r[3],
+                                                      "target_category": r[4], "anchor_instance_ids": list(r[5]), "text": r[6]})
+        entry = _SceneCache(ScenePoints(xyz, ids), descriptions)
         self._cache[scene_id] = entry
         if len(self._cache) > self._cache_scenes:
             self._cache.popitem(last=False)
         return entry
 
-    def _candidates(self, scene_id: str, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+    def points(self, scene_id: str) -> ScenePoints:
+        return self._scene(scene_id).points
+
+    def _candidates(self, scene_id: str, lo: Sequence[float], hi: Sequence[float]) -> dict[int, tuple]:
+        """Instances whose AABB meets the box [lo, hi] (SQL prune):
+        id -> (category, raw_category, nyu40_id, point_count, (xmin, ymin, zmin, xmax, ymax, zmax))."""
         rows = self.con.execute(
-            "SELECT instance_id FROM instances WHERE scene_id = ? AND point_count > 0 "
-            "AND xmax >= ? AND xmin <= ? AND ymax >= ? AND ymin <= ? AND zmax >= ? AND zmin <= ? ORDER BY instance_id",
+            "SELECT instance_id, category, raw_category, nyu40_id, point_count, [xmin, ymin, zmin, xmax, ymax, zmax] "
+            "FROM instances WHERE scene_id = ? "
+            "AND point_count > 0 AND xmax >= ? AND xmin <= ? AND ymax >= ? AND ymin <= ? AND zmax >= ? AND zmin <= ?",
             [scene_id, float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2])],
         ).fetchall()
-        return np.array([r[0] for r in rows], dtype=np.int32)
+        return {r[0]: r[1:] for r in rows}
 
-    def _result(self, scene_id: str, region: dict, ids: np.ndarray, counts: np.ndarray, min_points: int,
-                granularity: Sequence[str] | None, source: Sequence[str] | None) -> RegionResult:
-        keep = counts >= min_points
-        ids, counts = ids[keep], counts[keep]
+    def _region(self, scene_id: str, region: dict, candidates: dict[int, tuple], inside_fn, min_points: int,
+                granularity: Sequence[str] | None, source: Sequence[str] | None, convex: bool = True) -> RegionResult:
+        """Exact point-level test of the candidates' points, then attach their descriptions.
+
+        For a convex region an instance whose 8 AABB corners are all inside has all its points inside,
+        so only instances straddling the boundary have their points tested (same answer, less work).
+        """
         for g in granularity or ():
             if g not in GRANULARITIES:
                 raise DatasetError(f"unknown granularity {g!r}; choose from {', '.join(GRANULARITIES)}")
-        hits: list[InstanceHit] = []
-        if len(ids):
-            rows = self.con.execute(
-                "SELECT instance_id, category, raw_category, nyu40_id, point_count FROM instances "
-                "WHERE scene_id = ? AND list_contains(?::INTEGER[], instance_id) ORDER BY instance_id",
-                [scene_id, ids.tolist()],
-            ).fetchall()
-            in_region = dict(zip(ids.tolist(), counts.tolist()))
-            hits = [InstanceHit(r[0], r[1], r[2], r[3], in_region[r[0]], r[4]) for r in rows]
-        texts = self._descriptions(scene_id, [h.instance_id for h in hits], granularity, source)
-        for hit in hits:
-            hit.descriptions = texts.get(hit.instance_id, [])
-        hits.sort(key=lambda h: (-h.points_in_region, h.instance_id))
-        return RegionResult(scene_id, region, hits, texts.get(None, []))
-
-    def _descriptions(self, scene_id: str, instance_ids: list[int], granularity, source) -> dict:
-        sql = ("SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
-               "FROM descriptions WHERE scene_id = ? AND (instance_id IS NULL OR list_contains(?::INTEGER[], instance_id))")
-        params: list = [scene_id, instance_ids]
-        if granularity:
-            sql += " AND list_contains(?::VARCHAR[], granularity)"
-            params.append(list(granularity))
-        if source:
-            sql += " AND list_contains(?::VARCHAR[], source)"
-            params.append(list(source))
-        out: dict = {}
-        for r in self.con.execute(sql + " ORDER BY description_id", params).fetchall():
-            out.setdefault(r[0], []).append({"description_id": r[1], "granularity": r[2], "source": r[3],
-                                             "target_category": r[4], "anchor_instance_ids": list(r[5]), "text": r[6]})
-        return out
-
-    def _count_inside(self, pts: ScenePoints, candidates: np.ndarray, inside_fn) -> tuple[np.ndarray, np.ndarray]:
-        idx = pts.indices_of(candidates)
+        cache = self._scene(scene_id)
+        pts = cache.points
+        ordered = np.fromiter(sorted(candidates), dtype=np.int32, count=len(candidates))
+        whole = np.zeros(len(ordered), dtype=bool)
+        if convex and len(ordered):
+            boxes = np.array([candidates[i][4] for i in ordered.tolist()], dtype=np.float32)
+            corners = np.stack([boxes[:, [3 * bx, 1 + 3 * by, 2 + 3 * bz]]
+                                for bx in (0, 1) for by in (0, 1) for bz in (0, 1)], axis=1)
+            whole = inside_fn(corners.reshape(-1, 3)).reshape(-1, 8).all(1)
+        idx = pts.indices_of(ordered[~whole])
         inside = inside_fn(pts.xyz[idx])
         ids, counts = np.unique(pts.instance_id[idx][inside], return_counts=True)
-        return ids, counts
+        if whole.any():
+            ids = np.concatenate([ids, ordered[whole]])
+            counts = np.concatenate([counts, [candidates[i][3] for i in ordered[whole].tolist()]])
+
+        def wanted(d: dict) -> bool:
+            return (not granularity or d["granularity"] in granularity) and (not source or d["source"] in source)
+
+        hits = []
+        for instance_id, count in zip(ids.tolist(), counts.tolist()):
+            if count >= min_points:
+                category, raw, nyu40, total, _ = candidates[instance_id]
+                texts = [d for d in cache.descriptions.get(instance_id, []) if wanted(d)]
+                hits.append(InstanceHit(instance_id, category, raw, nyu40, count, total, texts))
+        hits.sort(key=lambda h: (-h.points_in_region, h.instance_id))
+        return RegionResult(scene_id, region, hits, [d for d in cache.descriptions.get(None, []) if wanted(d)])
 
     # ---- region kinds -------------------------------------------------------------------------
     def near_point(self, scene_id: str, center: Sequence[float], radius: float, *, min_points: int = 1,
@@ -185,10 +198,12 @@ class RegionQueries:
         if radius <= 0:
             raise DatasetError(f"--radius must be positive, got {radius}")
         c = np.asarray(center, dtype=np.float64)
-        pts = self.points(scene_id)
         candidates = self._candidates(scene_id, c - radius, c + radius)
-        ids, counts = self._count_inside(pts, candidates, lambda xyz: ((xyz - c) ** 2).sum(1) <= radius * radius)
-        return self._result(scene_id, {"kind": "sphere", "center": c.tolist(), "radius": radius}, ids, counts,
+
+        def inside(xyz: np.ndarray) -> np.ndarray:
+            return (xyz[:, 0] - c[0]) ** 2 + (xyz[:, 1] - c[1]) ** 2 + (xyz[:, 2] - c[2]) ** 2 <= radius * radius
+
+        return self._region(scene_id, {"kind": "sphere", "center": c.tolist(), "radius": radius}, candidates, inside,
                             min_points, granularity, source)
 
     def in_box(self, scene_id: str, lo: Sequence[float], hi: Sequence[float], *, min_points: int = 1,
@@ -197,10 +212,13 @@ class RegionQueries:
         lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         if (hi_a < lo_a).any():
             raise DatasetError(f"--box needs XMIN YMIN ZMIN XMAX YMAX ZMAX with each min <= max, got {list(lo)} {list(hi)}")
-        pts = self.points(scene_id)
         candidates = self._candidates(scene_id, lo_a, hi_a)
-        ids, counts = self._count_inside(pts, candidates, lambda xyz: ((xyz >= lo_a) & (xyz <= hi_a)).all(1))
-        return self._result(scene_id, {"kind": "box", "min": lo_a.tolist(), "max": hi_a.tolist()}, ids, counts,
+
+        def inside(xyz: np.ndarray) -> np.ndarray:
+            x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            return (x >= lo_a[0]) & (x <= hi_a[0]) & (y >= lo_a[1]) & (y <= hi_a[1]) & (z >= lo_a[2]) & (z <= hi_a[2])
+
+        return self._region(scene_id, {"kind": "box", "min": lo_a.tolist(), "max": hi_a.tolist()}, candidates, inside,
                             min_points, granularity, source)
 
     def in_bev(self, scene_id: str, x: float, y: float, *, size: float = BEV_SIZE_M, yaw: float = 0.0,
@@ -213,7 +231,6 @@ class RegionQueries:
         c, s = np.cos(yaw), np.sin(yaw)
         reach = half * (abs(c) + abs(s))
         z_lo, z_hi = z_range if z_range is not None else (-np.inf, np.inf)
-        pts = self.points(scene_id)
         candidates = self._candidates(scene_id, (x - reach, y - reach, max(z_lo, -1e30)), (x + reach, y + reach, min(z_hi, 1e30)))
 
         def inside(xyz: np.ndarray) -> np.ndarray:
@@ -221,11 +238,10 @@ class RegionQueries:
             u, v = c * dx + s * dy, -s * dx + c * dy
             return (np.abs(u) <= half) & (np.abs(v) <= half) & (xyz[:, 2] >= z_lo) & (xyz[:, 2] <= z_hi)
 
-        ids, counts = self._count_inside(pts, candidates, inside)
         region = {"kind": "bev", "center": [x, y], "size": size, "yaw": yaw}
         if z_range is not None:
             region["z_range"] = list(z_range)
-        return self._result(scene_id, region, ids, counts, min_points, granularity, source)
+        return self._region(scene_id, region, candidates, inside, min_points, granularity, source)
 
     def frame(self, scene_id: str, frame_index: int, columns: Sequence[str]) -> dict:
         """One frame's columns, reading only the row group that holds it."""
@@ -257,14 +273,14 @@ class RegionQueries:
         pose = np.asarray(f["camera_to_world"], dtype=np.float64).reshape(4, 4)
         depth = decode_depth(f["depth"], f["depth_encoding"], intr.width, intr.height).astype(np.float32) / f["depth_scale"]
         far = float(depth.max()) if depth.size else 0.0
-        pts = self.points(scene_id)
         if far > 0:
             corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
             rays = np.column_stack([(corners[:, 0] - intr.cx) / intr.fx, (corners[:, 1] - intr.cy) / intr.fy, np.ones(4)])
             frustum = transform_points(pose, np.vstack([np.zeros(3), rays * (far + depth_tolerance)]))
             candidates = self._candidates(scene_id, frustum.min(0), frustum.max(0))
+            candidates = _cull_outside_frustum(candidates, intr, pose, far + depth_tolerance)
         else:
-            candidates = np.empty(0, dtype=np.int32)
+            candidates = {}
 
         def visible(xyz: np.ndarray) -> np.ndarray:
             col, row, z = project_points(xyz, intr, pose)
@@ -273,8 +289,8 @@ class RegionQueries:
             measured[ok] = depth[row[ok], col[ok]]
             return ok & (measured > 0) & (np.abs(z - measured) <= np.maximum(depth_tolerance, 0.05 * measured))
 
-        ids, counts = self._count_inside(pts, candidates, visible)
-        return self._result(scene_id, {"kind": "view", "frame_index": frame_index}, ids, counts, min_points, granularity, source)
+        return self._region(scene_id, {"kind": "view", "frame_index": frame_index}, candidates, visible, min_points,
+                            granularity, source, convex=False)
 
     def instance_at(self, scene_id: str, points: np.ndarray, max_dist: float) -> np.ndarray:
         """Nearest instance id for each query point (N, 3), or -1 when no instance point is within ``max_dist``."""
@@ -288,3 +304,18 @@ class RegionQueries:
         out[found] = pts.instance_id[idx[found]]
         return out
 
+
+def _cull_outside_frustum(candidates: dict[int, tuple], intr: Intrinsics, camera_to_world: np.ndarray, far: float) -> dict[int, tuple]:
+    """Drop instances whose AABB lies wholly outside one plane of the view frustum (exact, conservative)."""
+    if not candidates:
+        return candidates
+    ids = list(candidates)
+    boxes = np.array([candidates[i][4] for i in ids], dtype=np.float64)
+    corners = np.stack([boxes[:, [3 * bx, 1 + 3 * by, 2 + 3 * bz]] for bx in (0, 1) for by in (0, 1) for bz in (0, 1)], 1)
+    world_to_camera = np.linalg.inv(camera_to_world)
+    cam = transform_points(world_to_camera, corners.reshape(-1, 3)).reshape(-1, 8, 3)
+    # inward normals of the planes through the camera centre: u >= 0, u <= w, v >= 0, v <= h, z >= 0
+    normals = np.array([[intr.fx, 0, intr.cx], [-intr.fx, 0, intr.width - intr.cx],
+                        [0, intr.fy, intr.cy], [0, -intr.fy, intr.height - intr.cy], [0, 0, 1]])
+    outside = ((cam @ normals.T) < 0).all(1).any(1) | (cam[:, :, 2] > far).all(1)
+    return {i: candidates[i] for i, out in zip(ids, outside) if not out}

@@ -1,0 +1,130 @@
+"""Latency of region queries and throughput of `instance_at`, through the library API.
+
+A synthetic scene of >= 200k points and 50 instances is written through the shard writer; each
+query kind runs many times at random places (p50/p95 reported), and `instance_at` is compared with
+a brute-force numpy nearest-point baseline on the same query points, in the same run.
+
+    python benchmarks/bench_query_region.py [--points 200000] [--instances 50] [--queries 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from g3dlf_data.catalog import build_catalog  # noqa: E402
+from g3dlf_data.query import RegionQueries  # noqa: E402
+from g3dlf_data.scene import Frame, Instance, Intrinsics, PointCloud, Scene  # noqa: E402
+from g3dlf_data.shards import write_scene  # noqa: E402
+
+ROOM = np.array([8.0, 6.0, 3.0])
+
+
+def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generator) -> Scene:
+    """Instances are boxes of random size scattered in an 8 x 6 x 3 m room; 10 % of points unannotated."""
+    centres = rng.uniform([0.5, 0.5, 0.3], ROOM - [0.5, 0.5, 1.0], (num_instances, 3))
+    sizes = rng.uniform(0.2, 1.2, (num_instances, 3))
+    owner = rng.integers(-1, num_instances, num_points)
+    owner[rng.random(num_points) < 0.1] = -1
+    xyz = np.where(owner[:, None] >= 0, centres[owner] + (rng.random((num_points, 3)) - 0.5) * sizes[owner],
+                   rng.uniform(0, ROOM, (num_points, 3)))
+    points = PointCloud(xyz.astype(np.float32), np.zeros((num_points, 3), np.uint8), owner.astype(np.int32),
+                        np.zeros(num_points, np.int16))
+    instances = [Instance(i, f"object{i}", f"object{i}", 40) for i in range(num_instances)]
+    depth_k = Intrinsics(320, 240, 288.0, 288.0, 159.5, 119.5)
+
+    def frames():
+        for i in range(8):
+            pose = np.eye(4)
+            yaw = i * np.pi / 4
+            # camera looks horizontally from the room centre, rotating about z
+            forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+            pose[:3, :3] = np.column_stack([right, [0, 0, -1], forward])
+            pose[:3, 3] = [4.0, 3.0, 1.4]
+            depth = np.full((240, 320), 3000, np.uint16)
+            yield Frame(i, pose, True, b"\xff\xd8\xff\xd9", "jpeg", depth_k, zlib.compress(depth.tobytes(), 4), "zlib_u16le",
+                        depth_k, 1000.0)
+
+    return Scene("bench0000_00", "scannet", "train", frames, points, instances, [], {"raw_to_world": np.eye(4)})
+
+
+def percentiles(times: list[float]) -> tuple[float, float]:
+    ms = np.array(times) * 1000
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+
+
+def brute_force_instance_at(xyz: np.ndarray, ids: np.ndarray, query: np.ndarray, max_dist: float, chunk: int = 256) -> np.ndarray:
+    out = np.full(len(query), -1, dtype=np.int32)
+    for s in range(0, len(query), chunk):
+        d2 = ((query[s:s + chunk, None, :] - xyz[None, :, :]) ** 2).sum(-1)
+        nearest = d2.argmin(1)
+        ok = d2[np.arange(len(nearest)), nearest] <= max_dist ** 2
+        out[s:s + chunk][ok] = ids[nearest[ok]]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--points", type=int, default=200_000)
+    parser.add_argument("--instances", type=int, default=50)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--lookup-points", type=int, default=1_000_000)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "dataset"
+        scene = synthetic_scene(args.points, args.instances, rng)
+        write_scene(out, scene, [])
+        build_catalog(out)
+        with RegionQueries(out) as q:
+            sid = scene.scene_id
+            q.points(sid)  # first touch loads the scene's points (reported separately)
+            t = time.perf_counter()
+            q._cache.clear()
+            q.points(sid)
+            load_ms = (time.perf_counter() - t) * 1000
+            kinds = {
+                "point (r=1 m)": lambda: q.near_point(sid, rng.uniform(0, ROOM), 1.0),
+                "box (2 m cube)": lambda: (lambda c: q.in_box(sid, c - 1, c + 1))(rng.uniform(0, ROOM)),
+                "bev (16.8 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=16.8, yaw=rng.uniform(-np.pi, np.pi)),
+                "bev (4 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=4.0, yaw=rng.uniform(-np.pi, np.pi)),
+                "frame (view)": lambda: q.in_view(sid, int(rng.integers(0, 8))),
+            }
+            print(f"scene: {args.points} points, {args.instances} instances; first load of the scene's points: {load_ms:.1f} ms")
+            print(f"{'query':<20} {'p50 ms':>8} {'p95 ms':>8}   (target p50 < 5 ms)")
+            for name, run in kinds.items():
+                run()
+                times = []
+                for _ in range(args.queries):
+                    t = time.perf_counter()
+                    run()
+                    times.append(time.perf_counter() - t)
+                p50, p95 = percentiles(times)
+                print(f"{name:<20} {p50:8.2f} {p95:8.2f}   {'OK' if p50 < 5 else 'MISSED'}")
+
+            pts = q.points(sid)
+            lookup = rng.uniform(0, ROOM, (args.lookup_points, 3)).astype(np.float32)
+            q.instance_at(sid, lookup[:1000], 0.5)  # builds the KD-tree once per scene
+            t = time.perf_counter()
+            ours = q.instance_at(sid, lookup, 0.5)
+            ours_rate = len(lookup) / (time.perf_counter() - t)
+            sample = lookup[:2000]
+            t = time.perf_counter()
+            brute = brute_force_instance_at(pts.xyz, pts.instance_id, sample, 0.5)
+            brute_rate = len(sample) / (time.perf_counter() - t)
+            agree = float((brute == ours[:2000]).mean())
+            print(f"instance_at: {ours_rate / 1e6:.2f} M points/s (target >= 1 M/s) vs brute-force numpy "
+                  f"{brute_rate / 1e3:.1f} k points/s -> {ours_rate / brute_rate:.0f}x; agreement {agree:.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,220 @@
+"""ScanRefer and Nr3D/Sr3D (ReferIt3D) referral annotations -> `Description`s keyed by scene id.
+
+In: ``ScanRefer_filtered*.json`` (a JSON array of records whose fields are all strings:
+``scene_id, object_id, object_name, ann_id, description, token``; ints are accepted too) and,
+for ReferIt3D, ``nr3d.csv`` / ``sr3d*.csv`` (list cells stored as Python literals).
+Out: ``{scene_id: [Description, ...]}`` in file order, granularity ``"referral"``.
+
+Ids: ``scene_id``/``scan_id`` are ScanNet scene ids (``sceneXXXX_YY``), the same as our scene ids.
+ScanRefer ``object_id`` and ReferIt3D ``target_id``/``anchor_ids`` are the aggregation
+``objectId`` (0-based ``segGroups`` index), which is our ``Instance.instance_id`` for ScanNet, so
+``Description.instance_id = int(object_id)`` unchanged. These are annotation sources: the ingest
+driver joins the descriptions to each scene's instances and reports unknown scenes or objects.
+
+Records that cannot be used are skipped and reported (reason ``malformed_record``, or
+``duplicate_record`` for a repeated description id); a file that is not valid JSON/CSV raises
+`InputError` naming the file and where it broke.
+"""
+
+from __future__ import annotations
+
+import ast
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+from g3dlf_data.errors import InputError
+from g3dlf_data.report import SceneReport
+from g3dlf_data.scene import Description
+
+SCANREFER_FIELDS = ("scene_id", "object_id", "object_name", "ann_id", "description")
+REFERIT3D_COLUMNS = ("scan_id", "target_id", "instance_type", "utterance")
+DETAIL_EXAMPLES = 10  # record problems spelled out per report entry; the count covers the rest
+
+
+def parse_json(path: Path, text: str, line_offset: int = 0) -> object:
+    """``json.loads`` that turns a syntax error into an InputError naming file, line and column."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(
+            path,
+            f"malformed JSON at line {err.lineno + line_offset}, column {err.colno}: {err.msg}",
+            "the file is damaged or not the released annotation file; re-download or re-extract it",
+        ) from None
+
+
+def read_json(path: Path) -> object:
+    """The parsed content of a whole JSON file (UTF-8, optional BOM, any line endings)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    except UnicodeDecodeError as err:
+        raise InputError(path, f"not UTF-8 text (byte {err.start})", "re-download or re-extract the file") from None
+    return parse_json(path, text)
+
+
+def parse_object_id(value: object) -> int | None:
+    """An object id stored as an int or a decimal string; None for anything else (bools, floats, text)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value if value >= 0 else None
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value)
+    return None
+
+
+def parse_id_list(value: object) -> list[int] | None:
+    """Anchor ids: a list of ints/decimal strings, or such a list written as a Python literal string."""
+    if isinstance(value, str):
+        try:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            return None
+    if not isinstance(value, (list, tuple)):
+        return None
+    ids = [parse_object_id(item) for item in value]
+    return None if None in ids else ids
+
+
+class SkippedRecords:
+    """A file's unusable records, reported once per reason with a count and the first few indices."""
+
+    def __init__(self, file: str | Path) -> None:
+        self.file = str(file)
+        self.problems: dict[str, list[str]] = defaultdict(list)
+
+    def add(self, reason: str, record_index: int, problem: str) -> None:
+        self.problems[reason].append(f"record {record_index}: {problem}")
+
+    def report_to(self, report: SceneReport) -> None:
+        for reason, problems in self.problems.items():
+            detail = "; ".join(problems[:DETAIL_EXAMPLES])
+            if len(problems) > DETAIL_EXAMPLES:
+                detail += f"; (+{len(problems) - DETAIL_EXAMPLES} more)"
+            report.skip("annotation", reason, self.file, count=len(problems), detail=detail)
+
+
+class DescriptionCollector:
+    """Groups descriptions by scene and refuses a description id seen before (skipped, reported)."""
+
+    def __init__(self) -> None:
+        self.by_scene: dict[str, list[Description]] = defaultdict(list)
+        self.seen_ids: set[str] = set()
+
+    def add(self, scene_id: str, description: Description, skipped: SkippedRecords, record_index: int) -> None:
+        if description.description_id in self.seen_ids:
+            skipped.add("duplicate_record", record_index, f"description id {description.description_id!r} seen before")
+            return
+        self.seen_ids.add(description.description_id)
+        self.by_scene[scene_id].append(description)
+
+    def result(self) -> dict[str, list[Description]]:
+        return dict(self.by_scene)
+
+
+def _scanrefer_problem(record: object) -> str:
+    """Why a ScanRefer record is unusable, or "" when it is fine."""
+    if not isinstance(record, dict):
+        return f"expected an object, found {type(record).__name__}"
+    missing = [name for name in SCANREFER_FIELDS if name not in record]
+    if missing:
+        return f"missing field(s) {', '.join(missing)}"
+    if parse_object_id(record["object_id"]) is None:
+        return f"object_id {record['object_id']!r} is not a non-negative integer"
+    for name in ("scene_id", "object_name", "description"):
+        if not isinstance(record[name], str) or not record[name].strip():
+            return f"{name} {record[name]!r} is not a non-empty string"
+    if parse_object_id(record["ann_id"]) is None:
+        return f"ann_id {record['ann_id']!r} is not a non-negative integer"
+    return ""
+
+
+def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
+    """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
+    records = read_json(path)
+    if not isinstance(records, list):
+        raise InputError(
+            path,
+            f"expected a JSON array of ScanRefer records, found a JSON {type(records).__name__}",
+            "pass a ScanRefer_filtered*.json file",
+        )
+    skipped = SkippedRecords(path)
+    collector = DescriptionCollector()
+    for index, record in enumerate(records):
+        problem = _scanrefer_problem(record)
+        if problem:
+            skipped.add("malformed_record", index, problem)
+            continue
+        scene_id, object_id = record["scene_id"].strip(), parse_object_id(record["object_id"])
+        ann_id = parse_object_id(record["ann_id"])
+        description = Description(
+            description_id=f"scanrefer:{scene_id}-{object_id}_{ann_id}",
+            text=record["description"],
+            granularity="referral",
+            source="scanrefer",
+            instance_id=object_id,
+            target_category=record["object_name"].replace("_", " "),
+        )
+        collector.add(scene_id, description, skipped, index)
+    skipped.report_to(report)
+    return collector.result()
+
+
+def _referit3d_problem(row: dict) -> str:
+    """Why a Nr3D/Sr3D row is unusable, or "" when it is fine."""
+    if None in row or None in row.values():
+        return "wrong number of cells"
+    if parse_object_id(row["target_id"]) is None:
+        return f"target_id {row['target_id']!r} is not a non-negative integer"
+    for name in ("scan_id", "utterance"):
+        if not row[name].strip():
+            return f"{name} is empty"
+    if row.get("anchor_ids") and parse_id_list(row["anchor_ids"]) is None:
+        return f"anchor_ids {row['anchor_ids']!r} is not a list of integers"
+    return ""
+
+
+def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Description]]:
+    """Read ``nr3d.csv`` or ``sr3d*.csv``; description ids are ``<file stem>:<data row index>``.
+
+    The row index matches SceneVerse's ``item_id = "<dataset>_%06d"`` numbering. All rows are kept
+    (no ``mentions_target_class`` filter): which subset to train or evaluate on is the user's call.
+    """
+    source = Path(path).stem.lower()
+    skipped = SkippedRecords(path)
+    collector = DescriptionCollector()
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [name for name in REFERIT3D_COLUMNS if name not in (reader.fieldnames or [])]
+            if missing:
+                raise InputError(
+                    path,
+                    f"missing column(s) {', '.join(missing)} in the header",
+                    "pass a ReferIt3D nr3d.csv / sr3d.csv file with its header row",
+                )
+            for index, row in enumerate(reader):
+                problem = _referit3d_problem(row)
+                if problem:
+                    skipped.add("malformed_record", index, problem)
+                    continue
+                description = Description(
+                    description_id=f"{source}:{index}",
+                    text=row["utterance"],
+                    granularity="referral",
+                    source=source,
+                    instance_id=parse_object_id(row["target_id"]),
+                    anchor_instance_ids=parse_id_list(row["anchor_ids"]) if row.get("anchor_ids") else [],
+                    target_category=row["instance_type"].replace("_", " "),
+                )
+                collector.add(row["scan_id"].strip(), description, skipped, index)
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    except (csv.Error, UnicodeDecodeError) as err:
+        raise InputError(path, f"malformed CSV ({err})", "re-download or re-extract the file") from None
+    skipped.report_to(report)
+    return collector.result()
