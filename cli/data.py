@@ -53,7 +53,7 @@ def synth_scannet(
     release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=_size(color_size),
                                     depth_size=_size(depth_size), seed=seed)
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
-    typer.echo(f"  ScanRefer: {release.scanrefer}\n  SceneVerse: {release.sceneverse}")
+    typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
 
 
 # ---- ingest ---------------------------------------------------------------------------------------

@@ -1,0 +1,84 @@
+"""The `g3dlf-data` command line: argument parsing, output formats, and clear errors."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.data import app
+
+REPO = Path(__file__).resolve().parents[2]
+runner = CliRunner()
+
+
+def test_query_region_negative_coordinates_as_typed(tiny_dataset):
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00",
+                                 "--point", "-2.5", "-1.5", "0.4", "--radius", "0.2", "--format", "json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output)
+    assert data["region"] == {"kind": "sphere", "center": [-2.5, -1.5, 0.4], "radius": 0.2}
+    assert [h["instance_id"] for h in data["instances"]] == [7]
+    assert data["instances"][0]["descriptions"][0]["text"] == "the low table far from the chair"
+
+
+def test_query_region_box_csv_and_granularity_filter(tiny_dataset):
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--box", "-5", "-5", "-5", "5", "5", "5",
+                                 "--granularity", "object_caption", "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader(io.StringIO(result.output)))
+    texts = [r["text"] for r in rows if r["text"]]
+    assert texts == ["a grey chair"]
+    assert {r["instance_id"] for r in rows} == {"3", "5", "7"}
+
+
+def test_query_region_frame_and_bev_table(tiny_dataset):
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--frame", "0"])
+    assert result.exit_code == 0 and "-> 1 instance(s)" in result.output
+    assert "      3  chair" in result.output
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--bev", "0", "0", "--size", "16.8", "--yaw", "-0.3"])
+    assert result.exit_code == 0 and "-> 3 instance(s)" in result.output
+
+
+def test_query_region_needs_exactly_one_region(tiny_dataset):
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00"])
+    assert result.exit_code != 0 and "exactly one of" in result.output
+
+
+def test_unknown_scene_is_one_clear_line(tiny_dataset):
+    proc = subprocess.run([sys.executable, "-m", "cli.data", "query-region", str(tiny_dataset), "--scene", "scene0000_01",
+                           "--point", "0", "0", "0"], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "error:" in proc.stderr and "unknown scene 'scene0000_01'" in proc.stderr and "scene0000_00" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_info_and_validate(tiny_dataset):
+    result = runner.invoke(app, ["info", str(tiny_dataset)])
+    assert result.exit_code == 0 and "scannet: 2 scenes, 6 frames (4 with valid pose)" in result.output
+    assert "camera_pose: camera_to_world" in result.output
+    result = runner.invoke(app, ["validate", str(tiny_dataset)])
+    assert result.exit_code == 0 and result.output.startswith("OK")
+    (tiny_dataset / "instances" / "scene0000_00" / "part-000.parquet").write_bytes(b"garbage")
+    result = runner.invoke(app, ["validate", str(tiny_dataset)])
+    assert result.exit_code == 1 and "PROBLEM" in result.output and "scene0000_00" in result.output
+
+
+def test_catalog_rebuild(tiny_dataset):
+    (tiny_dataset / "catalog.duckdb").unlink()
+    result = runner.invoke(app, ["catalog", "rebuild", str(tiny_dataset)])
+    assert result.exit_code == 0
+    assert runner.invoke(app, ["validate", str(tiny_dataset), "--no-checksums"]).exit_code == 0
+
+
+def test_help_starts_fast_without_heavy_imports():
+    code = ("import sys, cli.data as d; from typer.testing import CliRunner; CliRunner().invoke(d.app, ['--help']); "
+            "print(sorted(m for m in ('torch', 'open3d', 'pyarrow', 'duckdb', 'numpy', 'cv2') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
