@@ -16,7 +16,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import queue
 import shutil
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -26,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.atomic import atomic_path, atomic_write_text
+from g3dlf_data.atomic import atomic_write_text, temp_path_for
 from g3dlf_data.report import ReportEntry
 from g3dlf_data.scene import UNANNOTATED, Frame, Scene
 
@@ -48,18 +52,29 @@ class ShardFile:
 
 
 class _HashingSink:
-    """A write-only file object that hashes what passes through, so checksums cost no second read."""
+    """A write-only file object whose bytes also feed a sha256 on a background thread.
+
+    The digest overlaps with Arrow's encoding instead of costing a second read of the file.
+    """
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         self._file = open(path, "wb")
         self._hash = hashlib.sha256()
+        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=64)
+        self._thread = threading.Thread(target=self._digest, daemon=True)
+        self._thread.start()
         self.size = 0
 
+    def _digest(self) -> None:
+        while (chunk := self._chunks.get()) is not None:
+            self._hash.update(chunk)
+
     def write(self, data) -> int:
-        view = memoryview(data)
-        self._hash.update(view)
-        self.size += view.nbytes
-        return self._file.write(view)
+        chunk = bytes(data)  # a copy: Arrow may reuse its buffer once write() returns
+        self._chunks.put(chunk)
+        self.size += len(chunk)
+        return self._file.write(chunk)
 
     def flush(self) -> None:
         self._file.flush()
@@ -72,14 +87,27 @@ class _HashingSink:
         return self._file.closed
 
     def close(self) -> None:
-        self._file.close()
+        if not self._file.closed:
+            self._file.close()
+            self._chunks.put(None)
+            self._thread.join()
 
     def hexdigest(self) -> str:
         return self._hash.hexdigest()
 
 
+@dataclass
+class _Part:
+    temp: Path
+    final: Path
+    info: ShardFile
+
+
 class TableShardWriter:
-    """Streams row batches of one table of one scene into size-capped Parquet parts."""
+    """Streams row batches of one table of one scene into size-capped Parquet parts.
+
+    Parts are written under temporary names; `commit_parts` makes a whole scene visible at once.
+    """
 
     def __init__(self, dataset_dir: Path, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
         self.dataset_dir = dataset_dir
@@ -88,38 +116,35 @@ class TableShardWriter:
         self.schema = schemas.table_schema(table)
         self.row_group_rows = row_group_rows
         self.max_file_bytes = max_file_bytes
-        self.files: list[ShardFile] = []
+        self.parts: list[_Part] = []
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._sink: _HashingSink | None = None
         self._rows_in_part = 0
-        self._tmp_ctx = None
         compression = {c.name: ("none" if c.name in _BLOB_COLUMNS else "zstd") for c in self.schema}
         dictionary = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
         self._writer_options = dict(compression=compression, use_dictionary=dictionary, write_page_index=True, write_statistics=True)
 
     def _part_path(self) -> Path:
-        return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.files):03d}.parquet"
+        return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
 
     def _open_part(self) -> None:
-        self._tmp_ctx = atomic_path(self._part_path())
-        tmp = self._tmp_ctx.__enter__()
-        self._sink = _HashingSink(tmp)
+        final = self._part_path()
+        final.parent.mkdir(parents=True, exist_ok=True)
+        self._sink = _HashingSink(temp_path_for(final))
         self._writer = pq.ParquetWriter(self._sink, self.schema, **self._writer_options)
         self._rows_in_part = 0
 
     def _close_part(self) -> None:
-        assert self._writer is not None and self._sink is not None and self._tmp_ctx is not None
+        assert self._writer is not None and self._sink is not None
         self._writer.close()
         self._sink.close()
         final = self._part_path()
-        self._tmp_ctx.__exit__(None, None, None)
-        self.files.append(
-            ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
-                      self._rows_in_part, self._sink.size, self._sink.hexdigest())
-        )
-        self._writer = self._sink = self._tmp_ctx = None
+        info = ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
+                         self._rows_in_part, self._sink.size, self._sink.hexdigest())
+        self.parts.append(_Part(self._sink.path, final, info))
+        self._writer = self._sink = None
 
     def write(self, batch: pa.Table) -> None:
         """Queue rows; full row groups are written as soon as they are complete."""
@@ -141,23 +166,35 @@ class TableShardWriter:
         if self._sink.size >= self.max_file_bytes:
             self._close_part()
 
-    def close(self) -> list[ShardFile]:
+    def close(self) -> list[_Part]:
         """Write what is left; a table with no rows still gets one (empty) part so readers find it."""
         if self._pending_rows:
             self._flush_row_group(self._pending_rows)
-        if self._writer is None and not self.files:
+        if self._writer is None and not self.parts:
             self._open_part()
         if self._writer is not None:
             self._close_part()
-        return self.files
+        return self.parts
 
     def abort(self) -> None:
-        if self._tmp_ctx is not None:
-            try:
-                self._writer.close()
-                self._sink.close()
-            finally:
-                self._tmp_ctx.__exit__(RuntimeError, RuntimeError("aborted"), None)
+        """Close and delete everything this writer produced (temporary names only: nothing was committed)."""
+        if self._sink is not None:
+            self._sink.close()
+            self._sink.path.unlink(missing_ok=True)
+        for part in self.parts:
+            part.temp.unlink(missing_ok=True)
+
+
+def commit_parts(parts: list[_Part]) -> None:
+    """Make written parts durable (fsync, in parallel), then give them their final names."""
+    def durable(path: Path) -> None:
+        with open(path, "rb") as f:
+            os.fsync(f.fileno())
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        list(pool.map(durable, [p.temp for p in parts]))
+    for part in parts:
+        os.replace(part.temp, part.final)
 
 
 def _matrix_list(matrix: np.ndarray) -> list[float]:
@@ -331,7 +368,9 @@ def write_scene(dataset_dir: Path, scene: Scene, report_entries: list[ReportEntr
             w = TableShardWriter(dataset_dir, table, scene.scene_id, group_rows, max_file_bytes)
             writers.append(w)
             w.write(data)
-        files = [asdict(f) for w in writers for f in w.close()]
+        parts = [part for w in writers for part in w.close()]
+        commit_parts(parts)
+        files = [asdict(part.info) for part in parts]
     except BaseException:
         for w in writers:
             w.abort()
