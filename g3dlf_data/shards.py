@@ -202,19 +202,28 @@ def _matrix_list(matrix: np.ndarray) -> list[float]:
 
 
 def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
-    cols: dict[str, list] = {name: [] for name in schemas.table_schema("frames").names}
-    for f in frames:
-        ci, di = f.color_intrinsics, f.depth_intrinsics
-        row = dict(
-            scene_id=scene_id, frame_index=f.frame_index, view_name=f.view_name, timestamp_us=f.timestamp_us,
-            pose_valid=f.pose_valid, camera_to_world=_matrix_list(f.camera_to_world), camera_model=ci.model,
-            color_width=ci.width, color_height=ci.height, color_fx=ci.fx, color_fy=ci.fy, color_cx=ci.cx, color_cy=ci.cy,
-            depth_width=di.width, depth_height=di.height, depth_fx=di.fx, depth_fy=di.fy, depth_cx=di.cx, depth_cy=di.cy,
-            color_encoding=f.color_encoding, depth_encoding=f.depth_encoding, depth_scale=f.depth_scale,
-            depth_kind=f.depth_kind, color=f.color, depth=f.depth, instance=f.instance,
-        )
-        for key, value in row.items():
-            cols[key].append(value)
+    """One Arrow table for a batch of frames (column by column; image bytes are not copied again)."""
+    ci = [f.color_intrinsics for f in frames]
+    di = [f.depth_intrinsics for f in frames]
+    poses = np.stack([np.asarray(f.camera_to_world, dtype=np.float64).reshape(16) for f in frames])
+    cols = {
+        "scene_id": [scene_id] * len(frames),
+        "frame_index": [f.frame_index for f in frames],
+        "view_name": [f.view_name for f in frames],
+        "timestamp_us": [f.timestamp_us for f in frames],
+        "pose_valid": [f.pose_valid for f in frames],
+        "camera_to_world": pa.FixedSizeListArray.from_arrays(pa.array(poses.reshape(-1)), 16),
+        "camera_model": [k.model for k in ci],
+        **{f"color_{a}": [getattr(k, a) for k in ci] for a in ("width", "height", "fx", "fy", "cx", "cy")},
+        **{f"depth_{a}": [getattr(k, a) for k in di] for a in ("width", "height", "fx", "fy", "cx", "cy")},
+        "color_encoding": [f.color_encoding for f in frames],
+        "depth_encoding": [f.depth_encoding for f in frames],
+        "depth_scale": [f.depth_scale for f in frames],
+        "depth_kind": [f.depth_kind for f in frames],
+        "color": [f.color for f in frames],
+        "depth": [f.depth for f in frames],
+        "instance": [f.instance for f in frames],
+    }
     return pa.table(cols, schema=schemas.table_schema("frames"))
 
 
