@@ -56,6 +56,32 @@ def synth_scannet(
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
 
 
+@synth_app.command("structured3d")
+def synth_structured3d(
+    out: Path = typer.Argument(..., help="Folder to write Structured3D/ (and metadata/) into."),
+    scenes: int = typer.Option(1, min=1), rooms: int = typer.Option(2, min=1), views_per_room: int = typer.Option(3, min=1),
+    size: str = typer.Option("160x90", help="Perspective view resolution (the release: 1280x720)."),
+    seed: int = typer.Option(0),
+) -> None:
+    """Structured3D scenes: perspective + panorama renderings, bbox_3d.json, annotation_3d.json."""
+    from g3dlf_data.synth.structured3d import write_structured3d
+
+    release = write_structured3d(out, scenes=scenes, rooms=rooms, views_per_room=views_per_room, size=_size(size), seed=seed)
+    typer.echo(f"wrote {scenes} Structured3D scene(s) under {release.root}")
+
+
+@synth_app.command("hm3d")
+def synth_hm3d(
+    out: Path = typer.Argument(..., help="Folder to write the HM3D scene folders into."),
+    scenes: int = typer.Option(1, min=1), seed: int = typer.Option(0),
+) -> None:
+    """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt."""
+    from g3dlf_data.synth.hm3d import write_hm3d
+
+    release = write_hm3d(out, scenes=scenes, seed=seed)
+    typer.echo(f"wrote {scenes} HM3D scene(s) under {release.root}")
+
+
 # ---- ingest ---------------------------------------------------------------------------------------
 def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
                 sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
@@ -101,6 +127,47 @@ def ingest_scannet(
     options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
     _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, sceneverse=sceneverse, scenes=scene,
                 split=split, workers=workers, dry_run=dry_run, progress=progress)
+
+
+@ingest_app.command("structured3d")
+def ingest_structured3d(
+    root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding scene_XXXXX/ (or its Structured3D/ parent)."),
+    out: Optional[Path] = typer.Option(None, "--out"),
+    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding Structured3D/)."),
+    views: str = typer.Option("perspective,panorama", help="Which renderings to ingest."),
+    voxel_size: float = typer.Option(0.05, help="Voxel size (m) of the fused point cloud."),
+    errata: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."),
+    workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None), scene: Optional[List[str]] = typer.Option(None),
+    dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+) -> None:
+    """Ingest Structured3D scenes (+ SceneVerse language)."""
+    from pipelines.structured3d import Options
+
+    chosen = tuple(v.strip() for v in views.split(",") if v.strip())
+    options = Options(views=chosen, voxel_size=voxel_size, errata=str(errata) if errata else None)
+    _run_ingest("structured3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
+                workers=workers, dry_run=dry_run, progress=progress)
+
+
+@ingest_app.command("hm3d")
+def ingest_hm3d(
+    root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding NNNNN-<id>/ scene folders (or the release folders)."),
+    out: Optional[Path] = typer.Option(None, "--out"),
+    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding HM3D/)."),
+    crosswalk: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."),
+    views_per_scene: int = typer.Option(4, min=1, help="12-view panoramas rendered per scene."),
+    size: str = typer.Option("640x480", help="Rendered view resolution."),
+    seed: int = typer.Option(0), workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None),
+    scene: Optional[List[str]] = typer.Option(None), dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+) -> None:
+    """Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed)."""
+    from pipelines.hm3d import Options
+
+    width, height = _size(size)
+    options = Options(views_per_scene=views_per_scene, width=width, height=height, seed=seed,
+                      crosswalk_dir=str(crosswalk) if crosswalk else None)
+    _run_ingest("hm3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
+                workers=workers, dry_run=dry_run, progress=progress)
 
 
 # ---- catalog / info / validate --------------------------------------------------------------------

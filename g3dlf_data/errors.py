@@ -24,3 +24,10 @@ class InputError(G3dlfError):
 
 class DatasetError(G3dlfError):
     """An ingested dataset (shards, manifest, catalog) is missing, inconsistent or asked for something absent."""
+
+
+class SceneSkipped(G3dlfError):
+    """A reader's way to say "leave this scene out, on purpose" (e.g. listed in an errata file).
+
+    The ingest driver records it as skipped, not failed; the reader reports the reason itself.
+    """

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from g3dlf_data.catalog import build_catalog
-from g3dlf_data.errors import DatasetError, G3dlfError
+from g3dlf_data.errors import DatasetError, G3dlfError, SceneSkipped
 from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
@@ -124,7 +124,7 @@ class SceneTask:
 @dataclass
 class SceneOutcome:
     scene_id: str
-    status: str  # "written" | "failed" | "filtered"
+    status: str  # "written" | "failed" | "skipped" (on purpose, e.g. errata)
     entries: list[ReportEntry] = field(default_factory=list)
     message: str = ""
     frames: int = 0
@@ -140,6 +140,8 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(Path(task.sceneverse), scene, report)
         marker = write_scene(Path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+    except SceneSkipped as err:
+        return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
     except G3dlfError as err:
         return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
     frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")
@@ -255,6 +257,8 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
                 report.entries.extend(outcome.entries)
                 if outcome.status == "written":
                     report.scenes_written.append(outcome.scene_id)
+                elif outcome.status == "skipped":
+                    report.scenes_skipped[outcome.scene_id] = outcome.message
                 else:
                     report.scenes_failed[outcome.scene_id] = outcome.message
         finally:

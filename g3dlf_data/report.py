@@ -45,6 +45,7 @@ class IngestReport:
     scenes_written: list[str] = field(default_factory=list)
     scenes_resumed: list[str] = field(default_factory=list)
     scenes_failed: dict[str, str] = field(default_factory=dict)
+    scenes_skipped: dict[str, str] = field(default_factory=dict)
     entries: list[ReportEntry] = field(default_factory=list)
 
     def add(self, scene_report: SceneReport) -> None:
@@ -60,7 +61,8 @@ class IngestReport:
     def summary(self) -> str:
         lines = [
             f"ingest {self.source}: {len(self.scenes_written)} scene(s) written, "
-            f"{len(self.scenes_resumed)} already complete (resumed), {len(self.scenes_failed)} failed"
+            f"{len(self.scenes_resumed)} already complete (resumed), {len(self.scenes_skipped)} skipped, "
+            f"{len(self.scenes_failed)} failed"
         ]
         for scene_id, message in sorted(self.scenes_failed.items()):
             lines.append(f"  FAILED {scene_id}: {message}")
@@ -74,6 +76,7 @@ class IngestReport:
             "scenes_written": sorted(self.scenes_written),
             "scenes_resumed": sorted(self.scenes_resumed),
             "scenes_failed": dict(sorted(self.scenes_failed.items())),
+            "scenes_skipped": dict(sorted(self.scenes_skipped.items())),
             "totals": self.totals(),
             "entries": [asdict(e) for e in self.entries],
         }
