@@ -271,7 +271,9 @@ def format_result(result, fmt: OutputFormat, max_texts: int = 3) -> str:
         for d in result.scene_descriptions:
             writer.writerow([result.scene_id, "", "", "", "", "", d["description_id"], d["granularity"], d["source"], d["text"]])
         return buf.getvalue().rstrip("\n")
-    lines = [f"{result.scene_id}  {json.dumps(result.region)}  -> {len(result.instances)} instance(s)"]
+    region = {k: [round(v, 3) for v in val] if isinstance(val, list) else (round(val, 3) if isinstance(val, float) else val)
+              for k, val in result.region.items()}
+    lines = [f"{result.scene_id}  {json.dumps(region)}  -> {len(result.instances)} instance(s)"]
     if result.instances:
         lines.append(f"  {'id':>5}  {'category':<20} {'nyu40':>5}  {'points in region':>16}  texts")
     for h in result.instances:

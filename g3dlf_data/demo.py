@@ -13,22 +13,30 @@ from typing import Callable
 
 from g3dlf_data.ingest import LanguageInputs, ingest
 from g3dlf_data.query import RegionQueries
+from g3dlf_data.reader import DatasetReader
 from g3dlf_data.validate import dataset_info, validate_dataset
 
 
 def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print) -> Path:
     """Write raw scenes under ``out/raw``, ingest them into ``out/dataset`` and print queries; returns the dataset path."""
     from cli.data import OutputFormat, format_result
+    from g3dlf_data.synth.hm3d import write_hm3d
     from g3dlf_data.synth.scannet import write_scannet_release
+    from g3dlf_data.synth.structured3d import write_structured3d
+    from pipelines import hm3d
 
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
-    echo(f"1/4 synthesising a ScanNet v2 release (+ ScanRefer, SceneVerse) under {raw}")
+    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, SceneVerse), Structured3D, HM3D-Semantics")
     release = write_scannet_release(raw / "scannet", scenes=2, frames=40)
-    echo("2/4 ingesting")
+    structured3d = write_structured3d(raw / "structured3d", scenes=1)
+    habitat = write_hm3d(raw / "hm3d", scenes=1)
+    echo("2/4 ingesting all three sources into one dataset")
     report = ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
                     workers=workers)
     echo(report.summary())
+    echo(ingest("structured3d", structured3d.root, dataset, workers=workers).summary())
+    echo(ingest("hm3d", habitat.root, dataset, hm3d.Options(views_per_scene=2, width=320, height=240), workers=workers).summary())
     echo("3/4 validating")
     result = validate_dataset(dataset)
     echo(("OK" if result.ok else "FAILED") + ": " + ", ".join(f"{n} {k}" for k, n in result.checked.items()))
@@ -36,25 +44,34 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
         echo(f"  PROBLEM: {problem}")
     info = dataset_info(dataset)
     echo(f"   {info['bytes'] / 1e6:.1f} MB in {sum(t['files'] for t in info['tables'].values())} shard files")
-    echo("4/4 querying")
-    scene = release.scenes[0]
+    echo("4/4 querying one scene of each source")
+    reader = DatasetReader(dataset)
     with RegionQueries(dataset) as q:
-        target = scene.objects[len(scene.objects) // 2]
-        centre = target.aabb.mean(0)
-        valid = [i for i in range(len(scene.aligned_poses)) if i not in scene.invalid_pose_frames]
-        cam = scene.aligned_poses[valid[0]][:3, 3]
-        queries = [
-            (f"--point {centre[0]:.2f} {centre[1]:.2f} {centre[2]:.2f} --radius 0.5", q.near_point(scene.scene_id, centre, 0.5)),
-            (f"--box (around the {target.label})", q.in_box(scene.scene_id, target.aabb[0] - 0.05, target.aabb[1] + 0.05)),
-            (f"--frame {valid[0]}", q.in_view(scene.scene_id, valid[0])),
-            (f"--bev {cam[0]:.2f} {cam[1]:.2f} --size 4 --yaw 0.5",
-             q.in_bev(scene.scene_id, float(cam[0]), float(cam[1]), size=4.0, yaw=0.5)),
-        ]
-        for label, res in queries:
-            echo(f"\n$ g3dlf-data query-region {dataset} --scene {scene.scene_id} {label}")
-            echo(format_result(res, OutputFormat.table, max_texts=2))
+        for source in ("scannet", "structured3d", "hm3d"):
+            scene_id = reader.scene_ids(source=source)[0]
+            for label, result in _demo_queries(q, reader, scene_id):
+                echo(f"\n$ g3dlf-data query-region {dataset} --scene {scene_id} {label}")
+                echo(format_result(result, OutputFormat.table, max_texts=2))
     echo(f"\ndataset ready: {dataset}  (try `g3dlf-data info {dataset}`)")
     return dataset
 
 
 __all__ = ["run_demo"]
+
+
+def _demo_queries(q: RegionQueries, reader: DatasetReader, scene_id: str):
+    """A point, box, view and BEV query around the scene's largest furniture-like instance."""
+    instances = [i for i in reader.instances(scene_id) if i["category"] not in ("wall", "floor", "ceiling") and i["point_count"]]
+    target = max(instances, key=lambda i: i["point_count"])
+    centre = [round(target[c], 2) for c in ("cx", "cy", "cz")]
+    lo = [round(target[c] - 0.05, 2) for c in ("xmin", "ymin", "zmin")]
+    hi = [round(target[c] + 0.05, 2) for c in ("xmax", "ymax", "zmax")]
+    yield f"--point {' '.join(map(str, centre))} --radius 0.5", q.near_point(scene_id, centre, 0.5)
+    yield f"--box {' '.join(map(str, lo + hi))}", q.in_box(scene_id, lo, hi)
+    frames = reader.frames(scene_id)
+    pinhole = [r for r in range(len(frames)) if frames.pose_valid[r] and frames.table["camera_model"][r].as_py() == "pinhole"]
+    if pinhole:
+        row = pinhole[0]
+        x, y = (round(float(v), 2) for v in frames.camera_to_world[row][:2, 3])
+        yield f"--frame {frames.frame_index[row]}", q.in_view(scene_id, int(frames.frame_index[row]))
+        yield f"--bev {x} {y} --size 4 --yaw 0.5", q.in_bev(scene_id, x, y, size=4.0, yaw=0.5)
