@@ -57,20 +57,13 @@ import numpy as np
 from g3dlf_data.errors import InputError, SceneSkipped
 from g3dlf_data.fusion import VoxelFusion, cap_points, majority_by_group
 from g3dlf_data.geometry import backproject_depth, transform_points
+from g3dlf_data.labels import NYU40_CLASSES
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
 
 SOURCE = "structured3d"
 
-# NYU40 class names by id, spelled as in ScanNet's scannetv2-labels.combined.tsv so that every source
-# agrees on nyu40_class. Structured3D's metadata/labelids.txt spells two of them differently
-# (LABELIDS_SPELLING); the ids are the same.
-NYU40_CLASSES: dict[int, str] = dict(enumerate((
-    "wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door", "window", "bookshelf",
-    "picture", "counter", "blinds", "desk", "shelves", "curtain", "dresser", "pillow", "mirror", "floor mat",
-    "clothes", "ceiling", "books", "refridgerator", "television", "paper", "towel", "shower curtain", "box", "whiteboard",
-    "person", "night stand", "toilet", "sink", "lamp", "bathtub", "bag", "otherstructure", "otherfurniture", "otherprop",
-), start=1))
+# Structured3D's metadata/labelids.txt spells two NYU40 names differently; the ids are the same.
 LABELIDS_SPELLING: dict[int, str] = {24: "refrigerator", 32: "nightstand"}
 UNKNOWN_CATEGORY = "unknown"  # an instance none of whose points has a semantic label
 

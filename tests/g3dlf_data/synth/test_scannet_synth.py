@@ -16,7 +16,8 @@ import torch
 from g3dlf_data.geometry import backproject_depth, transform_points
 from g3dlf_data.scene import Intrinsics
 from g3dlf_data.synth.room import CATALOGUE, NO_OBJECT, SCENE_TYPES, RoomRenderer, generate_room, scan_trajectory
-from g3dlf_data.synth.scannet import NYU40_PALETTE, write_scannet_release
+from g3dlf_data.labels import NYU40_PALETTE
+from g3dlf_data.synth.scannet import write_scannet_release
 
 FRAMES = 6
 INVALID = (0, 3)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from g3dlf_data.synth.structured3d import NYU40_PALETTE, write_structured3d
+from g3dlf_data.labels import NYU40_PALETTE
+from g3dlf_data.synth.structured3d import write_structured3d
 
 
 @pytest.fixture(scope="module")
