@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -42,6 +43,17 @@ def plain_read(path: Path) -> float:
     return time.perf_counter() - start
 
 
+def copy_file(path: Path, target: Path) -> float:
+    """Writing the same bytes once, durably (copy + fsync): the floor for any ingest that stores them."""
+    start = time.perf_counter()
+    shutil.copyfile(path, target)
+    with open(target, "rb") as f:
+        os.fsync(f.fileno())
+    elapsed = time.perf_counter() - start
+    target.unlink()
+    return elapsed
+
+
 def sensreader_export(path: Path, out: Path, limit: int) -> tuple[float, int]:
     """The official exporter's work per frame: decode + re-encode colour, depth -> 16-bit PNG, pose -> text."""
     import cv2
@@ -62,14 +74,16 @@ def sensreader_export(path: Path, out: Path, limit: int) -> tuple[float, int]:
 
 
 _CHILD = """
-import json, resource, sys, time
+import json, sys, time
 from g3dlf_data.ingest import ingest
 root, out = sys.argv[1], sys.argv[2]
 start = time.perf_counter()
 report = ingest("scannet", root, out, progress=False)
 elapsed = time.perf_counter() - start
 assert not report.scenes_failed, report.scenes_failed
-print(json.dumps({"seconds": elapsed, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+# VmHWM is this process's own peak (ru_maxrss would include the parent's size at fork time)
+peak_kb = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])
+print(json.dumps({"seconds": elapsed, "peak_rss_mb": peak_kb / 1024}))
 """
 
 
@@ -104,16 +118,19 @@ def main() -> None:
         release, sens, result = runs[args.frames]
         n = args.frames
         plain = min(plain_read(sens) for _ in range(3))
+        copy = min(copy_file(sens, work / "copy.sens") for _ in range(2))
         baseline_s, baseline_n = sensreader_export(sens, work / "sensreader", args.baseline_frames)
         ours_fps = n / result["seconds"]
         plain_fps = n / plain
         baseline_fps = baseline_n / baseline_s
         print(f"\n{'method':<28} {'frames/s':>10}")
-        print(f"{'plain sequential read':<28} {plain_fps:>10.0f}")
+        print(f"{'plain sequential read':<28} {plain_fps:>10.0f}   (warm page cache)")
+        print(f"{'copy + fsync of the .sens':<28} {n / copy:>10.0f}   (writing the same bytes once)")
         print(f"{'SensReader-style export':<28} {baseline_fps:>10.1f}   ({baseline_n} frames)")
         print(f"{'g3dlf-data ingest':<28} {ours_fps:>10.0f}")
         print(f"\nours / SensReader-style: {ours_fps / baseline_fps:.1f}x (target >= 10x)")
         print(f"plain read / ours:       {plain_fps / ours_fps:.2f}x (target <= 3x)")
+        print(f"copy + fsync / ours:     {n / copy / ours_fps:.2f}x (how far ours is from just storing the bytes)")
         small = min(runs)
         print(f"peak RSS of ingest: {runs[small][2]['peak_rss_mb']:.0f} MB at {small} frames, "
               f"{result['peak_rss_mb']:.0f} MB at {n} frames (must not grow with frames)")

@@ -123,8 +123,12 @@ class TableShardWriter:
         self._sink: _HashingSink | None = None
         self._rows_in_part = 0
         compression = {c.name: ("none" if c.name in _BLOB_COLUMNS else "zstd") for c in self.schema}
-        dictionary = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
-        self._writer_options = dict(compression=compression, use_dictionary=dictionary, write_page_index=True, write_statistics=True)
+        # Blob columns (image bytes) get no dictionary, statistics or page index: min/max of JPEG bytes
+        # answers no query, and computing them costs more than writing the bytes. The frames table's
+        # access unit is the row group (see the catalog's frame_row_groups), so it skips the page index.
+        plain = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
+        self._writer_options = dict(compression=compression, use_dictionary=plain, write_statistics=plain,
+                                    write_page_index=not any(c in self.schema.names for c in _BLOB_COLUMNS))
 
     def _part_path(self) -> Path:
         return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
