@@ -1,10 +1,13 @@
 """Region queries over a dataset: which instances are near a point, inside a box, seen in a camera view
 or inside a BEV window, and what is said about them; plus a batch nearest-instance lookup.
 
-Each query prunes candidate instances by their AABB in SQL (parameter-bound, against the catalog),
-then decides exactly at point level in numpy: an instance counts when at least ``min_points`` of its
-own points fall in the region (views: points that project into the image and agree with the depth).
-Point arrays of recently used scenes stay in memory, so repeated queries cost milliseconds.
+A scene's instances (label ids, point counts, AABBs) and descriptions are read once from the catalog
+(parameter-bound SQL) and its points from its shard; then each query prunes candidate instances by
+AABB (and, for views, by the frustum planes) and decides exactly at point level in numpy: an instance
+counts when at least ``min_points`` of its own points fall in the region (views: points that project
+into the image and agree with the depth). Instances whose AABB lies wholly inside a convex region
+count all their points without testing them. Recently used scenes stay in memory, so a query costs
+about a millisecond.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from g3dlf_data.catalog import open_catalog
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.geometry import project_points, transform_points
 from g3dlf_data.imaging import decode_depth
+from g3dlf_data.reader import DatasetReader, FrameTable
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 
 BEV_SIZE_M = 16.8
@@ -68,7 +72,7 @@ class ScenePoints:
         self.ids, self.starts, self.counts = np.unique(self.instance_id, return_index=True, return_counts=True)
 
     def indices_of(self, instance_ids: np.ndarray) -> np.ndarray:
-        """Row indices of all points of the given instances (vectorised concatenation of slices)."""
+        """Row indices of all points of the given instances, instance after instance (vectorised)."""
         pos = np.searchsorted(self.ids, instance_ids)
         pos = pos[(pos < len(self.ids)) & (self.ids[np.minimum(pos, len(self.ids) - 1)] == instance_ids)]
         if not len(pos):
@@ -85,9 +89,32 @@ class ScenePoints:
 
 
 @dataclass
+class _Instances:
+    """A scene's instances from the catalog, as arrays for pruning (loaded once per scene)."""
+
+    ids: np.ndarray  # (n,) int32
+    boxes: np.ndarray  # (n, 6) float64: xmin, ymin, zmin, xmax, ymax, zmax
+    point_count: np.ndarray  # (n,) int64
+    labels: list[tuple[str, str, int]]  # (category, raw_category, nyu40_id)
+
+    def overlapping(self, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+        """Positions of instances whose AABB meets the box [lo, hi]."""
+        b = self.boxes
+        return np.flatnonzero((b[:, 3] >= lo[0]) & (b[:, 0] <= hi[0]) & (b[:, 4] >= lo[1]) & (b[:, 1] <= hi[1])
+                              & (b[:, 5] >= lo[2]) & (b[:, 2] <= hi[2]))
+
+    def corners(self, positions: np.ndarray) -> np.ndarray:
+        """(len(positions), 8, 3) AABB corners."""
+        b = self.boxes[positions]
+        return np.stack([b[:, [3 * bx, 1 + 3 * by, 2 + 3 * bz]] for bx in (0, 1) for by in (0, 1) for bz in (0, 1)], 1)
+
+
+@dataclass
 class _SceneCache:
     points: ScenePoints
+    instances: _Instances
     descriptions: dict  # instance_id (None = scene level) -> list of description dicts
+    frames: FrameTable | None = None  # frame metadata, loaded on the first view query
 
 
 class RegionQueries:
@@ -96,6 +123,7 @@ class RegionQueries:
     def __init__(self, dataset_dir: str | Path, cache_scenes: int = 8):
         self.dataset_dir = Path(dataset_dir)
         self.con = open_catalog(self.dataset_dir)
+        self.reader = DatasetReader(self.dataset_dir)
         self._cache: OrderedDict[str, _SceneCache] = OrderedDict()
         self._cache_scenes = cache_scenes
         self._scene_ids = {row[0] for row in self.con.execute("SELECT scene_id FROM scenes").fetchall()}
@@ -133,7 +161,13 @@ class RegionQueries:
                 "FROM descriptions WHERE scene_id = ? ORDER BY description_id", [scene_id]).fetchall():
             descriptions.setdefault(r[0], []).append({"description_id": r[1], "granularity": r[2], "source": r[3],
                                                       "target_category": r[4], "anchor_instance_ids": list(r[5]), "text": r[6]})
-        entry = _SceneCache(ScenePoints(xyz, ids), descriptions)
+        rows = self.con.execute(
+            "SELECT instance_id, xmin, ymin, zmin, xmax, ymax, zmax, point_count, category, raw_category, nyu40_id "
+            "FROM instances WHERE scene_id = ? AND point_count > 0 ORDER BY instance_id", [scene_id]).fetchall()
+        instances = _Instances(np.array([r[0] for r in rows], dtype=np.int32),
+                               np.array([r[1:7] for r in rows], dtype=np.float64).reshape(-1, 6),
+                               np.array([r[7] for r in rows], dtype=np.int64), [tuple(r[8:]) for r in rows])
+        entry = _SceneCache(ScenePoints(xyz, ids), instances, descriptions)
         self._cache[scene_id] = entry
         if len(self._cache) > self._cache_scenes:
             self._cache.popitem(last=False)
@@ -142,18 +176,11 @@ class RegionQueries:
     def points(self, scene_id: str) -> ScenePoints:
         return self._scene(scene_id).points
 
-    def _candidates(self, scene_id: str, lo: Sequence[float], hi: Sequence[float]) -> dict[int, tuple]:
-        """Instances whose AABB meets the box [lo, hi] (SQL prune):
-        id -> (category, raw_category, nyu40_id, point_count, (xmin, ymin, zmin, xmax, ymax, zmax))."""
-        rows = self.con.execute(
-            "SELECT instance_id, category, raw_category, nyu40_id, point_count, [xmin, ymin, zmin, xmax, ymax, zmax] "
-            "FROM instances WHERE scene_id = ? "
-            "AND point_count > 0 AND xmax >= ? AND xmin <= ? AND ymax >= ? AND ymin <= ? AND zmax >= ? AND zmin <= ?",
-            [scene_id, float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2]), float(hi[2])],
-        ).fetchall()
-        return {r[0]: r[1:] for r in rows}
+    def _candidates(self, scene_id: str, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+        """Positions (in the scene's instance arrays) of instances whose AABB meets the box [lo, hi]."""
+        return self._scene(scene_id).instances.overlapping(lo, hi)
 
-    def _region(self, scene_id: str, region: dict, candidates: dict[int, tuple], inside_fn, min_points: int,
+    def _region(self, scene_id: str, region: dict, candidates: np.ndarray, inside_fn, min_points: int,
                 granularity: Sequence[str] | None, source: Sequence[str] | None, convex: bool = True) -> RegionResult:
         """Exact point-level test of the candidates' points, then attach their descriptions.
 
@@ -164,30 +191,27 @@ class RegionQueries:
             if g not in GRANULARITIES:
                 raise DatasetError(f"unknown granularity {g!r}; choose from {', '.join(GRANULARITIES)}")
         cache = self._scene(scene_id)
-        pts = cache.points
-        ordered = np.fromiter(sorted(candidates), dtype=np.int32, count=len(candidates))
-        whole = np.zeros(len(ordered), dtype=bool)
-        if convex and len(ordered):
-            boxes = np.array([candidates[i][4] for i in ordered.tolist()], dtype=np.float32)
-            corners = np.stack([boxes[:, [3 * bx, 1 + 3 * by, 2 + 3 * bz]]
-                                for bx in (0, 1) for by in (0, 1) for bz in (0, 1)], axis=1)
-            whole = inside_fn(corners.reshape(-1, 3)).reshape(-1, 8).all(1)
-        idx = pts.indices_of(ordered[~whole])
-        inside = inside_fn(pts.xyz[idx])
-        ids, counts = np.unique(pts.instance_id[idx][inside], return_counts=True)
-        if whole.any():
-            ids = np.concatenate([ids, ordered[whole]])
-            counts = np.concatenate([counts, [candidates[i][3] for i in ordered[whole].tolist()]])
+        pts, inst = cache.points, cache.instances
+        counts = inst.point_count[candidates].copy()
+        partial = np.ones(len(candidates), dtype=bool)
+        if convex and len(candidates):
+            partial = ~inside_fn(inst.corners(candidates).reshape(-1, 3)).reshape(-1, 8).all(1)
+        if partial.any():
+            idx = pts.indices_of(inst.ids[candidates[partial]])
+            inside = inside_fn(pts.xyz[idx])
+            group_starts = np.concatenate([[0], np.cumsum(counts[partial])[:-1]])
+            counts[partial] = np.add.reduceat(inside.astype(np.int64), group_starts)
 
         def wanted(d: dict) -> bool:
             return (not granularity or d["granularity"] in granularity) and (not source or d["source"] in source)
 
         hits = []
-        for instance_id, count in zip(ids.tolist(), counts.tolist()):
+        for position, count in zip(candidates.tolist(), counts.tolist()):
             if count >= min_points:
-                category, raw, nyu40, total, _ = candidates[instance_id]
+                instance_id = int(inst.ids[position])
+                category, raw, nyu40 = inst.labels[position]
                 texts = [d for d in cache.descriptions.get(instance_id, []) if wanted(d)]
-                hits.append(InstanceHit(instance_id, category, raw, nyu40, count, total, texts))
+                hits.append(InstanceHit(instance_id, category, raw, nyu40, count, int(inst.point_count[position]), texts))
         hits.sort(key=lambda h: (-h.points_in_region, h.instance_id))
         return RegionResult(scene_id, region, hits, [d for d in cache.descriptions.get(None, []) if wanted(d)])
 
@@ -243,44 +267,37 @@ class RegionQueries:
             region["z_range"] = list(z_range)
         return self._region(scene_id, region, candidates, inside, min_points, granularity, source)
 
-    def frame(self, scene_id: str, frame_index: int, columns: Sequence[str]) -> dict:
-        """One frame's columns, reading only the row group that holds it."""
-        self.check_scene(scene_id)
-        row = self.con.execute(
-            "SELECT file, row_group FROM frame_row_groups WHERE scene_id = ? AND frame_min <= ? AND frame_max >= ? ORDER BY file, row_group",
-            [scene_id, frame_index, frame_index],
-        ).fetchall()
-        for file, group in row:
-            table = pq.ParquetFile(self.dataset_dir / file).read_row_group(group, columns=["frame_index", *columns])
-            hit = np.flatnonzero(table["frame_index"].to_numpy() == frame_index)
-            if len(hit):
-                return {c: table[c][int(hit[0])].as_py() for c in columns}
-        lo, hi = self.con.execute("SELECT min(frame_min), max(frame_max) FROM frame_row_groups WHERE scene_id = ?", [scene_id]).fetchone()
-        raise DatasetError(f"scene {scene_id} has no frame {frame_index} (frames {lo}..{hi}; ingest may have kept every k-th frame)")
-
     def in_view(self, scene_id: str, frame_index: int, *, depth_tolerance: float = 0.1, min_points: int = 1,
                 granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
         """Instances visible in a frame: points that project into its depth image in front of the camera
         and agree with the measured depth (within ``depth_tolerance`` metres, or 5 % of the depth)."""
-        cols = ["pose_valid", "camera_to_world", "camera_model", "depth_width", "depth_height", "depth_fx", "depth_fy",
-                "depth_cx", "depth_cy", "depth_encoding", "depth_scale", "depth_kind", "depth"]
-        f = self.frame(scene_id, frame_index, cols)
-        if not f["pose_valid"]:
+        cache = self._scene(scene_id)
+        if cache.frames is None:
+            cache.frames = self.reader.frames(scene_id)
+        frames = cache.frames
+        try:
+            row = frames.row(frame_index)
+        except DatasetError as err:
+            raise DatasetError(f"scene {scene_id}: {err}; ingest may have kept only every k-th frame") from None
+        if not frames.pose_valid[row]:
             raise DatasetError(f"scene {scene_id} frame {frame_index} has no valid pose (tracking lost); pick another frame")
-        if f["camera_model"] != "pinhole" or f["depth_kind"] != "z":
-            raise DatasetError(f"scene {scene_id} frame {frame_index} is a {f['camera_model']} view; --frame needs a pinhole z-depth view")
-        intr = Intrinsics(f["depth_width"], f["depth_height"], f["depth_fx"], f["depth_fy"], f["depth_cx"], f["depth_cy"])
-        pose = np.asarray(f["camera_to_world"], dtype=np.float64).reshape(4, 4)
-        depth = decode_depth(f["depth"], f["depth_encoding"], intr.width, intr.height).astype(np.float32) / f["depth_scale"]
+        intr = frames.intrinsics(row, "depth")
+        kind = frames.table["depth_kind"][row].as_py()
+        if intr.model != "pinhole" or kind != "z":
+            raise DatasetError(f"scene {scene_id} frame {frame_index} is a {intr.model} view; --frame needs a pinhole z-depth view")
+        pose = frames.camera_to_world[row]
+        payload = self.reader.read_frames(scene_id, [frame_index], columns=("depth",))[frame_index]["depth"]
+        encoding, scale = frames.table["depth_encoding"][row].as_py(), frames.table["depth_scale"][row].as_py()
+        depth = decode_depth(payload, encoding, intr.width, intr.height).astype(np.float32) / scale
         far = float(depth.max()) if depth.size else 0.0
         if far > 0:
             corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
             rays = np.column_stack([(corners[:, 0] - intr.cx) / intr.fx, (corners[:, 1] - intr.cy) / intr.fy, np.ones(4)])
             frustum = transform_points(pose, np.vstack([np.zeros(3), rays * (far + depth_tolerance)]))
             candidates = self._candidates(scene_id, frustum.min(0), frustum.max(0))
-            candidates = _cull_outside_frustum(candidates, intr, pose, far + depth_tolerance)
+            candidates = _cull_outside_frustum(cache.instances, candidates, intr, pose, far + depth_tolerance)
         else:
-            candidates = {}
+            candidates = np.empty(0, dtype=np.int64)
 
         def visible(xyz: np.ndarray) -> np.ndarray:
             col, row, z = project_points(xyz, intr, pose)
@@ -305,17 +322,14 @@ class RegionQueries:
         return out
 
 
-def _cull_outside_frustum(candidates: dict[int, tuple], intr: Intrinsics, camera_to_world: np.ndarray, far: float) -> dict[int, tuple]:
+def _cull_outside_frustum(instances: _Instances, candidates: np.ndarray, intr: Intrinsics, camera_to_world: np.ndarray,
+                         far: float) -> np.ndarray:
     """Drop instances whose AABB lies wholly outside one plane of the view frustum (exact, conservative)."""
-    if not candidates:
+    if not len(candidates):
         return candidates
-    ids = list(candidates)
-    boxes = np.array([candidates[i][4] for i in ids], dtype=np.float64)
-    corners = np.stack([boxes[:, [3 * bx, 1 + 3 * by, 2 + 3 * bz]] for bx in (0, 1) for by in (0, 1) for bz in (0, 1)], 1)
-    world_to_camera = np.linalg.inv(camera_to_world)
-    cam = transform_points(world_to_camera, corners.reshape(-1, 3)).reshape(-1, 8, 3)
+    cam = transform_points(np.linalg.inv(camera_to_world), instances.corners(candidates).reshape(-1, 3)).reshape(-1, 8, 3)
     # inward normals of the planes through the camera centre: u >= 0, u <= w, v >= 0, v <= h, z >= 0
     normals = np.array([[intr.fx, 0, intr.cx], [-intr.fx, 0, intr.width - intr.cx],
                         [0, intr.fy, intr.cy], [0, -intr.fy, intr.height - intr.cy], [0, 0, 1]])
     outside = ((cam @ normals.T) < 0).all(1).any(1) | (cam[:, :, 2] > far).all(1)
-    return {i: candidates[i] for i, out in zip(ids, outside) if not out}
+    return candidates[~outside]
