@@ -202,11 +202,16 @@ def info(dataset: Path = typer.Argument(..., exists=True, file_okay=False), as_j
 
 @app.command()
 def validate(dataset: Path = typer.Argument(..., exists=True, file_okay=False),
-             checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes).")) -> None:
-    """Check checksums, schemas and referential integrity; exit 1 on any problem."""
+             checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes)."),
+             reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
+             sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check.")) -> None:
+    """Check checksums, schemas, referential integrity and frame/point agreement; exit 1 on any problem."""
     from g3dlf_data.validate import validate_dataset
 
-    result = validate_dataset(dataset, checksums=checksums)
+    result = validate_dataset(dataset, checksums=checksums, reprojection=reprojection, sample_frames=sample_frames)
+    for row in result.reprojection:
+        if row["pixels_compared"]:
+            typer.echo(f"re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frame(s)")
     for w in result.warnings:
         typer.echo(f"warning: {w}")
     for p in result.problems:
@@ -293,6 +298,16 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Working folder for the
     from g3dlf_data.demo import run_demo
 
     run_demo(out, workers=workers, echo=typer.echo)
+
+
+def _register_extensions() -> None:
+    """Commands that live beside their library modules' CLI glue (export, episodes)."""
+    from cli.export_commands import register as register_export
+
+    register_export(app)
+
+
+_register_extensions()
 
 
 def main() -> None:

@@ -42,6 +42,8 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
     echo(("OK" if result.ok else "FAILED") + ": " + ", ".join(f"{n} {k}" for k, n in result.checked.items()))
     for problem in result.problems:
         echo(f"  PROBLEM: {problem}")
+    for row in result.reprojection:
+        echo(f"   re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frames")
     info = dataset_info(dataset)
     echo(f"   {info['bytes'] / 1e6:.1f} MB in {sum(t['files'] for t in info['tables'].values())} shard files")
     echo("4/4 querying one scene of each source")

@@ -1,9 +1,11 @@
 """`validate` and `info`: is a dataset intact and consistent, and what is in it.
 
 Validation checks, in order: every manifest file exists with its size and sha256; every shard's
-schema matches the version the manifest declares; the catalog is built from this manifest; and
+schema matches the version the manifest declares; the catalog is built from this manifest;
 referential integrity (every description's instance and anchors exist, every instance has points,
-every point's instance is known). Reading never modifies the dataset.
+every point's instance is known); and frame/point agreement (instance points re-projected into a
+sample of each scene's frames agree with the frame's instance image, or with its depth where there is
+none: a number that catches frame or axis mistakes). Reading never modifies the dataset.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ class ValidationResult:
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     checked: dict[str, int] = field(default_factory=dict)
+    reprojection: list[dict] = field(default_factory=list)  # per scene: measure, frames checked, agreement
 
     @property
     def ok(self) -> bool:
@@ -60,7 +63,8 @@ _INTEGRITY_CHECKS = {
 }
 
 
-def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True) -> ValidationResult:
+def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True, reprojection: bool = True,
+                     sample_frames: int = 8) -> ValidationResult:
     dataset_dir = Path(dataset_dir)
     result = ValidationResult(str(dataset_dir))
     manifest = load_manifest(dataset_dir)
@@ -106,6 +110,12 @@ def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True) -> Vali
             result.checked[table] = con.execute(f"SELECT count(*) FROM {table}").fetchone()[0]
     finally:
         con.close()
+    if reprojection and not result.problems:
+        from g3dlf_data.reprojection import validate_reprojection
+
+        rows = validate_reprojection(dataset_dir, result.problems, result.warnings, sample_frames=sample_frames)
+        result.checked["reprojected scenes"] = len(rows)
+        result.reprojection = rows
     return result
 
 

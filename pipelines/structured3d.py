@@ -56,7 +56,7 @@ import numpy as np
 
 from g3dlf_data.errors import InputError, SceneSkipped
 from g3dlf_data.fusion import VoxelFusion, cap_points, majority_by_group
-from g3dlf_data.geometry import backproject_depth, transform_points
+from g3dlf_data.geometry import transform_points
 from g3dlf_data.labels import NYU40_CLASSES
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
@@ -68,6 +68,8 @@ LABELIDS_SPELLING: dict[int, str] = {24: "refrigerator", 32: "nightstand"}
 UNKNOWN_CATEGORY = "unknown"  # an instance none of whose points has a semantic label
 
 INSTANCE_BACKGROUND = 65535  # instance.png value for "no object"
+SAMPLES_PER_VOXEL = 2.0  # back-projected samples per voxel edge wanted at a view's median depth
+MAX_FUSION_STRIDE = 8
 MM_PER_M = 1000.0
 RAW_TO_WORLD = np.diag([1 / MM_PER_M, 1 / MM_PER_M, 1 / MM_PER_M, 1.0])
 SPLIT_RANGES = (("train", 0, 3000), ("val", 3000, 3250), ("test", 3250, 3500))  # §2.1, by scene number
@@ -294,14 +296,35 @@ def equirect_rays(width: int, height: int) -> np.ndarray:
     return np.stack([np.cos(lat) * np.sin(lon), np.cos(lat) * np.cos(lon), np.sin(lat)], axis=-1)
 
 
-def backproject_view(depth_mm: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """World points (metres) of every pixel with a depth reading and their flat pixel indices."""
-    depth_m = depth_mm.astype(np.float64) / MM_PER_M
-    if camera.intrinsics.model == "pinhole":
-        return backproject_depth(depth_m, camera.intrinsics, camera.camera_to_world)
-    valid = np.flatnonzero(depth_m.reshape(-1) > 0)
-    rays = equirect_rays(camera.intrinsics.width, camera.intrinsics.height).reshape(-1, 3)[valid]
-    return transform_points(camera.camera_to_world, rays * depth_m.reshape(-1)[valid, None]), valid
+def backproject_view(depth_mm: np.ndarray, camera: Camera, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """World points (metres) of every ``stride``-th pixel (rows and columns) with a depth reading, and their flat pixel indices."""
+    height, width = depth_mm.shape
+    sampled = np.zeros((height, width), dtype=bool)
+    sampled[::stride, ::stride] = True
+    pixels = np.flatnonzero(sampled.reshape(-1) & (depth_mm.reshape(-1) > 0))
+    rows, cols = np.divmod(pixels, width)
+    depth_m = depth_mm.reshape(-1)[pixels].astype(np.float64) / MM_PER_M
+    k = camera.intrinsics
+    if k.model == "pinhole":
+        cam = np.stack([(cols - k.cx) / k.fx * depth_m, (rows - k.cy) / k.fy * depth_m, depth_m], axis=1)
+    else:
+        cam = equirect_rays(width, height)[rows, cols] * depth_m[:, None]
+    return transform_points(camera.camera_to_world, cam), pixels
+
+
+def fusion_stride(depth_mm: np.ndarray, camera: Camera, voxel_size: float) -> int:
+    """Pixel stride that still puts about `SAMPLES_PER_VOXEL` samples along a voxel edge at the view's median depth.
+
+    The fused cloud keeps one point per voxel, so back-projecting every pixel of a 1280x720 view (a
+    pixel at 3 m covers 3 mm) does ~18x more work per voxel edge than the result can show.
+    """
+    readings = depth_mm[depth_mm > 0]
+    if not readings.size:
+        return 1
+    k = camera.intrinsics
+    radians_per_pixel = 1.0 / k.fx if k.model == "pinhole" else 2 * np.pi / k.width
+    footprint = float(np.median(readings)) / MM_PER_M * radians_per_pixel
+    return int(np.clip(voxel_size / (SAMPLES_PER_VOXEL * footprint), 1, MAX_FUSION_STRIDE))
 
 
 # ---------------------------------------------------------------------------------------------- images
@@ -446,9 +469,11 @@ def _instance_votes(image: np.ndarray | None, pixels: np.ndarray, known_ids: np.
     return instance
 
 
-def _fuse_view(fusion: VoxelFusion, view: View, loaded: LoadedView, known_ids: np.ndarray, report: SceneReport, root: Path) -> None:
+def _fuse_view(fusion: VoxelFusion, view: View, loaded: LoadedView, known_ids: np.ndarray, report: SceneReport, root: Path,
+               voxel_size: float) -> None:
     """Back-project one checked view and add its labelled points to the scene's fusion."""
-    xyz, pixels = backproject_view(loaded.depth_mm, loaded.camera)
+    stride = fusion_stride(loaded.depth_mm, loaded.camera, voxel_size)
+    xyz, pixels = backproject_view(loaded.depth_mm, loaded.camera, stride)
     instance = _instance_votes(loaded.instance, pixels, known_ids, view, report, root)
     semantic = loaded.semantic.reshape(-1)[pixels].astype(np.int64)
     out_of_range = semantic > max(NYU40_CLASSES)
@@ -571,7 +596,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             except ViewDefect as defect:
                 report.skip("frame", defect.reason, _relative(defect.path, root), detail=defect.detail)
                 continue
-            _fuse_view(fusion, view, loaded, known_ids, report, root)
+            _fuse_view(fusion, view, loaded, known_ids, report, root, options.voxel_size)
             usable.append(UsableView(view, loaded.camera, loaded.instance is not None))
             raw_files += [_relative(path, root) for path in view.files()]
     if not usable:

@@ -64,7 +64,7 @@ def test_info_and_validate(tiny_dataset):
     assert result.exit_code == 0 and "scannet: 2 scenes, 6 frames (4 with valid pose)" in result.output
     assert "camera_pose: camera_to_world" in result.output
     result = runner.invoke(app, ["validate", str(tiny_dataset)])
-    assert result.exit_code == 0 and result.output.startswith("OK")
+    assert result.exit_code == 0 and "\nOK: " in result.output and "re-projection scene0000_00: depth agreement 1.000" in result.output
     (tiny_dataset / "instances" / "scene0000_00" / "part-000.parquet").write_bytes(b"garbage")
     result = runner.invoke(app, ["validate", str(tiny_dataset)])
     assert result.exit_code == 1 and "PROBLEM" in result.output and "scene0000_00" in result.output

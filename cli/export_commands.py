@@ -1,0 +1,50 @@
+"""`g3dlf-data export-reference`: write a dataset in the layout g3D-LF's reference trainer reads.
+
+In: a dataset directory and an output folder; out: the reference's ``data/`` tree (see
+`g3dlf_data.export_reference`) plus a summary on stdout. `register(app)` adds the command to an app;
+heavy modules are imported inside the command so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT, e.g. 320x240; got {text!r}") from None
+    if width < 1 or height < 1:
+        raise typer.BadParameter(f"width and height must be positive; got {text!r}")
+    return width, height
+
+
+def export_reference_command(
+    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="An ingested g3dlf-data dataset."),
+    out: Path = typer.Argument(..., file_okay=False, help="Folder to write the reference layout into (its data/ folder)."),
+    scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scene ids (repeatable); default all."),
+    every: int = typer.Option(20, min=1, help="Keep raw frame indices 0, every, 2*every, ... (the reference uses 20)."),
+    size: str = typer.Option("320x240", help="Exported frame size WIDTHxHEIGHT (the reference expects 320x240)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the reference-layout files already in OUT instead of refusing."),
+    progress: bool = typer.Option(True, help="Show a progress bar over frames."),
+) -> None:
+    """Export frames_square, SceneVerse-style point clouds and labels, the align matrices and 3dff_*_annotations.json.
+
+    Poses are written in the raw ScanNet frame, as the reference expects. More scenes exported into the same OUT with the same settings are merged in.
+
+    See g3dlf_data/export_reference.py for every file and the frame each one is in.
+    """
+    from g3dlf_data.export_reference import export_reference
+
+    result = export_reference(dataset, out, scenes=scene or None, every=every, size=_parse_size(size),
+                              overwrite=overwrite, progress=progress)
+    typer.echo(result.summary())
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``export-reference`` to the ``g3dlf-data`` app."""
+    app.command("export-reference")(export_reference_command)
