@@ -14,6 +14,8 @@ from typing import List, Optional, Tuple
 
 import typer
 
+from cli.options import parse_size
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
 ingest_app = typer.Typer(no_args_is_help=True, help="Convert raw release files into Parquet shards + a DuckDB catalog.")
@@ -29,14 +31,6 @@ class OutputFormat(str, Enum):
     csv = "csv"
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise typer.BadParameter(f"expected WIDTHxHEIGHT, got {text!r}") from None
-
-
 # ---- synth ----------------------------------------------------------------------------------------
 @synth_app.command("scannet")
 def synth_scannet(
@@ -50,8 +44,8 @@ def synth_scannet(
     """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer and SceneVerse files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
-    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=_size(color_size),
-                                    depth_size=_size(depth_size), seed=seed)
+    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=parse_size(color_size),
+                                    depth_size=parse_size(depth_size), seed=seed)
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
 
@@ -66,7 +60,7 @@ def synth_structured3d(
     """Structured3D scenes: perspective + panorama renderings, bbox_3d.json, annotation_3d.json."""
     from g3dlf_data.synth.structured3d import write_structured3d
 
-    release = write_structured3d(out, scenes=scenes, rooms=rooms, views_per_room=views_per_room, size=_size(size), seed=seed)
+    release = write_structured3d(out, scenes=scenes, rooms=rooms, views_per_room=views_per_room, size=parse_size(size), seed=seed)
     typer.echo(f"wrote {scenes} Structured3D scene(s) under {release.root}")
 
 
@@ -163,7 +157,7 @@ def ingest_hm3d(
     """Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed)."""
     from pipelines.hm3d import Options
 
-    width, height = _size(size)
+    width, height = parse_size(size)
     options = Options(views_per_scene=views_per_scene, width=width, height=height, seed=seed,
                       crosswalk_dir=str(crosswalk) if crosswalk else None)
     _run_ingest("hm3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,

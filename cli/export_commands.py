@@ -12,15 +12,7 @@ from typing import List, Optional
 
 import typer
 
-
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WIDTHxHEIGHT, e.g. 320x240; got {text!r}") from None
-    if width < 1 or height < 1:
-        raise typer.BadParameter(f"width and height must be positive; got {text!r}")
-    return width, height
+from cli.options import parse_size
 
 
 def export_reference_command(
@@ -40,7 +32,7 @@ def export_reference_command(
     """
     from g3dlf_data.export_reference import export_reference
 
-    result = export_reference(dataset, out, scenes=scene or None, every=every, size=_parse_size(size),
+    result = export_reference(dataset, out, scenes=scene or None, every=every, size=parse_size(size),
                               overwrite=overwrite, progress=progress)
     typer.echo(result.summary())
 
