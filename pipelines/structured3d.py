@@ -318,7 +318,8 @@ def fusion_stride(depth_mm: np.ndarray, camera: Camera, voxel_size: float) -> in
     The fused cloud keeps one point per voxel, so back-projecting every pixel of a 1280x720 view (a
     pixel at 3 m covers 3 mm) does ~18x more work per voxel edge than the result can show.
     """
-    readings = depth_mm[depth_mm > 0]
+    readings = depth_mm[::8, ::8]  # the median of a sparse grid of pixels is plenty to size a stride
+    readings = readings[readings > 0]
     if not readings.size:
         return 1
     k = camera.intrinsics
