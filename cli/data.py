@@ -232,6 +232,7 @@ def query_region(
     min_points: int = typer.Option(1, min=1, help="Points an instance needs inside the region to count."),
     fmt: OutputFormat = typer.Option(OutputFormat.table, "--format"),
     max_texts: int = typer.Option(3, help="Descriptions shown per instance in table format."),
+    png: Optional[Path] = typer.Option(None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."),
 ) -> None:
     """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about them."""
     chosen = [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
@@ -250,6 +251,10 @@ def query_region(
         else:
             result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
     typer.echo(format_result(result, fmt, max_texts))
+    if png is not None:
+        from g3dlf_data.pictures import draw_region_result
+
+        typer.echo(f"picture: {draw_region_result(dataset, result, png)}", err=True)
 
 
 def format_result(result, fmt: OutputFormat, max_texts: int = 3) -> str:
@@ -296,8 +301,10 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Working folder for the
 
 def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
+    from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
 
+    register_episodes(app)
     register_export(app)
 
 

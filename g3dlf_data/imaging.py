@@ -47,4 +47,4 @@ def decode_color(data: bytes) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise DatasetError("colour payload does not decode as JPEG/PNG")
-    return image[:, :, ::-1].copy()
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -82,3 +82,14 @@ def test_help_starts_fast_without_heavy_imports():
             "print(sorted(m for m in ('torch', 'open3d', 'pyarrow', 'duckdb', 'numpy', 'cv2') if m in sys.modules))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+
+
+def test_query_region_png(tiny_dataset, tmp_path):
+    import cv2
+
+    out = tmp_path / "bev.png"
+    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--point", "0.5", "0.5", "0.5",
+                                 "--radius", "0.3", "--png", str(out)])
+    assert result.exit_code == 0, result.output
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[0] > 50 and image.shape[1] > 50

@@ -1,0 +1,571 @@
+"""Training episodes for g3D-LF, read from an ingested dataset (framework-agnostic numpy).
+
+In: a dataset directory (shards + manifest + ``vocab.json``, see `g3dlf_data.vocab`), an
+`EpisodeConfig` and a seed. Out: `Episode` objects. Each is one scene:
+
+- **Context views** (the feature field's input): K views with valid poses, decoded late (only this
+  episode's frames are read, through `DatasetReader.read_frames`): RGB uint8 and depth in metres,
+  with poses (OpenCV camera_to_world) and the intrinsics of the decoded images.
+- **One novel target view**, never among the context views: its RGB (the CLIP distillation target)
+  and depth, and a 12x12 **ray grid**: rays through the centres of a 12x12 subdivision of the depth
+  image (directions from the depth intrinsics); the depth of the pixel holding a cell centre gives
+  the ray's surface point (0 = no reading -> no surface); the surface point's instance is the
+  nearest annotated point closer than 0.5 m (else -1); its label is the vocabulary index of that
+  instance's category (-1 when no instance, or the category is not in the vocabulary: counted).
+- **A BEV window** centred on the target camera: 168x168 cells of 0.1 m (16.8 m square), turned by
+  the camera's yaw (the azimuth of its optical axis) with the reference code's orientation: row 0 is
+  the far forward edge, column 0 the far left edge. Each cell holds the first scene point met from
+  above (the highest point) between camera height and 1.6 m below it, over all scene points; its
+  instance is the nearest annotated point closer than 0.4 m (else -1), then the vocabulary label.
+- **Language** for the long-text losses: every annotated instance seen in the ray grid or the BEV
+  window, with up to ``view_texts_per_instance`` (10, the reference's panorama number) descriptions
+  when seen in the view and ``bev_texts_per_instance`` (1) when seen in the BEV, drawn from one
+  seeded shuffle of its descriptions (the BEV text is the first view text, as in the reference), and
+  its 24x24 BEV cell: its BEV mask average-pooled 7x7 -> 24x24, argmax (first cell on ties).
+
+Per-source choices (`SourceSettings`, config not code; defaults in `DEFAULT_SOURCES`):
+- ScanNet: K = 30 context views drawn uniformly at random without replacement from the frames with
+  valid poses (the reference's rule), after the target is drawn from the same frames.
+- Structured3D: all perspective views (K = None); panoramas are not used (equirectangular, range
+  depth; the reference builds its field from perspective views only).
+- HM3D: all rendered views of the scene (K = None): the 12-view panoramas of its trajectory.
+Only pinhole views with a valid pose and the scene's most common image sizes are "usable" (each
+source has one sensor per scene, so the context views stack into (K, H, W) arrays). A scene needs
+two usable views (a target and a context view); scenes that cannot make an episode are listed in
+`EpisodeSampler.skipped_scenes` with the reason. With fewer than K usable context views,
+``too_few="use_available"`` uses them all and records the shortfall (counter + flag);
+``too_few="skip"`` leaves the scene out.
+
+Colour is decoded at the largest reduction (1/2, 1/4, 1/8) that keeps both sides at least
+``color_min_side`` pixels (default 336, CLIP ViT-L/14@336's input size; None = full resolution):
+JPEG in libjpeg's DCT domain (several times cheaper), PNG decoded then downsized by OpenCV. The
+colour intrinsics follow the decoded size. Depth is always decoded at full resolution.
+
+Determinism: episode ``i`` depends only on (seed, i): scene ``i mod n_scenes``, frames from
+``default_rng([seed, i, 0])``, text shuffles from ``default_rng([seed, i, 1])``; worker count and
+order do not matter. Degenerate data never raises: counters and flags say what happened
+(``no_annotated_instances``, ``target_depth_empty``, ``too_few_context_frames``, ``unknown_category``).
+Reading never writes to the dataset.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.geometry import transform_points
+from g3dlf_data.imaging import decode_depth
+from g3dlf_data.query import ScenePoints
+from g3dlf_data.reader import DatasetReader, FrameTable
+from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
+from g3dlf_data.vocab import Vocabulary, load_vocab
+
+NO_LABEL = -1
+Allocator = Callable[[tuple, type], np.ndarray]  # (shape, dtype) -> uninitialised array; np.empty, or shared memory
+TOO_FEW_POLICIES = ("use_available", "skip")
+JPEG_REDUCTIONS = (8, 4, 2)  # scales libjpeg decodes in the DCT domain (cv2.IMREAD_REDUCED_COLOR_*)
+
+
+@dataclass(frozen=True)
+class SourceSettings:
+    """How one source's scenes become episodes."""
+
+    context_frames: int | None  # K; None = every usable view except the target
+    too_few: str = "use_available"  # fewer than K usable context views: "use_available" (recorded) or "skip" the scene
+
+
+DEFAULT_SOURCES = {
+    "scannet": SourceSettings(context_frames=30),
+    "structured3d": SourceSettings(context_frames=None),
+    "hm3d": SourceSettings(context_frames=None),
+}
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Every episode setting; the defaults are the paper's / reference code's numbers."""
+
+    sources: dict[str, SourceSettings] = field(default_factory=lambda: dict(DEFAULT_SOURCES))
+    episodes_per_scene: int = 1
+    ray_grid: tuple[int, int] = (12, 12)  # rows, columns
+    view_radius_m: float = 0.5
+    bev_cells: int = 168
+    bev_cell_m: float = 0.1
+    bev_span_m: float = 1.6
+    bev_radius_m: float = 0.4
+    bev_pool: int = 7  # 168 / 7 = the 24x24 grid of the BEV encoder
+    view_texts_per_instance: int = 10
+    bev_texts_per_instance: int = 1
+    granularities: tuple[str, ...] = ("object_caption", "referral")
+    color_min_side: int | None = 336
+
+    def __post_init__(self) -> None:
+        problems = []
+        for source, s in self.sources.items():
+            if s.too_few not in TOO_FEW_POLICIES:
+                problems.append(f"sources[{source!r}].too_few must be one of {TOO_FEW_POLICIES}, got {s.too_few!r}")
+            if s.context_frames is not None and s.context_frames < 1:
+                problems.append(f"sources[{source!r}].context_frames must be >= 1 or None, got {s.context_frames}")
+        if self.bev_cells % self.bev_pool:
+            problems.append(f"bev_cells ({self.bev_cells}) must be a multiple of bev_pool ({self.bev_pool})")
+        if min(self.ray_grid) < 1 or self.episodes_per_scene < 1:
+            problems.append("ray_grid and episodes_per_scene must be positive")
+        if min(self.view_radius_m, self.bev_cell_m, self.bev_span_m, self.bev_radius_m) <= 0:
+            problems.append("radii, cell size and span must be positive")
+        problems += [f"unknown granularity {g!r} (choose from {', '.join(GRANULARITIES)})" for g in self.granularities if g not in GRANULARITIES]
+        if problems:
+            raise ValueError("invalid EpisodeConfig: " + "; ".join(problems))
+
+
+@dataclass
+class View:
+    """One decoded posed view."""
+
+    frame_index: int
+    camera_to_world: np.ndarray  # (4, 4) float64, OpenCV camera -> world
+    color: np.ndarray  # (H, W, 3) uint8 RGB, at the decoded size
+    color_intrinsics: Intrinsics  # of the decoded colour image
+    depth: np.ndarray  # (h, w) float32 metres, 0 = no reading
+    depth_intrinsics: Intrinsics
+    depth_kind: str  # "z" (along the optical axis) or "range" (along the ray)
+
+
+@dataclass
+class Views:
+    """K decoded posed views of one image size, stacked; ``views[k]`` is view k (array views, no copy)."""
+
+    frame_index: np.ndarray  # (K,) int64
+    camera_to_world: np.ndarray  # (K, 4, 4) float64
+    color: np.ndarray  # (K, H, W, 3) uint8 RGB, at the decoded size
+    color_intrinsics: list[Intrinsics]  # of the decoded colour images
+    depth: np.ndarray  # (K, h, w) float32 metres, 0 = no reading
+    depth_intrinsics: list[Intrinsics]
+    depth_kind: list[str]
+
+    def __len__(self) -> int:
+        return len(self.frame_index)
+
+    def __getitem__(self, k: int) -> View:
+        return View(int(self.frame_index[k]), self.camera_to_world[k], self.color[k], self.color_intrinsics[k], self.depth[k],
+                    self.depth_intrinsics[k], self.depth_kind[k])
+
+
+@dataclass
+class RayGrid:
+    """Supervision of the target view's rays; (R, C) arrays, row-major like the image."""
+
+    origin: np.ndarray  # (3,) camera centre, world
+    pixels: np.ndarray  # (R, C, 2) (u, v) of the cell centres in the depth image (pixel centres at integers)
+    directions: np.ndarray  # (R, C, 3) unit world directions
+    depth: np.ndarray  # (R, C) float32 metres along the optical axis, 0 = no surface
+    surface: np.ndarray  # (R, C, 3) float32 world surface points, NaN where no surface
+    instance: np.ndarray  # (R, C) int32, -1 = none
+    label: np.ndarray  # (R, C) int32 vocabulary index, -1 = none
+
+
+@dataclass
+class BevWindow:
+    """Bird's-eye supervision around the target camera; (B, B) arrays, row 0 forward, column 0 left."""
+
+    center: np.ndarray  # (3,) camera position, world; the span is [z - span, z]
+    yaw: float  # radians, azimuth of the camera's optical axis (0 = +x, counter-clockwise seen from above)
+    cell_m: float
+    surface: np.ndarray  # (B, B, 3) float32 highest point within the span, NaN = empty cell
+    instance: np.ndarray  # (B, B) int32, -1 = none
+    label: np.ndarray  # (B, B) int32 vocabulary index, -1 = none
+    pool: int = 7  # the pooling that gives `InstanceLanguage.bev_cell` (B / pool = 24 for the BEV encoder)
+
+    def cell_centres(self) -> np.ndarray:
+        """(B, B, 2) world xy of the cell centres."""
+        cells = self.instance.shape[0]
+        offsets = (cells / 2 - np.arange(cells) - 0.5) * self.cell_m  # row -> forward, column -> left
+        forward, left = np.meshgrid(offsets, offsets, indexing="ij")
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.stack([self.center[0] + forward * c - left * s, self.center[1] + forward * s + left * c], -1)
+
+
+@dataclass
+class InstanceLanguage:
+    """Language and location of one instance seen in the episode."""
+
+    instance_id: int
+    category: str
+    label: int  # vocabulary index, -1 = not in the vocabulary
+    in_view: bool
+    in_bev: bool
+    bev_cell: tuple[int, int]  # (row, col) in the pooled BEV grid, (-1, -1) when not in the window
+    view_texts: list[dict]  # {"description_id", "text", "granularity", "source"}
+    bev_texts: list[dict]
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """Which frames make episode ``index`` (`EpisodeSampler.plan`); `EpisodeSampler.build` reads them."""
+
+    index: int
+    scene_id: str
+    target_frame: int
+    context_frames: tuple[int, ...]
+    context_requested: int | None  # K of the source; None = all
+
+
+@dataclass
+class Episode:
+    index: int
+    seed: int
+    scene_id: str
+    source: str
+    split: str
+    context: Views
+    target: View
+    rays: RayGrid
+    bev: BevWindow
+    instances: list[InstanceLanguage]
+    counters: dict[str, int]
+    flags: list[str]
+
+
+# ---- geometry and labelling (pure functions, reused by the benchmark's baseline) -------------------
+def camera_yaw(camera_to_world: np.ndarray) -> float:
+    """Azimuth of the optical axis (+z of the OpenCV camera) in the world xy plane."""
+    return float(np.arctan2(camera_to_world[1, 2], camera_to_world[0, 2]))
+
+
+def nearest_instance(points: ScenePoints, query: np.ndarray, radius: float) -> np.ndarray:
+    """(M,) int32 instance of the nearest annotated point closer than ``radius``, else -1."""
+    out = np.full(len(query), UNANNOTATED, dtype=np.int32)
+    if not len(points.xyz) or not len(query):
+        return out
+    dist, idx = points.tree.query(query, k=1, distance_upper_bound=radius)
+    found = np.isfinite(dist)
+    out[found] = points.instance_id[idx[found]]
+    return out
+
+
+def highest_per_cell(cell: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For points binned into cells: (occupied cells, index of each cell's highest point); ties -> first point."""
+    order = np.lexsort((-z, cell))
+    sorted_cells = cell[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = sorted_cells[1:] != sorted_cells[:-1]
+    return sorted_cells[first], order[first]
+
+
+def ray_grid(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray, points: ScenePoints, *,
+             shape: tuple[int, int] = (12, 12), radius: float = 0.5, depth_kind: str = "z") -> RayGrid:
+    """Rays through the cell centres of a ``shape`` subdivision of the depth image, with GT surface and instance."""
+    rows, cols = shape
+    u = (np.arange(cols) + 0.5) * intrinsics.width / cols - 0.5
+    v = (np.arange(rows) + 0.5) * intrinsics.height / rows - 0.5
+    uu, vv = np.meshgrid(u, v)
+    camera_rays = np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)
+    col = np.clip(np.floor(uu + 0.5).astype(np.int64), 0, intrinsics.width - 1)
+    row = np.clip(np.floor(vv + 0.5).astype(np.int64), 0, intrinsics.height - 1)
+    reading = depth_m[row, col].astype(np.float64)
+    z_depth = reading / np.linalg.norm(camera_rays, axis=-1) if depth_kind == "range" else reading
+    has_surface = z_depth > 0
+    rotation = camera_to_world[:3, :3]
+    directions = camera_rays @ rotation.T
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    surface = np.full((rows, cols, 3), np.nan, dtype=np.float32)
+    surface[has_surface] = transform_points(camera_to_world, camera_rays[has_surface] * z_depth[has_surface, None])
+    instance = np.full((rows, cols), UNANNOTATED, dtype=np.int32)
+    instance[has_surface] = nearest_instance(points, surface[has_surface], radius)
+    return RayGrid(camera_to_world[:3, 3].copy(), np.stack([uu, vv], -1), directions, z_depth.astype(np.float32), surface,
+                   instance, np.full((rows, cols), NO_LABEL, dtype=np.int32))
+
+
+def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: float, *, cells: int = 168,
+               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4) -> BevWindow:
+    """The BEV window of all scene points ``xyz`` around ``center``, turned by ``yaw`` (see module docstring)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = xyz[:, 0] - center[0], xyz[:, 1] - center[1]
+    row = np.floor(cells / 2 - (dx * c + dy * s) / cell_m)
+    col = np.floor(cells / 2 - (-dx * s + dy * c) / cell_m)
+    z = xyz[:, 2]
+    inside = np.flatnonzero((row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (z <= center[2]) & (z >= center[2] - span_m))
+    occupied, first = highest_per_cell((row[inside] * cells + col[inside]).astype(np.int64), z[inside])
+    top = xyz[inside[first]]
+    surface = np.full((cells * cells, 3), np.nan, dtype=np.float32)
+    surface[occupied] = top
+    instance = np.full(cells * cells, UNANNOTATED, dtype=np.int32)
+    instance[occupied] = nearest_instance(points, top, radius)
+    return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
+                     instance.reshape(cells, cells), np.full((cells, cells), NO_LABEL, dtype=np.int32))
+
+
+def pooled_instance_cells(instance: np.ndarray, instance_ids: np.ndarray, pool: int) -> np.ndarray:
+    """(M, 2) argmax cell of each instance's mask average-pooled ``pool`` x ``pool``; (-1, -1) when absent."""
+    cells = instance.shape[0]
+    side = cells // pool
+    rows, cols = np.divmod(np.arange(cells * cells), cells)
+    pooled = (rows // pool) * side + cols // pool
+    which = _lookup(instance.reshape(-1), instance_ids, np.arange(len(instance_ids)))
+    hit = which >= 0
+    counts = np.bincount(which[hit] * side * side + pooled[hit], minlength=len(instance_ids) * side * side)
+    counts = counts.reshape(len(instance_ids), side * side)
+    out = np.stack(np.divmod(counts.argmax(1), side), -1)
+    out[counts.max(1, initial=0) == 0] = -1
+    return out
+
+
+def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, missing: int = NO_LABEL) -> np.ndarray:
+    """Vectorised dict lookup: ``table_values`` at ``keys`` in the sorted ``table_keys``, ``missing`` elsewhere."""
+    out = np.full(keys.shape, missing, dtype=np.int32)
+    if len(table_keys):
+        pos = np.clip(np.searchsorted(table_keys, keys), 0, len(table_keys) - 1)
+        hit = table_keys[pos] == keys
+        out[hit] = table_values[pos[hit]]
+    return out
+
+
+def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dict[int, dict], color_min_side: int | None,
+                 allocate: Allocator = np.empty) -> Views:
+    """Decode frames of one image size straight into stacked arrays from ``allocate`` (no per-view copies):
+    colour (reduced in the DCT domain when ``color_min_side`` allows) and depth in metres."""
+    import cv2
+
+    rows = [frames.row(i) for i in frame_indices]
+    table = frames.table
+    color_k = [frames.intrinsics(r, "color") for r in rows]
+    depth_k = [frames.intrinsics(r, "depth") for r in rows]
+    first = color_k[0]
+    reduction = next((r for r in JPEG_REDUCTIONS if color_min_side and min(first.width, first.height) // r >= color_min_side), 1)
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
+    depth = allocate((len(rows), depth_k[0].height, depth_k[0].width), np.float32)
+    color = None
+    for k, (index, row) in enumerate(zip(frame_indices, rows)):
+        bgr = cv2.imdecode(np.frombuffer(payloads[index]["color"], np.uint8), flag)
+        if bgr is None:
+            raise DatasetError(f"frame {index}: colour payload does not decode as JPEG/PNG")
+        if color is None:
+            color = allocate((len(rows), *bgr.shape), np.uint8)
+        if bgr.shape != color.shape[1:] or (depth_k[k].height, depth_k[k].width) != depth.shape[1:]:
+            raise DatasetError(f"frame {index}: images of {bgr.shape[1]}x{bgr.shape[0]} / {depth_k[k].width}x{depth_k[k].height}, "
+                               f"unlike the episode's other views")
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=color[k])  # in place; far faster than a ::-1 copy
+        raw = decode_depth(payloads[index]["depth"], table["depth_encoding"][row].as_py(), depth_k[k].width, depth_k[k].height)
+        np.divide(raw, np.float32(table["depth_scale"][row].as_py()), out=depth[k])
+    sx, sy = color.shape[2] / first.width, color.shape[1] / first.height
+    decoded = [Intrinsics(color.shape[2], color.shape[1], k.fx * sx, k.fy * sy, (k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5, k.model)
+               for k in color_k]
+    return Views(np.asarray(frame_indices, dtype=np.int64), frames.camera_to_world[rows], color, decoded, depth, depth_k,
+                 [table["depth_kind"][r].as_py() for r in rows])
+
+
+# ---- the sampler ---------------------------------------------------------------------------------
+@dataclass
+class _SceneState:
+    """What a worker keeps of a scene between episodes (bounded LRU: memory does not grow with the dataset)."""
+
+    frames: FrameTable
+    usable: np.ndarray  # frame indices of pinhole views with valid poses and the majority image size
+    xyz: np.ndarray  # (N, 3) float32, every point (BEV)
+    points: ScenePoints  # annotated points + KD-tree (labels)
+    label_ids: np.ndarray  # sorted instance ids of the instances table
+    label_values: np.ndarray  # their vocabulary index, -1 = not in the vocabulary
+    categories: dict[int, str]
+    descriptions: dict[int, list[dict]]  # instance id -> descriptions, by description_id
+
+
+def usable_frames(frames: FrameTable) -> np.ndarray:
+    """Frame indices of the pinhole views with valid poses and the scene's most common image sizes."""
+    t = frames.table
+    sizes = np.column_stack([t[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")])
+    candidate = frames.pose_valid & (np.asarray(t["camera_model"].to_pylist()) == "pinhole")
+    if not candidate.any():
+        return frames.frame_index[candidate]
+    kinds, counts = np.unique(sizes[candidate], axis=0, return_counts=True)
+    return frames.frame_index[candidate & (sizes == kinds[counts.argmax()]).all(1)]
+
+
+class EpisodeSampler:
+    """Deterministic episodes over the scenes of a dataset (optionally one split, or chosen scenes).
+
+    Cheap to pickle: the reader and scene cache are rebuilt lazily in each process, so it can be
+    handed to `spawn` DataLoader workers.
+    """
+
+    def __init__(self, dataset_dir: str | Path, config: EpisodeConfig | None = None, split: str | None = None, seed: int = 0, *,
+                 scene_ids: Sequence[str] | None = None, cache_scenes: int = 2):
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
+        self.dataset_dir = Path(dataset_dir)
+        self.config = config or EpisodeConfig()
+        self.seed = seed
+        self.cache_scenes = max(1, cache_scenes)
+        reader = DatasetReader(self.dataset_dir)
+        self.vocab: Vocabulary = load_vocab(self.dataset_dir)
+        rows = {r["scene_id"]: r for r in reader.scenes_table.select(["scene_id", "source", "split"]).to_pylist()}
+        splits = sorted({r["split"] for r in rows.values()})
+        if split is not None and split not in splits:
+            near = difflib.get_close_matches(split, splits, n=1)
+            raise DatasetError(f"{self.dataset_dir}: no scenes in split {split!r}; splits present: {', '.join(splits) or 'none'}"
+                               + (f" (did you mean {near[0]!r}?)" if near else ""))
+        for scene_id in scene_ids or ():
+            reader.check_scene(scene_id)
+        chosen = sorted(scene_ids) if scene_ids is not None else sorted(rows)
+        self.skipped_scenes: dict[str, str] = {}
+        self.scenes: list[tuple[str, str, str]] = []  # (scene_id, source, split)
+        for scene_id in chosen:
+            row = rows[scene_id]
+            if split is not None and row["split"] != split:
+                continue
+            reason = self._ineligible(reader, scene_id, row["source"])
+            if reason:
+                self.skipped_scenes[scene_id] = reason
+            else:
+                self.scenes.append((scene_id, row["source"], row["split"]))
+        if not self.scenes:
+            why = "; ".join(f"{s}: {r}" for s, r in list(self.skipped_scenes.items())[:5])
+            raise DatasetError(f"{self.dataset_dir}: no scene{f' in split {split!r}' if split else ''} can make an episode"
+                               + (f" ({why})" if why else ""))
+        self._scene_info = {scene_id: (source, split_name) for scene_id, source, split_name in self.scenes}
+        self._reader: DatasetReader | None = None
+        self._cache: OrderedDict[str, _SceneState] = OrderedDict()
+
+    def _ineligible(self, reader: DatasetReader, scene_id: str, source: str) -> str:
+        """Why a scene cannot make episodes under this config, or "" when it can."""
+        settings = self.config.sources.get(source)
+        if settings is None:
+            return f"no SourceSettings for source {source!r} in EpisodeConfig.sources"
+        usable = len(usable_frames(reader.frames(scene_id)))
+        if usable < 2:
+            return f"{usable} usable view(s) (pinhole, valid pose, common size); an episode needs a target and a context view"
+        if settings.too_few == "skip" and settings.context_frames is not None and usable - 1 < settings.context_frames:
+            return f"{usable - 1} context view(s) < K={settings.context_frames} (too_few='skip')"
+        return ""
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_reader"], state["_cache"] = None, OrderedDict()
+        return state
+
+    def __len__(self) -> int:
+        return len(self.scenes) * self.config.episodes_per_scene
+
+    @property
+    def reader(self) -> DatasetReader:
+        if self._reader is None:
+            self._reader = DatasetReader(self.dataset_dir)
+        return self._reader
+
+    def _scene(self, scene_id: str) -> _SceneState:
+        if scene_id in self._cache:
+            self._cache.move_to_end(scene_id)
+            return self._cache[scene_id]
+        reader = self.reader
+        frames = reader.frames(scene_id)
+        cols = reader.points(scene_id)
+        xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float32, copy=False)
+        instances = sorted(reader.instances(scene_id), key=lambda r: r["instance_id"])
+        label_ids = np.array([r["instance_id"] for r in instances], dtype=np.int64)
+        descriptions: dict[int, list[dict]] = {}
+        for d in sorted(reader.descriptions(scene_id), key=lambda d: d["description_id"]):
+            if d["instance_id"] is not None and d["granularity"] in self.config.granularities:
+                descriptions.setdefault(int(d["instance_id"]), []).append(
+                    {k: d[k] for k in ("description_id", "text", "granularity", "source")})
+        state = _SceneState(frames, usable_frames(frames), xyz, ScenePoints(xyz, cols["instance_id"]), label_ids,
+                            self.vocab.indices([r["category"] for r in instances]),
+                            {int(r["instance_id"]): r["category"] for r in instances}, descriptions)
+        self._cache[scene_id] = state
+        while len(self._cache) > self.cache_scenes:
+            self._cache.popitem(last=False)
+        return state
+
+    def plan(self, index: int) -> EpisodePlan:
+        """The scene and frames of episode ``index`` (no image is read)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"episode {index} out of range 0..{len(self) - 1}")
+        scene_id, source, _ = self.scenes[index % len(self.scenes)]
+        usable = self._scene(scene_id).usable
+        rng = np.random.default_rng([self.seed, index, 0])
+        target = int(rng.choice(usable))
+        pool = usable[usable != target]
+        k = self.config.sources[source].context_frames
+        context = pool if k is None or len(pool) <= k else rng.choice(pool, k, replace=False)
+        return EpisodePlan(index, scene_id, target, tuple(sorted(int(i) for i in context)), k)
+
+    def episode(self, index: int, allocate: Allocator = np.empty) -> Episode:
+        return self.build(self.plan(index), allocate)
+
+    def build(self, plan: EpisodePlan, allocate: Allocator = np.empty) -> Episode:
+        """Read, decode and label the frames of ``plan``; the image arrays come from ``allocate``."""
+        cfg = self.config
+        if plan.scene_id not in self._scene_info:
+            raise DatasetError(f"scene {plan.scene_id} is not among this sampler's scenes")
+        scene_id, (source, split) = plan.scene_id, self._scene_info[plan.scene_id]
+        state = self._scene(scene_id)
+        if plan.target_frame in plan.context_frames or not plan.context_frames:
+            raise DatasetError(f"scene {scene_id}: an episode needs context frames other than its target "
+                               f"(target {plan.target_frame}, context {list(plan.context_frames)})")
+        payloads = self.reader.read_frames(scene_id, [plan.target_frame, *plan.context_frames])
+        target = self._decode(state, scene_id, [plan.target_frame], payloads, allocate)[0]
+        context = self._decode(state, scene_id, list(plan.context_frames), payloads, allocate)
+
+        rays = ray_grid(target.depth, target.depth_intrinsics, target.camera_to_world, state.points,
+                        shape=cfg.ray_grid, radius=cfg.view_radius_m, depth_kind=target.depth_kind)
+        rays.label = _lookup(rays.instance, state.label_ids, state.label_values)
+        bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world),
+                         cells=cfg.bev_cells, cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m)
+        bev.label = _lookup(bev.instance, state.label_ids, state.label_values)
+        bev.pool = cfg.bev_pool
+        instances = self._language(plan, state, rays, bev)
+
+        has_surface = rays.depth > 0
+        occupied = np.isfinite(bev.surface[..., 0])
+        requested = plan.context_requested
+        counters = {
+            "context_requested": len(context) if requested is None else requested,
+            "context_used": len(context),
+            "context_shortfall": 0 if requested is None else max(0, requested - len(context)),
+            "annotated_points": len(state.points.xyz),
+            "rays": int(rays.depth.size),
+            "rays_with_surface": int(has_surface.sum()),
+            "rays_annotated": int((rays.instance >= 0).sum()),
+            "rays_unknown_category": int(((rays.instance >= 0) & (rays.label < 0)).sum()),
+            "bev_cells_occupied": int(occupied.sum()),
+            "bev_cells_annotated": int((bev.instance >= 0).sum()),
+            "bev_unknown_category": int(((bev.instance >= 0) & (bev.label < 0)).sum()),
+            "instances_in_view": sum(i.in_view for i in instances),
+            "instances_in_bev": sum(i.in_bev for i in instances),
+            "instances_without_text": sum(not (i.view_texts or i.bev_texts) for i in instances),
+        }
+        flags = [name for name, raised in (
+            ("too_few_context_frames", counters["context_shortfall"] > 0),
+            ("no_annotated_instances", counters["annotated_points"] == 0),
+            ("target_depth_empty", not (target.depth > 0).any()),
+            ("unknown_category", any(i.label < 0 for i in instances)),
+        ) if raised]
+        return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags)
+
+    def _decode(self, state: _SceneState, scene_id: str, frame_indices: list[int], payloads: dict, allocate: Allocator) -> Views:
+        try:
+            return decode_views(state.frames, frame_indices, payloads, self.config.color_min_side, allocate)
+        except DatasetError as err:
+            raise DatasetError(f"{self.dataset_dir}: scene {scene_id}: {err}; re-ingest the scene") from err
+
+    def _language(self, plan: EpisodePlan, state: _SceneState, rays: RayGrid, bev: BevWindow) -> list[InstanceLanguage]:
+        """Instances seen in the ray grid or the BEV window, with their sampled texts and pooled BEV cell."""
+        cfg = self.config
+        in_view = np.unique(rays.instance[rays.instance >= 0])
+        in_bev = np.unique(bev.instance[bev.instance >= 0])
+        ids = np.union1d(in_view, in_bev)
+        cells = pooled_instance_cells(bev.instance, ids, cfg.bev_pool)
+        labels = _lookup(ids, state.label_ids, state.label_values)
+        rng = np.random.default_rng([self.seed, plan.index, 1])
+        out = []
+        for instance_id, cell, label, seen_view, seen_bev in zip(ids.tolist(), cells.tolist(), labels.tolist(),
+                                                                np.isin(ids, in_view).tolist(), np.isin(ids, in_bev).tolist()):
+            texts = state.descriptions.get(instance_id, [])
+            shuffled = [texts[k] for k in rng.permutation(len(texts))]
+            out.append(InstanceLanguage(instance_id, state.categories.get(instance_id, ""), label, seen_view, seen_bev,
+                                        (cell[0], cell[1]), shuffled[:cfg.view_texts_per_instance] if seen_view else [],
+                                        shuffled[:cfg.bev_texts_per_instance] if seen_bev else []))
+        return out

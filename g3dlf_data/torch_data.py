@@ -1,0 +1,159 @@
+"""A thin ``torch.utils.data`` wrapper around `EpisodeSampler`.
+
+In: a dataset directory and an `EpisodeConfig`. Out: per episode a flat dict of tensors (numpy
+arrays via ``torch.from_numpy``, no copy) plus plain Python values for text and bookkeeping; `collate`
+stacks same-shaped tensors into a batch (a batch of one without copying) and keeps everything else
+as lists. `make_loader` builds a DataLoader whose workers start with ``spawn`` (safe with
+DuckDB/Arrow/OpenMP state in the parent); each worker opens its own reader lazily on its first
+episode, so nothing open crosses processes, and memory per worker is bounded by its scene cache.
+
+Keys (K context views, R x C rays, B x B BEV cells, M instances):
+``index seed scene_id source split flags counters`` (Python);
+``context_frame_index (K,) context_camera_to_world (K,4,4) context_color (K,H,W,3) uint8
+context_color_K (K,3,3) context_depth (K,h,w) float32 m context_depth_K (K,3,3)``;
+``target_frame_index target_camera_to_world (4,4) target_color (H,W,3) target_color_K target_depth
+target_depth_K``; ``ray_origin (3,) ray_pixels (R,C,2) ray_directions (R,C,3) ray_depth (R,C)
+ray_surface (R,C,3) ray_instance (R,C) ray_label (R,C)``; ``bev_center (3,) bev_yaw bev_surface
+(B,B,3) bev_instance (B,B) bev_label (B,B)``; ``instance_id instance_label (M,) instance_in_view
+instance_in_bev (M,) bool instance_bev_cell (M,2)``, ``view_texts bev_texts`` (M lists of str) and
+``instance_category`` (M str), ``instance_texts`` (M lists of {"text", "granularity", "source",
+"description_id"} dicts: the view texts, else the BEV texts).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, get_worker_info
+
+from g3dlf_data.episodes import Episode, EpisodeConfig, EpisodeSampler
+from g3dlf_data.scene import Intrinsics
+
+
+def _k(intrinsics: Intrinsics) -> torch.Tensor:
+    return torch.from_numpy(intrinsics.matrix())
+
+
+def _new_shared(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor in shared memory, made the way torch's own default_collate makes one."""
+    element = torch.empty(0, dtype=dtype)
+    return element.new(element._typed_storage()._new_shared(math.prod(shape))).resize_(*shape)
+
+
+class SharedImages:
+    """An `Allocator` for a DataLoader worker: the episode's image arrays live in torch shared memory from
+    the start, so sending them to the main process copies nothing (a copy costs about a third of an
+    episode at ScanNet sizes). `tensor` gives back the shared tensor behind an array it handed out."""
+
+    def __init__(self) -> None:
+        self._tensors: dict[int, torch.Tensor] = {}
+
+    def __call__(self, shape: tuple, dtype: type) -> np.ndarray:
+        tensor = _new_shared(shape, torch.from_numpy(np.empty(0, dtype)).dtype)
+        array = tensor.numpy()
+        self._tensors[array.__array_interface__["data"][0]] = tensor
+        return array
+
+    def tensor(self, array: np.ndarray) -> torch.Tensor:
+        """The shared tensor of ``array`` (or of the stack it is the first view of); other arrays as they are."""
+        shared = self._tensors.get(array.__array_interface__["data"][0])
+        if shared is not None and shared.numel() >= array.size and array.flags.c_contiguous:
+            return shared.reshape(-1)[: array.size].view(array.shape)
+        return torch.from_numpy(array)
+
+
+def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tensor] = torch.from_numpy) -> dict[str, Any]:
+    """The episode as the flat dict documented in the module docstring; arrays become tensors through
+    ``tensor`` (no copy either way)."""
+    ctx, tgt, rays, bev, inst = episode.context, episode.target, episode.rays, episode.bev, episode.instances
+    return {
+        "index": episode.index, "seed": episode.seed, "scene_id": episode.scene_id, "source": episode.source,
+        "split": episode.split, "flags": list(episode.flags), "counters": dict(episode.counters),
+        "context_frame_index": torch.from_numpy(ctx.frame_index), "context_camera_to_world": torch.from_numpy(ctx.camera_to_world),
+        "context_color": tensor(ctx.color), "context_color_K": torch.stack([_k(k) for k in ctx.color_intrinsics]),
+        "context_depth": tensor(ctx.depth), "context_depth_K": torch.stack([_k(k) for k in ctx.depth_intrinsics]),
+        "target_frame_index": tgt.frame_index,
+        "target_camera_to_world": torch.from_numpy(tgt.camera_to_world),
+        "target_color": tensor(tgt.color), "target_color_K": _k(tgt.color_intrinsics),
+        "target_depth": tensor(tgt.depth), "target_depth_K": _k(tgt.depth_intrinsics),
+        "ray_origin": torch.from_numpy(rays.origin), "ray_pixels": torch.from_numpy(rays.pixels),
+        "ray_directions": torch.from_numpy(rays.directions), "ray_depth": torch.from_numpy(rays.depth),
+        "ray_surface": torch.from_numpy(rays.surface), "ray_instance": torch.from_numpy(rays.instance),
+        "ray_label": torch.from_numpy(rays.label),
+        "bev_center": torch.from_numpy(bev.center), "bev_yaw": bev.yaw, "bev_surface": torch.from_numpy(bev.surface),
+        "bev_instance": torch.from_numpy(bev.instance), "bev_label": torch.from_numpy(bev.label),
+        "instance_id": torch.tensor([i.instance_id for i in inst], dtype=torch.int64),
+        "instance_label": torch.tensor([i.label for i in inst], dtype=torch.int64),
+        "instance_in_view": torch.tensor([i.in_view for i in inst], dtype=torch.bool),
+        "instance_in_bev": torch.tensor([i.in_bev for i in inst], dtype=torch.bool),
+        "instance_bev_cell": torch.tensor([i.bev_cell for i in inst], dtype=torch.int64).reshape(-1, 2),
+        "instance_category": [i.category for i in inst],
+        "view_texts": [[t["text"] for t in i.view_texts] for i in inst],
+        "bev_texts": [[t["text"] for t in i.bev_texts] for i in inst],
+        "instance_texts": [i.view_texts or i.bev_texts for i in inst],
+    }
+
+
+class EpisodeDataset(Dataset):
+    """Episode ``i`` of an `EpisodeSampler` as a dict; the sampler opens its reader lazily in each worker."""
+
+    def __init__(self, dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,
+                 scene_ids: Sequence[str] | None = None, cache_scenes: int = 2):
+        self.sampler = EpisodeSampler(dataset_dir, config, split, seed, scene_ids=scene_ids, cache_scenes=cache_scenes)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if get_worker_info() is None:
+            return episode_to_dict(self.sampler.episode(int(index)))
+        shared = SharedImages()
+        return episode_to_dict(self.sampler.episode(int(index), shared), shared.tensor)
+
+
+def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack tensors that have one shape across the batch; everything else becomes a list per key.
+
+    In a worker every tensor ends up in shared memory here (stacks are built there directly, as torch's
+    default_collate does): otherwise the queue's feeder thread makes that copy, and a loader abandoned
+    mid-epoch (``break``) can end the worker while that thread is inside torch's C++ copy, which aborts
+    the worker ("terminate called without an active exception"; "DataLoader worker ... killed by
+    signal: Aborted" in the main process).
+    """
+    in_worker = get_worker_info() is not None
+    out: dict[str, Any] = {}
+    for key in batch[0]:
+        values = [item[key] for item in batch]
+        if all(isinstance(v, torch.Tensor) for v in values) and all(v.shape == values[0].shape for v in values):
+            if len(values) == 1:
+                out[key] = values[0].unsqueeze(0)  # a batch of one: a view, no copy
+            else:
+                target = _new_shared((len(values), *values[0].shape), values[0].dtype) if in_worker else None
+                out[key] = torch.stack(values, out=target)
+        else:
+            out[key] = values
+    if in_worker:
+        for value in out.values():
+            for tensor in value if isinstance(value, list) else [value]:
+                if isinstance(tensor, torch.Tensor):
+                    tensor.share_memory_()  # a no-op for the shared ones
+    return out
+
+
+def make_loader(dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,
+                scene_ids: Sequence[str] | None = None, batch_size: int = 1, num_workers: int = 0, shuffle: bool = False,
+                prefetch_factor: int = 2, persistent_workers: bool = False, cache_scenes: int = 2) -> DataLoader:
+    """A DataLoader over the episodes; ``shuffle`` uses a generator seeded from ``seed``, so orders repeat.
+
+    With workers, prefer running an epoch to its end (or ``persistent_workers=True``) to abandoning the
+    iterator mid-epoch: see `collate` for the torch shutdown race that can abort a busy worker.
+    """
+    dataset = EpisodeDataset(dataset_dir, config, split=split, seed=seed, scene_ids=scene_ids, cache_scenes=cache_scenes)
+    parallel = dict(multiprocessing_context="spawn", prefetch_factor=prefetch_factor,
+                    persistent_workers=persistent_workers) if num_workers > 0 else {}
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, collate_fn=collate,
+                      generator=torch.Generator().manual_seed(seed) if shuffle else None, **parallel)

@@ -1,0 +1,72 @@
+"""The torch wrapper: tensors per episode, collation, and spawn workers that give the same episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler, SourceSettings
+from g3dlf_data.torch_data import EpisodeDataset, collate, make_loader
+from tests.g3dlf_data.test_episodes import write_room_dataset
+
+CONFIG = EpisodeConfig(sources={"scannet": SourceSettings(2), "hm3d": SourceSettings(3)}, episodes_per_scene=2, color_min_side=None)
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory) -> Path:
+    return write_room_dataset(tmp_path_factory.mktemp("torch") / "dataset")
+
+
+def test_item_holds_the_episode_as_tensors(rooms):
+    item = EpisodeDataset(rooms, CONFIG, seed=5)[1]
+    episode = EpisodeSampler(rooms, CONFIG, seed=5).episode(1)
+    assert item["scene_id"] == episode.scene_id and item["target_frame_index"] == episode.target.frame_index
+    assert item["context_frame_index"].tolist() == [v.frame_index for v in episode.context]
+    assert item["context_color"].shape == (2, 48, 64, 3) and item["context_color"].dtype == torch.uint8
+    assert item["context_depth"].dtype == torch.float32 and item["context_depth_K"].shape == (2, 3, 3)
+    assert torch.equal(item["ray_instance"], torch.from_numpy(episode.rays.instance)) and item["ray_instance"].dtype == torch.int32
+    assert item["ray_surface"].shape == (12, 12, 3) and item["bev_instance"].shape == (168, 168)
+    assert torch.equal(item["bev_label"], torch.from_numpy(episode.bev.label))
+    assert item["target_color_K"][0, 0].item() == 40.0 and item["target_color_K"][0, 2].item() == 31.5
+    assert item["instance_id"].tolist() == [i.instance_id for i in episode.instances]
+    assert item["instance_bev_cell"].shape == (len(episode.instances), 2)
+    assert item["view_texts"] == [[t["text"] for t in i.view_texts] for i in episode.instances]
+    assert item["counters"] == episode.counters and item["flags"] == episode.flags
+
+
+def test_collate_stacks_fixed_shapes_and_lists_the_rest(rooms):
+    dataset = EpisodeDataset(rooms, CONFIG)
+    batch = collate([dataset[0], dataset[1]])  # hm3d_empty (3 context views, no instances) and room0 (2 views)
+    assert batch["ray_instance"].shape == (2, 12, 12) and batch["bev_surface"].shape == (2, 168, 168, 3)
+    assert batch["target_color"].shape == (2, 48, 64, 3)
+    assert isinstance(batch["context_color"], list) and [c.shape[0] for c in batch["context_color"]] == [3, 2]
+    assert isinstance(batch["instance_id"], list) and batch["instance_id"][0].numel() == 0
+    assert batch["scene_id"] == ["hm3d_empty", "room0"]
+    item = dataset[1]
+    single = collate([item])
+    assert single["context_color"].shape == (1, 2, 48, 64, 3)
+    assert single["context_color"].data_ptr() == item["context_color"].data_ptr()  # a batch of one is a view, not a copy
+
+
+def test_spawn_workers_yield_the_same_episodes_as_the_main_process(rooms):
+    def episodes(workers: int) -> list[dict]:
+        return list(make_loader(rooms, CONFIG, seed=11, num_workers=workers))
+
+    serial, parallel = episodes(0), episodes(2)
+    assert len(serial) == len(parallel) == 6
+    for a, b in zip(serial, parallel):
+        assert a["scene_id"] == b["scene_id"] and a["target_frame_index"] == b["target_frame_index"]
+        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "target_color", "context_depth"):
+            assert torch.equal(a[key], b[key]), key
+        assert np.allclose(a["ray_surface"].numpy(), b["ray_surface"].numpy(), equal_nan=True)
+        assert a["view_texts"] == b["view_texts"]
+
+
+def test_shuffled_order_repeats_for_a_seed(rooms):
+    def order(seed: int) -> list[int]:
+        return [int(b["index"][0]) for b in make_loader(rooms, CONFIG, seed=seed, shuffle=True)]
+
+    assert order(1) == order(1) and sorted(order(1)) == list(range(6))
