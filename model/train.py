@@ -1,0 +1,604 @@
+"""`g3dlf train`: pretrain g3D-LF on the episodes of an ingested dataset, resumable exactly, on one or many GPUs.
+
+In: a dataset directory (shards + manifest + ``vocab.json``; no raw file is read), a `TrainConfig`
+(model size, per-source mixing weights, batch sizes and context counts, optimiser), a seed, a
+frozen CLIP (a local Hugging Face directory, or for the ``tiny`` model the random tiny CLIP of
+`model.clip`) and optionally its feature cache (`model.feature_cache`).
+Out, under the run directory: ``run.json`` (the run identity: train and model configs, dataset
+manifest sha256, seed, CLIP hash, world size), ``checkpoints/`` (`model.checkpoint`),
+``metrics.jsonl`` + ``metrics.csv`` (per step: source, every loss term, total, lr, episodes/s,
+skipped steps) and a progress bar on the terminal.
+
+The loop is the reference's (docs/g3dlf-model.md section 0): each step trains on one source, drawn
+by the configured weights (the reference: uniformly among ScanNet, Structured3D and HM3D), with
+that source's batch size; AdamW (lr 1e-4, eps 1e-5, default betas and weight decay 0.01) at a
+constant lr (``lr_decay_steps`` adds a cosine decay, for short runs); NaN gradients set to 0, then
+``clip_grad_norm_(5)``; a step whose loss is not finite is skipped, counted and warned about;
+autocast + GradScaler on CUDA only; CLIP frozen. Tasks (view, panorama, BEV) whose loss terms all
+have weight 0 are not run.
+
+Determinism and exact resume: what a step trains on is a pure function of (seed, step, rank)
+(`Schedule`: scenes shuffled per pass, fresh frames per pass, disjoint across ranks), the panorama's
+forward view too, and the only other randomness (dropout) comes from the torch RNG, whose state is
+saved per rank with the optimizer and scaler. So a resumed run repeats the uninterrupted loss curve.
+
+Distributed: launched by ``torchrun`` (RANK / WORLD_SIZE / LOCAL_RANK), the model is wrapped in
+DDP (nccl on CUDA, gloo on CPU); every rank trains on the same source per step with its own
+episodes, skips a step when any rank's loss is not finite, and logs the mean over ranks; only rank
+0 writes ``run.json``, checkpoints and metrics.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+import time
+import warnings
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from g3dlf_data.atomic import atomic_write_text
+from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler
+from g3dlf_data.errors import DatasetError, G3dlfError, InputError
+from g3dlf_data.reader import DatasetReader
+from g3dlf_data.torch_data import episode_to_dict
+from g3dlf_data.vocab import Vocabulary, load_vocab
+from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
+from model.checkpoint import differences, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from model.clip import ClipEncoder, load_clip, tiny_clip, write_tiny_tokenizer
+from model.config import G3DLFConfig, get_config
+from model.feature_cache import dataset_fingerprint, open_cache
+from model.network import G3DLF
+
+RUN_FILE = "run.json"
+RUN_FORMAT = "g3dlf-run"
+RUN_VERSION = 1
+METRICS_JSONL = "metrics.jsonl"
+METRICS_CSV = "metrics.csv"
+METRIC_COLUMNS = ("step", "source", "episodes", *LOSS_TERMS, "total", "lr", "episodes_per_s", "skipped_steps")
+TINY_CLIP_SEED = 0  # the tiny CLIP is one fixed random network, so `g3dlf embed --tiny` caches match every run
+PASSES_PER_SCENE = 1 << 20  # episode draws per scene before frames repeat
+SCHEDULE_BLOCK = 1024  # steps whose sources are drawn together
+
+
+class TrainingError(G3dlfError):
+    """Training cannot start as asked (missing CLIP for the paper model, no CUDA, nothing to train on)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that shapes the loss curve besides the data, the seed and the CLIP (all in ``run.json``)."""
+
+    model: str = "paper"
+    source_weights: dict[str, float] = field(default_factory=lambda: {"scannet": 1.0, "structured3d": 1.0, "hm3d": 1.0})
+    batch_size: dict[str, int] = field(default_factory=lambda: {"scannet": 8, "structured3d": 4, "hm3d": 2})  # reference, per GPU
+    context_frames: dict[str, int | None] = field(default_factory=lambda: {"scannet": 30, "structured3d": None, "hm3d": None})
+    split: str | None = "train"
+    lr: float = 1e-4
+    eps: float = 1e-5
+    weight_decay: float = 0.01  # AdamW's default, as the reference
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = 5.0
+    lr_decay_steps: int | None = None  # None: constant lr (the reference); N: cosine decay from lr to 0 over steps 0..N
+    loss_weights: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LOSS_TERMS, 1.0))
+    amp: bool = True  # autocast + GradScaler, CUDA only
+
+    def __post_init__(self) -> None:
+        problems = [f"unknown loss term {k!r} (choose from {', '.join(LOSS_TERMS)})" for k in self.loss_weights if k not in LOSS_TERMS]
+        problems += [f"source {s!r} has a weight but no batch size" for s in self.source_weights if s not in self.batch_size]
+        problems += [f"batch size of {s!r} must be >= 1" for s, b in self.batch_size.items() if b < 1]
+        problems += [f"weight of {s!r} must be >= 0" for s, w in self.source_weights.items() if w < 0]
+        if self.lr_decay_steps is not None and self.lr_decay_steps < 1:
+            problems.append(f"lr_decay_steps must be >= 1 or None, got {self.lr_decay_steps}")
+        if problems:
+            raise ValueError("invalid TrainConfig: " + "; ".join(problems))
+        self.tasks()
+
+    def learning_rate(self, step: int) -> float:
+        """The lr of step ``step`` (0-based): a function of the step alone, so resuming needs no scheduler state."""
+        if self.lr_decay_steps is None:
+            return self.lr
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, self.lr_decay_steps) / self.lr_decay_steps))
+
+    def tasks(self) -> list[str]:
+        """The tasks (view, panorama, BEV) with a loss term of positive weight; the others are not run."""
+        tasks = [task for task, terms in TASK_TERMS.items() if any(self.loss_weights.get(t, 1.0) > 0 for t in terms)]
+        if not tasks:
+            raise ValueError("invalid TrainConfig: every loss weight is 0")
+        return tasks
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (tuples as lists), as stored in ``run.json``."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        return cls(**{**data, "betas": tuple(data["betas"])})
+
+
+def train_config(model: str, batch_size: int | None = None) -> TrainConfig:
+    """The preset of a model size: ``paper`` = the reference's numbers; ``tiny`` = 2 episodes of 8 context
+    views per step (tests, demos). ``batch_size`` sets every source's batch size."""
+    get_config(model)  # unknown names fail here
+    config = TrainConfig(model=model)
+    if model == "tiny":
+        config = replace(config, batch_size=dict.fromkeys(config.batch_size, 2), context_frames=dict.fromkeys(config.context_frames, 8))
+    if batch_size is not None:
+        config = replace(config, batch_size=dict.fromkeys(config.batch_size, batch_size))
+    return config
+
+
+# ---- what each step trains on -------------------------------------------------------------------
+def _stream(*words: str) -> int:
+    return zlib.crc32(" ".join(words).encode())
+
+
+class Schedule:
+    """Which source and episodes rank ``r`` trains on at step ``s``: a pure function of (seed, s, r).
+
+    Sources are drawn per step by weight (the same on every rank). The draws of one source form a
+    stream of slots, ``world_size * batch`` per step, rank-major; slot ``g`` is pass ``g // n`` over
+    the source's n scenes, shuffled per pass, and the episode index ``pass * n + scene`` gives fresh
+    frames each pass (`EpisodeSampler` maps index i to scene i mod n). Ranks never share a slot.
+    """
+
+    def __init__(self, sources: Sequence[str], weights: Sequence[float], batch_size: dict[str, int], scenes: dict[str, int],
+                 world_size: int, seed: int) -> None:
+        total = float(sum(weights))
+        if total <= 0:
+            raise TrainingError("every source with training scenes has weight 0 in TrainConfig.source_weights")
+        self.sources = list(sources)
+        self.probabilities = np.asarray(weights, dtype=np.float64) / total
+        self.batch_size, self.scenes, self.world_size, self.seed = dict(batch_size), dict(scenes), world_size, seed
+        self._blocks: list[np.ndarray] = []  # source number per step, SCHEDULE_BLOCK steps each
+        self._counts: list[np.ndarray] = [np.zeros(len(self.sources), dtype=np.int64)]  # steps per source before each block
+
+    def _block(self, block: int) -> np.ndarray:
+        while len(self._blocks) <= block:
+            rng = np.random.default_rng([self.seed, _stream("sources"), len(self._blocks)])
+            drawn = rng.choice(len(self.sources), size=SCHEDULE_BLOCK, p=self.probabilities)
+            self._blocks.append(drawn)
+            self._counts.append(self._counts[-1] + np.bincount(drawn, minlength=len(self.sources)))
+        return self._blocks[block]
+
+    def source(self, step: int) -> str:
+        return self.sources[int(self._block(step // SCHEDULE_BLOCK)[step % SCHEDULE_BLOCK])]
+
+    def steps_before(self, step: int) -> dict[str, int]:
+        """Steps spent on each source before ``step`` (the sampler position a checkpoint records)."""
+        block, offset = divmod(step, SCHEDULE_BLOCK)
+        partial = np.bincount(self._block(block)[:offset], minlength=len(self.sources))
+        return {s: int(c) for s, c in zip(self.sources, self._counts[block] + partial)}
+
+    def episodes(self, step: int, rank: int) -> tuple[str, list[int]]:
+        source = self.source(step)
+        batch, n = self.batch_size[source], self.scenes[source]
+        first = (self.steps_before(step)[source] * self.world_size + rank) * batch
+        indices = []
+        for slot in range(first, first + batch):
+            passes, position = divmod(slot, n)
+            order = np.random.default_rng([self.seed, _stream("scenes", source), passes]).permutation(n)
+            indices.append((passes % PASSES_PER_SCENE) * n + int(order[position]))
+        return source, indices
+
+    def forward_views(self, step: int, rank: int, count: int, views: int) -> torch.Tensor:
+        """(count,) the panorama view facing each target (the reference's random s)."""
+        rng = np.random.default_rng([self.seed, _stream("panorama"), step, rank])
+        return torch.from_numpy(rng.integers(0, views, size=count))
+
+
+def _steps_as_is(item: dict) -> dict:
+    return item
+
+
+class StepEpisodes(Dataset):
+    """Item ``step`` = this rank's episodes of that step, as `episode_to_dict` dicts (built in DataLoader workers)."""
+
+    def __init__(self, samplers: dict[str, EpisodeSampler], schedule: Schedule, rank: int) -> None:
+        self.samplers, self.schedule, self.rank = samplers, schedule, rank
+
+    def __getitem__(self, step: int) -> dict:
+        source, indices = self.schedule.episodes(int(step), self.rank)
+        return {"step": int(step), "source": source, "episodes": [episode_to_dict(self.samplers[source].episode(i)) for i in indices]}
+
+
+# ---- processes ----------------------------------------------------------------------------------
+@dataclass
+class Distributed:
+    """This process's place in a ``torchrun`` launch (a single process when WORLD_SIZE is unset)."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+    owns_group: bool
+
+    @classmethod
+    def setup(cls, device: str | None) -> "Distributed":
+        rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
+        kind = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        if kind not in ("cpu", "cuda"):
+            raise TrainingError(f"--device must be cpu or cuda, got {kind!r}")
+        if kind == "cuda" and not torch.cuda.is_available():
+            raise TrainingError("--device cuda: no CUDA device is visible to this torch build; use --device cpu")
+        target = torch.device(f"cuda:{local}") if kind == "cuda" else torch.device("cpu")
+        if kind == "cuda":
+            torch.cuda.set_device(target)
+        owns = False
+        if world > 1 and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if kind == "cuda" else "gloo", rank=rank, world_size=world)
+            owns = True
+        return cls(rank, world, local, target, owns)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def mean(self, values: torch.Tensor) -> torch.Tensor:
+        if self.world_size > 1:
+            values = values.clone()
+            torch.distributed.all_reduce(values)
+            values /= self.world_size
+        return values
+
+    def all_true(self, flag: bool) -> bool:
+        if self.world_size == 1:
+            return flag
+        value = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        torch.distributed.all_reduce(value, op=torch.distributed.ReduceOp.MIN)
+        return bool(value.item() > 0)
+
+    def gather(self, obj: Any) -> list[Any]:
+        if self.world_size == 1:
+            return [obj]
+        out: list[Any] = [None] * self.world_size
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            torch.distributed.barrier()
+
+    def close(self) -> None:
+        if self.owns_group:
+            torch.distributed.destroy_process_group()
+
+
+# ---- CLIP, vocabulary, run identity ---------------------------------------------------------------
+def load_training_clip(config: G3DLFConfig, vocab: Vocabulary, clip_dir: str | Path | None) -> tuple[ClipEncoder, str]:
+    """(the frozen CLIP, how it was obtained): the local directory, or for ``tiny`` the seeded random
+    tiny CLIP with a tokenizer built from the vocabulary's prompts."""
+    if clip_dir is not None:
+        return load_clip(clip_dir, expected=config.clip), str(Path(clip_dir).resolve())
+    if config.name != "tiny":
+        raise TrainingError(f"--config {config.name} needs --clip DIR: a local Hugging Face CLIP directory "
+                            "(openai/clip-vit-large-patch14-336, downloaded once elsewhere); nothing is downloaded")
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            tokenizer = write_tiny_tokenizer(scratch, [f"The {name}" for name in vocab.names], config.clip.vocab_size)
+        except ValueError:  # a vocabulary larger than the tiny tokenizer: byte-level pieces only
+            tokenizer = write_tiny_tokenizer(scratch, [], config.clip.vocab_size)
+    return tiny_clip(config.clip, tokenizer, seed=TINY_CLIP_SEED), f"tiny random CLIP (seed {TINY_CLIP_SEED})"
+
+
+def run_identity(config: TrainConfig, model_config: G3DLFConfig, data_sha256: str, seed: int, clip_hash: str, world_size: int) -> dict:
+    """What a resumed run must share with the run it continues."""
+    return {"train_config": config.to_dict(), "model_config": model_config.to_dict(), "data_manifest_sha256": data_sha256,
+            "seed": seed, "clip_hash": clip_hash, "world_size": world_size}
+
+
+def _check_run_dir(run_dir: Path, identity: dict, resume: bool) -> dict | None:
+    """The stored run of ``run_dir`` (None when new); refuses to mix runs."""
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise InputError(path, f"not valid JSON ({err})", "restore it or choose another --out") from err
+    if not resume:
+        raise InputError(path, "this directory already holds a training run", "pass --resume to continue it, or choose another --out")
+    if stored.get("format") != RUN_FORMAT or not isinstance(stored.get("identity"), dict):
+        raise InputError(path, f"not a {RUN_FORMAT} file", "choose another --out")
+    differ = differences(stored["identity"], identity)
+    if differ:
+        raise InputError(path, "belongs to a different run (" + "; ".join(differ[:6]) + (" ..." if len(differ) > 6 else "") + ")",
+                         "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another --out")
+    return stored
+
+
+# ---- metrics ------------------------------------------------------------------------------------
+class MetricsLog:
+    """``metrics.jsonl`` + ``metrics.csv``, one row per step; on resume, rows after the checkpoint are dropped
+    (they are trained again)."""
+
+    def __init__(self, run_dir: Path, keep_until: int) -> None:
+        self.jsonl_path, self.csv_path = run_dir / METRICS_JSONL, run_dir / METRICS_CSV
+        rows = []
+        if keep_until > 0 and self.jsonl_path.is_file():
+            rows = [row for row in map(json.loads, self.jsonl_path.read_text(encoding="utf-8").splitlines()) if row["step"] <= keep_until]
+        atomic_write_text(self.jsonl_path, "".join(json.dumps(row) + "\n" for row in rows))
+        with open(self.csv_path.with_suffix(".csv.tmp"), "w", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, METRIC_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(self.csv_path.with_suffix(".csv.tmp"), self.csv_path)
+        self.jsonl = open(self.jsonl_path, "a", encoding="utf-8")
+        self.csv_file = open(self.csv_path, "a", newline="", encoding="utf-8")
+        self.csv = csv.DictWriter(self.csv_file, METRIC_COLUMNS, extrasaction="ignore")
+
+    def write(self, row: dict) -> None:
+        self.jsonl.write(json.dumps(row) + "\n")
+        self.csv.writerow(row)
+        self.jsonl.flush()
+        self.csv_file.flush()
+
+    def close(self) -> None:
+        self.jsonl.close()
+        self.csv_file.close()
+
+
+# ---- the trainer --------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    run_dir: Path
+    model: G3DLF  # the trained network (unwrapped from DDP), on the training device
+    builder: BatchBuilder  # CLIP, category embeddings and cache in use: builds batches for evaluation
+    episode_config: EpisodeConfig
+    start_step: int
+    steps: int
+    skipped_steps: int
+    used_cache: bool
+
+
+def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int, seed: int = 0, resume: bool = False,
+          clip_dir: str | Path | None = None, workers: int = 0, checkpoint_every: int = 1000, device: str | None = None,
+          cache_root: str | Path | None = None, use_cache: bool = True, scene_cache: int = 16, progress: bool = True,
+          echo: Callable[[str], None] = print) -> TrainResult:
+    """Train until ``steps`` optimizer steps (counting those of a resumed run) and return the model.
+
+    ``scene_cache``: scenes each episode sampler keeps loaded per process (points, KD-tree, frame
+    table); speed only, the episodes do not depend on it."""
+    if steps < 1 or checkpoint_every < 1 or workers < 0:
+        raise TrainingError("--steps and --checkpoint-every must be >= 1 and --workers >= 0")
+    data, run_dir = Path(data), Path(out)
+    dist = Distributed.setup(device)
+    say = echo if dist.main else (lambda message: None)
+    try:
+        vocab = load_vocab(data)
+        model_config = get_config(config.model)
+        clip, clip_source = load_training_clip(model_config, vocab, clip_dir)
+        clip.to(dist.device)
+        identity = run_identity(config, model_config, dataset_fingerprint(data), seed, clip.weights_hash, dist.world_size)
+        stored = _check_run_dir(run_dir, identity, resume)
+        checkpoint_path = latest_checkpoint(run_dir) if stored is not None else None
+        dist.barrier()  # every rank has read the run directory before rank 0 writes to it
+        if dist.main and stored is None:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(run_dir / RUN_FILE, json.dumps({"format": RUN_FORMAT, "version": RUN_VERSION, "identity": identity,
+                                                              "data": str(data.resolve()), "clip": clip_source}, indent=1) + "\n")
+        if resume and stored is None:
+            say(f"nothing to resume in {run_dir}: starting a new run")
+
+        cache = None
+        if use_cache:
+            status = open_cache(data, clip, cache_root)
+            cache = status.cache
+            say(status.message + ("" if cache else "; running the frozen CLIP encoder instead"))
+        builder = BatchBuilder(model_config, clip, category_embeddings(clip, vocab.names).to(dist.device), cache, config.tasks())
+        samplers, schedule, episodes_config = _episode_sources(data, config, model_config, seed, dist.world_size, scene_cache, say)
+
+        torch.manual_seed(seed)  # the same initial weights on every rank
+        model = G3DLF(model_config).to(dist.device)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas, weight_decay=config.weight_decay)
+        amp = config.amp and dist.device.type == "cuda"
+        scaler = torch.amp.GradScaler(dist.device.type, enabled=amp)
+        start = 0
+        if checkpoint_path is not None:
+            checkpoint = load_checkpoint(checkpoint_path, model_config)  # CPU: RNG states must stay CPU tensors
+            model.load_state_dict(checkpoint.model)
+            optimizer.load_state_dict(checkpoint.optimizer)
+            if amp and checkpoint.scaler:
+                scaler.load_state_dict(checkpoint.scaler)
+            start = checkpoint.step
+            if checkpoint.position["steps_per_source"] != schedule.steps_before(start):
+                raise InputError(checkpoint_path, "sampler position does not match this run's schedule", "start a new run")
+            say(f"resuming {run_dir} from {checkpoint_path.name} (step {start})")
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dist.device] if dist.device.type == "cuda" else None,
+                                                        find_unused_parameters=len(config.tasks()) < len(TASK_TERMS)) \
+            if dist.world_size > 1 else model
+        loop = _Loop(config, model_config, model, net, optimizer, scaler, builder, schedule, dist, amp, run_dir, identity)
+
+        loader = DataLoader(StepEpisodes(samplers, schedule, dist.rank), sampler=range(start, steps), batch_size=None,
+                            collate_fn=_steps_as_is, num_workers=workers, generator=torch.Generator().manual_seed(seed),
+                            **(dict(multiprocessing_context="spawn", prefetch_factor=2, persistent_workers=False) if workers else {}))
+        batches = iter(loader)  # before the RNG is set: starting workers must not shift the dropout stream
+        if checkpoint_path is not None:
+            set_rng_state(checkpoint.rng[dist.rank])
+            loop.skipped = checkpoint.position["skipped_steps"]
+        else:
+            rank_seed = int(np.random.SeedSequence([seed, dist.rank]).generate_state(1)[0])
+            torch.manual_seed(rank_seed)
+            np.random.seed(rank_seed)
+        loop.run(batches, start, steps, checkpoint_every, progress)
+        say(f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features: "
+            f"{builder.features.cached_frames} frame(s) from the cache, {builder.features.encoded_frames} encoded)")
+        return TrainResult(run_dir, model, builder, episodes_config, start, max(start, steps), loop.skipped, cache is not None)
+    finally:
+        dist.close()
+
+
+def _episode_sources(data: Path, config: TrainConfig, model_config: G3DLFConfig, seed: int, world_size: int, scene_cache: int,
+                     say: Callable[[str], None]) -> tuple[dict[str, EpisodeSampler], Schedule, EpisodeConfig]:
+    """One `EpisodeSampler` per source that has scenes in the training split and a weight, and the schedule."""
+    episodes_config = episode_config(model_config, config.context_frames, PASSES_PER_SCENE)
+    reader = DatasetReader(data)
+    samplers: dict[str, EpisodeSampler] = {}
+    for source, weight in config.source_weights.items():
+        scene_ids = reader.scene_ids(source=source, split=config.split)
+        if not scene_ids or weight <= 0:
+            say(f"source {source}: {'weight 0' if scene_ids else 'no scenes in split ' + repr(config.split)}; not trained on")
+            continue
+        sampler = EpisodeSampler(data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache)
+        samplers[source] = sampler
+        skipped = f", {len(sampler.skipped_scenes)} left out ({'; '.join(f'{s}: {r}' for s, r in list(sampler.skipped_scenes.items())[:3])})" \
+            if sampler.skipped_scenes else ""
+        say(f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch {config.batch_size[source]}{skipped}")
+    if not samplers:
+        raise DatasetError(f"{data}: no scenes to train on in split {config.split!r} for the sources {sorted(config.source_weights)}")
+    names = sorted(samplers)
+    schedule = Schedule(names, [config.source_weights[s] for s in names], config.batch_size,
+                        {s: len(samplers[s].scenes) for s in names}, world_size, seed)
+    return samplers, schedule, episodes_config
+
+
+@dataclass
+class _Loop:
+    """The state a training step touches, and the loop over steps (metrics, progress bar, checkpoints)."""
+
+    config: TrainConfig
+    model_config: G3DLFConfig
+    model: G3DLF
+    net: torch.nn.Module  # the model, wrapped in DDP when distributed
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    builder: BatchBuilder
+    schedule: Schedule
+    dist: Distributed
+    amp: bool
+    run_dir: Path
+    identity: dict
+    skipped: int = 0
+
+    def __post_init__(self) -> None:
+        self.tasks = self.config.tasks()
+        self.trained = [term for task in self.tasks for term in TASK_TERMS[task]]  # the terms the tasks run compute
+        self.weights = torch.tensor([self.config.loss_weights.get(t, 1.0) for t in self.trained], device=self.dist.device)
+        self.parameters = [p for p in self.model.parameters() if p.requires_grad]
+
+    def step(self, step: int, episodes: list[dict]) -> list[float]:
+        """One optimizer step on this rank's episodes; returns the loss terms and total, averaged over ranks."""
+        forward = self.schedule.forward_views(step, self.dist.rank, len(episodes), self.model_config.view.panorama_views)
+        batch = self.builder(episodes, forward).to(self.dist.device)
+        with torch.autocast(self.dist.device.type, dtype=torch.float16, enabled=self.amp):
+            out = self.net(batch.context, *(getattr(batch, task) if task in self.tasks else None for task in TASK_TERMS), batch.supervision)
+        terms = torch.stack([out["losses"][term].float() for term in self.trained])
+        total = (terms * self.weights).sum()
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.learning_rate(step)
+        if self.dist.all_true(bool(torch.isfinite(total))):
+            self.scaler.scale(total).backward()
+            self.scaler.unscale_(self.optimizer)
+            for p in self.parameters:
+                if p.grad is not None:
+                    torch.nan_to_num_(p.grad, nan=0.0, posinf=math.inf, neginf=-math.inf)
+            torch.nn.utils.clip_grad_norm_(self.parameters, self.config.grad_clip)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.skipped += 1
+            bad = ", ".join(t for t, v in zip(self.trained, terms.tolist()) if not math.isfinite(v)) or "on another rank"
+            warnings.warn(f"step {step + 1}: loss is not finite ({bad}); step skipped ({self.skipped} skipped so far)", RuntimeWarning,
+                          stacklevel=3)
+        self.optimizer.zero_grad(set_to_none=True)
+        return self.dist.mean(torch.cat([terms.detach(), total.detach().view(1)])).tolist()
+
+    def save(self, step: int) -> Path | None:
+        """Checkpoint after ``step`` steps (rank 0 writes; every rank's RNG state goes in)."""
+        rng = self.dist.gather(rng_state())
+        saved = None
+        if self.dist.main:
+            position = {"step": step, "steps_per_source": self.schedule.steps_before(step), "skipped_steps": self.skipped}
+            saved = save_checkpoint(self.run_dir, step, self.model, self.optimizer, self.scaler, rng, position, self.model_config,
+                                    self.identity)
+        self.dist.barrier()
+        return saved
+
+    def run(self, batches, start: int, steps: int, checkpoint_every: int, progress: bool) -> None:
+        from tqdm import tqdm
+
+        metrics = MetricsLog(self.run_dir, start) if self.dist.main else None
+        bar = tqdm(total=steps, initial=min(start, steps), unit="step", desc="train", disable=not (progress and self.dist.main),
+                   dynamic_ncols=True)
+        last = time.perf_counter()
+        try:
+            for step in range(start, steps):
+                item = next(batches)
+                values = self.step(step, item["episodes"])
+                now = time.perf_counter()
+                episodes = len(item["episodes"]) * self.dist.world_size
+                episodes_per_s, last = episodes / max(now - last, 1e-9), now
+                if metrics is not None:
+                    row = {"step": step + 1, "source": item["source"], "episodes": episodes, **dict.fromkeys(LOSS_TERMS),
+                           **dict(zip(self.trained, values)), "total": values[-1], "lr": self.optimizer.param_groups[0]["lr"],
+                           "episodes_per_s": episodes_per_s, "skipped_steps": self.skipped}
+                    metrics.write(row)
+                    shown = {t.replace("_object", ""): f"{row[t]:.3f}" for t in ("view_object", "bev_object") if row[t] is not None}
+                    bar.set_postfix(loss=f"{values[-1]:.3f}", **shown, eps=f"{episodes_per_s:.2f}/s", skipped=self.skipped, refresh=False)
+                bar.update(1)
+                if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
+                    saved = self.save(step + 1)
+                    if saved is not None:
+                        bar.write(f"checkpoint {saved}")
+        finally:
+            bar.close()
+            if metrics is not None:
+                metrics.close()
+
+
+# ---- evaluation ---------------------------------------------------------------------------------
+@dataclass
+class RayAccuracy:
+    """Vocabulary top-1 of rendered ray features (pre-encoder, as the object loss sees them), over the
+    labelled rays with some feature point within the radius (the others render nothing: the reference
+    labels them -100, ignored)."""
+
+    rays: int  # labelled rays evaluated
+    top1: float
+    balanced_top1: float  # mean top-1 recall over ``classes``; any input-blind predictor scores <= 1 / len(classes)
+    majority_rate: float  # top-1 of always answering the most frequent category
+    classes: list[int]  # vocabulary ids with at least ``min_rays`` labelled rays
+
+
+@torch.no_grad()
+def evaluate_rays(model: G3DLF, builder: BatchBuilder, sampler: EpisodeSampler, episodes: Sequence[int], kind: str = "view",
+                  batch_size: int = 4, min_rays: int = 1) -> RayAccuracy:
+    """Ray-category accuracy of ``model`` on the given episodes (``kind`` "view": target-view rays, "bev": BEV rays).
+
+    Categories with fewer than ``min_rays`` labelled rays count in ``top1`` but not in ``balanced_top1``
+    (a recall over a handful of rays is a coin flip)."""
+    was_training = model.training
+    model.eval()
+    predicted, labels = [], []
+    try:
+        for start in range(0, len(episodes), batch_size):
+            items = [episode_to_dict(sampler.episode(i)) for i in episodes[start:start + batch_size]]
+            batch = builder(items, torch.zeros(len(items), dtype=torch.long)).to(model.device)
+            field_ = model.build_field(batch.context)
+            if kind == "view":
+                rendered, target = model.render_view_rays(field_, batch.view), batch.supervision["view_ray_vocab"]
+            else:
+                rendered, target = model.render_bev_rays(field_, batch.bev), batch.supervision["bev_ray_vocab"]
+            keep = (target >= 0) & rendered.has_features
+            scores = torch.nn.functional.normalize(rendered.features[keep], dim=-1) @ builder.vocab_embeddings.T
+            predicted.append(scores.argmax(-1).cpu())
+            labels.append(target[keep].cpu())
+    finally:
+        model.train(was_training)
+    guess, truth = torch.cat(predicted).numpy(), torch.cat(labels).numpy()
+    if not len(truth):
+        raise DatasetError(f"no labelled {kind} ray with a feature point in {len(episodes)} episode(s): nothing to evaluate")
+    classes, counts = np.unique(truth, return_counts=True)
+    counted = classes[counts >= min_rays]
+    recall = [float((guess[truth == c] == c).mean()) for c in counted]
+    return RayAccuracy(len(truth), float((guess == truth).mean()), float(np.mean(recall)) if recall else 0.0,
+                       float(counts.max() / counts.sum()), counted.tolist())
