@@ -97,6 +97,16 @@ if importlib.util.find_spec("cli.model_export_commands") is not None:
     importlib.import_module("cli.model_export_commands").register(app)
 
 
+@app.command()
+def demo(dataset: Path = typer.Option(Path("demo_out/dataset"), help="The dataset `g3dlf-data demo` wrote."),
+         out: Path = typer.Option(Path("demo_out/model-demo"), help="Working folder (run, model, heat map)."),
+         steps: int = typer.Option(4, min=1), text: str = typer.Option("bed", help="Text to query.")) -> None:
+    """Train the tiny config on the demo dataset, export it, and write a text-query heat map."""
+    from model.demo import run_demo
+
+    run_demo(dataset, out, steps=steps, text=text, echo=typer.echo)
+
+
 def main() -> None:
     """Console entry point: our known errors print as one clear line (no traceback) and exit 2."""
     from g3dlf_data.errors import G3dlfError

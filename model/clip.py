@@ -230,3 +230,17 @@ def _check_architecture(config_path: Path, found: CLIPConfig, expected: ClipConf
     if wrong:
         raise InputError(config_path, "CLIP architecture does not match the model config: " + "; ".join(wrong),
                          "use the CLIP the config names (paper: openai/clip-vit-large-patch14-336) or a matching config")
+
+
+def write_tiny_clip(out_dir: str | Path, config: ClipConfig, corpus: list[str], seed: int = 0) -> Path:
+    """Save a seeded random tiny CLIP in the Hugging Face layout, so demos and tests can pass ``--clip DIR``
+    everywhere a real CLIP directory goes (training, export, queries) and get the same encoder back."""
+    out_dir = Path(out_dir)
+    try:
+        tokenizer = write_tiny_tokenizer(out_dir, corpus, config.vocab_size)
+    except ValueError:  # a corpus larger than the tiny vocabulary: byte-level pieces only
+        tokenizer = write_tiny_tokenizer(out_dir, [], config.vocab_size)
+    encoder = tiny_clip(config, tokenizer, seed=seed)
+    encoder.model.save_pretrained(out_dir, safe_serialization=True)
+    tokenizer.save_pretrained(out_dir)
+    return out_dir
