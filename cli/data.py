@@ -7,14 +7,13 @@ Heavy libraries are imported inside the commands so that `g3dlf-data --help` sta
 from __future__ import annotations
 
 import json
-import sys
 from enum import Enum
 from pathlib import Path
 from typing import List, Optional, Tuple
 
 import typer
 
-from cli.options import parse_size
+from cli.options import parse_size, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
@@ -312,14 +311,7 @@ _register_extensions()
 
 
 def main() -> None:
-    """Console entry point: our known errors print as one clear line (no traceback) and exit 2."""
-    from g3dlf_data.errors import G3dlfError
-
-    try:
-        app()
-    except G3dlfError as err:
-        typer.echo(f"error: {err}", err=True)
-        sys.exit(2)
+    run_app(app)
 
 
 if __name__ == "__main__":

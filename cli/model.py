@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import sys
 from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
+
+from cli.options import run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 
@@ -108,14 +109,7 @@ def demo(dataset: Path = typer.Option(Path("demo_out/dataset"), help="The datase
 
 
 def main() -> None:
-    """Console entry point: our known errors print as one clear line (no traceback) and exit 2."""
-    from g3dlf_data.errors import G3dlfError
-
-    try:
-        app()
-    except G3dlfError as err:
-        typer.echo(f"error: {err}", err=True)
-        sys.exit(2)
+    run_app(app)
 
 
 if __name__ == "__main__":
