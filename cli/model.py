@@ -44,7 +44,7 @@ def train(
     data: Path = typer.Option(..., "--data", exists=True, file_okay=False, help="Ingested dataset (shards + vocab.json)."),
     config: ModelSize = typer.Option(..., "--config", help="Model size: tiny (random tiny CLIP allowed) or paper."),
     out: Path = typer.Option(..., "--out", help="Run directory: run.json, checkpoints/, metrics.jsonl, metrics.csv."),
-    steps: int = typer.Option(1000, "--steps", min=1, help="Train until this many optimizer steps (a resumed run counts its earlier steps)."),
+    steps: int = typer.Option(1000, "--steps", min=1, help="Train until this many optimizer steps (counting a resumed run's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint (a new run if it has none)."),
     clip: Optional[Path] = typer.Option(None, "--clip", help="Local Hugging Face CLIP directory (never downloaded). Required for paper."),
     seed: int = typer.Option(0, "--seed", min=0, help="Initial weights, episode draws and dropout."),
@@ -57,14 +57,17 @@ def train(
     no_cache: bool = typer.Option(False, "--no-cache", help="Always run the frozen CLIP encoder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with losses and episodes/s."),
 ) -> None:
-    """Pretrain g3D-LF on the dataset's training episodes. Multi-GPU / multi-node: launch with torchrun."""
+    """Pretrain g3D-LF on the dataset's training episodes.
+
+    Multi-GPU / multi-node: launch with torchrun, e.g. `torchrun --nproc_per_node 2 -m cli.model train ...`
+    (every process trains on its own episodes; rank 0 writes the run directory).
+    """
     from model.train import train as run_training
     from model.train import train_config
 
-    result = run_training(data, out, train_config(config.value, batch_size), steps=steps, seed=seed, resume=resume, clip_dir=clip,
-                          workers=workers, checkpoint_every=checkpoint_every, device=device.value if device else None,
-                          cache_root=cache, use_cache=not no_cache, progress=progress, echo=typer.echo)
-    typer.echo(f"metrics: {result.run_dir / 'metrics.jsonl'}, {result.run_dir / 'metrics.csv'}")
+    run_training(data, out, train_config(config.value, batch_size), steps=steps, seed=seed, resume=resume, clip_dir=clip,
+                 workers=workers, checkpoint_every=checkpoint_every, device=device.value if device else None, cache_root=cache,
+                 use_cache=not no_cache, progress=progress, echo=typer.echo)
 
 
 @app.command()

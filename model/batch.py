@@ -25,7 +25,7 @@ every step and distributed training sees every parameter used.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ import torch
 from g3dlf_data.episodes import EpisodeConfig, SourceSettings
 from model.clip import ClipEncoder, ImageFeatures
 from model.config import G3DLFConfig
+from model.feature_cache import FeatureCache
 from model.network import panorama_inputs, view_inputs
 
 TASK_TERMS = {  # the loss terms each task of `G3DLF.forward` computes from this adapter's supervision
@@ -80,8 +81,8 @@ class NetworkBatch:
     supervision: dict[str, torch.Tensor]
 
     def to(self, device: torch.device | str) -> "NetworkBatch":
-        move = lambda part: {key: value.to(device, non_blocking=True) for key, value in part.items()}  # noqa: E731
-        return NetworkBatch(move(self.context), move(self.view), move(self.panorama), move(self.bev), move(self.supervision))
+        parts = (self.context, self.view, self.panorama, self.bev, self.supervision)
+        return NetworkBatch(*({key: value.to(device, non_blocking=True) for key, value in part.items()} for part in parts))
 
 
 def _per_frame(value: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
@@ -103,7 +104,7 @@ class FrameFeatures:
     """Frozen CLIP features (patch grid + image embedding) of episode frames: read from the cache
     when it holds them, otherwise encoded from the decoded colour; counts say which was used."""
 
-    def __init__(self, clip: ClipEncoder, cache: Any | None = None) -> None:
+    def __init__(self, clip: ClipEncoder, cache: FeatureCache | None = None) -> None:
         self.clip = clip
         self.cache = cache
         self.cached_frames = 0
@@ -177,7 +178,7 @@ def _episode_texts(episode: dict) -> tuple[list[str], str | None, list[tuple[int
 class BatchBuilder:
     """Turns one step's episodes into a `NetworkBatch` (see the module docstring)."""
 
-    def __init__(self, config: G3DLFConfig, clip: ClipEncoder, vocab_embeddings: torch.Tensor, cache: Any | None = None,
+    def __init__(self, config: G3DLFConfig, clip: ClipEncoder, vocab_embeddings: torch.Tensor, cache: FeatureCache | None = None,
                  tasks: Sequence[str] = tuple(TASK_TERMS)) -> None:
         if clip.embed_dim != config.feature_dim or clip.patch_grid != config.clip.patch_grid:
             raise ValueError(f"CLIP gives {clip.patch_grid}x{clip.patch_grid} patches of {clip.embed_dim}-d; model config "
@@ -237,7 +238,8 @@ class BatchBuilder:
             out["patch_features"][b, :count] = patches[b]
             out["camera_to_world"][b, :count] = episode["context_camera_to_world"].float()
             out["frame_valid"][b, :count] = True
-            out["depth_intrinsics"][b, :count] = _cameras(episode["context_depth_K"], torch.tensor([[width, height]] * count))  # padded size
+            padded = torch.tensor([[width, height]] * count)  # holes beyond each depth map
+            out["depth_intrinsics"][b, :count] = _cameras(episode["context_depth_K"], padded)
             out["image_intrinsics"][b, :count] = _cameras(episode["context_color_K"], _sizes(color))
             for k, d in enumerate(depth):
                 out["depth"][b, k, :d.shape[0], :d.shape[1]] = d
@@ -249,7 +251,8 @@ class BatchBuilder:
             per_episode = [([], None, bev) for _, _, bev in per_episode]
         if "bev" not in self.tasks:
             per_episode = [(pano, long, []) for pano, long, _ in per_episode]
-        table = TextTable(self.clip, [t for pano, long, bev in per_episode for t in [*pano, *([long] if long else []), *(t for _, t in bev)]])
+        table = TextTable(self.clip, [t for pano, long, bev in per_episode
+                                      for t in [*pano, *([long] if long else []), *(text for _, text in bev)]])
         batch, device = len(episodes), table.eot.device
         dim, length = self.clip.embed_dim, self.clip.context_length
         texts = max(1, max(len(pano) for pano, _, _ in per_episode))

@@ -140,14 +140,16 @@ def load_checkpoint(path: str | Path, config: G3DLFConfig, map_location: str | t
     path = Path(path)
     for name in (MODEL_FILE, CONFIG_FILE, STATE_FILE):
         if not (path / name).is_file():
-            raise InputError(path / name, "missing: not a complete training checkpoint", "resume from another checkpoint or start a new run")
+            raise InputError(path / name, "missing: not a complete training checkpoint",
+                             "resume from another checkpoint or start a new run")
     try:
         meta = json.loads((path / CONFIG_FILE).read_text(encoding="utf-8"))
         stored = G3DLFConfig.from_dict(meta["model_config"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise InputError(path / CONFIG_FILE, f"not a readable {FORMAT_NAME} config ({err})", "resume from another checkpoint") from err
     if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
-        raise InputError(path / CONFIG_FILE, f"not a {FORMAT_NAME} v{FORMAT_VERSION} checkpoint (found {meta.get('format')!r} v{meta.get('version')})")
+        raise InputError(path / CONFIG_FILE, f"not a {FORMAT_NAME} v{FORMAT_VERSION} checkpoint "
+                         f"(found {meta.get('format')!r} v{meta.get('version')})", "resume from another checkpoint")
     if stored != config:
         differ = differences(stored.to_dict(), config.to_dict())
         raise InputError(path / CONFIG_FILE, f"checkpoint is for model config {stored.name!r}, not the {config.name!r} config of this run "

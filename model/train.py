@@ -12,10 +12,9 @@ skipped steps) and a progress bar on the terminal.
 The loop is the reference's (docs/g3dlf-model.md section 0): each step trains on one source, drawn
 by the configured weights (the reference: uniformly among ScanNet, Structured3D and HM3D), with
 that source's batch size; AdamW (lr 1e-4, eps 1e-5, default betas and weight decay 0.01) at a
-constant lr (``lr_decay_steps`` adds a cosine decay, for short runs); NaN gradients set to 0, then
-``clip_grad_norm_(5)``; a step whose loss is not finite is skipped, counted and warned about;
-autocast + GradScaler on CUDA only; CLIP frozen. Tasks (view, panorama, BEV) whose loss terms all
-have weight 0 are not run.
+constant lr; NaN gradients set to 0, then ``clip_grad_norm_(5)``; a step whose loss is not finite
+is skipped, counted and warned about; autocast + GradScaler on CUDA only; CLIP frozen. Tasks
+(view, panorama, BEV) whose loss terms all have weight 0 are not run.
 
 Determinism and exact resume: what a step trains on is a pure function of (seed, step, rank)
 (`Schedule`: scenes shuffled per pass, fresh frames per pass, disjoint across ranks), the panorama's
@@ -88,7 +87,6 @@ class TrainConfig:
     weight_decay: float = 0.01  # AdamW's default, as the reference
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = 5.0
-    lr_decay_steps: int | None = None  # None: constant lr (the reference); N: cosine decay from lr to 0 over steps 0..N
     loss_weights: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LOSS_TERMS, 1.0))
     amp: bool = True  # autocast + GradScaler, CUDA only
 
@@ -97,17 +95,9 @@ class TrainConfig:
         problems += [f"source {s!r} has a weight but no batch size" for s in self.source_weights if s not in self.batch_size]
         problems += [f"batch size of {s!r} must be >= 1" for s, b in self.batch_size.items() if b < 1]
         problems += [f"weight of {s!r} must be >= 0" for s, w in self.source_weights.items() if w < 0]
-        if self.lr_decay_steps is not None and self.lr_decay_steps < 1:
-            problems.append(f"lr_decay_steps must be >= 1 or None, got {self.lr_decay_steps}")
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
         self.tasks()
-
-    def learning_rate(self, step: int) -> float:
-        """The lr of step ``step`` (0-based): a function of the step alone, so resuming needs no scheduler state."""
-        if self.lr_decay_steps is None:
-            return self.lr
-        return self.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, self.lr_decay_steps) / self.lr_decay_steps))
 
     def tasks(self) -> list[str]:
         """The tasks (view, panorama, BEV) with a loss term of positive weight; the others are not run."""
@@ -399,7 +389,8 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int,
 
         torch.manual_seed(seed)  # the same initial weights on every rank
         model = G3DLF(model_config).to(dist.device)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas, weight_decay=config.weight_decay)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas,
+                                      weight_decay=config.weight_decay)
         amp = config.amp and dist.device.type == "cuda"
         scaler = torch.amp.GradScaler(dist.device.type, enabled=amp)
         start = 0
@@ -429,9 +420,10 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int,
             rank_seed = int(np.random.SeedSequence([seed, dist.rank]).generate_state(1)[0])
             torch.manual_seed(rank_seed)
             np.random.seed(rank_seed)
-        loop.run(batches, start, steps, checkpoint_every, progress)
-        say(f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features: "
-            f"{builder.features.cached_frames} frame(s) from the cache, {builder.features.encoded_frames} encoded)")
+        loop.run(batches, start, steps, checkpoint_every, progress, say)
+        say(f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features of rank 0: "
+            f"{builder.features.cached_frames} frame(s) from the cache, {builder.features.encoded_frames} encoded); "
+            f"metrics in {run_dir / METRICS_JSONL} and {run_dir / METRICS_CSV}")
         return TrainResult(run_dir, model, builder, episodes_config, start, max(start, steps), loop.skipped, cache is not None)
     finally:
         dist.close()
@@ -450,8 +442,8 @@ def _episode_sources(data: Path, config: TrainConfig, model_config: G3DLFConfig,
             continue
         sampler = EpisodeSampler(data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache)
         samplers[source] = sampler
-        skipped = f", {len(sampler.skipped_scenes)} left out ({'; '.join(f'{s}: {r}' for s, r in list(sampler.skipped_scenes.items())[:3])})" \
-            if sampler.skipped_scenes else ""
+        reasons = "; ".join(f"{s}: {r}" for s, r in list(sampler.skipped_scenes.items())[:3])
+        skipped = f", {len(sampler.skipped_scenes)} left out ({reasons})" if sampler.skipped_scenes else ""
         say(f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch {config.batch_size[source]}{skipped}")
     if not samplers:
         raise DatasetError(f"{data}: no scenes to train on in split {config.split!r} for the sources {sorted(config.source_weights)}")
@@ -493,8 +485,6 @@ class _Loop:
             out = self.net(batch.context, *(getattr(batch, task) if task in self.tasks else None for task in TASK_TERMS), batch.supervision)
         terms = torch.stack([out["losses"][term].float() for term in self.trained])
         total = (terms * self.weights).sum()
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.config.learning_rate(step)
         if self.dist.all_true(bool(torch.isfinite(total))):
             self.scaler.scale(total).backward()
             self.scaler.unscale_(self.optimizer)
@@ -523,7 +513,7 @@ class _Loop:
         self.dist.barrier()
         return saved
 
-    def run(self, batches, start: int, steps: int, checkpoint_every: int, progress: bool) -> None:
+    def run(self, batches, start: int, steps: int, checkpoint_every: int, progress: bool, say: Callable[[str], None]) -> None:
         from tqdm import tqdm
 
         metrics = MetricsLog(self.run_dir, start) if self.dist.main else None
@@ -548,7 +538,7 @@ class _Loop:
                 if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
                     saved = self.save(step + 1)
                     if saved is not None:
-                        bar.write(f"checkpoint {saved}")
+                        (say if bar.disable else bar.write)(f"checkpoint {saved}")
         finally:
             bar.close()
             if metrics is not None:

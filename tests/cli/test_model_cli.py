@@ -47,7 +47,7 @@ def test_embed_then_train_with_the_cache(dataset, tmp_path):
             "--checkpoint-every", "1", "--device", "cpu", "--no-progress"]
     trained = runner.invoke(cli.model.app, args)
     assert trained.exit_code == 0, trained.output
-    assert "using the CLIP feature cache" in trained.output and "metrics:" in trained.output
+    assert "using the CLIP feature cache" in trained.output and f"metrics in {out / 'metrics.jsonl'}" in trained.output
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2] and all(r["episodes"] == 1 for r in rows)
 

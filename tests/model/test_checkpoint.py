@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import random
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 from safetensors import safe_open
@@ -39,8 +41,10 @@ def save(run_dir, step, net, optimizer, scaler, **position):
 def test_round_trip_restores_weights_optimizer_rng_and_position(tmp_path):
     net, optimizer, scaler = trained_state()
     torch.manual_seed(11)
+    np.random.seed(12)
+    random.seed(13)
     path = save(tmp_path, 7, net, optimizer, scaler, steps_per_source={"scannet": 7})
-    expected_draws = torch.rand(5)  # what the RNG gives right after the save
+    expected_draws = (torch.rand(5), np.random.rand(3), random.random())  # what the RNGs give right after the save
 
     loaded = load_checkpoint(path, tiny())
     assert loaded.step == 7 and loaded.position == {"step": 7, "steps_per_source": {"scannet": 7}} and loaded.identity == IDENTITY
@@ -55,8 +59,11 @@ def test_round_trip_restores_weights_optimizer_rng_and_position(tmp_path):
     assert fresh.state[next(restored.parameters())]["step"] == 2
 
     torch.manual_seed(999)
+    np.random.seed(999)
+    random.seed(999)
     set_rng_state(loaded.rng[0])
-    assert torch.equal(torch.rand(5), expected_draws)
+    assert torch.equal(torch.rand(5), expected_draws[0])
+    assert np.array_equal(np.random.rand(3), expected_draws[1]) and random.random() == expected_draws[2]
     # the weights file is plain safetensors and the config is readable JSON
     with safe_open(path / "model.safetensors", "pt") as f:
         assert set(f.keys()) == set(net.state_dict())
