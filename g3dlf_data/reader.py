@@ -77,13 +77,18 @@ class DatasetReader:
         paths = [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps]
         return pa.concat_tables(pq.read_table(p) for p in sorted(paths)) if paths else pa.table({"scene_id": []})
 
+    @cached_property
+    def _scene_rows(self) -> dict[str, dict]:
+        """scene_id -> its scenes-table row, converted once (every read checks the scene id against it)."""
+        return {r["scene_id"]: r for r in self.scenes_table.to_pylist()}
+
     def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
-        rows = self.scenes_table.to_pylist()
+        rows = self._scene_rows.values()
         return sorted(r["scene_id"] for r in rows if (source is None or r["source"] == source) and (split is None or r["split"] == split))
 
     def check_scene(self, scene_id: str) -> None:
-        known = self.scene_ids()
-        if scene_id not in known:
+        if scene_id not in self._scene_rows:
+            known = self.scene_ids()
             near = difflib.get_close_matches(scene_id, known, n=5, cutoff=0.5)
             raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; " +
                                (f"near matches: {', '.join(near)}" if near else f"the dataset has {len(known)} scene(s)"))
@@ -91,7 +96,7 @@ class DatasetReader:
     def scene(self, scene_id: str) -> dict:
         """The scene's row with ``transforms`` and ``metadata`` decoded and 4x4 arrays for matrices."""
         self.check_scene(scene_id)
-        row = next(r for r in self.scenes_table.to_pylist() if r["scene_id"] == scene_id)
+        row = dict(self._scene_rows[scene_id])
         row["raw_to_world"] = np.asarray(row["raw_to_world"]).reshape(4, 4)
         row["transforms"] = {k: np.asarray(v).reshape(4, 4) for k, v in json.loads(row.pop("transforms_json")).items()}
         row["metadata"] = json.loads(row.pop("metadata_json"))
