@@ -37,9 +37,12 @@ two usable views (a target and a context view); scenes that cannot make an episo
 ``too_few="skip"`` leaves the scene out.
 
 Colour is decoded at the largest reduction (1/2, 1/4, 1/8) that keeps both sides at least
-``color_min_side`` pixels (default 336, CLIP ViT-L/14@336's input size; None = full resolution):
-JPEG in libjpeg's DCT domain (several times cheaper), PNG decoded then downsized by OpenCV. The
-colour intrinsics follow the decoded size. Depth is always decoded at full resolution.
+``color_min_side`` pixels (None = full resolution): JPEG in libjpeg's DCT domain (several times
+cheaper), PNG decoded then downsized by OpenCV. The default, 240 (`REFERENCE_FRAME_MIN_SIDE`), is
+the reference trainer's own frame size: it trains on 320x240 ScanNet frames that CLIP resizes to
+336x336, so ScanNet's 1296x968 JPEGs decode at 1/4 (324x242) and lose nothing the reference sees;
+`color_min_side_for` gives the value for a CLIP input size (never above it). The colour intrinsics
+follow the decoded size. Depth is always decoded at full resolution.
 
 Determinism: episode ``i`` depends only on (seed, i): scene ``i mod n_scenes``, frames from
 ``default_rng([seed, i, 0])``, text shuffles from ``default_rng([seed, i, 1])``; worker count and
@@ -57,12 +60,13 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+import pyarrow as pa
 
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.geometry import transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.query import ScenePoints
-from g3dlf_data.reader import DatasetReader, FrameTable
+from g3dlf_data.reader import FRAME_METADATA, DatasetReader, FrameTable
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.vocab import Vocabulary, load_vocab
 
@@ -70,6 +74,12 @@ NO_LABEL = -1
 Allocator = Callable[[tuple, type], np.ndarray]  # (shape, dtype) -> uninitialised array; np.empty, or shared memory
 TOO_FEW_POLICIES = ("use_available", "skip")
 JPEG_REDUCTIONS = (8, 4, 2)  # scales libjpeg decodes in the DCT domain (cv2.IMREAD_REDUCED_COLOR_*)
+REFERENCE_FRAME_MIN_SIDE = 240  # the reference trainer's ScanNet frames are 320x240
+
+
+def color_min_side_for(clip_image_size: int) -> int:
+    """The colour decode size for a CLIP input size: the reference's frame size, or CLIP's when smaller."""
+    return min(clip_image_size, REFERENCE_FRAME_MIN_SIDE)
 
 
 @dataclass(frozen=True)
@@ -103,7 +113,7 @@ class EpisodeConfig:
     view_texts_per_instance: int = 10
     bev_texts_per_instance: int = 1
     granularities: tuple[str, ...] = ("object_caption", "referral")
-    color_min_side: int | None = 336
+    color_min_side: int | None = REFERENCE_FRAME_MIN_SIDE
 
     def __post_init__(self) -> None:
         problems = []
@@ -364,8 +374,6 @@ def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dic
 class _SceneState:
     """What a worker keeps of a scene between episodes (bounded LRU: memory does not grow with the dataset)."""
 
-    frames: FrameTable
-    usable: np.ndarray  # frame indices of pinhole views with valid poses and the majority image size
     xyz: np.ndarray  # (N, 3) float32, every point (BEV)
     points: ScenePoints  # annotated points + KD-tree (labels)
     label_ids: np.ndarray  # sorted instance ids of the instances table
@@ -374,15 +382,19 @@ class _SceneState:
     descriptions: dict[int, list[dict]]  # instance id -> descriptions, by description_id
 
 
-def usable_frames(frames: FrameTable) -> np.ndarray:
-    """Frame indices of the pinhole views with valid poses and the scene's most common image sizes."""
-    t = frames.table
-    sizes = np.column_stack([t[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")])
-    candidate = frames.pose_valid & (np.asarray(t["camera_model"].to_pylist()) == "pinhole")
+USABILITY_COLUMNS = ("frame_index", "pose_valid", "camera_model", "color_width", "color_height", "depth_width", "depth_height")
+
+
+def usable_frames(table: pa.Table) -> np.ndarray:
+    """Frame indices of the pinhole views with valid poses and the scene's most common image sizes,
+    from a frames table with (at least) `USABILITY_COLUMNS`."""
+    index = table["frame_index"].to_numpy()
+    sizes = np.column_stack([table[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")])
+    candidate = table["pose_valid"].to_numpy(zero_copy_only=False) & (np.asarray(table["camera_model"].to_pylist()) == "pinhole")
     if not candidate.any():
-        return frames.frame_index[candidate]
+        return index[candidate]
     kinds, counts = np.unique(sizes[candidate], axis=0, return_counts=True)
-    return frames.frame_index[candidate & (sizes == kinds[counts.argmax()]).all(1)]
+    return index[candidate & (sizes == kinds[counts.argmax()]).all(1)]
 
 
 class EpisodeSampler:
@@ -410,14 +422,14 @@ class EpisodeSampler:
                                + (f" (did you mean {near[0]!r}?)" if near else ""))
         for scene_id in scene_ids or ():
             reader.check_scene(scene_id)
-        chosen = sorted(scene_ids) if scene_ids is not None else sorted(rows)
+        chosen = [s for s in (sorted(scene_ids) if scene_ids is not None else sorted(rows)) if split is None or rows[s]["split"] == split]
+        # usable frames of every scene from one scan of the small metadata columns; pickled to the workers
+        self._usable = {s: usable_frames(t) for s, t in reader.frame_columns(chosen, USABILITY_COLUMNS).items()}
         self.skipped_scenes: dict[str, str] = {}
         self.scenes: list[tuple[str, str, str]] = []  # (scene_id, source, split)
         for scene_id in chosen:
             row = rows[scene_id]
-            if split is not None and row["split"] != split:
-                continue
-            reason = self._ineligible(reader, scene_id, row["source"])
+            reason = self._ineligible(scene_id, row["source"])
             if reason:
                 self.skipped_scenes[scene_id] = reason
             else:
@@ -430,12 +442,12 @@ class EpisodeSampler:
         self._reader: DatasetReader | None = None
         self._cache: OrderedDict[str, _SceneState] = OrderedDict()
 
-    def _ineligible(self, reader: DatasetReader, scene_id: str, source: str) -> str:
+    def _ineligible(self, scene_id: str, source: str) -> str:
         """Why a scene cannot make episodes under this config, or "" when it can."""
         settings = self.config.sources.get(source)
         if settings is None:
             return f"no SourceSettings for source {source!r} in EpisodeConfig.sources"
-        usable = len(usable_frames(reader.frames(scene_id)))
+        usable = len(self._usable[scene_id])
         if usable < 2:
             return f"{usable} usable view(s) (pinhole, valid pose, common size); an episode needs a target and a context view"
         if settings.too_few == "skip" and settings.context_frames is not None and usable - 1 < settings.context_frames:
@@ -461,7 +473,6 @@ class EpisodeSampler:
             self._cache.move_to_end(scene_id)
             return self._cache[scene_id]
         reader = self.reader
-        frames = reader.frames(scene_id)
         cols = reader.points(scene_id)
         xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float32, copy=False)
         instances = sorted(reader.instances(scene_id), key=lambda r: r["instance_id"])
@@ -471,7 +482,7 @@ class EpisodeSampler:
             if d["instance_id"] is not None and d["granularity"] in self.config.granularities:
                 descriptions.setdefault(int(d["instance_id"]), []).append(
                     {k: d[k] for k in ("description_id", "text", "granularity", "source")})
-        state = _SceneState(frames, usable_frames(frames), xyz, ScenePoints(xyz, cols["instance_id"]), label_ids,
+        state = _SceneState(xyz, ScenePoints(xyz, cols["instance_id"]), label_ids,
                             self.vocab.indices([r["category"] for r in instances]),
                             {int(r["instance_id"]): r["category"] for r in instances}, descriptions)
         self._cache[scene_id] = state
@@ -484,7 +495,7 @@ class EpisodeSampler:
         if not 0 <= index < len(self):
             raise IndexError(f"episode {index} out of range 0..{len(self) - 1}")
         scene_id, source, _ = self.scenes[index % len(self.scenes)]
-        usable = self._scene(scene_id).usable
+        usable = self._usable[scene_id]
         rng = np.random.default_rng([self.seed, index, 0])
         target = int(rng.choice(usable))
         pool = usable[usable != target]
@@ -505,9 +516,13 @@ class EpisodeSampler:
         if plan.target_frame in plan.context_frames or not plan.context_frames:
             raise DatasetError(f"scene {scene_id}: an episode needs context frames other than its target "
                                f"(target {plan.target_frame}, context {list(plan.context_frames)})")
-        payloads = self.reader.read_frames(scene_id, [plan.target_frame, *plan.context_frames])
-        target = self._decode(state, scene_id, [plan.target_frame], payloads, allocate)[0]
-        context = self._decode(state, scene_id, list(plan.context_frames), payloads, allocate)
+        # metadata and image bytes of this episode's frames only, from the row groups that hold them
+        table = self.reader.read_frame_table(scene_id, [plan.target_frame, *plan.context_frames], (*FRAME_METADATA, "color", "depth"))
+        frames = FrameTable(table)
+        payloads = {index: {"color": color, "depth": depth} for index, color, depth in
+                    zip(frames.frame_index.tolist(), table["color"].to_pylist(), table["depth"].to_pylist())}
+        target = self._decode(frames, scene_id, [plan.target_frame], payloads, allocate)[0]
+        context = self._decode(frames, scene_id, list(plan.context_frames), payloads, allocate)
 
         rays = ray_grid(target.depth, target.depth_intrinsics, target.camera_to_world, state.points,
                         shape=cfg.ray_grid, radius=cfg.view_radius_m, depth_kind=target.depth_kind)
@@ -545,9 +560,9 @@ class EpisodeSampler:
         ) if raised]
         return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags)
 
-    def _decode(self, state: _SceneState, scene_id: str, frame_indices: list[int], payloads: dict, allocate: Allocator) -> Views:
+    def _decode(self, frames: FrameTable, scene_id: str, frame_indices: list[int], payloads: dict, allocate: Allocator) -> Views:
         try:
-            return decode_views(state.frames, frame_indices, payloads, self.config.color_min_side, allocate)
+            return decode_views(frames, frame_indices, payloads, self.config.color_min_side, allocate)
         except DatasetError as err:
             raise DatasetError(f"{self.dataset_dir}: scene {scene_id}: {err}; re-ingest the scene") from err
 

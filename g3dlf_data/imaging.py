@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import zlib
-
 import numpy as np
+from isal import isal_zlib  # ISA-L inflate: byte-identical output, about twice zlib's speed on depth streams
 
 from g3dlf_data.errors import DatasetError
 
@@ -12,7 +11,10 @@ from g3dlf_data.errors import DatasetError
 def decode_depth(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:
     """(H, W) uint16 depth in stored units (divide by the frame's depth_scale for metres)."""
     if encoding == "zlib_u16le":
-        raw = zlib.decompress(data)
+        try:
+            raw = isal_zlib.decompress(data)
+        except isal_zlib.error as err:
+            raise DatasetError(f"depth payload is not a valid zlib stream ({err})") from None
         if len(raw) != width * height * 2:
             raise DatasetError(f"depth stream holds {len(raw)} bytes, expected {width}x{height}x2")
         return np.frombuffer(raw, dtype="<u2").reshape(height, width)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import json
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Sequence
@@ -18,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+import schemas
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.manifest import load_manifest
 from g3dlf_data.scene import Intrinsics
@@ -26,6 +28,31 @@ FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "cam
                   "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
                   "depth_width", "depth_height", "depth_fx", "depth_fy", "depth_cx", "depth_cy",
                   "color_encoding", "depth_encoding", "depth_scale", "depth_kind")
+
+
+FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
+
+
+@dataclass(frozen=True)
+class _FramePart:
+    """One frames part file: its footer and the frame_index range of each row group (from the statistics)."""
+
+    path: Path
+    metadata: pq.FileMetaData
+    frame_min: np.ndarray  # (row groups,) int64
+    frame_max: np.ndarray
+
+    @classmethod
+    def open(cls, path: Path) -> "_FramePart":
+        metadata = pq.ParquetFile(path).metadata
+        column = metadata.schema.to_arrow_schema().get_field_index("frame_index")
+        ranges = []
+        for rg in range(metadata.num_row_groups):
+            stats = metadata.row_group(rg).column(column).statistics
+            known = stats is not None and stats.has_min_max
+            ranges.append((stats.min, stats.max) if known else (np.iinfo(np.int64).min, np.iinfo(np.int64).max))
+        frame_min, frame_max = np.array(ranges, dtype=np.int64).reshape(-1, 2).T
+        return cls(path, metadata, frame_min, frame_max)
 
 
 class FrameTable:
@@ -60,6 +87,12 @@ class DatasetReader:
     def __init__(self, dataset_dir: str | Path):
         self.dataset_dir = Path(dataset_dir)
         load_manifest(self.dataset_dir)  # fail early with a clear message
+        self._frame_part_cache: dict[str, list[_FramePart]] = {}
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_frame_part_cache"] = {}  # footers stay in the process that parsed them
+        return state
 
     @cached_property
     def manifest(self) -> dict:
@@ -111,26 +144,65 @@ class DatasetReader:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
         return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
 
+    def frame_columns(self, scene_ids: Sequence[str], columns: Sequence[str]) -> dict[str, pa.Table]:
+        """Small frame metadata columns (never image bytes) of many scenes in one parallel scan, each
+        scene's rows by frame_index: what a sampler over thousands of scenes needs at start-up, instead
+        of a footer-by-footer read per scene."""
+        import pyarrow.dataset as ds
+
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
+        paths = [str(p) for s in scene_ids for p in self._files.get(("frames", s), [])]
+        schema = pa.schema([schemas.table_schema("frames").field(n) for n in names])
+        table = ds.dataset(paths, schema=schema, format="parquet").to_table(columns=names) if paths else schema.empty_table()
+        scene = table["scene_id"].to_numpy(zero_copy_only=False)
+        order = np.lexsort((table["frame_index"].to_numpy(), scene))
+        table, scene = table.take(order), scene[order]
+        starts = np.searchsorted(scene, scene_ids, side="left")
+        ends = np.searchsorted(scene, scene_ids, side="right")
+        return {s: table.slice(a, b - a) for s, a, b in zip(scene_ids, starts, ends)}
+
     def read_frames(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = ("color", "depth")) -> dict[int, dict]:
         """``{frame_index: {column: value}}`` for the wanted frames, reading only the row groups that hold them."""
+        table = self.read_frame_table(scene_id, frame_indices, columns)
+        values = {c: table[c].to_pylist() for c in columns}
+        return {index: {c: values[c][row] for c in columns} for row, index in enumerate(table["frame_index"].to_pylist())}
+
+    def read_frame_table(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = FRAME_METADATA) -> pa.Table:
+        """The rows of the wanted frames (in the order asked, ``frame_index`` always included), read from
+        only the row groups that hold them: one `ParquetFile.read_row_groups` per part file, with footers
+        and row-group frame ranges kept per scene (`_frame_parts`), so a read costs no footer parse."""
         self.check_scene(scene_id)
-        wanted = set(int(i) for i in frame_indices)
-        out: dict[int, dict] = {}
-        for path in self._files.get(("frames", scene_id), []):
-            pf = pq.ParquetFile(path)
-            col = pf.schema_arrow.get_field_index("frame_index")
-            for rg in range(pf.metadata.num_row_groups):
-                stats = pf.metadata.row_group(rg).column(col).statistics
-                if stats is not None and stats.has_min_max and not any(stats.min <= i <= stats.max for i in wanted):
-                    continue
-                t = pf.read_row_group(rg, columns=["frame_index", *columns])
-                for row, index in enumerate(t["frame_index"].to_pylist()):
-                    if index in wanted:
-                        out[index] = {c: t[c][row].as_py() for c in columns}
-        missing = wanted - set(out)
-        if missing:
-            raise DatasetError(f"{self.dataset_dir}: scene {scene_id} has no frame(s) {sorted(missing)[:10]}")
-        return out
+        wanted = np.asarray(list(frame_indices), dtype=np.int64)
+        names = ["frame_index", *(c for c in columns if c != "frame_index")]
+        pieces = []
+        for part in self._frame_parts(scene_id):
+            hit = (wanted[:, None] >= part.frame_min) & (wanted[:, None] <= part.frame_max)
+            groups = np.flatnonzero(hit.any(0))
+            if len(groups):
+                file = pq.ParquetFile(part.path, metadata=part.metadata)
+                pieces.append(file.read_row_groups(groups.tolist(), columns=names))
+        table = pa.concat_tables(pieces) if pieces else pa.table({"frame_index": pa.array([], pa.int64())})
+        stored = table["frame_index"].to_numpy()
+        order = np.argsort(stored, kind="stable")
+        position = np.searchsorted(stored, wanted, sorter=order)
+        rows = order[np.clip(position, 0, max(len(stored) - 1, 0))] if len(stored) else np.zeros(len(wanted), np.int64)
+        missing = wanted[(position >= len(stored)) | (stored[rows] != wanted)] if len(stored) else wanted
+        if len(missing):
+            raise DatasetError(f"{self.dataset_dir}: scene {scene_id} has no frame(s) {sorted(set(missing.tolist()))[:10]}")
+        return table.take(rows)
+
+    def _frame_parts(self, scene_id: str) -> list[_FramePart]:
+        """The scene's frames part files with their parsed footers and per-row-group frame ranges (kept
+        for the last `FRAME_PART_CACHE` scenes: memory stays bounded on any number of scenes)."""
+        cached = self._frame_part_cache.pop(scene_id, None)
+        if cached is None:
+            cached = [_FramePart.open(path) for path in self._files.get(("frames", scene_id), [])]
+        self._frame_part_cache[scene_id] = cached  # most recent last
+        while len(self._frame_part_cache) > FRAME_PART_CACHE:
+            self._frame_part_cache.pop(next(iter(self._frame_part_cache)))
+        return cached
 
     def points(self, scene_id: str, columns: Sequence[str] = ("x", "y", "z", "instance_id")) -> dict[str, np.ndarray]:
         t = self._read("points", scene_id, columns)

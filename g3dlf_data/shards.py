@@ -35,7 +35,7 @@ from g3dlf_data.report import ReportEntry
 from g3dlf_data.scene import UNANNOTATED, Frame, Scene
 
 COMPLETE_DIR = "_complete"
-FRAMES_PER_ROW_GROUP = 64
+FRAMES_PER_ROW_GROUP = 8  # a random frame read costs at most 8 frames of I/O (see DatasetReader.read_frame_table)
 POINTS_PER_ROW_GROUP = 1 << 18
 MAX_FILE_BYTES = 256 * 1024 * 1024
 _BLOB_COLUMNS = ("color", "depth", "instance")

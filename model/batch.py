@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from g3dlf_data.episodes import EpisodeConfig, SourceSettings
+from g3dlf_data.episodes import EpisodeConfig, SourceSettings, color_min_side_for
 from model.clip import ClipEncoder, ImageFeatures
 from model.config import G3DLFConfig
 from model.feature_cache import FeatureCache
@@ -48,7 +48,7 @@ CLIP_CHUNK = 64  # images or texts per frozen CLIP forward
 
 def episode_config(config: G3DLFConfig, context_frames: dict[str, int | None], episodes_per_scene: int) -> EpisodeConfig:
     """Episode settings whose ray grid, BEV window and radii are the network's, so episode labels
-    line up with the rays the network renders; colour is decoded no smaller than CLIP's input."""
+    line up with the rays the network renders; colour is decoded as `color_min_side_for` says."""
     return EpisodeConfig(
         sources={source: SourceSettings(k) for source, k in context_frames.items()},
         episodes_per_scene=episodes_per_scene,
@@ -59,7 +59,7 @@ def episode_config(config: G3DLFConfig, context_frames: dict[str, int | None], e
         bev_span_m=config.bev.depth,
         bev_radius_m=config.bev.radius,
         bev_pool=config.bev.conv_kernel,
-        color_min_side=config.clip.image_size,
+        color_min_side=color_min_side_for(config.clip.image_size),
     )
 
 

@@ -12,7 +12,7 @@ Out, under ``<root>/<clip weights hash>/`` (root defaults to ``DATASET/features`
   interrupted embed resumes where it stopped and a cache of an older dataset state is rebuilt.
 
 Frames are decoded exactly as training episodes decode them (`g3dlf_data.episodes.decode_views`
-with the same ``color_min_side``: CLIP's input size), so cached and freshly encoded features
+with the same ``color_min_side``, `color_min_side_for` CLIP's input size), so cached and freshly encoded features
 agree to float16 precision. `open_cache` checks the key; `FeatureCache.lookup` reads only the rows
 asked for (memory map).
 """
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from g3dlf_data.atomic import atomic_path, atomic_write_text, remove_partials
-from g3dlf_data.episodes import decode_views
+from g3dlf_data.episodes import color_min_side_for, decode_views
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.manifest import MANIFEST
 from g3dlf_data.reader import DatasetReader, FrameTable
@@ -62,7 +62,7 @@ def cache_directory(dataset_dir: str | Path, clip_hash: str, root: str | Path | 
 def cache_key(clip: ClipEncoder, dataset_dir: str | Path) -> dict:
     """What a cache must match to stand in for the encoder: the weights, the grid, the decode rule and the data."""
     return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "clip_hash": clip.weights_hash, "patch_grid": clip.patch_grid,
-            "embed_dim": clip.embed_dim, "color_min_side": clip.image_size, "dataset_manifest_sha256": dataset_fingerprint(dataset_dir)}
+            "embed_dim": clip.embed_dim, "color_min_side": color_min_side_for(clip.image_size), "dataset_manifest_sha256": dataset_fingerprint(dataset_dir)}
 
 
 # ---- a streaming safetensors writer -------------------------------------------------------------
@@ -149,7 +149,7 @@ def embed_scene(reader: DatasetReader, scene_id: str, clip: ClipEncoder, path: P
                 chunk = indices[start:start + chunk_frames]
                 payloads = reader.read_frames(scene_id, chunk.tolist())
                 for positions in _size_groups(frames, chunk):
-                    views = decode_views(frames, chunk[positions].tolist(), payloads, clip.image_size)
+                    views = decode_views(frames, chunk[positions].tolist(), payloads, color_min_side_for(clip.image_size))
                     features = clip.encode_images(torch.from_numpy(views.color).permute(0, 3, 1, 2))
                     patches = features.patches.to("cpu", torch.float16).numpy()
                     image = features.image.to("cpu", torch.float16).numpy()

@@ -35,7 +35,7 @@ import torch
 from PIL import Image, ImageDraw
 
 from g3dlf_data.atomic import atomic_write_text
-from g3dlf_data.episodes import Views, usable_frames, decode_views
+from g3dlf_data.episodes import Views, color_min_side_for, decode_views, usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.pictures import INK, font, save_png, upscale
 from g3dlf_data.reader import DatasetReader, FrameTable
@@ -90,7 +90,7 @@ class QueryResult:
 def context_frame_indices(frames: FrameTable, exclude: int | None = None, limit: int | None = DEFAULT_CONTEXT_FRAMES) -> np.ndarray:
     """Usable frames (valid pose, pinhole, the scene's usual sizes) without ``exclude``, at most ``limit``
     of them evenly spread over the sequence (None or 0: all)."""
-    usable = usable_frames(frames)
+    usable = usable_frames(frames.table)
     usable = usable[usable != exclude] if exclude is not None else usable
     if limit and len(usable) > limit:
         usable = usable[np.unique(np.round(np.linspace(0, len(usable) - 1, limit)).astype(np.int64))]
@@ -242,7 +242,7 @@ def run_query(dataset_dir: str | Path, scene_id: str, model: "G3DLF", text: str,
     indices = context_frame_indices(frames, frame, context_limit)
     if not len(indices):
         raise DatasetError(f"{dataset_dir}: scene {scene_id} has no usable context frames (valid pose, pinhole) to build the field from")
-    field = build_scene_field(model, decode_scene_views(reader, scene_id, frames, indices, model.clip.image_size))
+    field = build_scene_field(model, decode_scene_views(reader, scene_id, frames, indices, color_min_side_for(model.clip.image_size)))
     query = text_feature(model, text)
     if bev is not None:
         top = float(np.median(frames.camera_to_world[np.isin(frames.frame_index, indices), 2, 3])) if bev.top is None else bev.top

@@ -191,8 +191,9 @@ def test_colour_is_decoded_reduced_when_allowed_and_intrinsics_follow(rooms):
 def test_only_the_episode_frames_are_read(rooms, monkeypatch):
     sampler = EpisodeSampler(rooms)
     calls = []
-    original = sampler.reader.read_frames
-    monkeypatch.setattr(sampler.reader, "read_frames", lambda scene, frames, **kw: calls.append((scene, list(frames))) or original(scene, frames, **kw))
+    original = sampler.reader.read_frame_table
+    monkeypatch.setattr(sampler.reader, "read_frame_table", lambda scene, frames, columns: calls.append((scene, list(frames))) or original(scene, frames, columns))
+    monkeypatch.setattr(sampler.reader, "frames", lambda scene: pytest.fail("an episode read the metadata of every frame"))
     ep = sampler.episode(0)
     assert calls == [(ep.scene_id, [ep.target.frame_index, *[v.frame_index for v in ep.context]])]
 
