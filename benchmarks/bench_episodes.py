@@ -10,7 +10,8 @@ vocabulary. Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 
   the rays and the BEV with a cKDTree built from scratch (same labelling functions, fresh tree).
 - Ours: `make_loader` with 1 and 2 spawn workers, timed from the first episode delivered (worker
   start-up excluded), for full-resolution colour (``color_min_side=None``: the baseline's work) and
-  the default (colour decoded in the DCT domain down to >= 336 px, CLIP's input size).
+  the default (colour decoded in the DCT domain down to >= 240 px: the reference trainer's own
+  320x240 frames, which CLIP resizes to 336 px).
 - Memory: the peak RSS (VmHWM) of every worker process, for a 1-scene and an all-scene sampler.
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
@@ -122,16 +123,17 @@ def run_loader(dataset: Path, config: EpisodeConfig, workers: int, scene_ids=Non
     """Over the whole loader (run to the end: torch can abort workers of a loader abandoned mid-epoch, see
     `g3dlf_data.torch_data.collate`): episodes/s and CPU s/episode (workers + main) after the first delivery,
     peak worker RSS in MB, and the (ray ids, BEV ids) of each episode."""
-    labels, peak, first = [], 0.0, None
-    for batch in make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids):
+    loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids)
+    labels = []
+    for batch in loader:
         labels.append((batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()))
-        peaks, cpu = worker_stats()
-        cpu += time.process_time()
-        peak = max([peak, *peaks])
-        if first is None:
-            first, first_cpu = time.perf_counter(), cpu
+        if len(labels) in (1, len(loader)):  # /proc is read twice only: a walk costs ~10 ms of the main process
+            peaks, cpu = worker_stats()
+            cpu += time.process_time()
+            if len(labels) == 1:
+                first, first_cpu = time.perf_counter(), cpu
     episodes = len(labels) - 1
-    return episodes / (time.perf_counter() - first), (cpu - first_cpu) / episodes, peak, labels
+    return episodes / (time.perf_counter() - first), (cpu - first_cpu) / episodes, max(peaks), labels
 
 
 def main() -> None:
@@ -163,7 +165,7 @@ def main() -> None:
 
         first_rate, first_cpu, baseline_labels = baseline()
         results, lines = {}, []
-        for name, config in (("full-resolution colour", full), ("default (colour >= 336 px)", default)):
+        for name, config in (("full-resolution colour", full), ("default (colour >= 240 px)", default)):
             for workers in (1, 2):
                 rate, cpu, peak, labels = run_loader(dataset, config, workers)
                 agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(labels, baseline_labels))

@@ -6,6 +6,8 @@ stacks same-shaped tensors into a batch (a batch of one without copying) and kee
 as lists. `make_loader` builds a DataLoader whose workers start with ``spawn`` (safe with
 DuckDB/Arrow/OpenMP state in the parent); each worker opens its own reader lazily on its first
 episode, so nothing open crosses processes, and memory per worker is bounded by its scene cache.
+What leaves a worker goes through `for_transfer`: images in shared memory from the start, small
+tensors by value (see `_InlineTensor`); the trainer's loader uses the same two functions.
 
 Keys (K context views, R x C rays, B x B BEV cells, M instances):
 ``index seed scene_id source split flags counters`` (Python);
@@ -66,6 +68,59 @@ class SharedImages:
         return torch.from_numpy(array)
 
 
+class _InlineTensor:
+    """A small tensor leaving a worker: pickled by value into the queue and unpickled as a tensor.
+
+    Left as a tensor, torch would move it to shared memory and pass its file descriptor, a socket
+    round trip per tensor: about 0.5 ms of wall time and 0.3 ms of the main process's CPU each, which
+    for the ~30 small tensors of an episode cost more than sending their bytes.
+    """
+
+    __slots__ = ("array",)
+
+    def __init__(self, tensor: torch.Tensor) -> None:
+        self.array = tensor.numpy()
+
+    def __reduce__(self) -> tuple:
+        return torch.from_numpy, (self.array,)
+
+
+INLINE_TENSOR_BYTES = 1 << 20  # tensors smaller than this leave a worker by value, larger ones through shared memory
+
+
+def for_transfer(value: Any) -> Any:
+    """``value`` (nested dicts / lists / tuples of tensors and plain values) made ready to leave a
+    DataLoader worker: large tensors in shared memory (a no-op for those built there), small ones as
+    `_InlineTensor`. Outside a worker ``value`` is returned as it is.
+
+    Everything must be in this state before the worker's queue feeder thread pickles it: otherwise
+    that thread copies tensors into shared memory itself, and a loader abandoned mid-epoch (``break``)
+    can end the worker while the thread is inside torch's C++ copy, which aborts the worker
+    ("terminate called without an active exception"; "DataLoader worker ... killed by signal:
+    Aborted" in the main process).
+    """
+    if get_worker_info() is None:
+        return value
+    if isinstance(value, torch.Tensor):
+        if value.numel() * value.element_size() < INLINE_TENSOR_BYTES and value.device.type == "cpu":
+            return _InlineTensor(value.contiguous())
+        return value.share_memory_()
+    if isinstance(value, dict):
+        return {k: for_transfer(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(for_transfer(v) for v in value)
+    return value
+
+
+def load_episode(sampler: EpisodeSampler, index: int) -> dict[str, Any]:
+    """Episode ``index`` as an `episode_to_dict` dict; in a DataLoader worker its image arrays are
+    built in shared memory (`SharedImages`), so sending them copies nothing."""
+    if get_worker_info() is None:
+        return episode_to_dict(sampler.episode(int(index)))
+    shared = SharedImages()
+    return episode_to_dict(sampler.episode(int(index), shared), shared.tensor)
+
+
 def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tensor] = torch.from_numpy) -> dict[str, Any]:
     """The episode as the flat dict documented in the module docstring; arrays become tensors through
     ``tensor`` (no copy either way)."""
@@ -109,21 +164,13 @@ class EpisodeDataset(Dataset):
         return len(self.sampler)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        if get_worker_info() is None:
-            return episode_to_dict(self.sampler.episode(int(index)))
-        shared = SharedImages()
-        return episode_to_dict(self.sampler.episode(int(index), shared), shared.tensor)
+        return load_episode(self.sampler, index)
 
 
 def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack tensors that have one shape across the batch; everything else becomes a list per key.
-
-    In a worker every tensor ends up in shared memory here (stacks are built there directly, as torch's
-    default_collate does): otherwise the queue's feeder thread makes that copy, and a loader abandoned
-    mid-epoch (``break``) can end the worker while that thread is inside torch's C++ copy, which aborts
-    the worker ("terminate called without an active exception"; "DataLoader worker ... killed by
-    signal: Aborted" in the main process).
-    """
+    In a worker large stacks are built in shared memory directly (as torch's default_collate does)
+    and the batch leaves through `for_transfer`."""
     in_worker = get_worker_info() is not None
     out: dict[str, Any] = {}
     for key in batch[0]:
@@ -132,16 +179,12 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
             if len(values) == 1:
                 out[key] = values[0].unsqueeze(0)  # a batch of one: a view, no copy
             else:
-                target = _new_shared((len(values), *values[0].shape), values[0].dtype) if in_worker else None
-                out[key] = torch.stack(values, out=target)
+                shape = (len(values), *values[0].shape)
+                large = in_worker and math.prod(shape) * values[0].element_size() >= INLINE_TENSOR_BYTES
+                out[key] = torch.stack(values, out=_new_shared(shape, values[0].dtype) if large else None)
         else:
             out[key] = values
-    if in_worker:
-        for value in out.values():
-            for tensor in value if isinstance(value, list) else [value]:
-                if isinstance(tensor, torch.Tensor):
-                    tensor.share_memory_()  # a no-op for the shared ones
-    return out
+    return for_transfer(out)
 
 
 def make_loader(dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,

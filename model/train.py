@@ -49,7 +49,7 @@ from g3dlf_data.atomic import atomic_write_text
 from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler
 from g3dlf_data.errors import DatasetError, G3dlfError, InputError
 from g3dlf_data.reader import DatasetReader
-from g3dlf_data.torch_data import episode_to_dict
+from g3dlf_data.torch_data import episode_to_dict, for_transfer, load_episode
 from g3dlf_data.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
 from model.checkpoint import differences, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -198,7 +198,7 @@ class StepEpisodes(Dataset):
 
     def __getitem__(self, step: int) -> dict:
         source, indices = self.schedule.episodes(int(step), self.rank)
-        return {"step": int(step), "source": source, "episodes": [episode_to_dict(self.samplers[source].episode(i)) for i in indices]}
+        return for_transfer({"step": int(step), "source": source, "episodes": [load_episode(self.samplers[source], i) for i in indices]})
 
 
 # ---- processes ----------------------------------------------------------------------------------
