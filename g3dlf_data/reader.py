@@ -107,8 +107,20 @@ class DatasetReader:
 
     @cached_property
     def scenes_table(self) -> pa.Table:
-        paths = [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps]
-        return pa.concat_tables(pq.read_table(p) for p in sorted(paths)) if paths else pa.table({"scene_id": []})
+        """Every scene's row, from one parallel scan of the per-scene files (twice a file-by-file read)."""
+        return self._scan("scenes", [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps])
+
+    @staticmethod
+    def _scan(table: str, paths: Sequence[Path], columns: Sequence[str] | None = None) -> pa.Table:
+        """``columns`` (default: all) of many Parquet files of one table, read in parallel by pyarrow.dataset."""
+        import pyarrow.dataset as ds
+
+        schema = schemas.table_schema(table)
+        if columns is not None:
+            schema = pa.schema([schema.field(c) for c in columns])
+        if not paths:
+            return schema.empty_table()
+        return ds.dataset([str(p) for p in sorted(paths)], schema=schema, format="parquet").to_table(columns=schema.names)
 
     @cached_property
     def _scene_rows(self) -> dict[str, dict]:
@@ -148,14 +160,10 @@ class DatasetReader:
         """Small frame metadata columns (never image bytes) of many scenes in one parallel scan, each
         scene's rows by frame_index: what a sampler over thousands of scenes needs at start-up, instead
         of a footer-by-footer read per scene."""
-        import pyarrow.dataset as ds
-
         for scene_id in scene_ids:
             self.check_scene(scene_id)
         names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
-        paths = [str(p) for s in scene_ids for p in self._files.get(("frames", s), [])]
-        schema = pa.schema([schemas.table_schema("frames").field(n) for n in names])
-        table = ds.dataset(paths, schema=schema, format="parquet").to_table(columns=names) if paths else schema.empty_table()
+        table = self._scan("frames", [p for s in scene_ids for p in self._files.get(("frames", s), [])], names)
         scene = table["scene_id"].to_numpy(zero_copy_only=False)
         order = np.lexsort((table["frame_index"].to_numpy(), scene))
         table, scene = table.take(order), scene[order]
