@@ -191,9 +191,10 @@ class G3DLF(nn.Module):
 
     def _ray_labels(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float) -> torch.Tensor | None:
         """Vocab index per ray: from the data side, or with ``max_proxy_density`` the vocab index of the
-        instance point nearest to the ray's densest sample (within ``radius``; -1 for rays without features)."""
+        instance point nearest to the ray's densest sample (within ``radius``). Either way -1 (ignored)
+        for rays without features: their rendered feature is zero and says nothing (the reference's -100)."""
         if self.config.loss.ray_label_rule == "from_data":
-            return given
+            return None if given is None else torch.where(rendered.has_features, given.to(self.device).long(), -1)
         if "instance_xyz" not in supervision:
             if "vocab_embeddings" in supervision:
                 raise ValueError("loss.ray_label_rule='max_proxy_density' labels rays itself: give 'instance_xyz' (B, P, 3) and "
@@ -208,12 +209,15 @@ class G3DLF(nn.Module):
         labels = torch.where(nearest >= 0, vocab[keep][nearest.clamp(min=0)], -1).reshape(batch, rays)
         return torch.where(rendered.has_features, labels, -1)
 
-    def _object_loss(self, features: torch.Tensor, labels: torch.Tensor | None, supervision: dict[str, Any]) -> torch.Tensor | None:
-        if labels is None or "vocab_embeddings" not in supervision:
-            return None
-        loss = self.config.loss
-        return object_loss(features, labels.long(), supervision["vocab_embeddings"], loss.object_logit_scale, loss.hard_fraction,
-                           loss.hard_weight)
+    def _object_term(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float,
+                     name: str, losses: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """The rays' labels (`_ray_labels`); adds their object loss to ``losses`` as ``name`` when there is a vocabulary."""
+        labels = self._ray_labels(rendered, given, supervision, radius)
+        if labels is not None and "vocab_embeddings" in supervision:
+            loss = self.config.loss
+            losses[name] = object_loss(rendered.features, labels.long(), supervision["vocab_embeddings"], loss.object_logit_scale,
+                                       loss.hard_fraction, loss.hard_weight)
+        return labels
 
     def _distill(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return distillation_loss(predicted, target, self.config.loss.distill_logit_scale, self.config.loss.distill_cosine_weight)
@@ -224,10 +228,7 @@ class G3DLF(nn.Module):
 
     def _view_losses(self, rendered, view_token, regions, supervision) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
         losses = {}
-        labels = self._ray_labels(rendered, supervision.get("view_ray_vocab"), supervision, self.config.view.radius)
-        object_term = self._object_loss(rendered.features, labels, supervision)
-        if object_term is not None:
-            losses["view_object"] = object_term
+        labels = self._object_term(rendered, supervision.get("view_ray_vocab"), supervision, self.config.view.radius, "view_object", losses)
         if "view_clip" in supervision:
             losses["view_clip"] = self._distill(view_token, supervision["view_clip"])
         if "view_region_clip" in supervision:
@@ -253,10 +254,7 @@ class G3DLF(nn.Module):
 
     def _bev_losses(self, rendered, tokens, supervision) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
         losses = {}
-        labels = self._ray_labels(rendered, supervision.get("bev_ray_vocab"), supervision, self.config.bev.radius)
-        object_term = self._object_loss(rendered.features, labels, supervision)
-        if object_term is not None:
-            losses["bev_object"] = object_term
+        labels = self._object_term(rendered, supervision.get("bev_ray_vocab"), supervision, self.config.bev.radius, "bev_object", losses)
         if "bev_crop_clip" in supervision:
             losses["bev_clip"] = localisation_loss(tokens, supervision["bev_crop_clip"], supervision["bev_crop_cell"].long(),
                                                    self.config.loss.distill_logit_scale)

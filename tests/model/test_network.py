@@ -194,3 +194,13 @@ def test_paper_model_has_the_reference_parameter_count():
     # x 28,353,024, conv 28,901,376, aggregations 4,723,200, position embeddings 2 x 6,912, embeddings (1 + 145 + 12 + 576) x 768
     expected = 9_461_760 - 2 * 15 * 768 + 3 * 28_353_024 + 28_901_376 + 4_723_200 + 2 * 6_912 + (1 + 145 + 12 + 576) * 768
     assert sum(p.numel() for p in model.parameters()) == expected == 128_699_904  # "about 128.7 M"
+
+
+def test_rays_without_feature_points_are_left_out_of_the_object_loss(setup, clip):
+    cfg, model, context, inputs = setup
+    supervision = full_supervision(cfg, clip)
+    supervision["bev_ray_vocab"] = torch.full_like(supervision["bev_ray_vocab"], 2)  # every BEV pixel labelled, even empty ones
+    with torch.no_grad():
+        bev = model(context, bev=inputs["bev"], supervision=supervision)["bev"]
+    empty = ~bev["rendered"].has_features
+    assert empty.any() and torch.all(bev["labels"][empty] == -1) and torch.all(bev["labels"][~empty] == 2)
