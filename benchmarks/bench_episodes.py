@@ -13,6 +13,9 @@ vocabulary. Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 
   the default (colour decoded in the DCT domain down to >= 240 px: the reference trainer's own
   320x240 frames, which CLIP resizes to 336 px).
 - Memory: the peak RSS (VmHWM) of every worker process, for a 1-scene and an all-scene sampler.
+- I/O: frame rows read per frame used (frames are read by whole row groups), for this dataset's
+  scenes and for a 5,578-frame sequence (ScanNet's scene0000_00) with the same 31-frame draws, at
+  the current `FRAMES_PER_ROW_GROUP` and at 64 (this project's earlier layout).
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
 
@@ -37,6 +40,7 @@ from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler, bev_window, camer
 from g3dlf_data.query import ScenePoints  # noqa: E402
 from g3dlf_data.reader import DatasetReader  # noqa: E402
 from g3dlf_data.scene import Intrinsics  # noqa: E402
+from g3dlf_data.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
 from g3dlf_data.torch_data import make_loader  # noqa: E402
 
 
@@ -99,6 +103,16 @@ def baseline_episode(files: Path, plan, config: EpisodeConfig) -> tuple[np.ndarr
     bev = bev_window(xyz, fresh, pose[:3, 3], camera_yaw(pose), cells=config.bev_cells, cell_m=config.bev_cell_m,
                      span_m=config.bev_span_m, radius=config.bev_radius_m)
     return rays.instance, bev.instance
+
+
+def rows_read_per_row_used(frames_in_scene: int, episodes: list[np.ndarray], group_rows: int) -> float:
+    """Mean over episodes of (rows of the row groups holding the episode's frames) / (frames used)."""
+    ratios = []
+    for rows in episodes:
+        groups = np.unique(rows // group_rows)
+        read = sum(min(group_rows, frames_in_scene - g * group_rows) for g in groups.tolist())
+        ratios.append(read / len(rows))
+    return float(np.mean(ratios))
 
 
 def worker_stats() -> tuple[list[float], float]:
@@ -184,6 +198,14 @@ def main() -> None:
         *_, all_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=2), 1)
         print(f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB "
               f"(scene cache of 2: independent of dataset size; target < 1024 MB)")
+        rng = np.random.default_rng(0)
+        long_scene = 5578
+        long_draws = [np.sort(rng.choice(long_scene, 31, replace=False)) for _ in plans]
+        ours_draws = [np.array([p.target_frame, *p.context_frames]) for p in plans]  # frame index == row (every frame kept)
+        io = {rows: (rows_read_per_row_used(args.frames, ours_draws, rows), rows_read_per_row_used(long_scene, long_draws, rows))
+              for rows in (FRAMES_PER_ROW_GROUP, 64)}
+        print("frame rows read per frame used: " + "; ".join(f"{rows} frames per row group: {a:.1f} ({args.frames}-frame scenes), "
+                                                          f"{b:.1f} ({long_scene}-frame scene)" for rows, (a, b) in io.items()))
         best = max(results.values())
         print(f"best speed-up over the baseline: x{best / baseline_rate:.1f} (target >= 3). Load average at the end: "
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers cannot run in "
