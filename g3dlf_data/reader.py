@@ -189,7 +189,7 @@ class DatasetReader:
             hit = (wanted[:, None] >= part.frame_min) & (wanted[:, None] <= part.frame_max)
             groups = np.flatnonzero(hit.any(0))
             if len(groups):
-                file = pq.ParquetFile(part.path, metadata=part.metadata)
+                file = pq.ParquetFile(part.path, metadata=part.metadata, memory_map=True)
                 pieces.append(file.read_row_groups(groups.tolist(), columns=names))
         table = pa.concat_tables(pieces) if pieces else pa.table({"frame_index": pa.array([], pa.int64())})
         stored = table["frame_index"].to_numpy()
