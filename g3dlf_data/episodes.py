@@ -23,6 +23,16 @@ In: a dataset directory (shards + manifest + ``vocab.json``, see `g3dlf_data.voc
   seeded shuffle of its descriptions (the BEV text is the first view text, as in the reference), and
   its 24x24 BEV cell: its BEV mask average-pooled 7x7 -> 24x24, argmax (first cell on ties).
 
+- **A region crop** (sources in ``region_crop_sources``; the reference uses it for Structured3D):
+  one instance seen in the ray grid (seeded), the crop of the target image of
+  ``region_crop_size`` (fractions of the image: the reference's 336x448 of 1280x720) centred on the
+  2D box of the instance points the target depth sees, moved inside the image; its cell in the
+  ray grid (the view encoder's region token that must match CLIP of the crop); and for BEV visual
+  localisation the pooled BEV cell its pixels lie at: the crop's depth back-projected on a 24x24
+  grid, every occupied BEV cell scored by the summed distance to its 4 nearest crop points,
+  averaged over each pool x pool block, argmin. (The reference crops with h and w swapped, so its
+  crop can leave the image and miss the object: a bug not reproduced.)
+
 Per-source choices (`SourceSettings`, config not code; defaults in `DEFAULT_SOURCES`):
 - ScanNet: K = 30 context views drawn uniformly at random without replacement from the frames with
   valid poses (the reference's rule), after the target is drawn from the same frames.
@@ -45,8 +55,8 @@ the reference trainer's own frame size: it trains on 320x240 ScanNet frames that
 follow the decoded size. Depth is always decoded at full resolution.
 
 Determinism: episode ``i`` depends only on (seed, i): scene ``i mod n_scenes``, frames from
-``default_rng([seed, i, 0])``, text shuffles from ``default_rng([seed, i, 1])``; worker count and
-order do not matter. Degenerate data never raises: counters and flags say what happened
+``default_rng([seed, i, 0])``, text shuffles from ``default_rng([seed, i, 1])``, the region crop's
+instance from ``default_rng([seed, i, 2])``; worker count and order do not matter. Degenerate data never raises: counters and flags say what happened
 (``no_annotated_instances``, ``target_depth_empty``, ``too_few_context_frames``, ``unknown_category``).
 Reading never writes to the dataset.
 """
@@ -63,10 +73,11 @@ import numpy as np
 import pyarrow as pa
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.geometry import transform_points
+from g3dlf_data.geometry import invert_rigid, transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.query import ScenePoints
 from g3dlf_data.reader import FRAME_METADATA, DatasetReader, FrameTable
+from g3dlf_data.reprojection import depth_agrees, project
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.vocab import Vocabulary, load_vocab
 
@@ -114,6 +125,8 @@ class EpisodeConfig:
     bev_texts_per_instance: int = 1
     granularities: tuple[str, ...] = ("object_caption", "referral")
     color_min_side: int | None = REFERENCE_FRAME_MIN_SIDE
+    region_crop_sources: tuple[str, ...] = ("structured3d",)
+    region_crop_size: tuple[float, float] = (336 / 720, 448 / 1280)  # (height, width) as fractions of the image
 
     def __post_init__(self) -> None:
         problems = []
@@ -126,6 +139,8 @@ class EpisodeConfig:
             problems.append(f"bev_cells ({self.bev_cells}) must be a multiple of bev_pool ({self.bev_pool})")
         if min(self.ray_grid) < 1 or self.episodes_per_scene < 1:
             problems.append("ray_grid and episodes_per_scene must be positive")
+        if not all(0 < f <= 1 for f in self.region_crop_size):
+            problems.append(f"region_crop_size fractions must be in (0, 1], got {self.region_crop_size}")
         if min(self.view_radius_m, self.bev_cell_m, self.bev_span_m, self.bev_radius_m) <= 0:
             problems.append("radii, cell size and span must be positive")
         problems += [f"unknown granularity {g!r} (choose from {', '.join(GRANULARITIES)})" for g in self.granularities if g not in GRANULARITIES]
@@ -214,6 +229,16 @@ class InstanceLanguage:
     bev_texts: list[dict]
 
 
+@dataclass
+class RegionCrop:
+    """A crop of the target image around one visible instance (see the module docstring)."""
+
+    instance_id: int
+    box: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in the decoded target colour image
+    cell: tuple[int, int]  # (row, col) of the crop centre in the ray grid: the region token it supervises
+    bev_cell: tuple[int, int]  # (row, col) in the pooled BEV grid; (-1, -1) when the crop has no depth reading
+
+
 @dataclass(frozen=True)
 class EpisodePlan:
     """Which frames make episode ``index`` (`EpisodeSampler.plan`); `EpisodeSampler.build` reads them."""
@@ -239,6 +264,7 @@ class Episode:
     instances: list[InstanceLanguage]
     counters: dict[str, int]
     flags: list[str]
+    region: RegionCrop | None = None  # only for sources in EpisodeConfig.region_crop_sources
 
 
 # ---- geometry and labelling (pure functions, reused by the benchmark's baseline) -------------------
@@ -308,6 +334,77 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
     instance[occupied] = nearest_instance(points, top, radius)
     return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
                      instance.reshape(cells, cells), np.full((cells, cells), NO_LABEL, dtype=np.int32))
+
+
+CROP_DEPTH_SAMPLES = 24  # the crop's depth is back-projected on this grid (the reference's patch grid)
+
+
+def _camera_to_pixels(camera: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(N, 2) pixel coordinates (u, v; pixel centres at integers) of camera-frame points with z > 0."""
+    return np.stack([intrinsics.fx * camera[:, 0] / camera[:, 2] + intrinsics.cx,
+                     intrinsics.fy * camera[:, 1] / camera[:, 2] + intrinsics.cy], -1)
+
+
+def region_crop(target: View, instance_xyz: np.ndarray, instance_id: int, bev: BevWindow, *, grid: tuple[int, int] = (12, 12),
+                size: tuple[float, float] = (336 / 720, 448 / 1280)) -> RegionCrop | None:
+    """The crop of ``target`` around the visible part of an instance (world points ``instance_xyz``);
+    None when the target depth sees none of its points."""
+    col, row, z, distance, inside = project(instance_xyz, target.camera_to_world, target.depth_intrinsics)
+    measured = target.depth[row, col]
+    visible = inside & (measured > 0) & depth_agrees(distance if target.depth_kind == "range" else z, measured)
+    if not visible.any():
+        return None
+    camera = transform_points(invert_rigid(target.camera_to_world), instance_xyz[visible])
+    uv = _camera_to_pixels(camera, target.color_intrinsics)
+    centre = (uv.min(0) + uv.max(0)) / 2
+    k = target.color_intrinsics
+    width, height = max(1, round(size[1] * k.width)), max(1, round(size[0] * k.height))
+    x0 = int(np.clip(round(centre[0] + 0.5 - width / 2), 0, k.width - width))
+    y0 = int(np.clip(round(centre[1] + 0.5 - height / 2), 0, k.height - height))
+    cell_row = min(grid[0] - 1, int((y0 + height / 2) / k.height * grid[0]))
+    cell_col = min(grid[1] - 1, int((x0 + width / 2) / k.width * grid[1]))
+    box = (x0, y0, x0 + width, y0 + height)
+    return RegionCrop(int(instance_id), box, (cell_row, cell_col), localise_in_bev(crop_points(target, box), bev))
+
+
+def crop_points(target: View, box: tuple[int, int, int, int], samples: int = CROP_DEPTH_SAMPLES) -> np.ndarray:
+    """World points of the depth readings on a ``samples`` x ``samples`` grid over a colour-image box."""
+    kc, kd = target.color_intrinsics, target.depth_intrinsics
+    x0, y0, x1, y1 = box
+    u = x0 + (np.arange(samples) + 0.5) * (x1 - x0) / samples - 0.5  # colour pixel coordinates
+    v = y0 + (np.arange(samples) + 0.5) * (y1 - y0) / samples - 0.5
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([(uu - kc.cx) / kc.fx, (vv - kc.cy) / kc.fy, np.ones_like(uu)], -1).reshape(-1, 3)
+    depth_pixels = _camera_to_pixels(rays, kd)
+    col = np.clip(np.floor(depth_pixels[:, 0] + 0.5).astype(np.int64), 0, kd.width - 1)
+    row = np.clip(np.floor(depth_pixels[:, 1] + 0.5).astype(np.int64), 0, kd.height - 1)
+    reading = target.depth[row, col].astype(np.float64)
+    z = reading / np.linalg.norm(rays, axis=1) if target.depth_kind == "range" else reading
+    keep = z > 0
+    return transform_points(target.camera_to_world, rays[keep] * z[keep, None])
+
+
+def localise_in_bev(points: np.ndarray, bev: BevWindow, neighbours: int = 4) -> tuple[int, int]:
+    """The pooled BEV cell (row, col) nearest to ``points``: each occupied cell's summed distance to its
+    ``neighbours`` nearest points, averaged over its pool x pool block, argmin; (-1, -1) without points
+    or occupied cells."""
+    from scipy.spatial import cKDTree
+
+    surface = bev.surface.reshape(-1, 3)
+    occupied = np.flatnonzero(np.isfinite(surface[:, 0]))
+    if not len(points) or not len(occupied):
+        return (-1, -1)
+    k = min(neighbours, len(points))
+    distance, _ = cKDTree(points).query(surface[occupied], k=k)
+    cells = bev.instance.shape[0]
+    side = cells // bev.pool
+    rows, cols = np.divmod(occupied, cells)
+    block = (rows // bev.pool) * side + cols // bev.pool
+    total = np.bincount(block, weights=distance.reshape(len(occupied), -1).sum(1), minlength=side * side)
+    count = np.bincount(block, minlength=side * side)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.inf)
+    best = int(mean.argmin())
+    return (best // side, best % side)
 
 
 def pooled_instance_cells(instance: np.ndarray, instance_ids: np.ndarray, pool: int) -> np.ndarray:
@@ -532,6 +629,7 @@ class EpisodeSampler:
         bev.label = _lookup(bev.instance, state.label_ids, state.label_values)
         bev.pool = cfg.bev_pool
         instances = self._language(plan, state, rays, bev)
+        region = self._region(plan, source, state, target, rays, bev)
 
         has_surface = rays.depth > 0
         occupied = np.isfinite(bev.surface[..., 0])
@@ -551,6 +649,7 @@ class EpisodeSampler:
             "instances_in_view": sum(i.in_view for i in instances),
             "instances_in_bev": sum(i.in_bev for i in instances),
             "instances_without_text": sum(not (i.view_texts or i.bev_texts) for i in instances),
+            "region_crops": int(region is not None),
         }
         flags = [name for name, raised in (
             ("too_few_context_frames", counters["context_shortfall"] > 0),
@@ -558,7 +657,16 @@ class EpisodeSampler:
             ("target_depth_empty", not (target.depth > 0).any()),
             ("unknown_category", any(i.label < 0 for i in instances)),
         ) if raised]
-        return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags)
+        return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags, region)
+
+    def _region(self, plan: EpisodePlan, source: str, state: _SceneState, target: View, rays: RayGrid, bev: BevWindow) -> RegionCrop | None:
+        """The region crop of a source that has one: an instance of the ray grid drawn from ``default_rng([seed, i, 2])``."""
+        seen = np.unique(rays.instance[rays.instance >= 0])
+        if source not in self.config.region_crop_sources or not len(seen):
+            return None
+        chosen = int(np.random.default_rng([self.seed, plan.index, 2]).choice(seen))
+        xyz = state.points.xyz[state.points.indices_of(np.array([chosen]))]
+        return region_crop(target, xyz, chosen, bev, grid=self.config.ray_grid, size=self.config.region_crop_size)
 
     def _decode(self, frames: FrameTable, scene_id: str, frame_indices: list[int], payloads: dict, allocate: Allocator) -> Views:
         try:

@@ -193,6 +193,11 @@ def _target_with_rays(episode: "Episode", width: int) -> Image.Image:
             draw.ellipse(box, fill=tuple(int(c) for c in color), outline=INK)
         else:
             draw.ellipse(box, outline=(255, 255, 255), width=2)
+    if episode.region is not None:  # the region crop: white-and-ink frame, so it shows on any colour
+        x0, y0, x1, y1 = (c * scale for c in episode.region.box)
+        draw.rectangle([x0, y0, x1 - 1, y1 - 1], outline=INK, width=5)
+        draw.rectangle([x0 + 1, y0 + 1, x1 - 2, y1 - 2], outline=(255, 255, 255), width=3)
+        draw.text((x0 + 6, y0 + 4), "crop", fill=INK, font=font(13), anchor="lt", stroke_width=2, stroke_fill=(255, 255, 255))
     return image
 
 
@@ -217,6 +222,12 @@ def _bev_picture(episode: "Episode", factor: int, window: tuple[int, int, int, i
         draw.rectangle([x0, y0, x0 + side - 1, y0 + side - 1], outline=color, width=2)
         draw.text((x0 + side + 2, y0 + side / 2), str(inst.instance_id), fill=INK, font=font(13), anchor="lm",
                   stroke_width=2, stroke_fill=(255, 255, 255))
+    if episode.region is not None and episode.region.bev_cell[0] >= 0:  # where BEV localisation must find the crop
+        side = bev.pool * factor
+        x0, y0 = (episode.region.bev_cell[1] * bev.pool - c0) * factor, (episode.region.bev_cell[0] * bev.pool - r0) * factor
+        draw.rectangle([x0 - 2, y0 - 2, x0 + side + 1, y0 + side + 1], outline=INK, width=3)
+        draw.rectangle([x0, y0, x0 + side - 1, y0 + side - 1], outline=(255, 255, 255), width=1)
+        draw.text((x0 + side / 2, y0 - 3), "crop", fill=INK, font=font(12), anchor="mb", stroke_width=2, stroke_fill=(255, 255, 255))
     return image
 
 
@@ -230,6 +241,15 @@ def _zoom_window(episode: "Episode", side_px: int, margin: int = 6) -> tuple[tup
     c0 = int(np.clip((cols.min() + cols.max() + 1 - span) // 2, 0, max(0, cells - span)))
     span = min(span, cells)
     return (r0, r0 + span, c0, c0 + span), max(1, side_px // span)
+
+
+def _region_line(episode: "Episode") -> str:
+    region = episode.region
+    if region is None:
+        return "region crop: none (only sources in EpisodeConfig.region_crop_sources with an instance in view get one)"
+    category = next((i.category for i in episode.instances if i.instance_id == region.instance_id), "?")
+    bev = f"BEV cell {region.bev_cell}" if region.bev_cell[0] >= 0 else "no BEV cell (no depth in the crop)"
+    return f"region crop: instance {region.instance_id} ({category}), box {region.box}, region token {region.cell}, {bev}"
 
 
 def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int = 420, bev_factor: int = 3) -> Path:
@@ -276,6 +296,7 @@ def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int =
         f"{counters['rays_unknown_category']} unknown category;  BEV: {counters['bev_cells_occupied']} cells occupied, "
         f"{counters['bev_cells_annotated']} annotated, {counters['bev_unknown_category']} unknown category",
         "flags: " + (", ".join(episode.flags) or "none"),
+        _region_line(episode),
     ]
     width = top.width
     bottom = side_by_side([text_panel(legend, width // 3, title="instances (colour = id in every panel)"),

@@ -58,7 +58,8 @@ class FrameScore:
         return self.agreeing / self.counted if self.counted else float("nan")
 
 
-def _within_tolerance(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
+def depth_agrees(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Whether a predicted depth matches a reading (the tolerance every visibility test here uses)."""
     return np.abs(predicted - measured) <= np.maximum(DEPTH_TOLERANCE_M, DEPTH_TOLERANCE_RELATIVE * measured)
 
 
@@ -142,15 +143,15 @@ def frame_agreement(xyz: np.ndarray, instance_id: np.ndarray, camera_to_world: n
     keep = visible_points(col, row, predicted, intrinsics, cell)
     pixel = row[keep] * intrinsics.width + col[keep]
     measured = depth_m.reshape(-1)[pixel]
-    depth_agrees = (measured > 0) & _within_tolerance(predicted[keep], measured)
+    depth_ok = (measured > 0) & depth_agrees(predicted[keep], measured)
     if instance_image is None:
         counted = measured > 0
-        return FrameScore(frame_index, measure, int(counted.sum()), int((depth_agrees & counted).sum()))
+        return FrameScore(frame_index, measure, int(counted.sum()), int((depth_ok & counted).sum()))
     seen = instance_image.reshape(-1)[pixel].astype(np.int64)
     seen[seen == INSTANCE_IMAGE_BACKGROUND] = UNANNOTATED
     mine = ids[keep]
     counted = (seen != UNANNOTATED) | (mine != UNANNOTATED)
-    agrees = counted & (seen == mine) & depth_agrees
+    agrees = counted & (seen == mine) & depth_ok
     return FrameScore(frame_index, measure, int(counted.sum()), int(agrees.sum()))
 
 

@@ -19,7 +19,8 @@ ray_surface (R,C,3) ray_instance (R,C) ray_label (R,C)``; ``bev_center (3,) bev_
 (B,B,3) bev_instance (B,B) bev_label (B,B)``; ``instance_id instance_label (M,) instance_in_view
 instance_in_bev (M,) bool instance_bev_cell (M,2)``, ``view_texts bev_texts`` (M lists of str) and
 ``instance_category`` (M str), ``instance_texts`` (M lists of {"text", "granularity", "source",
-"description_id"} dicts: the view texts, else the BEV texts).
+"description_id"} dicts: the view texts, else the BEV texts); ``region_instance region_box (4,)
+x0 y0 x1 y1 region_cell (2,) region_bev_cell (2,)`` int64, all -1 without a region crop.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
-from g3dlf_data.episodes import Episode, EpisodeConfig, EpisodeSampler
+from g3dlf_data.episodes import Episode, EpisodeConfig, EpisodeSampler, RegionCrop
 from g3dlf_data.scene import Intrinsics
 
 
@@ -150,7 +151,16 @@ def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tenso
         "view_texts": [[t["text"] for t in i.view_texts] for i in inst],
         "bev_texts": [[t["text"] for t in i.bev_texts] for i in inst],
         "instance_texts": [i.view_texts or i.bev_texts for i in inst],
+        **_region_to_dict(episode.region),
     }
+
+
+def _region_to_dict(region: RegionCrop | None) -> dict[str, torch.Tensor]:
+    if region is None:
+        return {"region_instance": torch.tensor(-1), "region_box": torch.full((4,), -1), "region_cell": torch.full((2,), -1),
+                "region_bev_cell": torch.full((2,), -1)}
+    return {"region_instance": torch.tensor(region.instance_id), "region_box": torch.tensor(region.box),
+            "region_cell": torch.tensor(region.cell), "region_bev_cell": torch.tensor(region.bev_cell)}
 
 
 class EpisodeDataset(Dataset):

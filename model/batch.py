@@ -16,7 +16,10 @@ dicts documented in `model.network`, padded over the batch:
 - supervision: per-ray vocabulary labels of the episode (view and BEV), the target's CLIP image
   feature (view and panorama distillation), end-of-text features of every view text of the
   instances seen (panorama-text), token features of the first instance's first text (panorama
-  long text), and per BEV instance its first text (BEV-text and long text).
+  long text), per BEV instance its first text (BEV-text and long text), and for episodes with a
+  region crop (`g3dlf_data.episodes.RegionCrop`; Structured3D by default) the CLIP image feature of
+  the crop with its region-token index (view region distillation) and pooled BEV cell (BEV visual
+  localisation); -1 where an episode has none.
 
 Every supervision key is always present (with validity masks), so every loss term is computed on
 every step and distributed training sees every parameter used.
@@ -37,9 +40,9 @@ from model.feature_cache import FeatureCache
 from model.network import panorama_inputs, view_inputs
 
 TASK_TERMS = {  # the loss terms each task of `G3DLF.forward` computes from this adapter's supervision
-    "view": ("view_object", "view_clip"),
+    "view": ("view_object", "view_clip", "view_region_clip"),
     "panorama": ("pano_clip", "pano_text", "pano_long_text"),
-    "bev": ("bev_object", "bev_text", "bev_long_text"),
+    "bev": ("bev_object", "bev_clip", "bev_text", "bev_long_text"),
 }
 LOSS_TERMS = tuple(term for terms in TASK_TERMS.values() for term in terms)
 VOCAB_PROMPT = "The {}"  # the reference's category prompt (ObjectNav, commented-out pretraining code)
@@ -124,14 +127,14 @@ class FrameFeatures:
                 out[request] = ImageFeatures(found.patches.to(device, torch.float32), found.image.to(device, torch.float32))
                 self.cached_frames += len(indices)
         if missing:
-            encoded = self._encode([image for request in missing for image in colors[request]])
+            encoded = self.encode([image for request in missing for image in colors[request]])
             counts = [len(colors[request]) for request in missing]
             for request, patches, image in zip(missing, encoded.patches.split(counts), encoded.image.split(counts)):
                 out[request] = ImageFeatures(patches, image)
             self.encoded_frames += sum(counts)
         return out
 
-    def _encode(self, images: list[torch.Tensor]) -> ImageFeatures:
+    def encode(self, images: list[torch.Tensor]) -> ImageFeatures:
         """Encode (H, W, 3) images, grouped by size into chunked CLIP forwards; rows in input order."""
         grid, dim = self.clip.patch_grid, self.clip.embed_dim
         patches = torch.empty(len(images), grid, grid, dim, device=self.clip.device)
@@ -213,6 +216,7 @@ class BatchBuilder:
             "bev_instance": torch.stack([e["bev_instance"].reshape(-1) for e in episodes]).long(),
             "view_clip": target_clip,
             "pano_clip": target_clip,
+            **self._regions(episodes),
             **self._language(episodes),
         }
         return NetworkBatch(context, view_inputs(target_pose, target_camera, self.config),
@@ -243,6 +247,28 @@ class BatchBuilder:
             out["image_intrinsics"][b, :count] = _cameras(episode["context_color_K"], _sizes(color))
             for k, d in enumerate(depth):
                 out["depth"][b, k, :d.shape[0], :d.shape[1]] = d
+        return out
+
+    def _regions(self, episodes: Sequence[dict]) -> dict[str, torch.Tensor]:
+        """CLIP features of the episodes' region crops, their region-token index and pooled BEV cell (-1: none)."""
+        batch, dim, device = len(episodes), self.clip.embed_dim, self.clip.device
+        grid, side = self.config.view.grid, self.config.bev.grid // self.config.bev.conv_kernel
+        out = {"view_region_clip": torch.zeros(batch, dim, device=device), "bev_crop_clip": torch.zeros(batch, dim, device=device),
+               "view_region_index": torch.full((batch,), -1, dtype=torch.long), "bev_crop_cell": torch.full((batch,), -1, dtype=torch.long)}
+        with_crop = [b for b, e in enumerate(episodes) if int(e["region_instance"]) >= 0]
+        if not with_crop or not {"view", "bev"} & set(self.tasks):
+            return out
+        crops = []
+        for b in with_crop:
+            x0, y0, x1, y1 = episodes[b]["region_box"].tolist()
+            crops.append(episodes[b]["target_color"][y0:y1, x0:x1])
+            row, col = episodes[b]["region_cell"].tolist()
+            out["view_region_index"][b] = row * grid + col
+            row, col = episodes[b]["region_bev_cell"].tolist()
+            out["bev_crop_cell"][b] = row * side + col if row >= 0 else -1
+        features = self.features.encode(crops).image
+        out["view_region_clip"][with_crop] = features
+        out["bev_crop_clip"][with_crop] = features
         return out
 
     def _language(self, episodes: Sequence[dict]) -> dict[str, torch.Tensor]:

@@ -22,7 +22,7 @@ import pytest
 
 from g3dlf_data.catalog import build_catalog
 from g3dlf_data.episodes import (EpisodeConfig, EpisodePlan, EpisodeSampler, SourceSettings, bev_window, camera_yaw,
-                                 highest_per_cell, pooled_instance_cells)
+                                 highest_per_cell, localise_in_bev, pooled_instance_cells, region_crop)
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.query import ScenePoints
 from g3dlf_data.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
@@ -196,6 +196,48 @@ def test_only_the_episode_frames_are_read(rooms, monkeypatch):
     monkeypatch.setattr(sampler.reader, "frames", lambda scene: pytest.fail("an episode read the metadata of every frame"))
     ep = sampler.episode(0)
     assert calls == [(ep.scene_id, [ep.target.frame_index, *[v.frame_index for v in ep.context]])]
+
+
+# ---- the region crop -----------------------------------------------------------------------------
+CHAIR = grid_box((0.5, 1.0, 0), (1.0, 1.5, 0.5))
+CHAIR_BLOCKS = {(9, 12), (9, 13), (10, 12), (10, 13)}  # pooled 7x7 blocks over BEV rows 69-74, columns 89-94 (frame 0)
+
+
+def test_region_crop_is_centred_on_the_visible_part_of_the_instance(rooms):
+    ep = EpisodeSampler(rooms, EpisodeConfig(color_min_side=None)).build(plan(0))
+    crop = region_crop(ep.target, CHAIR, 3, ep.bev)
+    # the chair's front face y = 1 is seen at u 51.5..63.5 (cut by the image edge), v 26..44; the crop is
+    # round(448/1280 * 64) x round(336/720 * 48) = 22 x 22, moved left to fit the image
+    x0, y0, x1, y1 = crop.box
+    assert (x0, x1) == (42, 64) and y1 - y0 == 22 and y0 in (24, 25)
+    assert crop.cell == (int((y0 + 11) / 48 * 12), int(53 / 64 * 12))
+    assert crop.instance_id == 3 and crop.bev_cell in CHAIR_BLOCKS | {(11, 12), (11, 13)}  # the face and wall behind it
+
+
+def test_region_crop_needs_a_visible_point(rooms):
+    ep = EpisodeSampler(rooms).build(plan(0))
+    behind = grid_box((0.5, -1.5, 0), (1.0, -1.0, 0.5))  # behind the camera
+    assert region_crop(ep.target, behind, 3, ep.bev) is None
+
+
+def test_bev_localisation_picks_the_block_nearest_to_the_points(rooms):
+    ep = EpisodeSampler(rooms).build(plan(0))
+    assert localise_in_bev(CHAIR, ep.bev) in CHAIR_BLOCKS
+    plant = grid_box((-1.0, 1.4, 0), (-0.6, 1.6, 0.4))  # forward 1.4..1.6 -> rows 68..70; left 0.6..1.0 -> columns 74..78
+    assert localise_in_bev(plant, ep.bev) in {(9, 10), (9, 11), (10, 10), (10, 11)}
+    assert localise_in_bev(np.empty((0, 3)), ep.bev) == (-1, -1)
+
+
+def test_sampler_gives_region_crops_to_the_configured_sources_only(rooms):
+    assert EpisodeSampler(rooms).build(plan(0)).region is None  # default: Structured3D only
+    config = EpisodeConfig(region_crop_sources=("scannet",), color_min_side=None)
+    ep = EpisodeSampler(rooms, config).build(plan(0))
+    assert ep.region is not None and ep.region.instance_id in set(np.unique(ep.rays.instance[ep.rays.instance >= 0]))
+    assert ep.counters["region_crops"] == 1
+    again = EpisodeSampler(rooms, config).build(plan(0))
+    assert again.region == ep.region  # seeded
+    empty = EpisodeSampler(rooms, replace(config, region_crop_sources=("hm3d",)), scene_ids=["hm3d_empty"]).episode(0)
+    assert empty.region is None and empty.counters["region_crops"] == 0  # nothing annotated in view
 
 
 # ---- the BEV window ------------------------------------------------------------------------------

@@ -91,3 +91,20 @@ def test_scene_bev_highlights_matches(tmp_path):
 def test_scene_bev_of_an_empty_scene_still_draws(tmp_path):
     path = draw_scene_bev(np.zeros((0, 3)), np.zeros(0, np.int32), {}, {4}, tmp_path / "empty.png", title="nothing")
     assert Image.open(path).size[0] > 300
+
+
+def test_episode_picture_frames_the_region_crop(tmp_path):
+    from dataclasses import replace
+
+    from g3dlf_data.episodes import EpisodeConfig
+    from g3dlf_data.pictures import _region_line
+
+    dataset = write_room_dataset(tmp_path / "dataset")
+    plan = EpisodePlan(0, "room0", 0, (40, 50), 30)
+    plain = EpisodeSampler(dataset).build(plan)
+    cropped = EpisodeSampler(dataset, replace(EpisodeConfig(), region_crop_sources=("scannet",))).build(plan)
+    assert "region crop: none" in _region_line(plain)
+    assert _region_line(cropped).startswith(f"region crop: instance {cropped.region.instance_id} (")
+    a = np.asarray(Image.open(render_episode(plain, tmp_path / "a.png")).convert("RGB"))
+    b = np.asarray(Image.open(render_episode(cropped, tmp_path / "b.png")).convert("RGB"))
+    assert a.shape == b.shape and (a != b).any(axis=-1).sum() > 500  # the frames on the view and the BEV
