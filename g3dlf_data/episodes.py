@@ -4,8 +4,9 @@ In: a dataset directory (shards + manifest + ``vocab.json``, see `g3dlf_data.voc
 `EpisodeConfig` and a seed. Out: `Episode` objects. Each is one scene:
 
 - **Context views** (the feature field's input): K views with valid poses, decoded late (only this
-  episode's frames are read, through `DatasetReader.read_frames`): RGB uint8 and depth in metres,
-  with poses (OpenCV camera_to_world) and the intrinsics of the decoded images.
+  episode's frames are read, through `DatasetReader.read_frame_table`): RGB uint8 and depth as
+  stored (uint16 units; ``depth_m`` gives float32 metres: half the bytes to move, no conversion
+  of pixels nobody reads), with poses (OpenCV camera_to_world) and the intrinsics of the decoded images.
 - **One novel target view**, never among the context views: its RGB (the CLIP distillation target)
   and depth, and a 12x12 **ray grid**: rays through the centres of a 12x12 subdivision of the depth
   image (directions from the depth intrinsics); the depth of the pixel holding a cell centre gives
@@ -156,9 +157,15 @@ class View:
     camera_to_world: np.ndarray  # (4, 4) float64, OpenCV camera -> world
     color: np.ndarray  # (H, W, 3) uint8 RGB, at the decoded size
     color_intrinsics: Intrinsics  # of the decoded colour image
-    depth: np.ndarray  # (h, w) float32 metres, 0 = no reading
+    depth_units: np.ndarray  # (h, w) uint16 as stored, 0 = no reading; metres = depth_units / depth_scale
+    depth_scale: float  # stored units per metre
     depth_intrinsics: Intrinsics
     depth_kind: str  # "z" (along the optical axis) or "range" (along the ray)
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """(h, w) float32 metres."""
+        return self.depth_units / np.float32(self.depth_scale)
 
 
 @dataclass
@@ -169,7 +176,8 @@ class Views:
     camera_to_world: np.ndarray  # (K, 4, 4) float64
     color: np.ndarray  # (K, H, W, 3) uint8 RGB, at the decoded size
     color_intrinsics: list[Intrinsics]  # of the decoded colour images
-    depth: np.ndarray  # (K, h, w) float32 metres, 0 = no reading
+    depth_units: np.ndarray  # (K, h, w) uint16 as stored, 0 = no reading
+    depth_scale: np.ndarray  # (K,) float32 stored units per metre
     depth_intrinsics: list[Intrinsics]
     depth_kind: list[str]
 
@@ -177,8 +185,12 @@ class Views:
         return len(self.frame_index)
 
     def __getitem__(self, k: int) -> View:
-        return View(int(self.frame_index[k]), self.camera_to_world[k], self.color[k], self.color_intrinsics[k], self.depth[k],
-                    self.depth_intrinsics[k], self.depth_kind[k])
+        return View(int(self.frame_index[k]), self.camera_to_world[k], self.color[k], self.color_intrinsics[k], self.depth_units[k],
+                    float(self.depth_scale[k]), self.depth_intrinsics[k], self.depth_kind[k])
+
+    def depth_m(self) -> np.ndarray:
+        """(K, h, w) float32 metres."""
+        return self.depth_units / self.depth_scale[:, None, None]
 
 
 @dataclass
@@ -293,9 +305,10 @@ def highest_per_cell(cell: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.nd
     return sorted_cells[first], order[first]
 
 
-def ray_grid(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray, points: ScenePoints, *,
-             shape: tuple[int, int] = (12, 12), radius: float = 0.5, depth_kind: str = "z") -> RayGrid:
-    """Rays through the cell centres of a ``shape`` subdivision of the depth image, with GT surface and instance."""
+def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray, points: ScenePoints, *,
+             shape: tuple[int, int] = (12, 12), radius: float = 0.5, depth_kind: str = "z", depth_scale: float = 1.0) -> RayGrid:
+    """Rays through the cell centres of a ``shape`` subdivision of the depth image (metres = ``depth`` /
+    ``depth_scale``), with GT surface and instance."""
     rows, cols = shape
     u = (np.arange(cols) + 0.5) * intrinsics.width / cols - 0.5
     v = (np.arange(rows) + 0.5) * intrinsics.height / rows - 0.5
@@ -303,7 +316,7 @@ def ray_grid(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.nd
     camera_rays = np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)
     col = np.clip(np.floor(uu + 0.5).astype(np.int64), 0, intrinsics.width - 1)
     row = np.clip(np.floor(vv + 0.5).astype(np.int64), 0, intrinsics.height - 1)
-    reading = depth_m[row, col].astype(np.float64)
+    reading = (depth[row, col] / np.float32(depth_scale)).astype(np.float64)  # float32 metres, as a whole-image conversion gives
     z_depth = reading / np.linalg.norm(camera_rays, axis=-1) if depth_kind == "range" else reading
     has_surface = z_depth > 0
     rotation = camera_to_world[:3, :3]
@@ -350,7 +363,7 @@ def region_crop(target: View, instance_xyz: np.ndarray, instance_id: int, bev: B
     """The crop of ``target`` around the visible part of an instance (world points ``instance_xyz``);
     None when the target depth sees none of its points."""
     col, row, z, distance, inside = project(instance_xyz, target.camera_to_world, target.depth_intrinsics)
-    measured = target.depth[row, col]
+    measured = target.depth_units[row, col] / np.float32(target.depth_scale)
     visible = inside & (measured > 0) & depth_agrees(distance if target.depth_kind == "range" else z, measured)
     if not visible.any():
         return None
@@ -378,7 +391,7 @@ def crop_points(target: View, box: tuple[int, int, int, int], samples: int = CRO
     depth_pixels = _camera_to_pixels(rays, kd)
     col = np.clip(np.floor(depth_pixels[:, 0] + 0.5).astype(np.int64), 0, kd.width - 1)
     row = np.clip(np.floor(depth_pixels[:, 1] + 0.5).astype(np.int64), 0, kd.height - 1)
-    reading = target.depth[row, col].astype(np.float64)
+    reading = (target.depth_units[row, col] / np.float32(target.depth_scale)).astype(np.float64)
     z = reading / np.linalg.norm(rays, axis=1) if target.depth_kind == "range" else reading
     keep = z > 0
     return transform_points(target.camera_to_world, rays[keep] * z[keep, None])
@@ -435,7 +448,7 @@ def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, 
 def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dict[int, dict], color_min_side: int | None,
                  allocate: Allocator = np.empty) -> Views:
     """Decode frames of one image size straight into stacked arrays from ``allocate`` (no per-view copies):
-    colour (reduced in the DCT domain when ``color_min_side`` allows) and depth in metres."""
+    colour (reduced in the DCT domain when ``color_min_side`` allows) and depth as stored (uint16)."""
     import cv2
 
     rows = [frames.row(i) for i in frame_indices]
@@ -445,7 +458,7 @@ def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dic
     first = color_k[0]
     reduction = next((r for r in JPEG_REDUCTIONS if color_min_side and min(first.width, first.height) // r >= color_min_side), 1)
     flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
-    depth = allocate((len(rows), depth_k[0].height, depth_k[0].width), np.float32)
+    depth = allocate((len(rows), depth_k[0].height, depth_k[0].width), np.uint16)
     color = None
     for k, (index, row) in enumerate(zip(frame_indices, rows)):
         bgr = cv2.imdecode(np.frombuffer(payloads[index]["color"], np.uint8), flag)
@@ -458,11 +471,12 @@ def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dic
                                f"unlike the episode's other views")
         cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=color[k])  # in place; far faster than a ::-1 copy
         raw = decode_depth(payloads[index]["depth"], table["depth_encoding"][row].as_py(), depth_k[k].width, depth_k[k].height)
-        np.divide(raw, np.float32(table["depth_scale"][row].as_py()), out=depth[k])
+        depth[k] = raw
     sx, sy = color.shape[2] / first.width, color.shape[1] / first.height
     decoded = [Intrinsics(color.shape[2], color.shape[1], k.fx * sx, k.fy * sy, (k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5, k.model)
                for k in color_k]
-    return Views(np.asarray(frame_indices, dtype=np.int64), frames.camera_to_world[rows], color, decoded, depth, depth_k,
+    scale = table["depth_scale"].to_numpy()[rows].astype(np.float32)
+    return Views(np.asarray(frame_indices, dtype=np.int64), frames.camera_to_world[rows], color, decoded, depth, scale, depth_k,
                  [table["depth_kind"][r].as_py() for r in rows])
 
 
@@ -621,8 +635,8 @@ class EpisodeSampler:
         target = self._decode(frames, scene_id, [plan.target_frame], payloads, allocate)[0]
         context = self._decode(frames, scene_id, list(plan.context_frames), payloads, allocate)
 
-        rays = ray_grid(target.depth, target.depth_intrinsics, target.camera_to_world, state.points,
-                        shape=cfg.ray_grid, radius=cfg.view_radius_m, depth_kind=target.depth_kind)
+        rays = ray_grid(target.depth_units, target.depth_intrinsics, target.camera_to_world, state.points, shape=cfg.ray_grid,
+                        radius=cfg.view_radius_m, depth_kind=target.depth_kind, depth_scale=target.depth_scale)
         rays.label = _lookup(rays.instance, state.label_ids, state.label_values)
         bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world),
                          cells=cfg.bev_cells, cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m)
@@ -654,7 +668,7 @@ class EpisodeSampler:
         flags = [name for name, raised in (
             ("too_few_context_frames", counters["context_shortfall"] > 0),
             ("no_annotated_instances", counters["annotated_points"] == 0),
-            ("target_depth_empty", not (target.depth > 0).any()),
+            ("target_depth_empty", not target.depth_units.any()),
             ("unknown_category", any(i.label < 0 for i in instances)),
         ) if raised]
         return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags, region)

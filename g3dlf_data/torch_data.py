@@ -12,9 +12,9 @@ tensors by value (see `_InlineTensor`); the trainer's loader uses the same two f
 Keys (K context views, R x C rays, B x B BEV cells, M instances):
 ``index seed scene_id source split flags counters`` (Python);
 ``context_frame_index (K,) context_camera_to_world (K,4,4) context_color (K,H,W,3) uint8
-context_color_K (K,3,3) context_depth (K,h,w) float32 m context_depth_K (K,3,3)``;
-``target_frame_index target_camera_to_world (4,4) target_color (H,W,3) target_color_K target_depth
-target_depth_K``; ``ray_origin (3,) ray_pixels (R,C,2) ray_directions (R,C,3) ray_depth (R,C)
+context_color_K (K,3,3) context_depth_units (K,h,w) uint16 context_depth_scale (K,) float32 (units per
+metre) context_depth_K (K,3,3)``; ``target_frame_index target_camera_to_world (4,4) target_color (H,W,3)
+target_color_K target_depth_units (h,w) target_depth_scale target_depth_K``; ``ray_origin (3,) ray_pixels (R,C,2) ray_directions (R,C,3) ray_depth (R,C)
 ray_surface (R,C,3) ray_instance (R,C) ray_label (R,C)``; ``bev_center (3,) bev_yaw bev_surface
 (B,B,3) bev_instance (B,B) bev_label (B,B)``; ``instance_id instance_label (M,) instance_in_view
 instance_in_bev (M,) bool instance_bev_cell (M,2)``, ``view_texts bev_texts`` (M lists of str) and
@@ -131,11 +131,12 @@ def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tenso
         "split": episode.split, "flags": list(episode.flags), "counters": dict(episode.counters),
         "context_frame_index": torch.from_numpy(ctx.frame_index), "context_camera_to_world": torch.from_numpy(ctx.camera_to_world),
         "context_color": tensor(ctx.color), "context_color_K": torch.stack([_k(k) for k in ctx.color_intrinsics]),
-        "context_depth": tensor(ctx.depth), "context_depth_K": torch.stack([_k(k) for k in ctx.depth_intrinsics]),
+        "context_depth_units": tensor(ctx.depth_units), "context_depth_scale": torch.from_numpy(ctx.depth_scale),
+        "context_depth_K": torch.stack([_k(k) for k in ctx.depth_intrinsics]),
         "target_frame_index": tgt.frame_index,
         "target_camera_to_world": torch.from_numpy(tgt.camera_to_world),
         "target_color": tensor(tgt.color), "target_color_K": _k(tgt.color_intrinsics),
-        "target_depth": tensor(tgt.depth), "target_depth_K": _k(tgt.depth_intrinsics),
+        "target_depth_units": tensor(tgt.depth_units), "target_depth_scale": tgt.depth_scale, "target_depth_K": _k(tgt.depth_intrinsics),
         "ray_origin": torch.from_numpy(rays.origin), "ray_pixels": torch.from_numpy(rays.pixels),
         "ray_directions": torch.from_numpy(rays.directions), "ray_depth": torch.from_numpy(rays.depth),
         "ray_surface": torch.from_numpy(rays.surface), "ray_instance": torch.from_numpy(rays.instance),

@@ -205,7 +205,7 @@ class BatchBuilder:
             [[e["target_color"], *_per_frame(e["context_color"])] for e in episodes])
         context = self._context(episodes, [f.patches[1:] for f in features])
         target_pose = torch.stack([e["target_camera_to_world"] for e in episodes]).float()
-        target_camera = _cameras(torch.stack([e["target_depth_K"] for e in episodes]), _sizes([e["target_depth"] for e in episodes]))
+        target_camera = _cameras(torch.stack([e["target_depth_K"] for e in episodes]), _sizes([e["target_depth_units"] for e in episodes]))
         target_clip = torch.stack([f.image[0] for f in features])
         bev_center = torch.stack([e["bev_center"] for e in episodes]).float()
         bev = {"center": bev_center[:, :2], "yaw": torch.tensor([float(e["bev_yaw"]) for e in episodes]), "top": bev_center[:, 2]}
@@ -223,7 +223,7 @@ class BatchBuilder:
                             panorama_inputs(target_pose, target_camera, forward_index, self.config), bev, supervision)
 
     def _context(self, episodes: Sequence[dict], patches: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-        depths = [_per_frame(e["context_depth"]) for e in episodes]
+        depths = [_per_frame(e["context_depth_units"]) for e in episodes]
         colors = [_per_frame(e["context_color"]) for e in episodes]
         frames = max(len(d) for d in depths)
         height = max(d.shape[0] for ds in depths for d in ds)
@@ -245,8 +245,9 @@ class BatchBuilder:
             padded = torch.tensor([[width, height]] * count)  # holes beyond each depth map
             out["depth_intrinsics"][b, :count] = _cameras(episode["context_depth_K"], padded)
             out["image_intrinsics"][b, :count] = _cameras(episode["context_color_K"], _sizes(color))
+            scale = episode["context_depth_scale"].reshape(-1)
             for k, d in enumerate(depth):
-                out["depth"][b, k, :d.shape[0], :d.shape[1]] = d
+                out["depth"][b, k, :d.shape[0], :d.shape[1]] = d.to(torch.float32) / scale[k]  # metres
         return out
 
     def _regions(self, episodes: Sequence[dict]) -> dict[str, torch.Tensor]:

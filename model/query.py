@@ -112,7 +112,7 @@ def build_scene_field(model: "G3DLF", views: Views) -> FeatureField:
     """The feature field of one scene from decoded context views (CLIP patch features lifted with depth)."""
     context = {
         "images": torch.from_numpy(views.color).permute(0, 3, 1, 2).unsqueeze(0),
-        "depth": torch.from_numpy(views.depth).unsqueeze(0),
+        "depth": torch.from_numpy(views.depth_m()).unsqueeze(0),
         "camera_to_world": torch.from_numpy(views.camera_to_world).float().unsqueeze(0),
         "depth_intrinsics": torch.tensor([[_camera_vector(k) for k in views.depth_intrinsics]]),
         "image_intrinsics": torch.tensor([[_camera_vector(k) for k in views.color_intrinsics]]),

@@ -170,11 +170,14 @@ def test_ray_grid_surface_points_and_instances_match_the_geometry(rooms):
     assert c["rays"] == 144 and c["rays_with_surface"] == int(hit.sum()) and c["rays_annotated"] == int((rays.instance >= 0).sum())
 
 
-def test_target_and_context_views_are_decoded_in_metres_and_rgb(rooms):
+def test_target_and_context_views_are_decoded_as_stored_depth_and_rgb(rooms):
     ep = EpisodeSampler(rooms, EpisodeConfig(color_min_side=None)).build(plan(0))
     assert ep.target.frame_index == 0 and [v.frame_index for v in ep.context] == [40, 50]
     assert np.array_equal(ep.target.color, colour_image(0)) and ep.target.color.dtype == np.uint8
-    assert ep.target.depth.dtype == np.float32 and np.allclose(ep.target.depth, depth_looking_plus_y() / 1000.0)
+    assert ep.target.depth_units.dtype == np.uint16 and np.array_equal(ep.target.depth_units, depth_looking_plus_y())
+    assert ep.target.depth_scale == 1000.0 and ep.target.depth_m.dtype == np.float32
+    assert np.array_equal(ep.target.depth_m, depth_looking_plus_y().astype(np.float32) / 1000.0)
+    assert np.array_equal(ep.context.depth_m()[1], ep.context[1].depth_m)
     assert np.allclose(ep.context[0].camera_to_world, pose_looking("+y", (0.1, 0.0, 0.52)))
     assert ep.context[1].color[0, 0].tolist() == [200, 50, 0] and ep.target.color_intrinsics == K
 
@@ -185,7 +188,7 @@ def test_colour_is_decoded_reduced_when_allowed_and_intrinsics_follow(rooms):
     k = ep.target.color_intrinsics
     assert (k.width, k.height, k.fx, k.fy, k.cx, k.cy) == (32, 24, 20.0, 20.0, 15.5, 11.5)
     assert ep.target.color[12, 4].tolist() == [200, 0, 0] and ep.target.color[12, 28].tolist() == [0, 0, 200]
-    assert ep.target.depth.shape == (48, 64)  # depth stays full size
+    assert ep.target.depth_units.shape == (48, 64)  # depth stays full size
 
 
 def test_only_the_episode_frames_are_read(rooms, monkeypatch):

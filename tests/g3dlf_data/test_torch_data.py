@@ -26,7 +26,8 @@ def test_item_holds_the_episode_as_tensors(rooms):
     assert item["scene_id"] == episode.scene_id and item["target_frame_index"] == episode.target.frame_index
     assert item["context_frame_index"].tolist() == [v.frame_index for v in episode.context]
     assert item["context_color"].shape == (2, 48, 64, 3) and item["context_color"].dtype == torch.uint8
-    assert item["context_depth"].dtype == torch.float32 and item["context_depth_K"].shape == (2, 3, 3)
+    assert item["context_depth_units"].dtype == torch.uint16 and item["context_depth_K"].shape == (2, 3, 3)
+    assert item["context_depth_scale"].tolist() == [1000.0, 1000.0] and item["target_depth_scale"] == 1000.0
     assert torch.equal(item["ray_instance"], torch.from_numpy(episode.rays.instance)) and item["ray_instance"].dtype == torch.int32
     assert item["ray_surface"].shape == (12, 12, 3) and item["bev_instance"].shape == (168, 168)
     assert torch.equal(item["bev_label"], torch.from_numpy(episode.bev.label))
@@ -59,7 +60,7 @@ def test_spawn_workers_yield_the_same_episodes_as_the_main_process(rooms):
     assert len(serial) == len(parallel) == 6
     for a, b in zip(serial, parallel):
         assert a["scene_id"] == b["scene_id"] and a["target_frame_index"] == b["target_frame_index"]
-        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "target_color", "context_depth"):
+        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "target_color", "context_depth_units"):
             assert torch.equal(a[key], b[key]), key
         assert np.allclose(a["ray_surface"].numpy(), b["ray_surface"].numpy(), equal_nan=True)
         assert a["view_texts"] == b["view_texts"]
