@@ -192,14 +192,11 @@ class DatasetReader:
                 file = pq.ParquetFile(part.path, metadata=part.metadata, memory_map=True)
                 pieces.append(file.read_row_groups(groups.tolist(), columns=names))
         table = pa.concat_tables(pieces) if pieces else pa.table({"frame_index": pa.array([], pa.int64())})
-        stored = table["frame_index"].to_numpy()
-        order = np.argsort(stored, kind="stable")
-        position = np.searchsorted(stored, wanted, sorter=order)
-        rows = order[np.clip(position, 0, max(len(stored) - 1, 0))] if len(stored) else np.zeros(len(wanted), np.int64)
-        missing = wanted[(position >= len(stored)) | (stored[rows] != wanted)] if len(stored) else wanted
-        if len(missing):
-            raise DatasetError(f"{self.dataset_dir}: scene {scene_id} has no frame(s) {sorted(set(missing.tolist()))[:10]}")
-        return table.take(rows)
+        row_of = {index: row for row, index in enumerate(table["frame_index"].to_pylist())}
+        missing = sorted(set(wanted.tolist()) - set(row_of))
+        if missing:
+            raise DatasetError(f"{self.dataset_dir}: scene {scene_id} has no frame(s) {missing[:10]}")
+        return table.take([row_of[index] for index in wanted.tolist()])
 
     def _frame_parts(self, scene_id: str) -> list[_FramePart]:
         """The scene's frames part files with their parsed footers and per-row-group frame ranges (kept
