@@ -101,7 +101,7 @@ def baseline_episode(files: Path, plan, config: EpisodeConfig) -> tuple[np.ndarr
     intrinsics = Intrinsics(depth.shape[1], depth.shape[0], kd[0, 0], kd[1, 1], kd[0, 2], kd[1, 2])
     rays = ray_grid(depth, intrinsics, pose, fresh, shape=config.ray_grid, radius=config.view_radius_m)
     bev = bev_window(xyz, fresh, pose[:3, 3], camera_yaw(pose), cells=config.bev_cells, cell_m=config.bev_cell_m,
-                     span_m=config.bev_span_m, radius=config.bev_radius_m)
+                     span_m=config.bev_span_m, radius=config.bev_radius_m, instance_id=ids)
     return rays.instance, bev.instance
 
 

@@ -331,8 +331,12 @@ def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndar
 
 
 def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: float, *, cells: int = 168,
-               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4) -> BevWindow:
-    """The BEV window of all scene points ``xyz`` around ``center``, turned by ``yaw`` (see module docstring)."""
+               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4, instance_id: np.ndarray | None = None) -> BevWindow:
+    """The BEV window of all scene points ``xyz`` around ``center``, turned by ``yaw`` (see module docstring).
+
+    With ``instance_id`` (N,) of ``xyz``, an annotated top point is its own nearest annotated point
+    (distance 0), so only the unannotated tops are searched in the KD-tree: on real scans, where most
+    surfaces are annotated, that is most of the BEV's labelling cost."""
     c, s = np.cos(yaw), np.sin(yaw)
     dx, dy = xyz[:, 0] - center[0], xyz[:, 1] - center[1]
     row = np.floor(cells / 2 - (dx * c + dy * s) / cell_m)
@@ -343,8 +347,15 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
     top = xyz[inside[first]]
     surface = np.full((cells * cells, 3), np.nan, dtype=np.float32)
     surface[occupied] = top
+    labels = np.full(len(top), UNANNOTATED, dtype=np.int32)
+    search = np.ones(len(top), dtype=bool)
+    if instance_id is not None:
+        own = instance_id[inside[first]]
+        search = own == UNANNOTATED
+        labels[~search] = own[~search]
+    labels[search] = nearest_instance(points, top[search], radius)
     instance = np.full(cells * cells, UNANNOTATED, dtype=np.int32)
-    instance[occupied] = nearest_instance(points, top, radius)
+    instance[occupied] = labels
     return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
                      instance.reshape(cells, cells), np.full((cells, cells), NO_LABEL, dtype=np.int32))
 
@@ -486,6 +497,7 @@ class _SceneState:
     """What a worker keeps of a scene between episodes (bounded LRU: memory does not grow with the dataset)."""
 
     xyz: np.ndarray  # (N, 3) float32, every point (BEV)
+    instance_id: np.ndarray  # (N,) of xyz, -1 = unannotated
     points: ScenePoints  # annotated points + KD-tree (labels)
     label_ids: np.ndarray  # sorted instance ids of the instances table
     label_values: np.ndarray  # their vocabulary index, -1 = not in the vocabulary
@@ -593,7 +605,7 @@ class EpisodeSampler:
             if d["instance_id"] is not None and d["granularity"] in self.config.granularities:
                 descriptions.setdefault(int(d["instance_id"]), []).append(
                     {k: d[k] for k in ("description_id", "text", "granularity", "source")})
-        state = _SceneState(xyz, ScenePoints(xyz, cols["instance_id"]), label_ids,
+        state = _SceneState(xyz, cols["instance_id"], ScenePoints(xyz, cols["instance_id"]), label_ids,
                             self.vocab.indices([r["category"] for r in instances]),
                             {int(r["instance_id"]): r["category"] for r in instances}, descriptions)
         self._cache[scene_id] = state
@@ -638,8 +650,8 @@ class EpisodeSampler:
         rays = ray_grid(target.depth_units, target.depth_intrinsics, target.camera_to_world, state.points, shape=cfg.ray_grid,
                         radius=cfg.view_radius_m, depth_kind=target.depth_kind, depth_scale=target.depth_scale)
         rays.label = _lookup(rays.instance, state.label_ids, state.label_values)
-        bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world),
-                         cells=cfg.bev_cells, cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m)
+        bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world), cells=cfg.bev_cells,
+                         cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m, instance_id=state.instance_id)
         bev.label = _lookup(bev.instance, state.label_ids, state.label_values)
         bev.pool = cfg.bev_pool
         instances = self._language(plan, state, rays, bev)

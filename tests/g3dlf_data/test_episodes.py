@@ -284,6 +284,20 @@ def test_bev_first_point_from_above_and_span():
     assert cells.tolist() == [2, 4] and first.tolist() == [1, 2]
 
 
+def test_bev_labels_with_the_points_own_ids_equal_the_kd_tree_search():
+    rng = np.random.default_rng(4)
+    xyz = (rng.random((4000, 3)) * [6, 6, 1.5]).astype(np.float32)
+    ids = np.where(rng.random(4000) < 0.3, -1, rng.integers(0, 9, 4000)).astype(np.int32)  # 30% unannotated
+    points, centre = ScenePoints(xyz, ids), np.array([3.0, 3.0, 1.2])
+    searched = bev_window(xyz, points, centre, 0.7, cells=42, cell_m=0.2)
+    shortcut = bev_window(xyz, points, centre, 0.7, cells=42, cell_m=0.2, instance_id=ids)
+    assert np.array_equal(searched.instance, shortcut.instance) and (shortcut.instance >= 0).sum() > 500
+    occupied = np.isfinite(shortcut.surface[..., 0])
+    top_id = {tuple(p): i for p, i in zip(xyz.tolist(), ids.tolist())}
+    own = np.array([top_id[tuple(p)] for p in shortcut.surface[occupied].tolist()])
+    assert (own == -1).sum() > 100 and (shortcut.instance[occupied][own == -1] >= 0).sum() > 50  # both paths ran
+
+
 def test_pooled_instance_cell_is_the_argmax_of_the_7x7_average():
     grid = np.full((168, 168), -1, np.int32)
     grid[70:77, 14:16] = 4  # 14 cells in pooled (10, 2)
