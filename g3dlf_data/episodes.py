@@ -74,7 +74,7 @@ import numpy as np
 import pyarrow as pa
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.geometry import invert_rigid, transform_points
+from g3dlf_data.geometry import camera_rays, cell_centres, invert_rigid, transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.query import ScenePoints
 from g3dlf_data.reader import FRAME_METADATA, DatasetReader, FrameTable
@@ -305,25 +305,29 @@ def highest_per_cell(cell: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.nd
     return sorted_cells[first], order[first]
 
 
+def _z_depth_at(depth: np.ndarray, depth_scale: float, depth_kind: str, intrinsics: Intrinsics, u: np.ndarray, v: np.ndarray,
+                rays: np.ndarray) -> np.ndarray:
+    """float64 z-depth in metres (0 = no reading) of the depth pixels holding (u, v), whose camera rays (z = 1) are ``rays``."""
+    col = np.clip(np.floor(u + 0.5).astype(np.int64), 0, intrinsics.width - 1)
+    row = np.clip(np.floor(v + 0.5).astype(np.int64), 0, intrinsics.height - 1)
+    reading = (depth[row, col] / np.float32(depth_scale)).astype(np.float64)  # float32 metres, as a whole-image conversion gives
+    return reading / np.linalg.norm(rays, axis=-1) if depth_kind == "range" else reading
+
+
 def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray, points: ScenePoints, *,
              shape: tuple[int, int] = (12, 12), radius: float = 0.5, depth_kind: str = "z", depth_scale: float = 1.0) -> RayGrid:
     """Rays through the cell centres of a ``shape`` subdivision of the depth image (metres = ``depth`` /
     ``depth_scale``), with GT surface and instance."""
     rows, cols = shape
-    u = (np.arange(cols) + 0.5) * intrinsics.width / cols - 0.5
-    v = (np.arange(rows) + 0.5) * intrinsics.height / rows - 0.5
-    uu, vv = np.meshgrid(u, v)
-    camera_rays = np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)
-    col = np.clip(np.floor(uu + 0.5).astype(np.int64), 0, intrinsics.width - 1)
-    row = np.clip(np.floor(vv + 0.5).astype(np.int64), 0, intrinsics.height - 1)
-    reading = (depth[row, col] / np.float32(depth_scale)).astype(np.float64)  # float32 metres, as a whole-image conversion gives
-    z_depth = reading / np.linalg.norm(camera_rays, axis=-1) if depth_kind == "range" else reading
+    uu, vv = cell_centres((0, 0, intrinsics.width, intrinsics.height), shape)
+    rays = camera_rays(uu, vv, intrinsics)
+    z_depth = _z_depth_at(depth, depth_scale, depth_kind, intrinsics, uu, vv, rays)
     has_surface = z_depth > 0
     rotation = camera_to_world[:3, :3]
-    directions = camera_rays @ rotation.T
+    directions = rays @ rotation.T
     directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
     surface = np.full((rows, cols, 3), np.nan, dtype=np.float32)
-    surface[has_surface] = transform_points(camera_to_world, camera_rays[has_surface] * z_depth[has_surface, None])
+    surface[has_surface] = transform_points(camera_to_world, rays[has_surface] * z_depth[has_surface, None])
     instance = np.full((rows, cols), UNANNOTATED, dtype=np.int32)
     instance[has_surface] = nearest_instance(points, surface[has_surface], radius)
     return RayGrid(camera_to_world[:3, 3].copy(), np.stack([uu, vv], -1), directions, z_depth.astype(np.float32), surface,
@@ -393,17 +397,10 @@ def region_crop(target: View, instance_xyz: np.ndarray, instance_id: int, bev: B
 
 def crop_points(target: View, box: tuple[int, int, int, int], samples: int = CROP_DEPTH_SAMPLES) -> np.ndarray:
     """World points of the depth readings on a ``samples`` x ``samples`` grid over a colour-image box."""
-    kc, kd = target.color_intrinsics, target.depth_intrinsics
-    x0, y0, x1, y1 = box
-    u = x0 + (np.arange(samples) + 0.5) * (x1 - x0) / samples - 0.5  # colour pixel coordinates
-    v = y0 + (np.arange(samples) + 0.5) * (y1 - y0) / samples - 0.5
-    uu, vv = np.meshgrid(u, v)
-    rays = np.stack([(uu - kc.cx) / kc.fx, (vv - kc.cy) / kc.fy, np.ones_like(uu)], -1).reshape(-1, 3)
-    depth_pixels = _camera_to_pixels(rays, kd)
-    col = np.clip(np.floor(depth_pixels[:, 0] + 0.5).astype(np.int64), 0, kd.width - 1)
-    row = np.clip(np.floor(depth_pixels[:, 1] + 0.5).astype(np.int64), 0, kd.height - 1)
-    reading = (target.depth_units[row, col] / np.float32(target.depth_scale)).astype(np.float64)
-    z = reading / np.linalg.norm(rays, axis=1) if target.depth_kind == "range" else reading
+    rays = camera_rays(*cell_centres(box, (samples, samples)), target.color_intrinsics).reshape(-1, 3)
+    depth_pixels = _camera_to_pixels(rays, target.depth_intrinsics)
+    z = _z_depth_at(target.depth_units, target.depth_scale, target.depth_kind, target.depth_intrinsics, depth_pixels[:, 0],
+                    depth_pixels[:, 1], rays)
     keep = z > 0
     return transform_points(target.camera_to_world, rays[keep] * z[keep, None])
 

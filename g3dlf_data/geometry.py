@@ -29,12 +29,26 @@ def pose_is_valid(matrix: np.ndarray) -> bool:
     return bool(np.isfinite(matrix).all())
 
 
+def camera_rays(u: np.ndarray, v: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(..., 3) camera-frame ray directions with z = 1 through pixel coordinates ``u``, ``v`` (pixel centres at integers)."""
+    return np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1)
+
+
+def cell_centres(box: tuple[float, float, float, float], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) pixel coordinates u, v of the centres of a ``shape`` = (rows, cols) grid of cells over
+    ``box`` = (x0, y0, x1, y1) in pixel-edge units (pixel centres at integers)."""
+    (x0, y0, x1, y1), (rows, cols) = box, shape
+    u = x0 + (np.arange(cols) + 0.5) * (x1 - x0) / cols - 0.5
+    v = y0 + (np.arange(rows) + 0.5) * (y1 - y0) / rows - 0.5
+    return np.meshgrid(u, v)
+
+
 def pixel_rays(intrinsics: Intrinsics, step: int = 1) -> np.ndarray:
     """(H, W, 3) camera-frame ray directions with z = 1 through pixel centres (every ``step`` pixels)."""
     u = np.arange(0, intrinsics.width, step, dtype=np.float64) + 0.5 * step - 0.5
     v = np.arange(0, intrinsics.height, step, dtype=np.float64) + 0.5 * step - 0.5
     uu, vv = np.meshgrid(u, v)
-    return np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)
+    return camera_rays(uu, vv, intrinsics)
 
 
 def backproject_depth(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from g3dlf_data.catalog import open_catalog
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.geometry import project_points, transform_points
+from g3dlf_data.geometry import camera_rays, project_points, transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.reader import DatasetReader, FrameTable
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
@@ -292,7 +292,7 @@ class RegionQueries:
         far = float(depth.max()) if depth.size else 0.0
         if far > 0:
             corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
-            rays = np.column_stack([(corners[:, 0] - intr.cx) / intr.fx, (corners[:, 1] - intr.cy) / intr.fy, np.ones(4)])
+            rays = camera_rays(corners[:, 0], corners[:, 1], intr)
             frustum = transform_points(pose, np.vstack([np.zeros(3), rays * (far + depth_tolerance)]))
             candidates = self._candidates(scene_id, frustum.min(0), frustum.max(0))
             candidates = _cull_outside_frustum(cache.instances, candidates, intr, pose, far + depth_tolerance)

@@ -56,7 +56,7 @@ import numpy as np
 
 from g3dlf_data.errors import InputError, SceneSkipped
 from g3dlf_data.fusion import VoxelFusion, cap_points, majority_by_group
-from g3dlf_data.geometry import transform_points
+from g3dlf_data.geometry import camera_rays, transform_points
 from g3dlf_data.labels import NYU40_CLASSES
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
@@ -306,7 +306,7 @@ def backproject_view(depth_mm: np.ndarray, camera: Camera, stride: int = 1) -> t
     depth_m = depth_mm.reshape(-1)[pixels].astype(np.float64) / MM_PER_M
     k = camera.intrinsics
     if k.model == "pinhole":
-        cam = np.stack([(cols - k.cx) / k.fx * depth_m, (rows - k.cy) / k.fy * depth_m, depth_m], axis=1)
+        cam = camera_rays(cols, rows, k) * depth_m[:, None]
     else:
         cam = equirect_rays(width, height)[rows, cols] * depth_m[:, None]
     return transform_points(camera.camera_to_world, cam), pixels
