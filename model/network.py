@@ -190,11 +190,15 @@ class G3DLF(nn.Module):
         return {key: value.to(self.device) if torch.is_tensor(value) else value for key, value in supervision.items()}
 
     def _ray_labels(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float) -> torch.Tensor | None:
-        """Vocab index per ray: from the data side, or with ``max_proxy_density`` the vocab index of the
-        instance point nearest to the ray's densest sample (within ``radius``). Either way -1 (ignored)
-        for rays without features: their rendered feature is zero and says nothing (the reference's -100)."""
-        if self.config.loss.ray_label_rule == "from_data":
-            return None if given is None else torch.where(rendered.has_features, given.to(self.device).long(), -1)
+        """Vocab index per ray: from the data side, or with ``max_proxy_density`` from the ray's densest
+        sample. Either way -1 (ignored) for rays without features: their rendered feature is zero and
+        says nothing (the reference's -100)."""
+        from_data = self.config.loss.ray_label_rule == "from_data"
+        labels = given if from_data else self._densest_sample_labels(rendered, supervision, radius)
+        return None if labels is None else torch.where(rendered.has_features, labels.to(self.device).long(), -1)
+
+    def _densest_sample_labels(self, rendered: RenderedRays, supervision: dict[str, Any], radius: float) -> torch.Tensor | None:
+        """The vocab index of the instance point nearest to each ray's densest sample (within ``radius``, else -1)."""
         if "instance_xyz" not in supervision:
             if "vocab_embeddings" in supervision:
                 raise ValueError("loss.ray_label_rule='max_proxy_density' labels rays itself: give 'instance_xyz' (B, P, 3) and "
@@ -206,8 +210,7 @@ class G3DLF(nn.Module):
         batch, rays = rendered.has_features.shape
         query_batch = torch.arange(batch, device=self.device).repeat_interleave(rays)
         nearest = index.query(rendered.densest_xyz.reshape(-1, 3), query_batch, 1, radius).index[:, 0]
-        labels = torch.where(nearest >= 0, vocab[keep][nearest.clamp(min=0)], -1).reshape(batch, rays)
-        return torch.where(rendered.has_features, labels, -1)
+        return torch.where(nearest >= 0, vocab[keep][nearest.clamp(min=0)], -1).reshape(batch, rays)
 
     def _object_term(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float,
                      name: str, losses: dict[str, torch.Tensor]) -> torch.Tensor | None:
