@@ -56,6 +56,14 @@ def read_json(path: Path) -> object:
     return parse_json(path, text)
 
 
+def read_json_array(path: Path, what: str, hint: str) -> list:
+    """A whole JSON file that must hold an array (of ``what``); anything else is an `InputError` with ``hint``."""
+    records = read_json(path)
+    if not isinstance(records, list):
+        raise InputError(path, f"expected a JSON array of {what}, found a JSON {type(records).__name__}", hint)
+    return records
+
+
 def parse_object_id(value: object) -> int | None:
     """An object id stored as an int or a decimal string; None for anything else (bools, floats, text)."""
     if isinstance(value, bool):
@@ -135,13 +143,7 @@ def _scanrefer_problem(record: object) -> str:
 
 def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
     """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
-    records = read_json(path)
-    if not isinstance(records, list):
-        raise InputError(
-            path,
-            f"expected a JSON array of ScanRefer records, found a JSON {type(records).__name__}",
-            "pass a ScanRefer_filtered*.json file",
-        )
+    records = read_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
     skipped = SkippedRecords(path)
     collector = DescriptionCollector()
     for index, record in enumerate(records):

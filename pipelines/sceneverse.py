@@ -36,6 +36,7 @@ from pipelines.scanrefer import (
     parse_json,
     parse_object_id,
     read_json,
+    read_json_array,
 )
 
 REFERRAL_STEMS = ("anno", "scanrefer", "nr3d")
@@ -110,14 +111,7 @@ def _records(path: Path) -> Iterator[object]:
     if path.suffix == ".jsonl":
         yield from _jsonl_records(path)
         return
-    records = read_json(path)
-    if not isinstance(records, list):
-        raise InputError(
-            path,
-            f"expected a JSON array of records, found a JSON {type(records).__name__}",
-            "the file may come from a different SceneVerse release; re-download it",
-        )
-    yield from records
+    yield from read_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
 
 
 def _object_record_problem(record: object) -> str:
