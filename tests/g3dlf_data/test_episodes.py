@@ -390,6 +390,24 @@ def test_camera_yaw():
 
 
 # ---- errors and read-only ------------------------------------------------------------------------
+def test_a_corrupt_depth_stream_names_the_scene_and_leaves_the_dataset_alone(tmp_path):
+    scene = room_scene("broken")
+    intact = scene.frames
+
+    def frames():
+        for frame in intact():
+            yield replace(frame, depth=b"\x78\x5e" + bytes(40)) if frame.frame_index == 40 else frame  # a zlib header, then junk
+
+    out = tmp_path / "dataset"
+    write_scene(out, replace(scene, frames=frames), [])
+    build_catalog(out)
+    save_vocab(out, build_vocab(out))
+    before = {f: f.read_bytes() for f in out.rglob("*") if f.is_file()}
+    with pytest.raises(DatasetError, match=r"scene broken: depth payload is not a valid zlib stream .*; re-ingest the scene"):
+        EpisodeSampler(out).build(plan(0, scene="broken"))
+    assert {f: f.read_bytes() for f in out.rglob("*") if f.is_file()} == before
+
+
 def test_unknown_split_lists_the_splits_present(rooms):
     with pytest.raises(DatasetError, match=r"no scenes in split 'trian'; splits present: train, val \(did you mean 'train'\?\)") as err:
         EpisodeSampler(rooms, split="trian")
