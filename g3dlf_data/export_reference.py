@@ -2,7 +2,7 @@
 
 In: a dataset directory, read only through `g3dlf_data.reader.DatasetReader` (frame reads touch only the
 row groups holding the exported frames), and the scenes to export. Out: ``OUT`` laid out as the
-reference's ``data/`` folder (docs/g3dlf-model.md §1.2), so the reference trainer can be pointed at it:
+reference's ``data/`` folder (docs/g3dlf-model.md §2.2), so the reference trainer can be pointed at it:
 
 ScanNet scenes
 - ``ScanNet/scannet_train_images/frames_square/<scene>/`` (all splits, despite the folder's name):

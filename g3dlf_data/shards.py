@@ -1,6 +1,6 @@
 """Write one `Scene` into a dataset directory as schema-checked Parquet shards, atomically.
 
-Layout of a dataset directory (self-describing; see README "Dataset layout"):
+Layout of a dataset directory (self-describing; see docs/dataset-layout.md):
 
     manifest.json                       schema version, conventions, sources, every file with rows/bytes/sha256
     <table>/<scene_id>/part-000.parquet one folder per table and scene, so a scene is read without touching others

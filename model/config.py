@@ -151,7 +151,7 @@ class TransformerConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Loss scales and the reference-behaviour switches of section 3 of the model doc."""
+    """Loss scales and the reference-behaviour switches of docs/g3dlf-model.md §3.2."""
 
     object_logit_scale: float = 100.0  # 1 / tau of the vocabulary cross-entropy
     hard_fraction: float = 0.1  # hardest share of rays per view / BEV map ...

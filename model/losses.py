@@ -1,4 +1,4 @@
-"""The multi-level contrastive losses of g3D-LF (paper section 3.3; reference behaviour in section 3 of the model doc).
+"""The multi-level contrastive losses of g3D-LF (paper section 3.3; reference behaviour: docs/g3dlf-model.md §4).
 
 In: rendered / encoded features from the network and the supervision the trainer provides (vocab
 indices per ray, ground-truth CLIP features, CLIP text features). Every function normalises its

@@ -9,7 +9,7 @@ manifest sha256, seed, CLIP hash, world size), ``checkpoints/`` (`model.checkpoi
 ``metrics.jsonl`` + ``metrics.csv`` (per step: source, every loss term, total, lr, episodes/s,
 skipped steps) and a progress bar on the terminal.
 
-The loop is the reference's (docs/g3dlf-model.md section 0): each step trains on one source, drawn
+The loop is the reference's (docs/g3dlf-model.md §2.1): each step trains on one source, drawn
 by the configured weights (the reference: uniformly among ScanNet, Structured3D and HM3D), with
 that source's batch size; AdamW (lr 1e-4, eps 1e-5, default betas and weight decay 0.01) at a
 constant lr; NaN gradients set to 0, then ``clip_grad_norm_(5)``; a step whose loss is not finite

@@ -1,6 +1,6 @@
 """HM3D-Semantics v0.2 reader: glb meshes + semantic.txt of one scene -> `Scene`.
 
-In (dataset-formats.md §3), per scene dir ``%05d-<11-char id>``: ``<id>.glb`` (JPG-textured RGB
+In (docs/dataset-formats.md §3), per scene dir ``%05d-<11-char id>``: ``<id>.glb`` (JPG-textured RGB
 mesh), ``<id>.semantic.glb`` (flat per-object colour texture) and ``<id>.semantic.txt``, either
 all in ``<root>/<dir>/`` or split as released over ``<root>/hm3d-<split>-glb-v0.2/<dir>/`` and
 ``<root>/hm3d-<split>-semantic-annots-v0.2/<dir>/``. Only scenes with a semantic.txt are found.

@@ -44,7 +44,7 @@ REFERRAL_PREFIXES = ("ssg_ref_", "sr3d")
 OBJECT_CAPTION_PREFIXES = ("ssg_obj_caption_",)
 SCENE_CAPTION_STEM = "scene_cap"
 LANGUAGE_SUFFIXES = (".json", ".jsonl")
-# Per-point instance value of points on no object, per SceneVerse preprocessing (doc §4.2);
+# Per-point instance value of points on no object, per SceneVerse preprocessing (docs/dataset-formats.md §4.2);
 # datasets not listed are undocumented. Objects are the ids that are keys of the label map.
 UNLABELED_VALUE_BY_DATASET = {"ScanNet": -100, "3RScan": -1, "Structured3D": -1, "MultiScan": 0}
 

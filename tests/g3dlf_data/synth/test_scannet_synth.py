@@ -41,7 +41,7 @@ def scene_file(scene, suffix: str) -> Path:
 
 
 def read_sens(path: Path) -> dict:
-    """Parse a .sens v4 file with struct only (docs §1.2)."""
+    """Parse a .sens v4 file with struct only (docs/dataset-formats.md §1.2)."""
     data = path.read_bytes()
     version, name_length = struct.unpack_from("<IQ", data, 0)
     offset = 12 + name_length
