@@ -302,9 +302,11 @@ def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
     from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
+    from cli.view_commands import register as register_view
 
     register_episodes(app)
     register_export(app)
+    register_view(app)
 
 
 _register_extensions()

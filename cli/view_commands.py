@@ -1,0 +1,63 @@
+"""`g3dlf-data view`: a Rerun recording of one scene (points, boxes, cameras, depth, a query, an episode's BEV).
+
+`register(app)` adds the command to the `g3dlf-data` Typer app. The library side is
+`g3dlf_data.viewer`; Rerun itself is imported only when the command runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Tuple
+
+import typer
+
+
+def view(
+    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="Dataset directory (ingested, with its catalog)."),
+    scene: str = typer.Option(..., help="Scene id."),
+    out: Path = typer.Option(Path("scene.rrd"), "--out", dir_okay=False, help="Rerun recording to write (.rrd)."),
+    frames: int = typer.Option(20, "--frames", min=1, help="Show every K-th usable frame (pinhole, valid pose): frustum, image, depth."),
+    depth_step: int = typer.Option(4, min=1, help="Back-project every N-th depth pixel along each axis."),
+    episode_seed: Optional[int] = typer.Option(None, min=0, help="Also show the BEV window of this training episode (needs vocab.json)."),
+    point: Optional[Tuple[float, float, float]] = typer.Option(None, help="Query: sphere centre X Y Z (world frame, metres)."),
+    radius: float = typer.Option(1.0, help="Sphere radius in metres (with --point)."),
+    box: Optional[Tuple[float, float, float, float, float, float]] = typer.Option(None, help="Query: XMIN YMIN ZMIN XMAX YMAX ZMAX."),
+    frame: Optional[int] = typer.Option(None, help="Query: instances visible in this frame."),
+    bev: Optional[Tuple[float, float]] = typer.Option(None, help="Query: BEV window centre X Y."),
+    size: float = typer.Option(16.8, help="BEV window side in metres (with --bev)."),
+    yaw: float = typer.Option(0.0, help="BEV window rotation in radians (with --bev)."),
+    spawn: bool = typer.Option(False, "--spawn", help="Open the recording in the Rerun viewer (needs a display)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Write a Rerun recording of a scene: instance-coloured points and labelled boxes, camera frustums with their images,
+    depth in the world frame, and optionally a region query's matches and an episode's BEV window."""
+    chosen = [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
+    if len(chosen) > 1:
+        raise typer.BadParameter(f"give at most one of --point, --box, --frame, --bev (got {', '.join(chosen)})")
+    from g3dlf_data.query import RegionQueries
+    from g3dlf_data.viewer import open_viewer, write_recording
+
+    result = None
+    if chosen:
+        with RegionQueries(dataset) as q:
+            if point is not None:
+                result = q.near_point(scene, point, radius)
+            elif box is not None:
+                result = q.in_box(scene, box[:3], box[3:])
+            elif frame is not None:
+                result = q.in_view(scene, frame)
+            else:
+                result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw)
+    summary = write_recording(dataset, scene, out, every=frames, depth_step=depth_step, region=result, episode_seed=episode_seed,
+                              progress=progress)
+    typer.echo(summary.text())
+    if spawn:
+        open_viewer(out)
+        typer.echo(f"opened {out} in the Rerun viewer")
+    else:
+        typer.echo(f"open it with: rerun {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add `view` to the `g3dlf-data` app."""
+    app.command("view")(view)
