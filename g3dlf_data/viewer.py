@@ -172,7 +172,10 @@ def _log_scene(rec, rr, reader: DatasetReader, scene: dict, every: int, depth_st
     for row, color, depth in _frame_payloads(reader, scene_id, frames, chosen, progress):
         rec.set_time("frame", sequence=int(frames.frame_index[row]))
         _log_camera(rec, rr, "world/camera", frames, row, color)
-        cloud, rgb = depth_cloud(frames, row, color, depth, depth_step)
+        try:
+            cloud, rgb = depth_cloud(frames, row, color, depth, depth_step)
+        except DatasetError as err:
+            raise DatasetError(f"{reader.dataset_dir}: scene {scene_id} {err}; re-ingest the scene") from None
         rec.log("world/depth", rr.Points3D(cloud, colors=rgb, radii=0.008))
         summary.depth_points += len(cloud)
     rec.reset_time()
@@ -210,8 +213,12 @@ def _log_camera(rec, rr, path: str, frames: FrameTable, row: int, color: bytes |
 def depth_cloud(frames: FrameTable, row: int, color: bytes, depth: bytes, step: int) -> tuple[np.ndarray, np.ndarray]:
     """World points of every ``step``-th depth pixel with a reading, and their RGB from the colour image."""
     t = frames.table
-    k = frames.intrinsics(row, "depth")
-    units = decode_depth(depth, t["depth_encoding"][row].as_py(), k.width, k.height)
+    k, kc = frames.intrinsics(row, "depth"), frames.intrinsics(row, "color")
+    try:
+        units = decode_depth(depth, t["depth_encoding"][row].as_py(), k.width, k.height)
+        image = decode_color(color)
+    except DatasetError as err:
+        raise DatasetError(f"frame {int(frames.frame_index[row])}: {err}") from None
     v, u = np.mgrid[step // 2:k.height:step, step // 2:k.width:step]
     metres = units[v, u].astype(np.float64) / t["depth_scale"][row].as_py()
     hit = metres > 0
@@ -219,8 +226,6 @@ def depth_cloud(frames: FrameTable, row: int, color: bytes, depth: bytes, step: 
     if t["depth_kind"][row].as_py() == "range":
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     camera = rays * metres[hit, None]
-    image = decode_color(color)
-    kc = frames.intrinsics(row, "color")
     col = np.clip(np.rint(kc.fx * camera[:, 0] / camera[:, 2] + kc.cx), 0, image.shape[1] - 1).astype(np.int64)
     lin = np.clip(np.rint(kc.fy * camera[:, 1] / camera[:, 2] + kc.cy), 0, image.shape[0] - 1).astype(np.int64)
     return transform_points(frames.camera_to_world[row], camera), image[lin, col]
