@@ -104,19 +104,19 @@ def write_recording(dataset_dir: str | Path, scene_id: str, out: str | Path, *, 
     if region is not None and region.scene_id != scene_id:
         raise ValueError(f"the region result is for scene {region.scene_id}, not {scene_id}")
     episode = _episode(dataset_dir, scene_id, episode_seed) if episode_seed is not None else None
+    data = _SceneData.load(reader, scene_id)
     out = Path(out)
     with atomic_path(out) as tmp:
         rec = rr.RecordingStream("g3dlf-data", recording_id=f"{Path(dataset_dir).resolve().name}/{scene_id}")
         rec.save(tmp)
         with rec:  # leaving the block flushes and finalises the file
-            summary = _log_scene(rec, rr, reader, scene, every, depth_step, progress)
+            summary = _log_scene(rec, rr, reader, scene, data, out, every, depth_step, progress)
             if region is not None:
-                summary.query_instances = _log_region(rec, rr, reader, scene_id, region)
+                summary.query_instances = _log_region(rec, rr, reader, data, region)
             if episode is not None:
                 _log_episode(rec, rr, episode)
                 summary.episode_target = episode.target.frame_index
         del rec
-    summary.path = out
     return summary
 
 
@@ -137,35 +137,59 @@ def class_ids(instance_ids: np.ndarray) -> np.ndarray:
     return np.where(ids == UNANNOTATED, UNANNOTATED_CLASS, ids).astype(np.uint16)
 
 
-def _log_scene(rec, rr, reader: DatasetReader, scene: dict, every: int, depth_step: int, progress: bool) -> RecordingSummary:
+def _text_line(d: dict) -> str:
+    return f"- [{d['granularity']}, {d['source']}] {d['text']}"
+
+
+@dataclass
+class _SceneData:
+    """What every part of the recording needs of the scene, read once."""
+
+    xyz: np.ndarray  # (N, 3) points
+    instance_id: np.ndarray  # (N,) of the points, -1 = unannotated
+    instances: dict[int, dict]  # instance id -> instances-table row, in id order
+    frames: FrameTable
+
+    @classmethod
+    def load(cls, reader: DatasetReader, scene_id: str) -> "_SceneData":
+        points = reader.points(scene_id)
+        instances = {r["instance_id"]: r for r in sorted(reader.instances(scene_id), key=lambda r: r["instance_id"])}
+        ids = np.concatenate([np.fromiter(instances, dtype=np.int64, count=len(instances)), points["instance_id"]])
+        out_of_range = ids[(ids < UNANNOTATED) | (ids >= UNANNOTATED_CLASS)]
+        if len(out_of_range):
+            raise DatasetError(f"{reader.dataset_dir}: scene {scene_id} has instance id {int(out_of_range[0])}; "
+                               f"the viewer shows ids 0..{UNANNOTATED_CLASS - 1} only")
+        return cls(np.stack([points["x"], points["y"], points["z"]], 1), points["instance_id"], instances, reader.frames(scene_id))
+
+    def label(self, instance_id: int) -> str:
+        return f"{instance_id} {self.instances[instance_id]['category']}"
+
+    def boxes(self, rr, instance_ids: Sequence[int], **style):
+        """`Boxes3D` of the instances' AABBs (instances table), with their class ids."""
+        rows = [self.instances[i] for i in instance_ids]
+        lo = np.array([[r["xmin"], r["ymin"], r["zmin"]] for r in rows], dtype=np.float64).reshape(-1, 3)
+        hi = np.array([[r["xmax"], r["ymax"], r["zmax"]] for r in rows], dtype=np.float64).reshape(-1, 3)
+        return rr.Boxes3D(centers=(lo + hi) / 2, half_sizes=(hi - lo) / 2, class_ids=class_ids(instance_ids), **style)
+
+
+def _log_scene(rec, rr, reader: DatasetReader, scene: dict, data: _SceneData, out: Path, every: int, depth_step: int,
+               progress: bool) -> RecordingSummary:
     scene_id = scene["scene_id"]
-    points = reader.points(scene_id)
-    instances = sorted(reader.instances(scene_id), key=lambda r: r["instance_id"])
-    ids = np.array([r["instance_id"] for r in instances], dtype=np.int64)
-    out_of_range = np.concatenate([ids, points["instance_id"]])
-    out_of_range = out_of_range[(out_of_range < UNANNOTATED) | (out_of_range >= UNANNOTATED_CLASS)]
-    if len(out_of_range):
-        raise DatasetError(f"{reader.dataset_dir}: scene {scene_id} has instance id {int(out_of_range[0])}; "
-                           f"the viewer shows ids 0..{UNANNOTATED_CLASS - 1} only")
-    labels = [f"{r['instance_id']} {r['category']}" for r in instances]
-    rec.log("/", rr.AnnotationContext([(int(i), label, tuple(int(c) for c in instance_colors(i))) for i, label in zip(ids, labels)]
+    ids = list(data.instances)
+    rec.log("/", rr.AnnotationContext([(i, data.label(i), tuple(int(c) for c in instance_colors(i))) for i in ids]
                                       + [(UNANNOTATED_CLASS, "unannotated", UNANNOTATED_COLOR)]), static=True)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    xyz = np.stack([points["x"], points["y"], points["z"]], 1)
-    rec.log("world/points", rr.Points3D(xyz, class_ids=class_ids(points["instance_id"]), radii=0.01), static=True)
-    lo = np.array([[r["xmin"], r["ymin"], r["zmin"]] for r in instances], dtype=np.float64).reshape(-1, 3)
-    hi = np.array([[r["xmax"], r["ymax"], r["zmax"]] for r in instances], dtype=np.float64).reshape(-1, 3)
-    rec.log("world/instances", rr.Boxes3D(centers=(lo + hi) / 2, half_sizes=(hi - lo) / 2, class_ids=class_ids(ids), labels=labels),
-            static=True)
+    rec.log("world/points", rr.Points3D(data.xyz, class_ids=class_ids(data.instance_id), radii=0.01), static=True)
+    rec.log("world/instances", data.boxes(rr, ids, labels=[data.label(i) for i in ids]), static=True)
 
-    frames = reader.frames(scene_id)
+    frames = data.frames
     if frames.pose_valid.any():
         rec.log("world/trajectory", rr.LineStrips3D([frames.camera_to_world[frames.pose_valid][:, :3, 3]], radii=0.005,
                                                     colors=[(90, 90, 90)]), static=True)
     pinhole = np.asarray(frames.table["camera_model"].to_pylist()) == "pinhole"
     usable = np.flatnonzero(frames.pose_valid & pinhole)
     chosen = usable[::every]
-    summary = RecordingSummary(Path(), scene_id, len(xyz), len(instances), frames.frame_index[chosen].tolist(),
+    summary = RecordingSummary(out, scene_id, len(data.xyz), len(ids), frames.frame_index[chosen].tolist(),
                                {"without a valid pose": int((~frames.pose_valid).sum()),
                                 "not pinhole (panoramas)": int((frames.pose_valid & ~pinhole).sum()),
                                 f"between the shown ones (every {every})": len(usable) - len(chosen)})
@@ -180,7 +204,7 @@ def _log_scene(rec, rr, reader: DatasetReader, scene: dict, every: int, depth_st
         summary.depth_points += len(cloud)
     rec.reset_time()
     rec.log("scene", rr.TextDocument(_scene_text(scene, summary, every), media_type=rr.MediaType.MARKDOWN), static=True)
-    rec.log("descriptions", rr.TextDocument(_descriptions_text(reader.descriptions(scene_id), dict(zip(ids.tolist(), labels))),
+    rec.log("descriptions", rr.TextDocument(_descriptions_text(reader.descriptions(scene_id), data),
                                             media_type=rr.MediaType.MARKDOWN), static=True)
     return summary
 
@@ -242,19 +266,20 @@ def _scene_text(scene: dict, summary: RecordingSummary, every: int) -> str:
             "Class id = instance id; boxes are the instances table's AABBs.\n")
 
 
-def _descriptions_text(descriptions: Sequence[dict], labels: dict[int, str]) -> str:
+def _descriptions_text(descriptions: Sequence[dict], data: _SceneData) -> str:
     by_instance: dict[int | None, list[dict]] = {}
     for d in sorted(descriptions, key=lambda d: d["description_id"]):
         by_instance.setdefault(d["instance_id"], []).append(d)
     lines = [f"# Descriptions ({len(descriptions)})"]
     for instance_id in sorted(by_instance, key=lambda i: (i is not None, i if i is not None else 0)):
-        lines.append(f"\n## {'scene' if instance_id is None else labels.get(instance_id, f'{instance_id} (no instance row)')}\n")
-        lines += [f"- [{d['granularity']}, {d['source']}] {d['text']}" for d in by_instance[instance_id]]
+        heading = "scene" if instance_id is None else data.label(instance_id) if instance_id in data.instances else f"{instance_id} (no instance row)"
+        lines.append(f"\n## {heading}\n")
+        lines += [_text_line(d) for d in by_instance[instance_id]]
     return "\n".join(lines) + "\n"
 
 
 # ---- a region query -------------------------------------------------------------------------------
-def _log_region(rec, rr, reader: DatasetReader, scene_id: str, result: "RegionResult") -> list[int]:
+def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: "RegionResult") -> list[int]:
     """The region's shape, the matched instances (boxes, points) and the result as text; returns their ids."""
     region = result.region
     kind = region["kind"]
@@ -264,34 +289,25 @@ def _log_region(rec, rr, reader: DatasetReader, scene_id: str, result: "RegionRe
         lo, hi = np.asarray(region["min"]), np.asarray(region["max"])
         shape = rr.Boxes3D(centers=[(lo + hi) / 2], half_sizes=[(hi - lo) / 2], colors=[HIGHLIGHT], radii=0.01)
     elif kind == "bev":
-        z = reader.points(scene_id, ("z",))["z"]
+        z = data.xyz[:, 2]
         z_lo, z_hi = region.get("z_range", (float(z.min()), float(z.max())) if len(z) else (0.0, 0.0))
         half = region["size"] / 2
         shape = rr.Boxes3D(centers=[[*region["center"], (z_lo + z_hi) / 2]], half_sizes=[[half, half, (z_hi - z_lo) / 2]],
                            rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=region["yaw"])], colors=[HIGHLIGHT], radii=0.01)
     elif kind == "view":
-        frames = reader.frames(scene_id)
-        row = frames.row(region["frame_index"])
-        color = reader.read_frames(scene_id, [region["frame_index"]], ("color",))[region["frame_index"]]["color"]
-        _log_camera(rec, rr, "world/query/camera", frames, row, color, static=True)
+        index = region["frame_index"]
+        color = reader.read_frames(result.scene_id, [index], ("color",))[index]["color"]
+        _log_camera(rec, rr, "world/query/camera", data.frames, data.frames.row(index), color, static=True)
         shape = None
     else:
         raise ValueError(f"unknown region kind {kind!r}")
     if shape is not None:
         rec.log("world/query/region", shape, static=True)
     matched = [h.instance_id for h in result.instances]
-    instances = {r["instance_id"]: r for r in reader.instances(scene_id)}
-    rows = [instances[i] for i in matched]
-    lo = np.array([[r["xmin"], r["ymin"], r["zmin"]] for r in rows], dtype=np.float64).reshape(-1, 3)
-    hi = np.array([[r["xmax"], r["ymax"], r["zmax"]] for r in rows], dtype=np.float64).reshape(-1, 3)
-    rec.log("world/query/instances", rr.Boxes3D(centers=(lo + hi) / 2, half_sizes=(hi - lo) / 2, class_ids=class_ids(matched),
-                                                colors=[HIGHLIGHT] * len(rows), radii=0.015,
-                                                labels=[f"{h.instance_id} {h.category}: {h.points_in_region}/{h.point_count} points"
-                                                        for h in result.instances]), static=True)
-    points = reader.points(scene_id)
-    mine = np.isin(points["instance_id"], np.array(matched, dtype=np.int64))
-    rec.log("world/query/points", rr.Points3D(np.stack([points[c][mine] for c in ("x", "y", "z")], 1),
-                                              class_ids=class_ids(points["instance_id"][mine]), radii=0.02), static=True)
+    rec.log("world/query/instances", data.boxes(rr, matched, colors=[HIGHLIGHT] * len(matched), radii=0.015, labels=[
+        f"{h.instance_id} {h.category}: {h.points_in_region}/{h.point_count} points" for h in result.instances]), static=True)
+    mine = np.isin(data.instance_id, np.array(matched, dtype=np.int64))
+    rec.log("world/query/points", rr.Points3D(data.xyz[mine], class_ids=class_ids(data.instance_id[mine]), radii=0.02), static=True)
     rec.log("query", rr.TextDocument(region_text(result), media_type=rr.MediaType.MARKDOWN), static=True)
     return matched
 
@@ -301,9 +317,9 @@ def region_text(result: "RegionResult") -> str:
     lines = [f"# Query on {result.scene_id}", "", f"region `{json.dumps(result.region)}`: {len(result.instances)} instance(s)"]
     for h in result.instances:
         lines += ["", f"## {h.instance_id} {h.category} ({h.points_in_region} of {h.point_count} points in the region)", ""]
-        lines += [f"- [{d['granularity']}, {d['source']}] {d['text']}" for d in h.descriptions] or ["- (no descriptions)"]
+        lines += [_text_line(d) for d in h.descriptions] or ["- (no descriptions)"]
     if result.scene_descriptions:
-        lines += ["", "## scene", ""] + [f"- [{d['granularity']}, {d['source']}] {d['text']}" for d in result.scene_descriptions]
+        lines += ["", "## scene", ""] + [_text_line(d) for d in result.scene_descriptions]
     return "\n".join(lines) + "\n"
 
 
@@ -345,5 +361,5 @@ def _log_episode(rec, rr, episode: "Episode") -> None:
         seen = " and ".join(w for w, s in (("view", i.in_view), ("BEV", i.in_bev)) if s)
         lines += ["", f"## {i.instance_id} {i.category} (in {seen})", ""]
         texts = {d["description_id"]: d for d in i.view_texts + i.bev_texts}.values()  # the BEV text is also a view text
-        lines += [f"- [{d['granularity']}, {d['source']}] {d['text']}" for d in texts] or ["- (no texts)"]
+        lines += [_text_line(d) for d in texts] or ["- (no texts)"]
     rec.log("episode/texts", rr.TextDocument("\n".join(lines) + "\n", media_type=rr.MediaType.MARKDOWN), static=True)
