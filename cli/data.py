@@ -249,43 +249,13 @@ def query_region(
             result = q.in_view(scene, frame, **filters)
         else:
             result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
-    typer.echo(format_result(result, fmt, max_texts))
+    from g3dlf_data.result_format import format_result
+
+    typer.echo(format_result(result, fmt.value, max_texts))
     if png is not None:
         from g3dlf_data.pictures import draw_region_result
 
         typer.echo(f"picture: {draw_region_result(dataset, result, png)}", err=True)
-
-
-def format_result(result, fmt: OutputFormat, max_texts: int = 3) -> str:
-    if fmt is OutputFormat.json:
-        return json.dumps(result.to_json(), indent=1)
-    if fmt is OutputFormat.csv:
-        import csv
-        import io
-
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(["scene_id", "instance_id", "category", "nyu40_id", "points_in_region", "point_count",
-                         "description_id", "granularity", "source", "text"])
-        for h in result.instances:
-            base = [result.scene_id, h.instance_id, h.category, h.nyu40_id, h.points_in_region, h.point_count]
-            for d in h.descriptions or [None]:
-                writer.writerow(base + ([d["description_id"], d["granularity"], d["source"], d["text"]] if d else ["", "", "", ""]))
-        for d in result.scene_descriptions:
-            writer.writerow([result.scene_id, "", "", "", "", "", d["description_id"], d["granularity"], d["source"], d["text"]])
-        return buf.getvalue().rstrip("\n")
-    region = {k: [round(v, 3) for v in val] if isinstance(val, list) else (round(val, 3) if isinstance(val, float) else val)
-              for k, val in result.region.items()}
-    lines = [f"{result.scene_id}  {json.dumps(region)}  -> {len(result.instances)} instance(s)"]
-    if result.instances:
-        lines.append(f"  {'id':>5}  {'category':<20} {'nyu40':>5}  {'points in region':>16}  texts")
-    for h in result.instances:
-        lines.append(f"  {h.instance_id:>5}  {h.category[:20]:<20} {h.nyu40_id:>5}  {h.points_in_region:>7}/{h.point_count:<8}  {len(h.descriptions)}")
-        for d in h.descriptions[:max_texts]:
-            lines.append(f"         [{d['granularity']}, {d['source']}] {d['text']}")
-    for d in result.scene_descriptions[:max_texts]:
-        lines.append(f"  scene: [{d['source']}] {d['text']}")
-    return "\n".join(lines)
 
 
 # ---- demo -----------------------------------------------------------------------------------------

@@ -14,12 +14,12 @@ from typing import Callable
 from g3dlf_data.ingest import LanguageInputs, ingest
 from g3dlf_data.query import RegionQueries
 from g3dlf_data.reader import DatasetReader
+from g3dlf_data.result_format import format_result
 from g3dlf_data.validate import dataset_info, validate_dataset
 
 
 def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print) -> Path:
     """Write raw scenes under ``out/raw``, ingest them into ``out/dataset`` and print queries; returns the dataset path."""
-    from cli.data import OutputFormat, format_result
     from g3dlf_data.synth.hm3d import write_hm3d
     from g3dlf_data.synth.scannet import write_scannet_release
     from g3dlf_data.synth.structured3d import write_structured3d
@@ -53,7 +53,7 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
             scene_id = reader.scene_ids(source=source)[0]
             for label, result in _demo_queries(q, reader, scene_id):
                 echo(f"\n$ g3dlf-data query-region {dataset} --scene {scene_id} {label}")
-                echo(format_result(result, OutputFormat.table, max_texts=2))
+                echo(format_result(result, "table", max_texts=2))
     echo(f"\ndataset ready: {dataset}  (try `g3dlf-data info {dataset}`)")
     return dataset
 
