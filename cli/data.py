@@ -77,7 +77,8 @@ def synth_hm3d(
 
 # ---- ingest ---------------------------------------------------------------------------------------
 def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
-                sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
+                referit3d: Optional[List[Path]] = None, sceneverse: Optional[Path] = None,
+                scenes: Optional[List[str]] = None, split: Optional[str] = None,
                 workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
     from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
 
@@ -92,8 +93,8 @@ def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanre
         return
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
-    report = ingest(source, root, out, options, language=LanguageInputs(scanrefer, sceneverse), scenes=scenes,
-                    split=split, workers=workers, progress=progress)
+    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
+    report = ingest(source, root, out, options, language=language, scenes=scenes, split=split, workers=workers, progress=progress)
     typer.echo(report.summary())
     typer.echo(f"report: {out / 'reports' / f'ingest-{source}.json'}")
     if report.scenes_failed:
@@ -105,6 +106,8 @@ def ingest_scannet(
     scans_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="The ScanNet release root (holding scans/) or scans/ itself."),
     out: Optional[Path] = typer.Option(None, "--out", help="Dataset directory to create or extend."),
     scanrefer: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="ScanRefer_filtered*.json"),
+    referit3d: Optional[List[Path]] = typer.Option(None, "--referit3d", exists=True, dir_okay=False,
+                                                   help="ReferIt3D nr3d.csv / sr3d*.csv (repeatable)."),
     sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding ScanNet/)."),
     frame_skip: int = typer.Option(1, min=1, help="Keep every k-th frame of each .sens."),
     workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
@@ -114,12 +117,12 @@ def ingest_scannet(
     dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
-    """Ingest ScanNet v2 scans (+ ScanRefer / SceneVerse language)."""
+    """Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language)."""
     from pipelines.scannet import Options
 
     options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
-    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, sceneverse=sceneverse, scenes=scene,
-                split=split, workers=workers, dry_run=dry_run, progress=progress)
+    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, referit3d=referit3d, sceneverse=sceneverse,
+                scenes=scene, split=split, workers=workers, dry_run=dry_run, progress=progress)
 
 
 @ingest_app.command("structured3d")

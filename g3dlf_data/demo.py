@@ -1,5 +1,9 @@
 """The bundled demo: synthesise native-format scans, ingest them with their language, validate, query.
 
+Out: ``out/raw`` (ScanNet v2 with ScanRefer, Nr3D, Sr3D and SceneVerse; Structured3D; HM3D-Semantics) and
+``out/dataset``, where ScanNet, Structured3D and HM3D each have a scene in the train split (what `g3dlf demo`
+trains on) and ScanNet one in val.
+
 Everything runs offline on generated scenes (real datasets are licence-gated), so a new user sees
 the whole data path on a fresh machine in about a minute.
 """
@@ -17,6 +21,8 @@ from g3dlf_data.reader import DatasetReader
 from g3dlf_data.result_format import format_result
 from g3dlf_data.validate import dataset_info, validate_dataset
 
+DEMO_HM3D_NUMBER = 1  # HM3D scenes 0-799 are the train split: every source of the demo has a scene to train on
+
 
 def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print) -> Path:
     """Write raw scenes under ``out/raw``, ingest them into ``out/dataset`` and print queries; returns the dataset path."""
@@ -27,13 +33,14 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
 
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
-    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, SceneVerse), Structured3D, HM3D-Semantics")
+    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
+         "HM3D-Semantics")
     release = write_scannet_release(raw / "scannet", scenes=2, frames=40)
     structured3d = write_structured3d(raw / "structured3d", scenes=1)
-    habitat = write_hm3d(raw / "hm3d", scenes=1)
+    habitat = write_hm3d(raw / "hm3d", scenes=1, first_number=DEMO_HM3D_NUMBER)
     echo("2/4 ingesting all three sources into one dataset")
-    report = ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-                    workers=workers)
+    language = LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent, release.referit3d_files)
+    report = ingest("scannet", release.root, dataset, language=language, workers=workers)
     echo(report.summary())
     echo(ingest("structured3d", structured3d.root, dataset, workers=workers).summary())
     echo(ingest("hm3d", habitat.root, dataset, hm3d.Options(views_per_scene=2, width=320, height=240), workers=workers).summary())

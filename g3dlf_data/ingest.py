@@ -3,8 +3,8 @@
 Scenes are independent work units run in parallel worker processes (``spawn``, so it is safe
 with any library state). Each scene is written atomically with a completion marker; a rerun after
 a crash or Ctrl-C skips the scenes already complete (same settings) and redoes the rest, so the
-final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, SceneVerse)
-are read once here, joined to each scene's instances, and every record that names an unknown scene,
+final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, Nr3D / Sr3D,
+SceneVerse) are read once here, joined to each scene's instances, and every record that names an unknown scene,
 object or anchor is reported.
 """
 
@@ -40,10 +40,12 @@ def pipeline_module(source: str):
 
 @dataclass
 class LanguageInputs:
-    """Annotation files to join to the scans (any may be absent)."""
+    """Annotation files to join to the scans (any may be absent): a ScanRefer JSON, ReferIt3D CSVs
+    (``nr3d.csv``, ``sr3d*.csv``, any number) and a SceneVerse root."""
 
     scanrefer: Path | None = None
     sceneverse: Path | None = None
+    referit3d: tuple[Path, ...] = ()
 
     def identity(self) -> dict:
         """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
@@ -53,6 +55,8 @@ class LanguageInputs:
             if path is not None:
                 files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
                 out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
+        if self.referit3d:
+            out["referit3d"] = [[Path(p).name, Path(p).stat().st_size] for p in self.referit3d]
         return out
 
 
@@ -67,6 +71,14 @@ def load_language(source: str, language: LanguageInputs, root: Path, options: An
 
         for scene_id, items in read_scanrefer(language.scanrefer, report).items():
             by_scene.setdefault(scene_id, []).extend(items)
+    if language.referit3d:
+        if source != "scannet":
+            raise DatasetError("--referit3d (Nr3D / Sr3D) annotates ScanNet scenes only; drop it for this source")
+        from pipelines.scanrefer import read_referit3d_csv
+
+        for path in language.referit3d:
+            for scene_id, items in read_referit3d_csv(Path(path), report).items():
+                by_scene.setdefault(scene_id, []).extend(items)
     if language.sceneverse is not None:
         from pipelines.sceneverse import read_sceneverse_language
 

@@ -3,7 +3,9 @@
 In: ``ScanRefer_filtered*.json`` (a JSON array of records whose fields are all strings:
 ``scene_id, object_id, object_name, ann_id, description, token``; ints are accepted too) and,
 for ReferIt3D, ``nr3d.csv`` / ``sr3d*.csv`` (list cells stored as Python literals).
-Out: ``{scene_id: [Description, ...]}`` in file order, granularity ``"referral"``.
+Out: ``{scene_id: [Description, ...]}`` in file order, granularity ``"referral"``; ``source`` is
+``scanrefer`` or the ReferIt3D file family (``nr3d``, ``sr3d``, ``sr3d+``, from the file name: the
+released ``sr3d_train.csv`` and ``sr3d+.csv`` are families ``sr3d`` and ``sr3d+``).
 
 Ids: ``scene_id``/``scan_id`` are ScanNet scene ids (``sceneXXXX_YY``), the same as our scene ids.
 ScanRefer ``object_id`` and ReferIt3D ``target_id``/``anchor_ids`` are the aggregation
@@ -21,6 +23,7 @@ from __future__ import annotations
 import ast
 import csv
 import json
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -30,6 +33,7 @@ from g3dlf_data.scene import Description
 
 SCANREFER_FIELDS = ("scene_id", "object_id", "object_name", "ann_id", "description")
 REFERIT3D_COLUMNS = ("scan_id", "target_id", "instance_type", "utterance")
+REFERIT3D_FAMILY = re.compile(r"(nr3d|sr3d\+?)(?![a-z0-9+])")  # the family a ReferIt3D file name starts with
 DETAIL_EXAMPLES = 10  # record problems spelled out per report entry; the count covers the rest
 
 
@@ -141,8 +145,23 @@ def _scanrefer_problem(record: object) -> str:
     return ""
 
 
+def _is_referit3d_csv(path: Path) -> bool:
+    """A ``.csv`` file, or one whose first line names the ReferIt3D columns."""
+    if Path(path).suffix.lower() == ".csv":
+        return True
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as f:
+            header = f.readline(4096)
+    except OSError:
+        return False  # read_json says why
+    return set(REFERIT3D_COLUMNS) <= {cell.strip() for cell in header.split(",")}
+
+
 def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
     """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
+    if _is_referit3d_csv(path):
+        raise InputError(path, "a ReferIt3D (Nr3D / Sr3D) CSV, not a ScanRefer JSON array",
+                         "pass nr3d.csv / sr3d*.csv with --referit3d FILE, and ScanRefer_filtered*.json with --scanrefer")
     records = read_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
     skipped = SkippedRecords(path)
     collector = DescriptionCollector()
@@ -180,13 +199,23 @@ def _referit3d_problem(row: dict) -> str:
     return ""
 
 
+def referit3d_family(path: Path) -> str:
+    """``nr3d``, ``sr3d`` or ``sr3d+``: the family a ReferIt3D file name starts with (``sr3d+_train.csv`` -> ``sr3d+``)."""
+    match = REFERIT3D_FAMILY.match(Path(path).name.lower())
+    if match is None:
+        raise InputError(path, "cannot tell which ReferIt3D family this file is: its name must start with nr3d, sr3d or sr3d+",
+                         "keep the released names (nr3d.csv, sr3d.csv, sr3d_train.csv, sr3d+.csv, ...)")
+    return match.group(1)
+
+
 def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Description]]:
-    """Read ``nr3d.csv`` or ``sr3d*.csv``; description ids are ``<file stem>:<data row index>``.
+    """Read ``nr3d.csv`` or ``sr3d*.csv``; ``source`` is the file family (`referit3d_family`), description ids
+    are ``<file stem>:<data row index>`` (so sr3d_train.csv and sr3d_test.csv rows stay apart).
 
     The row index matches SceneVerse's ``item_id = "<dataset>_%06d"`` numbering. All rows are kept
     (no ``mentions_target_class`` filter): which subset to train or evaluate on is the user's call.
     """
-    source = Path(path).stem.lower()
+    source, stem = referit3d_family(path), Path(path).stem.lower()
     skipped = SkippedRecords(path)
     collector = DescriptionCollector()
     try:
@@ -205,7 +234,7 @@ def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Descri
                     skipped.add("malformed_record", index, problem)
                     continue
                 description = Description(
-                    description_id=f"{source}:{index}",
+                    description_id=f"{stem}:{index}",
                     text=row["utterance"],
                     granularity="referral",
                     source=source,

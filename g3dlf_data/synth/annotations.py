@@ -1,9 +1,10 @@
-"""ScanRefer and SceneVerse (ScanNet part) files for synthetic ScanNet scenes, templated from their geometry.
+"""ScanRefer, Nr3D / Sr3D (ReferIt3D) and SceneVerse (ScanNet part) files for synthetic ScanNet scenes, templated from their geometry.
 
 In: the `SynthScene` ground truth of the train/val scenes (from `g3dlf_data.synth.scannet`).
-Out (docs/dataset-formats.md §4, §5.1):
+Out (docs/dataset-formats.md §4, §5.1, §5.2):
 ```
 ScanRefer/ScanRefer_filtered{,_train,_val}.json        JSON arrays, every field a string
+ReferIt3D/nr3d.csv, ReferIt3D/sr3d.csv                 the released columns; list cells as Python literals
 SceneVerse/ScanNet/scan_data/pcd_with_global_alignment/<scene>.pth   torch.save((xyz, rgb, sem_labels, instance))
 SceneVerse/ScanNet/scan_data/instance_id_to_label/<scene>.pth        torch.save({objectId: raw category})
 SceneVerse/ScanNet/annotations/refer/ssg_ref_rel2_template.json      target_id int, anchor_ids
@@ -17,6 +18,7 @@ referrals naming its nearest annotated neighbour and how the two relate (on / un
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 from collections import Counter
@@ -157,6 +159,49 @@ def write_scanrefer(root: Path, scenes: Sequence[SynthScene]) -> Path:
     path = root / "ScanRefer_filtered.json"
     path.write_text(json.dumps(by_split["train"] + by_split["val"]))
     return path
+
+
+NR3D_COLUMNS = ("assignmentid", "stimulus_id", "utterance", "correct_guess", "speaker_id", "listener_id", "scan_id", "instance_type",
+                "target_id", "tokens", "dataset", "mentions_target_class", "uses_object_lang", "uses_spatial_lang", "uses_color_lang",
+                "uses_shape_lang")
+SR3D_COLUMNS = ("scan_id", "target_id", "distractor_ids", "utterance", "stimulus_id", "coarse_reference_type", "reference_type",
+                "instance_type", "anchors_types", "anchor_ids", "tokens", "dataset", "mentions_target_class", "correct_guess")
+SR3D_REFERENCE = {"on top of": ("support", "on"), "under": ("vertical", "below"), "next to": ("horizontal", "closest"),
+                  "near": ("horizontal", "closest")}
+
+
+def _stimulus_id(scene: SynthScene, target: SynthObject) -> str:
+    """``<scan>-<class with '_'>-<objects of the class>-<target>-<distractors...>``, as ReferIt3D builds it."""
+    same = [obj.object_id for obj in scene.objects if obj.label == target.label]
+    distractors = [i for i in same if i != target.object_id]
+    return "-".join([scene.scene_id, target.label.replace(" ", "_"), str(len(same)), str(target.object_id), *map(str, distractors)])
+
+
+def write_referit3d(root: Path, scenes: Sequence[SynthScene]) -> tuple[Path, Path]:
+    """``nr3d.csv`` (free-form utterances) and ``sr3d.csv`` (templated, with anchors) with the released columns,
+    one row per describable object; returns their paths."""
+    root.mkdir(parents=True, exist_ok=True)
+    nr3d, sr3d = [], []
+    for scene in scenes:
+        for ref in referrals(scene):
+            target, anchor = ref.target, ref.anchor
+            stimulus = _stimulus_id(scene, target)
+            distractors = [obj.object_id for obj in scene.objects if obj.label == target.label and obj.object_id != target.object_id]
+            spoken = f"the {ref.color} {target.label} {ref.placement}, {ref.relation} the {anchor.label}"
+            nr3d.append([f"A{len(nr3d):05d}", stimulus, spoken, "True", f"speaker{len(nr3d) % 3}", f"listener{len(nr3d) % 4}",
+                         scene.scene_id, target.label, target.object_id, repr(tokenize(spoken)), "nr3d", "True", "True",
+                         "True", "True", "False"])
+            coarse, fine = SR3D_REFERENCE[ref.relation]
+            templated = f"the {target.label} that is {ref.relation} the {anchor.label}"
+            sr3d.append([scene.scene_id, target.object_id, repr(distractors), templated, stimulus, coarse, fine, target.label,
+                         repr([anchor.label]), repr([anchor.object_id]), repr(tokenize(templated)), "sr3d", "True", "True"])
+    paths = root / "nr3d.csv", root / "sr3d.csv"
+    for path, columns, rows in zip(paths, (NR3D_COLUMNS, SR3D_COLUMNS), (nr3d, sr3d)):
+        with open(path, "w", encoding="utf-8", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(columns)
+            writer.writerows(rows)
+    return paths
 
 
 def _scene_caption(scene: SynthScene, refs: list[Referral]) -> list[str]:

@@ -1,5 +1,5 @@
 """A synthetic ScanNet v2 release, byte-faithful to the real one (docs/dataset-formats.md §1), plus its
-ScanRefer and SceneVerse annotations.
+ScanRefer, Nr3D / Sr3D and SceneVerse annotations.
 
 In: a seed and size options. Out (under ``out``):
 ```
@@ -8,7 +8,7 @@ scans/scene%04d_00/            train + val scenes: .sens, .txt, _vh_clean_2.ply,
 scans_test/scene%04d_00/       test scenes (only with test_scenes > 0): .sens, .txt (no axisAlignment), _vh_clean_2.ply
 scannetv2-labels.combined.tsv  17 columns, CRLF, empty cells as in the release
 Tasks/Benchmark/scannetv2_{train,val,test}.txt   unsorted ids, LF, trailing newline
-ScanRefer/, SceneVerse/ScanNet/                  see `g3dlf_data.synth.annotations`
+ScanRefer/, ReferIt3D/, SceneVerse/ScanNet/      see `g3dlf_data.synth.annotations`
 ```
 and a `SynthRelease` with every path and the ground truth per scene. Each room is generated in the
 aligned frame; the mesh and the .sens poses are stored in a raw frame ``raw = inv(A) @ aligned`` where
@@ -131,6 +131,7 @@ class SynthRelease:
     split_dir: Path
     scanrefer_file: Path
     sceneverse_root: Path  # <root>/SceneVerse/ScanNet
+    referit3d_files: tuple[Path, Path]  # <root>/ReferIt3D/nr3d.csv, sr3d.csv
     scenes: list[SynthScene]
 
 
@@ -374,7 +375,7 @@ def write_scannet_release(
     distinct_views: int | None = None,
     imu_records: int = 4,
 ) -> SynthRelease:
-    """Write a synthetic ScanNet v2 release with ScanRefer and SceneVerse annotations under ``out``.
+    """Write a synthetic ScanNet v2 release with ScanRefer, Nr3D / Sr3D and SceneVerse annotations under ``out``.
 
     ``scenes`` train+val scenes (the last ``val_scenes`` are val; default a fifth, at least one when
     scenes > 1) and ``test_scenes`` more under scans_test/. Sizes are (width, height). Every scene stores
@@ -417,5 +418,6 @@ def write_scannet_release(
         split_dir=split_dir,
         scanrefer_file=annotations.write_scanrefer(out / "ScanRefer", annotated),
         sceneverse_root=annotations.write_sceneverse_scannet(out / "SceneVerse" / "ScanNet", annotated),
+        referit3d_files=annotations.write_referit3d(out / "ReferIt3D", annotated),
         scenes=written,
     )

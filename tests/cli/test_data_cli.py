@@ -93,3 +93,30 @@ def test_query_region_png(tiny_dataset, tmp_path):
     assert result.exit_code == 0, result.output
     image = cv2.imread(str(out))
     assert image is not None and image.shape[0] > 50 and image.shape[1] > 50
+
+
+def test_ingest_scannet_with_referit3d_then_query_by_source(tmp_path):
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    release = write_scannet_release(tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0)
+    nr3d, sr3d = release.referit3d_files
+    dataset = tmp_path / "ds"
+    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--referit3d", str(nr3d),
+                                 "--referit3d", str(sr3d), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "ingest scannet: 1 scene(s) written" in result.output
+    rows = list(csv.DictReader(open(nr3d, newline="")))
+    scene = release.scenes[0]
+    target = scene.objects[int(rows[0]["target_id"])]
+    lo, hi = (" ".join(f"{v:.3f}" for v in corner) for corner in (target.aabb[0] - 0.01, target.aabb[1] + 0.01))
+    result = runner.invoke(app, ["query-region", str(dataset), "--scene", scene.scene_id, "--box", *lo.split(), *hi.split(),
+                                 "--source", "nr3d", "--format", "json"])
+    assert result.exit_code == 0, result.output
+    hits = {h["instance_id"]: h for h in json.loads(result.output)["instances"]}
+    texts = [(d["source"], d["text"]) for d in hits[target.object_id]["descriptions"]]
+    assert ("nr3d", rows[0]["utterance"]) in texts and {s for s, _ in texts} == {"nr3d"}
+    result = runner.invoke(app, ["info", str(dataset), "--json"])
+    counts = {(d["source"], d["granularity"]): d["count"] for d in json.loads(result.output)["descriptions"]}
+    assert counts == {("nr3d", "referral"): len(rows), ("sr3d", "referral"): len(rows)}  # every row joined, none lost
+    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(tmp_path / "bad"), "--scanrefer", str(nr3d)])
+    assert result.exit_code != 0 and "--referit3d FILE" in str(result.exception)

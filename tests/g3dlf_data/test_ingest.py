@@ -13,9 +13,10 @@ from pathlib import Path
 import pytest
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.ingest import LanguageInputs, dry_run, ingest
+from g3dlf_data.ingest import LanguageInputs, dry_run, ingest, load_language, options_fingerprint
 from g3dlf_data.manifest import MANIFEST
 from g3dlf_data.query import RegionQueries
+from g3dlf_data.report import SceneReport
 from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.validate import validate_dataset
 from pipelines.scannet import Options
@@ -153,3 +154,16 @@ def test_dry_run_lists_raw_files_and_writes_nothing(release, tmp_path):
     assert not any(p.name == MANIFEST for p in release.root.rglob("*"))
     with pytest.raises(DatasetError, match="near: scene0000_00"):
         dry_run("scannet", release.root, Options(), scenes=["scene0000_0"])
+
+
+def test_referit3d_files_are_part_of_the_language_fingerprint(release):
+    plain = language(release)
+    with_nr3d = LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent, (release.referit3d_files[0],))
+    assert "referit3d" not in plain.identity()  # datasets ingested without ReferIt3D keep their fingerprint
+    assert with_nr3d.identity()["referit3d"] == [["nr3d.csv", release.referit3d_files[0].stat().st_size]]
+    assert options_fingerprint("scannet", Options(), plain) != options_fingerprint("scannet", Options(), with_nr3d)
+
+
+def test_referit3d_annotates_scannet_only(release, tmp_path):
+    with pytest.raises(DatasetError, match="--referit3d .* annotates ScanNet scenes only"):
+        load_language("hm3d", LanguageInputs(referit3d=release.referit3d_files), tmp_path, None, SceneReport(""))

@@ -9,7 +9,7 @@ import pytest
 
 from g3dlf_data.errors import InputError
 from g3dlf_data.report import SceneReport
-from pipelines.scanrefer import read_referit3d_csv, read_scanrefer
+from pipelines.scanrefer import read_referit3d_csv, read_scanrefer, referit3d_family
 
 
 def scanrefer_record(scene_id, object_id, object_name, ann_id, description):
@@ -166,3 +166,31 @@ def test_csv_without_required_columns(tmp_path):
     with pytest.raises(InputError, match="missing column\\(s\\) target_id, instance_type") as caught:
         read_referit3d_csv(path, SceneReport(""))
     assert caught.value.path == str(path)
+
+
+@pytest.mark.parametrize("name, family", [("nr3d.csv", "nr3d"), ("sr3d.csv", "sr3d"), ("sr3d_train.csv", "sr3d"),
+                                          ("sr3d+.csv", "sr3d+"), ("SR3D+_test.csv", "sr3d+"), ("nr3d-v2.csv", "nr3d")])
+def test_referit3d_family_comes_from_the_file_name(tmp_path, name, family):
+    assert referit3d_family(tmp_path / name) == family
+
+
+def test_referit3d_source_is_the_family_and_ids_the_file(tmp_path):
+    header = ["scan_id", "target_id", "instance_type", "utterance", "anchor_ids"]
+    for name in ("sr3d_train.csv", "sr3d_test.csv"):
+        write_csv(tmp_path / name, header, [["scene0000_00", "3", "chair", "the chair near the desk", "[4]"]])
+    (train,) = read_referit3d_csv(tmp_path / "sr3d_train.csv", SceneReport(""))["scene0000_00"]
+    (test,) = read_referit3d_csv(tmp_path / "sr3d_test.csv", SceneReport(""))["scene0000_00"]
+    assert (train.source, test.source) == ("sr3d", "sr3d")
+    assert (train.description_id, test.description_id) == ("sr3d_train:0", "sr3d_test:0")
+    write_csv(tmp_path / "referrals.csv", header, [["scene0000_00", "3", "chair", "a chair", "[]"]])
+    with pytest.raises(InputError, match="name must start with nr3d, sr3d or sr3d\\+"):
+        read_referit3d_csv(tmp_path / "referrals.csv", SceneReport(""))
+
+
+@pytest.mark.parametrize("name", ["nr3d.csv", "nr3d.txt"])
+def test_scanrefer_given_a_referit3d_csv_points_to_referit3d(tmp_path, name):
+    path = tmp_path / name
+    write_csv(path, ["scan_id", "target_id", "instance_type", "utterance"], [["scene0000_00", "3", "chair", "a chair"]])
+    with pytest.raises(InputError, match="a ReferIt3D \\(Nr3D / Sr3D\\) CSV, not a ScanRefer JSON array") as caught:
+        read_scanrefer(path, SceneReport(""))
+    assert "--referit3d FILE" in str(caught.value) and caught.value.path == str(path)

@@ -329,6 +329,42 @@ def test_scanrefer(release):
     assert len(records) == sum(len(json.loads((release.scanrefer_file.parent / f"ScanRefer_filtered_{s}.json").read_text())) for s in ("train", "val"))
 
 
+NR3D_COLUMNS = ["assignmentid", "stimulus_id", "utterance", "correct_guess", "speaker_id", "listener_id", "scan_id", "instance_type",
+                "target_id", "tokens", "dataset", "mentions_target_class", "uses_object_lang", "uses_spatial_lang", "uses_color_lang",
+                "uses_shape_lang"]
+SR3D_COLUMNS = ["scan_id", "target_id", "distractor_ids", "utterance", "stimulus_id", "coarse_reference_type", "reference_type",
+                "instance_type", "anchors_types", "anchor_ids", "tokens", "dataset", "mentions_target_class", "correct_guess"]
+
+
+def test_referit3d_csvs_have_the_released_columns_and_literal_lists(release):
+    import ast
+    import csv
+
+    nr3d_path, sr3d_path = release.referit3d_files
+    assert (nr3d_path.name, sr3d_path.name) == ("nr3d.csv", "sr3d.csv")
+    truth = {s.scene_id: s for s in release.scenes}
+    with open(nr3d_path, newline="") as f:
+        assert next(csv.reader(f)) == NR3D_COLUMNS  # the release's column order (dataset-formats §5.2)
+    with open(sr3d_path, newline="") as f:
+        assert next(csv.reader(f)) == SR3D_COLUMNS
+    nr3d, sr3d = (list(csv.DictReader(open(p, newline=""))) for p in release.referit3d_files)
+    assert nr3d and len(nr3d) == len(sr3d) and {r["dataset"] for r in nr3d} == {"nr3d"} and {r["dataset"] for r in sr3d} == {"sr3d"}
+    for row in nr3d + sr3d:
+        scene = truth[row["scan_id"]]
+        target = scene.objects[int(row["target_id"])]
+        assert row["instance_type"] == target.label and target.label in row["utterance"]
+        assert ast.literal_eval(row["tokens"])[:2] == row["utterance"].split()[:2]
+        same = [o.object_id for o in scene.objects if o.label == target.label]
+        head = f"{row['scan_id']}-{target.label.replace(' ', '_')}-{len(same)}-{target.object_id}"
+        assert row["stimulus_id"].startswith(head)
+    for row in sr3d:
+        anchors = ast.literal_eval(row["anchor_ids"])
+        scene = truth[row["scan_id"]]
+        assert isinstance(anchors, list) and ast.literal_eval(row["anchors_types"]) == [scene.objects[anchors[0]].label]
+        assert scene.objects[anchors[0]].label in row["utterance"]
+        assert all(scene.objects[d].label == row["instance_type"] for d in ast.literal_eval(row["distractor_ids"]))
+
+
 def load_numpy_pth(path: Path):
     """torch.load restricted to numpy's array/dtype globals (never weights_only=False on a .pth)."""
     allowed = [np._core.multiarray._reconstruct, np.ndarray, np.dtype, np.dtypes.Float64DType, np.dtypes.Int64DType]
