@@ -70,10 +70,10 @@ def main() -> None:
         root = Path(scratch)
         started = time.perf_counter()
         dataset = build_dataset(root, args.scenes)
-        clip, source = load_training_clip(get_config(config_name), load_vocab(dataset), args.clip)
+        clip, record = load_training_clip(get_config(config_name), load_vocab(dataset), args.clip)
         summary = embed_dataset(dataset, clip, progress=False)
         print(f"dataset: {args.scenes} synthetic ScanNet scene(s), 320x240 colour, ingested and embedded "
-              f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {source}")
+              f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {record['kind']} ({record['directory']})")
         print(f"config {config_name}, CPU ({torch.get_num_threads()} threads), batch {args.batch_size}, {args.steps} steps, "
               f"{args.workers} DataLoader worker(s)")
         uncached, _ = episodes_per_second(dataset, root / "run-encoder", args, config_name, use_cache=False)

@@ -34,7 +34,8 @@ def export_command(
     source: Path = typer.Argument(..., exists=True, help="A training checkpoint directory (RUN/ckpt) or a model directory."),
     out: Path = typer.Option(..., "--out", file_okay=False, help="Model directory to write (model.safetensors + config.json)."),
     clip: Optional[Path] = typer.Option(None, "--clip", exists=True, file_okay=False,
-                                        help="CLIP directory the model was trained with: recorded (path and weights hash) as the query default."),
+                                        help="CLIP directory the model was trained with: recorded (path and weights hash) as the query "
+                                             "default (default: the run's own, a tiny run's CLIP copied into OUT/clip)."),
     config: Optional[ConfigName] = typer.Option(None, "--config", help="Refuse the source unless it was trained with this config."),
 ) -> None:
     """Write a trained model as safetensors weights + a JSON config (no optimizer state, no frozen CLIP)."""
@@ -80,40 +81,38 @@ def query_command(
     scene: str = typer.Option(..., "--scene", help="Scene id."),
     model_dir: Path = typer.Option(..., "--model", exists=True, file_okay=False, help="A model directory."),
     text: str = typer.Option(..., "--text", help='What to look for, e.g. "table lamp" or a whole description.'),
-    bev: Optional[Tuple[float, float]] = typer.Option(None, "--bev", help="BEV map centred on world X Y (metres)."),
+    bev: Optional[Tuple[float, float]] = typer.Option(None, "--bev", help="BEV map centred on world X Y (metres). "
+                                                      "Neither --bev nor --frame: the whole scene (BEV maps tiling its extent)."),
     frame: Optional[int] = typer.Option(None, "--frame", min=0, help="Novel view from frame N's camera (N is left out of the field)."),
     out: Path = typer.Option(Path("heat.png"), "--out", dir_okay=False, help="Heat-map PNG; the top cells go to the same name with .json."),
-    clip: Optional[Path] = typer.Option(None, "--clip", help="CLIP directory (Hugging Face layout); default: the one the model records."),
-    yaw_deg: float = typer.Option(90.0, "--yaw-deg", help="BEV heading: row 0 faces it (90 = world +y up, +x right)."),
+    clip: Optional[Path] = typer.Option(None, "--clip", help="CLIP directory (Hugging Face layout); default: the one the model records "
+                                                             "(its own clip/ for tiny runs)."),
+    yaw_deg: float = typer.Option(90.0, "--yaw-deg", help="BEV heading (also of the whole-scene map): row 0 faces it "
+                                                           "(90 = world +y up, +x right)."),
     ray_top: Optional[float] = typer.Option(None, "--ray-top", help="BEV: world z where the vertical rays start (default: median camera height)."),
     frames: int = typer.Option(30, "--frames", min=0, help="Context frames building the field, evenly spread (0 = all usable)."),
     cells: int = typer.Option(10, "--cells", min=1, help="How many top cells to list."),
     config: Optional[ConfigName] = typer.Option(None, "--config", help="Refuse the model unless it was trained with this config."),
     device: str = typer.Option("cpu", "--device", help="torch device, e.g. cpu or cuda."),
 ) -> None:
-    """Score every ray of a BEV map (--bev X Y) or a novel view (--frame N) against a text: heat-map PNG + top cells as JSON."""
-    if (bev is None) == (frame is None):
-        raise typer.BadParameter("give exactly one of --bev X Y or --frame N")
-    from g3dlf_data.errors import InputError
-    from model.clip import load_clip
-    from model.export import CONFIG_FILE, load_model, read_model_info
+    """Score every ray of a BEV map (--bev X Y), a novel view (--frame N) or the whole scene (neither) against a text:
+    heat-map PNG over the scene's top view (or the frame) + top cells and the instances under them as JSON."""
+    if bev is not None and frame is not None:
+        raise typer.BadParameter("give at most one of --bev X Y or --frame N (neither: the whole scene)")
+    from model.export import load_model, load_model_clip
     from model.query import BEVWindow, run_query
 
-    info = read_model_info(model_dir)
-    clip_dir = clip or (Path(info.clip_dir) if info.clip_dir else None)
-    if clip_dir is None:
-        raise InputError(model_dir / CONFIG_FILE, "the model records no CLIP directory",
-                         "pass --clip DIR (the Hugging Face layout of the CLIP it was trained with)")
-    encoder = load_clip(clip_dir, expected=info.config.clip)
-    model = load_model(model_dir, expected=_config(config), clip=encoder, device=device)
-    window = BEVWindow(tuple(bev), math.radians(yaw_deg), ray_top) if bev is not None else None
+    model = load_model(model_dir, expected=_config(config), clip=load_model_clip(model_dir, clip), device=device)
+    window = None if frame is not None else BEVWindow(tuple(bev) if bev is not None else None, math.radians(yaw_deg), ray_top)
     result = run_query(dataset, scene, model, text, out, bev=window, frame=frame, context_limit=frames, top_count=cells)
     summary = result.summary
-    typer.echo(f"wrote {result.png} and {result.json}: {summary['mode']} of {scene}, {len(result.context_frames)} context frame(s), "
+    what = "whole-scene bev" if summary.get("window") == "whole scene" else summary["mode"]
+    typer.echo(f"wrote {result.png} and {result.json}: {what} of {scene}, {len(result.context_frames)} context frame(s), "
                f"{summary['rays_with_features']}/{result.heat.scores.size} rays met feature points")
     if result.top_cells:
         best = result.top_cells[0]
-        typer.echo(f"best cell row {best['row']} col {best['col']}: score {best['score']:.4f} at world {best['world']}")
+        under = f", on {best['instance']['category']} (instance {best['instance']['instance_id']})" if best["instance"] else ""
+        typer.echo(f"best cell row {best['row']} col {best['col']}: score {best['score']:.4f} at world {best['world']}{under}")
     else:
         typer.echo("no ray met a feature point: is the window inside the scene (or the frame looking at it)?")
 

@@ -4,7 +4,8 @@ In: numpy arrays (images, instance-id grids, points) and strings. Out: PIL image
 (written atomically). Helpers: `instance_colors` (one colour per instance id, the same in every panel
 and legend), `label_image` (instance grid -> RGB), `label_grid` (a small grid with the id written in
 each cell), `text_panel` (wrapped lines with optional colour swatches: legends and description lists),
-`titled`, `side_by_side` / `stacked` (composition) and `save_png`.
+`titled`, `side_by_side` / `stacked` (composition), `save_png`, and for maps drawn over a scene
+`sample_top_view` (the scene's top view at any world positions), `instance_edges` and `color_bar`.
 
 Colour key everywhere: an instance id >= 0 gets ``PALETTE[id % 19]`` (Kelly's contrast colours, so
 neighbouring ids look different; the id is also written wherever there is room); a cell or ray with a
@@ -163,6 +164,55 @@ def stacked(images: Sequence[Image.Image], gap: int = 12) -> Image.Image:
         out.paste(image, (0, y))
         y += image.height + gap
     return out
+
+
+def color_bar(colors: np.ndarray, top_value: float, bottom_value: float, caption: str, width: int = 22) -> Image.Image:
+    """A vertical colour bar: ``colors`` (H, 3) uint8 from top to bottom, the values at both ends and a caption."""
+    face = font(12)
+    label_width = int(max(face.getlength(f"{v:.3f}") for v in (top_value, bottom_value))) + 8
+    image = Image.new("RGB", (max(width + label_width, int(face.getlength(caption)) + 4), len(colors) + 20), BACKGROUND)
+    image.paste(Image.fromarray(np.repeat(np.asarray(colors, np.uint8)[:, None], width, 1)), (0, 0))
+    draw = ImageDraw.Draw(image)
+    draw.rectangle([0, 0, width - 1, len(colors) - 1], outline=INK)
+    draw.text((width + 4, 0), f"{top_value:.3f}", fill=INK, font=face, anchor="lt")
+    draw.text((width + 4, len(colors) - 1), f"{bottom_value:.3f}", fill=INK, font=face, anchor="lb")
+    draw.text((2, len(colors) + 4), caption, fill=INK, font=face)
+    return image
+
+
+def instance_edges(instance: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of an instance image whose right or lower neighbour has another id (outlines)."""
+    edges = np.zeros(instance.shape, bool)
+    edges[:, :-1] |= instance[:, :-1] != instance[:, 1:]
+    edges[:-1] |= instance[:-1] != instance[1:]
+    return edges
+
+
+def sample_top_view(xyz: np.ndarray, colors: np.ndarray, instance_id: np.ndarray, world_xy: np.ndarray, *, cell_m: float = 0.05,
+                    fill_m: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """The scene seen from above at world positions ``world_xy`` (..., 2): (colour (..., 3) uint8, instance id (...)) of the
+    highest point in the ``cell_m`` cell under each position (white / -2 where no point is; gaps up to ``fill_m``
+    between sparse points are filled from the nearest cell), so maps of any heading and scale can be drawn over it."""
+    from g3dlf_data.episodes import highest_per_cell
+
+    shape = world_xy.shape[:-1]
+    where = np.asarray(world_xy, dtype=np.float64).reshape(-1, 2)
+    lo = where.min(0) - cell_m
+    width, height = (np.ceil((where.max(0) + cell_m - lo) / cell_m).astype(int) + 1)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    cell = np.floor((xyz[:, :2] - lo) / cell_m).astype(np.int64)
+    inside = (cell >= 0).all(1) & (cell[:, 0] < width) & (cell[:, 1] < height)
+    flat = cell[inside, 1] * width + cell[inside, 0]
+    raster = np.full((height * width, 4), (*EMPTY_COLOR, 0), dtype=np.int64)  # colour + (instance id + 2)
+    cells, first = highest_per_cell(flat, xyz[inside, 2])
+    raster[cells, :3] = np.asarray(colors)[inside][first]
+    raster[cells, 3] = np.asarray(instance_id)[inside][first] + 2
+    occupied = np.zeros(height * width, bool)
+    occupied[cells] = True
+    raster = _fill_gaps(raster.reshape(height, width, 4), occupied.reshape(height, width), fill_m / cell_m)
+    col, row = np.floor((where - lo) / cell_m).astype(np.int64).T
+    sampled = raster[row, col]
+    return sampled[:, :3].astype(np.uint8).reshape(*shape, 3), (sampled[:, 3] - 2).reshape(shape)
 
 
 def save_png(image: Image.Image, out_png: str | Path) -> Path:

@@ -11,15 +11,19 @@ Out:
   real tokens (start, words, end).
 - `load_clip(local_dir)` reads a Hugging Face layout directory (openai/clip-vit-large-patch14-336:
   config.json, weights, tokenizer files) strictly offline; `tiny_clip(config)` builds a random one;
-  `write_tiny_tokenizer` writes a small byte-level BPE tokenizer for it;
-  `ClipEncoder.weights_hash` names the weights for feature caches.
+  `write_tiny_tokenizer` writes a small byte-level BPE tokenizer for it; `save_clip` writes an encoder
+  back in that layout (training runs keep their tiny CLIP this way);
+  `ClipEncoder.weights_hash` names the weights for feature caches and for checking a model's CLIP.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import shutil
+import tempfile
 from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
@@ -232,15 +236,50 @@ def _check_architecture(config_path: Path, found: CLIPConfig, expected: ClipConf
                          "use the CLIP the config names (paper: openai/clip-vit-large-patch14-336) or a matching config")
 
 
-def write_tiny_clip(out_dir: str | Path, config: ClipConfig, corpus: list[str], seed: int = 0) -> Path:
-    """Save a seeded random tiny CLIP in the Hugging Face layout, so demos and tests can pass ``--clip DIR``
-    everywhere a real CLIP directory goes (training, export, queries) and get the same encoder back."""
-    out_dir = Path(out_dir)
+def tiny_vocabulary_clip(config: ClipConfig, corpus: list[str], seed: int = 0) -> ClipEncoder:
+    """The seeded random tiny CLIP with a tokenizer built from ``corpus`` (byte-level pieces only when the corpus
+    needs more tokens than the tiny vocabulary holds): what ``g3dlf train --config tiny`` trains with."""
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            tokenizer = write_tiny_tokenizer(scratch, corpus, config.vocab_size)
+        except ValueError:
+            tokenizer = write_tiny_tokenizer(scratch, [], config.vocab_size)
+    return tiny_clip(config, tokenizer, seed=seed)
+
+
+def save_clip(encoder: ClipEncoder, out_dir: str | Path) -> Path:
+    """Write ``encoder`` as a Hugging Face CLIP directory (``CLIPModel.save_pretrained`` in safetensors, its
+    tokenizer files and a ``CLIPImageProcessor`` config resizing to the square input as `ClipEncoder.preprocess`
+    does), so `load_clip` and ``transformers.CLIPModel / CLIPProcessor.from_pretrained`` read it back.
+
+    Written into a hidden sibling folder and renamed into place: ``out_dir`` is complete or absent.
+    """
+    try:  # transformers 5: the PIL backend (its default one needs torchvision); either is saved as CLIPImageProcessor
+        from transformers import CLIPImageProcessorPil as ImageProcessor
+    except ImportError:  # transformers 4: PIL is the only backend
+        from transformers import CLIPImageProcessor as ImageProcessor
+
+    if encoder.tokenizer is None:
+        raise ValueError("save_clip needs a ClipEncoder with a tokenizer (texts could not be encoded from the directory)")
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.parent / f".{out.name}.{os.getpid()}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
     try:
-        tokenizer = write_tiny_tokenizer(out_dir, corpus, config.vocab_size)
-    except ValueError:  # a corpus larger than the tiny vocabulary: byte-level pieces only
-        tokenizer = write_tiny_tokenizer(out_dir, [], config.vocab_size)
-    encoder = tiny_clip(config, tokenizer, seed=seed)
-    encoder.model.save_pretrained(out_dir, safe_serialization=True)
-    tokenizer.save_pretrained(out_dir)
-    return out_dir
+        encoder.model.save_pretrained(partial, safe_serialization=True)
+        encoder.tokenizer.save_pretrained(partial)
+        side = encoder.image_size
+        ImageProcessor(size={"height": side, "width": side}, do_center_crop=False, crop_size={"height": side, "width": side},
+                           image_mean=list(CLIP_MEAN), image_std=list(CLIP_STD)).save_pretrained(partial)
+        shutil.rmtree(out, ignore_errors=True)
+        os.replace(partial, out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return out
+
+
+def write_tiny_clip(out_dir: str | Path, config: ClipConfig, corpus: list[str], seed: int = 0) -> Path:
+    """Save a seeded random tiny CLIP in the Hugging Face layout, so tests can pass ``--clip DIR``
+    everywhere a real CLIP directory goes (training, export, queries) and get the same encoder back."""
+    return save_clip(tiny_vocabulary_clip(config, corpus, seed), out_dir)

@@ -10,7 +10,11 @@ A model directory holds
   optimizer state, no frozen CLIP, which the user keeps as a Hugging Face directory of its own);
 - ``config.json``: ``{"format": "g3dlf-model", "format_version": 1, "config": G3DLFConfig.to_dict(),
   "clip": {"weights_hash", "directory"} | null, "provenance": {...}}``. ``clip`` says which CLIP the
-  field was trained on (`ClipEncoder.weights_hash`), so a query with other CLIP weights is refused.
+  field was trained on (`ClipEncoder.weights_hash`), so a query with other CLIP weights is refused,
+  and where it is: an absolute path (a real CLIP, kept by the user), or ``clip``, relative to the
+  model directory;
+- ``clip/`` (models of runs that trained with their own tiny random CLIP): that CLIP in the Hugging
+  Face layout, copied from ``RUN/clip/`` by the export, so the model directory alone answers queries.
 
 Every load checks the weights against the config (missing / unexpected keys, wrong shapes) and says
 which named config (``paper`` / ``tiny``) the weights fit instead, so a file of another model size
@@ -20,6 +24,8 @@ fails with both names in the message rather than deep inside ``load_state_dict``
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -39,6 +45,7 @@ FORMAT = "g3dlf-model"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+MODEL_CLIP_DIR = "clip"  # a model's own CLIP (copied from a tiny run), relative to the model directory
 LISTED_NAMES = 12  # names shown per problem in an error; the rest are counted
 
 
@@ -48,7 +55,7 @@ class ModelInfo:
 
     config: G3DLFConfig
     clip_hash: str | None = None  # weights hash of the CLIP the field was trained on (None = unknown)
-    clip_dir: str | None = None  # where that CLIP was, as a default for queries
+    clip_dir: str | None = None  # where that CLIP is (absolute once read back), the default for queries
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -123,7 +130,11 @@ def export_model(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, ou
     tensors = {name: tensor.detach().to("cpu").contiguous().clone() for name, tensor in state_dict.items()}
     with atomic_path(out / WEIGHTS_FILE) as tmp:
         save_file(tensors, str(tmp), metadata={"format": FORMAT, "config_name": config.name})
-    info = ModelInfo(config, clip_hash, None if clip_dir is None else str(Path(clip_dir).resolve()), dict(provenance or {}))
+    recorded = None
+    if clip_dir is not None:  # a CLIP inside the model directory is recorded relative to it, so the directory can move
+        where = Path(clip_dir).resolve()
+        recorded = where.relative_to(out.resolve()).as_posix() if where.is_relative_to(out.resolve()) else str(where)
+    info = ModelInfo(config, clip_hash, recorded, dict(provenance or {}))
     atomic_write_text(out / CONFIG_FILE, json.dumps(info.to_json(), indent=2) + "\n")
     return out
 
@@ -158,7 +169,9 @@ def read_model_info(model_dir: str | Path) -> ModelInfo:
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(path, f"invalid model config ({err})", hint) from None
     clip = data.get("clip") or {}
-    return ModelInfo(config, clip.get("weights_hash"), clip.get("directory"), dict(data.get("provenance") or {}))
+    directory = clip.get("directory")
+    directory = str((root / directory).resolve()) if directory else None  # relative: inside the model directory
+    return ModelInfo(config, clip.get("weights_hash"), directory, dict(data.get("provenance") or {}))
 
 
 def read_model_weights(model_dir: str | Path, info: ModelInfo | None = None) -> tuple[dict[str, torch.Tensor], ModelInfo]:
@@ -212,6 +225,8 @@ class ExportSource:
     config: G3DLFConfig
     clip_hash: str | None
     provenance: dict[str, Any]
+    clip_dir: Path | None = None  # the CLIP it trained with, where known
+    clip_is_own: bool = False  # that CLIP lives inside the run / model directory (the tiny one): exports copy it
 
 
 def read_export_source(path: str | Path, expected: G3DLFConfig | None = None) -> ExportSource:
@@ -223,7 +238,9 @@ def read_export_source(path: str | Path, expected: G3DLFConfig | None = None) ->
     path = Path(path)
     if (path / CONFIG_FILE).is_file() and _format_of(path / CONFIG_FILE) != training.FORMAT_NAME:
         state, info = read_model_weights(path)
-        source = ExportSource(state, info.config, info.clip_hash, {**info.provenance, "exported_from": str(path.resolve())})
+        clip_dir = Path(info.clip_dir) if info.clip_dir else None
+        source = ExportSource(state, info.config, info.clip_hash, {**info.provenance, "exported_from": str(path.resolve())}, clip_dir,
+                              clip_dir is not None and clip_dir.is_relative_to(path.resolve()))
     else:
         folder = path if (path / training.CONFIG_FILE).is_file() else training.latest_checkpoint(path)
         if folder is None:
@@ -253,19 +270,79 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
         raise InputError(meta_path, f"not a readable training checkpoint config ({err})", "export another checkpoint of the run") from None
     loaded = training.load_checkpoint(folder, stored)
     provenance = {"kind": "training checkpoint", "checkpoint": str(folder.resolve()), "step": loaded.step}
-    return ExportSource(loaded.model, loaded.config, loaded.identity.get("clip_hash"), provenance)
+    clip_dir, own = _run_clip(folder.resolve().parent.parent) if folder.resolve().parent.name == training.CHECKPOINTS_DIR else (None, False)
+    return ExportSource(loaded.model, loaded.config, loaded.identity.get("clip_hash"), provenance, clip_dir, own)
+
+
+def _run_clip(run_dir: Path) -> tuple[Path | None, bool]:
+    """(the CLIP directory ``run.json`` records, whether it is the run's own ``RUN/clip/``); (None, False) when unknown."""
+    from model.train import RUN_FILE
+
+    try:
+        record = json.loads((run_dir / RUN_FILE).read_text(encoding="utf-8")).get("clip")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None, False
+    if not isinstance(record, dict) or not record.get("directory"):
+        return None, False
+    directory = (run_dir / record["directory"]).resolve()  # an absolute path stays itself
+    return directory, directory.is_relative_to(run_dir)
 
 
 def write_export(source: ExportSource, out_dir: str | Path, clip_dir: str | Path | None = None) -> Path:
-    """`export_model` of an `ExportSource`; with ``clip_dir``, that CLIP is checked and recorded (path + weights hash)."""
+    """`export_model` of an `ExportSource`, recording the CLIP it trained with.
+
+    ``clip_dir`` given: that CLIP is checked against the source's weights hash and recorded (path + hash).
+    Otherwise the source's own: a CLIP inside the run or model directory (the tiny random one) is copied
+    into ``out_dir/clip/`` and checked; one elsewhere (a real CLIP) is recorded by path and hash.
+    """
     from model.clip import load_clip
 
-    clip_hash = source.clip_hash
+    clip_hash, recorded = source.clip_hash, source.clip_dir
     if clip_dir is not None:
         encoder = load_clip(clip_dir, expected=source.config.clip)
         check_clip(ModelInfo(source.config, clip_hash), encoder, clip_dir)
-        clip_hash = encoder.weights_hash
-    return export_model(source.state_dict, source.config, out_dir, clip_hash=clip_hash, clip_dir=clip_dir, provenance=source.provenance)
+        clip_hash, recorded = encoder.weights_hash, Path(clip_dir)
+    elif source.clip_dir is not None and source.clip_is_own:
+        recorded = _copy_clip(source.clip_dir, Path(out_dir) / MODEL_CLIP_DIR)
+        check_clip(ModelInfo(source.config, clip_hash), load_clip(recorded, expected=source.config.clip), source.clip_dir)
+    return export_model(source.state_dict, source.config, out_dir, clip_hash=clip_hash, clip_dir=recorded, provenance=source.provenance)
+
+
+def _copy_clip(source_dir: Path, target: Path) -> Path:
+    """Copy a CLIP directory to ``target`` (through a hidden partial folder, so ``target`` is complete or absent)."""
+    if not source_dir.is_dir():
+        raise InputError(source_dir, "the CLIP directory the run records is missing", "restore it, or export with --clip DIR")
+    if target.resolve() == source_dir.resolve():
+        return target
+    partial = target.parent / f".{target.name}.{os.getpid()}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        shutil.copytree(source_dir, partial)
+        shutil.rmtree(target, ignore_errors=True)
+        os.replace(partial, target)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return target
+
+
+def load_model_clip(model_dir: str | Path, clip_dir: str | Path | None = None) -> "ClipEncoder":
+    """The CLIP to query a model with: ``clip_dir``, or the one the model records (its own ``clip/`` or a path);
+    either must have the weights the model was trained on (`check_clip` in `load_model`)."""
+    from model.clip import load_clip
+
+    info = read_model_info(model_dir)
+    if clip_dir is None:
+        if info.clip_dir is None:
+            raise InputError(Path(model_dir) / CONFIG_FILE, "the model records no CLIP directory",
+                             "pass --clip DIR (the Hugging Face layout of the CLIP it was trained with)")
+        if not Path(info.clip_dir).is_dir():
+            known = f" (weights hash {info.clip_hash[:12]}...)" if info.clip_hash else ""
+            raise InputError(info.clip_dir, f"the CLIP directory the model records is missing{known}",
+                             "pass --clip DIR with the CLIP it was trained with, or re-export the model")
+        clip_dir = info.clip_dir
+    return load_clip(clip_dir, expected=info.config.clip)
 
 
 def check_clip(info: ModelInfo, clip: "ClipEncoder", where: str | Path) -> None:

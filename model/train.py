@@ -5,7 +5,9 @@ In: a dataset directory (shards + manifest + ``vocab.json``; no raw file is read
 frozen CLIP (a local Hugging Face directory, or for the ``tiny`` model the random tiny CLIP of
 `model.clip`) and optionally its feature cache (`model.feature_cache`).
 Out, under the run directory: ``run.json`` (the run identity: train and model configs, dataset
-manifest sha256, seed, CLIP hash, world size), ``checkpoints/`` (`model.checkpoint`),
+manifest sha256, seed, CLIP hash, world size; and ``clip``, the CLIP it trains with: a directory's
+absolute path and weights hash, or ``clip/``, the run's own tiny CLIP written there in the Hugging Face
+layout, so exports and queries of the run find it), ``checkpoints/`` (`model.checkpoint`),
 ``metrics.jsonl`` + ``metrics.csv`` (per step: source, every loss term, total, lr, episodes/s,
 skipped steps) and a progress bar on the terminal.
 
@@ -33,7 +35,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 import time
 import warnings
 import zlib
@@ -53,7 +54,7 @@ from g3dlf_data.torch_data import episode_to_dict, for_transfer, load_episode
 from g3dlf_data.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
 from model.checkpoint import differences, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from model.clip import ClipEncoder, load_clip, tiny_clip, write_tiny_tokenizer
+from model.clip import ClipEncoder, load_clip, save_clip, tiny_vocabulary_clip
 from model.config import G3DLFConfig, get_config
 from model.feature_cache import dataset_fingerprint, open_cache
 from model.network import G3DLF
@@ -64,6 +65,7 @@ RUN_VERSION = 1
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
 METRIC_COLUMNS = ("step", "source", "episodes", *LOSS_TERMS, "total", "lr", "episodes_per_s", "skipped_steps")
+RUN_CLIP_DIR = "clip"  # the run's own CLIP (tiny runs), Hugging Face layout, relative to the run directory
 TINY_CLIP_SEED = 0  # the tiny CLIP is one fixed random network, so `g3dlf embed --tiny` caches match every run
 PASSES_PER_SCENE = 1 << 20  # episode draws per scene before frames repeat
 SCHEDULE_BLOCK = 1024  # steps whose sources are drawn together
@@ -264,20 +266,25 @@ class Distributed:
 
 
 # ---- CLIP, vocabulary, run identity ---------------------------------------------------------------
-def load_training_clip(config: G3DLFConfig, vocab: Vocabulary, clip_dir: str | Path | None) -> tuple[ClipEncoder, str]:
-    """(the frozen CLIP, how it was obtained): the local directory, or for ``tiny`` the seeded random
-    tiny CLIP with a tokenizer built from the vocabulary's prompts."""
+def load_training_clip(config: G3DLFConfig, vocab: Vocabulary, clip_dir: str | Path | None) -> tuple[ClipEncoder, dict[str, Any]]:
+    """(the frozen CLIP, its record for ``run.json``): a local directory, recorded by absolute path and weights
+    hash, or for ``tiny`` the seeded random tiny CLIP with a tokenizer built from the vocabulary's prompts,
+    recorded as the run's own ``RUN/clip/`` (which `save_run_clip` writes) and its hash."""
     if clip_dir is not None:
-        return load_clip(clip_dir, expected=config.clip), str(Path(clip_dir).resolve())
+        encoder = load_clip(clip_dir, expected=config.clip)
+        return encoder, {"kind": "directory", "directory": str(Path(clip_dir).resolve()), "weights_hash": encoder.weights_hash}
     if config.name != "tiny":
         raise TrainingError(f"--config {config.name} needs --clip DIR: a local Hugging Face CLIP directory "
                             "(openai/clip-vit-large-patch14-336, downloaded once elsewhere); nothing is downloaded")
-    with tempfile.TemporaryDirectory() as scratch:
-        try:
-            tokenizer = write_tiny_tokenizer(scratch, [f"The {name}" for name in vocab.names], config.clip.vocab_size)
-        except ValueError:  # a vocabulary larger than the tiny tokenizer: byte-level pieces only
-            tokenizer = write_tiny_tokenizer(scratch, [], config.clip.vocab_size)
-    return tiny_clip(config.clip, tokenizer, seed=TINY_CLIP_SEED), f"tiny random CLIP (seed {TINY_CLIP_SEED})"
+    encoder = tiny_vocabulary_clip(config.clip, [f"The {name}" for name in vocab.names], seed=TINY_CLIP_SEED)
+    return encoder, {"kind": "tiny random", "seed": TINY_CLIP_SEED, "directory": RUN_CLIP_DIR, "weights_hash": encoder.weights_hash}
+
+
+def save_run_clip(run_dir: Path, clip: ClipEncoder, record: dict[str, Any]) -> None:
+    """Write a run's own CLIP (the tiny random one) into ``RUN/clip/`` in the Hugging Face layout, unless it is there:
+    queries and exports of the run then find the exact encoder (weights and tokenizer) it trained with."""
+    if record["kind"] == "tiny random" and not (run_dir / RUN_CLIP_DIR / "config.json").is_file():
+        save_clip(clip, run_dir / RUN_CLIP_DIR)
 
 
 def run_identity(config: TrainConfig, model_config: G3DLFConfig, data_sha256: str, seed: int, clip_hash: str, world_size: int) -> dict:
@@ -366,16 +373,18 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int,
     try:
         vocab = load_vocab(data)
         model_config = get_config(config.model)
-        clip, clip_source = load_training_clip(model_config, vocab, clip_dir)
+        clip, clip_record = load_training_clip(model_config, vocab, clip_dir)
         clip.to(dist.device)
         identity = run_identity(config, model_config, dataset_fingerprint(data), seed, clip.weights_hash, dist.world_size)
         stored = _check_run_dir(run_dir, identity, resume)
         checkpoint_path = latest_checkpoint(run_dir) if stored is not None else None
         dist.barrier()  # every rank has read the run directory before rank 0 writes to it
-        if dist.main and stored is None:
+        if dist.main:
             run_dir.mkdir(parents=True, exist_ok=True)
+            save_run_clip(run_dir, clip, clip_record)  # before run.json: a run that looks started has its CLIP
+        if dist.main and stored is None:
             atomic_write_text(run_dir / RUN_FILE, json.dumps({"format": RUN_FORMAT, "version": RUN_VERSION, "identity": identity,
-                                                              "data": str(data.resolve()), "clip": clip_source}, indent=1) + "\n")
+                                                              "data": str(data.resolve()), "clip": clip_record}, indent=1) + "\n")
         if resume and stored is None:
             say(f"nothing to resume in {run_dir}: starting a new run")
 

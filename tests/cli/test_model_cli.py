@@ -88,3 +88,41 @@ def test_export_commands_register_themselves_when_present(monkeypatch):
     finally:
         monkeypatch.delitem(sys.modules, "cli.model_export_commands")
         importlib.reload(cli.model)
+
+
+def test_readme_sequence_train_export_query_without_clip(dataset, tmp_path):
+    """The README's commands as typed: train the tiny config (no --clip), export the run, query the export
+    by frame and for the whole scene, with no CLIP directory anywhere on the command line."""
+    from PIL import Image
+
+    from g3dlf_data.reader import DatasetReader
+
+    run_dir, model_dir = tmp_path / "RUN", tmp_path / "MODEL"
+    trained = runner.invoke(cli.model.app, ["train", "--data", str(dataset), "--config", "tiny", "--out", str(run_dir), "--steps", "2",
+                                            "--batch-size", "1", "--no-progress"])
+    assert trained.exit_code == 0, trained.output
+    assert (run_dir / "clip" / "config.json").is_file() and json.loads((run_dir / "run.json").read_text())["clip"]["directory"] == "clip"
+    exported = runner.invoke(cli.model.app, ["export", str(run_dir), "--out", str(model_dir)])
+    assert exported.exit_code == 0, exported.output
+    assert json.loads((model_dir / "config.json").read_text())["clip"]["directory"] == "clip"
+
+    scene = DatasetReader(dataset).scene_ids()[0]
+    heat = tmp_path / "heat.png"
+    queried = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
+                                            "--frame", "10", "--out", str(heat)])
+    assert queried.exit_code == 0, queried.output
+    assert f"wrote {heat} and {heat.with_suffix('.json')}: view of {scene}" in queried.output
+    summary = json.loads(heat.with_suffix(".json").read_text())
+    assert summary["frame"] == 10 and summary["text"] == "chair" and len(summary["top_cells"]) == 10
+    assert Image.open(heat).size[0] > summary["map_px"][2]
+
+    whole = tmp_path / "whole.png"
+    queried = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
+                                            "--out", str(whole)])
+    assert queried.exit_code == 0, queried.output
+    assert f"whole-scene bev of {scene}" in queried.output and "best cell row" in queried.output
+    summary = json.loads(whole.with_suffix(".json").read_text())
+    assert summary["window"] == "whole scene" and all("instance" in c for c in summary["top_cells"])
+    both = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
+                                         "--frame", "10", "--bev", "0", "0"])
+    assert both.exit_code == 2 and "at most one of --bev X Y or --frame N" in both.output

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -204,3 +205,74 @@ def test_unknown_export_sources_are_refused(tmp_path):
     (tmp_path / "junk").mkdir()
     with pytest.raises(InputError, match=r"junk: not a model directory, a training checkpoint or a run directory with checkpoints"):
         read_export_source(tmp_path / "junk")
+
+
+def write_run(run_dir, model, clip_record: dict) -> None:
+    """A run directory as the trainer leaves it: one checkpoint and run.json naming its CLIP."""
+    from model.checkpoint import rng_state, save_checkpoint
+
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    save_checkpoint(run_dir, 3, model, optimizer, torch.amp.GradScaler("cpu", enabled=False), [rng_state()], {}, tiny(),
+                    {"clip_hash": model.clip.weights_hash})
+    (run_dir / "run.json").write_text(json.dumps({"format": "g3dlf-run", "version": 1, "clip": clip_record}))
+
+
+def test_a_runs_own_tiny_clip_travels_with_its_export(tmp_path):
+    from model.clip import save_clip, tiny_vocabulary_clip
+    from model.export import load_model_clip
+
+    clip = tiny_vocabulary_clip(tiny().clip, ["The chair", "The table lamp"], seed=0)
+    torch.manual_seed(0)
+    trained = G3DLF(tiny(), clip=clip)
+    run_dir = tmp_path / "run"
+    save_clip(clip, run_dir / "clip")
+    write_run(run_dir, trained, {"kind": "tiny random", "seed": 0, "directory": "clip", "weights_hash": clip.weights_hash})
+    out = write_export(read_export_source(run_dir), tmp_path / "model")
+    stored = json.loads((out / CONFIG_FILE).read_text())["clip"]
+    assert stored == {"weights_hash": clip.weights_hash, "directory": "clip"}  # relative: the model directory can move
+    assert sorted(p.name for p in (out / "clip").iterdir()) == sorted(p.name for p in (run_dir / "clip").iterdir())
+    moved = tmp_path / "elsewhere" / "model"
+    moved.parent.mkdir()
+    out.rename(moved)
+    shutil.rmtree(run_dir)  # the export alone answers queries
+    encoder = load_model_clip(moved)
+    assert encoder.weights_hash == clip.weights_hash
+    assert torch.allclose(encoder.encode_text(["the table lamp"]).eot, clip.encode_text(["the table lamp"]).eot)
+    assert load_model(moved, clip=encoder).clip is encoder
+    again = write_export(read_export_source(moved), tmp_path / "again")  # a re-export copies it again
+    assert read_model_info(again).clip_dir == str((again / "clip").resolve())
+
+    shutil.rmtree(moved / "clip")
+    with pytest.raises(InputError, match=rf"{moved / 'clip'}: the CLIP directory the model records is missing "
+                                         rf"\(weights hash {clip.weights_hash[:12]}\.\.\.\)\. pass --clip DIR"):
+        load_model_clip(moved)
+
+
+def test_a_run_whose_clip_was_swapped_fails_to_export(tmp_path):
+    from model.clip import save_clip, tiny_vocabulary_clip
+
+    clip = tiny_vocabulary_clip(tiny().clip, ["The chair"], seed=0)
+    run_dir = tmp_path / "run"
+    write_run(run_dir, G3DLF(tiny(), clip=clip), {"kind": "tiny random", "directory": "clip", "weights_hash": clip.weights_hash})
+    save_clip(tiny_vocabulary_clip(tiny().clip, ["The chair"], seed=1), run_dir / "clip")
+    with pytest.raises(InputError, match=r"run/clip: the model was trained on CLIP weights [0-9a-f]{12}\.\.\., the CLIP given has"):
+        write_export(read_export_source(run_dir), tmp_path / "model")
+
+
+def test_a_real_clip_is_recorded_by_path_and_hash_not_copied(model, tmp_path):
+    from model.clip import save_clip, tiny_vocabulary_clip
+    from model.export import load_model_clip
+
+    real = tmp_path / "clip-vit"  # stands in for a downloaded CLIP: outside the run, recorded by absolute path
+    save_clip(tiny_vocabulary_clip(tiny().clip, ["a chair"], seed=0), real)
+    run_dir = tmp_path / "run"
+    write_run(run_dir, model, {"kind": "directory", "directory": str(real), "weights_hash": model.clip.weights_hash})
+    out = write_export(read_export_source(run_dir), tmp_path / "model")
+    assert json.loads((out / CONFIG_FILE).read_text())["clip"] == {"weights_hash": model.clip.weights_hash, "directory": str(real)}
+    assert not (out / "clip").exists()
+    assert load_model_clip(out).weights_hash == model.clip.weights_hash
+    save_clip(tiny_vocabulary_clip(tiny().clip, ["a chair"], seed=2), real)  # the directory now holds other weights
+    with pytest.raises(InputError, match=r"the model was trained on CLIP weights"):
+        load_model(out, clip=load_model_clip(out))
+    with pytest.raises(InputError, match=r"config.json: the model records no CLIP directory\. pass --clip DIR"):
+        load_model_clip(save_model(model, tmp_path / "bare"))

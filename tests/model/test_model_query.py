@@ -19,7 +19,7 @@ from model.clip import load_clip, tiny_clip, write_tiny_tokenizer
 from model.config import tiny
 from model.export import load_model, save_model
 from model.network import G3DLF
-from model.query import NO_FEATURE_COLOR, BEVWindow, context_frame_indices, run_query
+from model.query import BEVWindow, context_frame_indices, run_query, whole_scene_window
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +69,24 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
         assert abs(x - center[0]) <= 4.2 and abs(y - center[1]) <= 4.2 and top - bev.depth - 1e-3 <= z <= top + 1e-3
         assert surface.query([x, y, z])[0] < bev.radius + 0.2  # rendered where the field has feature points
 
-    image = Image.open(result.png)
-    assert image.size == (42 * 12, 42 * 12) and summary["cell_px"] == 12
-    pixels = np.asarray(image.convert("RGB"))
-    row, col = np.argwhere(~heat.has_features)[0]
-    assert tuple(pixels[row * 12 + 6, col * 12 + 6]) == NO_FEATURE_COLOR
+    instances = {i["instance_id"]: i["category"] for i in scene["reader"].instances(scene["scene_id"])}
+    for cell in cells:  # each top cell names the instance whose point is nearest its rendered point (within 0.4 m)
+        ids = np.asarray(scene["reader"].points(scene["scene_id"])["instance_id"])
+        distance, index = cKDTree(xyz[ids >= 0]).query(cell["world"])
+        expected = {"instance_id": int(ids[ids >= 0][index]), "category": instances[int(ids[ids >= 0][index])]} if distance <= 0.4 else None
+        assert cell["instance"] == expected
+    named = summary["instances_under_top_cells"]
+    assert sorted(r for entry in named for r in entry["ranks"]) == [c["rank"] for c in cells if c["instance"]]
+
+    left, top_px, width, height = summary["map_px"]
+    assert (width, height) == (42 * 12, 42 * 12) and summary["cell_px"] == 12
+    pixels = np.asarray(Image.open(result.png).convert("RGB")).astype(int)
+    assert pixels.shape[0] > top_px + height and pixels.shape[1] > left + width  # title above, colour bar and legend beside
+    best = cells[0]
+    # a scored cell is the inferno colour of its score blended over the top view; an unscored one shows the top view faded
+    row, col = np.argwhere(~heat.has_features & (np.arange(42)[:, None] > 0))[0]
+    faded = pixels[top_px + row * 12 + 6, left + col * 12 + 6]
+    assert faded.min() >= round(255 * 0.55) - 1  # towards white
 
 
 def test_bev_window_outside_the_scene_has_no_cells(scene):
@@ -82,7 +95,10 @@ def test_bev_window_outside_the_scene_has_no_cells(scene):
     assert not result.heat.has_features.any() and result.top_cells == []
     summary = json.loads(result.json.read_text())
     assert summary["top_cells"] == [] and summary["score_range"] is None and summary["top"] == 1.5
-    assert np.all(np.asarray(Image.open(result.png).convert("RGB")) == NO_FEATURE_COLOR)
+    assert summary["instances_under_top_cells"] == []
+    left, top_px, width, height = summary["map_px"]
+    window = np.asarray(Image.open(result.png).convert("RGB"))[top_px:top_px + height, left:left + width]
+    assert np.all(window == 255)  # nothing of the scene there, nothing scored: a blank map
 
 
 def test_novel_view_heat_map_rays_start_at_the_frame_camera(scene):
@@ -105,7 +121,7 @@ def test_novel_view_heat_map_rays_start_at_the_frame_camera(scene):
         assert v == pytest.approx((cell["row"] + 0.5) * k.height / 4, abs=1e-2)
     summary = json.loads(result.json.read_text())
     assert summary["mode"] == "view" and summary["frame"] == frame and summary["text"] == "the chair by the wall"
-    assert Image.open(result.png).size == (4 * 128, 4 * 128)
+    assert summary["map_px"][2:] == [4 * 128, 4 * 128]
 
 
 def test_context_frames_are_spread_evenly_and_leave_the_target_out(scene):
@@ -123,7 +139,7 @@ def test_bad_queries_say_what_is_wrong(scene):
     invalid = scene["release"].scenes[0].invalid_pose_frames[0]
     with pytest.raises(DatasetError, match=rf"frame {invalid} has no valid pose or is not a pinhole view"):
         run_query(*args, frame=invalid)
-    with pytest.raises(ValueError, match="exactly one of bev= .* or frame="):
+    with pytest.raises(ValueError, match="at most one of bev= .* or frame="):
         run_query(*args, frame=0, bev=BEVWindow((0.0, 0.0)))
     with pytest.raises(DatasetError, match="unknown scene 'scene9999_00'"):
         run_query(scene["dataset"], "scene9999_00", scene["model"], "lamp", scene["tmp"] / "bad.png", frame=0)
@@ -131,3 +147,36 @@ def test_bad_queries_say_what_is_wrong(scene):
     with pytest.raises(ValueError, match="the model has no CLIP encoder"):
         run_query(scene["dataset"], scene["scene_id"], without_clip, "lamp", scene["tmp"] / "bad.png", bev=BEVWindow((0.0, 0.0)))
     assert not (scene["tmp"] / "bad.png").exists()
+
+
+def test_whole_scene_query_covers_the_extent_of_the_points(scene):
+    result = run_query(scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "whole.png")
+    summary = json.loads(result.json.read_text())
+    points = scene["reader"].points(scene["scene_id"])
+    xy = np.column_stack([points["x"], points["y"]]).astype(np.float64)
+    lo, hi = xy.min(0), xy.max(0)
+    assert summary["mode"] == "bev" and summary["window"] == "whole scene" and summary["yaw_deg"] == 90.0
+    assert summary["center"] == pytest.approx(((lo + hi) / 2).tolist(), abs=1e-3)
+    rows, cols = summary["cells"]  # yaw 90: rows run along y, columns along x, 0.2 m cells, 2 cells of margin per side
+    assert summary["extent_m"] == pytest.approx([rows * 0.2, cols * 0.2])
+    assert hi[1] - lo[1] + 0.8 <= rows * 0.2 <= hi[1] - lo[1] + 0.8 + 0.4 and hi[0] - lo[0] + 0.8 <= cols * 0.2 <= hi[0] - lo[0] + 0.8 + 0.4
+    heat = result.heat
+    assert heat.grid == (rows, cols) and heat.has_features.any()
+    world = heat.world[heat.has_features]
+    assert np.all(world[:, :2] >= lo - 0.5) and np.all(world[:, :2] <= hi + 0.5)
+    # the map's cells are those of the model's BEV map at the same centre: cell (r, c) looks down at these x, y
+    window = whole_scene_window(np.column_stack([xy, np.zeros(len(xy))]), tiny().bev)
+    r, c = np.argwhere(heat.has_features)[0]
+    assert heat.world[r, c, :2] == pytest.approx(window.world_xy(np.array(r + 0.5), np.array(c + 0.5), tiny().bev), abs=1e-3)
+    assert summary["map_px"][2:] == [cols * summary["cell_px"], rows * summary["cell_px"]]
+
+
+def test_larger_windows_are_tiled_from_maps_of_the_model_size(scene):
+    """A 42 x 62 cell window is cut from the middle of two maps side by side: its middle 42 columns are the plain map's."""
+    model, args = scene["model"], (scene["dataset"], scene["scene_id"])
+    plain = run_query(*args, model, "table lamp", scene["tmp"] / "plain.png", bev=BEVWindow((0.3, -0.2), top=1.2)).heat
+    wide = run_query(*args, model, "table lamp", scene["tmp"] / "wide.png", bev=BEVWindow((0.3, -0.2), top=1.2, size=(42, 62))).heat
+    assert wide.grid == (42, 62)
+    np.testing.assert_array_equal(wide.has_features[:, 10:52], plain.has_features)
+    np.testing.assert_allclose(wide.scores[:, 10:52], plain.scores, atol=1e-5)
+    np.testing.assert_allclose(wide.world[:, 10:52], plain.world, atol=1e-5)

@@ -20,7 +20,7 @@ from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.vocab import build_vocab, save_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS
 from model.checkpoint import CHECKPOINTS_DIR, LATEST_FILE
-from model.clip import tiny_clip, write_tiny_tokenizer
+from model.clip import load_clip, tiny_clip, write_tiny_tokenizer
 from model.config import tiny
 from model.train import METRIC_COLUMNS, Schedule, TrainConfig, TrainingError, train, train_config
 
@@ -91,7 +91,12 @@ def test_run_files_metrics_and_checkpoints(dataset, straight):
     assert identity["data_manifest_sha256"] == hashlib.sha256((dataset / "manifest.json").read_bytes()).hexdigest()
     assert identity["clip_hash"] == straight.builder.clip.weights_hash and len(identity["clip_hash"]) == 64
     assert identity["train_config"]["lr"] == 1e-4 and identity["model_config"]["name"] == "tiny"
-    assert "tiny random CLIP" in stored["clip"]
+    assert stored["clip"] == {"kind": "tiny random", "seed": 0, "directory": "clip", "weights_hash": identity["clip_hash"]}
+    saved = load_clip(run_dir / "clip", expected=tiny().clip)  # the run keeps its CLIP in the Hugging Face layout
+    assert saved.weights_hash == identity["clip_hash"]
+    texts = ["The chair", "a table lamp by the bed"]
+    assert torch.equal(saved.tokenize(texts)["input_ids"], straight.builder.clip.tokenize(texts)["input_ids"])
+    assert torch.allclose(saved.encode_text(texts).eot, straight.builder.clip.encode_text(texts).eot.cpu())
 
     rows = metrics(run_dir)
     with (run_dir / "metrics.csv").open() as f:
