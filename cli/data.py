@@ -40,13 +40,14 @@ def synth_scannet(
     depth_size: str = typer.Option("320x240", help="Depth resolution (the real sensor: 640x480)."),
     seed: int = typer.Option(0),
 ) -> None:
-    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer and SceneVerse files."""
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=parse_size(color_size),
                                     depth_size=parse_size(depth_size), seed=seed)
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
+    typer.echo(f"  ReferIt3D (Nr3D, Sr3D): {', '.join(map(str, release.referit3d_files))}")
 
 
 @synth_app.command("structured3d")

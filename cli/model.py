@@ -17,7 +17,7 @@ from typing import Optional
 import typer
 
 from cli.options import run_app
-from model.demo import DEMO_STEPS
+from model.demo import DEMO_SEED, DEMO_STEPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 
@@ -105,12 +105,13 @@ if importlib.util.find_spec("cli.model_export_commands") is not None:
 @app.command()
 def demo(dataset: Path = typer.Option(Path("demo_out/dataset"), help="The dataset `g3dlf-data demo` wrote."),
          out: Path = typer.Option(Path("demo_out/model-demo"), help="Working folder (run, model, heat map)."),
-         steps: int = typer.Option(DEMO_STEPS, min=1, help="Training steps (the default draws every source of the demo dataset)."),
+         steps: int = typer.Option(DEMO_STEPS, min=1, help="Training steps."),
+         seed: int = typer.Option(DEMO_SEED, min=0, help="Training seed (the default's first steps draw every source)."),
          text: str = typer.Option("bed", help="Text to query.")) -> None:
     """Train the tiny config on the demo dataset (no --clip), export it, and write a whole-scene text-query heat map."""
     from model.demo import run_demo
 
-    run_demo(dataset, out, steps=steps, text=text, echo=typer.echo)
+    run_demo(dataset, out, steps=steps, seed=seed, text=text, echo=typer.echo)
 
 
 def main() -> None:

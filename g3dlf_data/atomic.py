@@ -1,4 +1,4 @@
-"""Atomic file writes: write to a temporary name in the same folder, fsync, then rename.
+"""Atomic file (and folder) writes: write to a temporary name in the same folder, fsync, then rename.
 
 A reader never sees a half-written file under its final name, so a crash leaves either the old
 file or nothing, and a rerun can tell complete outputs from incomplete ones by name alone.
@@ -31,6 +31,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_directory(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary folder to fill; on success it replaces ``path`` (an existing folder there is removed
+    first), on error it is removed: ``path`` is always a complete folder or absent."""
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path_for(path)
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        yield tmp
+        shutil.rmtree(path, ignore_errors=True)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

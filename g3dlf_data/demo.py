@@ -24,8 +24,9 @@ from g3dlf_data.validate import dataset_info, validate_dataset
 DEMO_HM3D_NUMBER = 1  # HM3D scenes 0-799 are the train split: every source of the demo has a scene to train on
 
 
-def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print) -> Path:
-    """Write raw scenes under ``out/raw``, ingest them into ``out/dataset`` and print queries; returns the dataset path."""
+def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[str], None] = print) -> Path:
+    """Write raw scenes under ``out/raw`` (``frames`` per ScanNet scene), ingest them into ``out/dataset`` and print
+    queries; returns the dataset path."""
     from g3dlf_data.synth.hm3d import write_hm3d
     from g3dlf_data.synth.scannet import write_scannet_release
     from g3dlf_data.synth.structured3d import write_structured3d
@@ -35,7 +36,7 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
     shutil.rmtree(out, ignore_errors=True)
     echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
          "HM3D-Semantics")
-    release = write_scannet_release(raw / "scannet", scenes=2, frames=40)
+    release = write_scannet_release(raw / "scannet", scenes=2, frames=frames)
     structured3d = write_structured3d(raw / "structured3d", scenes=1)
     habitat = write_hm3d(raw / "hm3d", scenes=1, first_number=DEMO_HM3D_NUMBER)
     echo("2/4 ingesting all three sources into one dataset")

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import shutil
 import tempfile
 from functools import cached_property
 from pathlib import Path
@@ -33,6 +31,7 @@ import torch.nn.functional as F
 from tokenizers import pre_tokenizers
 from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
 
+from g3dlf_data.atomic import atomic_directory
 from g3dlf_data.errors import InputError
 from model.config import ClipConfig
 
@@ -262,20 +261,12 @@ def save_clip(encoder: ClipEncoder, out_dir: str | Path) -> Path:
     if encoder.tokenizer is None:
         raise ValueError("save_clip needs a ClipEncoder with a tokenizer (texts could not be encoded from the directory)")
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.parent / f".{out.name}.{os.getpid()}.partial"
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
+    with atomic_directory(out) as partial:
         encoder.model.save_pretrained(partial, safe_serialization=True)
         encoder.tokenizer.save_pretrained(partial)
         side = encoder.image_size
         ImageProcessor(size={"height": side, "width": side}, do_center_crop=False, crop_size={"height": side, "width": side},
-                           image_mean=list(CLIP_MEAN), image_std=list(CLIP_STD)).save_pretrained(partial)
-        shutil.rmtree(out, ignore_errors=True)
-        os.replace(partial, out)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
+                       image_mean=list(CLIP_MEAN), image_std=list(CLIP_STD)).save_pretrained(partial)
     return out
 
 

@@ -18,10 +18,12 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable
 
-DEMO_STEPS = 12  # with seed 0 the schedule draws every source of the demo dataset within these steps
+DEMO_STEPS = 4
+DEMO_SEED = 10  # the first schedule seed whose first three steps draw ScanNet, HM3D and Structured3D (seed 0 needs 10 steps)
 
 
-def run_demo(dataset: Path, out: Path, *, steps: int = DEMO_STEPS, text: str = "bed", echo: Callable[[str], None] = print) -> Path:
+def run_demo(dataset: Path, out: Path, *, steps: int = DEMO_STEPS, seed: int = DEMO_SEED, text: str = "bed",
+             echo: Callable[[str], None] = print) -> Path:
     """vocab -> `g3dlf train` -> `g3dlf export` -> `g3dlf query` (whole scene); returns the heat-map PNG."""
     import shutil
 
@@ -36,8 +38,8 @@ def run_demo(dataset: Path, out: Path, *, steps: int = DEMO_STEPS, text: str = "
     vocab = build_vocab(dataset)
     save_vocab(dataset, vocab)
     echo(f"1/4 vocabulary: {len(vocab.names)} categories -> {dataset / 'vocab.json'}")
-    echo(f"2/4 training the tiny config for {steps} steps (its seeded random tiny CLIP is saved in {out / 'run' / 'clip'})")
-    result = train(dataset, out / "run", train_config("tiny"), steps=steps, checkpoint_every=steps, echo=echo)
+    echo(f"2/4 training the tiny config for {steps} steps, seed {seed} (its seeded random tiny CLIP is saved in {out / 'run' / 'clip'})")
+    result = train(dataset, out / "run", train_config("tiny"), steps=steps, seed=seed, checkpoint_every=steps, echo=echo)
     rows = [json.loads(line) for line in (result.run_dir / METRICS_JSONL).read_text(encoding="utf-8").splitlines()]
     echo("   steps per source: " + ", ".join(f"{source} {count}" for source, count in sorted(Counter(r["source"] for r in rows).items())))
     model_dir = write_export(read_export_source(out / "run"), out / "model")

@@ -24,7 +24,6 @@ fails with both names in the message rather than deep inside ``load_state_dict``
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -33,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 
-from g3dlf_data.atomic import atomic_path, atomic_write_text
+from g3dlf_data.atomic import atomic_directory, atomic_path, atomic_write_text
 from g3dlf_data.errors import InputError
 from model.config import CONFIGS, G3DLFConfig
 
@@ -314,16 +313,8 @@ def _copy_clip(source_dir: Path, target: Path) -> Path:
         raise InputError(source_dir, "the CLIP directory the run records is missing", "restore it, or export with --clip DIR")
     if target.resolve() == source_dir.resolve():
         return target
-    partial = target.parent / f".{target.name}.{os.getpid()}.partial"
-    shutil.rmtree(partial, ignore_errors=True)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    try:
+    with atomic_directory(target) as partial:
         shutil.copytree(source_dir, partial)
-        shutil.rmtree(target, ignore_errors=True)
-        os.replace(partial, target)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
     return target
 
 

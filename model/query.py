@@ -2,7 +2,8 @@
 
 In: a dataset directory and scene id, a `G3DLF` with its frozen CLIP (`model.export.load_model(dir,
 clip=load_model_clip(dir))`), a text, and where to look: a `BEVWindow` (a BEV map centred on world
-(x, y); without a centre, the whole scene: BEV maps tiling the extent of its points), or a frame index
+(x, y); without a centre, the whole scene: a map as large as the extent of its points, rendered as BEV maps
+of the model's size), or a frame index
 (a novel view rendered from that frame's camera, the frame itself left out of the field).
 Out: `QueryResult`: a `HeatMap` (per ray: cosine similarity of its rendered feature with the text's
 CLIP embedding, and the world point it rendered), a heat-map PNG and a JSON next to it listing the
@@ -15,10 +16,11 @@ image sizes; evenly spread over the sequence) are decoded and encoded by CLIP in
 the BEV map's vertical rays (``bev.grid`` squared, ``bev.cell`` metres apart, from ``top`` down by
 ``bev.depth``) or the novel view's ``view.grid`` squared rays are rendered (pre-encoder ray features,
 as ObjectNav uses them); each ray's feature is scored against the normalised end-of-text embedding.
-Rays that meet no feature point within the search radius have no score (NaN; grey in the picture).
+Rays that meet no feature point within the search radius have no score (NaN; faded in the picture).
 
-Picture: a title (text, scene, window), the map, a colour bar and a legend of the top cells. The map has
-one block of ``cell_px`` pixels per ray (so pixel (u, v) lies in cell (v // cell_px, u // cell_px)),
+Picture: a title (text, scene, window), the map, a colour bar and a legend of the top cells. The map lies at
+``map_px`` = [left, top, width, height] in the PNG and has one block of ``cell_px`` pixels per ray (map pixel
+(u, v) lies in cell (v // cell_px, u // cell_px)),
 inferno colours scaled from the lowest to the highest score blended over what is there, the top cells
 outlined and numbered. BEV maps lie over the scene's top view (the highest point below the rays' top
 in each 5 cm cell, coloured by instance as in every g3dlf picture, outlined where instances meet) and

@@ -114,7 +114,7 @@ def test_query_writes_the_heat_map_and_top_cells(setup):
     summary = json.loads(out.with_suffix(".json").read_text())
     assert summary["center"] == [-0.4, 0.2] and len(summary["top_cells"]) == 3
     assert all(abs(c["world"][0] + 0.4) <= 4.2 and abs(c["world"][1] - 0.2) <= 4.2 for c in summary["top_cells"])
-    assert Image.open(out).size == (504, 504)
+    assert summary["map_px"][2:] == [504, 504] and Image.open(out).size[0] > 504  # the map beside its colour bar and legend
     result = run("query", setup["dataset"], "--scene", setup["scene_id"], "--model", tmp / "model", "--clip", tmp / "clip",
                  "--text", "table lamp", "--frame", "2", "--out", tmp / "view.png")
     assert result.exit_code == 0, result.output
@@ -135,6 +135,6 @@ def test_query_refuses_missing_or_mismatched_clip(setup):
     assert "the model was trained on CLIP weights" in str(result.exception)
     result = run(*base, "--model", tmp / "model", "--bev", "0", "0", "--clip", tmp / "clip", "--config", "paper")
     assert "model config 'tiny' does not match the requested config 'paper'" in str(result.exception)
-    result = run(*base, "--model", tmp / "model", "--clip", tmp / "clip")
-    assert result.exit_code == 2 and "give exactly one of --bev X Y or --frame N" in result.output
+    result = run(*base, "--model", tmp / "model", "--clip", tmp / "clip", "--bev", "0", "0", "--frame", "2")
+    assert result.exit_code == 2 and "at most one of --bev X Y or --frame N" in result.output
     assert not (tmp / "bad.png").exists()
