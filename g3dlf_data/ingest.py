@@ -4,8 +4,8 @@ Scenes are independent work units run in parallel worker processes (``spawn``, s
 with any library state). Each scene is written atomically with a completion marker; a rerun after
 a crash or Ctrl-C skips the scenes already complete (same settings) and redoes the rest, so the
 final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, Nr3D / Sr3D,
-SceneVerse) are read once here, joined to each scene's instances, and every record that names an unknown scene,
-object or anchor is reported.
+SceneVerse) are read once here, joined to each scene's instances, and every record that names an
+unknown scene, object or anchor is reported.
 """
 
 from __future__ import annotations
