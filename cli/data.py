@@ -40,13 +40,14 @@ def synth_scannet(
     depth_size: str = typer.Option("320x240", help="Depth resolution (the real sensor: 640x480)."),
     seed: int = typer.Option(0),
 ) -> None:
-    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer and SceneVerse files."""
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=parse_size(color_size),
                                     depth_size=parse_size(depth_size), seed=seed)
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
+    typer.echo(f"  ReferIt3D (Nr3D, Sr3D): {', '.join(map(str, release.referit3d_files))}")
 
 
 @synth_app.command("structured3d")
@@ -77,7 +78,8 @@ def synth_hm3d(
 
 # ---- ingest ---------------------------------------------------------------------------------------
 def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
-                sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
+                referit3d: Optional[List[Path]] = None, sceneverse: Optional[Path] = None,
+                scenes: Optional[List[str]] = None, split: Optional[str] = None,
                 workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
     from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
 
@@ -92,8 +94,8 @@ def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanre
         return
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
-    report = ingest(source, root, out, options, language=LanguageInputs(scanrefer, sceneverse), scenes=scenes,
-                    split=split, workers=workers, progress=progress)
+    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
+    report = ingest(source, root, out, options, language=language, scenes=scenes, split=split, workers=workers, progress=progress)
     typer.echo(report.summary())
     typer.echo(f"report: {out / 'reports' / f'ingest-{source}.json'}")
     if report.scenes_failed:
@@ -105,6 +107,8 @@ def ingest_scannet(
     scans_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="The ScanNet release root (holding scans/) or scans/ itself."),
     out: Optional[Path] = typer.Option(None, "--out", help="Dataset directory to create or extend."),
     scanrefer: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="ScanRefer_filtered*.json"),
+    referit3d: Optional[List[Path]] = typer.Option(None, "--referit3d", exists=True, dir_okay=False,
+                                                   help="ReferIt3D nr3d.csv / sr3d*.csv (repeatable)."),
     sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding ScanNet/)."),
     frame_skip: int = typer.Option(1, min=1, help="Keep every k-th frame of each .sens."),
     workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
@@ -114,12 +118,12 @@ def ingest_scannet(
     dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
-    """Ingest ScanNet v2 scans (+ ScanRefer / SceneVerse language)."""
+    """Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language)."""
     from pipelines.scannet import Options
 
     options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
-    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, sceneverse=sceneverse, scenes=scene,
-                split=split, workers=workers, dry_run=dry_run, progress=progress)
+    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, referit3d=referit3d, sceneverse=sceneverse,
+                scenes=scene, split=split, workers=workers, dry_run=dry_run, progress=progress)
 
 
 @ingest_app.command("structured3d")
@@ -249,43 +253,13 @@ def query_region(
             result = q.in_view(scene, frame, **filters)
         else:
             result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
-    typer.echo(format_result(result, fmt, max_texts))
+    from g3dlf_data.result_format import format_result
+
+    typer.echo(format_result(result, fmt.value, max_texts))
     if png is not None:
         from g3dlf_data.pictures import draw_region_result
 
         typer.echo(f"picture: {draw_region_result(dataset, result, png)}", err=True)
-
-
-def format_result(result, fmt: OutputFormat, max_texts: int = 3) -> str:
-    if fmt is OutputFormat.json:
-        return json.dumps(result.to_json(), indent=1)
-    if fmt is OutputFormat.csv:
-        import csv
-        import io
-
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(["scene_id", "instance_id", "category", "nyu40_id", "points_in_region", "point_count",
-                         "description_id", "granularity", "source", "text"])
-        for h in result.instances:
-            base = [result.scene_id, h.instance_id, h.category, h.nyu40_id, h.points_in_region, h.point_count]
-            for d in h.descriptions or [None]:
-                writer.writerow(base + ([d["description_id"], d["granularity"], d["source"], d["text"]] if d else ["", "", "", ""]))
-        for d in result.scene_descriptions:
-            writer.writerow([result.scene_id, "", "", "", "", "", d["description_id"], d["granularity"], d["source"], d["text"]])
-        return buf.getvalue().rstrip("\n")
-    region = {k: [round(v, 3) for v in val] if isinstance(val, list) else (round(val, 3) if isinstance(val, float) else val)
-              for k, val in result.region.items()}
-    lines = [f"{result.scene_id}  {json.dumps(region)}  -> {len(result.instances)} instance(s)"]
-    if result.instances:
-        lines.append(f"  {'id':>5}  {'category':<20} {'nyu40':>5}  {'points in region':>16}  texts")
-    for h in result.instances:
-        lines.append(f"  {h.instance_id:>5}  {h.category[:20]:<20} {h.nyu40_id:>5}  {h.points_in_region:>7}/{h.point_count:<8}  {len(h.descriptions)}")
-        for d in h.descriptions[:max_texts]:
-            lines.append(f"         [{d['granularity']}, {d['source']}] {d['text']}")
-    for d in result.scene_descriptions[:max_texts]:
-        lines.append(f"  scene: [{d['source']}] {d['text']}")
-    return "\n".join(lines)
 
 
 # ---- demo -----------------------------------------------------------------------------------------

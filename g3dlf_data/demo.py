@@ -1,5 +1,9 @@
 """The bundled demo: synthesise native-format scans, ingest them with their language, validate, query.
 
+Out: ``out/raw`` (ScanNet v2 with ScanRefer, Nr3D, Sr3D and SceneVerse; Structured3D; HM3D-Semantics) and
+``out/dataset``, where ScanNet, Structured3D and HM3D each have a scene in the train split (what `g3dlf demo`
+trains on) and ScanNet one in val.
+
 Everything runs offline on generated scenes (real datasets are licence-gated), so a new user sees
 the whole data path on a fresh machine in about a minute.
 """
@@ -14,12 +18,15 @@ from typing import Callable
 from g3dlf_data.ingest import LanguageInputs, ingest
 from g3dlf_data.query import RegionQueries
 from g3dlf_data.reader import DatasetReader
+from g3dlf_data.result_format import format_result
 from g3dlf_data.validate import dataset_info, validate_dataset
 
+DEMO_HM3D_NUMBER = 1  # HM3D scenes 0-799 are the train split: every source of the demo has a scene to train on
 
-def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print) -> Path:
-    """Write raw scenes under ``out/raw``, ingest them into ``out/dataset`` and print queries; returns the dataset path."""
-    from cli.data import OutputFormat, format_result
+
+def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[str], None] = print) -> Path:
+    """Write raw scenes under ``out/raw`` (``frames`` per ScanNet scene), ingest them into ``out/dataset`` and print
+    queries; returns the dataset path."""
     from g3dlf_data.synth.hm3d import write_hm3d
     from g3dlf_data.synth.scannet import write_scannet_release
     from g3dlf_data.synth.structured3d import write_structured3d
@@ -27,13 +34,14 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
 
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
-    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, SceneVerse), Structured3D, HM3D-Semantics")
-    release = write_scannet_release(raw / "scannet", scenes=2, frames=40)
+    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
+         "HM3D-Semantics")
+    release = write_scannet_release(raw / "scannet", scenes=2, frames=frames)
     structured3d = write_structured3d(raw / "structured3d", scenes=1)
-    habitat = write_hm3d(raw / "hm3d", scenes=1)
+    habitat = write_hm3d(raw / "hm3d", scenes=1, first_number=DEMO_HM3D_NUMBER)
     echo("2/4 ingesting all three sources into one dataset")
-    report = ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-                    workers=workers)
+    language = LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent, release.referit3d_files)
+    report = ingest("scannet", release.root, dataset, language=language, workers=workers)
     echo(report.summary())
     echo(ingest("structured3d", structured3d.root, dataset, workers=workers).summary())
     echo(ingest("hm3d", habitat.root, dataset, hm3d.Options(views_per_scene=2, width=320, height=240), workers=workers).summary())
@@ -53,7 +61,7 @@ def run_demo(out: Path, *, workers: int = 2, echo: Callable[[str], None] = print
             scene_id = reader.scene_ids(source=source)[0]
             for label, result in _demo_queries(q, reader, scene_id):
                 echo(f"\n$ g3dlf-data query-region {dataset} --scene {scene_id} {label}")
-                echo(format_result(result, OutputFormat.table, max_texts=2))
+                echo(format_result(result, "table", max_texts=2))
     echo(f"\ndataset ready: {dataset}  (try `g3dlf-data info {dataset}`)")
     return dataset
 
