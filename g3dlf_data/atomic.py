@@ -1,53 +1,9 @@
-"""Atomic file writes: write to a temporary name in the same folder, fsync, then rename.
+"""Atomic file writes (local: temporary name, fsync, rename; object storage: one complete upload).
 
-A reader never sees a half-written file under its final name, so a crash leaves either the old
-file or nothing, and a rerun can tell complete outputs from incomplete ones by name alone.
+The implementation lives in `g3dlf_data.storage`, the one storage layer; this module names the
+atomic-write part of it for the callers that need only that.
 """
 
-from __future__ import annotations
+from g3dlf_data.storage import TMP_SUFFIX, atomic_path, atomic_write_bytes, atomic_write_text, remove_partials, temp_path_for
 
-import os
-from contextlib import contextmanager
-from pathlib import Path
-from typing import Iterator
-
-TMP_SUFFIX = ".partial"
-
-
-def temp_path_for(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-
-
-@contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path to write to; on success it is renamed to ``path``, on error removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path_for(path)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def remove_partials(folder: Path) -> int:
-    """Delete leftovers of interrupted writes below ``folder``; returns how many were removed."""
-    removed = 0
-    if folder.exists():
-        for leftover in folder.rglob(f"*{TMP_SUFFIX}"):
-            leftover.unlink(missing_ok=True)
-            removed += 1
-    return removed
+__all__ = ["TMP_SUFFIX", "atomic_path", "atomic_write_bytes", "atomic_write_text", "remove_partials", "temp_path_for"]

@@ -6,45 +6,47 @@ its own bytes) and ``meta``. Views ``frames`` and ``points`` read the Parquet sh
 paths are relative to the dataset, resolved through DuckDB's ``file_search_path``, so a dataset
 directory can be moved or copied whole. Open it with `open_catalog` (or, in the duckdb CLI, from
 inside the dataset directory).
+
+On object storage DuckDB can neither write the catalog in place nor read the parts (its ``httpfs``
+extension is not installable offline for our DuckDB version): the catalog is built in a local temporary
+file and uploaded as one object; `open_catalog` downloads it once into the local cache (keyed by the
+manifest's sha256) and serves ``frames`` and ``points`` as pyarrow datasets over exactly the parts the
+manifest lists, so SQL on them is the same as on a local dataset, with column and filter push-down.
 """
 
 from __future__ import annotations
 
-import hashlib
+import os
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.atomic import atomic_path
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.manifest import MANIFEST, load_manifest, write_manifest
+from g3dlf_data.manifest import MANIFEST, load_manifest, manifest_digest, write_manifest
+from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local_copy, parquet_dataset, parquet_file,
+                                read_parquet)
 
 CATALOG = "catalog.duckdb"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
 
 
-def _manifest_digest(dataset_dir: Path) -> str:
-    return hashlib.sha256((dataset_dir / MANIFEST).read_bytes()).hexdigest()
-
-
-def _read_table(dataset_dir: Path, files: list[dict], table: str) -> pa.Table:
+def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
     paths = [dataset_dir / f["path"] for f in files if f["table"] == table]
     if not paths:
         return schemas.table_schema(table).empty_table()
-    return pa.concat_tables(pq.read_table(p, schema=schemas.table_schema(table)) for p in paths)
+    return pa.concat_tables(read_parquet(p, schema=schemas.table_schema(table)) for p in paths)
 
 
-def _frame_row_groups(dataset_dir: Path, files: list[dict]) -> pa.Table:
+def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
     rows: dict[str, list] = {k: [] for k in ("scene_id", "file", "row_group", "num_rows", "frame_min", "frame_max")}
     frame_col = schemas.table_schema("frames").get_field_index("frame_index")
     for f in files:
         if f["table"] != "frames":
             continue
-        meta = pq.ParquetFile(dataset_dir / f["path"]).metadata
+        meta = parquet_file(dataset_dir / f["path"]).metadata
         for rg in range(meta.num_row_groups):
             group = meta.row_group(rg)
             stats = group.column(frame_col).statistics
@@ -64,9 +66,10 @@ def _search_path_sql(dataset_dir: Path) -> str:
     return "SET file_search_path = '" + str(dataset_dir.resolve()).replace("'", "''") + "'"
 
 
-def build_catalog(dataset_dir: str | Path, *, refresh_manifest: bool = True) -> Path:
+def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: bool = True) -> StoragePath:
     """(Re)create ``catalog.duckdb`` from the shards; the old catalog stays until the new one is complete."""
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
+    remote = isinstance(dataset_dir, S3Path)
     if refresh_manifest:
         write_manifest(dataset_dir)
     manifest = load_manifest(dataset_dir)
@@ -75,7 +78,8 @@ def build_catalog(dataset_dir: str | Path, *, refresh_manifest: bool = True) -> 
     with atomic_path(target) as tmp:
         con = duckdb.connect(str(tmp))
         try:
-            con.execute(_search_path_sql(dataset_dir))
+            if not remote:
+                con.execute(_search_path_sql(dataset_dir))
             for table in _MATERIALISED:
                 data = _read_table(dataset_dir, files, table)
                 con.register("_incoming", data)
@@ -91,8 +95,10 @@ def build_catalog(dataset_dir: str | Path, *, refresh_manifest: bool = True) -> 
             con.unregister("_incoming")
             for view in _VIEWS:
                 paths = [f["path"] for f in files if f["table"] == view]
-                if paths:
+                if paths and not remote:
                     con.execute(f"CREATE VIEW {view} AS SELECT * FROM read_parquet('{view}/*/*.parquet')")
+                elif paths:  # remote parts: `open_catalog` serves the view from pyarrow
+                    continue
                 else:  # an empty dataset still answers queries on the view, with the right columns
                     con.register("_incoming", schemas.table_schema(view).empty_table())
                     con.execute(f"CREATE TABLE {view} AS SELECT * FROM _incoming")
@@ -100,27 +106,45 @@ def build_catalog(dataset_dir: str | Path, *, refresh_manifest: bool = True) -> 
             con.execute("CREATE INDEX instances_scene ON instances (scene_id, instance_id)")
             con.execute("CREATE TABLE meta (key VARCHAR, value VARCHAR)")
             con.executemany("INSERT INTO meta VALUES (?, ?)", [
-                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", _manifest_digest(dataset_dir)),
+                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", manifest_digest(dataset_dir)),
             ])
         finally:
             con.close()
     return target
 
 
-def open_catalog(dataset_dir: str | Path) -> duckdb.DuckDBPyConnection:
+def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConnection:
     """A read-only connection with the shard views resolvable; errors say how to fix a stale catalog."""
-    dataset_dir = Path(dataset_dir)
-    load_manifest(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
+    manifest = load_manifest(dataset_dir)
+    digest = manifest_digest(dataset_dir)
     path = dataset_dir / CATALOG
-    if not path.exists():
+    try:
+        local = local_copy(path, key=f"catalog:{digest}")  # the file itself when the dataset is local
+    except FileNotFoundError:
+        local = None
+    if local is None or not local.exists():
         raise DatasetError(f"{path}: no catalog; run `g3dlf-data catalog rebuild {dataset_dir}`")
-    con = duckdb.connect(str(path), read_only=True)
-    con.execute(_search_path_sql(dataset_dir))
+    con = duckdb.connect(str(local), read_only=True)
+    if isinstance(dataset_dir, S3Path):
+        _register_remote_views(con, dataset_dir, manifest["files"])
+    else:
+        con.execute(_search_path_sql(dataset_dir))
     stored = con.execute("SELECT value FROM meta WHERE key = 'manifest_sha256'").fetchone()
-    if stored is None or stored[0] != _manifest_digest(dataset_dir):
+    if stored is None or stored[0] != digest:
         con.close()
+        if local != path:  # a cached copy of a stale catalog: fetch again after the rebuild
+            local.unlink(missing_ok=True)
         raise DatasetError(
             f"{path}: catalog does not match {MANIFEST} (shards changed since it was built); "
             f"run `g3dlf-data catalog rebuild {dataset_dir}`"
         )
     return con
+
+
+def _register_remote_views(con: duckdb.DuckDBPyConnection, dataset_dir: S3Path, files: list[dict]) -> None:
+    """``frames`` and ``points`` over the manifest's remote parts (complete scenes only), read by pyarrow."""
+    for view in _VIEWS:
+        paths = [dataset_dir / f["path"] for f in files if f["table"] == view]
+        if paths:
+            con.register(view, parquet_dataset(paths, schemas.table_schema(view)))

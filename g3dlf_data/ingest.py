@@ -6,6 +6,11 @@ a crash or Ctrl-C skips the scenes already complete (same settings) and redoes t
 final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, SceneVerse)
 are read once here, joined to each scene's instances, and every record that names an unknown scene,
 object or anchor is reported.
+
+``root``, the annotation files and ``out`` may each be a local path or an ``s3://`` URI (see
+`g3dlf_data.storage`). A local dataset is locked against a second concurrent ingest; object storage
+has no lock primitive pyarrow can use (no conditional PUT), so one ingest at a time per dataset prefix
+is the user's rule there (README, "Object storage").
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
 from g3dlf_data.shards import write_scene
+from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files
 
 SOURCES = ("scannet", "structured3d", "hm3d")
 
@@ -42,8 +48,12 @@ def pipeline_module(source: str):
 class LanguageInputs:
     """Annotation files to join to the scans (any may be absent)."""
 
-    scanrefer: Path | None = None
-    sceneverse: Path | None = None
+    scanrefer: StoragePath | None = None
+    sceneverse: StoragePath | None = None
+
+    def __post_init__(self) -> None:
+        self.scanrefer = None if self.scanrefer is None else as_path(self.scanrefer)
+        self.sceneverse = None if self.sceneverse is None else as_path(self.sceneverse)
 
     def identity(self) -> dict:
         """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
@@ -51,12 +61,12 @@ class LanguageInputs:
         for name in ("scanrefer", "sceneverse"):
             path = getattr(self, name)
             if path is not None:
-                files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+                files = [path] if path.is_file() else list_files(path)
                 out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
         return out
 
 
-def load_language(source: str, language: LanguageInputs, root: Path, options: Any, report: SceneReport) -> dict[str, list[Description]]:
+def load_language(source: str, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport) -> dict[str, list[Description]]:
     """All descriptions of the given annotation files, keyed by our scene id."""
     by_scene: dict[str, list[Description]] = {}
     pipeline = pipeline_module(source)
@@ -135,11 +145,11 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
     report = SceneReport(task.scene_id)
     pipeline = pipeline_module(task.source)
     try:
-        scene = pipeline.read_scene(Path(task.root), task.scene_id, task.options, report)
+        scene = pipeline.read_scene(as_path(task.root), task.scene_id, task.options, report)
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
-            check_sceneverse_points(Path(task.sceneverse), scene, report)
-        marker = write_scene(Path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+            check_sceneverse_points(as_path(task.sceneverse), scene, report)
+        marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
     except SceneSkipped as err:
         return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
     except G3dlfError as err:
@@ -148,7 +158,7 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
     return SceneOutcome(task.scene_id, "written", report.entries, frames=frames)
 
 
-def check_sceneverse_points(sceneverse: Path, scene: Scene, report: SceneReport) -> None:
+def check_sceneverse_points(sceneverse: StoragePath, scene: Scene, report: SceneReport) -> None:
     """Cross-check SceneVerse's ScanNet point cloud ids and labels against ours (reported, never fatal)."""
     from pipelines.sceneverse import check_scannet_crosswalk, read_sceneverse_scan
 
@@ -161,8 +171,14 @@ def check_sceneverse_points(sceneverse: Path, scene: Scene, report: SceneReport)
 
 
 @contextmanager
-def dataset_lock(out: Path) -> Iterator[None]:
-    """One ingest at a time per dataset directory (a second one would race on the same scenes)."""
+def dataset_lock(out: StoragePath) -> Iterator[None]:
+    """One ingest at a time per dataset directory (a second one would race on the same scenes).
+
+    Object storage: nothing to lock with (see the module docstring); one writer per prefix.
+    """
+    if isinstance(out, S3Path):
+        yield
+        return
     out.mkdir(parents=True, exist_ok=True)
     with open(out / ".ingest.lock", "w") as handle:
         try:
@@ -175,7 +191,7 @@ def dataset_lock(out: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def select_scenes(source: str, root: Path, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
+def select_scenes(source: str, root: StoragePath, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
     pipeline = pipeline_module(source)
     found = pipeline.discover_scenes(root, options)
     if not found:
@@ -202,9 +218,10 @@ class DryRunScene:
     estimated_output_bytes: int
 
 
-def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
+def dry_run(source: str, root: str | Path | S3Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
     """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
     pipeline = pipeline_module(source)
+    root = as_path(root)
     plans = []
     for scene_id in select_scenes(source, root, options, scenes, split):
         paths = pipeline.required_files(root, scene_id, options)
@@ -215,7 +232,7 @@ def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None =
     return plans
 
 
-def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, *,
+def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, options: Any = None, *,
            language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
            workers: int = 1, progress: bool = True) -> IngestReport:
     """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
@@ -223,7 +240,7 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
     Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
     the run; they are listed in ``report.scenes_failed`` and nothing of those scenes is left behind.
     """
-    root, out = Path(root), Path(out)
+    root, out = as_path(root), as_path(out)
     pipeline = pipeline_module(source)
     options = options if options is not None else pipeline.Options()
     language = language or LanguageInputs()
@@ -243,10 +260,11 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
 
     with dataset_lock(out):
         done = read_markers(out)
+        present = {p.relative_to(out).as_posix() for p in list_files(out)} if done else set()
         tasks = []
         for scene_id in selected:
             marker = done.get(scene_id)
-            if marker is not None and marker.get("fingerprint") == fingerprint and all((out / f["path"]).exists() for f in marker["files"]):
+            if marker is not None and marker.get("fingerprint") == fingerprint and all(f["path"] in present for f in marker["files"]):
                 report.scenes_resumed.append(scene_id)
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue

@@ -6,22 +6,23 @@ carries no timestamps: two ingests of the same input produce byte-identical mani
 
 from __future__ import annotations
 
+import hashlib
 import json
-from pathlib import Path
+import os
 
 import schemas
-from g3dlf_data.atomic import atomic_write_text
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.shards import COMPLETE_DIR
+from g3dlf_data.storage import S3Path, StoragePath, as_path, atomic_write_text
 
 MANIFEST = "manifest.json"
 FORMAT_NAME = "g3dlf-data"
 
 
-def read_markers(dataset_dir: Path) -> dict[str, dict]:
+def read_markers(dataset_dir: str | os.PathLike | S3Path) -> dict[str, dict]:
     """scene_id -> completion marker, for every scene whose shards were fully written."""
     markers = {}
-    folder = dataset_dir / COMPLETE_DIR
+    folder = as_path(dataset_dir) / COMPLETE_DIR
     if folder.exists():
         for path in sorted(folder.glob("*.json")):
             try:
@@ -32,7 +33,7 @@ def read_markers(dataset_dir: Path) -> dict[str, dict]:
     return markers
 
 
-def build_manifest(dataset_dir: Path) -> dict:
+def build_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
     markers = read_markers(dataset_dir)
     sources: dict[str, list[str]] = {}
     tables: dict[str, dict] = {t: {"rows": 0, "bytes": 0, "files": 0} for t in schemas.TABLES}
@@ -56,19 +57,31 @@ def build_manifest(dataset_dir: Path) -> dict:
     }
 
 
-def write_manifest(dataset_dir: Path) -> dict:
+def write_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
     manifest = build_manifest(dataset_dir)
-    atomic_write_text(dataset_dir / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    atomic_write_text(as_path(dataset_dir) / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
 
 
-def load_manifest(dataset_dir: Path) -> dict:
-    """Read and check the manifest; a clear error when the folder is not a dataset or too new."""
-    path = Path(dataset_dir) / MANIFEST
-    if not path.exists():
-        raise DatasetError(f"{dataset_dir}: not a g3dlf-data dataset (no {MANIFEST}); create one with `g3dlf-data ingest ...`")
+def manifest_bytes(dataset_dir: StoragePath) -> bytes:
+    """The manifest as stored (its sha256 keys the catalog and every cache derived from the dataset)."""
+    path = dataset_dir / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
+        return path.read_bytes()
+    except (FileNotFoundError, NotADirectoryError):
+        raise DatasetError(f"{dataset_dir}: not a g3dlf-data dataset (no {MANIFEST}); create one with `g3dlf-data ingest ...`") from None
+
+
+def manifest_digest(dataset_dir: str | os.PathLike | S3Path) -> str:
+    return hashlib.sha256(manifest_bytes(as_path(dataset_dir))).hexdigest()
+
+
+def load_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
+    """Read and check the manifest; a clear error when the folder is not a dataset or too new."""
+    dataset_dir = as_path(dataset_dir)
+    path = dataset_dir / MANIFEST
+    try:
+        manifest = json.loads(manifest_bytes(dataset_dir))
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path}: not valid JSON ({err}); run `g3dlf-data catalog rebuild {dataset_dir}` to rewrite it") from err
     if manifest.get("format") != FORMAT_NAME:

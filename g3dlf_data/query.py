@@ -15,12 +15,11 @@ from __future__ import annotations
 import difflib
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
+import os
 from functools import cached_property
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from g3dlf_data.catalog import open_catalog
 from g3dlf_data.errors import DatasetError
@@ -28,6 +27,7 @@ from g3dlf_data.geometry import camera_rays, project_points, transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.reader import DatasetReader, FrameTable
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
+from g3dlf_data.storage import S3Path, as_path, read_parquet
 
 BEV_SIZE_M = 16.8
 
@@ -120,8 +120,8 @@ class _SceneCache:
 class RegionQueries:
     """Library API for region queries on one dataset (the CLI's ``query-region`` calls this)."""
 
-    def __init__(self, dataset_dir: str | Path, cache_scenes: int = 8):
-        self.dataset_dir = Path(dataset_dir)
+    def __init__(self, dataset_dir: str | os.PathLike | S3Path, cache_scenes: int = 8):
+        self.dataset_dir = as_path(dataset_dir)
         self.con = open_catalog(self.dataset_dir)
         self.reader = DatasetReader(self.dataset_dir)
         self._cache: OrderedDict[str, _SceneCache] = OrderedDict()
@@ -152,7 +152,7 @@ class RegionQueries:
             return self._cache[scene_id]
         files = [r[0] for r in self.con.execute(
             "SELECT path FROM files WHERE \"table\" = 'points' AND scene_id = ? ORDER BY path", [scene_id]).fetchall()]
-        tables = [pq.read_table(self.dataset_dir / f, columns=["x", "y", "z", "instance_id"]) for f in files]
+        tables = [read_parquet(self.dataset_dir / f, columns=["x", "y", "z", "instance_id"]) for f in files]
         xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}

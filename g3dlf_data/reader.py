@@ -4,12 +4,17 @@ Reads go straight to the Parquet shards through the manifest (no catalog connect
 frame read touches only the row groups that hold the wanted frames. Nothing is opened until first
 use, so a `DatasetReader` can be created in a parent process and used in `spawn` workers, and
 reading never modifies the dataset.
+
+A dataset on object storage (``s3://bucket/prefix``) reads the same way: a frame read fetches only its
+row groups (ranged GETs, coalesced by pyarrow's pre-buffering), and frames footers are parsed once and
+kept in the local cache (keyed by the part's sha256 from the manifest), so no episode pays for them again.
 """
 
 from __future__ import annotations
 
 import difflib
 import json
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -23,6 +28,8 @@ import schemas
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.manifest import load_manifest
 from g3dlf_data.scene import Intrinsics
+from g3dlf_data.storage import (S3Path, StoragePath, as_path, cached_path, parquet_dataset, parquet_file, read_parquet,
+                                store_cached, touch_cached, translate_errors)
 
 FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "camera_to_world", "camera_model",
                   "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
@@ -37,14 +44,21 @@ FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
 class _FramePart:
     """One frames part file: its footer and the frame_index range of each row group (from the statistics)."""
 
-    path: Path
+    path: StoragePath
     metadata: pq.FileMetaData
     frame_min: np.ndarray  # (row groups,) int64
     frame_max: np.ndarray
+    remote: pq.ParquetFile | None = None  # on object storage: an open file, so a read costs no HEAD
 
     @classmethod
-    def open(cls, path: Path) -> "_FramePart":
-        metadata = pq.ParquetFile(path).metadata
+    def open(cls, path: StoragePath, sha256: str) -> "_FramePart":
+        remote = None
+        if isinstance(path, S3Path):
+            metadata = _cached_footer(path, sha256)
+            remote = parquet_file(path, metadata=metadata, pre_buffer=True)
+            metadata = remote.metadata
+        else:
+            metadata = pq.ParquetFile(path).metadata
         column = metadata.schema.to_arrow_schema().get_field_index("frame_index")
         ranges = []
         for rg in range(metadata.num_row_groups):
@@ -52,7 +66,26 @@ class _FramePart:
             known = stats is not None and stats.has_min_max
             ranges.append((stats.min, stats.max) if known else (np.iinfo(np.int64).min, np.iinfo(np.int64).max))
         frame_min, frame_max = np.array(ranges, dtype=np.int64).reshape(-1, 2).T
-        return cls(path, metadata, frame_min, frame_max)
+        return cls(path, metadata, frame_min, frame_max, remote)
+
+    def read_row_groups(self, groups: list[int], columns: list[str]) -> pa.Table:
+        if self.remote is None:
+            return pq.ParquetFile(self.path, metadata=self.metadata, memory_map=True).read_row_groups(groups, columns=columns)
+        with translate_errors(self.path):
+            return self.remote.read_row_groups(groups, columns=columns)
+
+
+def _cached_footer(path: S3Path, sha256: str) -> pq.FileMetaData:
+    """A remote part's footer from the local cache (parts are immutable: the sha256 names the content)."""
+    cached = cached_path("footers", sha256, ".parquet")
+    if cached.is_file():
+        touch_cached(cached)
+        return pq.read_metadata(cached)
+    metadata = parquet_file(path).metadata
+    sink = pa.BufferOutputStream()
+    metadata.write_metadata_file(sink)
+    store_cached(cached, sink.getvalue().to_pybytes())
+    return metadata
 
 
 class FrameTable:
@@ -84,8 +117,8 @@ class FrameTable:
 class DatasetReader:
     """Lazy, read-only access to one dataset directory."""
 
-    def __init__(self, dataset_dir: str | Path):
-        self.dataset_dir = Path(dataset_dir)
+    def __init__(self, dataset_dir: str | os.PathLike | S3Path):
+        self.dataset_dir = as_path(dataset_dir)
         load_manifest(self.dataset_dir)  # fail early with a clear message
         self._frame_part_cache: dict[str, list[_FramePart]] = {}
 
@@ -99,11 +132,15 @@ class DatasetReader:
         return load_manifest(self.dataset_dir)
 
     @cached_property
-    def _files(self) -> dict[tuple[str, str], list[Path]]:
-        out: dict[tuple[str, str], list[Path]] = {}
+    def _files(self) -> dict[tuple[str, str], list[StoragePath]]:
+        out: dict[tuple[str, str], list[StoragePath]] = {}
         for f in self.manifest["files"]:
             out.setdefault((f["table"], f["scene_id"]), []).append(self.dataset_dir / f["path"])
         return {k: sorted(v) for k, v in out.items()}
+
+    @cached_property
+    def _sha256(self) -> dict[StoragePath, str]:
+        return {self.dataset_dir / f["path"]: f["sha256"] for f in self.manifest["files"]}
 
     @cached_property
     def scenes_table(self) -> pa.Table:
@@ -111,16 +148,16 @@ class DatasetReader:
         return self._scan("scenes", [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps])
 
     @staticmethod
-    def _scan(table: str, paths: Sequence[Path], columns: Sequence[str] | None = None) -> pa.Table:
+    def _scan(table: str, paths: Sequence[StoragePath], columns: Sequence[str] | None = None) -> pa.Table:
         """``columns`` (default: all) of many Parquet files of one table, read in parallel by pyarrow.dataset."""
-        import pyarrow.dataset as ds
-
         schema = schemas.table_schema(table)
         if columns is not None:
             schema = pa.schema([schema.field(c) for c in columns])
         if not paths:
             return schema.empty_table()
-        return ds.dataset([str(p) for p in sorted(paths)], schema=schema, format="parquet").to_table(columns=schema.names)
+        paths = sorted(paths)
+        with translate_errors(paths[0].parent.parent):
+            return parquet_dataset(paths, schema).to_table(columns=schema.names)
 
     @cached_property
     def _scene_rows(self) -> dict[str, dict]:
@@ -150,7 +187,7 @@ class DatasetReader:
     def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:
         self.check_scene(scene_id)
         paths = self._files.get((table, scene_id), [])
-        return pa.concat_tables(pq.read_table(p, columns=list(columns) if columns else None) for p in paths)
+        return pa.concat_tables(read_parquet(p, columns=list(columns) if columns else None) for p in paths)
 
     def frames(self, scene_id: str) -> FrameTable:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
@@ -189,8 +226,7 @@ class DatasetReader:
             hit = (wanted[:, None] >= part.frame_min) & (wanted[:, None] <= part.frame_max)
             groups = np.flatnonzero(hit.any(0))
             if len(groups):
-                file = pq.ParquetFile(part.path, metadata=part.metadata, memory_map=True)
-                pieces.append(file.read_row_groups(groups.tolist(), columns=names))
+                pieces.append(part.read_row_groups(groups.tolist(), names))
         table = pa.concat_tables(pieces) if pieces else pa.table({"frame_index": pa.array([], pa.int64())})
         row_of = {index: row for row, index in enumerate(table["frame_index"].to_pylist())}
         missing = sorted(set(wanted.tolist()) - set(row_of))
@@ -203,7 +239,7 @@ class DatasetReader:
         for the last `FRAME_PART_CACHE` scenes: memory stays bounded on any number of scenes)."""
         cached = self._frame_part_cache.pop(scene_id, None)
         if cached is None:
-            cached = [_FramePart.open(path) for path in self._files.get(("frames", scene_id), [])]
+            cached = [_FramePart.open(path, self._sha256[path]) for path in self._files.get(("frames", scene_id), [])]
         self._frame_part_cache[scene_id] = cached  # most recent last
         while len(self._frame_part_cache) > FRAME_PART_CACHE:
             self._frame_part_cache.pop(next(iter(self._frame_part_cache)))

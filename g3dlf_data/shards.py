@@ -8,17 +8,18 @@ Layout of a dataset directory (self-describing; see README "Dataset layout"):
     catalog.duckdb                      DuckDB index (rebuildable from the shards: `g3dlf-data catalog rebuild`)
     reports/ingest-<source>.{json,txt}  what was skipped or flagged, with reasons and counts
 
-Every file is written under a temporary name and renamed when complete; a scene counts as
-ingested only once its `_complete` marker exists, so a crash never leaves a scene that looks done.
+Locally every file is written under a temporary name and renamed when complete; on object storage
+(no rename) each part goes straight to its final key and appears only when its upload completes. Either
+way a scene counts as ingested only once its `_complete` marker exists, written last, so a crash never
+leaves a scene that looks done; readers see only the parts the markers list, and a rerun clears a
+scene's prefixes before rewriting it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import queue
-import shutil
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -30,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.atomic import atomic_write_text, temp_path_for
+from g3dlf_data.storage import StoragePath, as_path, atomic_write_text, fsync_file, open_output, remove_tree, temp_path_for
 from g3dlf_data.report import ReportEntry
 from g3dlf_data.scene import UNANNOTATED, Frame, Scene
 
@@ -57,9 +58,9 @@ class _HashingSink:
     The digest overlaps with Arrow's encoding instead of costing a second read of the file.
     """
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._file = open(path, "wb")
+    def __init__(self, final: StoragePath) -> None:
+        self.path = temp_path_for(final) if isinstance(final, Path) else final  # object storage: no rename
+        self._file = open_output(final, local_temp=True)
         self._hash = hashlib.sha256()
         self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=64)
         self._thread = threading.Thread(target=self._digest, daemon=True)
@@ -98,8 +99,8 @@ class _HashingSink:
 
 @dataclass
 class _Part:
-    temp: Path
-    final: Path
+    temp: StoragePath  # the final name itself on object storage
+    final: StoragePath
     info: ShardFile
 
 
@@ -109,7 +110,7 @@ class TableShardWriter:
     Parts are written under temporary names; `commit_parts` makes a whole scene visible at once.
     """
 
-    def __init__(self, dataset_dir: Path, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
+    def __init__(self, dataset_dir: StoragePath, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
         self.dataset_dir = dataset_dir
         self.table = table
         self.scene_id = scene_id
@@ -130,13 +131,11 @@ class TableShardWriter:
         self._writer_options = dict(compression=compression, use_dictionary=plain, write_statistics=plain,
                                     write_page_index=not any(c in self.schema.names for c in _BLOB_COLUMNS))
 
-    def _part_path(self) -> Path:
+    def _part_path(self) -> StoragePath:
         return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
 
     def _open_part(self) -> None:
-        final = self._part_path()
-        final.parent.mkdir(parents=True, exist_ok=True)
-        self._sink = _HashingSink(temp_path_for(final))
+        self._sink = _HashingSink(self._part_path())
         self._writer = pq.ParquetWriter(self._sink, self.schema, **self._writer_options)
         self._rows_in_part = 0
 
@@ -181,7 +180,7 @@ class TableShardWriter:
         return self.parts
 
     def abort(self) -> None:
-        """Close and delete everything this writer produced (temporary names only: nothing was committed)."""
+        """Close and delete everything this writer produced (nothing was committed: no marker names it)."""
         if self._sink is not None:
             self._sink.close()
             self._sink.path.unlink(missing_ok=True)
@@ -190,15 +189,15 @@ class TableShardWriter:
 
 
 def commit_parts(parts: list[_Part]) -> None:
-    """Make written parts durable (fsync, in parallel), then give them their final names."""
-    def durable(path: Path) -> None:
-        with open(path, "rb") as f:
-            os.fsync(f.fileno())
+    """Make written local parts durable (fsync, in parallel), then give them their final names.
 
+    Parts on object storage are already complete objects under their final keys.
+    """
+    local = [p for p in parts if p.temp != p.final]
     with ThreadPoolExecutor(max_workers=4) as pool:
-        list(pool.map(durable, [p.temp for p in parts]))
-    for part in parts:
-        os.replace(part.temp, part.final)
+        list(pool.map(fsync_file, [p.temp for p in local]))
+    for part in local:
+        part.temp.replace(part.final)
 
 
 def _matrix_list(matrix: np.ndarray) -> list[float]:
@@ -339,18 +338,18 @@ def _batched(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
         yield batch
 
 
-def marker_path(dataset_dir: Path, scene_id: str) -> Path:
+def marker_path(dataset_dir: StoragePath, scene_id: str) -> StoragePath:
     return dataset_dir / COMPLETE_DIR / f"{scene_id}.json"
 
 
-def clear_scene(dataset_dir: Path, scene_id: str) -> None:
-    """Remove every shard of a scene (leftovers of an interrupted run) before it is rewritten."""
+def clear_scene(dataset_dir: StoragePath, scene_id: str) -> None:
+    """Remove every shard of a scene (leftovers of an interrupted run) before it is rewritten; marker first."""
     marker_path(dataset_dir, scene_id).unlink(missing_ok=True)
     for table in schemas.TABLES:
-        shutil.rmtree(dataset_dir / table / scene_id, ignore_errors=True)
+        remove_tree(dataset_dir / table / scene_id)
 
 
-def write_scene(dataset_dir: Path, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
                 frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
     """Write all tables of ``scene`` and then its completion marker; returns the marker's content.
 
@@ -361,6 +360,7 @@ def write_scene(dataset_dir: Path, scene: Scene, report_entries: list[ReportEntr
     Frames stream through in row groups of ``frames_per_row_group`` (memory does not grow with the
     number of frames). On any error every part of the scene is removed and the error re-raised.
     """
+    dataset_dir = as_path(dataset_dir)
     clear_scene(dataset_dir, scene.scene_id)
     writers: list[TableShardWriter] = []
     try:

@@ -11,15 +11,14 @@ none: a number that catches frame or axis mistakes). Reading never modifies the 
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass, field
-from pathlib import Path
-
-import pyarrow.parquet as pq
 
 import schemas
 from g3dlf_data.catalog import open_catalog
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.manifest import MANIFEST, load_manifest
+from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files, open_input, parquet_file
 
 
 @dataclass
@@ -35,9 +34,9 @@ class ValidationResult:
         return not self.problems
 
 
-def _sha256(path: Path) -> str:
+def _sha256(path: StoragePath) -> str:
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_input(path) as f:
         while chunk := f.read(1 << 22):
             digest.update(chunk)
     return digest.hexdigest()
@@ -63,9 +62,9 @@ _INTEGRITY_CHECKS = {
 }
 
 
-def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True, reprojection: bool = True,
+def validate_dataset(dataset_dir: str | os.PathLike | S3Path, *, checksums: bool = True, reprojection: bool = True,
                      sample_frames: int = 8) -> ValidationResult:
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
     result = ValidationResult(str(dataset_dir))
     manifest = load_manifest(dataset_dir)
     listed = set()
@@ -75,26 +74,26 @@ def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True, reproje
         if not path.exists():
             result.problems.append(f"{path}: listed in {MANIFEST} but missing; re-run ingest for scene {f['scene_id']}")
             continue
-        if path.stat().st_size != f["bytes"]:
-            result.problems.append(f"{path}: {path.stat().st_size} bytes, manifest says {f['bytes']} (truncated or replaced)")
+        size = path.stat().st_size
+        if size != f["bytes"]:
+            result.problems.append(f"{path}: {size} bytes, manifest says {f['bytes']} (truncated or replaced)")
             continue
         if checksums and _sha256(path) != f["sha256"]:
             result.problems.append(f"{path}: sha256 differs from {MANIFEST} (file corrupted or modified)")
             continue
         try:
-            schemas.check_table(f["table"], pq.read_schema(path), where=str(path), version=manifest["schema_version"])
-            if pq.ParquetFile(path).metadata.num_rows != f["rows"]:
+            part = parquet_file(path)
+            schemas.check_table(f["table"], part.schema_arrow, where=str(path), version=manifest["schema_version"])
+            if part.metadata.num_rows != f["rows"]:
                 result.problems.append(f"{path}: row count differs from {MANIFEST}")
         except schemas.SchemaError as err:
             result.problems.append(str(err))
     result.checked["files"] = len(manifest["files"])
     for table in schemas.TABLES:
-        folder = dataset_dir / table
-        if folder.exists():
-            for path in folder.rglob("*"):
-                rel = path.relative_to(dataset_dir).as_posix()
-                if path.is_file() and rel not in listed:
-                    result.warnings.append(f"{path}: not in {MANIFEST} (left over from an interrupted ingest; safe to delete)")
+        for path in list_files(dataset_dir / table):
+            rel = path.relative_to(dataset_dir).as_posix()
+            if rel not in listed:
+                result.warnings.append(f"{path}: not in {MANIFEST} (left over from an interrupted ingest; safe to delete)")
     try:
         con = open_catalog(dataset_dir)
     except DatasetError as err:
@@ -119,9 +118,9 @@ def validate_dataset(dataset_dir: str | Path, *, checksums: bool = True, reproje
     return result
 
 
-def dataset_info(dataset_dir: str | Path) -> dict:
+def dataset_info(dataset_dir: str | os.PathLike | S3Path) -> dict:
     """Counts, sizes, sources and conventions of a dataset, from its manifest and catalog."""
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
     manifest = load_manifest(dataset_dir)
     con = open_catalog(dataset_dir)
     try:

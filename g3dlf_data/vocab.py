@@ -18,18 +18,17 @@ Rules (documented in the file itself too):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from collections import defaultdict
+import os
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from g3dlf_data.atomic import atomic_write_text
 from g3dlf_data.errors import DatasetError
+from g3dlf_data.storage import S3Path, StoragePath, as_path, atomic_write_text
 
 VOCAB_FILE = "vocab.json"
 FORMAT_NAME = "g3dlf-vocab"
@@ -114,14 +113,14 @@ class Vocabulary:
                    int(data["min_count"]), data.get("dataset_manifest_sha256", ""))
 
 
-def build_vocab(dataset_dir: str | Path, min_count: int = 1) -> Vocabulary:
+def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> Vocabulary:
     """Count the dataset's instances per normalised category and assign ids (nothing is written)."""
     from g3dlf_data.catalog import open_catalog
-    from g3dlf_data.manifest import MANIFEST
+    from g3dlf_data.manifest import manifest_digest
 
     if min_count < 1:
         raise DatasetError(f"--min-count must be at least 1, got {min_count}")
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
     con = open_catalog(dataset_dir)
     try:
         rows = con.execute("SELECT s.source, i.category, count(*) FROM instances i JOIN scenes s USING (scene_id) "
@@ -143,25 +142,25 @@ def build_vocab(dataset_dir: str | Path, min_count: int = 1) -> Vocabulary:
             excluded.append(ExcludedCategory(name, total, per_source, sorted(spellings[name]), reason))
         else:
             kept.append(Category(len(kept), name, total, per_source, sorted(spellings[name])))
-    return Vocabulary(kept, excluded, min_count, hashlib.sha256((dataset_dir / MANIFEST).read_bytes()).hexdigest())
+    return Vocabulary(kept, excluded, min_count, manifest_digest(dataset_dir))
 
 
-def save_vocab(dataset_dir: str | Path, vocab: Vocabulary) -> Path:
-    """Write ``vocab.json`` into the dataset (temp file + rename); returns its path."""
-    path = Path(dataset_dir) / VOCAB_FILE
+def save_vocab(dataset_dir: str | os.PathLike | S3Path, vocab: Vocabulary) -> StoragePath:
+    """Write ``vocab.json`` into the dataset (atomically: temp file + rename, or one upload); returns its path."""
+    path = as_path(dataset_dir) / VOCAB_FILE
     atomic_write_text(path, json.dumps(vocab.to_json(), indent=1, ensure_ascii=False) + "\n")
     return path
 
 
-def load_vocab(dataset_dir: str | Path) -> Vocabulary:
+def load_vocab(dataset_dir: str | os.PathLike | S3Path) -> Vocabulary:
     """The dataset's stored vocabulary; a clear error when it was never built or is unreadable."""
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
     path = dataset_dir / VOCAB_FILE
     rebuild = f"run `g3dlf-data vocab {dataset_dir}`"
-    if not path.exists():
-        raise DatasetError(f"{path}: no vocabulary; {rebuild}")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no vocabulary; {rebuild}") from None
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path}: vocabulary is not valid JSON ({err}); {rebuild} to rewrite it") from err
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME or data.get("version") != FORMAT_VERSION:

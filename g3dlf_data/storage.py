@@ -1,0 +1,552 @@
+"""The storage layer: the one place that turns a location into a filesystem and reads or writes files.
+
+In: a local path or an ``s3://bucket/prefix`` URI (any S3-API store). Out: a path object with the
+pathlib subset the project uses (`pathlib.Path` for local folders, `S3Path` for object storage), the
+pyarrow filesystem behind it (`filesystem`), and every file operation the project needs: random-access
+and whole reads, output streams, atomic writes, listing, deleting a prefix, and a local copy for tools
+that need a real file (DuckDB), kept in a bounded read-through cache.
+
+Object storage goes through `pyarrow.fs.S3FileSystem` with bounded connect/request timeouts and a
+bounded retry; credentials, region and endpoint come from the standard AWS environment variables and
+config files (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_SESSION_TOKEN``, ``AWS_PROFILE``,
+``AWS_DEFAULT_REGION``/``AWS_REGION``, ``AWS_ENDPOINT_URL_S3``/``AWS_ENDPOINT_URL``), never from our flags.
+Failures become one-line `StorageError`s naming the URI: bucket missing, object missing, access denied,
+endpoint unreachable.
+
+Atomicity: a local file is written under a temporary name, fsynced and renamed; an object becomes
+visible only when its single PUT or multipart upload completes, so a killed writer leaves the old object
+or none. Neither makes a *set* of files atomic: that is the dataset's completion markers' job (shards.py).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import io
+import os
+import posixpath
+import shutil
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import total_ordering
+from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING, BinaryIO, Iterator, Union
+
+import pyarrow.fs as pafs
+
+from g3dlf_data.errors import DatasetError
+
+if TYPE_CHECKING:
+    import pyarrow
+    import pyarrow as pa
+    import pyarrow.dataset
+    import pyarrow.parquet as pq
+
+S3_PREFIX = "s3://"
+TMP_SUFFIX = ".partial"
+CONNECT_TIMEOUT_S = 5.0
+REQUEST_TIMEOUT_S = 60.0
+MAX_ATTEMPTS = 4  # first try + 3 retries, with the AWS SDK's backoff: a dead endpoint fails in seconds
+CACHE_ENV = "G3DLF_DATA_CACHE"  # the --cache option sets it, so worker processes inherit it
+CACHE_BYTES_ENV = "G3DLF_DATA_CACHE_BYTES"
+DEFAULT_CACHE_BYTES = 8 << 30
+_COPY_CHUNK = 8 << 20
+
+
+class StorageError(DatasetError):
+    """An object store refused or failed a request; the message names the URI and what to do."""
+
+
+class MissingObjectError(StorageError, FileNotFoundError):
+    """The object (or local file) does not exist; also a `FileNotFoundError` for code that tests for that."""
+
+
+# ---- locations ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Stat:
+    st_size: int
+    st_mtime: float
+
+
+@total_ordering
+class S3Path:
+    """``s3://bucket/key`` with the pathlib subset the project uses; every request goes through pyarrow."""
+
+    __slots__ = ("bucket", "key")
+
+    def __init__(self, bucket: str, key: str = "") -> None:
+        if not bucket:
+            raise StorageError(f"{S3_PREFIX}{key}: no bucket in the URI; write s3://BUCKET/PREFIX")
+        self.bucket = bucket
+        self.key = posixpath.normpath(key).lstrip("/") if key.strip("/") else ""
+
+    @classmethod
+    def parse(cls, uri: str) -> "S3Path":
+        bucket, _, key = uri[len(S3_PREFIX):].partition("/")
+        return cls(bucket, key)
+
+    # pure path arithmetic
+    def __str__(self) -> str:
+        return f"{S3_PREFIX}{self.bucket}/{self.key}" if self.key else f"{S3_PREFIX}{self.bucket}"
+
+    def __repr__(self) -> str:
+        return f"S3Path({str(self)!r})"
+
+    def __fspath__(self) -> str:  # never handed to a local API by accident
+        raise TypeError(f"{self}: an object-store URI is not a local path; use g3dlf_data.storage")
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, S3Path) and (self.bucket, self.key) == (other.bucket, other.key)
+
+    def __lt__(self, other: "S3Path") -> bool:
+        return (self.bucket, self.key) < (other.bucket, other.key)
+
+    def __hash__(self) -> int:
+        return hash((self.bucket, self.key))
+
+    def __truediv__(self, other: str | os.PathLike) -> "S3Path":
+        return S3Path(self.bucket, posixpath.join(self.key, str(PurePosixPath(other))))
+
+    @property
+    def fs_path(self) -> str:
+        """The path pyarrow's S3FileSystem takes: ``bucket/key``."""
+        return f"{self.bucket}/{self.key}" if self.key else self.bucket
+
+    @property
+    def name(self) -> str:
+        return PurePosixPath(self.key).name
+
+    @property
+    def stem(self) -> str:
+        return PurePosixPath(self.key).stem
+
+    @property
+    def suffix(self) -> str:
+        return PurePosixPath(self.key).suffix
+
+    @property
+    def parent(self) -> "S3Path":
+        return S3Path(self.bucket, str(PurePosixPath(self.key).parent)) if self.key else self
+
+    def with_name(self, name: str) -> "S3Path":
+        return S3Path(self.bucket, str(PurePosixPath(self.key).with_name(name)))
+
+    def with_suffix(self, suffix: str) -> "S3Path":
+        return S3Path(self.bucket, str(PurePosixPath(self.key).with_suffix(suffix)))
+
+    def relative_to(self, other: "S3Path") -> PurePosixPath:
+        if not self.is_relative_to(other):
+            raise ValueError(f"{self} is not under {other}")
+        return PurePosixPath(self.key).relative_to(other.key or ".")
+
+    def is_relative_to(self, other: object) -> bool:
+        return (isinstance(other, S3Path) and other.bucket == self.bucket
+                and (not other.key or self.key == other.key or self.key.startswith(other.key + "/")))
+
+    def as_posix(self) -> str:
+        return str(self)
+
+    def resolve(self) -> "S3Path":
+        return self
+
+    # requests
+    def _info(self) -> pafs.FileInfo:
+        with translate_errors(self):
+            return s3_filesystem().get_file_info(self.fs_path)
+
+    def exists(self) -> bool:
+        return self._info().type != pafs.FileType.NotFound
+
+    def is_file(self) -> bool:
+        return self._info().type == pafs.FileType.File
+
+    def is_dir(self) -> bool:
+        return self._info().type == pafs.FileType.Directory
+
+    def stat(self) -> _Stat:
+        info = self._info()
+        if info.type == pafs.FileType.NotFound:
+            raise MissingObjectError(f"{self}: no such object")
+        return _Stat(info.size or 0, info.mtime.timestamp() if info.mtime else 0.0)
+
+    def _list(self, recursive: bool) -> list[pafs.FileInfo]:
+        with translate_errors(self):
+            return s3_filesystem().get_file_info(pafs.FileSelector(self.fs_path, allow_not_found=True, recursive=recursive))
+
+    def iterdir(self) -> Iterator["S3Path"]:
+        for info in sorted(self._list(recursive=False), key=lambda i: i.path):
+            yield _from_fs_path(info.path)
+
+    def glob(self, pattern: str) -> Iterator["S3Path"]:
+        """Like pathlib's glob for patterns of fixed depth (``*`` never crosses a ``/``; no ``**``)."""
+        depth = len(PurePosixPath(pattern).parts)
+        for info in sorted(self._list(recursive=depth > 1), key=lambda i: i.path):
+            relative = _from_fs_path(info.path).relative_to(self)
+            if len(relative.parts) == depth and relative.match(pattern):
+                yield self / relative
+
+    def rglob(self, pattern: str) -> Iterator["S3Path"]:
+        for info in sorted(self._list(recursive=True), key=lambda i: i.path):
+            child = _from_fs_path(info.path)
+            if fnmatch.fnmatchcase(child.name, pattern):
+                yield child
+
+    def read_bytes(self) -> bytes:
+        with translate_errors(self), s3_filesystem().open_input_stream(self.fs_path) as f:
+            return f.read()
+
+    def read_text(self, encoding: str = "utf-8", errors: str = "strict") -> str:
+        return self.read_bytes().decode(encoding, errors)
+
+    def open(self, mode: str = "rb", buffering: int = -1, encoding: str | None = None, errors: str | None = None,
+             newline: str | None = None):
+        """Binary read: a seekable file whose reads are ranged GETs. Text read: the object decoded whole."""
+        if mode in ("rb", "br"):
+            with translate_errors(self):
+                return s3_filesystem().open_input_file(self.fs_path)
+        if mode in ("r", "rt"):
+            return io.TextIOWrapper(io.BytesIO(self.read_bytes()), encoding=encoding or "utf-8", errors=errors, newline=newline)
+        raise ValueError(f"{self}: mode {mode!r} is not supported on object storage; write with g3dlf_data.storage")
+
+    def write_bytes(self, data: bytes) -> int:
+        atomic_write_bytes(self, data)
+        return len(data)
+
+    def write_text(self, text: str, encoding: str = "utf-8") -> int:
+        return self.write_bytes(text.encode(encoding))
+
+    def unlink(self, missing_ok: bool = False) -> None:
+        with translate_errors(self):
+            try:
+                s3_filesystem().delete_file(self.fs_path)
+            except FileNotFoundError:
+                if not missing_ok:
+                    raise
+
+    def mkdir(self, parents: bool = False, exist_ok: bool = False) -> None:
+        """Nothing to do: a prefix exists as soon as an object is written under it."""
+
+
+StoragePath = Union[Path, S3Path]
+
+
+def _from_fs_path(fs_path: str) -> S3Path:
+    bucket, _, key = fs_path.partition("/")
+    return S3Path(bucket, key)
+
+
+def as_path(location: str | os.PathLike | S3Path) -> StoragePath:
+    """A local path (as `Path`) or an ``s3://`` URI (as `S3Path`)."""
+    if isinstance(location, S3Path):
+        return location
+    text = str(location)
+    if text.startswith(S3_PREFIX):
+        return S3Path.parse(text)
+    if "://" in text:
+        raise StorageError(f"{text}: unsupported URI scheme; use a local path or s3://BUCKET/PREFIX")
+    return Path(location)
+
+
+def is_remote(location: str | os.PathLike | S3Path) -> bool:
+    return isinstance(as_path(location), S3Path)
+
+
+# ---- filesystems ----------------------------------------------------------------------------------
+_S3_SETTINGS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",
+                "AWS_PROFILE", "AWS_DEFAULT_REGION", "AWS_REGION")
+_s3_filesystems: dict[tuple, pafs.S3FileSystem] = {}
+
+
+def endpoint_url() -> str | None:
+    """The custom endpoint from the standard AWS variables (service-specific first), or None for AWS itself.
+
+    Arrow honours these only in ``FileSystem.from_uri``, not in the constructor that takes our timeouts.
+    """
+    return os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+
+
+def s3_filesystem() -> pafs.S3FileSystem:
+    """The process's S3 filesystem for the current AWS settings (a new one when the environment changes)."""
+    settings = tuple(os.environ.get(name) for name in _S3_SETTINGS)
+    fs = _s3_filesystems.get(settings)
+    if fs is None:
+        region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+        fs = pafs.S3FileSystem(endpoint_override=endpoint_url(), region=region, connect_timeout=CONNECT_TIMEOUT_S,
+                               request_timeout=REQUEST_TIMEOUT_S,
+                               retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS))
+        _s3_filesystems.clear()
+        _s3_filesystems[settings] = fs
+    return fs
+
+
+_LOCAL = pafs.LocalFileSystem()
+
+
+def filesystem(location: str | os.PathLike | S3Path) -> tuple[pafs.FileSystem, str]:
+    """(pyarrow filesystem, path inside it) for pyarrow readers: ``pq.read_table(path, filesystem=fs)``."""
+    path = as_path(location)
+    if isinstance(path, S3Path):
+        return s3_filesystem(), path.fs_path
+    return _LOCAL, str(path)
+
+
+# ---- errors ---------------------------------------------------------------------------------------
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def storage_error(location: StoragePath | str, err: OSError) -> StorageError:
+    """The one-line error for a failed request on ``location``."""
+    uri = str(location)
+    text = str(err)
+    bucket = location.bucket if isinstance(location, S3Path) else ""
+    if "NO_SUCH_BUCKET" in text or "NoSuchBucket" in text:
+        return StorageError(f"{uri}: bucket {bucket!r} does not exist; create it or correct the URI")
+    if any(code in text for code in ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", "InvalidAccessKeyId",
+                                     "SignatureDoesNotMatch", "AccessDenied", "EXPIRED_TOKEN", "HTTP response code: 403")):
+        return StorageError(f"{uri}: access denied (wrong or missing credentials, or no permission); check AWS_ACCESS_KEY_ID / "
+                            "AWS_SECRET_ACCESS_KEY / AWS_PROFILE and the bucket policy")
+    if any(code in text for code in ("NETWORK_CONNECTION", "curlCode", "Could not connect", "Couldn't connect", "timed out",
+                                     "Timeout was reached", "Connection refused")):
+        return StorageError(f"{uri}: object store {endpoint_url() or 'AWS S3'} unreachable ({MAX_ATTEMPTS} attempts, "
+                            f"{CONNECT_TIMEOUT_S:.0f} s connect timeout); check AWS_ENDPOINT_URL and the network")
+    if isinstance(err, FileNotFoundError) or "NO_SUCH_KEY" in text or "NoSuchKey" in text:
+        return MissingObjectError(f"{uri}: no such object")
+    return StorageError(f"{uri}: {_one_line(text)}")
+
+
+@contextmanager
+def translate_errors(location: StoragePath | str) -> Iterator[None]:
+    """Turn pyarrow's S3 errors inside the block into one-line `StorageError`s naming ``location``."""
+    try:
+        yield
+    except StorageError:
+        raise
+    except OSError as err:
+        raise storage_error(location, err) from None
+
+
+# ---- reads ----------------------------------------------------------------------------------------
+def open_input(location: str | os.PathLike | S3Path) -> BinaryIO:
+    """A seekable binary file; on object storage each read is one ranged GET (nothing downloaded whole)."""
+    return as_path(location).open("rb")
+
+
+def read_bytes(location: str | os.PathLike | S3Path) -> bytes:
+    return as_path(location).read_bytes()
+
+
+def list_files(folder: str | os.PathLike | S3Path, suffix: str = "") -> list[StoragePath]:
+    """Every file below ``folder`` (recursive, sorted) whose name ends with ``suffix``; [] when absent."""
+    folder = as_path(folder)
+    if isinstance(folder, S3Path):
+        infos = folder._list(recursive=True)
+        return sorted(_from_fs_path(i.path) for i in infos if i.type == pafs.FileType.File and i.path.endswith(suffix))
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob(f"*{suffix}") if p.is_file())
+
+
+# ---- writes ---------------------------------------------------------------------------------------
+def temp_path_for(path: Path) -> Path:
+    """The temporary name a local file is written under before its rename."""
+    return path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
+
+
+def open_output(location: str | os.PathLike | S3Path, *, local_temp: bool = False):
+    """A binary output stream. On object storage the object appears when the stream closes, whole.
+
+    Locally the file is created (parents too) under its own name, or under `temp_path_for` its name with
+    ``local_temp`` (the caller renames it).
+    """
+    path = as_path(location)
+    if isinstance(path, S3Path):
+        with translate_errors(path):
+            return s3_filesystem().open_output_stream(path.fs_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(temp_path_for(path) if local_temp else path, "wb")
+
+
+def fsync_file(path: Path) -> None:
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+@contextmanager
+def atomic_path(location: str | os.PathLike | S3Path) -> Iterator[Path]:
+    """Yield a local temporary path to write to; on success it becomes ``location``, on error it is removed.
+
+    Local: fsync, then rename onto the final name. Object storage: uploaded as one object (visible only
+    once complete), then the local temporary file is deleted.
+    """
+    target = as_path(location)
+    if isinstance(target, S3Path):
+        with tempfile.TemporaryDirectory(prefix="g3dlf-upload-") as folder:
+            tmp = Path(folder) / target.name
+            yield tmp
+            upload_file(tmp, target)
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path_for(target)
+    try:
+        yield tmp
+        fsync_file(tmp)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def upload_file(local: Path, target: S3Path) -> None:
+    with translate_errors(target), open(local, "rb") as src, s3_filesystem().open_output_stream(target.fs_path) as dst:
+        while chunk := src.read(_COPY_CHUNK):
+            dst.write(chunk)
+
+
+def atomic_write_bytes(location: str | os.PathLike | S3Path, data: bytes) -> None:
+    target = as_path(location)
+    if isinstance(target, S3Path):
+        with translate_errors(target), s3_filesystem().open_output_stream(target.fs_path) as out:
+            out.write(data)
+        return
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(data)
+
+
+def atomic_write_text(location: str | os.PathLike | S3Path, text: str) -> None:
+    atomic_write_bytes(location, text.encode("utf-8"))
+
+
+def remove_partials(folder: str | os.PathLike | S3Path) -> int:
+    """Delete local leftovers of interrupted writes below ``folder``; returns how many were removed.
+
+    Object storage has none: an upload that never completed is not an object.
+    """
+    folder = as_path(folder)
+    removed = 0
+    if isinstance(folder, Path) and folder.exists():
+        for leftover in folder.rglob(f"*{TMP_SUFFIX}"):
+            leftover.unlink(missing_ok=True)
+            removed += 1
+    return removed
+
+
+def remove_tree(location: str | os.PathLike | S3Path) -> None:
+    """Delete a folder or prefix and everything below it (nothing happens when it is absent)."""
+    path = as_path(location)
+    if isinstance(path, Path):
+        shutil.rmtree(path, ignore_errors=True)
+        return
+    with translate_errors(path):
+        s3_filesystem().delete_dir_contents(path.fs_path, missing_dir_ok=True)
+
+
+# ---- local read-through cache ---------------------------------------------------------------------
+def cache_dir() -> Path:
+    """``--cache DIR`` (``$G3DLF_DATA_CACHE``), else ``$XDG_CACHE_HOME/g3dlf-data`` (``~/.cache/g3dlf-data``)."""
+    configured = os.environ.get(CACHE_ENV)
+    if configured:
+        return Path(configured).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "g3dlf-data"
+
+
+def set_cache_dir(folder: str | os.PathLike | None) -> None:
+    """Use ``folder`` for the cache in this process and the worker processes it starts."""
+    if folder is not None:
+        os.environ[CACHE_ENV] = str(Path(folder).expanduser())
+
+
+def cache_limit_bytes() -> int:
+    return int(os.environ.get(CACHE_BYTES_ENV) or DEFAULT_CACHE_BYTES)
+
+
+def cached_path(kind: str, key: str, suffix: str = "") -> Path:
+    """Where the cache keeps entry ``key`` of ``kind`` (a content hash: entries never go stale)."""
+    return cache_dir() / kind / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}{suffix}"
+
+
+def touch_cached(path: Path) -> None:
+    """Mark a cache entry as just used (eviction drops the least recently used first)."""
+    os.utime(path)
+
+
+def store_cached(path: Path, data: bytes) -> Path:
+    """Write a cache entry atomically, then trim the cache to its size limit."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    trim_cache()
+    return path
+
+
+def trim_cache(limit: int | None = None) -> None:
+    """Delete least recently used entries until the cache holds at most ``limit`` bytes."""
+    limit = cache_limit_bytes() if limit is None else limit
+    root = cache_dir()
+    if not root.is_dir():
+        return
+    entries = []
+    for path in root.rglob("*"):
+        if path.is_file() and not path.name.endswith(TMP_SUFFIX):
+            stat = path.stat()
+            entries.append((stat.st_mtime, stat.st_size, path))
+    total = sum(size for _, size, _ in entries)
+    for _, size, path in sorted(entries, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        path.unlink(missing_ok=True)
+        total -= size
+
+
+def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
+    """A local file with the content of ``location``: the file itself when local, else a cached download.
+
+    ``key`` names the content (e.g. a sha256 it must match), so a cached copy is reused without asking
+    the store; the download is atomic and the cache stays within its size limit.
+    """
+    path = as_path(location)
+    if isinstance(path, Path):
+        return path
+    cached = cached_path("objects", key, path.suffix)
+    if cached.is_file():
+        touch_cached(cached)
+        return cached
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(cached) as tmp:
+        with translate_errors(path), s3_filesystem().open_input_stream(path.fs_path) as src, open(tmp, "wb") as dst:
+            while chunk := src.read(_COPY_CHUNK):
+                dst.write(chunk)
+    trim_cache()
+    return cached
+
+
+# ---- Parquet --------------------------------------------------------------------------------------
+def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> "pq.ParquetFile":
+    """A `pyarrow.parquet.ParquetFile` on a local file or object (footer read now, data on demand)."""
+    import pyarrow.parquet as pq
+
+    path = as_path(location)
+    if isinstance(path, Path):
+        return pq.ParquetFile(path, **kwargs)
+    with translate_errors(path):
+        return pq.ParquetFile(s3_filesystem().open_input_file(path.fs_path), **kwargs)
+
+
+def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> "pa.Table":
+    """`pyarrow.parquet.read_table` on a local file or object (only the asked columns are fetched)."""
+    import pyarrow.parquet as pq
+
+    path = as_path(location)
+    if isinstance(path, Path):
+        return pq.read_table(path, **kwargs)
+    with translate_errors(path):
+        return pq.read_table(path.fs_path, filesystem=s3_filesystem(), **kwargs)
+
+
+def parquet_dataset(locations: list[StoragePath], schema: "pa.Schema") -> "pyarrow.dataset.Dataset":
+    """One `pyarrow.dataset` over many Parquet files of one store (scanned in parallel, lazily)."""
+    import pyarrow.dataset as ds
+
+    if locations and isinstance(locations[0], S3Path):
+        return ds.dataset([p.fs_path for p in locations], schema=schema, format="parquet", filesystem=s3_filesystem())
+    return ds.dataset([str(p) for p in locations], schema=schema, format="parquet")
