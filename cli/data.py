@@ -13,7 +13,7 @@ from typing import List, Optional, Tuple
 
 import typer
 
-from cli.options import parse_size, run_app
+from cli.options import CACHE_HELP, existing_file, existing_folder, parse_size, run_app, use_cache_dir
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
@@ -22,6 +22,11 @@ catalog_app = typer.Typer(no_args_is_help=True, help="Manage the DuckDB catalog 
 app.add_typer(synth_app, name="synth")
 app.add_typer(ingest_app, name="ingest")
 app.add_typer(catalog_app, name="catalog")
+
+
+@app.callback()
+def _options(cache: Optional[str] = typer.Option(None, "--cache", metavar="DIR", help=CACHE_HELP)) -> None:
+    use_cache_dir(cache)
 
 
 class OutputFormat(str, Enum):
@@ -76,8 +81,8 @@ def synth_hm3d(
 
 
 # ---- ingest ---------------------------------------------------------------------------------------
-def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
-                sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
+def _run_ingest(source: str, root: str, out: Optional[str], options, *, scanrefer: Optional[str] = None,
+                sceneverse: Optional[str] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
                 workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
     from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
 
@@ -95,22 +100,22 @@ def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanre
     report = ingest(source, root, out, options, language=LanguageInputs(scanrefer, sceneverse), scenes=scenes,
                     split=split, workers=workers, progress=progress)
     typer.echo(report.summary())
-    typer.echo(f"report: {out / 'reports' / f'ingest-{source}.json'}")
+    typer.echo(f"report: {out.rstrip('/')}/reports/ingest-{source}.json")
     if report.scenes_failed:
         raise typer.Exit(1)
 
 
 @ingest_app.command("scannet")
 def ingest_scannet(
-    scans_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="The ScanNet release root (holding scans/) or scans/ itself."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Dataset directory to create or extend."),
-    scanrefer: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="ScanRefer_filtered*.json"),
-    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding ScanNet/)."),
+    scans_dir: str = typer.Argument(..., callback=existing_folder, help="The ScanNet release root (holding scans/) or scans/ itself (or s3://...)."),
+    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
+    scanrefer: Optional[str] = typer.Option(None, callback=existing_file, help="ScanRefer_filtered*.json (or s3://...)."),
+    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding ScanNet/; or s3://...)."),
     frame_skip: int = typer.Option(1, min=1, help="Keep every k-th frame of each .sens."),
     workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
     split: Optional[str] = typer.Option(None, help="Only scenes of this split (train|val|test)."),
     scene: Optional[List[str]] = typer.Option(None, help="Only these scene ids (repeatable)."),
-    labels_tsv: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
+    labels_tsv: Optional[str] = typer.Option(None, callback=existing_file, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
@@ -125,7 +130,7 @@ def ingest_scannet(
 @ingest_app.command("structured3d")
 def ingest_structured3d(
     root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding scene_XXXXX/ (or its Structured3D/ parent)."),
-    out: Optional[Path] = typer.Option(None, "--out"),
+    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
     sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding Structured3D/)."),
     views: str = typer.Option("perspective,panorama", help="Which renderings to ingest."),
     voxel_size: float = typer.Option(0.05, help="Voxel size (m) of the fused point cloud."),
@@ -145,7 +150,7 @@ def ingest_structured3d(
 @ingest_app.command("hm3d")
 def ingest_hm3d(
     root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding NNNNN-<id>/ scene folders (or the release folders)."),
-    out: Optional[Path] = typer.Option(None, "--out"),
+    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
     sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding HM3D/)."),
     crosswalk: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."),
     views_per_scene: int = typer.Option(4, min=1, help="12-view panoramas rendered per scene."),
@@ -165,7 +170,7 @@ def ingest_hm3d(
 
 # ---- catalog / info / validate --------------------------------------------------------------------
 @catalog_app.command("rebuild")
-def catalog_rebuild(dataset: Path = typer.Argument(..., exists=True, file_okay=False)) -> None:
+def catalog_rebuild(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix.")) -> None:
     """Recreate manifest.json and catalog.duckdb from the shards alone."""
     from g3dlf_data.catalog import build_catalog
 
@@ -173,7 +178,7 @@ def catalog_rebuild(dataset: Path = typer.Argument(..., exists=True, file_okay=F
 
 
 @app.command()
-def info(dataset: Path = typer.Argument(..., exists=True, file_okay=False), as_json: bool = typer.Option(False, "--json")) -> None:
+def info(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."), as_json: bool = typer.Option(False, "--json")) -> None:
     """Counts, sizes, sources and conventions of a dataset."""
     from g3dlf_data.validate import dataset_info
 
@@ -194,7 +199,7 @@ def info(dataset: Path = typer.Argument(..., exists=True, file_okay=False), as_j
 
 
 @app.command()
-def validate(dataset: Path = typer.Argument(..., exists=True, file_okay=False),
+def validate(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
              checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes)."),
              reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
              sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check.")) -> None:
@@ -217,7 +222,7 @@ def validate(dataset: Path = typer.Argument(..., exists=True, file_okay=False),
 # ---- query-region ---------------------------------------------------------------------------------
 @app.command("query-region")
 def query_region(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
     scene: str = typer.Option(..., help="Scene id."),
     point: Optional[Tuple[float, float, float]] = typer.Option(None, help="Sphere centre X Y Z (world frame, metres)."),
     radius: float = typer.Option(1.0, help="Sphere radius in metres (with --point)."),

@@ -11,9 +11,11 @@ from typing import Optional
 
 import typer
 
+from cli.options import existing_folder
+
 
 def vocab(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="Dataset directory (ingested, with its catalog)."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."),
     min_count: int = typer.Option(1, "--min-count", min=1, help="Instances a category needs to be kept."),
 ) -> None:
     """Build the object vocabulary (normalised category names, counts, stable ids) into DATASET/vocab.json."""
@@ -31,7 +33,7 @@ def vocab(
 
 
 def render_episode(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="Dataset directory with vocab.json."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix with vocab.json."),
     scene: str = typer.Option(..., help="Scene id."),
     seed: int = typer.Option(0, min=0, help="Episode seed: the same seed draws the same frames and texts."),
     index: int = typer.Option(0, min=0, help="Episode number within the scene (another draw for the same seed)."),

@@ -12,11 +12,11 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import parse_size
+from cli.options import existing_folder, parse_size
 
 
 def export_reference_command(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="An ingested g3dlf-data dataset."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="An ingested g3dlf-data dataset (folder or s3://bucket/prefix)."),
     out: Path = typer.Argument(..., file_okay=False, help="Folder to write the reference layout into (its data/ folder)."),
     scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scene ids (repeatable); default all."),
     every: int = typer.Option(20, min=1, help="Keep raw frame indices 0, every, 2*every, ... (the reference uses 20)."),

@@ -16,9 +16,14 @@ from typing import Optional
 
 import typer
 
-from cli.options import run_app
+from cli.options import CACHE_HELP, existing_folder, run_app, use_cache_dir
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
+
+
+@app.callback()
+def _options(data_cache: Optional[str] = typer.Option(None, "--data-cache", metavar="DIR", help=CACHE_HELP)) -> None:
+    use_cache_dir(data_cache)
 
 
 class ModelSize(str, Enum):
@@ -41,7 +46,7 @@ def version() -> None:
 
 @app.command()
 def train(
-    data: Path = typer.Option(..., "--data", exists=True, file_okay=False, help="Ingested dataset (shards + vocab.json)."),
+    data: str = typer.Option(..., "--data", callback=existing_folder, help="Ingested dataset (shards + vocab.json): a folder or s3://bucket/prefix."),
     config: ModelSize = typer.Option(..., "--config", help="Model size: tiny (random tiny CLIP allowed) or paper."),
     out: Path = typer.Option(..., "--out", help="Run directory: run.json, checkpoints/, metrics.jsonl, metrics.csv."),
     steps: int = typer.Option(1000, "--steps", min=1, help="Train until this many optimizer steps (counting a resumed run's)."),
@@ -72,10 +77,11 @@ def train(
 
 @app.command()
 def embed(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="Ingested dataset."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Ingested dataset: a folder or s3://bucket/prefix."),
     clip: Optional[Path] = typer.Option(None, "--clip", help="Local Hugging Face CLIP directory."),
     tiny: bool = typer.Option(False, "--tiny", help="Use the tiny random CLIP of `g3dlf train --config tiny`."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Cache root (default DATASET/features); features go to OUT/<clip hash>/."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Cache root (default DATASET/features; for s3:// datasets under the "
+                                       "storage cache); features go to OUT/<clip hash>/."),
     split: Optional[str] = typer.Option(None, "--split", help="Only this split's scenes (default: all)."),
     device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),

@@ -27,3 +27,38 @@ def run_app(app: typer.Typer) -> None:
     except G3dlfError as err:
         typer.echo(f"error: {err}", err=True)
         sys.exit(2)
+
+
+def _existing(value: str | None, want_dir: bool) -> str | None:
+    if value is None or value.startswith("s3://"):
+        return value  # object-store URIs are checked by the storage layer, with a one-line error
+    from pathlib import Path
+
+    path = Path(value)
+    noun = "Directory" if want_dir else "File"
+    if not path.exists():
+        raise typer.BadParameter(f"{noun} '{value}' does not exist.")
+    if path.is_dir() != want_dir:
+        raise typer.BadParameter(f"{noun} '{value}' is a {'file' if want_dir else 'directory'}.")
+    return value
+
+
+def existing_folder(value: str | None) -> str | None:
+    """Typer callback for a folder argument that may also be an ``s3://bucket/prefix`` URI."""
+    return _existing(value, want_dir=True)
+
+
+def existing_file(value: str | None) -> str | None:
+    """Typer callback for a file argument that may also be an ``s3://bucket/key`` URI."""
+    return _existing(value, want_dir=False)
+
+
+CACHE_HELP = ("Local read-through cache for remote datasets (catalogs, Parquet footers; bounded, LRU). "
+              "Default: $G3DLF_DATA_CACHE, else $XDG_CACHE_HOME/g3dlf-data.")
+
+
+def use_cache_dir(cache: str | None) -> None:
+    """Apply a ``--cache DIR`` option (inherited by worker processes)."""
+    from g3dlf_data.storage import set_cache_dir
+
+    set_cache_dir(cache)

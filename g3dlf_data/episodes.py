@@ -78,6 +78,7 @@ from g3dlf_data.geometry import camera_rays, cell_centres, invert_rigid, transfo
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.query import ScenePoints
 from g3dlf_data.reader import FRAME_METADATA, DatasetReader, FrameTable
+from g3dlf_data.storage import as_path
 from g3dlf_data.reprojection import depth_agrees, project
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.vocab import Vocabulary, load_vocab
@@ -528,7 +529,7 @@ class EpisodeSampler:
                  scene_ids: Sequence[str] | None = None, cache_scenes: int = 2):
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        self.dataset_dir = Path(dataset_dir)
+        self.dataset_dir = as_path(dataset_dir)
         self.config = config or EpisodeConfig()
         self.seed = seed
         self.cache_scenes = max(1, cache_scenes)

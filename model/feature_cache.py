@@ -19,7 +19,6 @@ asked for (memory map).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import struct
@@ -34,8 +33,9 @@ import torch
 from g3dlf_data.atomic import atomic_path, atomic_write_text, remove_partials
 from g3dlf_data.episodes import color_min_side_for, decode_views
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.manifest import MANIFEST
+from g3dlf_data.manifest import MANIFEST, manifest_digest
 from g3dlf_data.reader import DatasetReader, FrameTable
+from g3dlf_data.storage import S3Path, as_path, cache_dir
 from model.clip import ClipEncoder, ImageFeatures
 
 FEATURES_DIR = "features"
@@ -47,16 +47,22 @@ SAFETENSORS_DTYPES = {np.dtype("int64"): "I64", np.dtype("float16"): "F16"}
 OPEN_SCENES = 8  # scene files kept memory-mapped by a reader
 
 
-def dataset_fingerprint(dataset_dir: str | Path) -> str:
+def dataset_fingerprint(dataset_dir: str | Path | S3Path) -> str:
     """sha256 of the dataset manifest: it lists every shard with its sha256, so it names the data exactly."""
-    path = Path(dataset_dir) / MANIFEST
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing; {dataset_dir} is not an ingested dataset (run `g3dlf-data ingest` first)")
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    try:
+        return manifest_digest(dataset_dir)
+    except DatasetError:
+        raise DatasetError(f"{as_path(dataset_dir) / MANIFEST}: missing; {dataset_dir} is not an ingested dataset "
+                           "(run `g3dlf-data ingest` first)") from None
 
 
-def cache_directory(dataset_dir: str | Path, clip_hash: str, root: str | Path | None = None) -> Path:
-    return Path(root if root is not None else Path(dataset_dir) / FEATURES_DIR) / clip_hash
+def cache_directory(dataset_dir: str | Path | S3Path, clip_hash: str, root: str | Path | None = None) -> Path:
+    """``root/<clip hash>``; by default ``DATASET/features`` for a local dataset and, for one on object
+    storage (the cache is local, memory-mapped files), ``<storage cache>/features/<manifest sha256>``."""
+    if root is None:
+        dataset = as_path(dataset_dir)
+        root = dataset / FEATURES_DIR if isinstance(dataset, Path) else cache_dir() / FEATURES_DIR / dataset_fingerprint(dataset)
+    return Path(root) / clip_hash
 
 
 def cache_key(clip: ClipEncoder, dataset_dir: str | Path) -> dict:

@@ -49,6 +49,7 @@ from g3dlf_data.atomic import atomic_write_text
 from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler
 from g3dlf_data.errors import DatasetError, G3dlfError, InputError
 from g3dlf_data.reader import DatasetReader
+from g3dlf_data.storage import StoragePath, as_path
 from g3dlf_data.torch_data import episode_to_dict, for_transfer, load_episode
 from g3dlf_data.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
@@ -350,7 +351,7 @@ class TrainResult:
     used_cache: bool
 
 
-def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int, seed: int = 0, resume: bool = False,
+def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, *, steps: int, seed: int = 0, resume: bool = False,
           clip_dir: str | Path | None = None, workers: int = 0, checkpoint_every: int = 1000, device: str | None = None,
           cache_root: str | Path | None = None, use_cache: bool = True, scene_cache: int = 16, progress: bool = True,
           echo: Callable[[str], None] = print) -> TrainResult:
@@ -360,7 +361,7 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int,
     table); speed only, the episodes do not depend on it."""
     if steps < 1 or checkpoint_every < 1 or workers < 0:
         raise TrainingError("--steps and --checkpoint-every must be >= 1 and --workers >= 0")
-    data, run_dir = Path(data), Path(out)
+    data, run_dir = as_path(data), Path(out)
     dist = Distributed.setup(device)
     say = echo if dist.main else (lambda message: None)
     try:
@@ -429,7 +430,7 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, *, steps: int,
         dist.close()
 
 
-def _episode_sources(data: Path, config: TrainConfig, model_config: G3DLFConfig, seed: int, world_size: int, scene_cache: int,
+def _episode_sources(data: StoragePath, config: TrainConfig, model_config: G3DLFConfig, seed: int, world_size: int, scene_cache: int,
                      say: Callable[[str], None]) -> tuple[dict[str, EpisodeSampler], Schedule, EpisodeConfig]:
     """One `EpisodeSampler` per source that has scenes in the training split and a weight, and the schedule."""
     episodes_config = episode_config(model_config, config.context_frames, PASSES_PER_SCENE)

@@ -79,3 +79,6 @@ def tiny_dataset(tmp_path: Path) -> Path:
         write_scene(out, make_scene(scene_id), [])
     build_catalog(out)
     return out
+
+
+from tests.s3_fixtures import s3_bucket, s3_server  # noqa: E402,F401  (the S3-API server fixtures)

@@ -1,0 +1,103 @@
+"""A real S3-API server for the tests: moto's ThreadedMotoServer on 127.0.0.1, a fresh bucket per test.
+
+Our code is pointed at it only through the standard AWS environment variables (endpoint, keys,
+region), exactly as a user would point it at a real store; every byte goes over HTTP.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import pytest
+
+_buckets = itertools.count()
+
+
+@dataclass
+class S3Server:
+    host: str
+    port: int
+    process: subprocess.Popen | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def env(self) -> dict[str, str]:
+        return {"AWS_ENDPOINT_URL": self.endpoint, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+                "AWS_DEFAULT_REGION": "us-east-1"}
+
+    def client(self):
+        import boto3
+
+        return boto3.client("s3", endpoint_url=self.endpoint, aws_access_key_id="testing", aws_secret_access_key="testing",
+                            region_name="us-east-1")
+
+    def keys(self, bucket: str, prefix: str = "") -> list[str]:
+        pages = self.client().get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix)
+        return sorted(obj["Key"] for page in pages for obj in page.get("Contents", []))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server_process(port: int | None = None) -> S3Server:
+    """moto in server mode in its own process (so a test can stop and restart it, state and all lost)."""
+    port = port or _free_port()
+    process = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = S3Server("127.0.0.1", port, process)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            server.client().list_buckets()
+            return server
+        except Exception:
+            if time.monotonic() > deadline or process.poll() is not None:
+                process.kill()
+                raise RuntimeError(f"moto server on port {port} did not start")
+            time.sleep(0.1)
+
+
+def stop_server_process(server: S3Server) -> None:
+    if server.process is not None:
+        server.process.kill()
+        server.process.wait()
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """One threaded moto server for the whole session (stopped afterwards)."""
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    yield S3Server(host, port)
+    server.stop()
+
+
+@pytest.fixture()
+def s3_bucket(s3_server: S3Server, monkeypatch, tmp_path) -> str:
+    """A fresh, empty bucket; the AWS variables point at the test server and the cache at a temp folder.
+
+    Returns the ``s3://`` URI of the bucket.
+    """
+    for name, value in s3_server.env().items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+    monkeypatch.delenv("AWS_PROFILE", raising=False)
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "g3dlf-cache"))
+    bucket = f"test-{os.getpid()}-{next(_buckets)}"
+    s3_server.client().create_bucket(Bucket=bucket)
+    return f"s3://{bucket}"
