@@ -33,7 +33,7 @@ from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
 from g3dlf_data.shards import write_scene
-from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files
+from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files, translate_errors
 
 SOURCES = ("scannet", "structured3d", "hm3d")
 
@@ -149,7 +149,8 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
-        marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+        with translate_errors(as_path(task.out)):  # a failed upload fails the scene with a one-line error
+            marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
     except SceneSkipped as err:
         return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
     except G3dlfError as err:

@@ -69,6 +69,10 @@ def manifest_bytes(dataset_dir: StoragePath) -> bytes:
     try:
         return path.read_bytes()
     except (FileNotFoundError, NotADirectoryError):
+        if (dataset_dir / COMPLETE_DIR).is_dir():
+            raise DatasetError(f"{dataset_dir}: half-written dataset ({MANIFEST} missing, scenes present): an ingest was "
+                               f"interrupted; rerun the same ingest to finish it, or `g3dlf-data catalog rebuild {dataset_dir}` "
+                               "to index the complete scenes") from None
         raise DatasetError(f"{dataset_dir}: not a g3dlf-data dataset (no {MANIFEST}); create one with `g3dlf-data ingest ...`") from None
 
 

@@ -18,6 +18,7 @@ from typing import BinaryIO, Iterable
 import numpy as np
 
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import as_path, open_whole
 
 PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -64,8 +65,8 @@ class PlyHeader:
 
 def read_ply_header(path: str | Path) -> PlyHeader:
     """Parse the ASCII header (LF or CRLF lines) without reading any element data."""
-    with open(path, "rb") as f:
-        return _parse_header(f, Path(path))
+    with open_whole(path) as f:
+        return _parse_header(f, as_path(path))
 
 
 def read_ply(path: str | Path, elements: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -74,8 +75,8 @@ def read_ply(path: str | Path, elements: Iterable[str] | None = None) -> dict[st
     Raises `InputError` for a file that is not a binary PLY, names an element it lacks, or ends
     before the data its header announces.
     """
-    path = Path(path)
-    with open(path, "rb") as f:
+    path = as_path(path)
+    with open_whole(path) as f:  # local: the file; object storage: read whole in one GET
         header = _parse_header(f, path)
         wanted = set(e.name for e in header.elements) if elements is None else set(elements)
         absent = sorted(wanted - {e.name for e in header.elements})

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import S3Path, as_path, open_whole
 
 ZIP_LOCAL_HEADER_MAGIC = b"PK\x03\x04"
 # Numeric and bool dtypes only: an object dtype would let the pickle smuggle in arbitrary objects.
@@ -50,9 +51,10 @@ def numpy_allow_list() -> list:
 def _check_zip_container(path: Path) -> None:
     """torch >= 1.6 writes a zip; a file without a zip directory is truncated or not a .pth at all."""
     try:
-        with open(path, "rb") as f:
+        with open_whole(path) as f:
             head = f.read(len(ZIP_LOCAL_HEADER_MAGIC))
-        complete = zipfile.is_zipfile(path)
+            f.seek(0)
+            complete = zipfile.is_zipfile(f)
     except OSError as err:
         raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
     if complete:
@@ -94,10 +96,13 @@ def load_pth(path: Path) -> object:
     """``torch.load`` a downloaded file under the numpy allow-list; raise InputError for anything else."""
     import torch
 
-    path = Path(path)
+    path = as_path(path)
     _check_zip_container(path)
     with torch.serialization.safe_globals(numpy_allow_list()):
         try:
+            if isinstance(path, S3Path):  # read whole in one GET; torch parses the zip in memory
+                with open_whole(path) as f:
+                    return torch.load(f, weights_only=True, map_location="cpu")
             return torch.load(path, weights_only=True, map_location="cpu")
         except pickle.UnpicklingError as err:
             raise _refusal(path, err) from None

@@ -312,25 +312,60 @@ def storage_error(location: StoragePath | str, err: OSError) -> StorageError:
         return StorageError(f"{uri}: object store {endpoint_url() or 'AWS S3'} unreachable ({MAX_ATTEMPTS} attempts, "
                             f"{CONNECT_TIMEOUT_S:.0f} s connect timeout); check AWS_ENDPOINT_URL and the network")
     if isinstance(err, FileNotFoundError) or "NO_SUCH_KEY" in text or "NoSuchKey" in text:
+        if bucket and not _bucket_exists(bucket):  # a HEAD on a missing bucket's key is a bare 404
+            return StorageError(f"{uri}: bucket {bucket!r} does not exist; create it or correct the URI")
         return MissingObjectError(f"{uri}: no such object")
     return StorageError(f"{uri}: {_one_line(text)}")
 
 
+def _bucket_exists(bucket: str) -> bool:
+    try:
+        return s3_filesystem().get_file_info(bucket).type != pafs.FileType.NotFound
+    except OSError:
+        return True  # cannot tell: report the object as missing
+
+
 @contextmanager
 def translate_errors(location: StoragePath | str) -> Iterator[None]:
-    """Turn pyarrow's S3 errors inside the block into one-line `StorageError`s naming ``location``."""
+    """Turn pyarrow's S3 errors inside the block into one-line `StorageError`s naming ``location``.
+
+    Errors on local paths pass through unchanged.
+    """
     try:
         yield
     except StorageError:
         raise
     except OSError as err:
+        if isinstance(location, Path) or not str(location).startswith(S3_PREFIX):
+            raise
         raise storage_error(location, err) from None
 
 
 # ---- reads ----------------------------------------------------------------------------------------
-def open_input(location: str | os.PathLike | S3Path) -> BinaryIO:
-    """A seekable binary file; on object storage each read is one ranged GET (nothing downloaded whole)."""
-    return as_path(location).open("rb")
+def open_input(location: str | os.PathLike | S3Path, buffering: int = -1) -> BinaryIO:
+    """A seekable binary file; on object storage each read is one ranged GET (nothing downloaded whole).
+
+    ``buffering`` applies to local files as in `open` (0: every read goes to the OS, no read-ahead).
+    """
+    path = as_path(location)
+    if isinstance(path, S3Path):
+        return path.open("rb")
+    return open(path, "rb", buffering=buffering)
+
+
+def open_whole(location: str | os.PathLike | S3Path) -> BinaryIO:
+    """A binary file for parsers that make many small reads: the local file, or the object read in one GET."""
+    path = as_path(location)
+    if isinstance(path, S3Path):
+        return io.BytesIO(path.read_bytes())
+    return open(path, "rb")
+
+
+def relative_name(path: StoragePath, root: StoragePath) -> str:
+    """``path`` relative to ``root``, for reports (``os.path.relpath`` locally; the URI when not below ``root``)."""
+    if isinstance(path, Path):
+        return os.path.relpath(path, root)
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
 
 
 def read_bytes(location: str | os.PathLike | S3Path) -> bytes:

@@ -35,6 +35,7 @@ import numpy as np
 from g3dlf_data.errors import InputError
 from g3dlf_data.raycast import ColorIdTable, RaycastRenderer, TexturedMesh, load_glb, pack_rgb, sample_surface
 from g3dlf_data.report import SceneReport
+from g3dlf_data.storage import as_path, local_copy
 from g3dlf_data.scene import INSTANCE_IMAGE_BACKGROUND, UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
 
 SOURCE = "hm3d"
@@ -103,7 +104,7 @@ def _containers(root: Path) -> list[Path]:
 def discover_scenes(root: Path, options: Options) -> list[str]:
     """Sorted scene dir names (``%05d-<id>``) that carry a ``<id>.semantic.txt`` in any layout."""
     found = set()
-    for container in _containers(Path(root)):
+    for container in _containers(as_path(root)):
         for scene_dir in container.iterdir():
             match = SCENE_DIR.match(scene_dir.name)
             if match and (scene_dir / f"{match.group(2)}.semantic.txt").is_file():
@@ -113,7 +114,7 @@ def discover_scenes(root: Path, options: Options) -> list[str]:
 
 def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
     """Where the three files of a scene are (stat only); InputError naming what is missing."""
-    root = Path(root)
+    root = as_path(root)
     match = SCENE_DIR.match(scene_id)
     if match is None:
         raise InputError(root / scene_id, "not an HM3D scene dir name", "scene dirs are named %05d-<11-char id>, e.g. 00800-TEEsavR23oF")
@@ -149,7 +150,7 @@ def parse_semantic_txt(path: Path, report: SceneReport) -> list[SemanticObject]:
     reported; a missing header is an error.
     """
     try:
-        lines = Path(path).read_bytes().decode("utf-8-sig").splitlines()
+        lines = as_path(path).read_bytes().decode("utf-8-sig").splitlines()
     except UnicodeDecodeError as err:
         raise InputError(path, f"not UTF-8 text ({err.reason} at byte {err.start})", "pass the <id>.semantic.txt of the hm3d-<split>-semantic-annots-v0.2 release") from err
     if not lines or HEADER not in lines[0]:
@@ -200,7 +201,7 @@ def _parse_line(line: str) -> SemanticObject | None:
 
 def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport) -> Scene:
     """Read one scene: parse and sample eagerly (points, instances, viewpoints), render frames lazily."""
-    root = Path(root)
+    root = as_path(root)
     files = locate_scene_files(root, scene_id)
     objects = parse_semantic_txt(files.semantic_txt, report)
     color_mesh = _load_mesh(files.glb, report)
@@ -248,7 +249,8 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
 
 
 def _load_mesh(path: Path, report: SceneReport) -> TexturedMesh:
-    mesh = load_glb(path)
+    stat = path.stat()  # trimesh needs a file: an object is downloaded once into the local cache
+    mesh = load_glb(local_copy(path, key=f"{path}:{stat.st_size}:{stat.st_mtime}"))
     if mesh.untextured_faces:
         report.flag("file", "untextured_faces", path, count=mesh.untextured_faces, detail="painted with their material's flat colour")
     if mesh.skipped_geometries:
@@ -419,7 +421,7 @@ def sceneverse_join(descriptions_by_scan: dict[str, list[Description]], root: Pa
     descriptions of unknown scenes, without a crosswalk entry, or naming an id the .txt lacks are
     skipped, unmapped anchors dropped, each reported with a count.
     """
-    root = Path(root)
+    root = as_path(root)
     scenes = discover_scenes(root, options)
     by_hm3d_id = {SCENE_DIR.match(s).group(2): s for s in scenes}
     joined: dict[str, list[Description]] = {}
@@ -458,7 +460,7 @@ def _load_crosswalk(crosswalk_dir: str | None, scan_id: str, scene_id: str) -> t
     """SceneVerse target id -> (HM3D instance id, label) of one scan; empty when there is none."""
     if crosswalk_dir is None:
         return {}, "(no crosswalk_dir given)"
-    folder = Path(crosswalk_dir)
+    folder = as_path(crosswalk_dir)
     path = next((folder / f"{name}.json" for name in (scan_id, scene_id) if (folder / f"{name}.json").is_file()), None)
     if path is None:
         return {}, str(folder / f"{scene_id}.json")

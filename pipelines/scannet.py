@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import re
 import struct
 import zlib
@@ -29,6 +28,7 @@ from g3dlf_data.geometry import transform_points
 from g3dlf_data.ply import read_ply
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import UNANNOTATED, Frame, Instance, Intrinsics, PointCloud, Scene
+from g3dlf_data.storage import S3Path, as_path, open_input, relative_name
 
 SOURCE = "scannet"
 LABEL_TSV_NAME = "scannetv2-labels.combined.tsv"
@@ -89,7 +89,7 @@ class LabelRow:
 
 def _dataset_root(root: Path) -> Path:
     """The folder holding scans/ and scans_test/, whether handed that folder or one of the two."""
-    root = Path(root)
+    root = as_path(root)
     return root.parent if root.name in (SCANS, SCANS_TEST) and not (root / SCANS).is_dir() else root
 
 
@@ -123,20 +123,20 @@ class _SceneFiles:
     def of(cls, scene_dir: Path) -> "_SceneFiles":
         stem = scene_dir / scene_dir.name
         return cls(
-            sens=Path(f"{stem}.sens"),
-            info=Path(f"{stem}.txt"),
-            mesh=Path(f"{stem}_vh_clean_2.ply"),
-            segments=Path(f"{stem}_vh_clean_2.0.010000.segs.json"),
-            aggregation=Path(f"{stem}.aggregation.json"),
-            labels_mesh=Path(f"{stem}_vh_clean_2.labels.ply"),
+            sens=stem.with_name(f"{stem.name}.sens"),
+            info=stem.with_name(f"{stem.name}.txt"),
+            mesh=stem.with_name(f"{stem.name}_vh_clean_2.ply"),
+            segments=stem.with_name(f"{stem.name}_vh_clean_2.0.010000.segs.json"),
+            aggregation=stem.with_name(f"{stem.name}.aggregation.json"),
+            labels_mesh=stem.with_name(f"{stem.name}_vh_clean_2.labels.ply"),
         )
 
 
 def _label_tsv_candidates(root: Path, options: Options) -> list[Path]:
     if options.labels_tsv is not None:
-        return [Path(options.labels_tsv)]
+        return [as_path(options.labels_tsv)]
     base = _dataset_root(root)
-    folders = [Path(root), base, base.parent, base / "Tasks" / "Benchmark"]
+    folders = [as_path(root), base, base.parent, base / "Tasks" / "Benchmark"]
     return list(dict.fromkeys(folder / LABEL_TSV_NAME for folder in folders))
 
 
@@ -160,7 +160,7 @@ def discover_scenes(root: Path, options: Options) -> list[str]:
 
 def required_files(root: Path, scene_id: str, options: Options) -> list[Path]:
     """The raw files `read_scene` reads for this scene (labels.ply only when present); nothing is opened."""
-    scene_dir, annotated = _scene_dir(Path(root), scene_id)
+    scene_dir, annotated = _scene_dir(as_path(root), scene_id)
     files = _SceneFiles.of(scene_dir)
     needed = [files.sens, files.info, files.mesh]
     if annotated:
@@ -173,13 +173,13 @@ def required_files(root: Path, scene_id: str, options: Options) -> list[Path]:
 
 def scene_split(root: Path, scene_id: str, options: Options) -> str:
     """The scene's split: "test" for scans_test/, else its split list's name ("" when no list names it)."""
-    _, annotated = _scene_dir(Path(root), scene_id)
-    return _split_lists(Path(root), options).get(scene_id, "") if annotated else "test"
+    _, annotated = _scene_dir(as_path(root), scene_id)
+    return _split_lists(as_path(root), options).get(scene_id, "") if annotated else "test"
 
 
 def estimate_output_bytes(root: Path, scene_id: str, options: Options) -> int:
     """Rough stored size from file sizes alone: frames keep the .sens payloads (1 in frame_skip), points ~ the mesh."""
-    files = _SceneFiles.of(_scene_dir(Path(root), scene_id)[0])
+    files = _SceneFiles.of(_scene_dir(as_path(root), scene_id)[0])
     sizes = [path.stat().st_size if path.is_file() else 0 for path in (files.sens, files.mesh)]
     return sizes[0] // max(options.frame_skip, 1) + sizes[1]
 
@@ -193,7 +193,7 @@ _TSV_COLUMNS = ("id", "raw_category", "category", "nyu40id", "nyu40class")
 
 def load_label_map(tsv_path: str | Path) -> dict[str, LabelRow]:
     """raw_category -> its row of scannetv2-labels.combined.tsv (tab-separated, LF or CRLF, empty cells allowed)."""
-    path = Path(tsv_path)
+    path = as_path(tsv_path)
     lines = path.read_text(encoding="utf-8-sig").split("\n")  # universal newlines: CRLF arrives as LF
     rows = csv.reader(lines, delimiter="\t", quoting=csv.QUOTE_NONE)
     header = [cell.strip() for cell in next(rows, [])]
@@ -230,7 +230,7 @@ def load_splits(folder: str | Path) -> dict[str, str]:
     """scene id -> "train" | "val" | "test" from the ``scannetv2_<split>.txt`` lists present in ``folder``."""
     splits: dict[str, str] = {}
     for split in SPLITS:
-        path = Path(folder) / f"scannetv2_{split}.txt"
+        path = as_path(folder) / f"scannetv2_{split}.txt"
         if path.is_file():
             for scene_id in path.read_text(encoding="utf-8-sig").split():
                 splits.setdefault(scene_id, split)
@@ -239,7 +239,7 @@ def load_splits(folder: str | Path) -> dict[str, str]:
 
 def _split_lists(root: Path, options: Options) -> dict[str, str]:
     if options.split_dir is not None:
-        folder = Path(options.split_dir)
+        folder = as_path(options.split_dir)
         if not any((folder / f"scannetv2_{s}.txt").is_file() for s in SPLITS):
             raise InputError(folder, "holds none of scannetv2_train.txt, scannetv2_val.txt, scannetv2_test.txt", "point split_dir at ScanNet's Tasks/Benchmark folder")
         return load_splits(folder)
@@ -253,7 +253,7 @@ def _split_lists(root: Path, options: Options) -> dict[str, str]:
 
 def read_scene_info(path: str | Path) -> dict[str, str]:
     """``key = value`` lines of a ``sceneXXXX_YY.txt`` (CRLF and blank lines tolerated)."""
-    path = Path(path)
+    path = as_path(path)
     info: dict[str, str] = {}
     for line_number, line in enumerate(path.read_text(encoding="utf-8-sig", errors="replace").split("\n"), start=1):
         if not line.strip():
@@ -290,10 +290,10 @@ class SensFile:
     file is never loaded. Holds no open handle, so it pickles.
     """
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+    def __init__(self, path: str | Path | S3Path) -> None:
+        self.path = as_path(path)  # on object storage every read below is one ranged GET
         self.file_size = size = self.path.stat().st_size
-        with open(self.path, "rb", buffering=0) as f:
+        with open_input(self.path, buffering=0) as f:
             header_end = self._read_header(f, size)
             data_end = self._index_frames(f, header_end, size)
             self._read_imu_count(f, data_end, size)
@@ -388,7 +388,7 @@ class SensFile:
         defects: dict[int, str] = {}
         raw_color_size = self.color_width * self.color_height * 3
         raw_depth_size = self.depth_width * self.depth_height * 2
-        with open(self.path, "rb", buffering=0) as f:
+        with open_input(self.path, buffering=0) as f:
             for index in indices:
                 start, color_size, depth_size = int(self.payload_offsets[index]), int(self.color_sizes[index]), int(self.depth_sizes[index])
                 if self.color_compression == COLOR_RAW:
@@ -417,7 +417,7 @@ class SensFile:
 
     def payloads(self, indices: Sequence[int]) -> Iterator[tuple[int, bytes, bytes]]:
         """(frame index, colour payload, depth payload) of each wanted frame, seeking past the others."""
-        with open(self.path, "rb") as f:
+        with open_input(self.path) as f:
             for index in indices:
                 f.seek(int(self.payload_offsets[index]))
                 color = f.read(int(self.color_sizes[index]))
@@ -694,7 +694,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     """Read one scene: everything but the frame payloads is read and validated here; frames stream later."""
     if options.frame_skip < 1:
         raise ValueError(f"Options.frame_skip must be >= 1, got {options.frame_skip}")
-    root = Path(root)
+    root = as_path(root)
     scene_dir, annotated = _scene_dir(root, scene_id)
     files = _SceneFiles.of(scene_dir)
     needed = required_files(root, scene_id, options)
@@ -705,7 +705,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             raise InputError(path, f"required file is missing{where}", NEEDED_FILES_HINT + (" (or pass Options.labels_tsv)" if path.name == LABEL_TSV_NAME else ""))
 
     def name(path: Path) -> str:
-        return os.path.relpath(path, root)
+        return relative_name(path, root)
 
     info = read_scene_info(files.info)
     axis_alignment = _matrix(info, "axisAlignment", files.info)

@@ -27,6 +27,7 @@ from pathlib import Path
 from g3dlf_data.errors import InputError
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import Description
+from g3dlf_data.storage import as_path
 
 SCANREFER_FIELDS = ("scene_id", "object_id", "object_name", "ann_id", "description")
 REFERIT3D_COLUMNS = ("scan_id", "target_id", "instance_type", "utterance")
@@ -48,7 +49,7 @@ def parse_json(path: Path, text: str, line_offset: int = 0) -> object:
 def read_json(path: Path) -> object:
     """The parsed content of a whole JSON file (UTF-8, optional BOM, any line endings)."""
     try:
-        text = Path(path).read_text(encoding="utf-8-sig")
+        text = as_path(path).read_text(encoding="utf-8-sig")
     except OSError as err:
         raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
     except UnicodeDecodeError as err:
@@ -186,11 +187,11 @@ def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Descri
     The row index matches SceneVerse's ``item_id = "<dataset>_%06d"`` numbering. All rows are kept
     (no ``mentions_target_class`` filter): which subset to train or evaluate on is the user's call.
     """
-    source = Path(path).stem.lower()
+    source = as_path(path).stem.lower()
     skipped = SkippedRecords(path)
     collector = DescriptionCollector()
     try:
-        with open(path, encoding="utf-8-sig", newline="") as f:
+        with as_path(path).open("r", encoding="utf-8-sig", newline="") as f:
             reader = csv.DictReader(f)
             missing = [name for name in REFERIT3D_COLUMNS if name not in (reader.fieldnames or [])]
             if missing:

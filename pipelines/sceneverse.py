@@ -28,6 +28,7 @@ from g3dlf_data.errors import InputError
 from g3dlf_data.report import SceneReport
 from g3dlf_data.safe_load import load_pth
 from g3dlf_data.scene import Description, Instance
+from g3dlf_data.storage import as_path
 from pipelines.scanrefer import (
     DETAIL_EXAMPLES,
     DescriptionCollector,
@@ -66,7 +67,7 @@ class SceneVerseScan:
 
 def dataset_dir(root: Path, dataset: str) -> Path:
     """``root/<dataset>`` or ``root`` itself when it already is the dataset folder."""
-    root = Path(root)
+    root = as_path(root)
     for candidate in (root / dataset, root):
         if (candidate / "annotations").is_dir() or (candidate / "scan_data").is_dir():
             return candidate
@@ -96,7 +97,7 @@ def scene_id_of(scan_id: str, dataset: str) -> str:
 def _jsonl_records(path: Path) -> Iterator[object]:
     """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated)."""
     try:
-        with open(path, encoding="utf-8-sig") as f:
+        with as_path(path).open("r", encoding="utf-8-sig") as f:
             for line_number, line in enumerate(f, start=1):
                 if line.strip():
                     yield parse_json(path, line.rstrip("\r\n"), line_offset=line_number - 1)

@@ -60,6 +60,7 @@ from g3dlf_data.geometry import camera_rays, transform_points
 from g3dlf_data.labels import NYU40_CLASSES
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
+from g3dlf_data.storage import as_path
 
 SOURCE = "structured3d"
 
@@ -154,7 +155,7 @@ class ViewDefect(Exception):
 
 def scenes_folder(root: Path) -> Path:
     """The folder holding ``scene_%05d/``: ``root`` itself or its ``Structured3D/`` child."""
-    root = Path(root)
+    root = as_path(root)
     for candidate in (root, root / "Structured3D"):
         if candidate.is_dir() and any(SCENE_PATTERN.fullmatch(p.name) and p.is_dir() for p in candidate.iterdir()):
             return candidate
@@ -203,11 +204,11 @@ def discover_views(scene_dir: Path, views: tuple[str, ...]) -> list[View]:
 def errata_path(root: Path, options: Options) -> Path | None:
     """The errata file to honour: `Options.errata`, else metadata/errata.txt next to the data."""
     if options.errata is not None:
-        path = Path(options.errata)
+        path = as_path(options.errata)
         if not path.is_file():
             raise InputError(path, "errata file not found", "fix Options.errata or leave it unset to look next to the data")
         return path
-    root = Path(root)
+    root = as_path(root)
     for folder in (root, root.parent, root / "Structured3D"):
         if (folder / "metadata" / "errata.txt").is_file():
             return folder / "metadata" / "errata.txt"
@@ -559,7 +560,7 @@ def required_files(root: Path, scene_id: str, options: Options) -> list[Path]:
 
 def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport) -> Scene:
     """Validate, back-project and fuse every usable view of one scene; frames stream from disk later."""
-    root = Path(root)
+    root = as_path(root)
     scene_dir = scenes_folder(root) / scene_id
     if not SCENE_PATTERN.fullmatch(scene_id) or not scene_dir.is_dir():
         raise InputError(scene_dir, "scene folder not found", "pass a scene id listed by discover_scenes")
@@ -634,7 +635,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
 def read_box_map(path: Path) -> dict[str, dict[int, int]]:
     """``{"scene_%05d_<roomID>": {"<box index>": <bbox_3d ID>, ...}, ...}`` (see `sceneverse_join`)."""
     try:
-        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+        raw = json.loads(as_path(path).read_text(encoding="utf-8"))
         return {str(scan): {int(index): int(box_id) for index, box_id in boxes.items()} for scan, boxes in raw.items()}
     except FileNotFoundError:
         raise InputError(path, "file not found", "fix Options.sceneverse_box_map or leave it unset") from None
@@ -663,7 +664,7 @@ def sceneverse_join(
     """
     scenes_dir = scenes_folder(root)
     scenes = set(discover_scenes(root, options))
-    box_map = read_box_map(Path(options.sceneverse_box_map)) if options.sceneverse_box_map else {}
+    box_map = read_box_map(as_path(options.sceneverse_box_map)) if options.sceneverse_box_map else {}
     joined: dict[str, list[Description]] = {}
     unverified_ids: dict[str, dict[int, set[int]]] = {}
     for scan_id, descriptions in sorted(descriptions_by_scan.items()):

@@ -13,6 +13,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+import logging
+
 import pytest
 
 _buckets = itertools.count()
@@ -80,6 +82,7 @@ def s3_server():
     """One threaded moto server for the whole session (stopped afterwards)."""
     from moto.server import ThreadedMotoServer
 
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # not a line per request
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
     host, port = server.get_host_and_port()
@@ -101,3 +104,20 @@ def s3_bucket(s3_server: S3Server, monkeypatch, tmp_path) -> str:
     bucket = f"test-{os.getpid()}-{next(_buckets)}"
     s3_server.client().create_bucket(Bucket=bucket)
     return f"s3://{bucket}"
+
+
+def upload_tree(server: S3Server, folder, uri: str) -> str:
+    """Copy a local folder to ``s3://bucket/prefix`` with boto3 (the test's own client, not our code); returns the URI."""
+    from pathlib import Path
+
+    bucket, _, prefix = uri.removeprefix("s3://").partition("/")
+    client = server.client()
+    root = Path(folder)
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        client.upload_file(str(path), bucket, f"{prefix}/{path.relative_to(root).as_posix()}".lstrip("/"))
+    return uri
+
+
+def object_bytes(server: S3Server, uri: str) -> bytes:
+    bucket, _, key = uri.removeprefix("s3://").partition("/")
+    return server.client().get_object(Bucket=bucket, Key=key)["Body"].read()

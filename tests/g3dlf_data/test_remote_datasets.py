@@ -1,0 +1,211 @@
+"""Datasets on an S3-API bucket (moto on 127.0.0.1, every byte over HTTP) against the same input on local disk:
+the same bytes, the same answers, and the same guarantees when an ingest is killed or the store goes away."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from g3dlf_data.episodes import EpisodeSampler
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.ingest import LanguageInputs, ingest
+from g3dlf_data.manifest import MANIFEST, load_manifest
+from g3dlf_data.query import RegionQueries
+from g3dlf_data.reader import DatasetReader
+from g3dlf_data.storage import as_path
+from g3dlf_data.synth.scannet import write_scannet_release
+from g3dlf_data.torch_data import episode_to_dict
+from g3dlf_data.validate import dataset_info, validate_dataset
+from g3dlf_data.vocab import build_vocab, save_vocab
+from tests.s3_fixtures import object_bytes, start_server_process, stop_server_process, upload_tree
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory):
+    return write_scannet_release(tmp_path_factory.mktemp("raw"), scenes=3, frames=12, color_size=(96, 72),
+                                 depth_size=(64, 48), seed=5)
+
+
+def language(release) -> LanguageInputs:
+    return LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent)
+
+
+@pytest.fixture(scope="module")
+def local_dataset(release, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "ds"
+    ingest("scannet", release.root, out, language=language(release), progress=False)
+    save_vocab(out, build_vocab(out))
+    return out
+
+
+def local_parts(dataset: Path) -> dict[str, bytes]:
+    return {p.relative_to(dataset).as_posix(): p.read_bytes() for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]}
+
+
+def remote_parts(server, uri: str) -> dict[str, bytes]:
+    bucket, _, prefix = uri.removeprefix("s3://").partition("/")
+    keys = [k for k in server.keys(bucket, prefix + "/") if k.endswith(".parquet") or k.endswith("/" + MANIFEST)]
+    return {k.removeprefix(prefix + "/"): object_bytes(server, f"s3://{bucket}/{k}") for k in keys}
+
+
+def same_values(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_values(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same_values(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return np.array_equal(a.numpy(), b.numpy(), equal_nan=a.is_floating_point())
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b, equal_nan=True)
+    return a == b
+
+
+def test_bucket_dataset_is_byte_identical_and_answers_the_same(release, local_dataset, s3_bucket, s3_server):
+    # raw input local, dataset on the bucket; and raw input on the bucket too (ScanNet .sens read by ranged GETs)
+    out = f"{s3_bucket}/ds"
+    ingest("scannet", release.root, out, language=language(release), progress=False)
+    raw = upload_tree(s3_server, release.root, f"{s3_bucket}/raw")
+    scanrefer = f"{raw}/{release.scanrefer_file.relative_to(release.root).as_posix()}"
+    sceneverse = f"{raw}/{release.sceneverse_root.parent.relative_to(release.root).as_posix()}"
+    from_bucket = f"{s3_bucket}/ds-from-bucket"
+    report = ingest("scannet", raw, from_bucket, language=LanguageInputs(scanrefer, sceneverse), progress=False)
+    assert sorted(report.scenes_written) == [s.scene_id for s in release.scenes] and not report.scenes_failed
+    expected = local_parts(local_dataset)
+    assert remote_parts(s3_server, out) == expected  # same sha256 in the manifest, same bytes part for part
+    assert remote_parts(s3_server, from_bucket) == expected
+    save_vocab(out, build_vocab(out))
+    assert object_bytes(s3_server, f"{out}/vocab.json") == (local_dataset / "vocab.json").read_bytes()
+
+    remote_info, local_info = dataset_info(out), dataset_info(local_dataset)
+    assert remote_info.pop("dataset") == out
+    local_info.pop("dataset")
+    assert remote_info == local_info
+    checked = validate_dataset(out)
+    assert checked.ok, checked.problems
+    assert not checked.warnings and checked.checked == validate_dataset(local_dataset).checked
+    assert checked.reprojection == validate_dataset(local_dataset).reprojection
+
+    scene = release.scenes[1]
+    obj = scene.objects[0]
+    frames = DatasetReader(local_dataset).frames(scene.scene_id)
+    view = int(frames.frame_index[frames.pose_valid][1])
+    with RegionQueries(out) as remote, RegionQueries(local_dataset) as local:
+        for query in (lambda q: q.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]),
+                      lambda q: q.near_point(scene.scene_id, np.mean(obj.aabb, 0), 1.5),
+                      lambda q: q.in_view(scene.scene_id, view),
+                      lambda q: q.in_bev(scene.scene_id, 0.0, 0.0)):
+            assert query(remote).to_json() == query(local).to_json()
+        sql = "SELECT scene_id, count(*), sum(x) FROM points WHERE instance_id >= 0 GROUP BY ALL ORDER BY ALL"
+        assert remote.con.execute(sql).fetchall() == local.con.execute(sql).fetchall()  # the view over remote parts
+
+    remote_reader, local_reader = DatasetReader(out), DatasetReader(local_dataset)
+    wanted = [11, 0, 5]
+    assert remote_reader.read_frames(scene.scene_id, wanted) == local_reader.read_frames(scene.scene_id, wanted)
+    remote_episodes, local_episodes = EpisodeSampler(out), EpisodeSampler(local_dataset)
+    for index in range(3):
+        assert same_values(episode_to_dict(remote_episodes.episode(index)), episode_to_dict(local_episodes.episode(index)))
+
+
+def test_bucket_catalog_and_footers_come_from_the_local_cache(local_dataset, s3_bucket, s3_server, release):
+    out = f"{s3_bucket}/ds"
+    upload_tree(s3_server, local_dataset, out)
+    cache = Path(os.environ["G3DLF_DATA_CACHE"])
+    with RegionQueries(out) as q:
+        q.in_box(release.scenes[0].scene_id, (-9, -9, -9), (9, 9, 9))
+    DatasetReader(out).read_frames(release.scenes[0].scene_id, [3])
+    assert len(list((cache / "objects").glob("*.duckdb"))) == 1 and len(list((cache / "footers").glob("*"))) == 1
+    bucket = out.removeprefix("s3://").split("/")[0]
+    s3_server.client().delete_object(Bucket=bucket, Key="ds/catalog.duckdb")  # the cached copy serves from now on
+    with RegionQueries(out) as q:
+        assert q.in_box(release.scenes[0].scene_id, (-9, -9, -9), (9, 9, 9)).instances
+
+
+def ingest_command(release, out: str) -> list[str]:
+    return [sys.executable, "-m", "cli.data", "ingest", "scannet", str(release.root), "--out", out,
+            "--scanrefer", str(release.scanrefer_file), "--sceneverse", str(release.sceneverse_root.parent), "--no-progress"]
+
+
+def markers(server, uri: str) -> list[str]:
+    bucket, _, prefix = uri.removeprefix("s3://").partition("/")
+    return server.keys(bucket, f"{prefix}/_complete/")
+
+
+def assert_no_half_visible_scene(server, uri: str) -> None:
+    """Every scene with a marker has all its parts; parts of unmarked scenes are invisible to readers."""
+    bucket, _, prefix = uri.removeprefix("s3://").partition("/")
+    present = set(server.keys(bucket, prefix + "/"))
+    for key in markers(server, uri):
+        marker = json.loads(object_bytes(server, f"s3://{bucket}/{key}"))
+        assert all(f"{prefix}/{f['path']}" in present for f in marker["files"])
+
+
+def test_killed_bucket_ingest_then_rerun_is_clean(release, local_dataset, s3_bucket, s3_server):
+    out = f"{s3_bucket}/killed"
+    cmd = ingest_command(release, out)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not markers(s3_server, out):
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(markers(s3_server, out)) < 3, "the kill should land before the last scene completes"
+    assert_no_half_visible_scene(s3_server, out)
+    with pytest.raises(DatasetError, match="half-written dataset"):
+        load_manifest(out)
+    rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "already complete (resumed)" in rerun.stdout
+    assert remote_parts(s3_server, out) == local_parts(local_dataset)
+    result = validate_dataset(out)
+    assert result.ok and not result.warnings, (result.problems, result.warnings)  # orphans of the killed scene are gone
+
+
+def test_store_going_away_mid_ingest_fails_clearly_and_rerun_is_clean(release, local_dataset, tmp_path):
+    server = start_server_process()
+    env = {**os.environ, **server.env(), "G3DLF_DATA_CACHE": str(tmp_path / "cache")}
+    server.client().create_bucket(Bucket="restart")
+    out = "s3://restart/ds"
+    try:
+        proc = subprocess.Popen(ingest_command(release, out), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and not markers(server, out):
+            time.sleep(0.02)
+        stop_server_process(server)  # the store vanishes (connection refused) part-way through the run
+        start = time.time()
+        stdout, stderr = proc.communicate(timeout=120)
+        assert proc.returncode != 0 and time.time() - start < 60  # bounded retries, no hang
+        last = stderr.strip().splitlines()[-1]
+        assert last.startswith("error: s3://restart/ds") and "unreachable" in last, stderr[-2000:]
+    finally:
+        stop_server_process(server)
+    server = start_server_process(server.port)  # a fresh, empty store at the same address
+    try:
+        server.client().create_bucket(Bucket="restart")
+        rerun = subprocess.run(ingest_command(release, out), cwd=REPO, env=env, capture_output=True, text=True)
+        assert rerun.returncode == 0, rerun.stderr
+        assert remote_parts(server, out) == local_parts(local_dataset)
+    finally:
+        stop_server_process(server)
+
+
+def test_cli_errors_on_bucket_are_one_line(s3_bucket):
+    run = subprocess.run([sys.executable, "-m", "cli.data", "info", "s3://no-such-bucket-anywhere/ds"], cwd=REPO,
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert run.stderr.strip() == ("error: s3://no-such-bucket-anywhere/ds/manifest.json: bucket 'no-such-bucket-anywhere' "
+                                  "does not exist; create it or correct the URI")
+    run = subprocess.run([sys.executable, "-m", "cli.data", "validate", f"{s3_bucket}/empty"], cwd=REPO, capture_output=True, text=True)
+    assert run.returncode == 2 and run.stderr.strip().splitlines() == [
+        f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest ...`"]
+    assert as_path(s3_bucket).exists()
