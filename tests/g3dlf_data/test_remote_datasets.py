@@ -209,3 +209,33 @@ def test_cli_errors_on_bucket_are_one_line(s3_bucket):
     assert run.returncode == 2 and run.stderr.strip().splitlines() == [
         f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest ...`"]
     assert as_path(s3_bucket).exists()
+
+
+def test_cli_commands_take_bucket_datasets(local_dataset, s3_bucket, s3_server, release, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+
+    uri = upload_tree(s3_server, local_dataset, f"{s3_bucket}/ds")
+    runner = CliRunner()
+    scene = release.scenes[0].scene_id
+
+    def ok(*args: str) -> str:
+        result = runner.invoke(app, ["--cache", str(tmp_path / "cache"), *args])
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    assert ok("vocab", uri).startswith(f"wrote {uri}/vocab.json")
+    assert object_bytes(s3_server, f"{uri}/vocab.json") == (local_dataset / "vocab.json").read_bytes()
+    assert (tmp_path / "cache" / "objects").is_dir()  # --cache took effect
+    query = ["--scene", scene, "--point", "1", "1", "1", "--radius", "2", "--format", "json"]
+    assert ok("query-region", uri, *query) == ok("query-region", str(local_dataset), *query)
+    ok("render-episode", uri, "--scene", scene, "--out", str(tmp_path / "remote.png"))
+    ok("render-episode", str(local_dataset), "--scene", scene, "--out", str(tmp_path / "local.png"))
+    assert (tmp_path / "remote.png").read_bytes() == (tmp_path / "local.png").read_bytes()
+    ok("export-reference", uri, str(tmp_path / "remote-ref"), "--every", "4", "--no-progress")
+    ok("export-reference", str(local_dataset), str(tmp_path / "local-ref"), "--every", "4", "--no-progress")
+    exported = {p.relative_to(tmp_path / "local-ref").as_posix() for p in (tmp_path / "local-ref").rglob("*") if p.is_file()}
+    assert exported == {p.relative_to(tmp_path / "remote-ref").as_posix() for p in (tmp_path / "remote-ref").rglob("*") if p.is_file()}
+    for name in exported - {"g3dlf-export.json"}:  # the record names the dataset it came from
+        assert (tmp_path / "remote-ref" / name).read_bytes() == (tmp_path / "local-ref" / name).read_bytes(), name
