@@ -33,7 +33,7 @@ from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
 from g3dlf_data.shards import write_scene
-from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files, translate_errors
+from g3dlf_data.storage import MissingObjectError, S3Path, StorageError, StoragePath, as_path, list_files, translate_errors
 
 SOURCES = ("scannet", "structured3d", "hm3d")
 
@@ -149,10 +149,14 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
-        with translate_errors(as_path(task.out)):  # a failed upload fails the scene with a one-line error
+        with translate_errors(as_path(task.out)):  # pyarrow's S3 errors as one-line StorageErrors
             marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
     except SceneSkipped as err:
         return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
+    except MissingObjectError as err:  # a raw file missing on the store: this scene's problem
+        return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
+    except StorageError:  # the store itself failed (unreachable, access denied, no bucket): stop the run
+        raise
     except G3dlfError as err:
         return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
     frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import subprocess
-import sys
-import time
 from dataclasses import dataclass
 
 import logging
@@ -24,7 +21,6 @@ _buckets = itertools.count()
 class S3Server:
     host: str
     port: int
-    process: subprocess.Popen | None = None
 
     @property
     def endpoint(self) -> str:
@@ -45,36 +41,32 @@ class S3Server:
         return sorted(obj["Key"] for page in pages for obj in page.get("Contents", []))
 
 
-def _free_port() -> int:
-    import socket
+class RestartableServer:
+    """moto's S3 app served on 127.0.0.1 by werkzeug in a thread; `stop` closes the socket (clients get
+    "connection refused"), and `start` on the same port serves the same, in-process state again."""
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    def __init__(self, port: int = 0) -> None:
+        self.port = port
+        self._httpd = None
 
+    def start(self) -> S3Server:
+        import threading
 
-def start_server_process(port: int | None = None) -> S3Server:
-    """moto in server mode in its own process (so a test can stop and restart it, state and all lost)."""
-    port = port or _free_port()
-    process = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    server = S3Server("127.0.0.1", port, process)
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            server.client().list_buckets()
-            return server
-        except Exception:
-            if time.monotonic() > deadline or process.poll() is not None:
-                process.kill()
-                raise RuntimeError(f"moto server on port {port} did not start")
-            time.sleep(0.1)
+        from moto.moto_server.werkzeug_app import DomainDispatcherApplication, MotoRequestHandler, create_backend_app
+        from werkzeug.serving import make_server
 
+        logging.getLogger("werkzeug").setLevel(logging.ERROR)
+        self._httpd = make_server("127.0.0.1", self.port, DomainDispatcherApplication(create_backend_app), threaded=True,
+                                  request_handler=MotoRequestHandler)
+        self.port = self._httpd.server_port
+        threading.Thread(target=self._httpd.serve_forever, daemon=True).start()
+        return S3Server("127.0.0.1", self.port)
 
-def stop_server_process(server: S3Server) -> None:
-    if server.process is not None:
-        server.process.kill()
-        server.process.wait()
+    def stop(self) -> None:
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._httpd = None
 
 
 @pytest.fixture(scope="session")

@@ -22,23 +22,13 @@ from g3dlf_data.manifest import MANIFEST, load_manifest
 from g3dlf_data.query import RegionQueries
 from g3dlf_data.reader import DatasetReader
 from g3dlf_data.storage import as_path
-from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.torch_data import episode_to_dict
 from g3dlf_data.validate import dataset_info, validate_dataset
 from g3dlf_data.vocab import build_vocab, save_vocab
-from tests.s3_fixtures import object_bytes, start_server_process, stop_server_process, upload_tree
+from tests.g3dlf_data.test_ingest import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
+from tests.s3_fixtures import RestartableServer, object_bytes, upload_tree
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def release(tmp_path_factory):
-    return write_scannet_release(tmp_path_factory.mktemp("raw"), scenes=3, frames=12, color_size=(96, 72),
-                                 depth_size=(64, 48), seed=5)
-
-
-def language(release) -> LanguageInputs:
-    return LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent)
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +37,6 @@ def local_dataset(release, tmp_path_factory) -> Path:
     ingest("scannet", release.root, out, language=language(release), progress=False)
     save_vocab(out, build_vocab(out))
     return out
-
-
-def local_parts(dataset: Path) -> dict[str, bytes]:
-    return {p.relative_to(dataset).as_posix(): p.read_bytes() for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]}
 
 
 def remote_parts(server, uri: str) -> dict[str, bytes]:
@@ -81,7 +67,7 @@ def test_bucket_dataset_is_byte_identical_and_answers_the_same(release, local_da
     from_bucket = f"{s3_bucket}/ds-from-bucket"
     report = ingest("scannet", raw, from_bucket, language=LanguageInputs(scanrefer, sceneverse), progress=False)
     assert sorted(report.scenes_written) == [s.scene_id for s in release.scenes] and not report.scenes_failed
-    expected = local_parts(local_dataset)
+    expected = shard_bytes(local_dataset)
     assert remote_parts(s3_server, out) == expected  # same sha256 in the manifest, same bytes part for part
     assert remote_parts(s3_server, from_bucket) == expected
     save_vocab(out, build_vocab(out))
@@ -156,7 +142,7 @@ def test_killed_bucket_ingest_then_rerun_is_clean(release, local_dataset, s3_buc
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not markers(s3_server, out):
-        time.sleep(0.02)
+        time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert len(markers(s3_server, out)) < 3, "the kill should land before the last scene completes"
@@ -166,13 +152,14 @@ def test_killed_bucket_ingest_then_rerun_is_clean(release, local_dataset, s3_buc
     rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     assert "already complete (resumed)" in rerun.stdout
-    assert remote_parts(s3_server, out) == local_parts(local_dataset)
+    assert remote_parts(s3_server, out) == shard_bytes(local_dataset)
     result = validate_dataset(out)
     assert result.ok and not result.warnings, (result.problems, result.warnings)  # orphans of the killed scene are gone
 
 
 def test_store_going_away_mid_ingest_fails_clearly_and_rerun_is_clean(release, local_dataset, tmp_path):
-    server = start_server_process()
+    store = RestartableServer()
+    server = store.start()
     env = {**os.environ, **server.env(), "G3DLF_DATA_CACHE": str(tmp_path / "cache")}
     server.client().create_bucket(Bucket="restart")
     out = "s3://restart/ds"
@@ -180,23 +167,22 @@ def test_store_going_away_mid_ingest_fails_clearly_and_rerun_is_clean(release, l
         proc = subprocess.Popen(ingest_command(release, out), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 120
         while time.time() < deadline and proc.poll() is None and not markers(server, out):
-            time.sleep(0.02)
-        stop_server_process(server)  # the store vanishes (connection refused) part-way through the run
+            time.sleep(0.05)
+        store.stop()  # the store goes away (connection refused) part-way through the run
         start = time.time()
-        stdout, stderr = proc.communicate(timeout=120)
+        _, stderr = proc.communicate(timeout=120)
         assert proc.returncode != 0 and time.time() - start < 60  # bounded retries, no hang
         last = stderr.strip().splitlines()[-1]
         assert last.startswith("error: s3://restart/ds") and "unreachable" in last, stderr[-2000:]
-    finally:
-        stop_server_process(server)
-    server = start_server_process(server.port)  # a fresh, empty store at the same address
-    try:
-        server.client().create_bucket(Bucket="restart")
+        server = store.start()  # back, with what it held
+        assert markers(server, out) and len(markers(server, out)) < 3
+        assert_no_half_visible_scene(server, out)
         rerun = subprocess.run(ingest_command(release, out), cwd=REPO, env=env, capture_output=True, text=True)
         assert rerun.returncode == 0, rerun.stderr
-        assert remote_parts(server, out) == local_parts(local_dataset)
+        assert "already complete (resumed)" in rerun.stdout
+        assert remote_parts(server, out) == shard_bytes(local_dataset)
     finally:
-        stop_server_process(server)
+        store.stop()
 
 
 def test_cli_errors_on_bucket_are_one_line(s3_bucket):
