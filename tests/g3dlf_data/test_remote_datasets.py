@@ -211,6 +211,10 @@ def test_cli_commands_take_bucket_datasets(local_dataset, s3_bucket, s3_server, 
         assert result.exit_code == 0, result.output
         return result.output
 
+    catalog = object_bytes(s3_server, f"{uri}/catalog.duckdb")
+    assert ok("catalog", "rebuild", uri).strip() == f"rebuilt {uri}/catalog.duckdb"
+    assert object_bytes(s3_server, f"{uri}/manifest.json") == (local_dataset / MANIFEST).read_bytes()
+    assert object_bytes(s3_server, f"{uri}/catalog.duckdb") != catalog  # rebuilt for the bucket (no local views)
     assert ok("vocab", uri).startswith(f"wrote {uri}/vocab.json")
     assert object_bytes(s3_server, f"{uri}/vocab.json") == (local_dataset / "vocab.json").read_bytes()
     assert (tmp_path / "cache" / "objects").is_dir()  # --cache took effect
