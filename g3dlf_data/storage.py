@@ -1,8 +1,8 @@
 """The storage layer: the one place that turns a location into a filesystem and reads or writes files.
 
 In: a local path or an ``s3://bucket/prefix`` URI (any S3-API store). Out: a path object with the
-pathlib subset the project uses (`pathlib.Path` for local folders, `S3Path` for object storage), the
-pyarrow filesystem behind it (`filesystem`), and every file operation the project needs: random-access
+pathlib subset the project uses (`pathlib.Path` for local folders, `S3Path` for object storage; behind an
+`S3Path`, `s3_filesystem`), Parquet access on either, and every file operation the project needs: random-access
 and whole reads, output streams, atomic writes, listing, deleting a prefix, and a local copy for tools
 that need a real file (DuckDB), kept in a bounded read-through cache.
 
@@ -248,10 +248,6 @@ def as_path(location: str | os.PathLike | S3Path) -> StoragePath:
     return Path(location)
 
 
-def is_remote(location: str | os.PathLike | S3Path) -> bool:
-    return isinstance(as_path(location), S3Path)
-
-
 # ---- filesystems ----------------------------------------------------------------------------------
 _S3_SETTINGS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",
                 "AWS_PROFILE", "AWS_DEFAULT_REGION", "AWS_REGION")
@@ -278,17 +274,6 @@ def s3_filesystem() -> pafs.S3FileSystem:
         _s3_filesystems.clear()
         _s3_filesystems[settings] = fs
     return fs
-
-
-_LOCAL = pafs.LocalFileSystem()
-
-
-def filesystem(location: str | os.PathLike | S3Path) -> tuple[pafs.FileSystem, str]:
-    """(pyarrow filesystem, path inside it) for pyarrow readers: ``pq.read_table(path, filesystem=fs)``."""
-    path = as_path(location)
-    if isinstance(path, S3Path):
-        return s3_filesystem(), path.fs_path
-    return _LOCAL, str(path)
 
 
 # ---- errors ---------------------------------------------------------------------------------------
@@ -366,10 +351,6 @@ def relative_name(path: StoragePath, root: StoragePath) -> str:
     if isinstance(path, Path):
         return os.path.relpath(path, root)
     return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
-
-
-def read_bytes(location: str | os.PathLike | S3Path) -> bytes:
-    return as_path(location).read_bytes()
 
 
 def list_files(folder: str | os.PathLike | S3Path, suffix: str = "") -> list[StoragePath]:
