@@ -17,6 +17,7 @@ manifest lists, so SQL on them is the same as on a local dataset, with column an
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import duckdb
@@ -31,22 +32,24 @@ from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local
 CATALOG = "catalog.duckdb"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
+READ_THREADS = 8
 
 
 def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
     paths = [dataset_dir / f["path"] for f in files if f["table"] == table]
     if not paths:
         return schemas.table_schema(table).empty_table()
-    return pa.concat_tables(read_parquet(p, schema=schemas.table_schema(table)) for p in paths)
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:  # per-file latency overlaps (object storage)
+        return pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), paths))
 
 
 def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
     rows: dict[str, list] = {k: [] for k in ("scene_id", "file", "row_group", "num_rows", "frame_min", "frame_max")}
     frame_col = schemas.table_schema("frames").get_field_index("frame_index")
-    for f in files:
-        if f["table"] != "frames":
-            continue
-        meta = parquet_file(dataset_dir / f["path"]).metadata
+    frames = [f for f in files if f["table"] == "frames"]
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
+        footers = list(pool.map(lambda f: parquet_file(dataset_dir / f["path"]).metadata, frames))
+    for f, meta in zip(frames, footers):
         for rg in range(meta.num_row_groups):
             group = meta.row_group(rg)
             stats = group.column(frame_col).statistics

@@ -345,8 +345,8 @@ def marker_path(dataset_dir: StoragePath, scene_id: str) -> StoragePath:
 def clear_scene(dataset_dir: StoragePath, scene_id: str) -> None:
     """Remove every shard of a scene (leftovers of an interrupted run) before it is rewritten; marker first."""
     marker_path(dataset_dir, scene_id).unlink(missing_ok=True)
-    for table in schemas.TABLES:
-        remove_tree(dataset_dir / table / scene_id)
+    with ThreadPoolExecutor(max_workers=len(schemas.TABLES)) as pool:  # one request each on object storage
+        list(pool.map(remove_tree, [dataset_dir / table / scene_id for table in schemas.TABLES]))
 
 
 def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
