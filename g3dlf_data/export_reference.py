@@ -65,7 +65,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from g3dlf_data.atomic import atomic_path, atomic_write_bytes, atomic_write_text, remove_partials
+from g3dlf_data.storage import atomic_path, atomic_write_bytes, atomic_write_text, remove_partials
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.imaging import decode_color, decode_depth, encode_png_u16
 from g3dlf_data.reader import DatasetReader, FrameTable

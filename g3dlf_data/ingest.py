@@ -6,6 +6,11 @@ a crash or Ctrl-C skips the scenes already complete (same settings) and redoes t
 final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, Nr3D / Sr3D,
 SceneVerse) are read once here, joined to each scene's instances, and every record that names an
 unknown scene, object or anchor is reported.
+
+``root``, the annotation files and ``out`` may each be a local path or an ``s3://`` URI (see
+`g3dlf_data.storage`). A local dataset is locked against a second concurrent ingest; object storage
+has no lock primitive pyarrow can use (no conditional PUT), so one ingest at a time per dataset prefix
+is the user's rule there (README, "Object storage").
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
 from g3dlf_data.shards import write_scene
+from g3dlf_data.storage import MissingObjectError, S3Path, StorageError, StoragePath, as_path, list_files, translate_errors
 
 SOURCES = ("scannet", "structured3d", "hm3d")
 
@@ -43,9 +49,14 @@ class LanguageInputs:
     """Annotation files to join to the scans (any may be absent): a ScanRefer JSON, ReferIt3D CSVs
     (``nr3d.csv``, ``sr3d*.csv``, any number) and a SceneVerse root."""
 
-    scanrefer: Path | None = None
-    sceneverse: Path | None = None
-    referit3d: tuple[Path, ...] = ()
+    scanrefer: StoragePath | None = None
+    sceneverse: StoragePath | None = None
+    referit3d: tuple[StoragePath, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.scanrefer = None if self.scanrefer is None else as_path(self.scanrefer)
+        self.sceneverse = None if self.sceneverse is None else as_path(self.sceneverse)
+        self.referit3d = tuple(as_path(p) for p in self.referit3d)
 
     def identity(self) -> dict:
         """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
@@ -53,14 +64,14 @@ class LanguageInputs:
         for name in ("scanrefer", "sceneverse"):
             path = getattr(self, name)
             if path is not None:
-                files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+                files = [path] if path.is_file() else list_files(path)
                 out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
         if self.referit3d:
-            out["referit3d"] = [[Path(p).name, Path(p).stat().st_size] for p in self.referit3d]
+            out["referit3d"] = [[p.name, p.stat().st_size] for p in self.referit3d]
         return out
 
 
-def load_language(source: str, language: LanguageInputs, root: Path, options: Any, report: SceneReport) -> dict[str, list[Description]]:
+def load_language(source: str, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport) -> dict[str, list[Description]]:
     """All descriptions of the given annotation files, keyed by our scene id."""
     by_scene: dict[str, list[Description]] = {}
     pipeline = pipeline_module(source)
@@ -77,7 +88,7 @@ def load_language(source: str, language: LanguageInputs, root: Path, options: An
         from pipelines.scanrefer import read_referit3d_csv
 
         for path in language.referit3d:
-            for scene_id, items in read_referit3d_csv(Path(path), report).items():
+            for scene_id, items in read_referit3d_csv(path, report).items():
                 by_scene.setdefault(scene_id, []).extend(items)
     if language.sceneverse is not None:
         from pipelines.sceneverse import read_sceneverse_language
@@ -147,20 +158,25 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
     report = SceneReport(task.scene_id)
     pipeline = pipeline_module(task.source)
     try:
-        scene = pipeline.read_scene(Path(task.root), task.scene_id, task.options, report)
+        scene = pipeline.read_scene(as_path(task.root), task.scene_id, task.options, report)
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
-            check_sceneverse_points(Path(task.sceneverse), scene, report)
-        marker = write_scene(Path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+            check_sceneverse_points(as_path(task.sceneverse), scene, report)
+        with translate_errors(as_path(task.out)):  # pyarrow's S3 errors as one-line StorageErrors
+            marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
     except SceneSkipped as err:
         return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
+    except MissingObjectError as err:  # a raw file missing on the store: this scene's problem
+        return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
+    except StorageError:  # the store itself failed (unreachable, access denied, no bucket): stop the run
+        raise
     except G3dlfError as err:
         return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
     frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")
     return SceneOutcome(task.scene_id, "written", report.entries, frames=frames)
 
 
-def check_sceneverse_points(sceneverse: Path, scene: Scene, report: SceneReport) -> None:
+def check_sceneverse_points(sceneverse: StoragePath, scene: Scene, report: SceneReport) -> None:
     """Cross-check SceneVerse's ScanNet point cloud ids and labels against ours (reported, never fatal)."""
     from pipelines.sceneverse import check_scannet_crosswalk, read_sceneverse_scan
 
@@ -173,8 +189,14 @@ def check_sceneverse_points(sceneverse: Path, scene: Scene, report: SceneReport)
 
 
 @contextmanager
-def dataset_lock(out: Path) -> Iterator[None]:
-    """One ingest at a time per dataset directory (a second one would race on the same scenes)."""
+def dataset_lock(out: StoragePath) -> Iterator[None]:
+    """One ingest at a time per dataset directory (a second one would race on the same scenes).
+
+    Object storage: nothing to lock with (see the module docstring); one writer per prefix.
+    """
+    if isinstance(out, S3Path):
+        yield
+        return
     out.mkdir(parents=True, exist_ok=True)
     with open(out / ".ingest.lock", "w") as handle:
         try:
@@ -187,7 +209,7 @@ def dataset_lock(out: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def select_scenes(source: str, root: Path, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
+def select_scenes(source: str, root: StoragePath, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
     pipeline = pipeline_module(source)
     found = pipeline.discover_scenes(root, options)
     if not found:
@@ -214,9 +236,10 @@ class DryRunScene:
     estimated_output_bytes: int
 
 
-def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
+def dry_run(source: str, root: str | Path | S3Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
     """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
     pipeline = pipeline_module(source)
+    root = as_path(root)
     plans = []
     for scene_id in select_scenes(source, root, options, scenes, split):
         paths = pipeline.required_files(root, scene_id, options)
@@ -227,7 +250,7 @@ def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None =
     return plans
 
 
-def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, *,
+def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, options: Any = None, *,
            language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
            workers: int = 1, progress: bool = True) -> IngestReport:
     """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
@@ -235,7 +258,7 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
     Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
     the run; they are listed in ``report.scenes_failed`` and nothing of those scenes is left behind.
     """
-    root, out = Path(root), Path(out)
+    root, out = as_path(root), as_path(out)
     pipeline = pipeline_module(source)
     options = options if options is not None else pipeline.Options()
     language = language or LanguageInputs()
@@ -255,10 +278,11 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
 
     with dataset_lock(out):
         done = read_markers(out)
+        present = {p.relative_to(out).as_posix() for p in list_files(out)} if done else set()
         tasks = []
         for scene_id in selected:
             marker = done.get(scene_id)
-            if marker is not None and marker.get("fingerprint") == fingerprint and all((out / f["path"]).exists() for f in marker["files"]):
+            if marker is not None and marker.get("fingerprint") == fingerprint and all(f["path"] in present for f in marker["files"]):
                 report.scenes_resumed.append(scene_id)
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue

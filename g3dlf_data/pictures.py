@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Iterable, Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from g3dlf_data.atomic import atomic_path
+from g3dlf_data.storage import atomic_path
 
 if TYPE_CHECKING:
     from g3dlf_data.episodes import Episode

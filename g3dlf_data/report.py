@@ -83,7 +83,7 @@ class IngestReport:
 
     def write(self, dataset_dir: Path) -> Path:
         """Write ``reports/ingest-<source>.json`` and ``.txt``; returns the JSON path."""
-        from g3dlf_data.atomic import atomic_write_text
+        from g3dlf_data.storage import atomic_write_text
 
         reports = dataset_dir / "reports"
         reports.mkdir(parents=True, exist_ok=True)

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
-from g3dlf_data.atomic import atomic_path
+from g3dlf_data.storage import atomic_path
 from g3dlf_data.errors import DatasetError, G3dlfError
 from g3dlf_data.geometry import camera_rays, transform_points
 from g3dlf_data.imaging import decode_color, decode_depth

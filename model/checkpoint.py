@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from g3dlf_data.atomic import atomic_write_text
+from g3dlf_data.storage import atomic_write_text
 from g3dlf_data.errors import InputError
 from model.config import G3DLFConfig
 

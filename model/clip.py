@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from tokenizers import pre_tokenizers
 from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
 
-from g3dlf_data.atomic import atomic_directory
+from g3dlf_data.storage import atomic_directory
 from g3dlf_data.errors import InputError
 from model.config import ClipConfig
 

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 
-from g3dlf_data.atomic import atomic_directory, atomic_path, atomic_write_text
+from g3dlf_data.storage import atomic_directory, atomic_path, atomic_write_text
 from g3dlf_data.errors import InputError
 from model.config import CONFIGS, G3DLFConfig
 

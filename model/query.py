@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from g3dlf_data.atomic import atomic_write_text
+from g3dlf_data.storage import atomic_write_text
 from g3dlf_data.episodes import Views, color_min_side_for, decode_views, usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.pictures import (INK, color_bar, color_of, font, instance_colors, instance_edges, sample_top_view, save_png, side_by_side,

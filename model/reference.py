@@ -64,7 +64,7 @@ from typing import Any, Mapping
 
 import torch
 
-from g3dlf_data.atomic import atomic_path
+from g3dlf_data.storage import atomic_path
 from g3dlf_data.errors import InputError
 from model.config import CONFIGS, G3DLFConfig
 from model.export import export_model, expected_shapes, mismatch_message, read_model_weights, shape_problems
