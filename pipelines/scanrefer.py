@@ -27,7 +27,7 @@ import re
 from collections import defaultdict
 from pathlib import Path
 
-from g3dlf_data.errors import InputError
+from g3dlf_data.errors import G3dlfError, InputError
 from g3dlf_data.report import SceneReport
 from g3dlf_data.scene import Description
 from g3dlf_data.storage import as_path
@@ -148,12 +148,13 @@ def _scanrefer_problem(record: object) -> str:
 
 def _is_referit3d_csv(path: Path) -> bool:
     """A ``.csv`` file, or one whose first line names the ReferIt3D columns."""
-    if Path(path).suffix.lower() == ".csv":
+    path = as_path(path)
+    if path.suffix.lower() == ".csv":
         return True
     try:
-        with open(path, encoding="utf-8-sig", errors="replace") as f:
+        with path.open("r", encoding="utf-8-sig", errors="replace") as f:
             header = f.readline(4096)
-    except OSError:
+    except (OSError, G3dlfError):
         return False  # read_json says why
     return set(REFERIT3D_COLUMNS) <= {cell.strip() for cell in header.split(",")}
 
