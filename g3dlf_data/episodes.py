@@ -75,7 +75,7 @@ import pyarrow as pa
 
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.geometry import camera_rays, cell_centres, invert_rigid, transform_points
-from g3dlf_data.imaging import decode_depth
+from g3dlf_data.imaging import decode_color, decode_depth
 from g3dlf_data.query import ScenePoints
 from g3dlf_data.reader import FRAME_METADATA, DatasetReader, FrameTable
 from g3dlf_data.reprojection import depth_agrees, project
@@ -285,17 +285,6 @@ def camera_yaw(camera_to_world: np.ndarray) -> float:
     return float(np.arctan2(camera_to_world[1, 2], camera_to_world[0, 2]))
 
 
-def nearest_instance(points: ScenePoints, query: np.ndarray, radius: float) -> np.ndarray:
-    """(M,) int32 instance of the nearest annotated point closer than ``radius``, else -1."""
-    out = np.full(len(query), UNANNOTATED, dtype=np.int32)
-    if not len(points.xyz) or not len(query):
-        return out
-    dist, idx = points.tree.query(query, k=1, distance_upper_bound=radius)
-    found = np.isfinite(dist)
-    out[found] = points.instance_id[idx[found]]
-    return out
-
-
 def highest_per_cell(cell: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For points binned into cells: (occupied cells, index of each cell's highest point); ties -> first point."""
     order = np.lexsort((-z, cell))
@@ -329,7 +318,7 @@ def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndar
     surface = np.full((rows, cols, 3), np.nan, dtype=np.float32)
     surface[has_surface] = transform_points(camera_to_world, rays[has_surface] * z_depth[has_surface, None])
     instance = np.full((rows, cols), UNANNOTATED, dtype=np.int32)
-    instance[has_surface] = nearest_instance(points, surface[has_surface], radius)
+    instance[has_surface] = points.nearest_instance(surface[has_surface], radius)
     return RayGrid(camera_to_world[:3, 3].copy(), np.stack([uu, vv], -1), directions, z_depth.astype(np.float32), surface,
                    instance, np.full((rows, cols), NO_LABEL, dtype=np.int32))
 
@@ -357,7 +346,7 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
         own = instance_id[inside[first]]
         search = own == UNANNOTATED
         labels[~search] = own[~search]
-    labels[search] = nearest_instance(points, top[search], radius)
+    labels[search] = points.nearest_instance(top[search], radius)
     instance = np.full(cells * cells, UNANNOTATED, dtype=np.int32)
     instance[occupied] = labels
     return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
@@ -455,31 +444,30 @@ def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, 
 
 def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dict[int, dict], color_min_side: int | None,
                  allocate: Allocator = np.empty) -> Views:
-    """Decode frames of one image size straight into stacked arrays from ``allocate`` (no per-view copies):
-    colour (reduced in the DCT domain when ``color_min_side`` allows) and depth as stored (uint16)."""
-    import cv2
-
+    """Decode frames of one image size straight into stacked arrays from ``allocate`` (no per-view copies but
+    the first view's colour): colour as RGB (reduced in the DCT domain when ``color_min_side`` allows, see
+    `decode_color`) and depth as stored (uint16)."""
     rows = [frames.row(i) for i in frame_indices]
     table = frames.table
     color_k = [frames.intrinsics(r, "color") for r in rows]
     depth_k = [frames.intrinsics(r, "depth") for r in rows]
     first = color_k[0]
     reduction = next((r for r in JPEG_REDUCTIONS if color_min_side and min(first.width, first.height) // r >= color_min_side), 1)
-    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
     depth = allocate((len(rows), depth_k[0].height, depth_k[0].width), np.uint16)
     color = None
     for k, (index, row) in enumerate(zip(frame_indices, rows)):
-        bgr = cv2.imdecode(np.frombuffer(payloads[index]["color"], np.uint8), flag)
-        if bgr is None:
-            raise DatasetError(f"frame {index}: colour payload does not decode as JPEG/PNG")
-        if color is None:
-            color = allocate((len(rows), *bgr.shape), np.uint8)
-        if bgr.shape != color.shape[1:] or (depth_k[k].height, depth_k[k].width) != depth.shape[1:]:
-            raise DatasetError(f"frame {index}: images of {bgr.shape[1]}x{bgr.shape[0]} / {depth_k[k].width}x{depth_k[k].height}, "
-                               f"unlike the episode's other views")
-        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=color[k])  # in place; far faster than a ::-1 copy
-        raw = decode_depth(payloads[index]["depth"], table["depth_encoding"][row].as_py(), depth_k[k].width, depth_k[k].height)
-        depth[k] = raw
+        try:
+            if color is None:  # the decoded size (rounding differs by format) sets the stack's shape
+                decoded = decode_color(payloads[index]["color"], reduction)
+                color = allocate((len(rows), *decoded.shape), np.uint8)
+                color[0] = decoded
+            else:
+                decode_color(payloads[index]["color"], reduction, out=color[k])
+        except DatasetError as err:
+            raise DatasetError(f"frame {index}: {err}") from None
+        if (depth_k[k].height, depth_k[k].width) != depth.shape[1:]:
+            raise DatasetError(f"frame {index}: depth of {depth_k[k].width}x{depth_k[k].height}, unlike the episode's other views")
+        depth[k] = decode_depth(payloads[index]["depth"], table["depth_encoding"][row].as_py(), depth_k[k].width, depth_k[k].height)
     sx, sy = color.shape[2] / first.width, color.shape[1] / first.height
     decoded = [Intrinsics(color.shape[2], color.shape[1], k.fx * sx, k.fy * sy, (k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5, k.model)
                for k in color_k]

@@ -42,11 +42,43 @@ def encode_png_u16(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def decode_color(data: bytes) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from the stored JPEG/PNG bytes."""
+JPEG_MAGIC = b"\xff\xd8"
+COLOR_REDUCTIONS = (1, 2, 4, 8)  # the scales libjpeg decodes in the DCT domain
+
+
+def decode_color(data: bytes, reduction: int = 1, out: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from the stored JPEG/PNG bytes, ``reduction`` times smaller on each side
+    (rounded up), written into ``out`` when given (its shape must match).
+
+    JPEG is decoded by libjpeg-turbo through simplejpeg straight into RGB at the reduced size (the DCT
+    skips the detail it drops) and into ``out`` without a copy; measured against OpenCV's decode +
+    BGR->RGB pass, Pillow's ``draft`` and OpenCV's ``IMREAD_COLOR_RGB`` in ``benchmarks/bench_episodes.py``,
+    with the same pixels. Other formats (PNG) go through OpenCV, reduced by area averaging."""
+    import simplejpeg
+
+    if reduction not in COLOR_REDUCTIONS:
+        raise ValueError(f"reduction must be one of {COLOR_REDUCTIONS}, got {reduction}")
+    if data[:2] == JPEG_MAGIC:
+        try:
+            height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+            size = (-(-height // reduction), -(-width // reduction))
+            if out is not None and out.shape != (*size, 3):
+                raise DatasetError(f"colour payload decodes to {size[1]}x{size[0]}, expected {out.shape[1]}x{out.shape[0]}")
+            image = simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=size[0], min_width=size[1], buffer=out)
+        except ValueError as err:
+            raise DatasetError(f"colour payload does not decode as JPEG ({err})") from None
+        if image.shape[:2] != size:  # libjpeg scales in eighths; these sizes are exact 1/r scales
+            raise DatasetError(f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {size[1]}x{size[0]}")
+        return image
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    flags = {1: cv2.IMREAD_COLOR_RGB, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags[reduction] | cv2.IMREAD_COLOR_RGB)
     if image is None:
         raise DatasetError("colour payload does not decode as JPEG/PNG")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if out is None:
+        return image
+    if out.shape != image.shape:
+        raise DatasetError(f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {out.shape[1]}x{out.shape[0]}")
+    out[...] = image
+    return out

@@ -24,12 +24,13 @@ import pyarrow.parquet as pq
 
 from g3dlf_data.catalog import open_catalog
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.geometry import camera_rays, project_points, transform_points
+from g3dlf_data.geometry import camera_rays, invert_rigid, transform_points
 from g3dlf_data.imaging import decode_depth
 from g3dlf_data.reader import DatasetReader, FrameTable
 from g3dlf_data.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 
 BEV_SIZE_M = 16.8
+DEPTH_FRAMES_CACHED = 16  # decoded depth images a scene keeps for view queries (640x480: 1.2 MB each)
 
 
 @dataclass
@@ -61,8 +62,15 @@ class RegionResult:
         return out
 
 
+NEAR_GRID_MAX_CELLS = 1 << 22  # `ScenePoints.nearest_instance`'s grid coarsens its cells to stay below this
+NEAR_GRID_MIN_QUERIES = 4096  # fewer query points go straight to the KD-tree (the grid would cost more than it saves)
+_SEARCH = -2  # a grid cell whose query points go to the KD-tree
+_EMPTY_LOW, _EMPTY_HIGH = 1 << 40, -(1 << 40)  # min / max instance id of a cell without points (exact as floats: scipy.ndimage's cval)
+
+
 class ScenePoints:
-    """A scene's annotated points sorted by instance id, with per-instance slices and a lazy KD-tree."""
+    """A scene's annotated points sorted by instance id, with per-instance slices, a lazy KD-tree and,
+    per search radius, a lazy grid that answers most nearest-instance queries without the tree."""
 
     def __init__(self, xyz: np.ndarray, instance_id: np.ndarray):
         annotated = instance_id != UNANNOTATED
@@ -70,6 +78,7 @@ class ScenePoints:
         self.xyz = np.ascontiguousarray(xyz[annotated][order], dtype=np.float32)
         self.instance_id = instance_id[annotated][order].astype(np.int32)
         self.ids, self.starts, self.counts = np.unique(self.instance_id, return_index=True, return_counts=True)
+        self._grids: dict[float, tuple[np.ndarray, float, tuple[int, ...], np.ndarray]] = {}
 
     def indices_of(self, instance_ids: np.ndarray) -> np.ndarray:
         """Row indices of all points of the given instances, instance after instance (vectorised)."""
@@ -86,6 +95,66 @@ class ScenePoints:
         from scipy.spatial import cKDTree
 
         return cKDTree(self.xyz, balanced_tree=False, compact_nodes=False)
+
+    def _grid(self, radius: float) -> tuple[np.ndarray, float, tuple[int, ...], np.ndarray]:
+        """(origin, cell edge, grid shape, flat answer per cell) for nearest-instance queries within ``radius``.
+
+        A cell's answer is -1 when no point lies in its neighbourhood (every cell holding a point closer
+        than ``radius`` to any point of the cell), an instance id when the cell holds a point (so one lies
+        closer than its diagonal, cell * sqrt(3) < radius) and every point in that neighbourhood is of
+        that instance, else `_SEARCH` (ask the KD-tree). Cells of radius / sqrt(3) give a 5x5x5
+        neighbourhood; scenes too big for that grid use cells over ``radius`` and a 3x3x3 one, without
+        the instance answers."""
+        if radius not in self._grids:
+            from scipy.ndimage import maximum_filter, minimum_filter
+
+            lo, hi = self.xyz.min(0).astype(np.float64), self.xyz.max(0).astype(np.float64)
+            fine = radius / np.sqrt(3) * (1 - 1e-6)  # the margins keep float rounding off the bounds above
+            coarse = max(radius * (1 + 1e-6), float(np.prod(hi - lo + 2 * radius) / NEAR_GRID_MAX_CELLS) ** (1 / 3))
+            cell = fine if np.prod((hi - lo) / fine + 5) <= NEAR_GRID_MAX_CELLS else coarse
+            reach = 2 if cell == fine else 1
+            origin = lo - reach * cell
+            cells = np.floor((self.xyz - origin) / cell).astype(np.int64)
+            shape = tuple(cells.max(0) + reach + 1)
+            flat = np.ravel_multi_index(cells.T, shape)
+            low, high = np.full(shape, _EMPTY_LOW, dtype=np.int64), np.full(shape, _EMPTY_HIGH, dtype=np.int64)
+            ids = self.instance_id.astype(np.int64)
+            np.minimum.at(low.reshape(-1), flat, ids)
+            np.maximum.at(high.reshape(-1), flat, ids)
+            size = 2 * reach + 1
+            around_low = minimum_filter(low, size=size, mode="constant", cval=_EMPTY_LOW)
+            around_high = maximum_filter(high, size=size, mode="constant", cval=_EMPTY_HIGH)
+            answer = np.full(shape, _SEARCH, dtype=np.int64)
+            answer[around_low == _EMPTY_LOW] = UNANNOTATED
+            if cell == fine:
+                pure = (low != _EMPTY_LOW) & (around_low == around_high)
+                answer[pure] = around_low[pure]
+            self._grids[radius] = (origin, cell, shape, answer.reshape(-1))
+        return self._grids[radius]
+
+    def nearest_instance(self, query: np.ndarray, radius: float, workers: int = 1) -> np.ndarray:
+        """(M,) int32 instance of the nearest point closer than ``radius`` to each (M, 3) query point, else -1.
+
+        From `NEAR_GRID_MIN_QUERIES` query points on, most are answered from the grid (`_grid`); the rest
+        are searched in grid-cell order, so consecutive searches walk the same branches of the KD-tree."""
+        out = np.full(len(query), UNANNOTATED, dtype=np.int32)
+        if not len(self.xyz) or not len(query):
+            return out
+        search = np.arange(len(query))
+        if len(query) >= NEAR_GRID_MIN_QUERIES:
+            origin, cell, shape, answer = self._grid(radius)
+            cells = np.floor((np.asarray(query, dtype=np.float64) - origin) / cell).astype(np.int64)
+            inside = np.flatnonzero(((cells >= 0) & (cells < shape)).all(1))
+            flat = np.ravel_multi_index(cells[inside].T, shape)
+            known = answer[flat]
+            out[inside] = np.where(known == _SEARCH, UNANNOTATED, known)
+            ask = known == _SEARCH
+            search = inside[ask][np.argsort(flat[ask], kind="stable")]
+        if len(search):
+            dist, idx = self.tree.query(query[search], k=1, distance_upper_bound=radius, workers=workers)
+            found = np.isfinite(dist)
+            out[search[found]] = self.instance_id[idx[found]]
+        return out
 
 
 @dataclass
@@ -115,6 +184,7 @@ class _SceneCache:
     instances: _Instances
     descriptions: dict  # instance_id (None = scene level) -> list of description dicts
     frames: FrameTable | None = None  # frame metadata, loaded on the first view query
+    depth_m: OrderedDict = field(default_factory=OrderedDict)  # frame index -> (h, w) float32 metres, recent view queries
 
 
 class RegionQueries:
@@ -286,9 +356,7 @@ class RegionQueries:
         if intr.model != "pinhole" or kind != "z":
             raise DatasetError(f"scene {scene_id} frame {frame_index} is a {intr.model} view; --frame needs a pinhole z-depth view")
         pose = frames.camera_to_world[row]
-        payload = self.reader.read_frames(scene_id, [frame_index], columns=("depth",))[frame_index]["depth"]
-        encoding, scale = frames.table["depth_encoding"][row].as_py(), frames.table["depth_scale"][row].as_py()
-        depth = decode_depth(payload, encoding, intr.width, intr.height).astype(np.float32) / scale
+        depth = self._depth_m(scene_id, cache, row, frame_index, intr)
         far = float(depth.max()) if depth.size else 0.0
         if far > 0:
             corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
@@ -299,27 +367,55 @@ class RegionQueries:
         else:
             candidates = np.empty(0, dtype=np.int64)
 
+        # world -> (u z, v z, z) by one 3x4 matrix, column by column in float32 (a BLAS product of an (N, 3)
+        # array costs several times more CPU); pixel (col, row) = (floor(u + 0.5), floor(v + 0.5))
+        projection = (intr.matrix() @ invert_rigid(pose)[:3]).astype(np.float32)
+        flat_depth = depth.reshape(-1)
+
         def visible(xyz: np.ndarray) -> np.ndarray:
-            col, row, z = project_points(xyz, intr, pose)
-            ok = (z > 0) & (col >= 0) & (col < intr.width) & (row >= 0) & (row < intr.height)
-            measured = np.zeros_like(z)
-            measured[ok] = depth[row[ok], col[ok]]
-            return ok & (measured > 0) & (np.abs(z - measured) <= np.maximum(depth_tolerance, 0.05 * measured))
+            uz, vz, z = (_affine_row(xyz, projection[axis]) for axis in range(3))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uz /= z
+                vz /= z
+            col, row = np.floor(uz + 0.5), np.floor(vz + 0.5)
+            ok = np.flatnonzero((z > 0) & (col >= 0) & (col < intr.width) & (row >= 0) & (row < intr.height))
+            measured = flat_depth[row[ok].astype(np.int64) * intr.width + col[ok].astype(np.int64)]
+            seen = (measured > 0) & (np.abs(z[ok] - measured) <= np.maximum(depth_tolerance, 0.05 * measured))
+            out = np.zeros(len(xyz), dtype=bool)
+            out[ok[seen]] = True
+            return out
 
         return self._region(scene_id, {"kind": "view", "frame_index": frame_index}, candidates, visible, min_points,
                             granularity, source, convex=False)
+
+    def _depth_m(self, scene_id: str, cache: _SceneCache, row: int, frame_index: int, intr: Intrinsics) -> np.ndarray:
+        """A frame's depth in float32 metres, read and decoded once for the last `DEPTH_FRAMES_CACHED` frames queried."""
+        if frame_index in cache.depth_m:
+            cache.depth_m.move_to_end(frame_index)
+            return cache.depth_m[frame_index]
+        table = cache.frames.table
+        payload = self.reader.read_frames(scene_id, [frame_index], columns=("depth",))[frame_index]["depth"]
+        units = decode_depth(payload, table["depth_encoding"][row].as_py(), intr.width, intr.height)
+        depth = units / np.float32(table["depth_scale"][row].as_py())
+        cache.depth_m[frame_index] = depth
+        while len(cache.depth_m) > DEPTH_FRAMES_CACHED:
+            cache.depth_m.popitem(last=False)
+        return depth
 
     def instance_at(self, scene_id: str, points: np.ndarray, max_dist: float) -> np.ndarray:
         """Nearest instance id for each query point (N, 3), or -1 when no instance point is within ``max_dist``."""
         pts = self.points(scene_id)
         query = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-        if not len(pts.xyz):
-            return np.full(len(query), UNANNOTATED, dtype=np.int32)
-        dist, idx = pts.tree.query(query, k=1, distance_upper_bound=max_dist, workers=-1)
-        out = np.full(len(query), UNANNOTATED, dtype=np.int32)
-        found = np.isfinite(dist)
-        out[found] = pts.instance_id[idx[found]]
-        return out
+        return pts.nearest_instance(query, max_dist, workers=-1)
+
+
+def _affine_row(xyz: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """(N,) ``xyz @ row[:3] + row[3]`` in the points' precision, one column at a time."""
+    out = xyz[:, 0] * row[0]
+    out += xyz[:, 1] * row[1]
+    out += xyz[:, 2] * row[2]
+    out += row[3]
+    return out
 
 
 def _cull_outside_frustum(instances: _Instances, candidates: np.ndarray, intr: Intrinsics, camera_to_world: np.ndarray,

@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, get_worker_info
+from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 
 from g3dlf_data.episodes import Episode, EpisodeConfig, EpisodeSampler, RegionCrop
 from g3dlf_data.scene import Intrinsics
@@ -198,16 +198,59 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
     return for_transfer(out)
 
 
+class SceneGroupedOrder(Sampler[int]):
+    """Episode indices in an order that hands each DataLoader worker runs of one scene's episodes, so it
+    loads each scene (points, KD-tree, texts) once rather than once per episode.
+
+    Episode ``i`` is of scene ``i mod n_scenes`` (`EpisodeSampler.plan`); the order lists the episodes scene
+    after scene, cuts that list into ``workers`` contiguous blocks of whole batches and deals them out as the
+    DataLoader does (batch ``j`` to worker ``j mod workers``). Only the delivery order changes: episode ``i``
+    is the same whichever worker builds it. With a ``generator`` the scenes and each scene's episodes are
+    shuffled first.
+    """
+
+    def __init__(self, scenes: int, episodes_per_scene: int, *, workers: int = 0, batch_size: int = 1,
+                 generator: torch.Generator | None = None):
+        self.scenes, self.episodes_per_scene = scenes, episodes_per_scene
+        self.workers, self.batch_size, self.generator = max(1, workers), batch_size, generator
+
+    def __len__(self) -> int:
+        return self.scenes * self.episodes_per_scene
+
+    def __iter__(self):
+        def order(n: int) -> list[int]:
+            return torch.randperm(n, generator=self.generator).tolist() if self.generator is not None else list(range(n))
+
+        per_scene = self.episodes_per_scene
+        scene_major = [scene + self.scenes * k for scene in order(self.scenes) for k in order(per_scene)]
+        batches = [scene_major[i:i + self.batch_size] for i in range(0, len(scene_major), self.batch_size)]
+        bounds = np.linspace(0, len(batches), self.workers + 1).round().astype(int)
+        blocks = [batches[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+        for turn in range(max(len(block) for block in blocks)):
+            for block in blocks:
+                if turn < len(block):
+                    yield from block[turn]
+
+
 def make_loader(dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,
                 scene_ids: Sequence[str] | None = None, batch_size: int = 1, num_workers: int = 0, shuffle: bool = False,
-                prefetch_factor: int = 2, persistent_workers: bool = False, cache_scenes: int = 2) -> DataLoader:
+                prefetch_factor: int = 2, persistent_workers: bool = False, cache_scenes: int = 2,
+                group_by_scene: bool = True) -> DataLoader:
     """A DataLoader over the episodes; ``shuffle`` uses a generator seeded from ``seed``, so orders repeat.
 
-    With workers, prefer running an epoch to its end (or ``persistent_workers=True``) to abandoning the
-    iterator mid-epoch: see `collate` for the torch shutdown race that can abort a busy worker.
+    ``group_by_scene`` (`SceneGroupedOrder`): each worker builds a scene's episodes one after another;
+    False delivers episodes in index order (or a plain shuffle). Either way episode ``i`` depends on
+    (seed, i) only. With workers, prefer running an epoch to its end (or ``persistent_workers=True``) to
+    abandoning the iterator mid-epoch: see `collate` for the torch shutdown race that can abort a busy worker.
     """
     dataset = EpisodeDataset(dataset_dir, config, split=split, seed=seed, scene_ids=scene_ids, cache_scenes=cache_scenes)
     parallel = dict(multiprocessing_context="spawn", prefetch_factor=prefetch_factor,
                     persistent_workers=persistent_workers) if num_workers > 0 else {}
+    generator = torch.Generator().manual_seed(seed) if shuffle else None
+    if group_by_scene:
+        sampler = dataset.sampler
+        order = SceneGroupedOrder(len(sampler.scenes), sampler.config.episodes_per_scene, workers=num_workers,
+                                  batch_size=batch_size, generator=generator)
+        return DataLoader(dataset, batch_size=batch_size, sampler=order, num_workers=num_workers, collate_fn=collate, **parallel)
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, collate_fn=collate,
-                      generator=torch.Generator().manual_seed(seed) if shuffle else None, **parallel)
+                      generator=generator, **parallel)

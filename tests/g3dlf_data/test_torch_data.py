@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler, SourceSettings
-from g3dlf_data.torch_data import EpisodeDataset, collate, make_loader
+from g3dlf_data.torch_data import EpisodeDataset, SceneGroupedOrder, collate, make_loader
 from tests.g3dlf_data.test_episodes import write_room_dataset
 
 CONFIG = EpisodeConfig(sources={"scannet": SourceSettings(2), "hm3d": SourceSettings(3)}, episodes_per_scene=2, color_min_side=None)
@@ -53,8 +53,8 @@ def test_collate_stacks_fixed_shapes_and_lists_the_rest(rooms):
 
 
 def test_spawn_workers_yield_the_same_episodes_as_the_main_process(rooms):
-    def episodes(workers: int) -> list[dict]:
-        return list(make_loader(rooms, CONFIG, seed=11, num_workers=workers))
+    def episodes(workers: int) -> list[dict]:  # by index: the delivery order depends on the worker count
+        return sorted(make_loader(rooms, CONFIG, seed=11, num_workers=workers), key=lambda batch: int(batch["index"][0]))
 
     serial, parallel = episodes(0), episodes(2)
     assert len(serial) == len(parallel) == 6
@@ -71,3 +71,27 @@ def test_shuffled_order_repeats_for_a_seed(rooms):
         return [int(b["index"][0]) for b in make_loader(rooms, CONFIG, seed=seed, shuffle=True)]
 
     assert order(1) == order(1) and sorted(order(1)) == list(range(6))
+
+
+def test_scene_grouped_order_gives_each_worker_runs_of_one_scene():
+    scenes, per_scene, workers = 4, 3, 2
+    order = list(SceneGroupedOrder(scenes, per_scene, workers=workers))
+    assert sorted(order) == list(range(scenes * per_scene))
+    for worker in range(workers):  # the DataLoader hands batch j to worker j mod workers
+        visited = [i % scenes for i in order[worker::workers]]
+        runs = [s for k, s in enumerate(visited) if k == 0 or s != visited[k - 1]]
+        assert len(runs) == len(set(runs)) == scenes // workers  # each scene in one run, on one worker
+    batched = list(SceneGroupedOrder(scenes, per_scene, workers=workers, batch_size=2))
+    assert sorted(batched) == list(range(scenes * per_scene)) and batched[:2] == [0, 4] and batched[2:4] == [2, 6]
+    shuffled = [list(SceneGroupedOrder(scenes, per_scene, workers=workers, generator=torch.Generator().manual_seed(s))) for s in (1, 1, 2)]
+    assert shuffled[0] == shuffled[1] != shuffled[2] and sorted(shuffled[0]) == sorted(order)
+
+
+def test_grouped_delivery_keeps_each_episode_a_function_of_seed_and_index(rooms):
+    grouped = {int(b["index"][0]): b for b in make_loader(rooms, CONFIG, seed=3, num_workers=2)}
+    plain = {int(b["index"][0]): b for b in make_loader(rooms, CONFIG, seed=3, group_by_scene=False)}
+    assert sorted(grouped) == sorted(plain) == list(range(6))
+    for index, batch in plain.items():
+        assert grouped[index]["scene_id"] == batch["scene_id"]
+        for key in ("context_frame_index", "ray_instance", "bev_instance", "target_color"):
+            assert torch.equal(grouped[index][key], batch[key]), key
