@@ -1,17 +1,24 @@
-"""Training episodes per second from the shards vs. per-frame files (the reference trainer's way), and worker memory.
+"""Training episodes per second from the shards vs. per-frame files (the reference trainer's way), the
+DataLoader's cost over building the same episodes in-process, JPEG decoders, and worker memory.
 
-Dataset: ``--scenes`` (>= 4) synthetic ScanNet scenes at the native sensor size (1296x968 colour,
-640x480 depth; ``distinct_views`` keeps writing fast), ingested through the real pipeline, with its
-vocabulary. Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context views + 1 target.
+Two cases, each ``--scenes`` (>= 4) synthetic ScanNet scenes at the native sensor size (1296x968 colour,
+640x480 depth; ``distinct_views`` keeps writing fast), ingested through the real pipeline, with its vocabulary:
+- ``light``: today's synthetic rooms (~15k-vertex meshes, clean renders: ~100 KB JPEGs);
+- ``real``: `write_scannet_release(real_size=True)`: ScanNet-sized rooms (~120k vertices, 64 instances) and
+  frames of ~660 KB (JPEG with sensor grain + noisy depth), what real scans cost to decode.
+Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context views + 1 target.
 
 - Baseline, in one process as the reference trainer reads: the frames are first exported (not timed)
   as ``color/<i>.jpg`` (the stored JPEG bytes), ``depth/<i>.png`` (uint16 mm), ``pose/<i>.txt`` and
   each scene's ``points.npy``; per episode it reads and decodes those files at full size and labels
   the rays and the BEV with a cKDTree built from scratch (same labelling functions, fresh tree).
-- Ours: `make_loader` with 1 and 2 spawn workers, timed from the first episode delivered (worker
-  start-up excluded), for full-resolution colour (``color_min_side=None``: the baseline's work) and
-  the default (colour decoded in the DCT domain down to >= 240 px: the reference trainer's own
-  320x240 frames, which CLIP resizes to 336 px).
+- In-process: ``EpisodeSampler.episode`` for every episode, in this process.
+- Ours: `make_loader` with 0, 1 and 2 spawn workers (persistent), timed over a second epoch (the first
+  warms the workers up: imports, readers), for full-resolution colour (``color_min_side=None``: the
+  baseline's work) and the default (colour decoded in the DCT domain down to >= 240 px: the reference
+  trainer's own 320x240 frames, which CLIP resizes to 336 px). "tax" = loader CPU / in-process CPU.
+- Decoders: CPU ms per frame of this case's JPEGs, full size and 1/4, each checked pixel for pixel
+  against OpenCV's decode + BGR->RGB.
 - Memory: the peak RSS (VmHWM) of every worker process, for a 1-scene and an all-scene sampler.
 - I/O: frame rows read per frame used (frames are read by whole row groups), for this dataset's
   scenes and for a 5,578-frame sequence (ScanNet's scene0000_00) with the same 31-frame draws, at
@@ -19,7 +26,7 @@ vocabulary. Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
 
-    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16]
+    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -44,18 +51,24 @@ from g3dlf_data.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
 from g3dlf_data.torch_data import make_loader  # noqa: E402
 
 
-def build_dataset(root: Path, scenes: int, frames: int) -> Path:
-    """Imports the generator here: spawn workers re-import this module, and should not pay for open3d."""
+def build_dataset(root: Path, scenes: int, frames: int, real_size: bool) -> Path:
+    """Synthesise, ingest and export one case under ``root`` (kept when it is already complete there).
+    Imports the generator here: spawn workers re-import this module, and should not pay for open3d."""
     from g3dlf_data.ingest import LanguageInputs, ingest
     from g3dlf_data.synth.scannet import write_scannet_release
     from g3dlf_data.vocab import build_vocab, save_vocab
 
+    dataset, done = root / "dataset", root / "built.txt"
+    wanted = f"{scenes} {frames} {real_size}"
+    if done.exists() and done.read_text() == wanted:
+        return dataset
     release = write_scannet_release(root / "raw", scenes=scenes, frames=frames, color_size=(1296, 968), depth_size=(640, 480),
-                                    distinct_views=6, val_scenes=0)
-    dataset = root / "dataset"
+                                    distinct_views=6, val_scenes=0, real_size=real_size)
     ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
            workers=2, progress=False)
     save_vocab(dataset, build_vocab(dataset))
+    export_frame_files(dataset, root / "frames")
+    done.write_text(wanted)
     return dataset
 
 
@@ -133,21 +146,215 @@ def worker_stats() -> tuple[list[float], float]:
     return peaks, cpu
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its children (DataLoader workers) so far."""
+    return time.process_time() + worker_stats()[1]
+
+
 def run_loader(dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None) -> tuple[float, float, float, list]:
-    """Over the whole loader (run to the end: torch can abort workers of a loader abandoned mid-epoch, see
-    `g3dlf_data.torch_data.collate`): episodes/s and CPU s/episode (workers + main) after the first delivery,
-    peak worker RSS in MB, and the (ray ids, BEV ids) of each episode."""
-    loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids)
-    labels = []
-    for batch in loader:
-        labels.append((batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()))
-        if len(labels) in (1, len(loader)):  # /proc is read twice only: a walk costs ~10 ms of the main process
-            peaks, cpu = worker_stats()
-            cpu += time.process_time()
-            if len(labels) == 1:
-                first, first_cpu = time.perf_counter(), cpu
-    episodes = len(labels) - 1
-    return episodes / (time.perf_counter() - first), (cpu - first_cpu) / episodes, max(peaks), labels
+    """Over a second epoch of a loader with persistent workers (the first warms them up; run to the end:
+    torch can abort workers of a loader abandoned mid-epoch, see `g3dlf_data.torch_data.collate`):
+    episodes/s, CPU s/episode (workers + main), peak worker RSS in MB, and the (ray ids, BEV ids) per index."""
+    loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids, persistent_workers=workers > 0)
+    for _ in loader:
+        pass
+    start, start_cpu = time.perf_counter(), cpu_seconds()  # /proc is read twice only: a walk costs ~10 ms of the main process
+    labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()) for batch in loader}
+    wall, cpu = time.perf_counter() - start, cpu_seconds() - start_cpu
+    peaks, _ = worker_stats()
+    del loader  # ends the persistent workers
+    return len(labels) / wall, cpu / len(labels), max(peaks, default=0.0), [labels[i] for i in sorted(labels)]
+
+
+def in_process(dataset: Path, config: EpisodeConfig, plans) -> tuple[float, float]:
+    """Episodes/s and CPU s/episode of `EpisodeSampler.episode` in this process (one warm-up episode first)."""
+    sampler = EpisodeSampler(dataset, config)
+    sampler.episode(plans[-1].index)
+    start, start_cpu = time.perf_counter(), time.process_time()
+    for plan in plans:
+        sampler.episode(plan.index)
+    return len(plans) / (time.perf_counter() - start), (time.process_time() - start_cpu) / len(plans)
+
+
+def scene_load_seconds(dataset: Path, config: EpisodeConfig) -> float:
+    """CPU seconds to load a scene for episodes (points, instances, texts) and build its KD-tree, mean over scenes."""
+    sampler = EpisodeSampler(dataset, config)
+    start = time.process_time()
+    for scene_id, _, _ in sampler.scenes:
+        sampler._cache.clear()
+        _ = sampler._scene(scene_id).points.tree
+    return (time.process_time() - start) / len(sampler.scenes)
+
+
+def decode_floor(payloads: dict, reduction: int, width: int, height: int) -> float:
+    """CPU seconds to decode one episode's payloads and nothing else: colour at 1/``reduction`` (ours), depth inflated."""
+    from g3dlf_data.imaging import decode_color, decode_depth
+
+    start = time.process_time()
+    for payload in payloads.values():
+        decode_color(payload["color"], reduction)
+        decode_depth(payload["depth"], "zlib_u16le", width, height)
+    return time.process_time() - start
+
+
+def image_memory_seconds(shapes: list[tuple[tuple, type]], repeats: int = 3) -> tuple[float, float, float]:
+    """(MB, CPU s to fill fresh torch shared memory of these shapes, CPU s to fill np.empty ones): what a
+    DataLoader worker pays per episode for images the main process receives without a copy."""
+    import torch
+
+    from g3dlf_data.torch_data import SharedImages
+
+    megabytes = sum(np.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in shapes) / 1e6
+    costs = []
+    for allocate in (SharedImages, lambda: np.empty):
+        start = time.process_time()
+        for _ in range(repeats):
+            arrays = [allocate()(shape, dtype) for shape, dtype in shapes]
+            for array in arrays:
+                array.fill(1)
+            del arrays
+        costs.append((time.process_time() - start) / repeats)
+    del torch
+    return megabytes, costs[0], costs[1]
+
+
+def decoder_table(jpegs: list[bytes], reduction: int) -> list[tuple[str, float, float, bool]]:
+    """(decoder, CPU ms/frame full size, CPU ms/frame at 1/``reduction``, same pixels as the reference) per decoder."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from g3dlf_data.imaging import decode_color
+
+    reduced_bgr = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+    reduced_gray = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+
+    def pillow(data: bytes, r: int) -> np.ndarray:
+        image = Image.open(io.BytesIO(data))
+        if r > 1:
+            image.draft("RGB", (-(-image.width // r), -(-image.height // r)))
+        return np.asarray(image.convert("RGB"))
+
+    def reference(data: bytes, r: int) -> np.ndarray:
+        flag = cv2.IMREAD_COLOR if r == 1 else reduced_bgr[r]
+        return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), flag), cv2.COLOR_BGR2RGB)
+
+    first = reference(jpegs[0], 1)
+    buffers = {r: np.empty((-(-first.shape[0] // r), -(-first.shape[1] // r), 3), np.uint8) for r in (1, reduction)}
+    decoders = {
+        "OpenCV IMREAD_COLOR + cvtColor BGR->RGB (before)": reference,
+        "OpenCV IMREAD_COLOR_RGB (/ IMREAD_REDUCED_*)": lambda data, r: cv2.imdecode(
+            np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | (reduced_gray[r] if r > 1 else 0)),
+        "Pillow + draft()": pillow,
+        "simplejpeg into the episode buffer (ours)": lambda data, r: decode_color(data, r, out=buffers[r]),
+    }
+    rows = []
+    for name, decode in decoders.items():
+        same, per_frame = True, []
+        for r in (1, reduction):
+            for data in jpegs[:3]:
+                same &= bool(np.array_equal(decode(data, r), reference(data, r)))
+            best = np.inf
+            for _ in range(3):
+                start = time.process_time()
+                for data in jpegs:
+                    decode(data, r)
+                best = min(best, (time.process_time() - start) / len(jpegs) * 1000)
+            per_frame.append(best)
+        rows.append((name, per_frame[0], per_frame[1], same))
+    return rows
+
+
+def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
+    """Build (or reuse) one case, print its tables, return which targets it met."""
+    t = time.perf_counter()
+    dataset = build_dataset(root, args.scenes, args.frames, real_size)
+    files = root / "frames"
+    per_scene = -(-args.episodes // args.scenes)
+    full = EpisodeConfig(color_min_side=None, episodes_per_scene=per_scene)
+    default = EpisodeConfig(episodes_per_scene=per_scene)
+    sampler = EpisodeSampler(dataset, full)
+    plans = [sampler.plan(i) for i in range(len(sampler))]
+    reader = DatasetReader(dataset)
+    first = plans[0]
+    payloads = reader.read_frames(first.scene_id, [first.target_frame, *first.context_frames], columns=("color", "depth"))
+    jpegs = [p["color"] for p in payloads.values()]
+    frame_kb = np.mean([len(p["color"]) + len(p["depth"]) for p in payloads.values()]) / 1000
+    vertices = len(reader.points(first.scene_id)["x"])
+    instances = len(reader.instances(first.scene_id))
+    print(f"\n=== case {name}: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480; {vertices} mesh vertices, "
+          f"{instances} instances ({first.scene_id}); {frame_kb:.0f} KB a frame (JPEG {np.mean([len(j) for j in jpegs]) / 1000:.0f} KB); "
+          f"{len(plans)} episodes of 30 context views + 1 target ({time.perf_counter() - t:.0f} s to build/export, not timed)")
+
+    reduction = 4  # the default: 1296x968 -> 324x242
+    print(f"{'JPEG decoder (CPU ms per frame)':<52} {'full':>7} {'1/4':>7}  same pixels")
+    for decoder, full_ms, reduced_ms, same in decoder_table(jpegs, reduction):
+        print(f"{decoder:<52} {full_ms:7.2f} {reduced_ms:7.2f}  {same}")
+    print("(PyTurboJPEG needs the libturbojpeg system library, absent here; simplejpeg bundles libjpeg-turbo)")
+
+    def baseline() -> tuple[float, float, list]:
+        start, start_cpu = time.perf_counter(), time.process_time()
+        labels = [baseline_episode(files, plan, full) for plan in plans]
+        return len(plans) / (time.perf_counter() - start), (time.process_time() - start_cpu) / len(plans), labels
+
+    first_rate, first_cpu, baseline_labels = baseline()
+    rows, met = [], {}
+    for config_name, config in (("full-resolution colour", full), ("default (colour >= 240 px)", default)):
+        own_rate, own_cpu = in_process(dataset, config, plans)
+        rows.append((f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None))
+        for workers in (0, 1, 2):
+            rate, cpu, peak, labels = run_loader(dataset, config, workers)
+            agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(labels, baseline_labels))
+            rows.append((f"make_loader, {config_name}, {workers} worker(s)", rate, cpu, cpu / own_cpu, peak if workers else None, agree))
+    second_rate, second_cpu, _ = baseline()
+    # the better of a baseline run before and after ours: conservative ratios on a machine shared with other jobs
+    baseline_rate, baseline_cpu = max(first_rate, second_rate), min(first_cpu, second_cpu)
+    print(f"{'':<62} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'tax':>5} {'peak RSS/worker':>15}")
+    print(f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}")
+    for label, rate, cpu, tax, peak, agree in rows:
+        print(f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
+              f"{'' if tax is None else f'x{tax:.2f}':>5} {'' if peak is None else f'{peak:12.0f} MB':>15}"
+              + ("" if agree is None else f"  labels = baseline: {agree}"))
+    by_label = {label: (rate, cpu, tax, peak, agree) for label, rate, cpu, tax, peak, agree in rows}
+    two_default = by_label["make_loader, default (colour >= 240 px), 2 worker(s)"]
+    two_full = by_label["make_loader, full-resolution colour, 2 worker(s)"]
+    loader_rows = [v for k, v in by_label.items() if k.startswith("make_loader") and "0 worker" not in k]
+    met[f"{name}: default, 2 workers >= 3x episodes/s"] = two_default[0] >= 3 * baseline_rate
+    met[f"{name}: default, 2 workers >= 3x CPU per episode"] = baseline_cpu >= 3 * two_default[1]
+    met[f"{name}: full resolution, 2 workers >= 1.0x (CPU per episode)"] = baseline_cpu >= two_full[1]
+    met[f"{name}: loader tax <= 1.15x in-process CPU (worst worker count)"] = max(v[2] for v in loader_rows) <= 1.15
+    met[f"{name}: labels = baseline"] = all(v[4] for v in loader_rows)
+
+    depth_k = reader.frames(first.scene_id).intrinsics(0, "depth")
+    floor = decode_floor(payloads, reduction, depth_k.width, depth_k.height)
+    print(f"decoding alone (31 JPEGs at 1/4 + 31 depth streams, ours): {floor:.3f} CPU s per episode: the CPU ratio over the "
+          f"baseline cannot pass x{baseline_cpu / floor:.1f} without decoding fewer bytes")
+    frames_in_episode = len(payloads)
+    for config_name, side in (("full-resolution", 1), ("default", reduction)):
+        shapes = [((frames_in_episode, -(-968 // side), -(-1296 // side), 3), np.uint8), ((frames_in_episode, depth_k.height, depth_k.width), np.uint16)]
+        megabytes, shared_s, heap_s = image_memory_seconds(shapes)
+        print(f"images of a {config_name} episode: {megabytes:.0f} MB; writing them into fresh shared memory (a worker's way, so the "
+              f"main process gets them without a copy) costs {shared_s:.3f} CPU s, into reused heap memory (in-process) {heap_s:.3f} s")
+    load = scene_load_seconds(dataset, default)
+    print(f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a default episode; "
+          f"make_loader's SceneGroupedOrder loads each scene once per worker instead of once per episode")
+    memory_episodes = 2 * args.scenes
+    *_, one_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=memory_episodes), 1, scene_ids=[plans[0].scene_id])
+    *_, all_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=2), 1)
+    peak = max([one_scene_peak, all_scene_peak] + [v[3] for v in loader_rows])
+    print(f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run above {peak:.0f} MB "
+          f"(scene cache of 2: independent of dataset size; target < 1024 MB)")
+    met[f"{name}: peak RSS per worker < 1 GB"] = peak < 1024
+    rng = np.random.default_rng(0)
+    long_scene = 5578
+    long_draws = [np.sort(rng.choice(long_scene, 31, replace=False)) for _ in plans]
+    ours_draws = [np.array([p.target_frame, *p.context_frames]) for p in plans]  # frame index == row (every frame kept)
+    io = {rows: (rows_read_per_row_used(args.frames, ours_draws, rows), rows_read_per_row_used(long_scene, long_draws, rows))
+          for rows in (FRAMES_PER_ROW_GROUP, 64)}
+    print("frame rows read per frame used: " + "; ".join(f"{rows} frames per row group: {a:.1f} ({args.frames}-frame scenes), "
+                                                      f"{b:.1f} ({long_scene}-frame scene)" for rows, (a, b) in io.items()))
+    return met
 
 
 def main() -> None:
@@ -155,61 +362,22 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--cases", default="light,real", help="comma-separated: light (today's synthetic rooms), real (real-size scenes)")
+    parser.add_argument("--keep", type=Path, default=None, help="build the datasets here and reuse them on later runs (default: a temporary folder)")
     args = parser.parse_args()
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     if args.scenes < 4:
         parser.error("--scenes must be at least 4")
+    if not cases or any(c not in ("light", "real") for c in cases):
+        parser.error(f"--cases takes light and/or real, got {args.cases!r}")
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        t = time.perf_counter()
-        dataset = build_dataset(root, args.scenes, args.frames)
-        files = root / "frames_square"
-        export_frame_files(dataset, files)
-        per_scene = -(-args.episodes // args.scenes)
-        print(f"dataset: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480, exported to per-frame files "
-              f"({time.perf_counter() - t:.0f} s, not timed); {per_scene * args.scenes} episodes of 30 context views + 1 target")
-        full = EpisodeConfig(color_min_side=None, episodes_per_scene=per_scene)
-        default = EpisodeConfig(episodes_per_scene=per_scene)
-        sampler = EpisodeSampler(dataset, full)
-        plans = [sampler.plan(i) for i in range(len(sampler))]
-
-        def baseline() -> tuple[float, float, list]:
-            start, start_cpu = time.perf_counter(), time.process_time()
-            labels = [baseline_episode(files, plan, full) for plan in plans]
-            return len(plans) / (time.perf_counter() - start), (time.process_time() - start_cpu) / len(plans), labels
-
-        first_rate, first_cpu, baseline_labels = baseline()
-        results, lines = {}, []
-        for name, config in (("full-resolution colour", full), ("default (colour >= 240 px)", default)):
-            for workers in (1, 2):
-                rate, cpu, peak, labels = run_loader(dataset, config, workers)
-                agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(labels, baseline_labels))
-                results[name, workers] = rate
-                lines.append((f"ours, {name}, {workers} worker(s)", rate, cpu, peak, agree))
-        second_rate, second_cpu, _ = baseline()
-        # the better of a baseline run before and after ours: conservative ratios on a machine shared with other jobs
-        baseline_rate, baseline_cpu = max(first_rate, second_rate), min(first_cpu, second_cpu)
-        print(f"{'':<52} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'peak RSS/worker':>15}")
-        print(f"{'baseline: per-frame files, fresh cKDTree, 1 process':<52} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}")
-        for label, rate, cpu, peak, agree in lines:
-            print(f"{label:<52} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
-                  f"{peak:12.0f} MB  labels = baseline: {agree}")
-        memory_episodes = 2 * args.scenes
-        *_, one_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=memory_episodes), 1, scene_ids=[plans[0].scene_id])
-        *_, all_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=2), 1)
-        print(f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB "
-              f"(scene cache of 2: independent of dataset size; target < 1024 MB)")
-        rng = np.random.default_rng(0)
-        long_scene = 5578
-        long_draws = [np.sort(rng.choice(long_scene, 31, replace=False)) for _ in plans]
-        ours_draws = [np.array([p.target_frame, *p.context_frames]) for p in plans]  # frame index == row (every frame kept)
-        io = {rows: (rows_read_per_row_used(args.frames, ours_draws, rows), rows_read_per_row_used(long_scene, long_draws, rows))
-              for rows in (FRAMES_PER_ROW_GROUP, 64)}
-        print("frame rows read per frame used: " + "; ".join(f"{rows} frames per row group: {a:.1f} ({args.frames}-frame scenes), "
-                                                          f"{b:.1f} ({long_scene}-frame scene)" for rows, (a, b) in io.items()))
-        best = max(results.values())
-        print(f"best speed-up over the baseline: x{best / baseline_rate:.1f} (target >= 3). Load average at the end: "
-              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers cannot run in "
-              f"parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent figure")
+        root = args.keep or Path(tmp)
+        met: dict[str, bool] = {}
+        for case in cases:
+            met.update(run_case(case, root / case, args, real_size=case == "real"))
+    print("\ntargets: " + "; ".join(f"{target}: {'met' if ok else 'MISSED'}" for target, ok in met.items()))
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers "
+          f"cannot run in parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent figure")
 
 
 if __name__ == "__main__":
