@@ -1,8 +1,11 @@
 """Latency of region queries and throughput of `instance_at`, through the library API.
 
 A synthetic scene of >= 200k points and 50 instances is written through the shard writer; each
-query kind runs many times at random places (p50/p95 reported), and `instance_at` is compared with
-a brute-force numpy nearest-point baseline on the same query points, in the same run.
+query kind runs many times at random places (p50/p95 of wall-clock, and p50 of this process's CPU time,
+which other jobs on a shared machine do not inflate), and `instance_at` is compared with a brute-force
+numpy nearest-point baseline on the same query points, in the same run. View queries run twice: on
+frames never queried before (each reads and decodes its depth) and on recent frames (their decoded
+depth is kept, `DEPTH_FRAMES_CACHED`).
 
     python benchmarks/bench_query_region.py [--points 200000] [--instances 50] [--queries 200]
 """
@@ -26,6 +29,7 @@ from g3dlf_data.scene import Frame, Instance, Intrinsics, PointCloud, Scene  # n
 from g3dlf_data.shards import write_scene  # noqa: E402
 
 ROOM = np.array([8.0, 6.0, 3.0])
+FRAMES = 64
 
 
 def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generator) -> Scene:
@@ -42,9 +46,9 @@ def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generato
     depth_k = Intrinsics(320, 240, 288.0, 288.0, 159.5, 119.5)
 
     def frames():
-        for i in range(8):
+        for i in range(FRAMES):
             pose = np.eye(4)
-            yaw = i * np.pi / 4
+            yaw = i * 2 * np.pi / FRAMES
             # camera looks horizontally from the room centre, rotating about z
             forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
             right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
@@ -60,6 +64,17 @@ def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generato
 def percentiles(times: list[float]) -> tuple[float, float]:
     ms = np.array(times) * 1000
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+
+
+def timed(run, repeats: int) -> tuple[float, float, float]:
+    """(p50 ms, p95 ms wall-clock, p50 ms CPU) of ``run()`` over ``repeats`` calls."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        run()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return (*percentiles(wall), percentiles(cpu)[0])
 
 
 def brute_force_instance_at(xyz: np.ndarray, ids: np.ndarray, query: np.ndarray, max_dist: float, chunk: int = 256) -> np.ndarray:
@@ -92,38 +107,40 @@ def main() -> None:
             q._cache.clear()
             q.points(sid)
             load_ms = (time.perf_counter() - t) * 1000
+            fresh_frames = iter(rng.permutation(FRAMES).tolist())
             kinds = {
                 "point (r=1 m)": lambda: q.near_point(sid, rng.uniform(0, ROOM), 1.0),
                 "box (2 m cube)": lambda: (lambda c: q.in_box(sid, c - 1, c + 1))(rng.uniform(0, ROOM)),
                 "bev (16.8 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=16.8, yaw=rng.uniform(-np.pi, np.pi)),
                 "bev (4 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=4.0, yaw=rng.uniform(-np.pi, np.pi)),
-                "frame (view)": lambda: q.in_view(sid, int(rng.integers(0, 8))),
+                "frame, new frames": lambda: q.in_view(sid, next(fresh_frames)),
+                "frame, recent frames": lambda: q.in_view(sid, int(rng.integers(0, 8))),
             }
-            print(f"scene: {args.points} points, {args.instances} instances; first load of the scene's points: {load_ms:.1f} ms")
-            print(f"{'query':<20} {'p50 ms':>8} {'p95 ms':>8}   (target p50 < 5 ms)")
+            print(f"scene: {args.points} points, {args.instances} instances, {FRAMES} frames; first load of the scene's points: {load_ms:.1f} ms")
+            print(f"{'query':<22} {'p50 ms':>8} {'p95 ms':>8} {'p50 CPU ms':>11}   (target p50 < 5 ms)")
             for name, run in kinds.items():
-                run()
-                times = []
-                for _ in range(args.queries):
-                    t = time.perf_counter()
+                if name != "frame, new frames":
                     run()
-                    times.append(time.perf_counter() - t)
-                p50, p95 = percentiles(times)
-                print(f"{name:<20} {p50:8.2f} {p95:8.2f}   {'OK' if p50 < 5 else 'MISSED'}")
+                p50, p95, cpu50 = timed(run, FRAMES - 1 if name == "frame, new frames" else args.queries)
+                print(f"{name:<22} {p50:8.2f} {p95:8.2f} {cpu50:11.2f}   {'OK' if p50 < 5 else 'MISSED'}{'' if cpu50 < 5 else ' (CPU too)'}")
 
             pts = q.points(sid)
             lookup = rng.uniform(0, ROOM, (args.lookup_points, 3)).astype(np.float32)
-            q.instance_at(sid, lookup[:1000], 0.5)  # builds the KD-tree once per scene
-            t = time.perf_counter()
-            ours = q.instance_at(sid, lookup, 0.5)
-            ours_rate = len(lookup) / (time.perf_counter() - t)
+            q.instance_at(sid, lookup[:5000], 0.5)  # builds the KD-tree and the 0.5 m grid once per scene
+            rates, cpu_rates = [], []
+            for _ in range(3):
+                t, c = time.perf_counter(), time.process_time()
+                ours = q.instance_at(sid, lookup, 0.5)
+                rates.append(len(lookup) / (time.perf_counter() - t))
+                cpu_rates.append(len(lookup) / (time.process_time() - c))
             sample = lookup[:2000]
             t = time.perf_counter()
             brute = brute_force_instance_at(pts.xyz, pts.instance_id, sample, 0.5)
             brute_rate = len(sample) / (time.perf_counter() - t)
             agree = float((brute == ours[:2000]).mean())
-            print(f"instance_at: {ours_rate / 1e6:.2f} M points/s (target >= 1 M/s) vs brute-force numpy "
-                  f"{brute_rate / 1e3:.1f} k points/s -> {ours_rate / brute_rate:.0f}x; agreement {agree:.4f}")
+            print(f"instance_at: {max(rates) / 1e6:.2f} M points/s wall-clock, {max(cpu_rates) / 1e6:.2f} M points per CPU-second "
+                  f"(all threads; target >= 1 M/s) vs brute-force numpy {brute_rate / 1e3:.1f} k points/s -> "
+                  f"{max(rates) / brute_rate:.0f}x; agreement {agree:.4f}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.query import RegionQueries
+from g3dlf_data.query import DEPTH_FRAMES_CACHED, NEAR_GRID_MIN_QUERIES, RegionQueries, ScenePoints
 
 
 @pytest.fixture()
@@ -85,6 +86,40 @@ def test_instance_at_nearest_within_distance(q):
     pts = np.array([[0.5, 0.5, 0.5], [0.5, 2.2, 0.5], [-2.5, -1.5, 0.9], [5.2, 5.2, 0.2], [0.5, 1.4, 0.5]])
     assert q.instance_at("scene0000_00", pts, 0.2).tolist() == [3, 5, 7, -1, -1]
     assert q.instance_at("scene0000_00", pts, 0.6).tolist() == [3, 5, 7, -1, 3]
+
+
+def test_instance_at_many_points_is_the_kd_tree_answer(q):
+    # enough query points for the grid path: empty and single-instance neighbourhoods answered without the tree
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-3.0, 3.0, (3 * NEAR_GRID_MIN_QUERIES, 3)).astype(np.float32)
+    scene = q.points("scene0000_00")
+    for radius in (0.05, 0.2, 0.6):
+        dist, idx = cKDTree(scene.xyz).query(pts, k=1, distance_upper_bound=radius)
+        expected = np.where(np.isfinite(dist), scene.instance_id[np.minimum(idx, len(scene.xyz) - 1)], -1)
+        assert np.array_equal(q.instance_at("scene0000_00", pts, radius), expected)
+
+
+def test_nearest_instance_grid_agrees_with_the_tree_on_touching_instances():
+    # two instances sharing a face, points on a 1 cm lattice, queries at and between the points, and a
+    # tiny radius that makes the grid too big for its fine cells (the coarse fallback)
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(0, 2, (20000, 3)).astype(np.float32)
+    points = ScenePoints(xyz, np.where(xyz[:, 0] < 1, 1, 2).astype(np.int32))
+    query = np.concatenate([xyz[:2000], rng.uniform(-0.5, 2.5, (20000, 3)).astype(np.float32)])
+    for radius in (0.001, 0.03, 0.3):
+        dist, idx = cKDTree(points.xyz).query(query, k=1, distance_upper_bound=radius)
+        expected = np.where(np.isfinite(dist), points.instance_id[np.minimum(idx, len(points.xyz) - 1)], -1)
+        assert np.array_equal(points.nearest_instance(query, radius), expected), radius
+    answers = points._grid(0.3)[3]
+    assert (answers == 1).any() and (answers == 2).any()  # the grid does answer, not only the tree
+
+
+def test_view_queries_keep_recent_depth_decoded(q, monkeypatch):
+    first = q.in_view("scene0000_00", 0)
+    monkeypatch.setattr(q.reader, "read_frames", lambda *a, **k: pytest.fail("a recent frame's depth was read again"))
+    again = q.in_view("scene0000_00", 0)
+    assert ids(again) == ids(first) and again.instances[0].points_in_region == first.instances[0].points_in_region
+    assert len(q._scene("scene0000_00").depth_m) <= DEPTH_FRAMES_CACHED
 
 
 def test_unknown_scene_lists_near_matches(q):
