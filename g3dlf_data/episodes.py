@@ -85,7 +85,7 @@ from g3dlf_data.vocab import Vocabulary, load_vocab
 NO_LABEL = -1
 Allocator = Callable[[tuple, type], np.ndarray]  # (shape, dtype) -> uninitialised array; np.empty, or shared memory
 TOO_FEW_POLICIES = ("use_available", "skip")
-JPEG_REDUCTIONS = (8, 4, 2)  # scales libjpeg decodes in the DCT domain (cv2.IMREAD_REDUCED_COLOR_*)
+JPEG_REDUCTIONS = (8, 4, 2)  # scales libjpeg decodes in the DCT domain (`decode_color`)
 REFERENCE_FRAME_MIN_SIDE = 240  # the reference trainer's ScanNet frames are 320x240
 
 
