@@ -22,6 +22,10 @@ class InputError(G3dlfError):
         super().__init__(f"{self.path}: {problem}" + (f". {hint}" if hint else ""))
 
 
+class MissingInput(InputError):
+    """A raw input file that does not exist (callers for which that file is optional catch this alone)."""
+
+
 class DatasetError(G3dlfError):
     """An ingested dataset (shards, manifest, catalog) is missing, inconsistent or asked for something absent."""
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from g3dlf_data.catalog import build_catalog
-from g3dlf_data.errors import DatasetError, G3dlfError, SceneSkipped
+from g3dlf_data.errors import DatasetError, G3dlfError, MissingInput, SceneSkipped
 from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
@@ -182,7 +182,7 @@ def check_sceneverse_points(sceneverse: StoragePath, scene: Scene, report: Scene
 
     try:
         scan = read_sceneverse_scan(sceneverse, "ScanNet", scene.scene_id)
-    except FileNotFoundError:
+    except MissingInput:
         report.flag("scene", "no_sceneverse_scan", sceneverse, detail="no SceneVerse point cloud for this scene")
         return
     check_scannet_crosswalk(scan, scene.instances, report, str(sceneverse))

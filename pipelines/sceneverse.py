@@ -24,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
-from g3dlf_data.errors import InputError
+from g3dlf_data.errors import InputError, MissingInput
 from g3dlf_data.report import SceneReport
 from g3dlf_data.safe_load import load_pth
 from g3dlf_data.scene import Description, Instance
@@ -311,7 +311,7 @@ def read_sceneverse_scan(root: Path, dataset: str, scan_id: str) -> SceneVerseSc
     paths = [scan_data / folder / f"{scan_id}.pth" for folder in ("pcd_with_global_alignment", "instance_id_to_label")]
     for path in paths:
         if not path.is_file():
-            raise InputError(path, "file not found", f"is {scan_id!r} a {dataset} scan of this SceneVerse download?")
+            raise MissingInput(path, "file not found", f"is {scan_id!r} a {dataset} scan of this SceneVerse download?")
     xyz, rgb, instance = _read_points(paths[0])
     return SceneVerseScan(xyz, rgb, instance, _read_labels(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
 

@@ -105,6 +105,22 @@ def test_broken_scene_fails_alone_and_keeps_others(release, tmp_path):
     assert not (tmp_path / "ds" / "frames" / victim).exists()
 
 
+def test_scene_without_sceneverse_scan_is_ingested_and_flagged(release, tmp_path):
+    import shutil
+
+    sceneverse = tmp_path / "SceneVerse"
+    shutil.copytree(release.sceneverse_root.parent, sceneverse)
+    victim = release.scenes[0].scene_id
+    missing = sceneverse / "ScanNet" / "scan_data" / "pcd_with_global_alignment" / f"{victim}.pth"
+    missing.unlink()
+    report = ingest("scannet", release.root, tmp_path / "ds", language=LanguageInputs(release.scanrefer_file, sceneverse),
+                    progress=False)
+    assert sorted(report.scenes_written) == [s.scene_id for s in release.scenes] and not report.scenes_failed
+    flagged = [e for e in report.entries if e.reason == "no_sceneverse_scan"]
+    assert [e.scene_id for e in flagged] == [victim]
+    assert validate_dataset(tmp_path / "ds").ok
+
+
 def test_rerun_resumes_and_settings_change_rewrites(release, tmp_path):
     out = tmp_path / "ds"
     ingest("scannet", release.root, out, progress=False)
