@@ -30,6 +30,9 @@ from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local
                                 read_parquet)
 
 CATALOG = "catalog.duckdb"
+# Written in the oldest storage format with everything the catalog uses, so DuckDB 1.1 and newer (the PyPI
+# `duckdb-cli` among them), not only the DuckDB that wrote it, can open the file.
+CATALOG_STORAGE_VERSION = "v1.1.0"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
 READ_THREADS = 8
@@ -79,7 +82,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
     files = manifest["files"]
     target = dataset_dir / CATALOG
     with atomic_path(target) as tmp:
-        con = duckdb.connect(str(tmp))
+        con = duckdb.connect(str(tmp), config={"storage_compatibility_version": CATALOG_STORAGE_VERSION})
         try:
             if not remote:
                 con.execute(_search_path_sql(dataset_dir))

@@ -131,15 +131,16 @@ def test_readme_duckdb_cli_line(workdir, reader):
     if not (BIN / "duckdb").exists():
         pytest.skip(f"the DuckDB CLI is not installed in {BIN} (pip install duckdb-cli, part of the dev extra)")
     lang, code = readme_blocks()[-1]
-    [line] = [l for l in code.splitlines() if l.strip() and not l.startswith("#")]
-    assert line.startswith(".venv/bin/duckdb ")
-    done = subprocess.run(["bash", "-c", line.replace(".venv/bin/", f"{BIN}/", 1)], cwd=workdir, capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0, done.stderr
-    table = [[cell.strip() for cell in row.split("│")[1:-1]] for row in done.stdout.splitlines() if row.startswith("│")]
+    lines = [l for l in code.splitlines() if l.strip() and not l.startswith("#")]
+    assert len(lines) == 2 and all(line.startswith(".venv/bin/duckdb ") for line in lines)  # the shards, then the catalog
     counts: dict[str, int] = {}
     for r in expected_instances(reader):
         counts[r["category"]] = counts.get(r["category"], 0) + 1
     top = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[:5]
-    assert table[:2] == [["category", "n"], ["varchar", "int64"]]  # DuckDB's box: names, types, then the rows
-    assert table[2:] == [[name, str(n)] for name, n in top]
+    for line in lines:
+        done = subprocess.run(["bash", "-c", line.replace(".venv/bin/", f"{BIN}/", 1)], cwd=workdir, capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        table = [[cell.strip() for cell in row.split("│")[1:-1]] for row in done.stdout.splitlines() if row.startswith("│")]
+        assert table[:2] == [["category", "n"], ["varchar", "int64"]]  # DuckDB's box: names, types, then the rows
+        assert table[2:] == [[name, str(n)] for name, n in top]
