@@ -161,23 +161,30 @@ def run(tmp: Path, server: Server, args) -> None:
     ratio_line("frames/s", total_frames / remote_ingest.wall, total_frames / local_ingest.wall, "frames/s", ">= 0.7x")
     ratio_line("CPU s (this process)", remote_ingest.cpu, local_ingest.cpu, "s", "-")
     print(f"  server CPU during the bucket ingest: {remote_ingest.server_cpu:.2f} s; manifests byte-identical: {same}")
-    for dataset in (local, remote):
+    remote_rg1 = "s3://bench/dataset-rg1"
+    with Clock(server) as rg1_ingest:
+        ingest("scannet", release.root, remote_rg1, language=language, progress=False, frames_per_row_group=1)
+    ratio_line("frames/s, 1 frame per row group", total_frames / rg1_ingest.wall, total_frames / local_ingest.wall, "frames/s",
+               "-")
+    for dataset in (local, remote, remote_rg1):
         save_vocab(dataset, build_vocab(dataset))
 
     print(f"episodes ({args.episodes}, after one warm-up episode per scene):")
     config = EpisodeConfig(episodes_per_scene=args.episodes)
-    samplers = {"local": EpisodeSampler(local, config), "remote": EpisodeSampler(remote, config)}
+    samplers = {"local": EpisodeSampler(local, config), "remote": EpisodeSampler(remote, config),
+                "remote_rg1": EpisodeSampler(remote_rg1, config)}
     for sampler in samplers.values():
         for index in range(args.scenes):
             sampler.episode(index)
-    clocks, used = {}, 0
+    clocks, fetched, used = {}, {}, 0
     for name, sampler in samplers.items():
         server.counters(reset=True)
         with Clock(server) as clock:
             episodes = [sampler.episode(index) for index in range(args.scenes, args.scenes + args.episodes)]
         clocks[name] = clock
+        fetched[name] = server.counters()["frames_bytes"]
         used = sum(1 + len(e.context.frame_index) for e in episodes)
-    fetched_bytes = server.counters()["frames_bytes"]
+    fetched_bytes = fetched["remote"]
     ratio_line("episodes/s", args.episodes / clocks["remote"].wall, args.episodes / clocks["local"].wall, "ep/s", ">= 0.5x")
     ratio_line("CPU s per episode (this process)", clocks["remote"].cpu / args.episodes, clocks["local"].cpu / args.episodes,
                "s", "-")
@@ -187,6 +194,10 @@ def run(tmp: Path, server: Server, args) -> None:
     rows_touched = sum(rows_in_groups_read(reader, e.scene_id, [e.target.frame_index, *e.context.frame_index]) for e in episodes)
     print(f"  frames fetched per frame used: {fetched_bytes / frame_bytes / used:.2f} (target <= 1.5; {fetched_bytes / 1e6:.1f} MB "
           f"for {used} frames used); rows of the row groups read per frame used, local: {rows_touched / used:.2f}")
+    print(f"  with 1 frame per row group (`ingest --frames-per-row-group 1`): frames fetched per frame used "
+          f"{fetched['remote_rg1'] / frame_bytes / used:.2f} (target <= 1.5)")
+    ratio_line("episodes/s, 1 frame per row group", args.episodes / clocks["remote_rg1"].wall, args.episodes / clocks["local"].wall,
+               "ep/s", ">= 0.5x")
 
     print(f"region queries (in_box, {args.queries} random boxes, warm):")
     rng = np.random.default_rng(0)

@@ -14,6 +14,7 @@ from typing import Optional, Tuple
 
 import typer
 
+from cli.options import existing_folder
 from model.config import CONFIGS
 
 ConfigName = Enum("ConfigName", {name: name for name in CONFIGS}, type=str)
@@ -77,7 +78,7 @@ def import_reference_command(
 
 
 def query_command(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="An ingested dataset."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="An ingested dataset (folder or s3://bucket/prefix)."),
     scene: str = typer.Option(..., "--scene", help="Scene id."),
     model_dir: Path = typer.Option(..., "--model", exists=True, file_okay=False, help="A model directory."),
     text: str = typer.Option(..., "--text", help='What to look for, e.g. "table lamp" or a whole description.'),

@@ -32,7 +32,7 @@ from g3dlf_data.errors import DatasetError, G3dlfError, MissingInput, SceneSkipp
 from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
-from g3dlf_data.shards import write_scene
+from g3dlf_data.shards import FRAMES_PER_ROW_GROUP, write_scene
 from g3dlf_data.storage import MissingObjectError, S3Path, StorageError, StoragePath, as_path, list_files, translate_errors
 
 SOURCES = ("scannet", "structured3d", "hm3d")
@@ -127,8 +127,11 @@ def join_descriptions(scene: Scene, descriptions: list[Description], report: Sce
     return kept
 
 
-def options_fingerprint(source: str, options: Any, language: LanguageInputs) -> str:
+def options_fingerprint(source: str, options: Any, language: LanguageInputs,
+                        frames_per_row_group: int = FRAMES_PER_ROW_GROUP) -> str:
     settings = {"source": source, "options": asdict(options) if is_dataclass(options) else {}, "language": language.identity()}
+    if frames_per_row_group != FRAMES_PER_ROW_GROUP:  # only when set, so datasets of the default layout keep resuming
+        settings["frames_per_row_group"] = frames_per_row_group
     return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -142,6 +145,7 @@ class SceneTask:
     out: str
     fingerprint: str
     sceneverse: str | None = None
+    frames_per_row_group: int = FRAMES_PER_ROW_GROUP
 
 
 @dataclass
@@ -163,7 +167,8 @@ def ingest_scene(task: SceneTask) -> SceneOutcome:
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
         with translate_errors(as_path(task.out)):  # pyarrow's S3 errors as one-line StorageErrors
-            marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint)
+            marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint,
+                                 frames_per_row_group=task.frames_per_row_group)
     except SceneSkipped as err:
         return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
     except MissingObjectError as err:  # a raw file missing on the store: this scene's problem
@@ -252,12 +257,16 @@ def dry_run(source: str, root: str | Path | S3Path, options: Any, *, scenes: lis
 
 def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, options: Any = None, *,
            language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
-           workers: int = 1, progress: bool = True) -> IngestReport:
+           workers: int = 1, progress: bool = True, frames_per_row_group: int = FRAMES_PER_ROW_GROUP) -> IngestReport:
     """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
 
     Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
     the run; they are listed in ``report.scenes_failed`` and nothing of those scenes is left behind.
+    ``frames_per_row_group`` is the frames table's read unit: every frame read fetches its whole row
+    group, so 1 suits training from object storage (README, "Object storage") at some ingest cost.
     """
+    if frames_per_row_group < 1:
+        raise DatasetError(f"frames per row group must be at least 1, not {frames_per_row_group}")
     root, out = as_path(root), as_path(out)
     pipeline = pipeline_module(source)
     options = options if options is not None else pipeline.Options()
@@ -274,7 +283,7 @@ def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, opt
             file_report.entries.append(ReportEntry(scene_id, "annotation", "skipped", "unknown_scene", ",".join(sources),
                                                    len(items), f"no such scan under the ingest root (near: {near[0] if near else 'none'})"))
     report.add(file_report)
-    fingerprint = options_fingerprint(source, options, language)
+    fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
 
     with dataset_lock(out):
         done = read_markers(out)
@@ -287,7 +296,7 @@ def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, opt
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue
             tasks.append(SceneTask(source, str(root), scene_id, options, by_scene.get(scene_id, []), str(out), fingerprint,
-                                   str(language.sceneverse) if language.sceneverse else None))
+                                   str(language.sceneverse) if language.sceneverse else None, frames_per_row_group))
         try:
             for outcome in _run_tasks(tasks, workers, progress):
                 report.entries.extend(outcome.entries)

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from g3dlf_data.storage import atomic_write_text
+from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
 from g3dlf_data.episodes import Views, color_min_side_for, decode_views, usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.pictures import (INK, color_bar, color_of, font, instance_colors, instance_edges, sample_top_view, save_png, side_by_side,
@@ -395,7 +395,7 @@ def query_picture(heat: HeatMap, cells: list[dict[str, Any]], title: str, backgr
     return stacked([header, body], gap=4), [0, header.height + 4, heat_map.width, heat_map.height]
 
 
-def _check_target_frame(frames: FrameTable, dataset_dir: Path, scene_id: str, frame_index: int) -> None:
+def _check_target_frame(frames: FrameTable, dataset_dir: StoragePath, scene_id: str, frame_index: int) -> None:
     """Refuse novel-view frames that are absent or cannot frame a view."""
     hit = np.flatnonzero(frames.frame_index == frame_index)
     if not len(hit):
@@ -407,7 +407,7 @@ def _check_target_frame(frames: FrameTable, dataset_dir: Path, scene_id: str, fr
                            "pick another frame")
 
 
-def run_query(dataset_dir: str | Path, scene_id: str, model: "G3DLF", text: str, out_png: str | Path, *,
+def run_query(dataset_dir: str | StoragePath, scene_id: str, model: "G3DLF", text: str, out_png: str | Path, *,
               bev: BEVWindow | None = None, frame: int | None = None, context_limit: int | None = DEFAULT_CONTEXT_FRAMES,
               top_count: int = DEFAULT_TOP_CELLS) -> QueryResult:
     """Build the scene's field, render the BEV map of ``bev`` (without a centre, or with neither ``bev`` nor ``frame``:
@@ -417,7 +417,7 @@ def run_query(dataset_dir: str | Path, scene_id: str, model: "G3DLF", text: str,
         raise ValueError("give at most one of bev= (a BEVWindow) or frame= (a frame index); neither queries the whole scene")
     if model.clip is None:
         raise ValueError("the model has no CLIP encoder: load it with load_model(model_dir, clip=load_model_clip(model_dir))")
-    dataset_dir = Path(dataset_dir)
+    dataset_dir = as_path(dataset_dir)
     reader = DatasetReader(dataset_dir)
     frames = reader.frames(scene_id)
     if frame is not None:

@@ -180,3 +180,14 @@ def test_larger_windows_are_tiled_from_maps_of_the_model_size(scene):
     np.testing.assert_array_equal(wide.has_features[:, 10:52], plain.has_features)
     np.testing.assert_allclose(wide.scores[:, 10:52], plain.scores, atol=1e-5)
     np.testing.assert_allclose(wide.world[:, 10:52], plain.world, atol=1e-5)
+
+
+def test_a_bucket_dataset_gives_the_local_heat_map(scene, s3_bucket, s3_server):
+    from tests.s3_fixtures import upload_tree
+
+    uri = upload_tree(s3_server, scene["dataset"], f"{s3_bucket}/ds")
+    local = run_query(scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "local.png", frame=5)
+    remote = run_query(uri, scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "remote.png", frame=5)
+    assert np.array_equal(remote.heat.scores, local.heat.scores, equal_nan=True)
+    assert remote.top_cells == local.top_cells
+    assert (scene["tmp"] / "remote.png").read_bytes() == (scene["tmp"] / "local.png").read_bytes()
