@@ -11,9 +11,11 @@ from typing import Optional, Tuple
 
 import typer
 
+from cli.options import existing_folder
+
 
 def view(
-    dataset: Path = typer.Argument(..., exists=True, file_okay=False, help="Dataset directory (ingested, with its catalog)."),
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."),
     scene: str = typer.Option(..., help="Scene id."),
     out: Path = typer.Option(Path("scene.rrd"), "--out", dir_okay=False, help="Rerun recording to write (.rrd)."),
     frames: int = typer.Option(20, "--frames", min=1, help="Show every K-th usable frame (pinhole, valid pose): frustum, image, depth."),

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
-from g3dlf_data.storage import atomic_path
+from g3dlf_data.storage import S3Path, StoragePath, atomic_path
 from g3dlf_data.errors import DatasetError, G3dlfError
 from g3dlf_data.geometry import camera_rays, transform_points
 from g3dlf_data.imaging import decode_color, decode_depth
@@ -93,6 +93,11 @@ class RecordingSummary:
         return "\n".join(lines)
 
 
+def _dataset_name(dataset_dir: StoragePath) -> str:
+    """The dataset's folder (or last prefix) name, also for ``.`` and relative paths."""
+    return dataset_dir.name if isinstance(dataset_dir, S3Path) else dataset_dir.resolve().name
+
+
 def write_recording(dataset_dir: str | Path, scene_id: str, out: str | Path, *, every: int = 20, depth_step: int = 4,
                     region: "RegionResult | None" = None, episode_seed: int | None = None, progress: bool = False) -> RecordingSummary:
     """Write the scene's recording to ``out`` (see the module docstring for its entities); ``every``-th usable frame."""
@@ -107,7 +112,7 @@ def write_recording(dataset_dir: str | Path, scene_id: str, out: str | Path, *, 
     data = _SceneData.load(reader, scene_id)
     out = Path(out)
     with atomic_path(out) as tmp:
-        rec = rr.RecordingStream("g3dlf-data", recording_id=f"{Path(dataset_dir).resolve().name}/{scene_id}")
+        rec = rr.RecordingStream("g3dlf-data", recording_id=f"{_dataset_name(reader.dataset_dir)}/{scene_id}")
         rec.save(tmp)
         with rec:  # leaving the block flushes and finalises the file
             summary = _log_scene(rec, rr, reader, scene, data, out, every, depth_step, progress)

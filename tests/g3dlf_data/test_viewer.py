@@ -181,6 +181,6 @@ def test_open_viewer_without_a_display_says_so(tmp_path, monkeypatch):
 
 def test_undecodable_colour_names_the_frame_and_writes_nothing(tiny_dataset, tmp_path):
     # the shared hand-built dataset stores a JPEG header with no image in it
-    with pytest.raises(DatasetError, match=r"scene scene0000_00 frame 0: colour payload does not decode as JPEG/PNG; re-ingest"):
+    with pytest.raises(DatasetError, match=r"scene scene0000_00 frame 0: colour payload does not decode as JPEG\b.*; re-ingest the scene"):
         write_recording(tiny_dataset, SCENE, tmp_path / "x.rrd")
     assert not list(tmp_path.glob("*rrd*")) and not list(tmp_path.glob(".*"))
