@@ -24,6 +24,15 @@ app.add_typer(ingest_app, name="ingest")
 app.add_typer(catalog_app, name="catalog")
 
 
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+ENGINE_HELP = "Where scenes run: local worker processes, or Ray tasks (pip install 'g3dlf-data[ray]')."
+RAY_ADDRESS_HELP = "Ray cluster to run on with --engine ray: 'auto' (a local `ray start` cluster) or HOST:PORT; default: a new local one of --workers CPUs."
+
+
 class OutputFormat(str, Enum):
     table = "table"
     json = "json"
@@ -78,7 +87,8 @@ def synth_hm3d(
 # ---- ingest ---------------------------------------------------------------------------------------
 def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanrefer: Optional[Path] = None,
                 sceneverse: Optional[Path] = None, scenes: Optional[List[str]] = None, split: Optional[str] = None,
-                workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
+                workers: int = 1, dry_run: bool = False, progress: bool = True, engine: Engine = Engine.local,
+                ray_address: Optional[str] = None) -> None:
     from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
 
     if dry_run:
@@ -93,7 +103,7 @@ def _run_ingest(source: str, root: Path, out: Optional[Path], options, *, scanre
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
     report = ingest(source, root, out, options, language=LanguageInputs(scanrefer, sceneverse), scenes=scenes,
-                    split=split, workers=workers, progress=progress)
+                    split=split, workers=workers, progress=progress, engine=engine.value, ray_address=ray_address)
     typer.echo(report.summary())
     typer.echo(f"report: {out / 'reports' / f'ingest-{source}.json'}")
     if report.scenes_failed:
@@ -113,13 +123,15 @@ def ingest_scannet(
     labels_tsv: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP),
+    ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
 ) -> None:
     """Ingest ScanNet v2 scans (+ ScanRefer / SceneVerse language)."""
     from pipelines.scannet import Options
 
     options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
     _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, sceneverse=sceneverse, scenes=scene,
-                split=split, workers=workers, dry_run=dry_run, progress=progress)
+                split=split, workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address)
 
 
 @ingest_app.command("structured3d")
@@ -132,6 +144,7 @@ def ingest_structured3d(
     errata: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."),
     workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None), scene: Optional[List[str]] = typer.Option(None),
     dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
 ) -> None:
     """Ingest Structured3D scenes (+ SceneVerse language)."""
     from pipelines.structured3d import Options
@@ -139,7 +152,7 @@ def ingest_structured3d(
     chosen = tuple(v.strip() for v in views.split(",") if v.strip())
     options = Options(views=chosen, voxel_size=voxel_size, errata=str(errata) if errata else None)
     _run_ingest("structured3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress)
+                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address)
 
 
 @ingest_app.command("hm3d")
@@ -152,6 +165,7 @@ def ingest_hm3d(
     size: str = typer.Option("640x480", help="Rendered view resolution."),
     seed: int = typer.Option(0), workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None),
     scene: Optional[List[str]] = typer.Option(None), dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
 ) -> None:
     """Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed)."""
     from pipelines.hm3d import Options
@@ -160,7 +174,7 @@ def ingest_hm3d(
     options = Options(views_per_scene=views_per_scene, width=width, height=height, seed=seed,
                       crosswalk_dir=str(crosswalk) if crosswalk else None)
     _run_ingest("hm3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress)
+                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address)
 
 
 # ---- catalog / info / validate --------------------------------------------------------------------

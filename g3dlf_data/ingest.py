@@ -1,7 +1,7 @@
 """The ingest driver: raw release files of one source -> a dataset directory (shards, manifest, catalog, report).
 
 Scenes are independent work units run in parallel worker processes (``spawn``, so it is safe
-with any library state). Each scene is written atomically with a completion marker; a rerun after
+with any library state), or as Ray tasks on a cluster (`g3dlf_data.ray_engine`). Each scene is written atomically with a completion marker; a rerun after
 a crash or Ctrl-C skips the scenes already complete (same settings) and redoes the rest, so the
 final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, SceneVerse)
 are read once here, joined to each scene's instances, and every record that names an unknown scene,
@@ -16,6 +16,7 @@ import hashlib
 import importlib
 import json
 import multiprocessing
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, is_dataclass
@@ -30,6 +31,7 @@ from g3dlf_data.scene import Description, Scene
 from g3dlf_data.shards import write_scene
 
 SOURCES = ("scannet", "structured3d", "hm3d")
+ENGINES = ("local", "ray")
 
 
 def pipeline_module(source: str):
@@ -204,25 +206,36 @@ class DryRunScene:
 
 def dry_run(source: str, root: Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
     """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
+    return [plan_scene(source, root, scene_id, options) for scene_id in select_scenes(source, root, options, scenes, split)]
+
+
+def plan_scene(source: str, root: Path, scene_id: str, options: Any) -> DryRunScene:
+    """The raw files (with sizes) one scene's ingest reads, and its estimated output size."""
     pipeline = pipeline_module(source)
-    plans = []
-    for scene_id in select_scenes(source, root, options, scenes, split):
-        paths = pipeline.required_files(root, scene_id, options)
-        files = [(str(p.relative_to(root)) if p.is_relative_to(root) else str(p), p.stat().st_size if p.exists() else -1) for p in paths]
-        estimate = getattr(pipeline, "estimate_output_bytes", None)
-        total = estimate(root, scene_id, options) if estimate else sum(max(size, 0) for _, size in files)
-        plans.append(DryRunScene(scene_id, files, int(total)))
-    return plans
+    paths = pipeline.required_files(root, scene_id, options)
+    files = [(str(p.relative_to(root)) if p.is_relative_to(root) else str(p), p.stat().st_size if p.exists() else -1) for p in paths]
+    estimate = getattr(pipeline, "estimate_output_bytes", None)
+    total = estimate(root, scene_id, options) if estimate else sum(max(size, 0) for _, size in files)
+    return DryRunScene(scene_id, files, int(total))
 
 
 def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, *,
            language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
-           workers: int = 1, progress: bool = True) -> IngestReport:
+           workers: int = 1, progress: bool = True, engine: str = "local", ray_address: str | None = None) -> IngestReport:
     """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
 
     Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
     the run; they are listed in ``report.scenes_failed`` and nothing of those scenes is left behind.
+    ``engine`` runs the scenes in local worker processes ("local", ``workers`` of them) or as Ray
+    tasks ("ray", on the cluster at ``ray_address``, or a local one of ``workers`` CPUs when None);
+    either way this process alone writes the manifest, report and catalog.
     """
+    if engine not in ENGINES:
+        raise DatasetError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    if engine == "ray":
+        from g3dlf_data.ray_engine import preflight
+
+        preflight(ray_address)  # Ray missing or the cluster unreachable: say so before the dataset is touched
     root, out = Path(root), Path(out)
     pipeline = pipeline_module(source)
     options = options if options is not None else pipeline.Options()
@@ -253,7 +266,7 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
             tasks.append(SceneTask(source, str(root), scene_id, options, by_scene.get(scene_id, []), str(out), fingerprint,
                                    str(language.sceneverse) if language.sceneverse else None))
         try:
-            for outcome in _run_tasks(tasks, workers, progress):
+            for outcome in _run_tasks(tasks, workers, progress, engine, ray_address):
                 report.entries.extend(outcome.entries)
                 if outcome.status == "written":
                     report.scenes_written.append(outcome.scene_id)
@@ -269,34 +282,45 @@ def ingest(source: str, root: str | Path, out: str | Path, options: Any = None, 
     return report
 
 
-def _run_tasks(tasks: list[SceneTask], workers: int, progress: bool) -> Iterator[SceneOutcome]:
+def _run_tasks(tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local",
+               ray_address: str | None = None) -> Iterator[SceneOutcome]:
+    """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures, frames/s)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=len(tasks), unit="scene", desc="ingest", disable=not progress or not tasks)
-    frames = 0
+    if engine == "ray" and tasks:
+        from g3dlf_data.ray_engine import run_on_ray
+
+        outcomes = run_on_ray(tasks, address=ray_address, num_cpus=workers)
+    else:
+        outcomes = _run_local(tasks, workers)
+    bar = tqdm(total=len(tasks), unit="scene", desc=f"ingest ({engine})", disable=not progress or not tasks)
+    frames = failed = 0
+    start = time.perf_counter()
     try:
-        if workers <= 1:
-            for task in tasks:
-                outcome = ingest_scene(task)
-                frames += outcome.frames
-                bar.set_postfix(frames=frames)
-                bar.update()
-                yield outcome
-            return
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            pending = {pool.submit(ingest_scene, t) for t in tasks}
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        outcome = fut.result()
-                        frames += outcome.frames
-                        bar.set_postfix(frames=frames)
-                        bar.update()
-                        yield outcome
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
+        for outcome in outcomes:
+            frames += outcome.frames
+            failed += outcome.status == "failed"
+            bar.set_postfix(failed=failed, frames=frames, frames_per_s=f"{frames / (time.perf_counter() - start):.0f}")
+            bar.update()
+            yield outcome
     finally:
+        outcomes.close()
         bar.close()
+
+
+def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
+    if workers <= 1:
+        for task in tasks:
+            yield ingest_scene(task)
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(ingest_scene, t) for t in tasks}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield fut.result()
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise
