@@ -45,15 +45,16 @@ def synth_scannet(
     out: Path = typer.Argument(..., help="Folder to write the release tree into (scans/, TSV, splits, ScanRefer/, SceneVerse/)."),
     scenes: int = typer.Option(2, min=1, help="Number of scenes."),
     frames: int = typer.Option(40, min=1, help="Frames per scene."),
-    color_size: str = typer.Option("640x480", help="Colour resolution (the real sensor: 1296x968)."),
-    depth_size: str = typer.Option("320x240", help="Depth resolution (the real sensor: 640x480)."),
+    color_size: Optional[str] = typer.Option(None, help="Colour resolution (default 640x480; the real sensor, and --real-size: 1296x968)."),
+    depth_size: Optional[str] = typer.Option(None, help="Depth resolution (default 320x240; the real sensor, and --real-size: 640x480)."),
     seed: int = typer.Option(0),
+    real_size: bool = typer.Option(False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."),
 ) -> None:
     """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer and SceneVerse files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
-    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=parse_size(color_size),
-                                    depth_size=parse_size(depth_size), seed=seed)
+    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=color_size and parse_size(color_size),
+                                    depth_size=depth_size and parse_size(depth_size), seed=seed, real_size=real_size)
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
 

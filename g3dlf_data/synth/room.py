@@ -14,6 +14,7 @@ Out:
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from functools import cached_property
@@ -145,10 +146,13 @@ class Room:
         return np.where(annotated[self.vertex_object], self.vertex_object, UNANNOTATED).astype(np.int32)
 
 
+def _grid_steps(edge: np.ndarray, spacing: float) -> int:
+    return max(2, int(np.ceil(np.linalg.norm(edge) / spacing)))
+
+
 def _grid(origin: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """A parallelogram subdivided into a triangle grid of about ``spacing`` metres; normal = u x v."""
-    nu = max(2, int(np.ceil(np.linalg.norm(edge_u) / spacing)))
-    nv = max(2, int(np.ceil(np.linalg.norm(edge_v) / spacing)))
+    nu, nv = _grid_steps(edge_u, spacing), _grid_steps(edge_v, spacing)
     a, b = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="ij")
     vertices = origin + a.reshape(-1, 1) * edge_u + b.reshape(-1, 1) * edge_v
     index = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
@@ -168,6 +172,25 @@ def _box_faces(obj: RoomObject) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
         "-y": ((-hx, -hy, -hz), (2 * hx, 0, 0), (0, 0, 2 * hz)),
     }
     return [tuple(np.array(v, dtype=np.float64) for v in faces[name]) for name in obj.faces]
+
+
+def _object_spacing(obj: RoomObject, spacing: float) -> float:
+    """Furniture is meshed 1/0.6 times finer than the floor and walls."""
+    return spacing if obj.label in STRUCTURE_LABELS else spacing * 0.6
+
+
+def _spacing_for(objects: list[RoomObject], vertices: int) -> float:
+    """The ``spacing`` whose mesh of ``objects`` has the most vertices not above ``vertices`` (bisection)."""
+
+    def count(spacing: float) -> int:
+        return sum((_grid_steps(u, _object_spacing(obj, spacing)) + 1) * (_grid_steps(v, _object_spacing(obj, spacing)) + 1)
+                   for obj in objects for _, u, v in _box_faces(obj))
+
+    fine, coarse = 1e-3, 1.0
+    for _ in range(40):
+        middle = (fine + coarse) / 2
+        fine, coarse = (middle, coarse) if count(middle) > vertices else (fine, middle)
+    return coarse
 
 
 def _object_mesh(obj: RoomObject, spacing: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -202,6 +225,16 @@ def _rectangles_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
         if np.any((pa.max(0) + margin < pb.min(0)) | (pb.max(0) + margin < pa.min(0))):
             return False
     return True
+
+
+def _may_touch(a: RoomObject, b: RoomObject, margin: float) -> bool:
+    """False when the footprints are too far apart for `_rectangles_overlap` to find them within ``margin``.
+
+    Within ``margin`` along both of a's edge normals puts the centres at most sqrt(2) * (r_a + r_b + margin)
+    apart, r being each footprint's half-diagonal; a cheap, exact pre-filter for crowded rooms."""
+    (ax, ay), (bx, by) = a.size[:2].tolist(), b.size[:2].tolist()
+    reach = math.sqrt(2) * ((math.hypot(ax, ay) + math.hypot(bx, by)) / 2 + margin) + 1e-9
+    return math.dist(a.center[:2].tolist(), b.center[:2].tolist()) <= reach
 
 
 def _jittered_color(spec: FurnitureSpec, rng: np.random.Generator) -> np.ndarray:
@@ -279,20 +312,41 @@ def _place(spec: FurnitureSpec, objects: list[RoomObject], width: float, depth: 
             for index, obj in enumerate(objects)
             if obj.label not in STRUCTURE_LABELS and (obj.rests_on == anchor if on else obj.rests_on is None and index != anchor)
         ]
-        if (on or _inside_room(footprint, width, depth)) and not any(_rectangles_overlap(footprint, obj.footprint(), 0.02) for obj in neighbours):
+        if (on or _inside_room(footprint, width, depth)) and not any(_rectangles_overlap(footprint, obj.footprint(), 0.02) for obj in neighbours if _may_touch(candidate, obj, 0.02)):
             return candidate
     return None
 
 
-def generate_room(rng: np.random.Generator, *, scene_type: str | None = None, spacing: float = 0.12, clutter: int = 2) -> Room:
-    """A furnished room of ``scene_type`` (random if None); ``spacing`` sets the mesh density (furniture x0.6)."""
+def generate_room(
+    rng: np.random.Generator,
+    *,
+    scene_type: str | None = None,
+    spacing: float = 0.12,
+    clutter: int = 2,
+    extent_scale: float = 1.0,
+    annotated_objects: int | None = None,
+    vertices: int | None = None,
+) -> Room:
+    """A furnished room of ``scene_type`` (random if None); ``spacing`` sets the mesh density (furniture x0.6),
+    or ``vertices`` does: the mesh is then as fine as it can be with at most that many vertices.
+
+    ``extent_scale`` widens the floor plan. The scene type's furniture list is placed once, or with
+    ``annotated_objects`` cycled through until the room holds that many annotated objects (floor and walls
+    included; fewer if placements keep failing): a ScanNet-sized room, see
+    `g3dlf_data.synth.scannet.REAL_SIZE_ROOM`.
+    """
     if scene_type is None:
         scene_type = list(SCENE_TYPES)[rng.integers(len(SCENE_TYPES))]
     (w_lo, w_hi), (d_lo, d_hi), furniture = SCENE_TYPES[scene_type]
-    width, depth, height = rng.uniform(w_lo, w_hi), rng.uniform(d_lo, d_hi), rng.uniform(2.4, 2.8)
+    width, depth, height = rng.uniform(w_lo, w_hi) * extent_scale, rng.uniform(d_lo, d_hi) * extent_scale, rng.uniform(2.4, 2.8)
     objects = _structure(width, depth, height, rng)
-    for label in furniture:
-        placed = _place(CATALOGUE[label], objects, width, depth, rng)
+    wanted = annotated_objects if annotated_objects is not None else len(objects) + len(furniture)
+    tries = len(furniture) if annotated_objects is None else 4 * annotated_objects
+    for attempt in range(tries):
+        if len(objects) >= wanted:
+            break
+        # Past the first pass the room is crowded: fewer tries per placement keep a full room quick to fill.
+        placed = _place(CATALOGUE[furniture[attempt % len(furniture)]], objects, width, depth, rng, attempts=60 if attempt < len(furniture) else 12)
         if placed is not None:
             objects.append(placed)
     for _ in range(clutter):
@@ -300,10 +354,12 @@ def generate_room(rng: np.random.Generator, *, scene_type: str | None = None, sp
         if placed is not None:
             objects.append(placed)
 
-    vertices, triangles, colors, vertex_object, offset = [], [], [], [], 0
+    if vertices is not None:
+        spacing = _spacing_for(objects, vertices)
+    meshes, triangles, colors, vertex_object, offset = [], [], [], [], 0
     for index, obj in enumerate(objects):
-        xyz, tris, rgb = _object_mesh(obj, spacing if obj.label in STRUCTURE_LABELS else spacing * 0.6, rng)
-        vertices.append(xyz)
+        xyz, tris, rgb = _object_mesh(obj, _object_spacing(obj, spacing), rng)
+        meshes.append(xyz)
         triangles.append(tris + offset)
         colors.append(rgb)
         vertex_object.append(np.full(len(xyz), index, dtype=np.int32))
@@ -314,7 +370,7 @@ def generate_room(rng: np.random.Generator, *, scene_type: str | None = None, sp
         depth=float(depth),
         height=float(height),
         objects=objects,
-        vertices=np.concatenate(vertices),
+        vertices=np.concatenate(meshes),
         triangles=np.concatenate(triangles).astype(np.int32),
         colors=np.concatenate(colors),
         vertex_object=np.concatenate(vertex_object),

@@ -84,6 +84,31 @@ DEPTH_SHIFT = 1000.0
 COMPRESSION_JPEG, COMPRESSION_ZLIB_USHORT = 2, 1
 FRAME_INTERVAL_US = 33_333  # 30 Hz
 SEGMENT_PATCH_M = 0.3  # edge of the surface patches that stand in for the over-segmentation
+# `real_size=True`: a room of ScanNet's size (~120k vertices, 64 instances, a 4-9 m floor plan; see
+# `generate_room`) and frames with a photograph's grain, about 660 KB each (JPEG ~390 KB + zlib depth ~280 KB).
+REAL_SIZE_ROOM = {"vertices": 120_000, "clutter": 20, "extent_scale": 1.45, "annotated_objects": 64}
+REAL_SIZE_JPEG_QUALITY = 92
+LIGHT_JPEG_QUALITY = 90
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """What makes a rendered view compress like a real frame: per-pixel colour noise (standard deviation in
+    8-bit levels, before JPEG encoding) and depth noise growing with range (sigma = ``depth_per_m2`` * z^2)."""
+
+    color_sigma: float = 5.0
+    depth_per_m2: float = 0.0008
+
+    def color(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        noise = rng.normal(0.0, self.color_sigma, rgb.shape).astype(np.float32)
+        noise += rgb
+        return np.clip(noise, 0, 255).astype(np.uint8)
+
+    def depth(self, depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        noisy = depth_m + rng.normal(0.0, 1.0, depth_m.shape).astype(np.float32) * (self.depth_per_m2 * depth_m * depth_m)
+        return np.where(depth_m > 0, noisy, 0.0)
+
+
 SEGS_PARAMS = {"kThresh": "0.01", "segMinVerts": "20", "minPoints": "750", "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001", "minLength": "0.02", "maxLength": "1"}
 
 
@@ -216,13 +241,19 @@ def _imu_records(count: int, duration_us: int, rng: np.random.Generator) -> byte
     return records.tobytes()
 
 
-def _encode_view(renderer: RoomRenderer, color: Intrinsics, depth: Intrinsics, camera_to_world: np.ndarray, jpeg_quality: int) -> tuple[bytes, bytes]:
-    """A JPEG of the colour view and the zlib (level 4, header 78 5E) uint16-mm depth of the depth view."""
+def _encode_view(
+    renderer: RoomRenderer, color: Intrinsics, depth: Intrinsics, camera_to_world: np.ndarray, jpeg_quality: int, noise: SensorNoise | None, rng: np.random.Generator
+) -> tuple[bytes, bytes]:
+    """A JPEG of the colour view and the zlib (level 4, header 78 5E) uint16-mm depth of the depth view,
+    both with ``noise`` added first when given."""
     rgb = renderer.render(color, camera_to_world).rgb
+    depth_m = renderer.render(depth, camera_to_world).depth
+    if noise is not None:
+        rgb, depth_m = noise.color(rgb, rng), noise.depth(depth_m, rng)
     ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     if not ok:
         raise RuntimeError("OpenCV could not encode a JPEG")
-    depth_mm = np.clip(np.rint(renderer.render(depth, camera_to_world).depth * DEPTH_SHIFT), 0, 65535).astype("<u2")
+    depth_mm = np.clip(np.rint(depth_m * DEPTH_SHIFT), 0, 65535).astype("<u2")
     return jpeg.tobytes(), zlib.compress(depth_mm.tobytes(), 4)
 
 
@@ -237,13 +268,14 @@ def write_sens(
     jpeg_quality: int,
     distinct_views: int,
     imu_records: int,
+    noise: SensorNoise | None,
     rng: np.random.Generator,
 ) -> None:
     """Stream a version-4 .sens: header, one record per pose, then the IMU section.
 
     ``raw_poses`` are what the file stores (-inf rows for lost tracking); ``render_poses`` the aligned
     poses the images are rendered from. Only the first ``distinct_views`` views are rendered; later
-    frames reuse their payloads in turn (with their own pose and timestamps).
+    frames reuse their payloads in turn (with their own pose and timestamps). ``noise``: see `SensorNoise`.
     """
     start_us = int(rng.integers(10**12, 2 * 10**12))
     with open(path, "wb") as stream:
@@ -254,7 +286,7 @@ def write_sens(
         payloads: list[tuple[bytes, bytes]] = []
         for index, raw_pose in enumerate(raw_poses):
             if index < distinct_views:
-                payloads.append(_encode_view(renderer, color, depth, render_poses[index], jpeg_quality))
+                payloads.append(_encode_view(renderer, color, depth, render_poses[index], jpeg_quality, noise, rng))
             jpeg, depth_stream = payloads[index % distinct_views]
             timestamp = start_us + index * FRAME_INTERVAL_US
             stream.write(raw_pose.astype("<f4").tobytes())
@@ -311,9 +343,11 @@ def write_scene(
     distinct_views: int,
     imu_records: int,
     with_color_to_depth: bool,
+    real_size: bool = False,
 ) -> SynthScene:
-    """Generate one room and write its scan folder; test scenes get only .sens, .txt and _vh_clean_2.ply."""
-    room = generate_room(rng)
+    """Generate one room and write its scan folder; test scenes get only .sens, .txt and _vh_clean_2.ply.
+    ``real_size``: a ScanNet-sized room and noisy frames (`REAL_SIZE_ROOM`, `SensorNoise`)."""
+    room = generate_room(rng, **REAL_SIZE_ROOM) if real_size else generate_room(rng)
     alignment = random_axis_alignment(rng)
     aligned_poses = scan_trajectory(room, frames, rng)
     scene_dir = scans_dir / scene_id
@@ -334,7 +368,7 @@ def write_scene(
     raw_poses[list(invalid_pose_frames)] = -np.inf
     write_sens(
         scene_dir / f"{scene_id}.sens", RoomRenderer(room), scene.color_intrinsics, scene.depth_intrinsics, raw_poses, aligned_poses,
-        jpeg_quality=jpeg_quality, distinct_views=distinct_views, imu_records=imu_records, rng=rng,
+        jpeg_quality=jpeg_quality, distinct_views=distinct_views, imu_records=imu_records, noise=SensorNoise() if real_size else None, rng=rng,
     )
     write_scene_info(scene_dir / f"{scene_id}.txt", scene, imu_records=imu_records, with_color_to_depth=with_color_to_depth)
     write_ply(scene_dir / f"{scene_id}_vh_clean_2.ply", scene.raw_vertices(), room.colors, room.triangles)
@@ -364,15 +398,16 @@ def write_scannet_release(
     *,
     scenes: int = 2,
     frames: int = 40,
-    color_size: tuple[int, int] = (640, 480),
-    depth_size: tuple[int, int] = (320, 240),
+    color_size: tuple[int, int] | None = None,
+    depth_size: tuple[int, int] | None = None,
     seed: int = 0,
     val_scenes: int | None = None,
     test_scenes: int = 0,
-    jpeg_quality: int = 90,
+    jpeg_quality: int | None = None,
     invalid_pose_frames: Sequence[int] | None = None,
     distinct_views: int | None = None,
     imu_records: int = 4,
+    real_size: bool = False,
 ) -> SynthRelease:
     """Write a synthetic ScanNet v2 release with ScanRefer and SceneVerse annotations under ``out``.
 
@@ -381,8 +416,15 @@ def write_scannet_release(
     -inf poses at ``invalid_pose_frames`` (default: frame ``frames // 3``). ``distinct_views`` renders
     only that many views and cycles their payloads (fast benchmark data; images then stop matching poses).
     Scenes with an odd index omit colorToDepthExtrinsics from their txt, as some real scenes do.
+
+    Light by default (small rooms, clean 640x480 colour at JPEG quality 90, 320x240 depth); ``real_size``
+    writes what real scans weigh: ScanNet-sized meshes (`REAL_SIZE_ROOM`) and frames of about 660 KB
+    (`SensorNoise`, quality 92, the sensor's 1296x968 / 640x480 unless sizes are given).
     """
     out = Path(out)
+    color_size = color_size or (COLOR_CALIBRATION.native_size if real_size else (640, 480))
+    depth_size = depth_size or (DEPTH_CALIBRATION.native_size if real_size else (320, 240))
+    jpeg_quality = jpeg_quality or (REAL_SIZE_JPEG_QUALITY if real_size else LIGHT_JPEG_QUALITY)
     invalid = tuple(sorted(set(invalid_pose_frames if invalid_pose_frames is not None else (frames // 3,))))
     val = val_scenes if val_scenes is not None else (max(1, round(scenes / 5)) if scenes > 1 else 0)
     views = frames if distinct_views is None else min(distinct_views, frames)
@@ -402,6 +444,7 @@ def write_scannet_release(
                 scans_dir, f"scene{index:04d}_00", split, rng,
                 frames=frames, color_size=color_size, depth_size=depth_size, jpeg_quality=jpeg_quality,
                 invalid_pose_frames=invalid, distinct_views=views, imu_records=imu_records, with_color_to_depth=index % 2 == 0,
+                real_size=real_size,
             )
         )
     label_tsv = out / "scannetv2-labels.combined.tsv"

@@ -168,6 +168,30 @@ def test_distinct_views_cycle_payloads_and_imu_count_may_be_zero(tmp_path):
     assert dict(read_txt(scene_file(scene, ".txt")))["numIMUmeasurements"] == "0"
 
 
+def test_real_size_scene_weighs_what_scannet_does(tmp_path):
+    """A ScanNet-sized mesh (80-150k vertices, 60-70 instances, a room-scale floor plan) and sensor-size frames
+    of ~660 KB whose colour and depth carry sensor noise over the clean render."""
+    real = write_scannet_release(tmp_path, scenes=1, frames=2, distinct_views=1, imu_records=0, real_size=True, seed=1)
+    scene = real.scenes[0]
+    assert 80_000 <= len(scene.room.vertices) <= 150_000 and 60 <= len(scene.objects) <= 70
+    assert max(scene.room.width, scene.room.depth) > 4.0
+    sens = read_sens(scene_file(scene, ".sens"))
+    assert sens["sizes"] == (1296, 968, 640, 480)
+    frame = sens["frames"][0]
+    assert 550_000 < len(frame["color"]) + len(frame["depth"]) < 800_000
+    rendered = RoomRenderer(scene.room)
+    decoded = cv2.imdecode(np.frombuffer(frame["color"], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1].astype(int)
+    grain = decoded - rendered.render(scene.color_intrinsics, scene.aligned_poses[0]).rgb
+    assert abs(grain.mean()) < 1.0 and 3.0 < grain.std() < 7.0  # zero-mean grain of ~5 levels
+    depth_mm = np.frombuffer(zlib.decompress(frame["depth"]), "<u2").reshape(480, 640).astype(int)
+    clean_mm = np.rint(rendered.render(scene.depth_intrinsics, scene.aligned_poses[0]).depth * 1000).astype(int)
+    hit = clean_mm > 0
+    assert np.array_equal(depth_mm > 0, hit)
+    error = (depth_mm - clean_mm)[hit]
+    expected = 0.8 * (clean_mm[hit] / 1000.0) ** 2  # sigma in mm: 0.0008 m per m^2 of range
+    assert abs(error.mean()) < 0.2 and 0.8 < error.std() / np.sqrt(np.mean(expected**2 + 1 / 12)) < 1.2
+
+
 def test_bad_options_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"invalid_pose_frames within \[0, 4\).*invalid_pose_frames=\(9,\)"):
         write_scannet_release(tmp_path, scenes=1, frames=4, invalid_pose_frames=(9,))
