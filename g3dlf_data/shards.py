@@ -52,32 +52,60 @@ class ShardFile:
 
 
 class _HashingSink:
-    """A write-only file object whose bytes also feed a sha256 on a background thread.
+    """A write-only file object whose bytes are hashed (sha256) and written on a background thread.
 
-    The digest overlaps with Arrow's encoding instead of costing a second read of the file.
+    Arrow reaches it through a native buffer (`open_stream`) that gathers its many small writes (page
+    headers, small columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are
+    few; hashing and the write calls release the GIL, so they overlap with Arrow encoding the next
+    row group. Every `SYNC_EVERY_BYTES` the thread also has the disk write what it has (fdatasync),
+    so the fsync at commit finds little left to do. The digest costs no second read of the file.
     """
+
+    CHUNK_BYTES = 4 << 20
+    SYNC_EVERY_BYTES = 64 << 20
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self._file = open(path, "wb")
         self._hash = hashlib.sha256()
-        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=64)
-        self._thread = threading.Thread(target=self._digest, daemon=True)
+        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, daemon=True)
         self._thread.start()
         self.size = 0
 
-    def _digest(self) -> None:
+    def _drain(self) -> None:
+        unsynced = 0
         while (chunk := self._chunks.get()) is not None:
-            self._hash.update(chunk)
+            if self._error is not None:
+                continue  # keep taking chunks so the writer never blocks; the error is raised on its side
+            try:
+                self._hash.update(chunk)
+                self._file.write(chunk)
+                unsynced += len(chunk)
+                if unsynced >= self.SYNC_EVERY_BYTES:
+                    self._file.flush()
+                    os.fdatasync(self._file.fileno())
+                    unsynced = 0
+            except BaseException as err:  # e.g. the disk is full: reported by the next write() or close()
+                self._error = err
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def open_stream(self) -> pa.NativeFile:
+        """The buffered Arrow stream to hand to a writer; closing it closes this sink."""
+        return pa.BufferedOutputStream(pa.PythonFile(self, mode="w"), buffer_size=self.CHUNK_BYTES)
 
     def write(self, data) -> int:
-        chunk = bytes(data)  # a copy: Arrow may reuse its buffer once write() returns
-        self._chunks.put(chunk)
-        self.size += len(chunk)
-        return self._file.write(chunk)
+        self._raise_error()
+        self._chunks.put(bytes(data))  # Arrow passes bytes: no copy
+        self.size += len(data)
+        return len(data)
 
     def flush(self) -> None:
-        self._file.flush()
+        self._raise_error()
 
     def tell(self) -> int:
         return self.size
@@ -87,10 +115,20 @@ class _HashingSink:
         return self._file.closed
 
     def close(self) -> None:
+        """Write what is left and close the file; raises the first write error, if any."""
         if not self._file.closed:
-            self._file.close()
             self._chunks.put(None)
             self._thread.join()
+            self._file.close()
+        self._raise_error()
+
+    def discard(self) -> None:
+        """Close, ignoring write errors, and delete the file."""
+        try:
+            self.close()
+        except Exception:
+            pass
+        self.path.unlink(missing_ok=True)
 
     def hexdigest(self) -> str:
         return self._hash.hexdigest()
@@ -121,6 +159,7 @@ class TableShardWriter:
         self._pending_rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._sink: _HashingSink | None = None
+        self._stream: pa.NativeFile | None = None
         self._rows_in_part = 0
         compression = {c.name: ("none" if c.name in _BLOB_COLUMNS else "zstd") for c in self.schema}
         # Blob columns (image bytes) get no dictionary, statistics or page index: min/max of JPEG bytes
@@ -137,18 +176,20 @@ class TableShardWriter:
         final = self._part_path()
         final.parent.mkdir(parents=True, exist_ok=True)
         self._sink = _HashingSink(temp_path_for(final))
-        self._writer = pq.ParquetWriter(self._sink, self.schema, **self._writer_options)
+        self._stream = self._sink.open_stream()
+        self._writer = pq.ParquetWriter(self._stream, self.schema, **self._writer_options)
         self._rows_in_part = 0
 
     def _close_part(self) -> None:
         assert self._writer is not None and self._sink is not None
         self._writer.close()
+        self._stream.close()
         self._sink.close()
         final = self._part_path()
         info = ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
                          self._rows_in_part, self._sink.size, self._sink.hexdigest())
         self.parts.append(_Part(self._sink.path, final, info))
-        self._writer = self._sink = None
+        self._writer = self._stream = self._sink = None
 
     def write(self, batch: pa.Table) -> None:
         """Queue rows; full row groups are written as soon as they are complete."""
@@ -167,7 +208,7 @@ class TableShardWriter:
             self._open_part()
         self._writer.write_table(group, row_group_size=rows)
         self._rows_in_part += group.num_rows
-        if self._sink.size >= self.max_file_bytes:
+        if self._stream.tell() >= self.max_file_bytes:
             self._close_part()
 
     def close(self) -> list[_Part]:
@@ -183,8 +224,7 @@ class TableShardWriter:
     def abort(self) -> None:
         """Close and delete everything this writer produced (temporary names only: nothing was committed)."""
         if self._sink is not None:
-            self._sink.close()
-            self._sink.path.unlink(missing_ok=True)
+            self._sink.discard()
         for part in self.parts:
             part.temp.unlink(missing_ok=True)
 
