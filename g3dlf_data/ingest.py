@@ -1,9 +1,10 @@
 """The ingest driver: raw release files of one source -> a dataset directory (shards, manifest, catalog, report).
 
 Scenes are independent work units run in parallel worker processes (``spawn``, so it is safe
-with any library state), or as Ray tasks on a cluster (`g3dlf_data.ray_engine`). Each scene is written atomically with a completion marker; a rerun after
-a crash or Ctrl-C skips the scenes already complete (same settings) and redoes the rest, so the
-final dataset is identical to an uninterrupted run. Language annotations (ScanRefer, SceneVerse)
+with any library state) or as Ray tasks on a cluster (`g3dlf_data.ray_engine`). Each scene is
+written atomically with a completion marker; a rerun after a crash or Ctrl-C skips the scenes
+already complete (same settings) and redoes the rest, so the final dataset is identical to an
+uninterrupted run. Language annotations (ScanRefer, SceneVerse)
 are read once here, joined to each scene's instances, and every record that names an unknown scene,
 object or anchor is reported.
 """

@@ -31,6 +31,7 @@ WORKER_DEATH_RETRIES = 3
 # whole-file inputs (meshes, HM3D's glb, Structured3D's fused views).
 TASK_BASE_MEMORY = 512 << 20
 RAW_BYTES_PER_MEMORY_BYTE = 8
+START_HINT = "start one with `ray start --head` and pass the address it prints (or 'auto' on that machine) to --ray-address"
 
 
 def ray_module():
@@ -41,9 +42,6 @@ def ray_module():
         raise G3dlfError(f"--engine ray needs Ray, which is not installed ({err}); "
                          "install it with: pip install 'g3dlf-data[ray]'") from None
     return ray
-
-
-START_HINT = "start one with `ray start --head` and pass the address it prints (or 'auto' on that machine) to --ray-address"
 
 
 def check_reachable(address: str | None, timeout_s: float = 10.0) -> None:
