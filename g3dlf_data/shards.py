@@ -245,8 +245,21 @@ def _matrix_list(matrix: np.ndarray) -> list[float]:
     return np.asarray(matrix, dtype=np.float64).reshape(16).tolist()
 
 
+def _blob_array(values: list[bytes | None]) -> pa.Array:
+    """A binary array of image payloads in one copy (one join), not grown value by value as
+    `pa.array` does; ``None`` entries are nulls."""
+    sizes = np.fromiter((0 if v is None else len(v) for v in values), np.int64, len(values))
+    offsets = np.zeros(len(values) + 1, np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    validity = None
+    if any(v is None for v in values):
+        validity = pa.array([v is not None for v in values]).buffers()[1]
+    data = b"".join(v for v in values if v is not None)
+    return pa.Array.from_buffers(pa.binary(), len(values), [validity, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
 def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
-    """One Arrow table for a batch of frames (column by column; image bytes are not copied again)."""
+    """One Arrow table for a batch of frames (column by column; image bytes are copied once)."""
     ci = [f.color_intrinsics for f in frames]
     di = [f.depth_intrinsics for f in frames]
     poses = np.stack([np.asarray(f.camera_to_world, dtype=np.float64).reshape(16) for f in frames])
@@ -264,9 +277,9 @@ def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
         "depth_encoding": [f.depth_encoding for f in frames],
         "depth_scale": [f.depth_scale for f in frames],
         "depth_kind": [f.depth_kind for f in frames],
-        "color": [f.color for f in frames],
-        "depth": [f.depth for f in frames],
-        "instance": [f.instance for f in frames],
+        "color": _blob_array([f.color for f in frames]),
+        "depth": _blob_array([f.depth for f in frames]),
+        "instance": _blob_array([f.instance for f in frames]),
     }
     return pa.table(cols, schema=schemas.table_schema("frames"))
 
