@@ -96,13 +96,21 @@ import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.scannet
 from g3dlf_data.ingest import ingest
 pa.array([b""])
 root, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
+pool_start = 0.0
+if workers > 1:  # what ingest's spawn pool pays before its first scene, timed apart
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    pool_start = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(exec, ["import duckdb, pyarrow.parquet, pipelines.scannet"] * workers))
+    pool_start = time.perf_counter() - pool_start
 start, cpu = time.perf_counter(), time.process_time()
 report = ingest("scannet", root, out, workers=workers, progress=False)
 elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
 assert not report.scenes_failed, report.scenes_failed
 # VmHWM is this process's own peak (ru_maxrss would include the parent's size at fork time)
 peak_kb = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])
-print(json.dumps({"seconds": elapsed, "cpu_seconds": cpu, "peak_rss_mb": peak_kb / 1024}))
+print(json.dumps({"seconds": elapsed, "cpu_seconds": cpu, "peak_rss_mb": peak_kb / 1024, "pool_start_s": pool_start}))
 """
 
 
@@ -190,8 +198,10 @@ def main() -> None:
         print(f"\nours on 2 real-size scenes ({frames_two} frames), local workers:")
         for workers in (1, 2):
             r = ours(two.root, work / f"two-{workers}", workers)
+            warm = r["seconds"] - r["pool_start_s"]
             print(f"  --workers {workers}: {2 / r['seconds']:.3f} scenes/s, {frames_two / r['seconds']:.0f} frames/s wall, "
-                  f"{frames_two / r['cpu_seconds']:.0f} frames per CPU-s")
+                  f"{frames_two / r['cpu_seconds']:.0f} frames per CPU-s"
+                  + (f" (includes {r['pool_start_s']:.1f} s of pool start-up; {frames_two / warm:.0f} frames/s without)" if r["pool_start_s"] else ""))
         low = ours(small.root, work / "ours-small")
         print(f"\npeak RSS of ingest: {low['peak_rss_mb']:.0f} MB at {max(args.frames // 4, 50)} frames, "
               f"{rows['real-size']['peak_rss_mb']:.0f} MB at {args.frames} frames (real-size; must not grow with frames)")
