@@ -29,6 +29,17 @@ def _options(cache: Optional[str] = typer.Option(None, "--cache", metavar="DIR",
     use_cache_dir(cache)
 
 
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+ENGINE_HELP = "Where scenes run: local worker processes, or Ray tasks (pip install 'g3dlf-data[ray]')."
+RAY_ADDRESS_HELP = "Ray cluster to run on with --engine ray: 'auto' (a local `ray start` cluster) or HOST:PORT; default: a new local one of --workers CPUs."
+ROW_GROUP_HELP = ("Frames per Parquet row group, the unit every frame read fetches: 8 (default) reads 8 frames per random "
+                  "frame; 1 fetches only the frame itself (training from object storage), at some ingest CPU.")
+
+
 class OutputFormat(str, Enum):
     table = "table"
     json = "json"
@@ -86,7 +97,8 @@ def synth_hm3d(
 def _run_ingest(source: str, root: str, out: Optional[str], options, *, scanrefer: Optional[str] = None,
                 referit3d: Optional[List[str]] = None, sceneverse: Optional[str] = None,
                 scenes: Optional[List[str]] = None, split: Optional[str] = None,
-                workers: int = 1, dry_run: bool = False, progress: bool = True) -> None:
+                workers: int = 1, dry_run: bool = False, progress: bool = True, engine: Engine = Engine.local,
+                ray_address: Optional[str] = None, frames_per_row_group: int = 8) -> None:
     from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
 
     if dry_run:
@@ -101,7 +113,8 @@ def _run_ingest(source: str, root: str, out: Optional[str], options, *, scanrefe
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
     language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
-    report = ingest(source, root, out, options, language=language, scenes=scenes, split=split, workers=workers, progress=progress)
+    report = ingest(source, root, out, options, language=language, scenes=scenes, split=split, workers=workers,
+                    progress=progress, engine=engine.value, ray_address=ray_address, frames_per_row_group=frames_per_row_group)
     typer.echo(report.summary())
     typer.echo(f"report: {out.rstrip('/')}/reports/ingest-{source}.json")
     if report.scenes_failed:
@@ -123,25 +136,31 @@ def ingest_scannet(
     labels_tsv: Optional[str] = typer.Option(None, callback=existing_file, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP),
+    ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
+    frames_per_row_group: int = typer.Option(8, min=1, help=ROW_GROUP_HELP),
 ) -> None:
     """Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language)."""
     from pipelines.scannet import Options
 
     options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
     _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, referit3d=referit3d, sceneverse=sceneverse,
-                scenes=scene, split=split, workers=workers, dry_run=dry_run, progress=progress)
+                scenes=scene, split=split, workers=workers, dry_run=dry_run, progress=progress, engine=engine,
+                ray_address=ray_address, frames_per_row_group=frames_per_row_group)
 
 
 @ingest_app.command("structured3d")
 def ingest_structured3d(
-    root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding scene_XXXXX/ (or its Structured3D/ parent)."),
+    root: str = typer.Argument(..., callback=existing_folder, help="Folder holding scene_XXXXX/ (or its Structured3D/ parent; or s3://...)."),
     out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding Structured3D/)."),
+    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding Structured3D/; or s3://...)."),
     views: str = typer.Option("perspective,panorama", help="Which renderings to ingest."),
     voxel_size: float = typer.Option(0.05, help="Voxel size (m) of the fused point cloud."),
     errata: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."),
     workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None), scene: Optional[List[str]] = typer.Option(None),
     dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
+    frames_per_row_group: int = typer.Option(8, min=1, help=ROW_GROUP_HELP),
 ) -> None:
     """Ingest Structured3D scenes (+ SceneVerse language)."""
     from pipelines.structured3d import Options
@@ -149,19 +168,22 @@ def ingest_structured3d(
     chosen = tuple(v.strip() for v in views.split(",") if v.strip())
     options = Options(views=chosen, voxel_size=voxel_size, errata=str(errata) if errata else None)
     _run_ingest("structured3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress)
+                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address,
+                frames_per_row_group=frames_per_row_group)
 
 
 @ingest_app.command("hm3d")
 def ingest_hm3d(
-    root: Path = typer.Argument(..., exists=True, file_okay=False, help="Folder holding NNNNN-<id>/ scene folders (or the release folders)."),
+    root: str = typer.Argument(..., callback=existing_folder, help="Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...)."),
     out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    sceneverse: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse root (holding HM3D/)."),
+    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding HM3D/; or s3://...)."),
     crosswalk: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."),
     views_per_scene: int = typer.Option(4, min=1, help="12-view panoramas rendered per scene."),
     size: str = typer.Option("640x480", help="Rendered view resolution."),
     seed: int = typer.Option(0), workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None),
     scene: Optional[List[str]] = typer.Option(None), dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
+    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
+    frames_per_row_group: int = typer.Option(8, min=1, help=ROW_GROUP_HELP),
 ) -> None:
     """Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed)."""
     from pipelines.hm3d import Options
@@ -170,7 +192,8 @@ def ingest_hm3d(
     options = Options(views_per_scene=views_per_scene, width=width, height=height, seed=seed,
                       crosswalk_dir=str(crosswalk) if crosswalk else None)
     _run_ingest("hm3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress)
+                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address,
+                frames_per_row_group=frames_per_row_group)
 
 
 # ---- catalog / info / validate --------------------------------------------------------------------

@@ -53,32 +53,61 @@ class ShardFile:
 
 
 class _HashingSink:
-    """A write-only file object whose bytes also feed a sha256 on a background thread.
+    """A write-only file object whose bytes are hashed (sha256) and written on a background thread.
 
-    The digest overlaps with Arrow's encoding instead of costing a second read of the file.
+    Arrow reaches it through a native buffer (`open_stream`) that gathers its many small writes (page
+    headers, small columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are
+    few; hashing and the write calls release the GIL, so they overlap with Arrow encoding the next
+    row group. Every `SYNC_EVERY_BYTES` the thread also has the disk write what it has (fdatasync),
+    so the fsync at commit finds little left to do. The digest costs no second read of the file.
     """
 
+    CHUNK_BYTES = 4 << 20
+    SYNC_EVERY_BYTES = 64 << 20
+
     def __init__(self, final: StoragePath) -> None:
-        self.path = temp_path_for(final) if isinstance(final, Path) else final  # object storage: no rename
+        self._local = isinstance(final, Path)
+        self.path = temp_path_for(final) if self._local else final  # object storage: no rename
         self._file = open_output(final, local_temp=True)
         self._hash = hashlib.sha256()
-        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=64)
-        self._thread = threading.Thread(target=self._digest, daemon=True)
+        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, daemon=True)
         self._thread.start()
         self.size = 0
 
-    def _digest(self) -> None:
+    def _drain(self) -> None:
+        unsynced = 0
         while (chunk := self._chunks.get()) is not None:
-            self._hash.update(chunk)
+            if self._error is not None:
+                continue  # keep taking chunks so the writer never blocks; the error is raised on its side
+            try:
+                self._hash.update(chunk)
+                self._file.write(chunk)
+                unsynced += len(chunk)
+                if self._local and unsynced >= self.SYNC_EVERY_BYTES:  # an upload has no page cache to drain
+                    self._file.flush()
+                    os.fdatasync(self._file.fileno())
+                    unsynced = 0
+            except BaseException as err:  # e.g. the disk is full: reported by the next write() or close()
+                self._error = err
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def open_stream(self) -> pa.NativeFile:
+        """The buffered Arrow stream to hand to a writer; closing it closes this sink."""
+        return pa.BufferedOutputStream(pa.PythonFile(self, mode="w"), buffer_size=self.CHUNK_BYTES)
 
     def write(self, data) -> int:
-        chunk = bytes(data)  # a copy: Arrow may reuse its buffer once write() returns
-        self._chunks.put(chunk)
-        self.size += len(chunk)
-        return self._file.write(chunk)
+        self._raise_error()
+        self._chunks.put(bytes(data))  # Arrow passes bytes: no copy
+        self.size += len(data)
+        return len(data)
 
     def flush(self) -> None:
-        self._file.flush()
+        self._raise_error()
 
     def tell(self) -> int:
         return self.size
@@ -88,10 +117,20 @@ class _HashingSink:
         return self._file.closed
 
     def close(self) -> None:
+        """Write what is left and close the file; raises the first write error, if any."""
         if not self._file.closed:
-            self._file.close()
             self._chunks.put(None)
             self._thread.join()
+            self._file.close()
+        self._raise_error()
+
+    def discard(self) -> None:
+        """Close, ignoring write errors, and delete the file."""
+        try:
+            self.close()
+        except Exception:
+            pass
+        self.path.unlink(missing_ok=True)
 
     def hexdigest(self) -> str:
         return self._hash.hexdigest()
@@ -122,6 +161,7 @@ class TableShardWriter:
         self._pending_rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._sink: _HashingSink | None = None
+        self._stream: pa.NativeFile | None = None
         self._rows_in_part = 0
         compression = {c.name: ("none" if c.name in _BLOB_COLUMNS else "zstd") for c in self.schema}
         # Blob columns (image bytes) get no dictionary, statistics or page index: min/max of JPEG bytes
@@ -136,18 +176,20 @@ class TableShardWriter:
 
     def _open_part(self) -> None:
         self._sink = _HashingSink(self._part_path())
-        self._writer = pq.ParquetWriter(self._sink, self.schema, **self._writer_options)
+        self._stream = self._sink.open_stream()
+        self._writer = pq.ParquetWriter(self._stream, self.schema, **self._writer_options)
         self._rows_in_part = 0
 
     def _close_part(self) -> None:
         assert self._writer is not None and self._sink is not None
         self._writer.close()
+        self._stream.close()
         self._sink.close()
         final = self._part_path()
         info = ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
                          self._rows_in_part, self._sink.size, self._sink.hexdigest())
         self.parts.append(_Part(self._sink.path, final, info))
-        self._writer = self._sink = None
+        self._writer = self._stream = self._sink = None
 
     def write(self, batch: pa.Table) -> None:
         """Queue rows; full row groups are written as soon as they are complete."""
@@ -166,7 +208,7 @@ class TableShardWriter:
             self._open_part()
         self._writer.write_table(group, row_group_size=rows)
         self._rows_in_part += group.num_rows
-        if self._sink.size >= self.max_file_bytes:
+        if self._stream.tell() >= self.max_file_bytes:
             self._close_part()
 
     def close(self) -> list[_Part]:
@@ -182,8 +224,7 @@ class TableShardWriter:
     def abort(self) -> None:
         """Close and delete everything this writer produced (nothing was committed: no marker names it)."""
         if self._sink is not None:
-            self._sink.close()
-            self._sink.path.unlink(missing_ok=True)
+            self._sink.discard()
         for part in self.parts:
             part.temp.unlink(missing_ok=True)
 
@@ -204,8 +245,21 @@ def _matrix_list(matrix: np.ndarray) -> list[float]:
     return np.asarray(matrix, dtype=np.float64).reshape(16).tolist()
 
 
+def _blob_array(values: list[bytes | None]) -> pa.Array:
+    """A binary array of image payloads in one copy (one join), not grown value by value as
+    `pa.array` does; ``None`` entries are nulls."""
+    sizes = np.fromiter((0 if v is None else len(v) for v in values), np.int64, len(values))
+    offsets = np.zeros(len(values) + 1, np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    validity = None
+    if any(v is None for v in values):
+        validity = pa.array([v is not None for v in values]).buffers()[1]
+    data = b"".join(v for v in values if v is not None)
+    return pa.Array.from_buffers(pa.binary(), len(values), [validity, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
 def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
-    """One Arrow table for a batch of frames (column by column; image bytes are not copied again)."""
+    """One Arrow table for a batch of frames (column by column; image bytes are copied once)."""
     ci = [f.color_intrinsics for f in frames]
     di = [f.depth_intrinsics for f in frames]
     poses = np.stack([np.asarray(f.camera_to_world, dtype=np.float64).reshape(16) for f in frames])
@@ -223,9 +277,9 @@ def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
         "depth_encoding": [f.depth_encoding for f in frames],
         "depth_scale": [f.depth_scale for f in frames],
         "depth_kind": [f.depth_kind for f in frames],
-        "color": [f.color for f in frames],
-        "depth": [f.depth for f in frames],
-        "instance": [f.instance for f in frames],
+        "color": _blob_array([f.color for f in frames]),
+        "depth": _blob_array([f.depth for f in frames]),
+        "instance": _blob_array([f.instance for f in frames]),
     }
     return pa.table(cols, schema=schemas.table_schema("frames"))
 
