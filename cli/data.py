@@ -13,7 +13,7 @@ from typing import List, Optional, Tuple
 
 import typer
 
-from cli.options import CACHE_HELP, existing_file, existing_files, existing_folder, parse_size, run_app, use_cache_dir
+from cli.options import CACHE_HELP, existing_file, existing_files, existing_folder, parse_size, region_query, run_app, use_cache_dir
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
@@ -270,18 +270,8 @@ def query_region(
     chosen = [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
     if len(chosen) != 1:
         raise typer.BadParameter("give exactly one of --point, --box, --frame, --bev" + (f" (got {', '.join(chosen)})" if chosen else ""))
-    from g3dlf_data.query import RegionQueries
-
-    filters = dict(granularity=granularity or None, source=source or None, min_points=min_points)
-    with RegionQueries(dataset) as q:
-        if point is not None:
-            result = q.near_point(scene, point, radius, **filters)
-        elif box is not None:
-            result = q.in_box(scene, box[:3], box[3:], **filters)
-        elif frame is not None:
-            result = q.in_view(scene, frame, **filters)
-        else:
-            result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
+    result = region_query(dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw,
+                          granularity=granularity or None, source=source or None, min_points=min_points)
     from g3dlf_data.result_format import format_result
 
     typer.echo(format_result(result, fmt.value, max_texts))

@@ -67,3 +67,18 @@ def use_cache_dir(cache: str | None) -> None:
     from g3dlf_data.storage import set_cache_dir
 
     set_cache_dir(cache)
+
+
+def region_query(dataset: str, scene: str, *, point=None, radius: float = 1.0, box=None, frame: int | None = None,
+                 bev=None, size: float = 16.8, yaw: float = 0.0, **filters):
+    """Run the one region query the options name (``--point``/``--box``/``--frame``/``--bev``) on ``dataset``."""
+    from g3dlf_data.query import RegionQueries
+
+    with RegionQueries(dataset) as q:
+        if point is not None:
+            return q.near_point(scene, point, radius, **filters)
+        if box is not None:
+            return q.in_box(scene, box[:3], box[3:], **filters)
+        if frame is not None:
+            return q.in_view(scene, frame, **filters)
+        return q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)

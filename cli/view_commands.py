@@ -11,7 +11,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from cli.options import existing_folder
+from cli.options import existing_folder, region_query
 
 
 def view(
@@ -36,20 +36,11 @@ def view(
     chosen = [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
     if len(chosen) > 1:
         raise typer.BadParameter(f"give at most one of --point, --box, --frame, --bev (got {', '.join(chosen)})")
-    from g3dlf_data.query import RegionQueries
     from g3dlf_data.viewer import open_viewer, write_recording
 
     result = None
     if chosen:
-        with RegionQueries(dataset) as q:
-            if point is not None:
-                result = q.near_point(scene, point, radius)
-            elif box is not None:
-                result = q.in_box(scene, box[:3], box[3:])
-            elif frame is not None:
-                result = q.in_view(scene, frame)
-            else:
-                result = q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw)
+        result = region_query(dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw)
     summary = write_recording(dataset, scene, out, every=frames, depth_step=depth_step, region=result, episode_seed=episode_seed,
                               progress=progress)
     typer.echo(summary.text())
