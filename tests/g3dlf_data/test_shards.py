@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import schemas
-from g3dlf_data.shards import instance_geometry, marker_path, write_scene
+from g3dlf_data.shards import _HashingSink, instance_geometry, marker_path, write_scene
 from tests.conftest import make_scene
 
 
@@ -52,6 +52,17 @@ def test_frames_are_grouped_and_capped(tmp_path):
     for p in parts:
         meta = pq.ParquetFile(tmp_path / p["path"]).metadata
         assert all(meta.row_group(i).num_rows <= 4 for i in range(meta.num_row_groups))
+
+
+def test_periodic_data_sync_writes_the_same_bytes(tmp_path, monkeypatch):
+    """Parts larger than the sink's sync interval are synced as they are written (real parts are ~256 MB)."""
+    plain = write_scene(tmp_path / "plain", make_scene(), [])
+    monkeypatch.setattr(_HashingSink, "SYNC_EVERY_BYTES", 1)
+    monkeypatch.setattr(_HashingSink, "CHUNK_BYTES", 64)
+    synced = write_scene(tmp_path / "synced", make_scene(), [])
+    assert [f["sha256"] for f in synced["files"]] == [f["sha256"] for f in plain["files"]]
+    for f in synced["files"]:
+        assert hashlib.sha256((tmp_path / "synced" / f["path"]).read_bytes()).hexdigest() == f["sha256"]
 
 
 def test_failed_write_leaves_no_scene_behind(tmp_path):
