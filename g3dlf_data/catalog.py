@@ -25,7 +25,7 @@ import pyarrow as pa
 
 import schemas
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.manifest import MANIFEST, load_manifest, manifest_digest, write_manifest
+from g3dlf_data.manifest import MANIFEST, load_manifest_and_digest, write_manifest
 from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local_copy, parquet_dataset, parquet_file,
                                 read_parquet)
 
@@ -78,7 +78,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
     remote = isinstance(dataset_dir, S3Path)
     if refresh_manifest:
         write_manifest(dataset_dir)
-    manifest = load_manifest(dataset_dir)
+    manifest, digest = load_manifest_and_digest(dataset_dir)
     files = manifest["files"]
     target = dataset_dir / CATALOG
     with atomic_path(target) as tmp:
@@ -112,7 +112,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             con.execute("CREATE INDEX instances_scene ON instances (scene_id, instance_id)")
             con.execute("CREATE TABLE meta (key VARCHAR, value VARCHAR)")
             con.executemany("INSERT INTO meta VALUES (?, ?)", [
-                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", manifest_digest(dataset_dir)),
+                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", digest),
             ])
         finally:
             con.close()
@@ -122,8 +122,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
 def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConnection:
     """A read-only connection with the shard views resolvable; errors say how to fix a stale catalog."""
     dataset_dir = as_path(dataset_dir)
-    manifest = load_manifest(dataset_dir)
-    digest = manifest_digest(dataset_dir)
+    manifest, digest = load_manifest_and_digest(dataset_dir)
     path = dataset_dir / CATALOG
     try:
         local = local_copy(path, key=f"catalog:{digest}")  # the file itself when the dataset is local

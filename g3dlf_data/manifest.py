@@ -82,10 +82,16 @@ def manifest_digest(dataset_dir: str | os.PathLike | S3Path) -> str:
 
 def load_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
     """Read and check the manifest; a clear error when the folder is not a dataset or too new."""
+    return load_manifest_and_digest(dataset_dir)[0]
+
+
+def load_manifest_and_digest(dataset_dir: str | os.PathLike | S3Path) -> tuple[dict, str]:
+    """`load_manifest` and `manifest_digest` from one read of the file (one GET on object storage)."""
     dataset_dir = as_path(dataset_dir)
     path = dataset_dir / MANIFEST
+    raw = manifest_bytes(dataset_dir)
     try:
-        manifest = json.loads(manifest_bytes(dataset_dir))
+        manifest = json.loads(raw)
     except json.JSONDecodeError as err:
         raise DatasetError(f"{path}: not valid JSON ({err}); run `g3dlf-data catalog rebuild {dataset_dir}` to rewrite it") from err
     if manifest.get("format") != FORMAT_NAME:
@@ -95,4 +101,4 @@ def load_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
             f"{path}: schema version {manifest.get('schema_version')} but this g3dlf-data reads version "
             f"{schemas.SCHEMA_VERSION}; install the matching g3dlf-data or re-ingest"
         )
-    return manifest
+    return manifest, hashlib.sha256(raw).hexdigest()

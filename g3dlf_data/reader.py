@@ -118,17 +118,13 @@ class DatasetReader:
 
     def __init__(self, dataset_dir: str | os.PathLike | S3Path):
         self.dataset_dir = as_path(dataset_dir)
-        load_manifest(self.dataset_dir)  # fail early with a clear message
+        self.manifest = load_manifest(self.dataset_dir)  # read once; fails early with a clear message
         self._frame_part_cache: dict[str, list[_FramePart]] = {}
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_frame_part_cache"] = {}  # footers stay in the process that parsed them
         return state
-
-    @cached_property
-    def manifest(self) -> dict:
-        return load_manifest(self.dataset_dir)
 
     @cached_property
     def _files(self) -> dict[tuple[str, str], list[StoragePath]]:

@@ -437,8 +437,7 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
 
 def upload_file(local: Path, target: S3Path) -> None:
     with translate_errors(target), open(local, "rb") as src, s3_filesystem().open_output_stream(target.fs_path) as dst:
-        while chunk := src.read(_COPY_CHUNK):
-            dst.write(chunk)
+        shutil.copyfileobj(src, dst, _COPY_CHUNK)
 
 
 def atomic_write_bytes(location: str | os.PathLike | S3Path, data: bytes) -> None:
@@ -551,8 +550,7 @@ def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
     cached.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(cached) as tmp:
         with translate_errors(path), s3_filesystem().open_input_stream(path.fs_path) as src, open(tmp, "wb") as dst:
-            while chunk := src.read(_COPY_CHUNK):
-                dst.write(chunk)
+            shutil.copyfileobj(src, dst, _COPY_CHUNK)
     trim_cache()
     return cached
 
