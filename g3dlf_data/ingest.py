@@ -1,7 +1,9 @@
 """The ingest driver: raw release files of one source -> a dataset directory (shards, manifest, catalog, report).
 
 Scenes are independent work units run in parallel worker processes (``spawn``, so it is safe
-with any library state) or as Ray tasks on a cluster (`g3dlf_data.ray_engine`). Each scene is
+with any library state) or as Ray tasks on a cluster (`g3dlf_data.ray_engine`); one worker runs them in
+this process, finishing each scene (its parts' last uploads or fsyncs, then its marker) on a thread
+while it reads the next. Each scene is
 written atomically with a completion marker; a rerun after a crash or Ctrl-C skips the scenes
 already complete (same settings) and redoes the rest, so the final dataset is identical to an
 uninterrupted run. Language annotations (ScanRefer, Nr3D / Sr3D, SceneVerse) are read once here,
@@ -23,22 +25,24 @@ import importlib
 import json
 import multiprocessing
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 from g3dlf_data.catalog import build_catalog
 from g3dlf_data.errors import DatasetError, G3dlfError, MissingInput, SceneSkipped
 from g3dlf_data.manifest import read_markers, write_manifest
 from g3dlf_data.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.scene import Description, Scene
-from g3dlf_data.shards import FRAMES_PER_ROW_GROUP, write_scene
+from g3dlf_data import shards
+from g3dlf_data.shards import FRAMES_PER_ROW_GROUP, SceneWrite
 from g3dlf_data.storage import MissingObjectError, S3Path, StorageError, StoragePath, as_path, list_files, translate_errors
 
 SOURCES = ("scannet", "structured3d", "hm3d")
 ENGINES = ("local", "ray")
+T = TypeVar("T")
 
 
 def pipeline_module(source: str):
@@ -165,26 +169,51 @@ class SceneOutcome:
 
 def ingest_scene(task: SceneTask) -> SceneOutcome:
     """Read, join and write one scene (runs in a worker process)."""
+    return finish_scene(task, start_scene(task))
+
+
+def start_scene(task: SceneTask) -> SceneWrite | SceneOutcome:
+    """Read and join one scene and write its rows (`shards.start_scene`); a scene that failed or was skipped
+    comes back as its outcome."""
     report = SceneReport(task.scene_id)
-    pipeline = pipeline_module(task.source)
-    try:
+
+    def write_rows() -> SceneWrite:
+        pipeline = pipeline_module(task.source)
         scene = pipeline.read_scene(as_path(task.root), task.scene_id, task.options, report)
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
+        return shards.start_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint,
+                                  frames_per_row_group=task.frames_per_row_group)
+
+    return _scene_step(task, report.entries, write_rows)
+
+
+def finish_scene(task: SceneTask, started: SceneWrite | SceneOutcome) -> SceneOutcome:
+    """Close, commit and mark a scene `start_scene` wrote (`SceneWrite.finish`); its outcome."""
+    if isinstance(started, SceneOutcome):
+        return started
+    marker = _scene_step(task, started.report_entries, started.finish)
+    if isinstance(marker, SceneOutcome):
+        return marker
+    frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")
+    return SceneOutcome(task.scene_id, "written", started.report_entries, frames=frames)
+
+
+def _scene_step(task: SceneTask, entries: list[ReportEntry], step: Callable[[], T]) -> T | SceneOutcome:
+    """``step()``, with a scene's own errors as its outcome; errors of the store itself (unreachable, access
+    denied, no bucket) stop the run."""
+    try:
         with translate_errors(as_path(task.out)):  # pyarrow's S3 errors as one-line StorageErrors
-            marker = write_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint,
-                                 frames_per_row_group=task.frames_per_row_group)
+            return step()
     except SceneSkipped as err:
-        return SceneOutcome(task.scene_id, "skipped", report.entries, str(err))
+        return SceneOutcome(task.scene_id, "skipped", entries, str(err))
     except MissingObjectError as err:  # a raw file missing on the store: this scene's problem
-        return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
-    except StorageError:  # the store itself failed (unreachable, access denied, no bucket): stop the run
+        return SceneOutcome(task.scene_id, "failed", entries, str(err))
+    except StorageError:
         raise
     except G3dlfError as err:
-        return SceneOutcome(task.scene_id, "failed", report.entries, str(err))
-    frames = sum(f["rows"] for f in marker["files"] if f["table"] == "frames")
-    return SceneOutcome(task.scene_id, "written", report.entries, frames=frames)
+        return SceneOutcome(task.scene_id, "failed", entries, str(err))
 
 
 def check_sceneverse_points(sceneverse: StoragePath, scene: Scene, report: SceneReport) -> None:
@@ -360,8 +389,7 @@ def _run_tasks(tasks: list[SceneTask], workers: int, progress: bool, engine: str
 
 def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
     if workers <= 1:
-        for task in tasks:
-            yield ingest_scene(task)
+        yield from _run_sequential(tasks)
         return
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         pending = {pool.submit(ingest_scene, t) for t in tasks}
@@ -374,3 +402,22 @@ def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
             for fut in pending:
                 fut.cancel()
             raise
+
+
+def _run_sequential(tasks: list[SceneTask]) -> Iterator[SceneOutcome]:
+    """The scenes one after another in this process, each one's `finish_scene` (its parts' last uploads or
+    fsyncs, then its marker) on a thread while the next one is read and written: at most two scenes in flight."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish-scene") as finisher:
+        finishing: Future | None = None
+        for task in tasks:
+            started = start_scene(task)
+            try:
+                if finishing is not None:
+                    yield finishing.result()
+            except BaseException:  # the previous scene's store error, or the caller stopping: this scene goes too
+                if isinstance(started, SceneWrite):
+                    started.abort()
+                raise
+            finishing = finisher.submit(finish_scene, task, started)
+        if finishing is not None:
+            yield finishing.result()

@@ -78,6 +78,7 @@ class _HashingSink:
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._drain, daemon=True)
         self._thread.start()
+        self._closing = False
         self.size = 0
 
     def _drain(self) -> None:
@@ -118,26 +119,27 @@ class _HashingSink:
 
     @property
     def closed(self) -> bool:
-        return self._file.closed
+        return self._closing
 
     def close(self) -> None:
-        """Write what is left and close the file; raises the first write error, if any."""
-        if not self._file.closed:
+        """Write what is left and close the file, once (a second call, e.g. from an abort after a failed close,
+        only re-raises: closing a failed S3 upload stream again waits forever in Arrow); raises the first
+        write or close error, if any."""
+        if not self._closing:
+            self._closing = True
             self._chunks.put(None)
             self._thread.join()
-            self._file.close()
+            try:
+                self._file.close()
+            except BaseException as err:
+                self._error = self._error or err
         self._raise_error()
 
-    def discard(self) -> None:
-        """Close, ignoring write errors, and delete the file if the store lets us (a part left behind is in
-        no marker, and the next run's `clear_scene` removes it)."""
+    def close_quietly(self) -> None:
+        """Close, ignoring write and close errors (the part is being thrown away)."""
         try:
             self.close()
         except Exception:
-            pass
-        try:
-            self.path.unlink(missing_ok=True)
-        except (OSError, StorageError):
             pass
 
     def hexdigest(self) -> str:
@@ -165,6 +167,7 @@ class TableShardWriter:
         self.row_group_rows = row_group_rows
         self.max_file_bytes = max_file_bytes
         self.parts: list[_Part] = []
+        self._abandoned: list[StoragePath] = []  # the part open when the writer was aborted
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
         self._writer: pq.ParquetWriter | None = None
@@ -235,17 +238,25 @@ class TableShardWriter:
             self._close_part()
         return self.parts
 
-    def abort(self) -> None:
-        """Close and delete everything this writer produced (nothing was committed: no marker names it)."""
+    def close_streams(self) -> None:
+        """Close the open part's streams, ignoring errors; never raises. Every stream is closed explicitly:
+        one left to the garbage collector would close an S3 upload from a destructor at exit, which can
+        wait forever in Arrow when the store has gone away."""
         if self._sink is not None:
-            for stream in (self._writer, self._stream):  # closed now, quietly: not again, noisily, when collected
+            for stream in (self._writer, self._stream):
                 try:
                     stream.close()
                 except Exception:
                     pass
-            self._sink.discard()
-        for part in self.parts:
-            part.temp.unlink(missing_ok=True)
+            self._sink.close_quietly()
+            self._abandoned.append(self._sink.path)  # deleted with the finished parts
+            self._writer = self._stream = self._sink = None
+
+    def delete_parts(self) -> None:
+        """Delete every part this writer wrote (nothing was committed: no marker names them); raises the
+        first failed delete."""
+        for path in [part.temp for part in self.parts] + self._abandoned:
+            path.unlink(missing_ok=True)
 
 
 def commit_parts(parts: list[_Part]) -> None:
@@ -422,23 +433,70 @@ def clear_scene(dataset_dir: StoragePath, scene_id: str) -> None:
         list(pool.map(remove_tree, [dataset_dir / table / scene_id for table in schemas.TABLES]))
 
 
-def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
-                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
-    """Write all tables of ``scene`` and then its completion marker; returns the marker's content.
+class SceneWrite:
+    """A scene whose rows are all written, its parts still to close: their last bytes may still be on their way
+    to the disk or the store. `finish` closes them, commits them and writes the scene's marker, last; `abort`
+    removes everything of the scene. Holds the writers and the scene's report entries, not the scene."""
+
+    def __init__(self, dataset_dir: StoragePath, scene_id: str, source: str, writers: list[TableShardWriter],
+                 report_entries: list[ReportEntry], fingerprint: str) -> None:
+        self.dataset_dir, self.scene_id, self.source = dataset_dir, scene_id, source
+        self.writers, self.report_entries, self.fingerprint = writers, report_entries, fingerprint
+
+    def finish(self) -> dict:
+        """Close every part (concurrently: each waits for its own upload or write), commit them and write
+        the marker; returns the marker's content. On any error the scene is removed and the error re-raised."""
+        try:
+            with ThreadPoolExecutor(max_workers=len(self.writers)) as pool:
+                parts = [part for closed in pool.map(TableShardWriter.close, self.writers) for part in closed]
+            commit_parts(parts)
+            marker = {
+                "scene_id": self.scene_id,
+                "source": self.source,
+                "schema_version": schemas.SCHEMA_VERSION,
+                "fingerprint": self.fingerprint,
+                "files": [asdict(part.info) for part in parts],
+                "report": [asdict(e) for e in self.report_entries],
+            }
+            atomic_write_text(marker_path(self.dataset_dir, self.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n")
+        except BaseException:
+            self.abort()
+            raise
+        return marker
+
+    def abort(self) -> None:
+        """Close every stream, then remove the scene's parts until the disk or store refuses (the first failure
+        ends the clean-up: a store that has gone away refuses the rest too, after its retries); never
+        raises. The scene has no marker, so nothing of it is visible, and the next run clears what is left."""
+        with ThreadPoolExecutor(max_workers=max(1, len(self.writers))) as pool:  # each close may wait on its store
+            list(pool.map(TableShardWriter.close_streams, self.writers))
+        try:
+            for w in self.writers:
+                w.delete_parts()
+            clear_scene(self.dataset_dir, self.scene_id)
+        except (OSError, StorageError):
+            pass
+
+
+def start_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> SceneWrite:
+    """Write all rows of ``scene``'s tables; `SceneWrite.finish` on the result closes the parts and writes the
+    marker (`write_scene` does both). A sequential ingest finishes one scene while it reads the next.
 
     ``report_entries`` is read after the frames have streamed, so frame defects found while
     reading are included. ``fingerprint`` identifies the ingest settings (a rerun with other
     settings rewrites the scene instead of resuming it).
 
     Frames stream through in batches of `FRAMES_PER_TABLE` (or ``frames_per_row_group`` if larger),
-    written in row groups of ``frames_per_row_group`` (memory does not grow with the number of frames). On any error every part of the scene is removed and the error re-raised.
+    written in row groups of ``frames_per_row_group`` (memory does not grow with the number of frames).
+    On any error every part of the scene is removed and the error re-raised.
     """
     dataset_dir = as_path(dataset_dir)
     clear_scene(dataset_dir, scene.scene_id)
-    writers: list[TableShardWriter] = []
+    write = SceneWrite(dataset_dir, scene.scene_id, scene.source, [], report_entries, fingerprint)
     try:
         frames_writer = TableShardWriter(dataset_dir, "frames", scene.scene_id, frames_per_row_group, max_file_bytes)
-        writers.append(frames_writer)
+        write.writers.append(frames_writer)
         num_frames = num_valid = 0
         for batch in _batched(scene.frames(), max(frames_per_row_group, FRAMES_PER_TABLE)):
             frames_writer.write(frames_to_table(scene.scene_id, batch))
@@ -452,23 +510,17 @@ def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: li
         }
         for table, (data, group_rows) in tables.items():
             w = TableShardWriter(dataset_dir, table, scene.scene_id, group_rows, max_file_bytes)
-            writers.append(w)
+            write.writers.append(w)
             w.write(data)
-        parts = [part for w in writers for part in w.close()]
-        commit_parts(parts)
-        files = [asdict(part.info) for part in parts]
     except BaseException:
-        for w in writers:
-            w.abort()
-        clear_scene(dataset_dir, scene.scene_id)
+        write.abort()
         raise
-    marker = {
-        "scene_id": scene.scene_id,
-        "source": scene.source,
-        "schema_version": schemas.SCHEMA_VERSION,
-        "fingerprint": fingerprint,
-        "files": files,
-        "report": [asdict(e) for e in report_entries],
-    }
-    atomic_write_text(marker_path(dataset_dir, scene.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n")
-    return marker
+    return write
+
+
+def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
+    """Write all tables of ``scene`` and then its completion marker (`start_scene`, then `SceneWrite.finish`);
+    returns the marker's content."""
+    return start_scene(dataset_dir, scene, report_entries, fingerprint=fingerprint, frames_per_row_group=frames_per_row_group,
+                       max_file_bytes=max_file_bytes).finish()
