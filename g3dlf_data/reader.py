@@ -36,6 +36,7 @@ FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "cam
                   "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
                   "depth_width", "depth_height", "depth_fx", "depth_fy", "depth_cx", "depth_cy",
                   "color_encoding", "depth_encoding", "depth_scale", "depth_kind")
+_CACHED_FRAME_COLUMNS = ("scene_id", *FRAME_METADATA)  # what `DatasetReader` keeps of a remote frames part
 
 
 FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
@@ -263,16 +264,41 @@ class DatasetReader:
 
     def frames(self, scene_id: str) -> FrameTable:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
-        return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
+        self.check_scene(scene_id)
+        paths = self._files.get(("frames", scene_id), [])
+        if not paths or not isinstance(paths[0], S3Path):
+            return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
+        return FrameTable(pa.concat_tables(self._remote_frame_metadata(p).select(FRAME_METADATA) for p in paths))
+
+    def _remote_frame_metadata(self, path: S3Path) -> pa.Table:
+        """``scene_id`` and the `FRAME_METADATA` columns of a frames part on object storage, from the local cache
+        after the first read (keyed by the part's sha256: never stale). With one frame per row group a
+        part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
+        every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
+        cached = cached_path("frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet")
+        if cached.is_file():
+            touch_cached(cached)
+            return pq.read_table(cached)
+        table = read_parquet(path, columns=list(_CACHED_FRAME_COLUMNS))
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        store_cached(cached, sink.getvalue().to_pybytes())
+        return table
 
     def frame_columns(self, scene_ids: Sequence[str], columns: Sequence[str]) -> dict[str, pa.Table]:
         """Small frame metadata columns (never image bytes) of many scenes in one parallel scan, each
         scene's rows by frame_index: what a sampler over thousands of scenes needs at start-up, instead
-        of a footer-by-footer read per scene."""
+        of a footer-by-footer read per scene. On object storage `FRAME_METADATA` columns come through the
+        local cache, part by part in parallel."""
         for scene_id in scene_ids:
             self.check_scene(scene_id)
         names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
-        table = self._scan("frames", [p for s in scene_ids for p in self._files.get(("frames", s), [])], names)
+        paths = [p for s in scene_ids for p in self._files.get(("frames", s), [])]
+        if paths and isinstance(paths[0], S3Path) and set(names) <= set(_CACHED_FRAME_COLUMNS):
+            with ThreadPoolExecutor(max_workers=REMOTE_READ_THREADS) as pool:
+                table = pa.concat_tables(t.select(names) for t in pool.map(self._remote_frame_metadata, paths))
+        else:
+            table = self._scan("frames", paths, names)
         scene = table["scene_id"].to_numpy(zero_copy_only=False)
         order = np.lexsort((table["frame_index"].to_numpy(), scene))
         table, scene = table.take(order), scene[order]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from g3dlf_data.episodes import EpisodeSampler
+from g3dlf_data.episodes import USABILITY_COLUMNS, EpisodeSampler
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.ingest import LanguageInputs, ingest
 from g3dlf_data.manifest import MANIFEST, load_manifest
@@ -115,6 +115,25 @@ def test_bucket_catalog_and_footers_come_from_the_local_cache(local_dataset, s3_
     s3_server.client().delete_object(Bucket=bucket, Key="ds/catalog.duckdb")  # the cached copy serves from now on
     with RegionQueries(out) as q:
         assert q.in_box(release.scenes[0].scene_id, (-9, -9, -9), (9, 9, 9)).instances
+
+
+def test_bucket_frame_metadata_is_read_once_then_comes_from_the_local_cache(local_dataset, s3_bucket, s3_server, release):
+    out = f"{s3_bucket}/ds"
+    upload_tree(s3_server, local_dataset, out)
+    scene_ids = [s.scene_id for s in release.scenes]
+    local = DatasetReader(local_dataset)
+    expected_frames = local.frames(scene_ids[0]).table
+    expected_columns = local.frame_columns(scene_ids, USABILITY_COLUMNS)
+    def same(a, b) -> bool:  # values compared as printed: NaN (invalid poses) equals NaN
+        return a.schema == b.schema and repr(a.to_pydict()) == repr(b.to_pydict())
+
+    for reader in (DatasetReader(out), DatasetReader(out)):  # a second reader, like another process, finds it cached
+        start = len(s3_server.requests)
+        assert same(reader.frames(scene_ids[0]).table, expected_frames)
+        columns = reader.frame_columns(scene_ids, USABILITY_COLUMNS)
+        assert list(columns) == scene_ids and all(same(columns[s], expected_columns[s]) for s in scene_ids)
+    assert not s3_server.requests_since(start, "/frames/")
+    assert len(list((Path(os.environ["G3DLF_DATA_CACHE"]) / "frame-metadata").glob("*.parquet"))) == len(scene_ids)
 
 
 def ingest_command(release, out: str) -> list[str]:
