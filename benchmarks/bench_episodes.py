@@ -20,7 +20,9 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
   DCT domain: the reference trainer's own 320x240 frames, which CLIP resizes to 336 px;
   ``training_frames=False``); and the default: the same size from the dataset's training frames
   (`g3dlf-data training-frames`, built once after ingest, its CPU cost printed and set against what
-  it saves per frame use). "tax" = loader CPU / in-process CPU of the same config.
+  it saves per frame use). "tax" = loader CPU / in-process CPU of the same config. Each loader row runs
+  ``--repeats`` times (default 2) and the in-process build before and after them; the best of each counts
+  (interference on a shared machine only ever adds time), so one disturbed run cannot flip a verdict.
 - Decoders: CPU ms per frame of this case's JPEGs, full size and 1/4, each checked pixel for pixel
   against OpenCV's decode + BGR->RGB.
 - Memory: the peak RSS (VmHWM) of every worker process, for a 1-scene and an all-scene sampler.
@@ -30,7 +32,7 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
 
-    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--keep DIR]
+    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--repeats 2] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -348,11 +350,21 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     configs = (("full-resolution colour", full), ("colour >= 240 px from the source frames", from_source),
                ("default (training frames, colour >= 240 px)", default))
     for config_name, config in configs:
-        own_rate, own_cpu = in_process(dataset, config)
+        # Each row is measured --repeats times, the in-process build before and after the loader runs, and the
+        # best of each counts (highest episodes/s, lowest CPU s/episode): interference only ever adds time, so
+        # one disturbed run cannot decide a ratio (the baseline is measured before and after everything).
+        own_runs = [in_process(dataset, config)]
+        loader_runs: dict[int, list] = {workers: [] for workers in (0, 1, 2)}
+        for _ in range(args.repeats):
+            for workers in loader_runs:
+                loader_runs[workers].append(run_loader(dataset, config, workers))
+        own_runs.append(in_process(dataset, config))
+        own_rate, own_cpu = max(r for r, _ in own_runs), min(c for _, c in own_runs)
         rows.append((f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None))
-        for workers in (0, 1, 2):
-            rate, cpu, peak, labels = run_loader(dataset, config, workers)
-            agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(labels, baseline_labels))
+        for workers, runs in loader_runs.items():
+            rate, cpu, peak = max(r[0] for r in runs), min(r[1] for r in runs), max(r[2] for r in runs)
+            agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+                        for run in runs for a, b in zip(run[3], baseline_labels))
             rows.append((f"make_loader, {config_name}, {workers} worker(s)", rate, cpu, cpu / own_cpu, peak if workers else None, agree))
     second_rate, second_cpu, _ = baseline()
     # the better of a baseline run before and after ours: conservative ratios on a machine shared with other jobs
@@ -420,11 +432,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--cases", default="light,real", help="comma-separated: light (today's synthetic rooms), real (real-size scenes)")
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each loader row; the best counts (and of the in-process build: before and after them)")
     parser.add_argument("--keep", type=Path, default=None, help="build the datasets here and reuse them on later runs (default: a temporary folder)")
     args = parser.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     if args.scenes < 4:
         parser.error("--scenes must be at least 4")
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
     if not cases or any(c not in ("light", "real") for c in cases):
         parser.error(f"--cases takes light and/or real, got {args.cases!r}")
     with tempfile.TemporaryDirectory() as tmp:

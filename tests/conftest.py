@@ -81,4 +81,4 @@ def tiny_dataset(tmp_path: Path) -> Path:
     return out
 
 
-from tests.s3_fixtures import s3_bucket, s3_server  # noqa: E402,F401  (the S3-API server fixtures)
+from tests.s3_fixtures import s3_bucket, s3_server, seaweedfs  # noqa: E402,F401  (the S3-API server fixtures)
