@@ -251,8 +251,8 @@ def image_memory_seconds(shapes: list[tuple[tuple, type]], repeats: int = 3) -> 
     megabytes = sum(np.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in shapes) / 1e6
     costs = []
     for allocate in (fresh_torch_shared, pool.array, lambda shape, dtype: heap.setdefault((shape, dtype), np.empty(shape, dtype))):
-        for shape, dtype in shapes:  # warm: the pool's blocks and the heap arrays exist once before the clock
-            allocate(shape, dtype)
+        warm = [allocate(shape, dtype) for shape, dtype in shapes]  # all at once, as an episode holds them: the
+        del warm  # pool's blocks and the heap arrays exist before the clock
         start = time.process_time()
         for _ in range(repeats):
             arrays = [allocate(shape, dtype) for shape, dtype in shapes]
