@@ -111,7 +111,7 @@ def _attach_tensor(*fields) -> torch.Tensor:
 
 
 INLINE_TENSOR_BYTES = 1 << 20  # tensors smaller than this leave a worker by value, larger ones through shared memory
-BLOCK_TENSOR_MIN_BYTES = 64 << 10  # from this size a tensor leaves on a shared block, as a descriptor (copied onto one if need be)
+BLOCK_TENSOR_MIN_BYTES = 64 << 10  # from this size a tensor already on a shared block leaves as a descriptor, whatever its size
 
 
 def for_transfer(value: Any) -> Any:
@@ -130,14 +130,8 @@ def for_transfer(value: Any) -> Any:
     if isinstance(value, torch.Tensor):
         nbytes = value.numel() * value.element_size()
         if value.device.type == "cpu" and nbytes >= BLOCK_TENSOR_MIN_BYTES and shared_blocks.available():
-            pool = shared_blocks.worker_pool()
-            block = pool.describe(value.numpy())  # already on a shared block (the episode's images)?
-            if block is None:  # else copied onto one (the BEV arrays): cheaper than pickling it through the pipe
-                copy = pool.array(tuple(value.shape), value.numpy().dtype)
-                if copy is not None:
-                    copy[...] = value.numpy()
-                    block = pool.describe(copy)
-            if block is not None:  # sent as a descriptor
+            block = shared_blocks.worker_pool().describe(value.numpy())
+            if block is not None:  # already on a shared block (the episode's images): sent as a descriptor
                 return _BlockTensor(block)
         if value.device.type == "cpu" and nbytes < INLINE_TENSOR_BYTES:
             return _InlineTensor(value.contiguous())
