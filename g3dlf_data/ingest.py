@@ -210,7 +210,7 @@ def _scene_step(task: SceneTask, entries: list[ReportEntry], step: Callable[[], 
         return SceneOutcome(task.scene_id, "skipped", entries, str(err))
     except MissingObjectError as err:  # a raw file missing on the store: this scene's problem
         return SceneOutcome(task.scene_id, "failed", entries, str(err))
-    except StorageError:
+    except StorageError:  # the store itself failed: stop the run
         raise
     except G3dlfError as err:
         return SceneOutcome(task.scene_id, "failed", entries, str(err))

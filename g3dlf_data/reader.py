@@ -29,8 +29,8 @@ import schemas
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.manifest import load_manifest
 from g3dlf_data.scene import Intrinsics
-from g3dlf_data.storage import (S3Path, StoragePath, as_path, cached_path, open_input, parquet_dataset, read_parquet,
-                                store_cached, touch_cached, translate_errors)
+from g3dlf_data.storage import (S3Path, StoragePath, as_path, find_cached, open_input, parquet_dataset, read_parquet,
+                                store_cached, translate_errors)
 
 FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "camera_to_world", "camera_model",
                   "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
@@ -119,9 +119,8 @@ def _chunk_start(chunk: pq.ColumnChunkMetaData) -> int:
 
 def _cached_footer(source: pa.NativeFile, path: S3Path, sha256: str) -> pq.FileMetaData:
     """A remote part's footer from the local cache (parts are immutable: the sha256 names the content)."""
-    cached = cached_path("footers", sha256, ".parquet")
-    if cached.is_file():
-        touch_cached(cached)
+    cached, hit = find_cached("footers", sha256, ".parquet")
+    if hit:
         return pq.read_metadata(cached)
     with translate_errors(path):
         metadata = pq.ParquetFile(source).metadata
@@ -275,9 +274,8 @@ class DatasetReader:
         after the first read (keyed by the part's sha256: never stale). With one frame per row group a
         part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
         every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
-        cached = cached_path("frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet")
-        if cached.is_file():
-            touch_cached(cached)
+        cached, hit = find_cached("frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet")
+        if hit:
             return pq.read_table(cached)
         table = read_parquet(path, columns=list(_CACHED_FRAME_COLUMNS))
         sink = pa.BufferOutputStream()

@@ -560,6 +560,16 @@ def touch_cached(path: Path) -> None:
     os.utime(path)
 
 
+def find_cached(kind: str, key: str, suffix: str = "") -> tuple[Path, bool]:
+    """Entry ``key`` of ``kind``: where the cache keeps it (`cached_path`), and whether it is there (then it is
+    marked as just used); on a miss, fill the path with `store_cached`."""
+    path = cached_path(kind, key, suffix)
+    if path.is_file():
+        touch_cached(path)
+        return path, True
+    return path, False
+
+
 def store_cached(path: Path, data: bytes) -> Path:
     """Write a cache entry atomically, then keep the cache within its size limit (`added_to_cache`)."""
     with atomic_path(path) as tmp:
@@ -613,9 +623,8 @@ def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
     path = as_path(location)
     if isinstance(path, Path):
         return path
-    cached = cached_path("objects", key, path.suffix)
-    if cached.is_file():
-        touch_cached(cached)
+    cached, hit = find_cached("objects", key, path.suffix)
+    if hit:
         return cached
     cached.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(cached) as tmp:
