@@ -330,12 +330,14 @@ def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndar
 
 
 def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: float, *, cells: int = 168,
-               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4, instance_id: np.ndarray | None = None) -> BevWindow:
+               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4, instance_id: np.ndarray | None = None,
+               allocate: Allocator = np.empty) -> BevWindow:
     """The BEV window of all scene points ``xyz`` around ``center``, turned by ``yaw`` (see module docstring).
 
     With ``instance_id`` (N,) of ``xyz``, an annotated top point is its own nearest annotated point
     (distance 0), so only the unannotated tops are searched in the KD-tree: on real scans, where most
-    surfaces are annotated, that is most of the BEV's labelling cost."""
+    surfaces are annotated, that is most of the BEV's labelling cost. The three (B, B) arrays share one
+    allocation from ``allocate`` (in a loader worker: one shared block, which the main process maps once)."""
     c, s = np.cos(yaw), np.sin(yaw)
     dx, dy = xyz[:, 0] - center[0], xyz[:, 1] - center[1]
     row = np.floor(cells / 2 - (dx * c + dy * s) / cell_m)
@@ -344,7 +346,9 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
     inside = np.flatnonzero((row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (z <= center[2]) & (z >= center[2] - span_m))
     occupied, first = highest_per_cell((row[inside] * cells + col[inside]).astype(np.int64), z[inside])
     top = xyz[inside[first]]
-    surface = np.full((cells * cells, 3), np.nan, dtype=np.float32)
+    surface, instance, label = allocate_together(allocate, [((cells * cells, 3), np.float32), ((cells * cells,), np.int32),
+                                                            ((cells, cells), np.int32)])
+    surface.fill(np.nan)
     surface[occupied] = top
     labels = np.full(len(top), UNANNOTATED, dtype=np.int32)
     search = np.ones(len(top), dtype=bool)
@@ -353,10 +357,21 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
         search = own == UNANNOTATED
         labels[~search] = own[~search]
     labels[search] = points.nearest_instance(top[search], radius)
-    instance = np.full(cells * cells, UNANNOTATED, dtype=np.int32)
+    instance.fill(UNANNOTATED)
     instance[occupied] = labels
+    label.fill(NO_LABEL)
     return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
-                     instance.reshape(cells, cells), np.full((cells, cells), NO_LABEL, dtype=np.int32))
+                     instance.reshape(cells, cells), label)
+
+
+def allocate_together(allocate: Allocator, specs: Sequence[tuple[tuple, type]]) -> list[np.ndarray]:
+    """Uninitialised C-contiguous arrays of the (shape, dtype) ``specs``, carved from one ``allocate`` call
+    (each starts on a 64-byte boundary)."""
+    sizes = [-(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 64) * 64 for shape, dtype in specs]
+    buffer = allocate((sum(sizes),), np.uint8)
+    starts = np.cumsum([0, *sizes[:-1]]).tolist()
+    return [buffer[start:start + int(np.prod(shape)) * np.dtype(dtype).itemsize].view(dtype).reshape(shape)
+            for (shape, dtype), start in zip(specs, starts)]
 
 
 CROP_DEPTH_SAMPLES = 24  # the crop's depth is back-projected on this grid (the reference's patch grid)
@@ -438,9 +453,13 @@ def pooled_instance_cells(instance: np.ndarray, instance_ids: np.ndarray, pool: 
     return out
 
 
-def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, missing: int = NO_LABEL) -> np.ndarray:
-    """Vectorised dict lookup: ``table_values`` at ``keys`` in the sorted ``table_keys``, ``missing`` elsewhere."""
-    out = np.full(keys.shape, missing, dtype=np.int32)
+def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, missing: int = NO_LABEL,
+            out: np.ndarray | None = None) -> np.ndarray:
+    """Vectorised dict lookup: ``table_values`` at ``keys`` in the sorted ``table_keys``, ``missing`` elsewhere
+    (int32, written into ``out`` when given)."""
+    if out is None:
+        out = np.empty(keys.shape, dtype=np.int32)
+    out.fill(missing)
     if len(table_keys):
         pos = np.clip(np.searchsorted(table_keys, keys), 0, len(table_keys) - 1)
         hit = table_keys[pos] == keys
@@ -649,8 +668,9 @@ class EpisodeSampler:
                         radius=cfg.view_radius_m, depth_kind=target.depth_kind, depth_scale=target.depth_scale)
         rays.label = _lookup(rays.instance, state.label_ids, state.label_values)
         bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world), cells=cfg.bev_cells,
-                         cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m, instance_id=state.instance_id)
-        bev.label = _lookup(bev.instance, state.label_ids, state.label_values)
+                         cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m, instance_id=state.instance_id,
+                         allocate=allocate)
+        _lookup(bev.instance, state.label_ids, state.label_values, out=bev.label)
         bev.pool = cfg.bev_pool
         instances = self._language(plan, state, rays, bev)
         region = self._region(plan, source, state, target, rays, bev)

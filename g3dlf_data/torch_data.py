@@ -25,7 +25,9 @@ x0 y0 x1 y1 region_cell (2,) region_bev_cell (2,)`` int64, all -1 without a regi
 
 from __future__ import annotations
 
+import ctypes
 import math
+import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -40,6 +42,10 @@ from g3dlf_data.scene import Intrinsics
 
 def _k(intrinsics: Intrinsics) -> torch.Tensor:
     return torch.from_numpy(intrinsics.matrix())
+
+
+def _k_stack(intrinsics: Sequence[Intrinsics]) -> torch.Tensor:
+    return torch.from_numpy(np.stack([k.matrix() for k in intrinsics]))
 
 
 def _new_shared(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
@@ -127,6 +133,16 @@ def for_transfer(value: Any) -> Any:
     """
     if get_worker_info() is None:
         return value
+    return _transferable(value)
+
+
+_PLAIN_TYPES = frozenset({str, int, float, bool, bytes, type(None)})
+
+
+def _transferable(value: Any) -> Any:
+    """`for_transfer` in a worker; containers of plain values only (the episode's texts) are returned as they are."""
+    if type(value) in _PLAIN_TYPES:
+        return value
     if isinstance(value, torch.Tensor):
         nbytes = value.numel() * value.element_size()
         if value.device.type == "cpu" and nbytes >= BLOCK_TENSOR_MIN_BYTES and shared_blocks.available():
@@ -137,9 +153,13 @@ def for_transfer(value: Any) -> Any:
             return _InlineTensor(value.contiguous())
         return value.share_memory_()
     if isinstance(value, dict):
-        return {k: for_transfer(v) for k, v in value.items()}
+        if set(map(type, value.values())) <= _PLAIN_TYPES:
+            return value
+        return {k: _transferable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(for_transfer(v) for v in value)
+        if set(map(type, value)) <= _PLAIN_TYPES:
+            return value
+        return type(value)(_transferable(v) for v in value)
     return value
 
 
@@ -148,8 +168,32 @@ def load_episode(sampler: EpisodeSampler, index: int) -> dict[str, Any]:
     built in shared memory (`SharedImages`), so sending them copies nothing."""
     if get_worker_info() is None:
         return episode_to_dict(sampler.episode(int(index)))
+    _reuse_freed_memory()
     shared = SharedImages()
     return episode_to_dict(sampler.episode(int(index), shared), shared.tensor)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+WORKER_MMAP_THRESHOLD = 32 << 20  # glibc's own ceiling for its dynamic threshold (64-bit)
+_malloc_tuned = False
+
+
+def _reuse_freed_memory() -> None:
+    """Have this worker's malloc (glibc) serve blocks up to `WORKER_MMAP_THRESHOLD` from its heap and keep what is
+    freed for reuse, as it does by itself in a process that builds episodes on its heap.
+
+    glibc raises its threshold for using fresh mmaps (128 KB at start) when a large mmapped block is freed:
+    in-process, the first episode's freed image arrays do that. A worker's images live on shared blocks, so
+    nothing raises it, and each temporary above 128 KB is fresh pages: every 0.6 MB depth stream decompressed
+    at ScanNet size, ~5,000 page faults (~10 CPU ms) an episode. No-op where malloc is not glibc's."""
+    global _malloc_tuned
+    if _malloc_tuned:
+        return
+    _malloc_tuned = True
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None) if sys.platform.startswith("linux") else None
+    if mallopt is not None:
+        mallopt(_M_MMAP_THRESHOLD, WORKER_MMAP_THRESHOLD)
+        mallopt(_M_TRIM_THRESHOLD, 2 * WORKER_MMAP_THRESHOLD)
 
 
 def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tensor] = torch.from_numpy) -> dict[str, Any]:
@@ -160,9 +204,9 @@ def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tenso
         "index": episode.index, "seed": episode.seed, "scene_id": episode.scene_id, "source": episode.source,
         "split": episode.split, "flags": list(episode.flags), "counters": dict(episode.counters),
         "context_frame_index": torch.from_numpy(ctx.frame_index), "context_camera_to_world": torch.from_numpy(ctx.camera_to_world),
-        "context_color": tensor(ctx.color), "context_color_K": torch.stack([_k(k) for k in ctx.color_intrinsics]),
+        "context_color": tensor(ctx.color), "context_color_K": _k_stack(ctx.color_intrinsics),
         "context_depth_units": tensor(ctx.depth_units), "context_depth_scale": torch.from_numpy(ctx.depth_scale),
-        "context_depth_K": torch.stack([_k(k) for k in ctx.depth_intrinsics]),
+        "context_depth_K": _k_stack(ctx.depth_intrinsics),
         "target_frame_index": tgt.frame_index,
         "target_camera_to_world": torch.from_numpy(tgt.camera_to_world),
         "target_color": tensor(tgt.color), "target_color_K": _k(tgt.color_intrinsics),
@@ -212,17 +256,16 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack tensors that have one shape across the batch; everything else becomes a list per key.
     In a worker large stacks are built in shared memory directly (as torch's default_collate does)
     and the batch leaves through `for_transfer`."""
+    if len(batch) == 1:  # a batch of one: views, no copies
+        return for_transfer({key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in batch[0].items()})
     in_worker = get_worker_info() is not None
     out: dict[str, Any] = {}
     for key in batch[0]:
         values = [item[key] for item in batch]
         if all(isinstance(v, torch.Tensor) for v in values) and all(v.shape == values[0].shape for v in values):
-            if len(values) == 1:
-                out[key] = values[0].unsqueeze(0)  # a batch of one: a view, no copy
-            else:
-                shape = (len(values), *values[0].shape)
-                large = in_worker and math.prod(shape) * values[0].element_size() >= INLINE_TENSOR_BYTES
-                out[key] = torch.stack(values, out=_new_shared(shape, values[0].dtype) if large else None)
+            shape = (len(values), *values[0].shape)
+            large = in_worker and math.prod(shape) * values[0].element_size() >= INLINE_TENSOR_BYTES
+            out[key] = torch.stack(values, out=_new_shared(shape, values[0].dtype) if large else None)
         else:
             out[key] = values
     return for_transfer(out)

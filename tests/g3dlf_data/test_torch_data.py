@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import resource
+import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from g3dlf_data import shared_blocks
 from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler, SourceSettings
-from g3dlf_data.torch_data import EpisodeDataset, SceneGroupedOrder, collate, make_loader
+from g3dlf_data.torch_data import EpisodeDataset, SceneGroupedOrder, _reuse_freed_memory, collate, make_loader
 from tests.g3dlf_data.test_episodes import write_room_dataset
 
 CONFIG = EpisodeConfig(sources={"scannet": SourceSettings(2), "hm3d": SourceSettings(3)}, episodes_per_scene=2, color_min_side=None)
@@ -60,10 +65,50 @@ def test_spawn_workers_yield_the_same_episodes_as_the_main_process(rooms):
     assert len(serial) == len(parallel) == 6
     for a, b in zip(serial, parallel):
         assert a["scene_id"] == b["scene_id"] and a["target_frame_index"] == b["target_frame_index"]
-        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "target_color", "context_depth_units"):
+        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "bev_label", "target_color", "context_depth_units"):
             assert torch.equal(a[key], b[key]), key
-        assert np.allclose(a["ray_surface"].numpy(), b["ray_surface"].numpy(), equal_nan=True)
+        for key in ("ray_surface", "bev_surface"):
+            assert np.allclose(a[key].numpy(), b[key].numpy(), equal_nan=True), key
         assert a["view_texts"] == b["view_texts"]
+
+
+def _block_holding(tensor: torch.Tensor) -> tuple | None:
+    """The key of the worker block this process maps ``tensor``'s memory from, None if it is on none."""
+    for key, mapped in list(shared_blocks._maps.items()):
+        start = np.frombuffer(mapped, np.uint8, 1).ctypes.data
+        if start <= tensor.data_ptr() < start + len(mapped):
+            return key
+    return None
+
+
+@pytest.mark.skipif(not shared_blocks.available(), reason="shared blocks need Linux memfd")
+def test_a_workers_bev_arrays_arrive_together_on_one_shared_block(rooms):
+    loader = make_loader(rooms, CONFIG, num_workers=1)
+    for batch in loader:
+        blocks = {_block_holding(batch[key]) for key in ("bev_surface", "bev_instance", "bev_label")}
+        assert len(blocks) == 1 and None not in blocks  # no bytes through the pipe, one map for all three
+        assert _block_holding(batch["ray_instance"]) is None  # small: sent by value
+
+
+def _page_faults_of_growing_temporaries(tune: bool) -> int:
+    """Minor page faults of writing 20 temporaries of growing size (1-2 MB, each freed before the next), in this process."""
+    if tune:
+        _reuse_freed_memory()
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for k in range(20):
+        np.ones((1 << 20) + k * (52 << 10), np.uint8)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc")
+def test_a_worker_keeps_freed_memory_for_its_next_temporaries():
+    # glibc maps each temporary above its (dynamic) threshold afresh: every page faults again
+    faults = {}
+    for tune in (False, True):
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:  # a fresh process, as a worker is
+            faults[tune] = pool.submit(_page_faults_of_growing_temporaries, tune).result()
+    assert faults[False] > 20 * 256  # ~1.5 MB of fresh pages each
+    assert faults[True] < faults[False] / 4  # one heap, grown once, reused
 
 
 def test_shuffled_order_repeats_for_a_seed(rooms):
