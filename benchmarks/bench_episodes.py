@@ -14,15 +14,17 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
   the rays and the BEV with a cKDTree built from scratch (same labelling functions, fresh tree).
 - In-process: ``EpisodeSampler.episode`` for every episode, in this process, scene after scene (the
   order a loader worker builds them in).
-- Ours: `make_loader` with 0, 1 and 2 spawn workers (persistent), timed over a second epoch (the first
-  warms the workers up: imports, readers), for three configs: full-resolution colour
+- Ours: `make_loader` with 0, 1 and 2 spawn workers (persistent), each timed an epoch at a time after
+  `WARM_EPOCHS` (2) epochs that warm its workers up (imports, readers, and the memory a worker reuses
+  from then on: its shared blocks, its heap), for three configs: full-resolution colour
   (``color_min_side=None``: the baseline's work); colour >= 240 px from the source frames (decoded in the
   DCT domain: the reference trainer's own 320x240 frames, which CLIP resizes to 336 px;
   ``training_frames=False``); and the default: the same size from the dataset's training frames
   (`g3dlf-data training-frames`, built once after ingest, its CPU cost printed and set against what
   it saves per frame use). "tax" = loader CPU / in-process CPU of the same config. Each loader row runs
-  ``--repeats`` times (default 2) and the in-process build before and after them; the best of each counts
-  (interference on a shared machine only ever adds time), so one disturbed run cannot flip a verdict.
+  ``--repeats`` times (default 3), in turn with the in-process build (run once more at the end); the best of
+  each counts (interference on a shared machine only ever adds time), so a disturbed run cannot flip a verdict.
+  "faults/ep": minor page faults per episode, all processes (fresh memory each episode shows here first).
 - Decoders: CPU ms per frame of this case's JPEGs, full size and 1/4, each checked pixel for pixel
   against OpenCV's decode + BGR->RGB.
 - Memory: the peak RSS (VmHWM) of every worker process, for a 1-scene and an all-scene sampler.
@@ -32,13 +34,14 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
 
-    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--repeats 2] [--keep DIR]
+    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--repeats 3] [--keep DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -145,54 +148,97 @@ def rows_read_per_row_used(frames_in_scene: int, episodes: list[np.ndarray], gro
     return float(np.mean(ratios))
 
 
-def worker_stats() -> tuple[list[float], float]:
-    """(peak resident set (VmHWM) of each child process in MB, their total CPU seconds so far)."""
-    peaks, cpu = [], 0.0
+def child_pids() -> set[int]:
+    """The processes this one started (DataLoader workers) that are alive now."""
+    pids = set()
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
         try:
-            status, stat = (entry / "status").read_text(), (entry / "stat").read_text()
+            if entry.name.isdigit() and int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
+                pids.add(int(entry.name))
+        except OSError:
+            continue
+    return pids
+
+
+def worker_stats(pids: set[int]) -> tuple[list[float], float, int]:
+    """(peak resident set (VmHWM) of each of these processes in MB, their total CPU seconds and minor page faults so far)."""
+    peaks, cpu, faults = [], 0.0, 0
+    for pid in pids:
+        try:
+            status, stat = Path(f"/proc/{pid}/status").read_text(), Path(f"/proc/{pid}/stat").read_text()
         except OSError:
             continue
         fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
-        if int(fields.get("PPid", "0").strip()) == os.getpid() and "VmHWM" in fields:
-            peaks.append(int(fields["VmHWM"].split()[0]) / 1024)
-            utime, stime = stat.rsplit(")", 1)[1].split()[11:13]
-            cpu += (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
-    return peaks, cpu
+        peaks.append(int(fields["VmHWM"].split()[0]) / 1024)
+        after_name = stat.rsplit(")", 1)[1].split()
+        faults += int(after_name[7])
+        cpu += (int(after_name[11]) + int(after_name[12])) / os.sysconf("SC_CLK_TCK")
+    return peaks, cpu, faults
 
 
-def cpu_seconds() -> float:
-    """CPU seconds of this process and its children (DataLoader workers) so far."""
-    return time.process_time() + worker_stats()[1]
+def own_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def run_loader(dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None) -> tuple[float, float, float, list]:
-    """Over a second epoch of a loader with persistent workers (the first warms them up; run to the end:
-    torch can abort workers of a loader abandoned mid-epoch, see `g3dlf_data.torch_data.collate`):
-    episodes/s, CPU s/episode (workers + main), peak worker RSS in MB, and the (ray ids, BEV ids) per index."""
-    loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids, persistent_workers=workers > 0)
-    for _ in loader:
-        pass
-    start, start_cpu = time.perf_counter(), cpu_seconds()  # /proc is read twice only: a walk costs ~10 ms of the main process
-    labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()) for batch in loader}
-    wall, cpu = time.perf_counter() - start, cpu_seconds() - start_cpu
-    peaks, _ = worker_stats()
-    del loader  # ends the persistent workers
-    return len(labels) / wall, cpu / len(labels), max(peaks, default=0.0), [labels[i] for i in sorted(labels)]
+WARM_EPOCHS = 2  # over its first episodes a worker's block pool and heap grow to their steady size (fresh pages, page
+# faults that a long training run does not pay), so every loader runs this many epochs before one is timed
 
 
-def in_process(dataset: Path, config: EpisodeConfig) -> tuple[float, float]:
-    """Episodes/s and CPU s/episode of `EpisodeSampler.episode` in this process (one warm-up episode first), in the
-    order `SceneGroupedOrder` gives one worker, so the loader's tax is its own cost and not fewer scene loads."""
+class WarmLoader:
+    """A `make_loader` loader with persistent workers, run `WARM_EPOCHS` epochs (to the end: torch can abort the workers
+    of a loader abandoned mid-epoch, see `g3dlf_data.torch_data.collate`), then timed an epoch at a time. Its workers
+    sleep while other loaders run, so several can be kept and timed in turn."""
+
+    def __init__(self, dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None):
+        before = child_pids()
+        self.loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids, persistent_workers=workers > 0)
+        for _ in range(WARM_EPOCHS):
+            for _ in self.loader:
+                pass
+        self.pids = child_pids() - before
+
+    def usage(self, walk_first: bool) -> tuple[float, int]:
+        """(CPU seconds, minor page faults) of this process and this loader's workers so far. Reading /proc costs this
+        process CPU: at the start of a timed span read the workers first (``walk_first``), at its end this process
+        first, so the reads stay out of the span."""
+        if walk_first:
+            _, cpu, faults = worker_stats(self.pids)
+            return time.process_time() + cpu, own_faults() + faults
+        own_cpu, faults = time.process_time(), own_faults()
+        _, cpu, child_faults = worker_stats(self.pids)
+        return own_cpu + cpu, faults + child_faults
+
+    def timed_epoch(self) -> tuple[float, float, list, float]:
+        """Over one epoch: episodes/s, CPU s/episode (workers + main), the (ray ids, BEV ids) per index, and minor page
+        faults per episode (workers + main)."""
+        start_cpu, start_faults = self.usage(walk_first=True)
+        start = time.perf_counter()
+        labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()) for batch in self.loader}
+        wall = time.perf_counter() - start
+        end_cpu, end_faults = self.usage(walk_first=False)
+        n = len(labels)
+        return n / wall, (end_cpu - start_cpu) / n, [labels[i] for i in sorted(labels)], (end_faults - start_faults) / n
+
+    def peak_rss(self) -> float:
+        """The largest peak RSS (VmHWM) of this loader's workers, MB (0 without workers)."""
+        return max(worker_stats(self.pids)[0], default=0.0)
+
+    def close(self) -> None:
+        del self.loader  # ends the persistent workers
+
+
+def in_process(dataset: Path, config: EpisodeConfig) -> tuple[float, float, float]:
+    """Episodes/s, CPU s/episode and minor page faults per episode of `EpisodeSampler.episode` in this process (one
+    warm-up episode first), in the order `SceneGroupedOrder` gives one worker, so the loader's tax is its own cost
+    and not fewer scene loads."""
     sampler = EpisodeSampler(dataset, config)
     order = list(SceneGroupedOrder(len(sampler.scenes), sampler.config.episodes_per_scene, workers=1))
     sampler.episode(order[-1])
-    start, start_cpu = time.perf_counter(), time.process_time()
+    start, start_cpu, start_faults = time.perf_counter(), time.process_time(), own_faults()
     for index in order:
         sampler.episode(index)
-    return len(order) / (time.perf_counter() - start), (time.process_time() - start_cpu) / len(order)
+    n = len(order)
+    return n / (time.perf_counter() - start), (time.process_time() - start_cpu) / n, (own_faults() - start_faults) / n
 
 
 def scene_load_seconds(dataset: Path, config: EpisodeConfig) -> float:
@@ -247,18 +293,19 @@ def image_memory_seconds(shapes: list[tuple[tuple, type]], repeats: int = 3) -> 
         element = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype)
         return element.new(element._typed_storage()._new_shared(int(np.prod(shape)))).reshape(shape).numpy()
 
+    def fill_episode(allocate) -> None:  # all arrays at once, as an episode holds them; none is left alive after
+        arrays = [allocate(shape, dtype) for shape, dtype in shapes]
+        for array in arrays:
+            array.fill(1)
+
     pool, heap = BlockPool(), {}
     megabytes = sum(np.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in shapes) / 1e6
     costs = []
     for allocate in (fresh_torch_shared, pool.array, lambda shape, dtype: heap.setdefault((shape, dtype), np.empty(shape, dtype))):
-        warm = [allocate(shape, dtype) for shape, dtype in shapes]  # all at once, as an episode holds them: the
-        del warm  # pool's blocks and the heap arrays exist before the clock
+        fill_episode(allocate)  # the pool's blocks and the heap arrays exist, and have been written, before the clock
         start = time.process_time()
         for _ in range(repeats):
-            arrays = [allocate(shape, dtype) for shape, dtype in shapes]
-            for array in arrays:
-                array.fill(1)
-            del arrays
+            fill_episode(allocate)
         costs.append((time.process_time() - start) / repeats)
     pool.close()
     return megabytes, costs[0], costs[1], costs[2]
@@ -350,32 +397,38 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     configs = (("full-resolution colour", full), ("colour >= 240 px from the source frames", from_source),
                ("default (training frames, colour >= 240 px)", default))
     for config_name, config in configs:
-        # Each row is measured --repeats times, the in-process build before and after the loader runs, and the
-        # best of each counts (highest episodes/s, lowest CPU s/episode): interference only ever adds time, so
-        # one disturbed run cannot decide a ratio (the baseline is measured before and after everything).
-        own_runs = [in_process(dataset, config)]
-        loader_runs: dict[int, list] = {workers: [] for workers in (0, 1, 2)}
+        # Each row is measured --repeats times in turn with the others (the in-process build once more at the end),
+        # and the best of each counts (highest episodes/s, lowest CPU s/episode): interference only ever adds time,
+        # so a disturbed run cannot decide a ratio (the baseline is measured before and after everything).
+        loaders = {workers: WarmLoader(dataset, config, workers) for workers in (0, 1, 2)}
+        own_runs, loader_runs = [], {workers: [] for workers in loaders}
         for _ in range(args.repeats):
-            for workers in loader_runs:
-                loader_runs[workers].append(run_loader(dataset, config, workers))
+            own_runs.append(in_process(dataset, config))
+            for workers, runs in loader_runs.items():
+                runs.append(loaders[workers].timed_epoch())
         own_runs.append(in_process(dataset, config))
-        own_rate, own_cpu = max(r for r, _ in own_runs), min(c for _, c in own_runs)
-        rows.append((f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None))
+        peaks = {workers: loader.peak_rss() for workers, loader in loaders.items()}
+        for loader in loaders.values():
+            loader.close()
+        own_rate, own_cpu, own_fault_count = max(r[0] for r in own_runs), min(r[1] for r in own_runs), min(r[2] for r in own_runs)
+        rows.append((f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None, own_fault_count))
         for workers, runs in loader_runs.items():
-            rate, cpu, peak = max(r[0] for r in runs), min(r[1] for r in runs), max(r[2] for r in runs)
+            rate, cpu, faults = max(r[0] for r in runs), min(r[1] for r in runs), min(r[3] for r in runs)
             agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
-                        for run in runs for a, b in zip(run[3], baseline_labels))
-            rows.append((f"make_loader, {config_name}, {workers} worker(s)", rate, cpu, cpu / own_cpu, peak if workers else None, agree))
+                        for run in runs for a, b in zip(run[2], baseline_labels))
+            rows.append((f"make_loader, {config_name}, {workers} worker(s)", rate, cpu, cpu / own_cpu, peaks[workers] if workers else None,
+                         agree, faults))
     second_rate, second_cpu, _ = baseline()
     # the better of a baseline run before and after ours: conservative ratios on a machine shared with other jobs
     baseline_rate, baseline_cpu = max(first_rate, second_rate), min(first_cpu, second_cpu)
-    print(f"{'':<62} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'tax':>5} {'peak RSS/worker':>15}")
+    print(f"{'':<62} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'tax':>5} {'faults/ep':>9} "
+          f"{'peak RSS/worker':>15}")
     print(f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}")
-    for label, rate, cpu, tax, peak, agree in rows:
+    for label, rate, cpu, tax, peak, agree, faults in rows:
         print(f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
-              f"{'' if tax is None else f'x{tax:.2f}':>5} {'' if peak is None else f'{peak:12.0f} MB':>15}"
+              f"{'' if tax is None else f'x{tax:.2f}':>5} {faults:9.0f} {'' if peak is None else f'{peak:12.0f} MB':>15}"
               + ("" if agree is None else f"  labels = baseline: {agree}"))
-    by_label = {label: (rate, cpu, tax, peak, agree) for label, rate, cpu, tax, peak, agree in rows}
+    by_label = {label: (rate, cpu, tax, peak, agree) for label, rate, cpu, tax, peak, agree, _ in rows}
     two_default = by_label["make_loader, default (training frames, colour >= 240 px), 2 worker(s)"]
     two_source = by_label["make_loader, colour >= 240 px from the source frames, 2 worker(s)"]
     two_full = by_label["make_loader, full-resolution colour, 2 worker(s)"]
@@ -409,8 +462,13 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     print(f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a default episode; "
           f"make_loader's SceneGroupedOrder loads each scene once per worker instead of once per episode")
     memory_episodes = 2 * args.scenes
-    *_, one_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=memory_episodes), 1, scene_ids=[plans[0].scene_id])
-    *_, all_scene_peak, _ = run_loader(dataset, replace(default, episodes_per_scene=2), 1)
+    memory_peaks = []
+    for memory_config, scene_ids in ((replace(default, episodes_per_scene=memory_episodes), [plans[0].scene_id]),
+                                     (replace(default, episodes_per_scene=2), None)):
+        loader = WarmLoader(dataset, memory_config, 1, scene_ids=scene_ids)
+        memory_peaks.append(loader.peak_rss())
+        loader.close()
+    one_scene_peak, all_scene_peak = memory_peaks
     peak = max([one_scene_peak, all_scene_peak] + [v[3] for v in loader_rows])
     print(f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run above {peak:.0f} MB "
           f"(scene cache of 2: independent of dataset size; target < 1024 MB)")
@@ -432,7 +490,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--cases", default="light,real", help="comma-separated: light (today's synthetic rooms), real (real-size scenes)")
-    parser.add_argument("--repeats", type=int, default=2, help="runs of each loader row; the best counts (and of the in-process build: before and after them)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each loader row, in turn with an in-process build (one more at the end); the best of each counts")
     parser.add_argument("--keep", type=Path, default=None, help="build the datasets here and reuse them on later runs (default: a temporary folder)")
     args = parser.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
