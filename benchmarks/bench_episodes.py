@@ -213,7 +213,9 @@ class WarmLoader:
         faults per episode (workers + main)."""
         start_cpu, start_faults = self.usage(walk_first=True)
         start = time.perf_counter()
-        labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy(), batch["bev_instance"][0].numpy()) for batch in self.loader}
+        # copies: a view would keep its batch's shared block from being reused, as a trainer that drops its batches does not
+        labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy().copy(), batch["bev_instance"][0].numpy().copy())
+                  for batch in self.loader}
         wall = time.perf_counter() - start
         end_cpu, end_faults = self.usage(walk_first=False)
         n = len(labels)
