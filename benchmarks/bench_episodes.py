@@ -22,8 +22,9 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
   ``training_frames=False``); and the default: the same size from the dataset's training frames
   (`g3dlf-data training-frames`, built once after ingest, its CPU cost printed and set against what
   it saves per frame use). "tax" = loader CPU / in-process CPU of the same config. Each loader row runs
-  ``--repeats`` times (default 3), in turn with the in-process build (run once more at the end); the best of
-  each counts (interference on a shared machine only ever adds time), so a disturbed run cannot flip a verdict.
+  ``--repeats`` times (default 3; twice that for the two reduced-colour configs, whose epochs are short), in
+  turn with the in-process build (run once more at the end); the best of each counts (interference on a
+  shared machine only ever adds time), so a disturbed run cannot flip a verdict.
   "faults/ep": minor page faults per episode, all processes (fresh memory each episode shows here first).
 - Decoders: CPU ms per frame of this case's JPEGs, full size and 1/4, each checked pixel for pixel
   against OpenCV's decode + BGR->RGB.
@@ -404,7 +405,9 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
         # so a disturbed run cannot decide a ratio (the baseline is measured before and after everything).
         loaders = {workers: WarmLoader(dataset, config, workers) for workers in (0, 1, 2)}
         own_runs, loader_runs = [], {workers: [] for workers in loaders}
-        for _ in range(args.repeats):
+        # the reduced-colour configs' epochs cost a quarter of a full-resolution one or less, and a fixed cost weighs
+        # most in them: twice the runs, for about half the time
+        for _ in range(args.repeats if config.color_min_side is None else 2 * args.repeats):
             own_runs.append(in_process(dataset, config))
             for workers, runs in loader_runs.items():
                 runs.append(loaders[workers].timed_epoch())
@@ -492,7 +495,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--cases", default="light,real", help="comma-separated: light (today's synthetic rooms), real (real-size scenes)")
-    parser.add_argument("--repeats", type=int, default=3, help="runs of each loader row, in turn with an in-process build (one more at the end); the best of each counts")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each full-resolution loader row (twice that for the other configs), in turn with an in-process build (one more at the end); the best of each counts")
     parser.add_argument("--keep", type=Path, default=None, help="build the datasets here and reuse them on later runs (default: a temporary folder)")
     args = parser.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]

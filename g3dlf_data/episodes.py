@@ -69,6 +69,7 @@ Reading never writes to the dataset.
 from __future__ import annotations
 
 import difflib
+import math
 from collections import OrderedDict
 from functools import partial
 from dataclasses import dataclass, field
@@ -366,12 +367,11 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
 
 def allocate_together(allocate: Allocator, specs: Sequence[tuple[tuple, type]]) -> list[np.ndarray]:
     """Uninitialised C-contiguous arrays of the (shape, dtype) ``specs``, carved from one ``allocate`` call
-    (each starts on a 64-byte boundary)."""
-    sizes = [-(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 64) * 64 for shape, dtype in specs]
-    buffer = allocate((sum(sizes),), np.uint8)
-    starts = np.cumsum([0, *sizes[:-1]]).tolist()
-    return [buffer[start:start + int(np.prod(shape)) * np.dtype(dtype).itemsize].view(dtype).reshape(shape)
-            for (shape, dtype), start in zip(specs, starts)]
+    (at offsets from its start that are multiples of 64 bytes)."""
+    nbytes = [math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in specs]
+    starts = np.cumsum([0, *(-(-n // 64) * 64 for n in nbytes)]).tolist()
+    buffer = allocate((starts[-1],), np.uint8)
+    return [buffer[start:start + n].view(dtype).reshape(shape) for (shape, dtype), start, n in zip(specs, starts, nbytes)]
 
 
 CROP_DEPTH_SAMPLES = 24  # the crop's depth is back-projected on this grid (the reference's patch grid)

@@ -24,6 +24,7 @@ it closes. Linux only; elsewhere `available` is False and callers keep torch's s
 from __future__ import annotations
 
 import itertools
+import math
 import mmap
 import os
 import struct
@@ -82,7 +83,7 @@ class BlockPool:
         """An uninitialised array on a free block (a new one when none fits), or None when a new block would
         pass `POOL_BYTES` (the caller then uses memory of its own: the pool bounds a worker's resident size)."""
         dtype = np.dtype(dtype)
-        nbytes = max(1, int(np.prod(shape)) * dtype.itemsize)
+        nbytes = max(1, math.prod(shape) * dtype.itemsize)
         fitting = [b for b in self.blocks if b.capacity >= nbytes and b.free()]
         block = min(fitting, key=lambda b: b.capacity) if fitting else self._new_block(nbytes)
         if block is None:
@@ -195,4 +196,4 @@ def attach(pid: int, fd: int, serial: int, generation: int, size: int, offset: i
         mapped.generation = generation
         _maps[key] = mapped
     dtype = np.dtype(dtype)
-    return np.frombuffer(mapped, dtype, int(np.prod(shape)), offset).reshape(shape)
+    return np.frombuffer(mapped, dtype, math.prod(shape), offset).reshape(shape)

@@ -6,8 +6,8 @@ stacks same-shaped tensors into a batch (a batch of one without copying) and kee
 as lists. `make_loader` builds a DataLoader whose workers start with ``spawn`` (safe with
 DuckDB/Arrow/OpenMP state in the parent); each worker opens its own reader lazily on its first
 episode, so nothing open crosses processes, and memory per worker is bounded by its scene cache.
-What leaves a worker goes through `for_transfer`: images in shared memory from the start, small
-tensors by value (see `_InlineTensor`); the trainer's loader uses the same two functions.
+What leaves a worker goes through `for_transfer`: images and BEV arrays in shared memory from the start,
+small tensors by value (see `_InlineTensor`); the trainer's loader uses the same two functions.
 
 Keys (K context views, R x C rays, B x B BEV cells, M instances):
 ``index seed scene_id source split flags counters`` (Python);
