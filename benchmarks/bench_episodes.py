@@ -400,13 +400,13 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     configs = (("full-resolution colour", full), ("colour >= 240 px from the source frames", from_source),
                ("default (training frames, colour >= 240 px)", default))
     for config_name, config in configs:
-        # Each row is measured --repeats times in turn with the others (the in-process build once more at the end),
-        # and the best of each counts (highest episodes/s, lowest CPU s/episode): interference only ever adds time,
-        # so a disturbed run cannot decide a ratio (the baseline is measured before and after everything).
+        # Each row is measured in turn with the others, --repeats times at full resolution and twice that in the
+        # reduced-colour configs (their epochs cost a quarter or less, and a fixed cost weighs most in them); the
+        # in-process build runs once more at the end. The best of each counts (highest episodes/s, lowest CPU
+        # s/episode): interference only ever adds time, so a disturbed run cannot decide a ratio (the baseline is
+        # measured before and after everything).
         loaders = {workers: WarmLoader(dataset, config, workers) for workers in (0, 1, 2)}
         own_runs, loader_runs = [], {workers: [] for workers in loaders}
-        # the reduced-colour configs' epochs cost a quarter of a full-resolution one or less, and a fixed cost weighs
-        # most in them: twice the runs, for about half the time
         for _ in range(args.repeats if config.color_min_side is None else 2 * args.repeats):
             own_runs.append(in_process(dataset, config))
             for workers, runs in loader_runs.items():

@@ -555,17 +555,13 @@ def cached_path(kind: str, key: str, suffix: str = "") -> Path:
     return cache_dir() / kind / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}{suffix}"
 
 
-def touch_cached(path: Path) -> None:
-    """Mark a cache entry as just used (eviction drops the least recently used first)."""
-    os.utime(path)
-
-
 def find_cached(kind: str, key: str, suffix: str = "") -> tuple[Path, bool]:
     """Entry ``key`` of ``kind``: where the cache keeps it (`cached_path`), and whether it is there (then it is
-    marked as just used); on a miss, fill the path with `store_cached`."""
+    marked as just used: eviction drops the least recently used first); on a miss, fill the path with
+    `store_cached`."""
     path = cached_path(kind, key, suffix)
     if path.is_file():
-        touch_cached(path)
+        os.utime(path)
         return path, True
     return path, False
 

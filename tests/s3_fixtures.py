@@ -27,6 +27,20 @@ import pytest
 _buckets = itertools.count()
 
 
+def aws_env(endpoint: str, access_key: str, secret_key: str) -> dict[str, str]:
+    """The standard AWS variables that point a client (ours included) at ``endpoint`` with these keys."""
+    return {"AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": access_key, "AWS_SECRET_ACCESS_KEY": secret_key,
+            "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+def boto3_client(endpoint: str, access_key: str, secret_key: str, config=None):
+    """A boto3 S3 client of the tests' own (to set up and inspect buckets), not of the code under test."""
+    import boto3
+
+    return boto3.client("s3", endpoint_url=endpoint, aws_access_key_id=access_key, aws_secret_access_key=secret_key,
+                        region_name="us-east-1", config=config)
+
+
 @dataclass(frozen=True)
 class Request:
     """One request as the server received it."""
@@ -48,14 +62,10 @@ class S3Server:
         return f"http://{self.host}:{self.port}"
 
     def env(self) -> dict[str, str]:
-        return {"AWS_ENDPOINT_URL": self.endpoint, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-                "AWS_DEFAULT_REGION": "us-east-1"}
+        return aws_env(self.endpoint, "testing", "testing")
 
     def client(self):
-        import boto3
-
-        return boto3.client("s3", endpoint_url=self.endpoint, aws_access_key_id="testing", aws_secret_access_key="testing",
-                            region_name="us-east-1")
+        return boto3_client(self.endpoint, "testing", "testing")
 
     def requests_since(self, start: int, path_part: str = "") -> list[Request]:
         """Requests after the first ``start`` ones, those whose path contains ``path_part``."""
@@ -176,8 +186,7 @@ class SeaweedFS:
         return f"http://127.0.0.1:{self.metrics_port}/metrics"
 
     def env(self) -> dict[str, str]:
-        return {"AWS_ENDPOINT_URL": self.endpoint, "AWS_ACCESS_KEY_ID": self.access_key,
-                "AWS_SECRET_ACCESS_KEY": self.secret_key, "AWS_DEFAULT_REGION": "us-east-1"}
+        return aws_env(self.endpoint, self.access_key, self.secret_key)
 
     def start(self, timeout_s: float = 60) -> "SeaweedFS":
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -204,12 +213,10 @@ class SeaweedFS:
                 time.sleep(0.1)
 
     def client(self):
-        import boto3
         from botocore.config import Config
 
-        return boto3.client("s3", endpoint_url=self.endpoint, aws_access_key_id=self.access_key,
-                            aws_secret_access_key=self.secret_key, region_name="us-east-1",
-                            config=Config(retries={"max_attempts": 1}, connect_timeout=2, read_timeout=10))
+        return boto3_client(self.endpoint, self.access_key, self.secret_key,
+                            Config(retries={"max_attempts": 1}, connect_timeout=2, read_timeout=10))
 
     def stop(self) -> None:
         if self.process is not None:

@@ -12,7 +12,7 @@ import pytest
 
 from g3dlf_data import storage
 from g3dlf_data.storage import MissingObjectError, S3Path, StorageError, as_path
-from tests.s3_fixtures import object_bytes
+from tests.s3_fixtures import free_port, object_bytes
 
 
 def test_s3_paths_behave_like_pure_paths():
@@ -102,11 +102,7 @@ def test_missing_bucket_and_key_are_one_line_errors(s3_bucket):
 
 
 def test_unreachable_endpoint_fails_fast_with_one_line(monkeypatch):
-    import socket
-
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # a port nobody listens on
     monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{port}")
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 from pathlib import Path
 
 import pytest
@@ -15,15 +14,10 @@ from safetensors.torch import load_file, save_file
 from model.config import tiny
 from model.network import G3DLF
 from tests.model.test_train import metrics, run, write_dataset
+from tests.s3_fixtures import free_port
 
 WORLD = 2
 STEPS = 2
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def train_rank(rank: int, dataset: Path, out: Path, port: int, weights_dir: Path) -> None:
