@@ -54,19 +54,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler, bev_window, camera_yaw, ray_grid  # noqa: E402
-from g3dlf_data.query import ScenePoints  # noqa: E402
-from g3dlf_data.reader import DatasetReader  # noqa: E402
-from g3dlf_data.scene import Intrinsics  # noqa: E402
-from g3dlf_data.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
-from g3dlf_data.torch_data import SceneGroupedOrder, make_loader  # noqa: E402
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler, bev_window, camera_yaw, ray_grid  # noqa: E402
+from g3dlf_data.regions.queries import ScenePoints  # noqa: E402
+from g3dlf_data.dataset.reader import DatasetReader  # noqa: E402
+from g3dlf_data.scan.scene import Intrinsics  # noqa: E402
+from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
+from g3dlf_data.training.loader import SceneGroupedOrder, make_loader  # noqa: E402
 
 
 def build_dataset(root: Path, scenes: int, frames: int, real_size: bool) -> tuple[Path, float]:
     """Synthesise, ingest and export one case under ``root`` (kept when it is already complete there), then
     build its training frames; returns the dataset and the CPU seconds per frame of that build.
     Imports the generator here: spawn workers re-import this module, and should not pay for open3d."""
-    from g3dlf_data.training_frames import DIRECTORY, build_training_frames
+    from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 
     dataset, done = root / "dataset", root / "built.txt"
     wanted = f"{scenes} {frames} {real_size} {FRAMES_PER_ROW_GROUP}"
@@ -81,9 +81,9 @@ def build_dataset(root: Path, scenes: int, frames: int, real_size: bool) -> tupl
 
 def build_source(dataset: Path, root: Path, scenes: int, frames: int, real_size: bool) -> None:
     """Synthesise and ingest the case, with its vocabulary and the baseline's per-frame files."""
-    from g3dlf_data.ingest import LanguageInputs, ingest
+    from pipelines.ingest_driver import LanguageInputs, ingest
     from g3dlf_data.synth.scannet import write_scannet_release
-    from g3dlf_data.vocab import build_vocab, save_vocab
+    from g3dlf_data.training.vocab import build_vocab, save_vocab
 
     release = write_scannet_release(root / "raw", scenes=scenes, frames=frames, color_size=(1296, 968), depth_size=(640, 480),
                                     distinct_views=6, val_scenes=0, real_size=real_size)
@@ -97,7 +97,7 @@ def export_frame_files(dataset: Path, out: Path) -> None:
     """The reference trainer's layout per scene: color/<i>.jpg, depth/<i>.png (mm), pose/<i>.txt, intrinsic_depth.txt, points.npy."""
     import cv2
 
-    from g3dlf_data.imaging import decode_depth
+    from g3dlf_data.scan.imaging import decode_depth
 
     reader = DatasetReader(dataset)
     for scene_id in reader.scene_ids():
@@ -187,7 +187,7 @@ WARM_EPOCHS = 2  # over its first episodes a worker's block pool and heap grow t
 
 class WarmLoader:
     """A `make_loader` loader with persistent workers, run `WARM_EPOCHS` epochs (to the end: torch can abort the workers
-    of a loader abandoned mid-epoch, see `g3dlf_data.torch_data.collate`), then timed an epoch at a time. Its workers
+    of a loader abandoned mid-epoch, see `g3dlf_data.training.loader.collate`), then timed an epoch at a time. Its workers
     sleep while other loaders run, so several can be kept and timed in turn."""
 
     def __init__(self, dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None):
@@ -256,7 +256,7 @@ def scene_load_seconds(dataset: Path, config: EpisodeConfig) -> float:
 
 def decode_floor(payloads: dict, reduction: int, width: int, height: int) -> float:
     """CPU seconds to decode one episode's payloads and nothing else: colour at 1/``reduction`` (ours), depth inflated."""
-    from g3dlf_data.imaging import decode_color, decode_depth
+    from g3dlf_data.scan.imaging import decode_color, decode_depth
 
     start = time.process_time()
     for payload in payloads.values():
@@ -268,9 +268,9 @@ def decode_floor(payloads: dict, reduction: int, width: int, height: int) -> flo
 def training_decode_floor(dataset: Path, plan, target_depth: bytes, width: int, height: int) -> float:
     """CPU seconds to decode one episode's payloads from the training frames: small JPEGs, reduced context depth,
     the target's full-resolution depth."""
-    from g3dlf_data.imaging import decode_color, decode_depth
-    from g3dlf_data.reader import read_frame_rows
-    from g3dlf_data.training_frames import TrainingFrames
+    from g3dlf_data.scan.imaging import decode_color, decode_depth
+    from g3dlf_data.dataset.reader import read_frame_rows
+    from g3dlf_data.training.training_frames import TrainingFrames
 
     part = TrainingFrames(DatasetReader(dataset), 240).part(plan.scene_id)
     rows = read_frame_rows([part], [plan.target_frame, *plan.context_frames], ("color", "depth", "depth_width", "depth_height"),
@@ -290,7 +290,7 @@ def image_memory_seconds(shapes: list[tuple[tuple, type]], repeats: int = 3) -> 
     torch's way and ours."""
     import torch
 
-    from g3dlf_data.shared_blocks import BlockPool
+    from g3dlf_data.training.shared_blocks import BlockPool
 
     def fresh_torch_shared(shape: tuple, dtype: type) -> np.ndarray:
         element = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype)
@@ -321,7 +321,7 @@ def decoder_table(jpegs: list[bytes], reduction: int) -> list[tuple[str, float, 
     import cv2
     from PIL import Image
 
-    from g3dlf_data.imaging import decode_color
+    from g3dlf_data.scan.imaging import decode_color
 
     reduced_bgr = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
     reduced_gray = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}

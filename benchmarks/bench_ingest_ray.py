@@ -33,8 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 # before timing, the local pool is created inside `ingest` as a user's run does.
 _CHILD = """
 import json, os, sys, time
-import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.scannet
-from g3dlf_data.ingest import ingest
+import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.sources.scannet
+from pipelines.ingest_driver import ingest
 pa.array([b""])
 engine, cpus, root, out = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
 empty_task_ms = None
@@ -43,7 +43,7 @@ if engine == "ray":
     ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
     @ray.remote(num_cpus=1)
     def warm():
-        import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.scannet
+        import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.sources.scannet
         pa.array([b""])
         return os.getpid()
     while len(set(ray.get([warm.remote() for _ in range(4 * cpus)]))) < cpus:
@@ -61,7 +61,7 @@ if engine == "local" and cpus > 1:  # what ingest's spawn pool pays before its f
     from concurrent.futures import ProcessPoolExecutor
     pool_start = time.perf_counter()
     with ProcessPoolExecutor(cpus, mp_context=multiprocessing.get_context("spawn")) as pool:
-        list(pool.map(exec, ["import duckdb, pyarrow.parquet, pipelines.scannet"] * cpus))
+        list(pool.map(exec, ["import duckdb, pyarrow.parquet, pipelines.sources.scannet"] * cpus))
     pool_start = time.perf_counter() - pool_start
 wall = time.perf_counter()
 report = ingest("scannet", root, out, workers=cpus, progress=False, engine=engine)

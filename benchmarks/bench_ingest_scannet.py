@@ -9,7 +9,7 @@ Four ways through one scene are timed (warm page cache for all):
 - copy + fsync: writing the same bytes once, durably (the floor for anything that stores them);
 - SensReader-style: what the official SensorData.py export does per frame (decode the JPEG and
   write it again as JPEG, decompress depth and write a 16-bit PNG, write the pose as text);
-- ours: `g3dlf_data.ingest.ingest` of the scene (frames, points, instances, manifest, catalog), in a
+- ours: `pipelines.ingest_driver.ingest` of the scene (frames, points, instances, manifest, catalog), in a
   warm process (libraries imported, as in a worker after its first scene).
 Each is given in wall-clock seconds and process CPU seconds (which other jobs on the machine do
 not inflate). Then ours on two real-size scenes with 1 and 2 local workers, and our peak memory at
@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
-from pipelines.scannet import SensFile  # noqa: E402
+from pipelines.sources.scannet import SensFile  # noqa: E402
 
 FULL_COLOR, FULL_DEPTH = (1296, 968), (640, 480)
 
@@ -92,8 +92,8 @@ def sensreader_export(path: Path, out: Path, limit: int) -> tuple[float, float, 
 # it is installed, ~1 s once per process).
 _CHILD = """
 import json, sys, time
-import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.scannet
-from g3dlf_data.ingest import ingest
+import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.sources.scannet
+from pipelines.ingest_driver import ingest
 pa.array([b""])
 root, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
 pool_start = 0.0
@@ -102,7 +102,7 @@ if workers > 1:  # what ingest's spawn pool pays before its first scene, timed a
     from concurrent.futures import ProcessPoolExecutor
     pool_start = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        list(pool.map(exec, ["import duckdb, pyarrow.parquet, pipelines.scannet"] * workers))
+        list(pool.map(exec, ["import duckdb, pyarrow.parquet, pipelines.sources.scannet"] * workers))
     pool_start = time.perf_counter() - pool_start
 start, cpu = time.perf_counter(), time.process_time()
 report = ingest("scannet", root, out, workers=workers, progress=False)

@@ -7,11 +7,11 @@ through the same files are timed, one after the other, with a warm page cache fo
   from camera_pose.txt (docs/dataset-formats.md §2.3), back-project the depth to world points as
   Pointcept's preprocessing does, and write ``<out>/<room>_<position>/{color,depth,instance,semantic,
   pose,intrinsics,coord}.npy``;
-- ours: `g3dlf_data.ingest.ingest("structured3d", ...)` of the perspective views (frames with their
+- ours: `pipelines.ingest_driver.ingest("structured3d", ...)` of the perspective views (frames with their
   PNG bytes verbatim, voxel-fused instance point cloud, instances, manifest, catalog).
 Target: ours >= 2x the Pointcept-style views/s. When it misses (or with --profile), our ingest is run
-once more under cProfile and the functions of pipelines/structured3d.py, g3dlf_data/fusion.py and
-g3dlf_data/shards.py are listed by own time.
+once more under cProfile and the functions of pipelines/sources/structured3d.py, g3dlf_data/scan/fusion.py and
+g3dlf_data/dataset/shards.py are listed by own time.
 
     python benchmarks/bench_ingest_structured3d.py [--rooms 10] [--views-per-room 20] [--size 960x540] [--profile]
 """
@@ -38,12 +38,12 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.ingest import ingest  # noqa: E402
+from pipelines.ingest_driver import ingest  # noqa: E402
 from g3dlf_data.synth.structured3d import write_structured3d  # noqa: E402
-from pipelines.structured3d import Options  # noqa: E402
+from pipelines.sources.structured3d import Options  # noqa: E402
 
 TARGET_RATIO = 2.0
-PROFILED_FILES = ("pipelines/structured3d.py", "g3dlf_data/fusion.py", "g3dlf_data/shards.py", "g3dlf_data/geometry.py")
+PROFILED_FILES = ("pipelines/sources/structured3d.py", "g3dlf_data/scan/fusion.py", "g3dlf_data/dataset/shards.py", "g3dlf_data/scan/geometry.py")
 
 
 def perspective_views(scene_dir: Path) -> list[Path]:

@@ -25,10 +25,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.catalog import build_catalog  # noqa: E402
-from g3dlf_data.query import _SEARCH, NEAR_GRID_BREAK_EVEN, RegionQueries  # noqa: E402
-from g3dlf_data.scene import Frame, Instance, Intrinsics, PointCloud, Scene  # noqa: E402
-from g3dlf_data.shards import write_scene  # noqa: E402
+from g3dlf_data.dataset.catalog import build_catalog  # noqa: E402
+from g3dlf_data.regions.queries import _SEARCH, NEAR_GRID_BREAK_EVEN, RegionQueries  # noqa: E402
+from g3dlf_data.scan.scene import Frame, Instance, Intrinsics, PointCloud, Scene  # noqa: E402
+from g3dlf_data.dataset.shards import write_scene  # noqa: E402
 
 ROOM = np.array([8.0, 6.0, 3.0])
 FRAMES = 64

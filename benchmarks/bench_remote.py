@@ -48,15 +48,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler  # noqa: E402
-from g3dlf_data.ingest import LanguageInputs, ingest  # noqa: E402
-from g3dlf_data.manifest import MANIFEST  # noqa: E402
-from g3dlf_data.query import RegionQueries  # noqa: E402
-from g3dlf_data.reader import MAX_GAP_FRAMES, DatasetReader  # noqa: E402
-from g3dlf_data.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler  # noqa: E402
+from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
+from g3dlf_data.dataset.manifest import MANIFEST  # noqa: E402
+from g3dlf_data.regions.queries import RegionQueries  # noqa: E402
+from g3dlf_data.dataset.reader import MAX_GAP_FRAMES, DatasetReader  # noqa: E402
+from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
 from g3dlf_data.storage import as_path, open_output  # noqa: E402
 from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
-from g3dlf_data.vocab import build_vocab, save_vocab  # noqa: E402
+from g3dlf_data.training.vocab import build_vocab, save_vocab  # noqa: E402
 from tests.s3_fixtures import WEED, SeaweedFS, free_port  # noqa: E402
 
 MOTO_SERVER = r'''

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from g3dlf_data.geometry import pixel_rays
-from g3dlf_data.raycast import ColorIdTable, RaycastRenderer, TexturedMesh, load_glb
-from g3dlf_data.report import SceneReport
+from g3dlf_data.scan.geometry import pixel_rays
+from g3dlf_data.scan.mesh_raycast import ColorIdTable, RaycastRenderer, TexturedMesh, load_glb
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.synth.hm3d import write_hm3d
-from pipelines.hm3d import VIEWS_PER_PANORAMA, Options, camera_to_world, parse_semantic_txt, pinhole_intrinsics
+from pipelines.sources.hm3d import VIEWS_PER_PANORAMA, Options, camera_to_world, parse_semantic_txt, pinhole_intrinsics
 
 RGB_SUBDIVISIONS = 6  # the house's 116 RGB triangles x 4^6 = 475,136
 CAMERA_SPOTS = np.array([[2.0, 1.5, 1.25], [5.6, 2.9, 1.25], [1.4, 2.2, 1.25], [6.0, 1.0, 1.25]])

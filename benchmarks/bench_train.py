@@ -28,9 +28,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.ingest import LanguageInputs, ingest  # noqa: E402
+from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
 from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
-from g3dlf_data.vocab import build_vocab, load_vocab, save_vocab  # noqa: E402
+from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab  # noqa: E402
 from model.config import get_config  # noqa: E402
 from model.feature_cache import embed_dataset  # noqa: E402
 from model.train import load_training_clip, train, train_config  # noqa: E402

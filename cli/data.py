@@ -13,8 +13,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import (CACHE_HELP, RegionBev, RegionBox, RegionFrame, RegionPoint, RegionRadius, RegionSize, RegionYaw, existing_file,
-                         existing_files, existing_folder, parse_size, region_options_given, region_query, run_app, use_cache_dir)
+from cli.options import (CACHE_HELP, RegionBev, RegionBox, RegionFrame, RegionPoint, RegionRadius, RegionSize, RegionYaw, existing_folder, parse_size, region_options_given, region_query, run_app, use_cache_dir)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
@@ -28,17 +27,6 @@ app.add_typer(catalog_app, name="catalog")
 @app.callback()
 def _options(cache: Optional[str] = typer.Option(None, "--cache", metavar="DIR", help=CACHE_HELP)) -> None:
     use_cache_dir(cache)
-
-
-class Engine(str, Enum):
-    local = "local"
-    ray = "ray"
-
-
-ENGINE_HELP = "Where scenes run: local worker processes, or Ray tasks (pip install 'g3dlf-data[ray]')."
-RAY_ADDRESS_HELP = "Ray cluster to run on with --engine ray: 'auto' (a local `ray start` cluster) or HOST:PORT; default: a new local one of --workers CPUs."
-ROW_GROUP_HELP = ("Frames per Parquet row group, the unit every frame read fetches: 1 (default) fetches only the frame "
-                  "itself; N > 1 makes footers N times smaller but reads up to N frames per random frame.")
 
 
 class OutputFormat(str, Enum):
@@ -94,114 +82,11 @@ def synth_hm3d(
     typer.echo(f"wrote {scenes} HM3D scene(s) under {release.root}")
 
 
-# ---- ingest ---------------------------------------------------------------------------------------
-def _run_ingest(source: str, root: str, out: Optional[str], options, *, scanrefer: Optional[str] = None,
-                referit3d: Optional[List[str]] = None, sceneverse: Optional[str] = None,
-                scenes: Optional[List[str]] = None, split: Optional[str] = None,
-                workers: int = 1, dry_run: bool = False, progress: bool = True, engine: Engine = Engine.local,
-                ray_address: Optional[str] = None, frames_per_row_group: int = 1) -> None:
-    from g3dlf_data.ingest import LanguageInputs, dry_run as plan, ingest
-
-    if dry_run:
-        total = 0
-        for item in plan(source, root, options, scenes=scenes, split=split):
-            typer.echo(f"{item.scene_id}  (estimated output {item.estimated_output_bytes / 1e6:.1f} MB)")
-            for path, size in item.files:
-                typer.echo(f"  {'MISSING' if size < 0 else f'{size / 1e6:10.2f} MB'}  {path}")
-            total += item.estimated_output_bytes
-        typer.echo(f"estimated output: {total / 1e6:.1f} MB (nothing written)")
-        return
-    if out is None:
-        raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
-    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
-    report = ingest(source, root, out, options, language=language, scenes=scenes, split=split, workers=workers,
-                    progress=progress, engine=engine.value, ray_address=ray_address, frames_per_row_group=frames_per_row_group)
-    typer.echo(report.summary())
-    typer.echo(f"report: {out.rstrip('/')}/reports/ingest-{source}.json")
-    if report.scenes_failed:
-        raise typer.Exit(1)
-
-
-@ingest_app.command("scannet")
-def ingest_scannet(
-    scans_dir: str = typer.Argument(..., callback=existing_folder, help="The ScanNet release root (holding scans/) or scans/ itself (or s3://...)."),
-    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    scanrefer: Optional[str] = typer.Option(None, callback=existing_file, help="ScanRefer_filtered*.json (or s3://...)."),
-    referit3d: Optional[List[str]] = typer.Option(None, "--referit3d", callback=existing_files,
-                                                  help="ReferIt3D nr3d.csv / sr3d*.csv (repeatable; or s3://...)."),
-    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding ScanNet/; or s3://...)."),
-    frame_skip: int = typer.Option(1, min=1, help="Keep every k-th frame of each .sens."),
-    workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
-    split: Optional[str] = typer.Option(None, help="Only scenes of this split (train|val|test)."),
-    scene: Optional[List[str]] = typer.Option(None, help="Only these scene ids (repeatable)."),
-    labels_tsv: Optional[str] = typer.Option(None, callback=existing_file, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
-    progress: bool = typer.Option(True, help="Show a progress bar."),
-    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP),
-    ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
-    frames_per_row_group: int = typer.Option(1, min=1, help=ROW_GROUP_HELP),
-) -> None:
-    """Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language)."""
-    from pipelines.scannet import Options
-
-    options = Options(frame_skip=frame_skip, labels_tsv=str(labels_tsv) if labels_tsv else None)
-    _run_ingest("scannet", scans_dir, out, options, scanrefer=scanrefer, referit3d=referit3d, sceneverse=sceneverse,
-                scenes=scene, split=split, workers=workers, dry_run=dry_run, progress=progress, engine=engine,
-                ray_address=ray_address, frames_per_row_group=frames_per_row_group)
-
-
-@ingest_app.command("structured3d")
-def ingest_structured3d(
-    root: str = typer.Argument(..., callback=existing_folder, help="Folder holding scene_XXXXX/ (or its Structured3D/ parent; or s3://...)."),
-    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding Structured3D/; or s3://...)."),
-    views: str = typer.Option("perspective,panorama", help="Which renderings to ingest."),
-    voxel_size: float = typer.Option(0.05, help="Voxel size (m) of the fused point cloud."),
-    errata: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."),
-    workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None), scene: Optional[List[str]] = typer.Option(None),
-    dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
-    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
-    frames_per_row_group: int = typer.Option(1, min=1, help=ROW_GROUP_HELP),
-) -> None:
-    """Ingest Structured3D scenes (+ SceneVerse language)."""
-    from pipelines.structured3d import Options
-
-    chosen = tuple(v.strip() for v in views.split(",") if v.strip())
-    options = Options(views=chosen, voxel_size=voxel_size, errata=str(errata) if errata else None)
-    _run_ingest("structured3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address,
-                frames_per_row_group=frames_per_row_group)
-
-
-@ingest_app.command("hm3d")
-def ingest_hm3d(
-    root: str = typer.Argument(..., callback=existing_folder, help="Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...)."),
-    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding HM3D/; or s3://...)."),
-    crosswalk: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."),
-    views_per_scene: int = typer.Option(4, min=1, help="12-view panoramas rendered per scene."),
-    size: str = typer.Option("640x480", help="Rendered view resolution."),
-    seed: int = typer.Option(0), workers: int = typer.Option(1, min=1), split: Optional[str] = typer.Option(None),
-    scene: Optional[List[str]] = typer.Option(None), dry_run: bool = typer.Option(False, "--dry-run"), progress: bool = typer.Option(True),
-    engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP), ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
-    frames_per_row_group: int = typer.Option(1, min=1, help=ROW_GROUP_HELP),
-) -> None:
-    """Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed)."""
-    from pipelines.hm3d import Options
-
-    width, height = parse_size(size)
-    options = Options(views_per_scene=views_per_scene, width=width, height=height, seed=seed,
-                      crosswalk_dir=str(crosswalk) if crosswalk else None)
-    _run_ingest("hm3d", root, out, options, sceneverse=sceneverse, scenes=scene, split=split,
-                workers=workers, dry_run=dry_run, progress=progress, engine=engine, ray_address=ray_address,
-                frames_per_row_group=frames_per_row_group)
-
-
 # ---- catalog / info / validate --------------------------------------------------------------------
 @catalog_app.command("rebuild")
 def catalog_rebuild(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix.")) -> None:
     """Recreate manifest.json and catalog.duckdb from the shards alone."""
-    from g3dlf_data.catalog import build_catalog
+    from g3dlf_data.dataset.catalog import build_catalog
 
     typer.echo(f"rebuilt {build_catalog(dataset)}")
 
@@ -209,7 +94,7 @@ def catalog_rebuild(dataset: str = typer.Argument(..., callback=existing_folder,
 @app.command()
 def info(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."), as_json: bool = typer.Option(False, "--json")) -> None:
     """Counts, sizes, sources and conventions of a dataset."""
-    from g3dlf_data.validate import dataset_info
+    from g3dlf_data.dataset.validate import dataset_info
 
     data = dataset_info(dataset)
     if as_json:
@@ -233,7 +118,7 @@ def validate(dataset: str = typer.Argument(..., callback=existing_folder, help="
              reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
              sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check.")) -> None:
     """Check checksums, schemas, referential integrity and frame/point agreement; exit 1 on any problem."""
-    from g3dlf_data.validate import validate_dataset
+    from g3dlf_data.dataset.validate import validate_dataset
 
     result = validate_dataset(dataset, checksums=checksums, reprojection=reprojection, sample_frames=sample_frames)
     for row in result.reprojection:
@@ -273,11 +158,11 @@ def query_region(
         raise typer.BadParameter("give exactly one of --point, --box, --frame, --bev" + (f" (got {', '.join(chosen)})" if chosen else ""))
     result = region_query(dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw,
                           granularity=granularity or None, source=source or None, min_points=min_points)
-    from g3dlf_data.result_format import format_result
+    from g3dlf_data.regions.result_format import format_result
 
     typer.echo(format_result(result, fmt.value, max_texts))
     if png is not None:
-        from g3dlf_data.pictures import draw_region_result
+        from g3dlf_data.inspection.pictures import draw_region_result
 
         typer.echo(f"picture: {draw_region_result(dataset, result, png)}", err=True)
 
@@ -287,7 +172,7 @@ def query_region(
 def demo(out: Path = typer.Option(Path("demo_out"), help="Working folder for the demo."),
          workers: int = typer.Option(2, min=1)) -> None:
     """Synthesise a small release, ingest it with its language, validate, and run one query of each kind."""
-    from g3dlf_data.demo import run_demo
+    from pipelines.data_demo import run_demo
 
     run_demo(out, workers=workers, echo=typer.echo)
 
@@ -296,8 +181,10 @@ def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
     from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
+    from cli.ingest_commands import register as register_ingest
     from cli.view_commands import register as register_view
 
+    register_ingest(ingest_app)
     register_episodes(app)
     register_export(app)
     register_view(app)

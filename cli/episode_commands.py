@@ -20,7 +20,7 @@ def vocab(
     min_count: int = typer.Option(1, "--min-count", min=1, help="Instances a category needs to be kept."),
 ) -> None:
     """Build the object vocabulary (normalised category names, counts, stable ids) into DATASET/vocab.json."""
-    from g3dlf_data.vocab import build_vocab, save_vocab
+    from g3dlf_data.training.vocab import build_vocab, save_vocab
 
     built = build_vocab(dataset, min_count=min_count)
     path = save_vocab(dataset, built)
@@ -43,7 +43,7 @@ def training_frames(
 ) -> None:
     """Write DATASET/training_frames/: every frame at the size episodes decode it (colour JPEG, depth 1/r), so episodes
     cost a third of the CPU. Scenes already done for the current frames are kept; rerun after an interruption."""
-    from g3dlf_data.training_frames import DIRECTORY, build_training_frames
+    from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 
     results = build_training_frames(dataset, color_min_side=min_side, scene_ids=scene, workers=workers, progress=progress)
     built = [r for r in results if r.status == "built"]
@@ -62,8 +62,8 @@ def render_episode(
     """Draw one training episode: target view + its 12x12 ray labels, the BEV window with a legend, and the texts."""
     from dataclasses import replace
 
-    from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler
-    from g3dlf_data.pictures import render_episode as draw
+    from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
+    from g3dlf_data.inspection.pictures import render_episode as draw
 
     config = EpisodeConfig()
     if context_frames is not None:

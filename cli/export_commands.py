@@ -1,7 +1,7 @@
 """`g3dlf-data export-reference`: write a dataset in the layout g3D-LF's reference trainer reads.
 
 In: a dataset directory and an output folder; out: the reference's ``data/`` tree (see
-`g3dlf_data.export_reference`) plus a summary on stdout. `register(app)` adds the command to an app;
+`pipelines.reference_export`) plus a summary on stdout. `register(app)` adds the command to an app;
 heavy modules are imported inside the command so ``--help`` stays fast.
 """
 
@@ -28,9 +28,9 @@ def export_reference_command(
 
     Poses are written in the raw ScanNet frame, as the reference expects. More scenes exported into the same OUT with the same settings are merged in.
 
-    See g3dlf_data/export_reference.py for every file and the frame each one is in.
+    See pipelines/reference_export.py for every file and the frame each one is in.
     """
-    from g3dlf_data.export_reference import export_reference
+    from pipelines.reference_export import export_reference
 
     result = export_reference(dataset, out, scenes=scene or None, every=every, size=parse_size(size),
                               overwrite=overwrite, progress=progress)

@@ -17,7 +17,7 @@ from typing import Optional
 import typer
 
 from cli.options import CACHE_HELP, existing_folder, run_app, use_cache_dir
-from model.demo import DEMO_SEED, DEMO_STEPS
+from model.model_demo import DEMO_SEED, DEMO_STEPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
 
@@ -115,7 +115,7 @@ def demo(dataset: Path = typer.Option(Path("demo_out/dataset"), help="The datase
          seed: int = typer.Option(DEMO_SEED, min=0, help="Training seed (the default's first steps draw every source)."),
          text: str = typer.Option("bed", help="Text to query.")) -> None:
     """Train the tiny config on the demo dataset (no --clip), export it, and write a whole-scene text-query heat map."""
-    from model.demo import run_demo
+    from model.model_demo import run_demo
 
     run_demo(dataset, out, steps=steps, seed=seed, text=text, echo=typer.echo)
 

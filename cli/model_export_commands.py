@@ -101,7 +101,7 @@ def query_command(
     if bev is not None and frame is not None:
         raise typer.BadParameter("give at most one of --bev X Y or --frame N (neither: the whole scene)")
     from model.export import load_model, load_model_clip
-    from model.query import BEVWindow, run_query
+    from model.text_query import BEVWindow, run_query
 
     model = load_model(model_dir, expected=_config(config), clip=load_model_clip(model_dir, clip), device=device)
     window = None if frame is not None else BEVWindow(tuple(bev) if bev is not None else None, math.radians(yaw_deg), ray_top)

@@ -89,7 +89,7 @@ def region_options_given(point=None, box=None, frame: int | None = None, bev=Non
 def region_query(dataset: str, scene: str, *, point=None, radius: float = 1.0, box=None, frame: int | None = None,
                  bev=None, size: float = 16.8, yaw: float = 0.0, **filters):
     """Run the one region query the options name (``--point``/``--box``/``--frame``/``--bev``) on ``dataset``."""
-    from g3dlf_data.query import RegionQueries
+    from g3dlf_data.regions.queries import RegionQueries
 
     with RegionQueries(dataset) as q:
         if point is not None:

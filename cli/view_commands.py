@@ -1,7 +1,7 @@
 """`g3dlf-data view`: a Rerun recording of one scene (points, boxes, cameras, depth, a query, an episode's BEV).
 
 `register(app)` adds the command to the `g3dlf-data` Typer app. The library side is
-`g3dlf_data.viewer`; Rerun itself is imported only when the command runs.
+`g3dlf_data.inspection.viewer`; Rerun itself is imported only when the command runs.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def view(
     chosen = region_options_given(point, box, frame, bev)
     if len(chosen) > 1:
         raise typer.BadParameter(f"give at most one of --point, --box, --frame, --bev (got {', '.join(chosen)})")
-    from g3dlf_data.viewer import open_viewer, write_recording
+    from g3dlf_data.inspection.viewer import open_viewer, write_recording
 
     result = None
     if chosen:

@@ -1,6 +1,6 @@
 """Training episodes -> the input dicts of `model.network.G3DLF` (the trainer's adapter).
 
-In: one step's episodes as dicts of `g3dlf_data.torch_data.episode_to_dict` (episodes may differ
+In: one step's episodes as dicts of `g3dlf_data.training.loader.episode_to_dict` (episodes may differ
 in context count and image sizes), a frozen `ClipEncoder`, the vocabulary's category embeddings
 and optionally a CLIP feature cache (`model.feature_cache.FeatureCache`).
 Out: `NetworkBatch` with the ``context``, ``view``, ``panorama``, ``bev`` and ``supervision``
@@ -17,7 +17,7 @@ dicts documented in `model.network`, padded over the batch:
   feature (view and panorama distillation), end-of-text features of every view text of the
   instances seen (panorama-text), token features of the first instance's first text (panorama
   long text), per BEV instance its first text (BEV-text and long text), and for episodes with a
-  region crop (`g3dlf_data.episodes.RegionCrop`; Structured3D by default) the CLIP image feature of
+  region crop (`g3dlf_data.training.episodes.RegionCrop`; Structured3D by default) the CLIP image feature of
   the crop with its region-token index (view region distillation) and pooled BEV cell (BEV visual
   localisation); -1 where an episode has none.
 
@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from g3dlf_data.episodes import EpisodeConfig, SourceSettings, color_min_side_for
+from g3dlf_data.training.episodes import EpisodeConfig, SourceSettings, color_min_side_for
 from model.clip import ClipEncoder, ImageFeatures
 from model.config import G3DLFConfig
 from model.feature_cache import FeatureCache

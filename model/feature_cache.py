@@ -11,7 +11,7 @@ Out, under ``<root>/<clip weights hash>/`` (root defaults to ``DATASET/features`
   dataset manifest's sha256) and the scenes cached, rewritten atomically after each scene, so an
   interrupted embed resumes where it stopped and a cache of an older dataset state is rebuilt.
 
-Frames are decoded exactly as training episodes decode them (`g3dlf_data.episodes.decode_views`
+Frames are decoded exactly as training episodes decode them (`g3dlf_data.training.episodes.decode_views`
 with the same ``color_min_side``, `color_min_side_for` CLIP's input size), so cached and freshly encoded features
 agree to float16 precision. `open_cache` checks the key; `FeatureCache.lookup` reads only the rows
 asked for (memory map).
@@ -31,10 +31,10 @@ import numpy as np
 import torch
 
 from g3dlf_data.storage import atomic_path, atomic_write_text, remove_partials
-from g3dlf_data.episodes import color_min_side_for, decode_views
+from g3dlf_data.training.episodes import color_min_side_for, decode_views
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.manifest import MANIFEST, manifest_digest
-from g3dlf_data.reader import DatasetReader, FrameTable
+from g3dlf_data.dataset.manifest import MANIFEST, manifest_digest
+from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.storage import S3Path, as_path, cache_dir
 from model.clip import ClipEncoder, ImageFeatures
 

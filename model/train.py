@@ -47,13 +47,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from g3dlf_data.storage import atomic_write_text
-from g3dlf_data.episodes import EpisodeConfig, EpisodeSampler
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
 from g3dlf_data.errors import DatasetError, G3dlfError, InputError
-from g3dlf_data.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.storage import StoragePath, as_path
-from g3dlf_data.torch_data import episode_to_dict, for_transfer, load_episode
-from g3dlf_data.training_frames import scenes_with_markers
-from g3dlf_data.vocab import Vocabulary, load_vocab
+from g3dlf_data.training.loader import episode_to_dict, for_transfer, load_episode
+from g3dlf_data.training.training_frames import scenes_with_markers
+from g3dlf_data.training.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
 from model.checkpoint import differences, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from model.clip import ClipEncoder, load_clip, save_clip, tiny_vocabulary_clip

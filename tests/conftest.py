@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from g3dlf_data.catalog import build_catalog
-from g3dlf_data.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
-from g3dlf_data.shards import write_scene
+from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
+from g3dlf_data.dataset.shards import write_scene
 
 DEPTH_INTRINSICS = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
 

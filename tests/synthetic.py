@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from g3dlf_data.ingest import LanguageInputs, ingest
+from pipelines.ingest_driver import LanguageInputs, ingest
 from g3dlf_data.synth.scannet import SynthRelease, write_scannet_release
-from g3dlf_data.vocab import build_vocab, save_vocab
+from g3dlf_data.training.vocab import build_vocab, save_vocab
 
 SMALL_SCANNET = {"scenes": 1, "frames": 12, "color_size": (96, 72), "depth_size": (64, 48)}
 

@@ -6,14 +6,19 @@ Checks, over every file of the repository (git's tracked and not-ignored files):
   section number (``§N.M``) that follows it (a heading numbered ``N.M``);
 - the relative links of the README and of the docs pages resolve (files, and anchors of .md files);
 - the docs keep up with what they describe: every table column of the schema, every benchmark
-  script and every reference-behaviour flag of the model config is documented.
+  script and every reference-behaviour flag of the model config is documented;
+- the README stays short (at most 250 lines) and links every docs page, and the docs index lists them all;
+- every command line in a fenced block of the README or a docs page names a real subcommand of `g3dlf-data`
+  or `g3dlf`, and every ``--flag`` on it is an option of that command.
 The checker functions are tested on small texts first, so a broken checker cannot pass silently.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
+import shlex
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -25,6 +30,9 @@ DOCS = "docs"
 OUTSIDE_DOCS = (".." + "/shared", "shared" + "/docs")  # spelled apart so this file does not match itself
 SKIPPED_DIRS = {".git", ".venv", "venv", "__pycache__", "demo_out", "build", "dist", ".pytest_cache"}
 MAX_TEXT_BYTES = 4 << 20
+DOCS_PAGES = ("README.md", "architecture.md", "commands.md", "ingest.md", "dataset-formats.md", "dataset-layout.md",
+              "other-tools.md", "region-queries.md", "object-storage.md", "ray.md", "training-data.md", "viewer.md",
+              "g3dlf-model.md", "benchmarks.md", "scaling-plan.md")
 
 DOC_REFERENCE = re.compile(
     r"(?<![\w.+/-])(?:\.\./)*(" + DOCS + r"/[\w.+-]+(?:/[\w.+-]+)*\.md)"  # the path
@@ -38,6 +46,10 @@ HEADING = re.compile(r"^#{1,6}\s+(.+?)\s*#*\s*$", re.MULTILINE)
 FENCE = re.compile(r"^(```|~~~).*?^\1", re.MULTILINE | re.DOTALL)
 CODE_SPAN = re.compile(r"`[^`\n]*`")
 LINK = re.compile(r"\[(?:[^\]\[]|\[[^\]]*\])*\]\(([^()\s]+)\)")
+README_MAX_LINES = 250
+PROGRAMS = {"g3dlf-data": "data", "g3dlf": "model"}  # console script -> its Typer app, cli.<name>:app
+FENCED_BLOCK = re.compile(r"^(```|~~~)[^\n]*\n(.*?)^\1", re.MULTILINE | re.DOTALL)
+ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
 
 
 # ---------------------------------------------------------------------------------------------- checkers
@@ -119,6 +131,123 @@ def link_problems(markdown_path: Path, root: Path) -> list[str]:
     return problems
 
 
+def fenced_command_lines(markdown: str) -> list[str]:
+    """The shell lines of a Markdown text's fenced blocks, continuation lines (``\\``) joined."""
+    lines = []
+    for _, body in FENCED_BLOCK.findall(markdown):
+        pending = ""
+        for line in body.splitlines():
+            if line.rstrip().endswith("\\"):
+                pending += line.rstrip()[:-1] + " "
+                continue
+            lines.append(pending + line)
+            pending = ""
+        if pending:
+            lines.append(pending)
+    return lines
+
+
+def program_invocations(line: str) -> list[tuple[str, list[str]]]:
+    """(program, arguments) of each `g3dlf-data` / `g3dlf` call on a shell line: at its start, after ``$ `` or
+    after ``&&`` (optionally behind ``.venv/bin/`` and ``VAR=value`` assignments); ``#`` comments dropped."""
+    found = []
+    for segment in line.split("&&"):
+        segment = segment.strip()
+        if segment.startswith("$ "):
+            segment = segment[2:]
+        try:
+            words = shlex.split(segment, comments=True)
+        except ValueError:  # an unbalanced quote: not a command line we can read
+            continue
+        while words and ENV_ASSIGNMENT.match(words[0]):
+            words = words[1:]
+        if words and words[0].removeprefix(".venv/bin/") in PROGRAMS:
+            found.append((words[0].removeprefix(".venv/bin/"), words[1:]))
+    return found
+
+
+def _is_group(command) -> bool:
+    """A command with subcommands (Typer's groups come from its own copy of click, so no isinstance check)."""
+    return isinstance(getattr(command, "commands", None), dict)
+
+
+def _option_names(command) -> set[str]:
+    return {name for param in command.params for name in (*getattr(param, "opts", ()), *getattr(param, "secondary_opts", ()))
+            if name.startswith("-")} | {"--help"}
+
+
+def _takes_value(command, flag: str) -> bool:
+    for param in command.params:
+        if flag in (*param.opts, *param.secondary_opts):
+            return not (getattr(param, "is_flag", False) or flag in param.secondary_opts)
+    return False
+
+
+def _flag(word: str) -> str | None:
+    """``--name`` of a word such as ``--name``, ``[--name``, ``--name=3`` or ``[--a|--b]``; None for other words."""
+    match = re.match(r"^[\[(]*(--[A-Za-z][\w-]*)", word)
+    return match.group(1) if match else None
+
+
+def command_line_problems(program: str, args: list[str], root) -> list[str]:
+    """What is wrong with one documented call of ``program`` (whose click command is ``root``): an unknown
+    subcommand, or a ``--flag`` that is not an option of the command or of a group above it; ``--option KEY=VALUE``
+    of ``ingest <source>`` must also name a field of that source's reader options."""
+    command, path, known, words = root, [program], _option_names(root), list(args)
+    while _is_group(command) and words:
+        word = words.pop(0)
+        flag = _flag(word)
+        if flag is not None:
+            if flag not in known:
+                return [f"{' '.join(path)}: {flag} is not an option of {' '.join(path)}"]
+            if _takes_value(command, flag) and "=" not in word and words:
+                words.pop(0)
+            continue
+        name = word.strip("[]()")
+        if name not in command.commands:
+            choices = ", ".join(sorted(command.commands))
+            return [f"{' '.join(path)}: no subcommand {name!r} (there are: {choices})"]
+        command = command.commands[name]
+        path.append(name)
+        known |= _option_names(command)
+    if _is_group(command):
+        return [] if {"--help"} & {_flag(w) for w in args} or len(path) == 1 else [f"{' '.join(path)}: names a group, not a command"]
+    problems = [f"{' '.join(path)}: {flag} is not an option of {' '.join(path)}"
+                for flag in dict.fromkeys(_flag(w) for w in words) if flag is not None and flag not in known]
+    if path[1:2] == ["ingest"] and len(path) == 3:
+        problems += _reader_option_problems(path, words)
+    return problems
+
+
+def _reader_option_problems(path: list[str], words: list[str]) -> list[str]:
+    """``--option KEY=VALUE`` keys that are not fields of the source's reader `Options` dataclass."""
+    from pipelines.sources import scan_source
+
+    source = scan_source(path[2])
+    fields = {f.name for f in dataclasses.fields(getattr(source, "reader", source).options)}
+    problems = []
+    for flag, value in zip(words, words[1:]):
+        if flag.strip("[") == "--option" and "=" in value:
+            key = value.strip("[]").split("=", 1)[0]
+            if key not in fields and key != "KEY":
+                problems.append(f"{' '.join(path)}: --option {key}=...: {key!r} is not a field of its Options ({', '.join(sorted(fields))})")
+    return problems
+
+
+def cli_commands():
+    """The click commands of the two console scripts, by program name."""
+    import importlib
+
+    import typer
+
+    return {program: typer.main.get_command(importlib.import_module(f"cli.{module}").app) for program, module in PROGRAMS.items()}
+
+
+def documented_command_problems(markdown: str, where: str, commands) -> list[str]:
+    return [f"{where}: {line.strip()!r}: {problem}" for line in fenced_command_lines(markdown)
+            for program, args in program_invocations(line) for problem in command_line_problems(program, args, commands[program])]
+
+
 # ---------------------------------------------------------------------------------------------- the checkers themselves
 
 
@@ -159,11 +288,64 @@ def test_link_checker_resolves_files_and_anchors(fake_repo: Path) -> None:
     ]
 
 
+def _toy_app():
+    """A two-level Typer app shaped like ours: a root option, a group with a command, a flagged command."""
+    import typer
+
+    app = typer.Typer()
+    sub = typer.Typer()
+    app.add_typer(sub, name="ingest")
+
+    @app.callback()
+    def _root(cache: str = typer.Option(None, "--cache")) -> None: ...
+
+    @app.command()
+    def info(dataset: str, as_json: bool = typer.Option(False, "--json")) -> None: ...
+
+    @sub.command("scannet")
+    def scannet(root: str, out: str = typer.Option(None, "--out"), progress: bool = typer.Option(True, "--progress/--no-progress")) -> None: ...
+
+    return typer.main.get_command(app)
+
+
+def test_command_line_finder_reads_fenced_shell_lines() -> None:
+    text = ("prose g3dlf-data bogus\n```bash\n$ g3dlf-data info DS --json   # a comment --nowhere\n"
+            "bash scripts/setup.sh && .venv/bin/g3dlf demo && .venv/bin/g3dlf-data demo\n"
+            "X=1 .venv/bin/g3dlf-data ingest scannet RAW \\\n    --out DS\n.venv/bin/duckdb -c 'g3dlf-data'\n```\n")
+    calls = [call for line in fenced_command_lines(text) for call in program_invocations(line)]
+    assert calls == [("g3dlf-data", ["info", "DS", "--json"]), ("g3dlf", ["demo"]), ("g3dlf-data", ["demo"]),
+                     ("g3dlf-data", ["ingest", "scannet", "RAW", "--out", "DS"])]
+
+
+def test_command_checker_accepts_good_and_names_each_bad_line() -> None:
+    commands = {"g3dlf-data": _toy_app(), "g3dlf": _toy_app()}
+    good = ("```bash\ng3dlf-data --cache DIR info DS [--json]\n.venv/bin/g3dlf-data ingest scannet RAW --out DS [--no-progress]\n"
+            "g3dlf-data ingest --help\n```\n")
+    assert documented_command_problems(good, "a.md", commands) == []
+    bad = ("```bash\ng3dlf-data infos DS\ng3dlf-data info DS --jsn\n$ g3dlf-data ingest scannet RAW [--out DS --workers 2]\n"
+           "g3dlf-data ingest\ng3dlf-data --cash DIR info DS\n```\n")
+    problems = documented_command_problems(bad, "a.md", commands)
+    assert len(problems) == 5, problems
+    for expected in ("no subcommand 'infos'", "--jsn is not an option of g3dlf-data info", "--workers is not an option of g3dlf-data ingest scannet",
+                     "names a group", "--cash is not an option of g3dlf-data"):
+        assert any(expected in p for p in problems), (expected, problems)
+
+
+def test_command_checker_knows_the_ingest_reader_options() -> None:
+    from pipelines.sources import scan_source
+
+    source = scan_source("scannet")
+    field = dataclasses.fields(getattr(source, "reader", source).options)[0].name
+    assert _reader_option_problems(["g3dlf-data", "ingest", "scannet"], ["--option", f"{field}=1"]) == []
+    problems = _reader_option_problems(["g3dlf-data", "ingest", "scannet"], ["[--option", "no_such_field=1]"])
+    assert len(problems) == 1 and "'no_such_field' is not a field" in problems[0]
+
+
 # ---------------------------------------------------------------------------------------------- the repository
 
 
 def test_docs_folder_ships_with_the_project() -> None:
-    for page in ("README.md", "dataset-formats.md", "dataset-layout.md", "g3dlf-model.md", "benchmarks.md"):
+    for page in DOCS_PAGES:
         assert (REPO / DOCS / page).is_file(), f"{DOCS}/{page} is missing"
 
 
@@ -185,6 +367,34 @@ def test_readme_and_docs_links_resolve() -> None:
 def test_readme_points_to_the_docs() -> None:
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     assert "## Documentation" in readme and f"]({DOCS}/README.md)" in readme
+
+
+def test_readme_is_short_and_links_every_docs_page() -> None:
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    lines = len(readme.splitlines())
+    assert lines <= README_MAX_LINES, f"README.md has {lines} lines; keep it to {README_MAX_LINES} and move the rest to {DOCS}/"
+    linked = {target.partition("#")[0] for target in LINK.findall(CODE_SPAN.sub("", FENCE.sub("", readme)))}
+    missing = [p.name for p in sorted((REPO / DOCS).glob("*.md")) if f"{DOCS}/{p.name}" not in linked]
+    assert not missing, f"README.md does not link: {', '.join(missing)}"
+
+
+def test_docs_index_lists_every_page() -> None:
+    index = (REPO / DOCS / "README.md").read_text(encoding="utf-8")
+    linked = {target.partition("#")[0] for target in LINK.findall(CODE_SPAN.sub("", FENCE.sub("", index)))}
+    missing = [p.name for p in sorted((REPO / DOCS).glob("*.md")) if p.name != "README.md" and p.name not in linked]
+    assert not missing, f"{DOCS}/README.md does not list: {', '.join(missing)}"
+    assert not [page for page in DOCS_PAGES if not (REPO / DOCS / page).is_file()]
+
+
+def test_documented_commands_are_real_commands_and_options() -> None:
+    commands = cli_commands()
+    problems, checked = [], 0
+    for page in [REPO / "README.md", *sorted((REPO / DOCS).glob("*.md"))]:
+        text = page.read_text(encoding="utf-8")
+        checked += sum(len(program_invocations(line)) for line in fenced_command_lines(text))
+        problems += documented_command_problems(text, page.relative_to(REPO).as_posix(), commands)
+    assert checked > 20, f"only {checked} command lines found: is the finder broken?"
+    assert not problems, "\n".join(problems)
 
 
 def test_layout_doc_names_every_schema_column() -> None:

@@ -1,5 +1,14 @@
-"""The layering rule that nothing imports the CLI: every module under g3dlf_data/, pipelines/ and model/ is parsed
-(ast, not imported) and no import statement may name `cli` or a module under it."""
+"""The layering rules, read from the source (ast, nothing is imported):
+
+- the packages form one-way layers, ``schemas`` <- ``g3dlf_data`` <- ``pipelines`` <- ``model`` <- ``cli``: a module
+  imports nothing of a layer above its own;
+- inside ``g3dlf_data`` the subpackages are layered the same way (`G3DLF_DATA_LAYERS`);
+- no import circles between modules.
+
+Every import counts, wherever it stands (function-level and ``TYPE_CHECKING`` imports too), and so does
+``importlib.import_module`` with a constant name. A package ``__init__`` that only re-exports its own API is the
+package's front door and sits above its subpackages.
+"""
 
 from __future__ import annotations
 
@@ -7,33 +16,179 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LIBRARY_PACKAGES = ("g3dlf_data", "pipelines", "model")
+LAYERS = ("schemas", "g3dlf_data", "pipelines", "model", "cli")
+G3DLF_DATA_LAYERS = (  # lowest first; each may import those before it
+    ("g3dlf_data.errors", "g3dlf_data.storage", "g3dlf_data.overrides"),
+    ("g3dlf_data.scan",),
+    ("g3dlf_data.dataset", "g3dlf_data.synth"),
+    ("g3dlf_data.regions",),
+    ("g3dlf_data.training",),
+    ("g3dlf_data.inspection",),
+)
 
 
 def imported_modules(path: Path) -> list[tuple[int, str]]:
-    """(line, module) of every import in the file, at any depth (function-level imports included)."""
+    """(line, module) of every import in the file, at any depth (function-level imports included).
+    ``from package import name`` counts as ``package.name`` (which `resolve` maps back to the package
+    when ``name`` is not a module)."""
     found = []
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.append((node.lineno, node.module))
-        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module" \
-                and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
+            found += [(node.lineno, f"{node.module}.{alias.name}") for alias in node.names]
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
             found.append((node.lineno, node.args[0].value))
     return found
+
+
+def project_modules(root: Path) -> dict[str, Path]:
+    """Dotted name -> file of every module of the layered packages."""
+    modules = {}
+    for package in LAYERS:
+        for path in sorted((root / package).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return modules
+
+
+def resolve(name: str, modules: dict[str, Path]) -> str | None:
+    """The project module an import names (its longest dotted prefix that is one), or None for outside code."""
+    parts = name.split(".")
+    for end in range(len(parts), 0, -1):
+        candidate = ".".join(parts[:end])
+        if candidate in modules:
+            return candidate
+    return None
+
+
+def import_graph(root: Path) -> tuple[dict[str, set[str]], dict[tuple[str, str], int]]:
+    """Module -> the project modules it imports, and the line of each edge."""
+    modules = project_modules(root)
+    graph: dict[str, set[str]] = {name: set() for name in modules}
+    lines: dict[tuple[str, str], int] = {}
+    for name, path in modules.items():
+        for line, imported in imported_modules(path):
+            target = resolve(imported, modules)
+            if target is not None and target != name:
+                graph[name].add(target)
+                lines.setdefault((name, target), line)
+    return graph, lines
+
+
+def rank(module: str) -> tuple[int, int]:
+    """(package layer, sublayer inside g3dlf_data); a package's own ``__init__`` ranks above its subpackages."""
+    top = module.split(".")[0]
+    layer = LAYERS.index(top)
+    if top != "g3dlf_data":
+        return layer, 0
+    if module == "g3dlf_data":
+        return layer, len(G3DLF_DATA_LAYERS)
+    for sublayer, prefixes in enumerate(G3DLF_DATA_LAYERS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return layer, sublayer
+    raise AssertionError(f"{module} is in no layer of G3DLF_DATA_LAYERS: add it there")
+
+
+def upward_imports(graph: dict[str, set[str]], lines: dict[tuple[str, str], int]) -> list[str]:
+    return sorted(f"{a} (line {lines[a, b]}) imports {b}, a layer above it" for a, targets in graph.items() for b in targets
+                  if rank(b) > rank(a) and not b.startswith(a + "."))
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected groups of more than one module (Tarjan), each sorted; a package importing its own
+    submodules is not a circle."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for target in graph[node]:
+            if target.startswith(node + "."):
+                continue
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in on_stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            group = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                group.append(member)
+                if member == node:
+                    break
+            if len(group) > 1:
+                circles.append(sorted(group))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return sorted(circles)
+
+
+# ---------------------------------------------------------------------------------------------- the checkers themselves
 
 
 def test_the_scan_sees_every_kind_of_import(tmp_path):
     sample = tmp_path / "sample.py"
     sample.write_text("import cli.data\nfrom cli import options\ndef f():\n    import importlib\n"
                       "    importlib.import_module('cli.model')\n    from clinic import x\n")
-    assert sorted(m for _, m in imported_modules(sample)) == ["cli", "cli.data", "cli.model", "clinic", "importlib"]
+    assert sorted(m for _, m in imported_modules(sample)) == ["cli.data", "cli.model", "cli.options", "clinic.x", "importlib"]
 
 
-def test_no_library_module_imports_the_cli():
-    files = [path for package in LIBRARY_PACKAGES for path in sorted((ROOT / package).rglob("*.py"))]
-    assert len(files) > 50  # the scan really walks the packages
-    offenders = [f"{path.relative_to(ROOT)}:{line} imports {module}" for path in files for line, module in imported_modules(path)
-                 if module == "cli" or module.startswith("cli.")]
-    assert offenders == []
+def write_tree(root: Path, files: dict[str, str]) -> None:
+    for name, text in files.items():
+        path = root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+
+
+def test_checkers_find_an_upward_import_and_a_circle(tmp_path):
+    write_tree(tmp_path, {
+        "schemas/__init__.py": "",
+        "g3dlf_data/__init__.py": "", "g3dlf_data/errors.py": "",
+        "g3dlf_data/scan/__init__.py": "", "g3dlf_data/scan/scene.py": "from g3dlf_data.dataset import reader\n",
+        "g3dlf_data/dataset/__init__.py": "", "g3dlf_data/dataset/reader.py": "def f():\n    import g3dlf_data.scan.scene\n",
+        "pipelines/__init__.py": "", "pipelines/a.py": "from pipelines import b\n", "pipelines/b.py": "import pipelines.a\n",
+        "model/__init__.py": "import cli.data\n", "cli/__init__.py": "", "cli/data.py": "from model import x\n",
+    })
+    graph, lines = import_graph(tmp_path)
+    assert upward_imports(graph, lines) == ["g3dlf_data.scan.scene (line 1) imports g3dlf_data.dataset.reader, a layer above it",
+                                            "model (line 1) imports cli.data, a layer above it"]
+    assert import_circles(graph) == [["cli.data", "model"], ["g3dlf_data.dataset.reader", "g3dlf_data.scan.scene"],
+                                     ["pipelines.a", "pipelines.b"]]
+
+
+# ---------------------------------------------------------------------------------------------- the repository
+
+
+def test_the_scan_walks_the_whole_project():
+    graph, _ = import_graph(ROOT)
+    assert len(graph) > 70 and {"g3dlf_data.dataset.reader", "pipelines.sources.scannet", "model.train", "cli.data"} <= set(graph)
+
+
+def test_no_module_imports_a_layer_above_its_own():
+    graph, lines = import_graph(ROOT)
+    assert upward_imports(graph, lines) == []
+
+
+def test_the_public_api_lists_what_it_resolves():
+    import g3dlf_data
+    import pipelines
+
+    for package in (g3dlf_data, pipelines):
+        assert sorted(package.__all__) == sorted(package._PUBLIC)
+        assert all(getattr(package, name).__name__ == name for name in package.__all__)
+
+
+def test_there_are_no_import_circles():
+    graph, _ = import_graph(ROOT)
+    assert import_circles(graph) == []

@@ -1,6 +1,6 @@
 """ScanRefer, Nr3D / Sr3D (ReferIt3D) and SceneVerse (ScanNet part) files for synthetic ScanNet scenes, templated from their geometry.
 
-In: the `SynthScene` ground truth of the train/val scenes (from `g3dlf_data.synth.scannet`).
+In: the `SynthScene` ground truth of the train/val scenes (`g3dlf_data.synth.scannet_truth`).
 Out (docs/dataset-formats.md §4, §5.1, §5.2):
 ```
 ScanRefer/ScanRefer_filtered{,_train,_val}.json        JSON arrays, every field a string
@@ -24,14 +24,12 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from g3dlf_data.synth.room import STRUCTURE_LABELS
-
-if TYPE_CHECKING:
-    from g3dlf_data.synth.scannet import SynthObject, SynthScene
+from g3dlf_data.synth.scannet_truth import SynthObject, SynthScene
 
 SCENEVERSE_UNANNOTATED = -100
 COLOR_NAMES = {

@@ -23,8 +23,8 @@ import numpy as np
 import open3d as o3d
 from scipy.interpolate import CubicSpline
 
-from g3dlf_data.geometry import pixel_rays, yaw_rotation
-from g3dlf_data.scene import UNANNOTATED, Intrinsics
+from g3dlf_data.scan.geometry import pixel_rays, yaw_rotation
+from g3dlf_data.scan.scene import UNANNOTATED, Intrinsics
 
 NO_OBJECT = -1  # object-index image value where a ray hits nothing
 

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from g3dlf_data.labels import NYU40_CLASSES, NYU40_PALETTE
-from pipelines.structured3d import LABELIDS_SPELLING, equirect_rays
+from g3dlf_data.scan.geometry import equirect_rays
+from g3dlf_data.scan.labels import LABELIDS_SPELLING, NYU40_CLASSES, NYU40_PALETTE
 
 
 WALL, FLOOR, CEILING = 1, 2, 22

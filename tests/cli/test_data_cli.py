@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+import typer
 from typer.testing import CliRunner
 
 from cli.data import app
@@ -120,3 +120,38 @@ def test_ingest_scannet_with_referit3d_then_query_by_source(tmp_path):
     assert counts == {("nr3d", "referral"): len(rows), ("sr3d", "referral"): len(rows)}  # every row joined, none lost
     result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(tmp_path / "bad"), "--scanrefer", str(nr3d)])
     assert result.exit_code != 0 and "--referit3d FILE" in str(result.exception)
+
+
+def test_ingest_option_sets_any_reader_field_and_names_a_typo(tmp_path):
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    release = write_scannet_release(tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0)
+    dataset = tmp_path / "ds"
+    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--no-progress",
+                                 "--option", "frame_skip=2", "--option", f"split_dir={release.root / 'Tasks' / 'Benchmark'}"])
+    assert result.exit_code == 0, result.output
+    info = json.loads(runner.invoke(app, ["info", str(dataset), "--json"]).output)
+    assert info["sources"]["scannet"]["frames"] == 3  # frames 0, 2, 4 of 6
+    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skp=2"])
+    assert result.exit_code != 0 and "'frame_skp'" in str(result.exception) and "near: frame_skip" in str(result.exception)
+    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skip=two"])
+    assert result.exit_code != 0 and "frame_skip=two" in str(result.exception)
+
+
+def test_ingest_hm3d_split_selects_by_scene_number(tmp_path):
+    from g3dlf_data.synth.hm3d import write_hm3d
+
+    release = write_hm3d(tmp_path / "raw", scenes=2, first_number=799)  # 00799: train, 00800: val
+    result = runner.invoke(app, ["ingest", "hm3d", str(release.root), "--split", "val", "--dry-run"])
+    assert result.exit_code == 0, result.output
+    planned = [line.split()[0] for line in result.output.splitlines() if line and not line.startswith(" ") and "estimated output:" not in line]
+    assert len(planned) == 1 and planned[0].startswith("00800-")
+    result = runner.invoke(app, ["ingest", "hm3d", str(release.root), "--split", "vall", "--dry-run"])
+    assert result.exit_code != 0 and "choose one of train, val, test" in str(result.exception)
+
+
+def test_language_flags_are_offered_only_where_they_annotate():
+    names = {name: {opt for param in command.params for opt in param.opts}
+             for name, command in typer.main.get_command(app).commands["ingest"].commands.items()}
+    assert {"--scanrefer", "--referit3d", "--sceneverse", "--option"} <= names["scannet"]
+    assert "--sceneverse" in names["hm3d"] and not {"--scanrefer", "--referit3d"} & (names["hm3d"] | names["structured3d"])

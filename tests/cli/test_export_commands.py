@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from cli.export_commands import register
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.ingest import LanguageInputs, ingest
+from pipelines.ingest_driver import LanguageInputs, ingest
 from g3dlf_data.synth.scannet import write_scannet_release
 
 runner = CliRunner()

@@ -95,7 +95,7 @@ def test_readme_sequence_train_export_query_without_clip(dataset, tmp_path):
     by frame and for the whole scene, with no CLIP directory anywhere on the command line."""
     from PIL import Image
 
-    from g3dlf_data.reader import DatasetReader
+    from g3dlf_data.dataset.reader import DatasetReader
 
     run_dir, model_dir = tmp_path / "RUN", tmp_path / "MODEL"
     trained = runner.invoke(cli.model.app, ["train", "--data", str(dataset), "--config", "tiny", "--out", str(run_dir), "--steps", "2",

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from cli.view_commands import register
 from g3dlf_data.errors import DatasetError, G3dlfError
-from g3dlf_data.ingest import LanguageInputs, ingest
-from g3dlf_data.reader import DatasetReader
+from pipelines.ingest_driver import LanguageInputs, ingest
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.synth.scannet import write_scannet_release
 
 rr = pytest.importorskip("rerun")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from g3dlf_data.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader
 
 REPO = Path(__file__).resolve().parents[2]
 SECTION = "## Using the shards from other tools"

@@ -15,17 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from g3dlf_data.episodes import USABILITY_COLUMNS, EpisodeSampler
+from g3dlf_data.training.episodes import USABILITY_COLUMNS, EpisodeSampler
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.ingest import LanguageInputs, ingest
-from g3dlf_data.manifest import MANIFEST, load_manifest
-from g3dlf_data.query import RegionQueries
-from g3dlf_data.reader import DatasetReader
+from pipelines.ingest_driver import LanguageInputs, ingest
+from g3dlf_data.dataset.manifest import MANIFEST, load_manifest
+from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.storage import as_path
-from g3dlf_data.torch_data import episode_to_dict
-from g3dlf_data.validate import dataset_info, validate_dataset
-from g3dlf_data.vocab import build_vocab, save_vocab
-from tests.g3dlf_data.test_ingest import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
+from g3dlf_data.training.loader import episode_to_dict
+from g3dlf_data.dataset.validate import dataset_info, validate_dataset
+from g3dlf_data.training.vocab import build_vocab, save_vocab
+from tests.pipelines.test_ingest_driver import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
 from tests.s3_fixtures import RestartableServer, object_bytes, upload_tree
 
 REPO = Path(__file__).resolve().parents[2]
@@ -255,7 +255,7 @@ def test_raw_scans_read_from_a_bucket_give_the_same_dataset(source, s3_bucket, s
     """Structured3D and HM3D releases on a bucket ingest to the same bytes as from a local folder."""
     from g3dlf_data.synth.hm3d import write_hm3d
     from g3dlf_data.synth.structured3d import write_structured3d
-    from pipelines.hm3d import Options as HM3DOptions
+    from pipelines.sources.hm3d import Options as HM3DOptions
 
     if source == "structured3d":
         raw, options = write_structured3d(tmp_path / "raw", rooms=2, views_per_room=2, seed=5).root, None

@@ -7,14 +7,14 @@ import json
 
 import pytest
 
-from g3dlf_data.episodes import EpisodeSampler
-from g3dlf_data.ingest import ingest
-from g3dlf_data.manifest import MANIFEST
-from g3dlf_data.query import RegionQueries
+from g3dlf_data.training.episodes import EpisodeSampler
+from pipelines.ingest_driver import ingest
+from g3dlf_data.dataset.manifest import MANIFEST
+from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.storage import StorageError, as_path
-from g3dlf_data.torch_data import episode_to_dict
-from g3dlf_data.validate import validate_dataset
-from tests.g3dlf_data.test_ingest import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
+from g3dlf_data.training.loader import episode_to_dict
+from g3dlf_data.dataset.validate import validate_dataset
+from tests.pipelines.test_ingest_driver import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
 from tests.g3dlf_data.test_remote_datasets import local_dataset, same_values  # noqa: F401
 from tests.s3_fixtures import SeaweedFS
 

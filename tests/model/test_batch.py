@@ -7,9 +7,9 @@ from dataclasses import replace
 import pytest
 import torch
 
-from g3dlf_data.episodes import EpisodeSampler
-from g3dlf_data.torch_data import episode_to_dict
-from g3dlf_data.vocab import load_vocab
+from g3dlf_data.training.episodes import EpisodeSampler
+from g3dlf_data.training.loader import episode_to_dict
+from g3dlf_data.training.vocab import load_vocab
 from model.batch import BatchBuilder, category_embeddings, episode_config
 from model.config import tiny
 from model.network import G3DLF

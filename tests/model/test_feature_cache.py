@@ -9,10 +9,10 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from g3dlf_data.episodes import EpisodeSampler, decode_views
-from g3dlf_data.reader import DatasetReader
-from g3dlf_data.torch_data import episode_to_dict
-from g3dlf_data.vocab import load_vocab
+from g3dlf_data.training.episodes import EpisodeSampler, decode_views
+from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.training.loader import episode_to_dict
+from g3dlf_data.training.vocab import load_vocab
 from model.batch import BatchBuilder, category_embeddings, episode_config
 from model.config import tiny
 from model.feature_cache import CACHE_MANIFEST, FEATURES_DIR, embed_dataset, open_cache

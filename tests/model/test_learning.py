@@ -27,11 +27,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from g3dlf_data.episodes import EpisodeSampler
-from g3dlf_data.ingest import LanguageInputs, ingest
-from g3dlf_data.reader import DatasetReader
+from g3dlf_data.training.episodes import EpisodeSampler
+from pipelines.ingest_driver import LanguageInputs, ingest
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.synth.scannet import write_scannet_release
-from g3dlf_data.vocab import build_vocab, save_vocab
+from g3dlf_data.training.vocab import build_vocab, save_vocab
 from model.batch import LOSS_TERMS
 from model.train import evaluate_rays, train, train_config
 

@@ -12,12 +12,12 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader
 from model.clip import load_clip, tiny_clip, write_tiny_tokenizer
 from model.config import tiny
 from model.export import load_model, save_model
 from model.network import G3DLF
-from model.query import BEVWindow, context_frame_indices, run_query, whole_scene_window
+from model.text_query import BEVWindow, context_frame_indices, run_query, whole_scene_window
 from tests.synthetic import ingested_scannet
 
 

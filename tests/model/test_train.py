@@ -211,7 +211,7 @@ def test_presets():
 def test_train_says_how_to_build_missing_training_frames(dataset, tmp_path):
     import shutil
 
-    from g3dlf_data.training_frames import build_training_frames
+    from g3dlf_data.training.training_frames import build_training_frames
 
     copy = tmp_path / "dataset"
     shutil.copytree(dataset, copy)

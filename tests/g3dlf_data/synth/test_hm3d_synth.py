@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from g3dlf_data.raycast import load_glb
+from g3dlf_data.scan.mesh_raycast import load_glb
 from g3dlf_data.synth.hm3d import SHORT_HEX_COLOR, write_hm3d
 
 

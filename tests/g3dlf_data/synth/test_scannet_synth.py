@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from g3dlf_data.geometry import backproject_depth, transform_points
-from g3dlf_data.scene import Intrinsics
+from g3dlf_data.scan.geometry import backproject_depth, transform_points
+from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.synth.room import CATALOGUE, NO_OBJECT, SCENE_TYPES, RoomRenderer, generate_room, scan_trajectory
-from g3dlf_data.labels import NYU40_PALETTE
+from g3dlf_data.scan.labels import NYU40_PALETTE
 from g3dlf_data.synth.scannet import write_scannet_release
 
 FRAMES = 6

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from g3dlf_data.labels import NYU40_PALETTE
+from g3dlf_data.scan.labels import NYU40_PALETTE
 from g3dlf_data.synth.structured3d import write_structured3d
 
 

@@ -1,0 +1,155 @@
+"""The DuckDB catalog over a dataset's shards (``catalog.duckdb``), rebuildable from the shards alone.
+
+Tables: ``scenes``, ``instances`` (label ids, point count, AABB, centroid), ``descriptions``,
+``files`` (the manifest), ``frame_row_groups`` (scene -> file and row group, so a reader fetches only
+its own bytes) and ``meta``. Views ``frames`` and ``points`` read the Parquet shards in place; their
+paths are relative to the dataset, resolved through DuckDB's ``file_search_path``, so a dataset
+directory can be moved or copied whole. Open it with `open_catalog` (or, in the duckdb CLI, from
+inside the dataset directory).
+
+On object storage DuckDB can neither write the catalog in place nor read the parts (its ``httpfs``
+extension is not installable offline for our DuckDB version): the catalog is built in a local temporary
+file and uploaded as one object; `open_catalog` downloads it once into the local cache (keyed by the
+manifest's sha256) and serves ``frames`` and ``points`` as pyarrow datasets over exactly the parts the
+manifest lists, so SQL on them is the same as on a local dataset, with column and filter push-down.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+
+import schemas
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.dataset.manifest import MANIFEST, load_manifest_and_digest, write_manifest
+from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local_copy, parquet_dataset, parquet_file,
+                                read_parquet)
+
+CATALOG = "catalog.duckdb"
+# Written in the oldest storage format with everything the catalog uses, so DuckDB 1.1 and newer (the PyPI
+# `duckdb-cli` among them), not only the DuckDB that wrote it, can open the file.
+CATALOG_STORAGE_VERSION = "v1.1.0"
+_MATERIALISED = ("scenes", "instances", "descriptions")
+_VIEWS = ("frames", "points")
+READ_THREADS = 8
+
+
+def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
+    paths = [dataset_dir / f["path"] for f in files if f["table"] == table]
+    if not paths:
+        return schemas.table_schema(table).empty_table()
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:  # per-file latency overlaps (object storage)
+        return pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), paths))
+
+
+def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
+    rows: dict[str, list] = {k: [] for k in ("scene_id", "file", "row_group", "num_rows", "frame_min", "frame_max")}
+    frame_col = schemas.table_schema("frames").get_field_index("frame_index")
+    frames = [f for f in files if f["table"] == "frames"]
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
+        footers = list(pool.map(lambda f: parquet_file(dataset_dir / f["path"]).metadata, frames))
+    for f, meta in zip(frames, footers):
+        for rg in range(meta.num_row_groups):
+            group = meta.row_group(rg)
+            stats = group.column(frame_col).statistics
+            rows["scene_id"].append(f["scene_id"])
+            rows["file"].append(f["path"])
+            rows["row_group"].append(rg)
+            rows["num_rows"].append(group.num_rows)
+            rows["frame_min"].append(stats.min if stats is not None and stats.has_min_max else None)
+            rows["frame_max"].append(stats.max if stats is not None and stats.has_min_max else None)
+    return pa.table(rows, schema=pa.schema([
+        ("scene_id", pa.string()), ("file", pa.string()), ("row_group", pa.int32()), ("num_rows", pa.int64()),
+        ("frame_min", pa.int32()), ("frame_max", pa.int32()),
+    ]))
+
+
+def _search_path_sql(dataset_dir: Path) -> str:
+    return "SET file_search_path = '" + str(dataset_dir.resolve()).replace("'", "''") + "'"
+
+
+def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: bool = True) -> StoragePath:
+    """(Re)create ``catalog.duckdb`` from the shards; the old catalog stays until the new one is complete."""
+    dataset_dir = as_path(dataset_dir)
+    remote = isinstance(dataset_dir, S3Path)
+    if refresh_manifest:
+        write_manifest(dataset_dir)
+    manifest, digest = load_manifest_and_digest(dataset_dir)
+    files = manifest["files"]
+    target = dataset_dir / CATALOG
+    with atomic_path(target) as tmp:
+        con = duckdb.connect(str(tmp), config={"storage_compatibility_version": CATALOG_STORAGE_VERSION})
+        try:
+            if not remote:
+                con.execute(_search_path_sql(dataset_dir))
+            for table in _MATERIALISED:
+                data = _read_table(dataset_dir, files, table)
+                con.register("_incoming", data)
+                con.execute(f"CREATE TABLE {table} AS SELECT * FROM _incoming")
+                con.unregister("_incoming")
+            con.register("_incoming", _frame_row_groups(dataset_dir, files))
+            con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
+            con.unregister("_incoming")
+            con.register("_incoming", pa.Table.from_pylist(files) if files else pa.table(
+                {k: pa.array([], t) for k, t in (("path", pa.string()), ("table", pa.string()), ("scene_id", pa.string()),
+                                                  ("rows", pa.int64()), ("bytes", pa.int64()), ("sha256", pa.string()))}))
+            con.execute('CREATE TABLE files AS SELECT path, "table", scene_id, "rows", bytes, sha256 FROM _incoming')
+            con.unregister("_incoming")
+            for view in _VIEWS:
+                paths = [f["path"] for f in files if f["table"] == view]
+                if paths and not remote:
+                    con.execute(f"CREATE VIEW {view} AS SELECT * FROM read_parquet('{view}/*/*.parquet')")
+                elif paths:  # remote parts: `open_catalog` serves the view from pyarrow
+                    continue
+                else:  # an empty dataset still answers queries on the view, with the right columns
+                    con.register("_incoming", schemas.table_schema(view).empty_table())
+                    con.execute(f"CREATE TABLE {view} AS SELECT * FROM _incoming")
+                    con.unregister("_incoming")
+            con.execute("CREATE INDEX instances_scene ON instances (scene_id, instance_id)")
+            con.execute("CREATE TABLE meta (key VARCHAR, value VARCHAR)")
+            con.executemany("INSERT INTO meta VALUES (?, ?)", [
+                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", digest),
+            ])
+        finally:
+            con.close()
+    return target
+
+
+def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConnection:
+    """A read-only connection with the shard views resolvable; errors say how to fix a stale catalog."""
+    dataset_dir = as_path(dataset_dir)
+    manifest, digest = load_manifest_and_digest(dataset_dir)
+    path = dataset_dir / CATALOG
+    try:
+        local = local_copy(path, key=f"catalog:{digest}")  # the file itself when the dataset is local
+    except FileNotFoundError:
+        local = None
+    if local is None or not local.exists():
+        raise DatasetError(f"{path}: no catalog; run `g3dlf-data catalog rebuild {dataset_dir}`")
+    con = duckdb.connect(str(local), read_only=True)
+    if isinstance(dataset_dir, S3Path):
+        _register_remote_views(con, dataset_dir, manifest["files"])
+    else:
+        con.execute(_search_path_sql(dataset_dir))
+    stored = con.execute("SELECT value FROM meta WHERE key = 'manifest_sha256'").fetchone()
+    if stored is None or stored[0] != digest:
+        con.close()
+        if local != path:  # a cached copy of a stale catalog: fetch again after the rebuild
+            local.unlink(missing_ok=True)
+        raise DatasetError(
+            f"{path}: catalog does not match {MANIFEST} (shards changed since it was built); "
+            f"run `g3dlf-data catalog rebuild {dataset_dir}`"
+        )
+    return con
+
+
+def _register_remote_views(con: duckdb.DuckDBPyConnection, dataset_dir: S3Path, files: list[dict]) -> None:
+    """``frames`` and ``points`` over the manifest's remote parts (complete scenes only), read by pyarrow."""
+    for view in _VIEWS:
+        paths = [dataset_dir / f["path"] for f in files if f["table"] == view]
+        if paths:
+            con.register(view, parquet_dataset(paths, schemas.table_schema(view)))

@@ -1,0 +1,343 @@
+"""Read an ingested dataset back: scenes, frame metadata, selected frames, points, instances, descriptions.
+
+Reads go straight to the Parquet shards through the manifest (no catalog connection needed), and a
+frame read touches only the row groups that hold the wanted frames. Nothing is opened until first
+use, so a `DatasetReader` can be created in a parent process and used in `spawn` workers, and
+reading never modifies the dataset.
+
+A dataset on object storage (``s3://bucket/prefix``) reads the same way: a frame read fetches only its
+row groups, as coalesced byte ranges fetched concurrently (one ranged GET each, no HEAD), and frames
+footers are parsed once and kept in the local cache (keyed by the part's sha256 from the manifest), so
+no episode pays for them again.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+import schemas
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.dataset.manifest import load_manifest
+from g3dlf_data.scan.scene import Intrinsics
+from g3dlf_data.storage import (S3Path, StoragePath, as_path, find_cached, open_input, parquet_dataset, read_parquet,
+                                store_cached, translate_errors)
+
+FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "camera_to_world", "camera_model",
+                  "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
+                  "depth_width", "depth_height", "depth_fx", "depth_fy", "depth_cx", "depth_cy",
+                  "color_encoding", "depth_encoding", "depth_scale", "depth_kind")
+_CACHED_FRAME_COLUMNS = ("scene_id", *FRAME_METADATA)  # what `DatasetReader` keeps of a remote frames part
+
+
+FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
+REMOTE_READ_THREADS = 8  # concurrent ranged GETs of one frame read on object storage
+MAX_GAP_FRAMES = 1  # wanted row groups at most this many frames apart are fetched as one byte range
+
+
+@dataclass(frozen=True)
+class FramePart:
+    """One frames part file: its footer, the frame_index range of each row group (from the statistics)
+    and where each row group's bytes lie in the file."""
+
+    path: StoragePath
+    metadata: pq.FileMetaData
+    frame_min: np.ndarray  # (row groups,) int64
+    frame_max: np.ndarray
+    byte_start: np.ndarray  # (row groups,) first and one-past-last byte of the row group's column chunks
+    byte_end: np.ndarray
+    row_start: np.ndarray  # (row groups + 1,) rows before each row group
+    remote: pa.NativeFile | None = None  # on object storage: the open object, so a read costs no HEAD
+
+    @classmethod
+    def open(cls, path: StoragePath, sha256: str) -> "FramePart":
+        remote = None
+        if isinstance(path, S3Path):
+            remote = open_input(path)
+            metadata = _cached_footer(remote, path, sha256)
+        else:
+            metadata = pq.ParquetFile(path).metadata
+        column = metadata.schema.to_arrow_schema().get_field_index("frame_index")
+        ranges, spans, rows = [], [], [0]
+        for rg in range(metadata.num_row_groups):
+            group = metadata.row_group(rg)
+            stats = group.column(column).statistics
+            known = stats is not None and stats.has_min_max
+            ranges.append((stats.min, stats.max) if known else (np.iinfo(np.int64).min, np.iinfo(np.int64).max))
+            first, last = group.column(0), group.column(group.num_columns - 1)  # written in schema order, back to back
+            spans.append((_chunk_start(first), _chunk_start(last) + last.total_compressed_size))
+            rows.append(rows[-1] + group.num_rows)
+        frame_min, frame_max = np.array(ranges, dtype=np.int64).reshape(-1, 2).T
+        byte_start, byte_end = np.array(spans, dtype=np.int64).reshape(-1, 2).T
+        return cls(path, metadata, frame_min, frame_max, byte_start, byte_end, np.array(rows, dtype=np.int64), remote)
+
+    def read_row_groups(self, groups: list[int], columns: list[str]) -> pa.Table:
+        """The rows of ``groups`` (ascending), in that order."""
+        if self.remote is None:
+            return pq.ParquetFile(self.path, metadata=self.metadata, memory_map=True).read_row_groups(groups, columns=columns)
+        with translate_errors(self.path):
+            fetched = self._fetch(*self.coalesced_ranges(groups))
+            return pq.ParquetFile(fetched, metadata=self.metadata).read_row_groups(groups, columns=columns)
+
+    def coalesced_ranges(self, groups: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The byte ranges (starts, ends) that hold ``groups`` (ascending): consecutive row groups share one
+        range, and so do wanted row groups with at most `MAX_GAP_FRAMES` frames between them (fetching the
+        gap costs less than another request)."""
+        wanted = np.asarray(groups, dtype=np.int64)
+        gap_rows = self.row_start[wanted[1:]] - self.row_start[wanted[:-1] + 1]
+        breaks = np.flatnonzero(gap_rows > MAX_GAP_FRAMES) + 1
+        first = wanted[np.concatenate([[0], breaks])]
+        last = wanted[np.concatenate([breaks - 1, [len(wanted) - 1]])]
+        return self.byte_start[first], self.byte_end[last]
+
+    def _fetch(self, starts: np.ndarray, ends: np.ndarray) -> pa.BufferReader:
+        """The object with the byte ranges fetched, concurrently, one ranged GET each, and placed at their
+        offsets in a zero-filled buffer of the object's size (untouched pages of it cost no memory), so
+        the Parquet reader decodes every wanted row group in one pass with no further request."""
+        whole = np.zeros(self.remote.size(), dtype=np.uint8)
+
+        def fetch(start: int, end: int) -> None:
+            whole[start:end] = np.frombuffer(self.remote.read_at(end - start, start), dtype=np.uint8)
+
+        with ThreadPoolExecutor(max_workers=min(len(starts), REMOTE_READ_THREADS)) as pool:
+            list(pool.map(fetch, starts.tolist(), ends.tolist()))
+        return pa.BufferReader(pa.py_buffer(whole))
+
+
+def _chunk_start(chunk: pq.ColumnChunkMetaData) -> int:
+    return chunk.dictionary_page_offset if chunk.has_dictionary_page else chunk.data_page_offset
+
+
+def _cached_footer(source: pa.NativeFile, path: S3Path, sha256: str) -> pq.FileMetaData:
+    """A remote part's footer from the local cache (parts are immutable: the sha256 names the content)."""
+    cached, hit = find_cached("footers", sha256, ".parquet")
+    if hit:
+        return pq.read_metadata(cached)
+    with translate_errors(path):
+        metadata = pq.ParquetFile(source).metadata
+    sink = pa.BufferOutputStream()
+    metadata.write_metadata_file(sink)
+    store_cached(cached, sink.getvalue().to_pybytes())
+    return metadata
+
+
+def read_frame_rows(parts: Sequence[FramePart], frame_indices: Sequence[int], columns: Sequence[str], where: str, *,
+                    ordered: bool = True) -> pa.Table:
+    """The rows of the wanted frames from frames-like part files (in the order asked, ``frame_index``
+    always included), reading only the row groups that hold them; a missing frame is an error naming ``where``.
+    ``ordered=False`` returns the row groups as read (every row of them, in file order), without the copy
+    that reordering costs: look rows up by ``frame_index`` (`binary_values` gives image bytes without a copy)."""
+    wanted = np.asarray(list(frame_indices), dtype=np.int64)
+    names = ["frame_index", *(c for c in columns if c != "frame_index")]
+    pieces = []
+    for part in parts:
+        hit = (wanted[:, None] >= part.frame_min) & (wanted[:, None] <= part.frame_max)
+        groups = np.flatnonzero(hit.any(0))
+        if len(groups):
+            pieces.append(part.read_row_groups(groups.tolist(), names))
+    table = pa.concat_tables(pieces) if pieces else pa.table({"frame_index": pa.array([], pa.int64())})
+    row_of = {index: row for row, index in enumerate(table["frame_index"].to_pylist())}
+    missing = sorted(set(wanted.tolist()) - set(row_of))
+    if missing:
+        raise DatasetError(f"{where} has no frame(s) {missing[:10]}")
+    return table.take([row_of[index] for index in wanted.tolist()]) if ordered else table
+
+
+def binary_values(column: pa.ChunkedArray) -> list[memoryview | None]:
+    """The values of a binary column as memoryviews into its buffers (no copy; None for nulls)."""
+    out: list[memoryview | None] = []
+    for chunk in column.chunks:
+        _, offsets, data = chunk.buffers()
+        bounds = np.frombuffer(offsets, np.int32 if chunk.type == pa.binary() else np.int64)[chunk.offset:chunk.offset + len(chunk) + 1]
+        whole = memoryview(data) if data is not None else memoryview(b"")
+        valid = chunk.is_valid().to_numpy(zero_copy_only=False)
+        out.extend(whole[a:b] if ok else None for a, b, ok in zip(bounds[:-1].tolist(), bounds[1:].tolist(), valid.tolist()))
+    return out
+
+
+class FrameTable:
+    """Metadata of all frames of a scene (no image bytes), as numpy arrays."""
+
+    def __init__(self, table: pa.Table):
+        self.table = table
+        self.frame_index = table["frame_index"].to_numpy()
+        self.pose_valid = table["pose_valid"].to_numpy(zero_copy_only=False)
+        flat = table["camera_to_world"].combine_chunks().flatten().to_numpy()
+        self.camera_to_world = flat.reshape(-1, 4, 4)
+
+    def __len__(self) -> int:
+        return len(self.frame_index)
+
+    def row(self, frame_index: int) -> int:
+        hit = np.flatnonzero(self.frame_index == frame_index)
+        if not len(hit):
+            raise DatasetError(f"no frame {frame_index} (frames {self.frame_index.min()}..{self.frame_index.max()})")
+        return int(hit[0])
+
+    def intrinsics(self, row: int, which: str = "depth") -> Intrinsics:
+        t = self.table
+        return Intrinsics(t[f"{which}_width"][row].as_py(), t[f"{which}_height"][row].as_py(), t[f"{which}_fx"][row].as_py(),
+                          t[f"{which}_fy"][row].as_py(), t[f"{which}_cx"][row].as_py(), t[f"{which}_cy"][row].as_py(),
+                          t["camera_model"][row].as_py())
+
+
+class DatasetReader:
+    """Lazy, read-only access to one dataset directory."""
+
+    def __init__(self, dataset_dir: str | os.PathLike | S3Path):
+        self.dataset_dir = as_path(dataset_dir)
+        self.manifest = load_manifest(self.dataset_dir)  # read once; fails early with a clear message
+        self._frame_part_cache: dict[str, list[FramePart]] = {}
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_frame_part_cache"] = {}  # footers stay in the process that parsed them
+        return state
+
+    @cached_property
+    def _files(self) -> dict[tuple[str, str], list[StoragePath]]:
+        out: dict[tuple[str, str], list[StoragePath]] = {}
+        for f in self.manifest["files"]:
+            out.setdefault((f["table"], f["scene_id"]), []).append(self.dataset_dir / f["path"])
+        return {k: sorted(v) for k, v in out.items()}
+
+    @cached_property
+    def _sha256(self) -> dict[StoragePath, str]:
+        return {self.dataset_dir / f["path"]: f["sha256"] for f in self.manifest["files"]}
+
+    @cached_property
+    def scenes_table(self) -> pa.Table:
+        """Every scene's row, from one parallel scan of the per-scene files (twice a file-by-file read)."""
+        return self._scan("scenes", [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps])
+
+    @staticmethod
+    def _scan(table: str, paths: Sequence[StoragePath], columns: Sequence[str] | None = None) -> pa.Table:
+        """``columns`` (default: all) of many Parquet files of one table, read in parallel by pyarrow.dataset."""
+        schema = schemas.table_schema(table)
+        if columns is not None:
+            schema = pa.schema([schema.field(c) for c in columns])
+        if not paths:
+            return schema.empty_table()
+        paths = sorted(paths)
+        with translate_errors(paths[0].parent.parent):
+            return parquet_dataset(paths, schema).to_table(columns=schema.names)
+
+    @cached_property
+    def _scene_rows(self) -> dict[str, dict]:
+        """scene_id -> its scenes-table row, converted once (every read checks the scene id against it)."""
+        return {r["scene_id"]: r for r in self.scenes_table.to_pylist()}
+
+    def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
+        rows = self._scene_rows.values()
+        return sorted(r["scene_id"] for r in rows if (source is None or r["source"] == source) and (split is None or r["split"] == split))
+
+    def check_scene(self, scene_id: str) -> None:
+        if scene_id not in self._scene_rows:
+            known = self.scene_ids()
+            near = difflib.get_close_matches(scene_id, known, n=5, cutoff=0.5)
+            raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; " +
+                               (f"near matches: {', '.join(near)}" if near else f"the dataset has {len(known)} scene(s)"))
+
+    def scene(self, scene_id: str) -> dict:
+        """The scene's row with ``transforms`` and ``metadata`` decoded and 4x4 arrays for matrices."""
+        self.check_scene(scene_id)
+        row = dict(self._scene_rows[scene_id])
+        row["raw_to_world"] = np.asarray(row["raw_to_world"]).reshape(4, 4)
+        row["transforms"] = {k: np.asarray(v).reshape(4, 4) for k, v in json.loads(row.pop("transforms_json")).items()}
+        row["metadata"] = json.loads(row.pop("metadata_json"))
+        return row
+
+    def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:
+        self.check_scene(scene_id)
+        paths = self._files.get((table, scene_id), [])
+        return pa.concat_tables(read_parquet(p, columns=list(columns) if columns else None) for p in paths)
+
+    def frames(self, scene_id: str) -> FrameTable:
+        """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
+        self.check_scene(scene_id)
+        paths = self._files.get(("frames", scene_id), [])
+        if not paths or not isinstance(paths[0], S3Path):
+            return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
+        return FrameTable(pa.concat_tables(self._remote_frame_metadata(p).select(FRAME_METADATA) for p in paths))
+
+    def _remote_frame_metadata(self, path: S3Path) -> pa.Table:
+        """``scene_id`` and the `FRAME_METADATA` columns of a frames part on object storage, from the local cache
+        after the first read (keyed by the part's sha256: never stale). With one frame per row group a
+        part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
+        every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
+        cached, hit = find_cached("frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet")
+        if hit:
+            return pq.read_table(cached)
+        table = read_parquet(path, columns=list(_CACHED_FRAME_COLUMNS))
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        store_cached(cached, sink.getvalue().to_pybytes())
+        return table
+
+    def frame_columns(self, scene_ids: Sequence[str], columns: Sequence[str]) -> dict[str, pa.Table]:
+        """Small frame metadata columns (never image bytes) of many scenes in one parallel scan, each
+        scene's rows by frame_index: what a sampler over thousands of scenes needs at start-up, instead
+        of a footer-by-footer read per scene. On object storage `FRAME_METADATA` columns come through the
+        local cache, part by part in parallel."""
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
+        paths = [p for s in scene_ids for p in self._files.get(("frames", s), [])]
+        if paths and isinstance(paths[0], S3Path) and set(names) <= set(_CACHED_FRAME_COLUMNS):
+            with ThreadPoolExecutor(max_workers=REMOTE_READ_THREADS) as pool:
+                table = pa.concat_tables(t.select(names) for t in pool.map(self._remote_frame_metadata, paths))
+        else:
+            table = self._scan("frames", paths, names)
+        scene = table["scene_id"].to_numpy(zero_copy_only=False)
+        order = np.lexsort((table["frame_index"].to_numpy(), scene))
+        table, scene = table.take(order), scene[order]
+        starts = np.searchsorted(scene, scene_ids, side="left")
+        ends = np.searchsorted(scene, scene_ids, side="right")
+        return {s: table.slice(a, b - a) for s, a, b in zip(scene_ids, starts, ends)}
+
+    def read_frames(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = ("color", "depth")) -> dict[int, dict]:
+        """``{frame_index: {column: value}}`` for the wanted frames, reading only the row groups that hold them."""
+        table = self.read_frame_table(scene_id, frame_indices, columns)
+        values = {c: table[c].to_pylist() for c in columns}
+        return {index: {c: values[c][row] for c in columns} for row, index in enumerate(table["frame_index"].to_pylist())}
+
+    def read_frame_table(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = FRAME_METADATA) -> pa.Table:
+        """The rows of the wanted frames (in the order asked, ``frame_index`` always included), read from
+        only the row groups that hold them: one `ParquetFile.read_row_groups` per part file, with footers
+        and row-group frame ranges kept per scene (`frame_parts`), so a read costs no footer parse."""
+        self.check_scene(scene_id)
+        return read_frame_rows(self.frame_parts(scene_id), frame_indices, columns, f"{self.dataset_dir}: scene {scene_id}")
+
+    def part_digests(self, table: str, scene_id: str) -> list[str]:
+        """The sha256 (from the manifest) of each part file of ``table`` for the scene, in path order."""
+        return [self._sha256[path] for path in self._files.get((table, scene_id), [])]
+
+    def frame_parts(self, scene_id: str) -> list[FramePart]:
+        """The scene's frames part files with their parsed footers and per-row-group frame ranges (kept
+        for the last `FRAME_PART_CACHE` scenes: memory stays bounded on any number of scenes)."""
+        cached = self._frame_part_cache.pop(scene_id, None)
+        if cached is None:
+            cached = [FramePart.open(path, self._sha256[path]) for path in self._files.get(("frames", scene_id), [])]
+        self._frame_part_cache[scene_id] = cached  # most recent last
+        while len(self._frame_part_cache) > FRAME_PART_CACHE:
+            self._frame_part_cache.pop(next(iter(self._frame_part_cache)))
+        return cached
+
+    def points(self, scene_id: str, columns: Sequence[str] = ("x", "y", "z", "instance_id")) -> dict[str, np.ndarray]:
+        t = self._read("points", scene_id, columns)
+        return {c: t[c].to_numpy() for c in columns}
+
+    def instances(self, scene_id: str) -> list[dict]:
+        return self._read("instances", scene_id).to_pylist()
+
+    def descriptions(self, scene_id: str) -> list[dict]:
+        return self._read("descriptions", scene_id).to_pylist()

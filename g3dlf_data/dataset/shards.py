@@ -1,0 +1,526 @@
+"""Write one `Scene` into a dataset directory as schema-checked Parquet shards, atomically.
+
+Layout of a dataset directory (self-describing; see docs/dataset-layout.md):
+
+    manifest.json                       schema version, conventions, sources, every file with rows/bytes/sha256
+    <table>/<scene_id>/part-000.parquet one folder per table and scene, so a scene is read without touching others
+    _complete/<scene_id>.json           written last for each scene: its files, checksums and report entries
+    catalog.duckdb                      DuckDB index (rebuildable from the shards: `g3dlf-data catalog rebuild`)
+    reports/ingest-<source>.{json,txt}  what was skipped or flagged, with reasons and counts
+
+Locally every file is written under a temporary name and renamed when complete; on object storage
+(no rename) each part goes straight to its final key and appears only when its upload completes. Either
+way a scene counts as ingested only once its `_complete` marker exists, written last, so a crash never
+leaves a scene that looks done; readers see only the parts the markers list, and a rerun clears a
+scene's prefixes before rewriting it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+import schemas
+from g3dlf_data.storage import StorageError, StoragePath, as_path, atomic_write_text, fsync_file, open_output, remove_tree, temp_path_for
+from g3dlf_data.dataset.report import ReportEntry
+from g3dlf_data.scan.scene import UNANNOTATED, Frame, Scene
+
+COMPLETE_DIR = "_complete"
+# A frame read fetches whole row groups, and an episode's frames are drawn at random from the scene: with one
+# frame per row group it fetches only its own frames (benchmarks/bench_remote.py's row-group table).
+FRAMES_PER_ROW_GROUP = 1
+FRAMES_PER_TABLE = 8  # frames converted to Arrow together (the writer cuts them into row groups)
+POINTS_PER_ROW_GROUP = 1 << 18
+MAX_FILE_BYTES = 256 * 1024 * 1024
+_BLOB_COLUMNS = ("color", "depth", "instance")
+
+
+@dataclass
+class ShardFile:
+    path: str  # relative to the dataset directory, POSIX separators
+    table: str
+    scene_id: str
+    rows: int
+    bytes: int
+    sha256: str
+
+
+class _HashingSink:
+    """A write-only file object whose bytes are hashed (sha256) and written on a background thread.
+
+    Arrow reaches it through a native buffer (`open_stream`) that gathers its many small writes (page
+    headers, small columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are
+    few; hashing and the write calls release the GIL, so they overlap with Arrow encoding the next
+    row group. Every `SYNC_EVERY_BYTES` the thread also has the disk write what it has (fdatasync),
+    so the fsync at commit finds little left to do. The digest costs no second read of the file.
+    """
+
+    CHUNK_BYTES = 4 << 20
+    SYNC_EVERY_BYTES = 64 << 20
+
+    def __init__(self, final: StoragePath) -> None:
+        self._local = isinstance(final, Path)
+        self.path = temp_path_for(final) if self._local else final  # object storage: no rename
+        self._file = open_output(final, local_temp=True)
+        self._hash = hashlib.sha256()
+        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+        self._closing = False
+        self.size = 0
+
+    def _drain(self) -> None:
+        unsynced = 0
+        while (chunk := self._chunks.get()) is not None:
+            if self._error is not None:
+                continue  # keep taking chunks so the writer never blocks; the error is raised on its side
+            try:
+                self._hash.update(chunk)
+                self._file.write(chunk)
+                unsynced += len(chunk)
+                if self._local and unsynced >= self.SYNC_EVERY_BYTES:  # an upload has no page cache to drain
+                    self._file.flush()
+                    os.fdatasync(self._file.fileno())
+                    unsynced = 0
+            except BaseException as err:  # e.g. the disk is full: reported by the next write() or close()
+                self._error = err
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def open_stream(self) -> pa.NativeFile:
+        """The buffered Arrow stream to hand to a writer; closing it closes this sink."""
+        return pa.BufferedOutputStream(pa.PythonFile(self, mode="w"), buffer_size=self.CHUNK_BYTES)
+
+    def write(self, data) -> int:
+        self._raise_error()
+        self._chunks.put(bytes(data))  # Arrow passes bytes: no copy
+        self.size += len(data)
+        return len(data)
+
+    def flush(self) -> None:
+        self._raise_error()
+
+    def tell(self) -> int:
+        return self.size
+
+    @property
+    def closed(self) -> bool:
+        return self._closing
+
+    def close(self) -> None:
+        """Write what is left and close the file, once (a second call, e.g. from an abort after a failed close,
+        only re-raises: closing a failed S3 upload stream again waits forever in Arrow); raises the first
+        write or close error, if any."""
+        if not self._closing:
+            self._closing = True
+            self._chunks.put(None)
+            self._thread.join()
+            try:
+                self._file.close()
+            except BaseException as err:
+                self._error = self._error or err
+        self._raise_error()
+
+    def close_quietly(self) -> None:
+        """Close, ignoring write and close errors (the part is being thrown away)."""
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def hexdigest(self) -> str:
+        return self._hash.hexdigest()
+
+
+@dataclass
+class _Part:
+    temp: StoragePath  # the final name itself on object storage
+    final: StoragePath
+    info: ShardFile
+
+
+class TableShardWriter:
+    """Streams row batches of one table of one scene into size-capped Parquet parts.
+
+    Parts are written under temporary names; `commit_parts` makes a whole scene visible at once.
+    """
+
+    def __init__(self, dataset_dir: StoragePath, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
+        self.dataset_dir = dataset_dir
+        self.table = table
+        self.scene_id = scene_id
+        self.schema = schemas.table_schema(table)
+        self.row_group_rows = row_group_rows
+        self.max_file_bytes = max_file_bytes
+        self.parts: list[_Part] = []
+        self._abandoned: list[StoragePath] = []  # the part open when the writer was aborted
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._sink: _HashingSink | None = None
+        self._stream: pa.NativeFile | None = None
+        self._rows_in_part = 0
+        plain = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
+        if any(c in self.schema.names for c in _BLOB_COLUMNS):
+            # Image rows (the frames table): a row group holds FRAMES_PER_ROW_GROUP frames, so each small
+            # column chunk holds a few values, which neither compress nor gain from a dictionary, and
+            # only scene_id and frame_index statistics are read (row-group pruning, frame_row_groups):
+            # skipping the rest halves the write cost per row group and shrinks the footer by 40%.
+            # Blob columns (image bytes) get no compression, statistics or page index either, and the
+            # access unit is the row group, so no page index.
+            self._writer_options = dict(compression="none", use_dictionary=False,
+                                        write_statistics=[c for c in ("scene_id", "frame_index") if c in plain],
+                                        write_page_index=False)
+        else:
+            self._writer_options = dict(compression="zstd", use_dictionary=plain, write_statistics=plain, write_page_index=True)
+
+    def _part_path(self) -> StoragePath:
+        return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
+
+    def _open_part(self) -> None:
+        self._sink = _HashingSink(self._part_path())
+        self._stream = self._sink.open_stream()
+        self._writer = pq.ParquetWriter(self._stream, self.schema, **self._writer_options)
+        self._rows_in_part = 0
+
+    def _close_part(self) -> None:
+        assert self._writer is not None and self._sink is not None
+        self._writer.close()
+        self._stream.close()
+        self._sink.close()
+        final = self._part_path()
+        info = ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
+                         self._rows_in_part, self._sink.size, self._sink.hexdigest())
+        self.parts.append(_Part(self._sink.path, final, info))
+        self._writer = self._stream = self._sink = None
+
+    def write(self, batch: pa.Table) -> None:
+        """Queue rows; full row groups are written as soon as they are complete."""
+        schemas.check_table(self.table, batch, where=f"scene {self.scene_id}")
+        self._pending.append(batch)
+        self._pending_rows += batch.num_rows
+        while self._pending_rows >= self.row_group_rows:
+            self._flush_row_group(self.row_group_rows)
+
+    def _flush_row_group(self, rows: int) -> None:
+        combined = pa.concat_tables(self._pending)
+        group, rest = combined.slice(0, rows), combined.slice(rows)
+        self._pending = [rest] if rest.num_rows else []
+        self._pending_rows = rest.num_rows
+        if self._writer is None:
+            self._open_part()
+        self._writer.write_table(group, row_group_size=rows)
+        self._rows_in_part += group.num_rows
+        if self._stream.tell() >= self.max_file_bytes:
+            self._close_part()
+
+    def close(self) -> list[_Part]:
+        """Write what is left; a table with no rows still gets one (empty) part so readers find it."""
+        if self._pending_rows:
+            self._flush_row_group(self._pending_rows)
+        if self._writer is None and not self.parts:
+            self._open_part()
+        if self._writer is not None:
+            self._close_part()
+        return self.parts
+
+    def close_streams(self) -> None:
+        """Close the open part's streams, ignoring errors; never raises. Every stream is closed explicitly:
+        one left to the garbage collector would close an S3 upload from a destructor at exit, which can
+        wait forever in Arrow when the store has gone away."""
+        if self._sink is not None:
+            for stream in (self._writer, self._stream):
+                try:
+                    stream.close()
+                except Exception:
+                    pass
+            self._sink.close_quietly()
+            self._abandoned.append(self._sink.path)  # deleted with the finished parts
+            self._writer = self._stream = self._sink = None
+
+    def delete_parts(self) -> None:
+        """Delete every part this writer wrote (nothing was committed: no marker names them); raises the
+        first failed delete."""
+        for path in [part.temp for part in self.parts] + self._abandoned:
+            path.unlink(missing_ok=True)
+
+
+def commit_parts(parts: list[_Part]) -> None:
+    """Make written local parts durable (fsync, in parallel), then give them their final names.
+
+    Parts on object storage are already complete objects under their final keys.
+    """
+    local = [p for p in parts if p.temp != p.final]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        list(pool.map(fsync_file, [p.temp for p in local]))
+    for part in local:
+        part.temp.replace(part.final)
+
+
+def _matrix_list(matrix: np.ndarray) -> list[float]:
+    return np.asarray(matrix, dtype=np.float64).reshape(16).tolist()
+
+
+def _blob_array(values: list[bytes | None]) -> pa.Array:
+    """A binary array of image payloads in one copy (one join), not grown value by value as
+    `pa.array` does; ``None`` entries are nulls."""
+    sizes = np.fromiter((0 if v is None else len(v) for v in values), np.int64, len(values))
+    offsets = np.zeros(len(values) + 1, np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    validity = None
+    if any(v is None for v in values):
+        validity = pa.array([v is not None for v in values]).buffers()[1]
+    data = b"".join(v for v in values if v is not None)
+    return pa.Array.from_buffers(pa.binary(), len(values), [validity, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
+def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
+    """One Arrow table for a batch of frames (column by column; image bytes are copied once)."""
+    ci = [f.color_intrinsics for f in frames]
+    di = [f.depth_intrinsics for f in frames]
+    poses = np.stack([np.asarray(f.camera_to_world, dtype=np.float64).reshape(16) for f in frames])
+    cols = {
+        "scene_id": [scene_id] * len(frames),
+        "frame_index": [f.frame_index for f in frames],
+        "view_name": [f.view_name for f in frames],
+        "timestamp_us": [f.timestamp_us for f in frames],
+        "pose_valid": [f.pose_valid for f in frames],
+        "camera_to_world": pa.FixedSizeListArray.from_arrays(pa.array(poses.reshape(-1)), 16),
+        "camera_model": [k.model for k in ci],
+        **{f"color_{a}": [getattr(k, a) for k in ci] for a in ("width", "height", "fx", "fy", "cx", "cy")},
+        **{f"depth_{a}": [getattr(k, a) for k in di] for a in ("width", "height", "fx", "fy", "cx", "cy")},
+        "color_encoding": [f.color_encoding for f in frames],
+        "depth_encoding": [f.depth_encoding for f in frames],
+        "depth_scale": [f.depth_scale for f in frames],
+        "depth_kind": [f.depth_kind for f in frames],
+        "color": _blob_array([f.color for f in frames]),
+        "depth": _blob_array([f.depth for f in frames]),
+        "instance": _blob_array([f.instance for f in frames]),
+    }
+    return pa.table(cols, schema=schemas.table_schema("frames"))
+
+
+def points_to_table(scene: Scene) -> pa.Table:
+    p = scene.points
+    n = len(p)
+    minus_one = np.full(n, -1, dtype=np.int32)
+    return pa.table(
+        {
+            "scene_id": pa.array(np.full(n, scene.scene_id, dtype=object), pa.string()),
+            "point_index": np.arange(n, dtype=np.int32),
+            "x": p.xyz[:, 0].astype(np.float32), "y": p.xyz[:, 1].astype(np.float32), "z": p.xyz[:, 2].astype(np.float32),
+            "red": p.rgb[:, 0].astype(np.uint8), "green": p.rgb[:, 1].astype(np.uint8), "blue": p.rgb[:, 2].astype(np.uint8),
+            "instance_id": p.instance_id.astype(np.int32), "nyu40_id": p.nyu40_id.astype(np.int16),
+            "segment_id": minus_one if p.segment_id is None else p.segment_id.astype(np.int32),
+            "room_id": minus_one if p.room_id is None else p.room_id.astype(np.int32),
+        },
+        schema=schemas.table_schema("points"),
+    )
+
+
+def instance_geometry(xyz: np.ndarray, instance_id: np.ndarray, ids: np.ndarray) -> dict[str, np.ndarray]:
+    """Point count, AABB and centroid of each id in ``ids`` (vectorised: one sort, then reduceat); NaN when absent."""
+    annotated = instance_id != UNANNOTATED
+    order = np.argsort(instance_id[annotated], kind="stable")
+    sorted_ids = instance_id[annotated][order]
+    sorted_xyz = xyz[annotated][order].astype(np.float64)
+    present, starts, counts = np.unique(sorted_ids, return_index=True, return_counts=True)
+    lo = np.full((len(ids), 3), np.nan)
+    hi = np.full((len(ids), 3), np.nan)
+    mean = np.full((len(ids), 3), np.nan)
+    count = np.zeros(len(ids), dtype=np.int64)
+    if len(present):
+        pos = np.clip(np.searchsorted(present, ids), 0, len(present) - 1)
+        found = present[pos] == ids
+        pos = pos[found]
+        count[found] = counts[pos]
+        lo[found] = np.minimum.reduceat(sorted_xyz, starts, axis=0)[pos]
+        hi[found] = np.maximum.reduceat(sorted_xyz, starts, axis=0)[pos]
+        mean[found] = (np.add.reduceat(sorted_xyz, starts, axis=0) / counts[:, None])[pos]
+    out = {"point_count": count}
+    for axis, name in enumerate("xyz"):
+        out[f"{name}min"], out[f"{name}max"], out[f"c{name}"] = lo[:, axis], hi[:, axis], mean[:, axis]
+    return out
+
+
+def instances_to_table(scene: Scene) -> pa.Table:
+    ids = np.array([i.instance_id for i in scene.instances], dtype=np.int32)
+    geometry = instance_geometry(scene.points.xyz, scene.points.instance_id, ids)
+    cols = {
+        "scene_id": [scene.scene_id] * len(ids),
+        "instance_id": ids,
+        "raw_category": [i.raw_category for i in scene.instances],
+        "category": [i.category for i in scene.instances],
+        "nyu40_id": np.array([i.nyu40_id for i in scene.instances], dtype=np.int16),
+        "nyu40_class": [i.nyu40_class for i in scene.instances],
+        "scannet_label_id": np.array([i.scannet_label_id for i in scene.instances], dtype=np.int32),
+        "source_instance_id": [i.source_instance_id for i in scene.instances],
+        "room_id": np.array([i.room_id for i in scene.instances], dtype=np.int32),
+        "point_count": geometry["point_count"],
+    }
+    for name in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz"):
+        cols[name] = geometry[name].astype(np.float32)
+    return pa.table(cols, schema=schemas.table_schema("instances"))
+
+
+def descriptions_to_table(scene: Scene) -> pa.Table:
+    d = scene.descriptions
+    return pa.table(
+        {
+            "scene_id": [scene.scene_id] * len(d),
+            "description_id": [x.description_id for x in d],
+            "instance_id": pa.array([x.instance_id for x in d], pa.int32()),
+            "anchor_instance_ids": pa.array([list(x.anchor_instance_ids) for x in d], pa.list_(pa.int32())),
+            "granularity": [x.granularity for x in d],
+            "source": [x.source for x in d],
+            "target_category": [x.target_category for x in d],
+            "text": [x.text for x in d],
+        },
+        schema=schemas.table_schema("descriptions"),
+    )
+
+
+def scene_row(scene: Scene, num_frames: int, num_valid: int) -> pa.Table:
+    transforms = {name: _matrix_list(m) for name, m in sorted(scene.transforms.items())}
+    raw_to_world = scene.transforms.get("raw_to_world", np.eye(4))
+    return pa.table(
+        {
+            "scene_id": [scene.scene_id], "source": [scene.source], "split": [scene.split],
+            "raw_to_world": [_matrix_list(raw_to_world)],
+            "transforms_json": [json.dumps(transforms, sort_keys=True)],
+            "metadata_json": [json.dumps(scene.metadata, sort_keys=True)],
+            "num_frames": [num_frames], "num_valid_frames": [num_valid],
+            "num_points": [len(scene.points)], "num_instances": [len(scene.instances)],
+            "num_descriptions": [len(scene.descriptions)], "raw_files": [sorted(scene.raw_files)],
+        },
+        schema=schemas.table_schema("scenes"),
+    )
+
+
+def _batched(frames: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+    batch: list[Frame] = []
+    for frame in frames:
+        batch.append(frame)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def marker_path(dataset_dir: StoragePath, scene_id: str) -> StoragePath:
+    return dataset_dir / COMPLETE_DIR / f"{scene_id}.json"
+
+
+def clear_scene(dataset_dir: StoragePath, scene_id: str) -> None:
+    """Remove every shard of a scene (leftovers of an interrupted run) before it is rewritten; marker first."""
+    marker_path(dataset_dir, scene_id).unlink(missing_ok=True)
+    with ThreadPoolExecutor(max_workers=len(schemas.TABLES)) as pool:  # one request each on object storage
+        list(pool.map(remove_tree, [dataset_dir / table / scene_id for table in schemas.TABLES]))
+
+
+class SceneWrite:
+    """A scene whose rows are all written, its parts still to close: their last bytes may still be on their way
+    to the disk or the store. `finish` closes them, commits them and writes the scene's marker, last; `abort`
+    removes everything of the scene. Holds the writers and the scene's report entries, not the scene."""
+
+    def __init__(self, dataset_dir: StoragePath, scene_id: str, source: str, writers: list[TableShardWriter],
+                 report_entries: list[ReportEntry], fingerprint: str) -> None:
+        self.dataset_dir, self.scene_id, self.source = dataset_dir, scene_id, source
+        self.writers, self.report_entries, self.fingerprint = writers, report_entries, fingerprint
+
+    def finish(self) -> dict:
+        """Close every part (concurrently: each waits for its own upload or write), commit them and write
+        the marker; returns the marker's content. On any error the scene is removed and the error re-raised."""
+        try:
+            with ThreadPoolExecutor(max_workers=len(self.writers)) as pool:
+                parts = [part for closed in pool.map(TableShardWriter.close, self.writers) for part in closed]
+            commit_parts(parts)
+            marker = {
+                "scene_id": self.scene_id,
+                "source": self.source,
+                "schema_version": schemas.SCHEMA_VERSION,
+                "fingerprint": self.fingerprint,
+                "files": [asdict(part.info) for part in parts],
+                "report": [asdict(e) for e in self.report_entries],
+            }
+            atomic_write_text(marker_path(self.dataset_dir, self.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n")
+        except BaseException:
+            self.abort()
+            raise
+        return marker
+
+    def abort(self) -> None:
+        """Close every stream, then remove the scene's parts until the disk or store refuses (the first failure
+        ends the clean-up: a store that has gone away refuses the rest too, after its retries); never
+        raises. The scene has no marker, so nothing of it is visible, and the next run clears what is left."""
+        with ThreadPoolExecutor(max_workers=max(1, len(self.writers))) as pool:  # each close may wait on its store
+            list(pool.map(TableShardWriter.close_streams, self.writers))
+        try:
+            for w in self.writers:
+                w.delete_parts()
+            clear_scene(self.dataset_dir, self.scene_id)
+        except (OSError, StorageError):
+            pass
+
+
+def start_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> SceneWrite:
+    """Write all rows of ``scene``'s tables; `SceneWrite.finish` on the result closes the parts and writes the
+    marker (`write_scene` does both). A sequential ingest finishes one scene while it reads the next.
+
+    ``report_entries`` is read after the frames have streamed, so frame defects found while
+    reading are included. ``fingerprint`` identifies the ingest settings (a rerun with other
+    settings rewrites the scene instead of resuming it).
+
+    Frames stream through in batches of `FRAMES_PER_TABLE` (or ``frames_per_row_group`` if larger),
+    written in row groups of ``frames_per_row_group`` (memory does not grow with the number of frames).
+    On any error every part of the scene is removed and the error re-raised.
+    """
+    dataset_dir = as_path(dataset_dir)
+    clear_scene(dataset_dir, scene.scene_id)
+    write = SceneWrite(dataset_dir, scene.scene_id, scene.source, [], report_entries, fingerprint)
+    try:
+        frames_writer = TableShardWriter(dataset_dir, "frames", scene.scene_id, frames_per_row_group, max_file_bytes)
+        write.writers.append(frames_writer)
+        num_frames = num_valid = 0
+        for batch in _batched(scene.frames(), max(frames_per_row_group, FRAMES_PER_TABLE)):
+            frames_writer.write(frames_to_table(scene.scene_id, batch))
+            num_frames += len(batch)
+            num_valid += sum(f.pose_valid for f in batch)
+        tables = {
+            "points": (points_to_table(scene), POINTS_PER_ROW_GROUP),
+            "instances": (instances_to_table(scene), 1 << 16),
+            "descriptions": (descriptions_to_table(scene), 1 << 16),
+            "scenes": (scene_row(scene, num_frames, num_valid), 1),
+        }
+        for table, (data, group_rows) in tables.items():
+            w = TableShardWriter(dataset_dir, table, scene.scene_id, group_rows, max_file_bytes)
+            write.writers.append(w)
+            w.write(data)
+    except BaseException:
+        write.abort()
+        raise
+    return write
+
+
+def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
+                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
+    """Write all tables of ``scene`` and then its completion marker (`start_scene`, then `SceneWrite.finish`);
+    returns the marker's content."""
+    return start_scene(dataset_dir, scene, report_entries, fingerprint=fingerprint, frames_per_row_group=frames_per_row_group,
+                       max_file_bytes=max_file_bytes).finish()

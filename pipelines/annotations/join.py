@@ -1,0 +1,110 @@
+"""Language annotations joined to scans: which files a run reads, and which of their records a scene keeps.
+
+In: a `LanguageInputs` (ScanRefer JSON, ReferIt3D CSVs, a SceneVerse root; any may be absent), the scan
+source and, per scene, its `Scene`. Out: descriptions keyed by our scene id (`load_language`), and per scene
+those whose target and anchors are instances of it (`join_descriptions`); everything dropped is reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import DatasetError, MissingInput
+from g3dlf_data.scan.scene import Description, Scene
+from g3dlf_data.storage import StoragePath, as_path, list_files
+from pipelines.annotations.scanrefer import read_referit3d_csv, read_scanrefer
+from pipelines.annotations.sceneverse import check_scannet_crosswalk, read_sceneverse_language, read_sceneverse_scan
+from pipelines.sources import SOURCES, RegisteredSource
+
+
+@dataclass
+class LanguageInputs:
+    """Annotation files to join to the scans (any may be absent): a ScanRefer JSON, ReferIt3D CSVs
+    (``nr3d.csv``, ``sr3d*.csv``, any number) and a SceneVerse root."""
+
+    scanrefer: StoragePath | None = None
+    sceneverse: StoragePath | None = None
+    referit3d: tuple[StoragePath, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.scanrefer = None if self.scanrefer is None else as_path(self.scanrefer)
+        self.sceneverse = None if self.sceneverse is None else as_path(self.sceneverse)
+        self.referit3d = tuple(as_path(p) for p in self.referit3d)
+
+    def given(self) -> list[str]:
+        """The names (`pipelines.sources.LANGUAGE_INPUTS`) of the inputs that are set."""
+        return [name for name, value in (("scanrefer", self.scanrefer), ("referit3d", self.referit3d),
+                                         ("sceneverse", self.sceneverse)) if value]
+
+    def identity(self) -> dict:
+        """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
+        out = {}
+        for name in ("scanrefer", "sceneverse"):
+            path = getattr(self, name)
+            if path is not None:
+                files = [path] if path.is_file() else list_files(path)
+                out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
+        if self.referit3d:
+            out["referit3d"] = [[p.name, p.stat().st_size] for p in self.referit3d]
+        return out
+
+
+LANGUAGE_FLAGS = {"scanrefer": "--scanrefer", "referit3d": "--referit3d (Nr3D / Sr3D)", "sceneverse": "--sceneverse"}
+
+
+def load_language(source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any,
+                  report: SceneReport) -> dict[str, list[Description]]:
+    """All descriptions of the given annotation files, keyed by our scene id."""
+    for name in language.given():
+        if name not in source.language_inputs:
+            takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
+    by_scene: dict[str, list[Description]] = {}
+    if language.scanrefer is not None:
+        for scene_id, items in read_scanrefer(language.scanrefer, report).items():
+            by_scene.setdefault(scene_id, []).extend(items)
+    for path in language.referit3d:
+        for scene_id, items in read_referit3d_csv(path, report).items():
+            by_scene.setdefault(scene_id, []).extend(items)
+    if language.sceneverse is not None:
+        by_scan = read_sceneverse_language(language.sceneverse, source.sceneverse_dataset, report)
+        for scene_id, items in source.reader.sceneverse_join(by_scan, root, options, report).items():
+            by_scene.setdefault(scene_id, []).extend(items)
+    return by_scene
+
+
+def join_descriptions(scene: Scene, descriptions: list[Description], report: SceneReport) -> list[Description]:
+    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest."""
+    known = {i.instance_id for i in scene.instances}
+    kept: list[Description] = []
+    seen: set[str] = set()
+    unknown: dict[str, int] = {}
+    for d in descriptions:
+        if d.description_id in seen:
+            report.skip("annotation", "duplicate_description", d.source, detail=d.description_id)
+            continue
+        if d.instance_id is not None and d.instance_id not in known:
+            unknown[d.source] = unknown.get(d.source, 0) + 1
+            continue
+        missing = [a for a in d.anchor_instance_ids if a not in known]
+        if missing:
+            report.flag("annotation", "unknown_anchor", d.source, detail=f"{d.description_id}: anchors {missing} dropped")
+            d.anchor_instance_ids = [a for a in d.anchor_instance_ids if a in known]
+        seen.add(d.description_id)
+        kept.append(d)
+    for source, count in sorted(unknown.items()):
+        report.skip("annotation", "unknown_object", source, count=count,
+                    detail=f"target instance not among the scene's {len(known)} annotated instances")
+    return kept
+
+
+def check_sceneverse_points(sceneverse: StoragePath, scene: Scene, report: SceneReport) -> None:
+    """Cross-check SceneVerse's ScanNet point cloud ids and labels against ours (reported, never fatal)."""
+    try:
+        scan = read_sceneverse_scan(sceneverse, "ScanNet", scene.scene_id)
+    except MissingInput:
+        report.flag("scene", "no_sceneverse_scan", sceneverse, detail="no SceneVerse point cloud for this scene")
+        return
+    check_scannet_crosswalk(scan, scene.instances, report, str(sceneverse))

@@ -1,0 +1,253 @@
+"""ScanRefer and Nr3D/Sr3D (ReferIt3D) referral annotations -> `Description`s keyed by scene id.
+
+In: ``ScanRefer_filtered*.json`` (a JSON array of records whose fields are all strings:
+``scene_id, object_id, object_name, ann_id, description, token``; ints are accepted too) and,
+for ReferIt3D, ``nr3d.csv`` / ``sr3d*.csv`` (list cells stored as Python literals).
+Out: ``{scene_id: [Description, ...]}`` in file order, granularity ``"referral"``; ``source`` is
+``scanrefer`` or the ReferIt3D file family (``nr3d``, ``sr3d``, ``sr3d+``, from the file name: the
+released ``sr3d_train.csv`` and ``sr3d+.csv`` are families ``sr3d`` and ``sr3d+``).
+
+Ids: ``scene_id``/``scan_id`` are ScanNet scene ids (``sceneXXXX_YY``), the same as our scene ids.
+ScanRefer ``object_id`` and ReferIt3D ``target_id``/``anchor_ids`` are the aggregation
+``objectId`` (0-based ``segGroups`` index), which is our ``Instance.instance_id`` for ScanNet, so
+``Description.instance_id = int(object_id)`` unchanged. These are annotation sources: the ingest
+driver joins the descriptions to each scene's instances and reports unknown scenes or objects.
+
+Records that cannot be used are skipped and reported (reason ``malformed_record``, or
+``duplicate_record`` for a repeated description id); a file that is not valid JSON/CSV raises
+`InputError` naming the file and where it broke.
+"""
+
+from __future__ import annotations
+
+import ast
+import csv
+import json
+import re
+from collections import defaultdict
+from pathlib import Path
+
+from g3dlf_data.errors import G3dlfError, InputError
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.scan.scene import Description
+from g3dlf_data.storage import as_path
+
+SCANREFER_FIELDS = ("scene_id", "object_id", "object_name", "ann_id", "description")
+REFERIT3D_COLUMNS = ("scan_id", "target_id", "instance_type", "utterance")
+REFERIT3D_FAMILY = re.compile(r"(nr3d|sr3d\+?)(?![a-z0-9+])")  # the family a ReferIt3D file name starts with
+DETAIL_EXAMPLES = 10  # record problems spelled out per report entry; the count covers the rest
+
+
+def parse_json(path: Path, text: str, line_offset: int = 0) -> object:
+    """``json.loads`` that turns a syntax error into an InputError naming file, line and column."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(
+            path,
+            f"malformed JSON at line {err.lineno + line_offset}, column {err.colno}: {err.msg}",
+            "the file is damaged or not the released annotation file; re-download or re-extract it",
+        ) from None
+
+
+def read_json(path: Path) -> object:
+    """The parsed content of a whole JSON file (UTF-8, optional BOM, any line endings)."""
+    try:
+        text = as_path(path).read_text(encoding="utf-8-sig")
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    except UnicodeDecodeError as err:
+        raise InputError(path, f"not UTF-8 text (byte {err.start})", "re-download or re-extract the file") from None
+    return parse_json(path, text)
+
+
+def read_json_array(path: Path, what: str, hint: str) -> list:
+    """A whole JSON file that must hold an array (of ``what``); anything else is an `InputError` with ``hint``."""
+    records = read_json(path)
+    if not isinstance(records, list):
+        raise InputError(path, f"expected a JSON array of {what}, found a JSON {type(records).__name__}", hint)
+    return records
+
+
+def parse_object_id(value: object) -> int | None:
+    """An object id stored as an int or a decimal string; None for anything else (bools, floats, text)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value if value >= 0 else None
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value)
+    return None
+
+
+def parse_id_list(value: object) -> list[int] | None:
+    """Anchor ids: a list of ints/decimal strings, or such a list written as a Python literal string."""
+    if isinstance(value, str):
+        try:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            return None
+    if not isinstance(value, (list, tuple)):
+        return None
+    ids = [parse_object_id(item) for item in value]
+    return None if None in ids else ids
+
+
+class SkippedRecords:
+    """A file's unusable records, reported once per reason with a count and the first few indices."""
+
+    def __init__(self, file: str | Path) -> None:
+        self.file = str(file)
+        self.problems: dict[str, list[str]] = defaultdict(list)
+
+    def add(self, reason: str, record_index: int, problem: str) -> None:
+        self.problems[reason].append(f"record {record_index}: {problem}")
+
+    def report_to(self, report: SceneReport) -> None:
+        for reason, problems in self.problems.items():
+            detail = "; ".join(problems[:DETAIL_EXAMPLES])
+            if len(problems) > DETAIL_EXAMPLES:
+                detail += f"; (+{len(problems) - DETAIL_EXAMPLES} more)"
+            report.skip("annotation", reason, self.file, count=len(problems), detail=detail)
+
+
+class DescriptionCollector:
+    """Groups descriptions by scene and refuses a description id seen before (skipped, reported)."""
+
+    def __init__(self) -> None:
+        self.by_scene: dict[str, list[Description]] = defaultdict(list)
+        self.seen_ids: set[str] = set()
+
+    def add(self, scene_id: str, description: Description, skipped: SkippedRecords, record_index: int) -> None:
+        if description.description_id in self.seen_ids:
+            skipped.add("duplicate_record", record_index, f"description id {description.description_id!r} seen before")
+            return
+        self.seen_ids.add(description.description_id)
+        self.by_scene[scene_id].append(description)
+
+    def result(self) -> dict[str, list[Description]]:
+        return dict(self.by_scene)
+
+
+def _scanrefer_problem(record: object) -> str:
+    """Why a ScanRefer record is unusable, or "" when it is fine."""
+    if not isinstance(record, dict):
+        return f"expected an object, found {type(record).__name__}"
+    missing = [name for name in SCANREFER_FIELDS if name not in record]
+    if missing:
+        return f"missing field(s) {', '.join(missing)}"
+    if parse_object_id(record["object_id"]) is None:
+        return f"object_id {record['object_id']!r} is not a non-negative integer"
+    for name in ("scene_id", "object_name", "description"):
+        if not isinstance(record[name], str) or not record[name].strip():
+            return f"{name} {record[name]!r} is not a non-empty string"
+    if parse_object_id(record["ann_id"]) is None:
+        return f"ann_id {record['ann_id']!r} is not a non-negative integer"
+    return ""
+
+
+def _is_referit3d_csv(path: Path) -> bool:
+    """A ``.csv`` file, or one whose first line names the ReferIt3D columns."""
+    path = as_path(path)
+    if path.suffix.lower() == ".csv":
+        return True
+    try:
+        with path.open("r", encoding="utf-8-sig", errors="replace") as f:
+            header = f.readline(4096)
+    except (OSError, G3dlfError):
+        return False  # read_json says why
+    return set(REFERIT3D_COLUMNS) <= {cell.strip() for cell in header.split(",")}
+
+
+def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
+    """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
+    if _is_referit3d_csv(path):
+        raise InputError(path, "a ReferIt3D (Nr3D / Sr3D) CSV, not a ScanRefer JSON array",
+                         "pass nr3d.csv / sr3d*.csv with --referit3d FILE, and ScanRefer_filtered*.json with --scanrefer")
+    records = read_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
+    skipped = SkippedRecords(path)
+    collector = DescriptionCollector()
+    for index, record in enumerate(records):
+        problem = _scanrefer_problem(record)
+        if problem:
+            skipped.add("malformed_record", index, problem)
+            continue
+        scene_id, object_id = record["scene_id"].strip(), parse_object_id(record["object_id"])
+        ann_id = parse_object_id(record["ann_id"])
+        description = Description(
+            description_id=f"scanrefer:{scene_id}-{object_id}_{ann_id}",
+            text=record["description"],
+            granularity="referral",
+            source="scanrefer",
+            instance_id=object_id,
+            target_category=record["object_name"].replace("_", " "),
+        )
+        collector.add(scene_id, description, skipped, index)
+    skipped.report_to(report)
+    return collector.result()
+
+
+def _referit3d_problem(row: dict) -> str:
+    """Why a Nr3D/Sr3D row is unusable, or "" when it is fine."""
+    if None in row or None in row.values():
+        return "wrong number of cells"
+    if parse_object_id(row["target_id"]) is None:
+        return f"target_id {row['target_id']!r} is not a non-negative integer"
+    for name in ("scan_id", "utterance"):
+        if not row[name].strip():
+            return f"{name} is empty"
+    if row.get("anchor_ids") and parse_id_list(row["anchor_ids"]) is None:
+        return f"anchor_ids {row['anchor_ids']!r} is not a list of integers"
+    return ""
+
+
+def referit3d_family(path: Path) -> str:
+    """``nr3d``, ``sr3d`` or ``sr3d+``: the family a ReferIt3D file name starts with (``sr3d+_train.csv`` -> ``sr3d+``)."""
+    match = REFERIT3D_FAMILY.match(as_path(path).name.lower())
+    if match is None:
+        raise InputError(path, "cannot tell which ReferIt3D family this file is: its name must start with nr3d, sr3d or sr3d+",
+                         "keep the released names (nr3d.csv, sr3d.csv, sr3d_train.csv, sr3d+.csv, ...)")
+    return match.group(1)
+
+
+def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Description]]:
+    """Read ``nr3d.csv`` or ``sr3d*.csv``; ``source`` is the file family (`referit3d_family`), description ids
+    are ``<file stem>:<data row index>`` (so sr3d_train.csv and sr3d_test.csv rows stay apart).
+
+    The row index matches SceneVerse's ``item_id = "<dataset>_%06d"`` numbering. All rows are kept
+    (no ``mentions_target_class`` filter): which subset to train or evaluate on is the user's call.
+    """
+    source, stem = referit3d_family(path), as_path(path).stem.lower()
+    skipped = SkippedRecords(path)
+    collector = DescriptionCollector()
+    try:
+        with as_path(path).open("r", encoding="utf-8-sig", newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [name for name in REFERIT3D_COLUMNS if name not in (reader.fieldnames or [])]
+            if missing:
+                raise InputError(
+                    path,
+                    f"missing column(s) {', '.join(missing)} in the header",
+                    "pass a ReferIt3D nr3d.csv / sr3d.csv file with its header row",
+                )
+            for index, row in enumerate(reader):
+                problem = _referit3d_problem(row)
+                if problem:
+                    skipped.add("malformed_record", index, problem)
+                    continue
+                description = Description(
+                    description_id=f"{stem}:{index}",
+                    text=row["utterance"],
+                    granularity="referral",
+                    source=source,
+                    instance_id=parse_object_id(row["target_id"]),
+                    anchor_instance_ids=parse_id_list(row["anchor_ids"]) if row.get("anchor_ids") else [],
+                    target_category=row["instance_type"].replace("_", " "),
+                )
+                collector.add(row["scan_id"].strip(), description, skipped, index)
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    except (csv.Error, UnicodeDecodeError) as err:
+        raise InputError(path, f"malformed CSV ({err})", "re-download or re-extract the file") from None
+    skipped.report_to(report)
+    return collector.result()

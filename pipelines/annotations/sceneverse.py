@@ -1,0 +1,353 @@
+"""SceneVerse language annotations and point clouds -> `Description`s and `SceneVerseScan`s.
+
+In: a SceneVerse folder holding ``<dataset>/`` (or that ``<dataset>/`` folder itself), with
+``annotations/*.json`` and ``annotations/refer/*.json|*.jsonl`` (language) and
+``scan_data/pcd_with_global_alignment/<scan_id>.pth`` + ``scan_data/instance_id_to_label/<scan_id>.pth``
+(``torch.save``d numpy tuples and ``{int: str}`` dicts, loaded through the allow-listed `load_pth`).
+Out: ``{scene_id: [Description, ...]}`` and, per scan, a `SceneVerseScan`.
+
+Ids: a record's ``scan_id`` (minus a ``"<dataset>_"`` prefix) is the scene id. For ScanNet it IS our
+scene id (``sceneXXXX_YY``); other datasets keep it as given (``scene_%05d_<room>`` for Structured3D,
+the HM3D house name) and their per-source pipelines map it. ``target_id`` / ``anchor_ids`` are
+SceneVerse instance ids: the per-point instance value in the ``.pth`` and the key of
+``instance_id_to_label``. For ScanNet they equal the aggregation ``objectId`` (= ScanRefer
+``object_id`` = our ``Instance.instance_id``); `check_scannet_crosswalk` verifies that per scene.
+These are annotation sources: the ingest driver joins descriptions to instances and reports
+unknown scenes or objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from g3dlf_data.errors import InputError, MissingInput
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.scan.safe_load import load_pth
+from g3dlf_data.scan.scene import Description, Instance
+from g3dlf_data.storage import as_path
+from pipelines.annotations.scanrefer import (
+    DETAIL_EXAMPLES,
+    DescriptionCollector,
+    SkippedRecords,
+    parse_id_list,
+    parse_json,
+    parse_object_id,
+    read_json,
+    read_json_array,
+)
+
+REFERRAL_STEMS = ("anno", "scanrefer", "nr3d")
+REFERRAL_PREFIXES = ("ssg_ref_", "sr3d")
+OBJECT_CAPTION_PREFIXES = ("ssg_obj_caption_",)
+SCENE_CAPTION_STEM = "scene_cap"
+LANGUAGE_SUFFIXES = (".json", ".jsonl")
+# Per-point instance value of points on no object, per SceneVerse preprocessing (docs/dataset-formats.md §4.2);
+# datasets not listed are undocumented. Objects are the ids that are keys of the label map.
+UNLABELED_VALUE_BY_DATASET = {"ScanNet": -100, "3RScan": -1, "Structured3D": -1, "MultiScan": 0}
+
+
+@dataclass
+class SceneVerseScan:
+    """One SceneVerse point cloud: z-up metres, rgb 0-255, per-point SceneVerse instance ids."""
+
+    xyz: np.ndarray  # (N, 3) float64
+    rgb: np.ndarray  # (N, 3) float64, 0..255
+    instance: np.ndarray  # (N,) int64
+    labels: dict[int, str]  # instance id -> ScanNet-607 raw category
+    unlabeled_value: int | None  # instance value of unannotated points; None where undocumented
+
+    def object_mask(self) -> np.ndarray:
+        """Points on a labelled object (only label-map keys count as objects, whatever the dataset)."""
+        return np.isin(self.instance, np.fromiter(self.labels, dtype=np.int64, count=len(self.labels)))
+
+
+def dataset_dir(root: Path, dataset: str) -> Path:
+    """``root/<dataset>`` or ``root`` itself when it already is the dataset folder."""
+    root = as_path(root)
+    for candidate in (root / dataset, root):
+        if (candidate / "annotations").is_dir() or (candidate / "scan_data").is_dir():
+            return candidate
+    raise InputError(
+        root,
+        f"no SceneVerse {dataset}/ folder (with annotations/ or scan_data/) here",
+        f"pass the SceneVerse folder that contains {dataset}/, or {dataset}/ itself",
+    )
+
+
+def granularity_of(file_stem: str) -> str | None:
+    """Which kind of language a SceneVerse file holds, from its name (None: not a language file we read)."""
+    if file_stem in REFERRAL_STEMS or file_stem.startswith(REFERRAL_PREFIXES):
+        return "referral"
+    if file_stem.startswith(OBJECT_CAPTION_PREFIXES):
+        return "object_caption"
+    if file_stem == SCENE_CAPTION_STEM:
+        return "scene_caption"
+    return None
+
+
+def scene_id_of(scan_id: str, dataset: str) -> str:
+    """Some files write ``"<dataset>_<scan>"``; the scene id is the part after that prefix."""
+    return scan_id.removeprefix(f"{dataset}_")
+
+
+def _jsonl_records(path: Path) -> Iterator[object]:
+    """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated)."""
+    try:
+        with as_path(path).open("r", encoding="utf-8-sig") as f:
+            for line_number, line in enumerate(f, start=1):
+                if line.strip():
+                    yield parse_json(path, line.rstrip("\r\n"), line_offset=line_number - 1)
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    except UnicodeDecodeError as err:
+        raise InputError(path, f"not UTF-8 text (byte {err.start})", "re-download or re-extract the file") from None
+
+
+def _records(path: Path) -> Iterator[object]:
+    """The records of a referral/caption file: a JSON list, or one object per line for ``.jsonl``."""
+    if path.suffix == ".jsonl":
+        yield from _jsonl_records(path)
+        return
+    yield from read_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
+
+
+def _object_record_problem(record: object) -> str:
+    """Why a referral/object-caption record is unusable, or "" when it is fine."""
+    if not isinstance(record, dict):
+        return f"expected an object, found {type(record).__name__}"
+    utterance, scan_id = record.get("utterance"), record.get("scan_id")
+    if not isinstance(utterance, str) or not utterance.strip():
+        return "missing or empty utterance"
+    if "target_id" not in record:
+        return "missing target_id"
+    if parse_object_id(record["target_id"]) is None:
+        return f"target_id {record['target_id']!r} is not a non-negative integer"
+    if not isinstance(scan_id, str) or not scan_id.strip():
+        return "missing or empty scan_id"
+    if "anchor_ids" in record and parse_id_list(record["anchor_ids"]) is None:
+        return f"anchor_ids {record['anchor_ids']!r} is not a list of integers"
+    return ""
+
+
+def _read_object_language(
+    path: Path, dataset: str, granularity: str, collector: DescriptionCollector, skipped: SkippedRecords
+) -> None:
+    """Referral and object-caption records: one description about ``target_id`` each."""
+    source = f"sceneverse/{path.stem}"
+    for index, record in enumerate(_records(path)):
+        problem = _object_record_problem(record)
+        if problem:
+            skipped.add("malformed_record", index, problem)
+            continue
+        item_id = record.get("item_id")
+        description = Description(
+            description_id=f"{source}:{item_id}" if item_id not in (None, "") else f"{source}:#{index}",
+            text=record["utterance"],
+            granularity=granularity,
+            source=source,
+            instance_id=parse_object_id(record["target_id"]),
+            anchor_instance_ids=parse_id_list(record["anchor_ids"]) if "anchor_ids" in record else [],
+            target_category=record.get("instance_type") if isinstance(record.get("instance_type"), str) else "",
+        )
+        collector.add(scene_id_of(record["scan_id"].strip(), dataset), description, skipped, index)
+
+
+def _scene_caption_entries(path: Path) -> Iterator[tuple[object, object]]:
+    """(scan id, captions) pairs from either form: ScanNet's ``[{scene_id, answers}]`` list or
+    the other datasets' ``{scan_id: {"captions": [...]}}``; a malformed entry yields (None, None)."""
+    content = read_json(path)
+    if isinstance(content, dict):
+        for scan_id, entry in content.items():
+            yield (scan_id, entry.get("captions")) if isinstance(entry, dict) else (None, None)
+    elif isinstance(content, list):
+        for entry in content:
+            yield (entry.get("scene_id"), entry.get("answers")) if isinstance(entry, dict) else (None, None)
+    else:
+        raise InputError(
+            path,
+            f"expected a JSON object or array of scene captions, found a JSON {type(content).__name__}",
+            "the file may come from a different SceneVerse release; re-download it",
+        )
+
+
+def _read_scene_captions(path: Path, dataset: str, collector: DescriptionCollector, skipped: SkippedRecords) -> None:
+    """Scene captions: ids ``<source>:<scene id>#<k>``, k counting that scene's captions in the file."""
+    source = f"sceneverse/{path.stem}"
+    captions_per_scene: dict[str, int] = {}
+    for index, (scan_id, captions) in enumerate(_scene_caption_entries(path)):
+        if not isinstance(scan_id, str) or not scan_id.strip() or not isinstance(captions, list):
+            skipped.add("malformed_record", index, "expected a scene id with a list of captions")
+            continue
+        scene_id = scene_id_of(scan_id.strip(), dataset)
+        for caption in captions:
+            if not isinstance(caption, str) or not caption.strip():
+                skipped.add("malformed_record", index, f"caption {caption!r} is not a non-empty string")
+                continue
+            k = captions_per_scene.get(scene_id, 0)
+            captions_per_scene[scene_id] = k + 1
+            description = Description(
+                description_id=f"{source}:{scene_id}#{k}",
+                text=caption,
+                granularity="scene_caption",
+                source=source,
+            )
+            collector.add(scene_id, description, skipped, index)
+
+
+def language_files(ds_dir: Path) -> list[Path]:
+    """Every JSON/JSONL file of ``annotations/`` and ``annotations/refer/``, in a stable order."""
+    folders = (ds_dir / "annotations", ds_dir / "annotations" / "refer")
+    return [
+        path
+        for folder in folders
+        if folder.is_dir()
+        for path in sorted(folder.iterdir())
+        if path.is_file() and path.suffix in LANGUAGE_SUFFIXES
+    ]
+
+
+def read_sceneverse_language(root: Path, dataset: str, report: SceneReport) -> dict[str, list[Description]]:
+    """All SceneVerse language of one dataset; unknown files are flagged, bad records skipped."""
+    collector = DescriptionCollector()
+    for path in language_files(dataset_dir(root, dataset)):
+        granularity = granularity_of(path.stem)
+        if granularity is None:
+            report.flag("file", "unread_file", path, detail="not a SceneVerse referral or caption file")
+            continue
+        skipped = SkippedRecords(path)
+        if granularity == "scene_caption":
+            _read_scene_captions(path, dataset, collector, skipped)
+        else:
+            _read_object_language(path, dataset, granularity, collector, skipped)
+        skipped.report_to(report)
+    return collector.result()
+
+
+def _as_point_array(path: Path, value: object, position: int, columns: int | None) -> np.ndarray:
+    """Element ``position`` of the point tuple as a numeric array of shape (N, columns) or (N,)."""
+    expected = f"(N, {columns})" if columns else "(N,)"
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "iuf":
+        raise InputError(
+            path,
+            f"element [{position}] of the point tuple is {type(value).__name__}"
+            + (f" of dtype {value.dtype}" if isinstance(value, np.ndarray) else "")
+            + f", expected a numeric numpy array {expected}",
+            "the file may come from a different SceneVerse release; re-download it",
+        )
+    if value.ndim != (2 if columns else 1) or (columns and value.shape[1] != columns):
+        raise InputError(
+            path,
+            f"element [{position}] of the point tuple has shape {value.shape}, expected {expected}",
+            "the file may come from a different SceneVerse release; re-download it",
+        )
+    return value
+
+
+def _integral_instance_ids(path: Path, instance: np.ndarray) -> np.ndarray:
+    """Per-point ids as int64; some datasets store them as floats, which must then be whole numbers."""
+    if instance.dtype.kind == "f" and not np.array_equal(instance, np.round(instance)):
+        bad = int(np.count_nonzero(instance != np.round(instance)))
+        raise InputError(
+            path,
+            f"{bad} per-point instance id(s) are not whole numbers (or NaN)",
+            "the file may be damaged; re-download it",
+        )
+    return instance.astype(np.int64)
+
+
+def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """xyz, rgb and instance ids from a ``(xyz, rgb, [semantic,] instance)`` tuple."""
+    content = load_pth(path)
+    if not isinstance(content, (tuple, list)) or len(content) not in (3, 4):
+        shape = f"a {type(content).__name__} of {len(content)}" if isinstance(content, (tuple, list)) else (
+            f"a {type(content).__name__}"
+        )
+        raise InputError(
+            path,
+            f"expected a 3- or 4-tuple (xyz, rgb, [semantic,] instance), found {shape}",
+            "pass a file from scan_data/pcd_with_global_alignment/",
+        )
+    xyz = _as_point_array(path, content[0], 0, 3)
+    rgb = _as_point_array(path, content[1], 1, 3)
+    instance = _as_point_array(path, content[-1], len(content) - 1, None)
+    if not len(xyz) == len(rgb) == len(instance):
+        raise InputError(
+            path,
+            f"point arrays disagree in length: xyz {len(xyz)}, rgb {len(rgb)}, instance {len(instance)}",
+            "the file may be damaged; re-download it",
+        )
+    return xyz.astype(np.float64), rgb.astype(np.float64), _integral_instance_ids(path, instance)
+
+
+def _read_labels(path: Path) -> dict[int, str]:
+    """The ``{instance id: category}`` map (keys may be numpy ints or decimal strings)."""
+    content = load_pth(path)
+    if not isinstance(content, dict):
+        raise InputError(
+            path,
+            f"expected a dict of instance id -> label, found a {type(content).__name__}",
+            "pass a file from scan_data/instance_id_to_label/",
+        )
+    labels: dict[int, str] = {}
+    for key, label in content.items():
+        instance_id = parse_object_id(int(key) if isinstance(key, np.integer) else key)
+        if instance_id is None or not isinstance(label, str):
+            raise InputError(
+                path,
+                f"entry {key!r}: {label!r} is not a non-negative integer id mapped to a label string",
+                "pass a file from scan_data/instance_id_to_label/",
+            )
+        labels[instance_id] = label
+    return labels
+
+
+def read_sceneverse_scan(root: Path, dataset: str, scan_id: str) -> SceneVerseScan:
+    """Load one scan's point cloud and label map through the allow-listed ``.pth`` loader."""
+    scan_data = dataset_dir(root, dataset) / "scan_data"
+    paths = [scan_data / folder / f"{scan_id}.pth" for folder in ("pcd_with_global_alignment", "instance_id_to_label")]
+    for path in paths:
+        if not path.is_file():
+            raise MissingInput(path, "file not found", f"is {scan_id!r} a {dataset} scan of this SceneVerse download?")
+    xyz, rgb, instance = _read_points(paths[0])
+    return SceneVerseScan(xyz, rgb, instance, _read_labels(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
+
+
+def _listing(items: list[str]) -> str:
+    shown = ", ".join(items[:DETAIL_EXAMPLES])
+    return shown + (f" (+{len(items) - DETAIL_EXAMPLES} more)" if len(items) > DETAIL_EXAMPLES else "")
+
+
+def _same_category(a: str, b: str) -> bool:
+    return " ".join(a.lower().split()) == " ".join(b.lower().split())
+
+
+def check_scannet_crosswalk(
+    scan: SceneVerseScan, instances: list[Instance], report: SceneReport, file: str
+) -> dict[int, int]:
+    """For ScanNet, SceneVerse instance id == aggregation objectId: verify it against our instances.
+
+    Returns ``{sceneverse id: our instance_id}`` for every labelled SceneVerse id found among
+    ``instances`` (a label disagreement is flagged but kept: the id join is what the data defines);
+    ids we do not have are flagged ``sceneverse_unknown_instance`` and left out.
+    """
+    ours = {instance.instance_id: instance for instance in instances}
+    crosswalk: dict[int, int] = {}
+    unknown: list[str] = []
+    mismatched: list[str] = []
+    for sceneverse_id, label in sorted(scan.labels.items()):
+        instance = ours.get(sceneverse_id)
+        if instance is None:
+            unknown.append(f"{sceneverse_id} ({label})")
+            continue
+        if not _same_category(label, instance.raw_category):
+            mismatched.append(f"{sceneverse_id}: sceneverse {label!r} vs ours {instance.raw_category!r}")
+        crosswalk[sceneverse_id] = instance.instance_id
+    if unknown:
+        report.flag("instance", "sceneverse_unknown_instance", file, count=len(unknown), detail=_listing(unknown))
+    if mismatched:
+        report.flag("instance", "sceneverse_label_mismatch", file, count=len(mismatched), detail=_listing(mismatched))
+    return crosswalk

@@ -1,0 +1,74 @@
+"""The scan sources ingest knows, by name: one reader module per release, one registry entry each.
+
+In: a source name. Out: its `RegisteredSource` (`scan_source`): what the CLI shows of the source and which
+annotation files and splits it takes, all known without importing the reader, and ``.reader``, the module's
+`pipelines.sources.base.ScanSource`, imported on first use. Adding a source is a module defining ``SOURCE``
+plus one entry in `SOURCES`; the ingest driver and `g3dlf-data ingest` both read this registry. This module
+stays light (``g3dlf-data --help`` imports it, and must not load numpy).
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from dataclasses import dataclass
+from functools import cached_property
+from typing import TYPE_CHECKING
+
+from g3dlf_data.errors import DatasetError
+
+if TYPE_CHECKING:
+    from pipelines.sources.base import ScanSource
+
+LANGUAGE_INPUTS = ("scanrefer", "referit3d", "sceneverse")  # the annotation files `LanguageInputs` can carry
+
+
+@dataclass(frozen=True)
+class RegisteredSource:
+    """A scan source: ``name`` (`scenes.source`, ``ingest <name>``), the ``module`` that defines its ``SOURCE``,
+    a one-line ``summary`` and ``root_help`` for the CLI, SceneVerse's folder name for the release, the
+    `LANGUAGE_INPUTS` that annotate it and the split names its reader's ``scene_split`` returns."""
+
+    name: str
+    module: str
+    summary: str
+    root_help: str
+    sceneverse_dataset: str
+    language_inputs: tuple[str, ...] = ("sceneverse",)
+    splits: tuple[str, ...] = ("train", "val", "test")
+
+    @cached_property
+    def reader(self) -> ScanSource:
+        from pipelines.sources.base import ScanSource
+
+        reader = importlib.import_module(self.module).SOURCE
+        assert isinstance(reader, ScanSource), f"{self.module}.SOURCE is not a ScanSource"
+        return reader
+
+
+SOURCES: dict[str, RegisteredSource] = {source.name: source for source in (
+    RegisteredSource("scannet", "pipelines.sources.scannet",
+                     "Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language).",
+                     "The ScanNet release root (holding scans/) or scans/ itself (or s3://...).",
+                     "ScanNet", language_inputs=LANGUAGE_INPUTS),
+    RegisteredSource("structured3d", "pipelines.sources.structured3d",
+                     "Ingest Structured3D scenes (+ SceneVerse language).",
+                     "Folder holding scene_XXXXX/ (or its Structured3D/ parent; or s3://...).", "Structured3D"),
+    RegisteredSource("hm3d", "pipelines.sources.hm3d",
+                     "Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed).",
+                     "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).", "HM3D"),
+)}
+SOURCE_NAMES = tuple(SOURCES)
+
+
+def scan_source(name: str) -> RegisteredSource:
+    """The registered source ``name``; a one-line error with the near names otherwise."""
+    try:
+        return SOURCES[name]
+    except KeyError:
+        near = difflib.get_close_matches(name, SOURCE_NAMES, n=2)
+        raise DatasetError(f"unknown source {name!r}; choose one of {', '.join(SOURCE_NAMES)}"
+                           + (f" (near: {', '.join(near)})" if near else "")) from None
+
+
+__all__ = ["LANGUAGE_INPUTS", "SOURCES", "SOURCE_NAMES", "RegisteredSource", "scan_source"]

@@ -1,0 +1,51 @@
+"""The interface every scan source's reader implements: the only members of a reader the ingest driver calls.
+
+In: nothing (an abstract class). Out: `ScanSource`. A source module (`pipelines.sources.scannet`, ...) defines
+its reader's functions and one `ScanSource` subclass naming them, as its ``SOURCE``; `pipelines.sources`
+registers it with what the CLI shows of it. Every path argument is a `StoragePath` (a local `Path` or an
+`S3Path`) settled by the driver.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:  # this module is imported by `g3dlf-data --help`, which must not load numpy or pyarrow
+    from g3dlf_data.dataset.report import SceneReport
+    from g3dlf_data.scan.scene import Description, Scene
+    from g3dlf_data.storage import StoragePath
+
+
+class ScanSource(ABC):
+    """One scan release's reader (ScanNet v2, Structured3D, HM3D-Semantics, ...) as the ingest driver sees it.
+    ``options`` is the reader's settings dataclass (picklable; every field settable as ``--option key=value``)."""
+
+    options: ClassVar[type]
+
+    @abstractmethod
+    def discover_scenes(self, root: StoragePath, options: Any) -> list[str]:
+        """Sorted scene ids under ``root`` (listing only; [] when there are none)."""
+
+    @abstractmethod
+    def required_files(self, root: StoragePath, scene_id: str, options: Any) -> list[StoragePath]:
+        """The raw files `read_scene` reads for the scene (found by listing or stat, not read)."""
+
+    @abstractmethod
+    def scene_split(self, root: StoragePath, scene_id: str, options: Any) -> str:
+        """The scene's split, one of ``splits`` ("" when the release names none), without reading the scene."""
+
+    @abstractmethod
+    def read_scene(self, root: StoragePath, scene_id: str, options: Any, report: SceneReport) -> Scene:
+        """One scene: frames (streamed), points, instances; every skipped or odd item goes to ``report``."""
+
+    def estimate_output_bytes(self, root: StoragePath, scene_id: str, options: Any, file_sizes: list[int]) -> int:
+        """The scene's stored size, roughly, given the sizes of its `required_files` (-1: missing); by default
+        their sum."""
+        return sum(max(size, 0) for size in file_sizes)
+
+    def sceneverse_join(self, descriptions_by_scan: dict[str, list[Description]], root: StoragePath, options: Any,
+                        report: SceneReport) -> dict[str, list[Description]]:
+        """SceneVerse descriptions keyed by SceneVerse scan id -> keyed by our scene id, with our instance ids.
+        By default the two agree (ScanNet)."""
+        return descriptions_by_scan
