@@ -54,11 +54,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler, bev_window, camera_yaw, ray_grid  # noqa: E402
-from g3dlf_data.regions.queries import ScenePoints  # noqa: E402
 from g3dlf_data.dataset.reader import DatasetReader  # noqa: E402
-from g3dlf_data.scan.scene import Intrinsics  # noqa: E402
 from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP  # noqa: E402
+from g3dlf_data.regions.queries import ScenePoints  # noqa: E402
+from g3dlf_data.scan.scene import Intrinsics  # noqa: E402
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler, bev_window, camera_yaw, ray_grid  # noqa: E402
 from g3dlf_data.training.loader import SceneGroupedOrder, make_loader  # noqa: E402
 
 
@@ -81,14 +81,28 @@ def build_dataset(root: Path, scenes: int, frames: int, real_size: bool) -> tupl
 
 def build_source(dataset: Path, root: Path, scenes: int, frames: int, real_size: bool) -> None:
     """Synthesise and ingest the case, with its vocabulary and the baseline's per-frame files."""
-    from pipelines.ingest_driver import LanguageInputs, ingest
     from g3dlf_data.synth.scannet import write_scannet_release
     from g3dlf_data.training.vocab import build_vocab, save_vocab
+    from pipelines.ingest_driver import LanguageInputs, ingest
 
-    release = write_scannet_release(root / "raw", scenes=scenes, frames=frames, color_size=(1296, 968), depth_size=(640, 480),
-                                    distinct_views=6, val_scenes=0, real_size=real_size)
-    ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-           workers=2, progress=False)
+    release = write_scannet_release(
+        root / "raw",
+        scenes=scenes,
+        frames=frames,
+        color_size=(1296, 968),
+        depth_size=(640, 480),
+        distinct_views=6,
+        val_scenes=0,
+        real_size=real_size,
+    )
+    ingest(
+        "scannet",
+        release.root,
+        dataset,
+        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
+        workers=2,
+        progress=False,
+    )
     save_vocab(dataset, build_vocab(dataset))
     export_frame_files(dataset, root / "frames")
 
@@ -106,12 +120,18 @@ def export_frame_files(dataset: Path, out: Path) -> None:
             (folder / sub).mkdir(parents=True, exist_ok=True)
         frames = reader.frames(scene_id)
         k = frames.intrinsics(0, "depth")
-        np.savetxt(folder / "intrinsic_depth.txt", np.array([[k.fx, 0, k.cx, 0], [0, k.fy, k.cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+        np.savetxt(
+            folder / "intrinsic_depth.txt",
+            np.array([[k.fx, 0, k.cx, 0], [0, k.fy, k.cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+        )
         for start in range(0, len(frames), 64):
-            indices = frames.frame_index[start:start + 64].tolist()
+            indices = frames.frame_index[start : start + 64].tolist()
             for index, payload in reader.read_frames(scene_id, indices, columns=("color", "depth")).items():
                 (folder / "color" / f"{index}.jpg").write_bytes(payload["color"])
-                cv2.imwrite(str(folder / "depth" / f"{index}.png"), decode_depth(payload["depth"], "zlib_u16le", k.width, k.height))
+                cv2.imwrite(
+                    str(folder / "depth" / f"{index}.png"),
+                    decode_depth(payload["depth"], "zlib_u16le", k.width, k.height),
+                )
                 np.savetxt(folder / "pose" / f"{index}.txt", frames.camera_to_world[frames.row(index)])
         p = reader.points(scene_id)
         np.save(folder / "points.npy", np.column_stack([p["x"], p["y"], p["z"], p["instance_id"]]).astype(np.float32))
@@ -134,8 +154,17 @@ def baseline_episode(files: Path, plan, config: EpisodeConfig) -> tuple[np.ndarr
     _, depth, pose = views[0]
     intrinsics = Intrinsics(depth.shape[1], depth.shape[0], kd[0, 0], kd[1, 1], kd[0, 2], kd[1, 2])
     rays = ray_grid(depth, intrinsics, pose, fresh, shape=config.ray_grid, radius=config.view_radius_m)
-    bev = bev_window(xyz, fresh, pose[:3, 3], camera_yaw(pose), cells=config.bev_cells, cell_m=config.bev_cell_m,
-                     span_m=config.bev_span_m, radius=config.bev_radius_m, instance_id=ids)
+    bev = bev_window(
+        xyz,
+        fresh,
+        pose[:3, 3],
+        camera_yaw(pose),
+        cells=config.bev_cells,
+        cell_m=config.bev_cell_m,
+        span_m=config.bev_span_m,
+        radius=config.bev_radius_m,
+        instance_id=ids,
+    )
     return rays.instance, bev.instance
 
 
@@ -192,7 +221,9 @@ class WarmLoader:
 
     def __init__(self, dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None):
         before = child_pids()
-        self.loader = make_loader(dataset, config, num_workers=workers, scene_ids=scene_ids, persistent_workers=workers > 0)
+        self.loader = make_loader(
+            dataset, config, num_workers=workers, scene_ids=scene_ids, persistent_workers=workers > 0
+        )
         for _ in range(WARM_EPOCHS):
             for _ in self.loader:
                 pass
@@ -215,8 +246,10 @@ class WarmLoader:
         start_cpu, start_faults = self.usage(walk_first=True)
         start = time.perf_counter()
         # copies: a view would keep its batch's shared block from being reused, as a trainer that drops its batches does not
-        labels = {int(batch["index"][0]): (batch["ray_instance"][0].numpy().copy(), batch["bev_instance"][0].numpy().copy())
-                  for batch in self.loader}
+        labels = {
+            int(batch["index"][0]): (batch["ray_instance"][0].numpy().copy(), batch["bev_instance"][0].numpy().copy())
+            for batch in self.loader
+        }
         wall = time.perf_counter() - start
         end_cpu, end_faults = self.usage(walk_first=False)
         n = len(labels)
@@ -268,13 +301,17 @@ def decode_floor(payloads: dict, reduction: int, width: int, height: int) -> flo
 def training_decode_floor(dataset: Path, plan, target_depth: bytes, width: int, height: int) -> float:
     """CPU seconds to decode one episode's payloads from the training frames: small JPEGs, reduced context depth,
     the target's full-resolution depth."""
-    from g3dlf_data.scan.imaging import decode_color, decode_depth
     from g3dlf_data.dataset.reader import read_frame_rows
+    from g3dlf_data.scan.imaging import decode_color, decode_depth
     from g3dlf_data.training.training_frames import TrainingFrames
 
     part = TrainingFrames(DatasetReader(dataset), 240).part(plan.scene_id)
-    rows = read_frame_rows([part], [plan.target_frame, *plan.context_frames], ("color", "depth", "depth_width", "depth_height"),
-                           "training frames").to_pylist()
+    rows = read_frame_rows(
+        [part],
+        [plan.target_frame, *plan.context_frames],
+        ("color", "depth", "depth_width", "depth_height"),
+        "training frames",
+    ).to_pylist()
     start = time.process_time()
     for row in rows:
         decode_color(row["color"])
@@ -304,7 +341,11 @@ def image_memory_seconds(shapes: list[tuple[tuple, type]], repeats: int = 3) -> 
     pool, heap = BlockPool(), {}
     megabytes = sum(np.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in shapes) / 1e6
     costs = []
-    for allocate in (fresh_torch_shared, pool.array, lambda shape, dtype: heap.setdefault((shape, dtype), np.empty(shape, dtype))):
+    for allocate in (
+        fresh_torch_shared,
+        pool.array,
+        lambda shape, dtype: heap.setdefault((shape, dtype), np.empty(shape, dtype)),
+    ):
         fill_episode(allocate)  # the pool's blocks and the heap arrays exist, and have been written, before the clock
         start = time.process_time()
         for _ in range(repeats):
@@ -324,7 +365,11 @@ def decoder_table(jpegs: list[bytes], reduction: int) -> list[tuple[str, float, 
     from g3dlf_data.scan.imaging import decode_color
 
     reduced_bgr = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
-    reduced_gray = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+    reduced_gray = {
+        2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }
 
     def pillow(data: bytes, r: int) -> np.ndarray:
         image = Image.open(io.BytesIO(data))
@@ -341,7 +386,8 @@ def decoder_table(jpegs: list[bytes], reduction: int) -> list[tuple[str, float, 
     decoders = {
         "OpenCV IMREAD_COLOR + cvtColor BGR->RGB (before)": reference,
         "OpenCV IMREAD_COLOR_RGB (/ IMREAD_REDUCED_*)": lambda data, r: cv2.imdecode(
-            np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | (reduced_gray[r] if r > 1 else 0)),
+            np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB | (reduced_gray[r] if r > 1 else 0)
+        ),
         "Pillow + draft()": pillow,
         "simplejpeg into the episode buffer (ours)": lambda data, r: decode_color(data, r, out=buffers[r]),
     }
@@ -375,14 +421,18 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     plans = [sampler.plan(i) for i in range(len(sampler))]
     reader = DatasetReader(dataset)
     first = plans[0]
-    payloads = reader.read_frames(first.scene_id, [first.target_frame, *first.context_frames], columns=("color", "depth"))
+    payloads = reader.read_frames(
+        first.scene_id, [first.target_frame, *first.context_frames], columns=("color", "depth")
+    )
     jpegs = [p["color"] for p in payloads.values()]
     frame_kb = np.mean([len(p["color"]) + len(p["depth"]) for p in payloads.values()]) / 1000
     vertices = len(reader.points(first.scene_id)["x"])
     instances = len(reader.instances(first.scene_id))
-    print(f"\n=== case {name}: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480; {vertices} mesh vertices, "
-          f"{instances} instances ({first.scene_id}); {frame_kb:.0f} KB a frame (JPEG {np.mean([len(j) for j in jpegs]) / 1000:.0f} KB); "
-          f"{len(plans)} episodes of 30 context views + 1 target ({time.perf_counter() - t:.0f} s to build/export, not timed)")
+    print(
+        f"\n=== case {name}: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480; {vertices} mesh vertices, "
+        f"{instances} instances ({first.scene_id}); {frame_kb:.0f} KB a frame (JPEG {np.mean([len(j) for j in jpegs]) / 1000:.0f} KB); "
+        f"{len(plans)} episodes of 30 context views + 1 target ({time.perf_counter() - t:.0f} s to build/export, not timed)"
+    )
 
     reduction = 4  # the default: 1296x968 -> 324x242
     print(f"{'JPEG decoder (CPU ms per frame)':<52} {'full':>7} {'1/4':>7}  same pixels")
@@ -397,8 +447,11 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
 
     first_rate, first_cpu, baseline_labels = baseline()
     rows, met = [], {}
-    configs = (("full-resolution colour", full), ("colour >= 240 px from the source frames", from_source),
-               ("default (training frames, colour >= 240 px)", default))
+    configs = (
+        ("full-resolution colour", full),
+        ("colour >= 240 px from the source frames", from_source),
+        ("default (training frames, colour >= 240 px)", default),
+    )
     for config_name, config in configs:
         # Each row is measured in turn with the others, --repeats times at full resolution and twice that in the
         # reduced-colour configs (their epochs cost a quarter or less, and a fixed cost weighs most in them); the
@@ -415,24 +468,48 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
         peaks = {workers: loader.peak_rss() for workers, loader in loaders.items()}
         for loader in loaders.values():
             loader.close()
-        own_rate, own_cpu, own_fault_count = max(r[0] for r in own_runs), min(r[1] for r in own_runs), min(r[2] for r in own_runs)
-        rows.append((f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None, own_fault_count))
+        own_rate, own_cpu, own_fault_count = (
+            max(r[0] for r in own_runs),
+            min(r[1] for r in own_runs),
+            min(r[2] for r in own_runs),
+        )
+        rows.append(
+            (f"in-process EpisodeSampler.episode, {config_name}", own_rate, own_cpu, None, None, None, own_fault_count)
+        )
         for workers, runs in loader_runs.items():
             rate, cpu, faults = max(r[0] for r in runs), min(r[1] for r in runs), min(r[3] for r in runs)
-            agree = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
-                        for run in runs for a, b in zip(run[2], baseline_labels))
-            rows.append((f"make_loader, {config_name}, {workers} worker(s)", rate, cpu, cpu / own_cpu, peaks[workers] if workers else None,
-                         agree, faults))
+            agree = all(
+                np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+                for run in runs
+                for a, b in zip(run[2], baseline_labels)
+            )
+            rows.append(
+                (
+                    f"make_loader, {config_name}, {workers} worker(s)",
+                    rate,
+                    cpu,
+                    cpu / own_cpu,
+                    peaks[workers] if workers else None,
+                    agree,
+                    faults,
+                )
+            )
     second_rate, second_cpu, _ = baseline()
     # the better of a baseline run before and after ours: conservative ratios on a machine shared with other jobs
     baseline_rate, baseline_cpu = max(first_rate, second_rate), min(first_cpu, second_cpu)
-    print(f"{'':<62} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'tax':>5} {'faults/ep':>9} "
-          f"{'peak RSS/worker':>15}")
-    print(f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}")
+    print(
+        f"{'':<62} {'episodes/s':>10} {'speed-up':>8} {'CPU s/ep':>8} {'CPU ratio':>9} {'tax':>5} {'faults/ep':>9} "
+        f"{'peak RSS/worker':>15}"
+    )
+    print(
+        f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}"
+    )
     for label, rate, cpu, tax, peak, agree, faults in rows:
-        print(f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
-              f"{'' if tax is None else f'x{tax:.2f}':>5} {faults:9.0f} {'' if peak is None else f'{peak:12.0f} MB':>15}"
-              + ("" if agree is None else f"  labels = baseline: {agree}"))
+        print(
+            f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
+            f"{'' if tax is None else f'x{tax:.2f}':>5} {faults:9.0f} {'' if peak is None else f'{peak:12.0f} MB':>15}"
+            + ("" if agree is None else f"  labels = baseline: {agree}")
+        )
     by_label = {label: (rate, cpu, tax, peak, agree) for label, rate, cpu, tax, peak, agree, _ in rows}
     two_default = by_label["make_loader, default (training frames, colour >= 240 px), 2 worker(s)"]
     two_source = by_label["make_loader, colour >= 240 px from the source frames, 2 worker(s)"]
@@ -444,48 +521,77 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     met[f"{name}: loader tax <= 1.15x in-process CPU (worst worker count)"] = max(v[2] for v in loader_rows) <= 1.15
     met[f"{name}: labels = baseline"] = all(v[4] for v in loader_rows)
     saved = (two_source[1] - two_default[1]) / len(payloads)
-    print(f"training frames: built once at {prepare_cpu * 1e3:.1f} CPU ms a frame (`g3dlf-data training-frames`); an episode's "
-          f"frame use costs {saved * 1e3:.1f} CPU ms less with them, so each frame's build is paid back after "
-          f"{prepare_cpu / saved if saved > 0 else float('inf'):.1f} uses of that frame in episodes")
+    print(
+        f"training frames: built once at {prepare_cpu * 1e3:.1f} CPU ms a frame (`g3dlf-data training-frames`); an episode's "
+        f"frame use costs {saved * 1e3:.1f} CPU ms less with them, so each frame's build is paid back after "
+        f"{prepare_cpu / saved if saved > 0 else float('inf'):.1f} uses of that frame in episodes"
+    )
 
     depth_k = reader.frames(first.scene_id).intrinsics(0, "depth")
     floor = decode_floor(payloads, reduction, depth_k.width, depth_k.height)
-    small_floor = training_decode_floor(dataset, first, payloads[first.target_frame]["depth"], depth_k.width, depth_k.height)
-    print(f"decoding alone, per episode: from the source frames (31 JPEGs at 1/4 + 31 depth streams) {floor:.3f} CPU s, a cap of "
-          f"x{baseline_cpu / floor:.1f} over the baseline; from the training frames (31 small JPEGs, 30 half-size depth streams "
-          f"+ the target's full one) {small_floor:.3f} CPU s, a cap of x{baseline_cpu / small_floor:.1f}")
+    small_floor = training_decode_floor(
+        dataset, first, payloads[first.target_frame]["depth"], depth_k.width, depth_k.height
+    )
+    print(
+        f"decoding alone, per episode: from the source frames (31 JPEGs at 1/4 + 31 depth streams) {floor:.3f} CPU s, a cap of "
+        f"x{baseline_cpu / floor:.1f} over the baseline; from the training frames (31 small JPEGs, 30 half-size depth streams "
+        f"+ the target's full one) {small_floor:.3f} CPU s, a cap of x{baseline_cpu / small_floor:.1f}"
+    )
     frames_in_episode = len(payloads)
-    for config_name, side, depth_side in (("full-resolution", 1, 1), ("colour >= 240 px, source", reduction, 1),
-                                          ("default (training frames)", reduction, 2)):
-        shapes = [((frames_in_episode, -(-968 // side), -(-1296 // side), 3), np.uint8),
-                  ((frames_in_episode, depth_k.height // depth_side, depth_k.width // depth_side), np.uint16)]
+    for config_name, side, depth_side in (
+        ("full-resolution", 1, 1),
+        ("colour >= 240 px, source", reduction, 1),
+        ("default (training frames)", reduction, 2),
+    ):
+        shapes = [
+            ((frames_in_episode, -(-968 // side), -(-1296 // side), 3), np.uint8),
+            ((frames_in_episode, depth_k.height // depth_side, depth_k.width // depth_side), np.uint16),
+        ]
         megabytes, fresh_s, block_s, heap_s = image_memory_seconds(shapes)
-        print(f"images of a {config_name} episode: {megabytes:.0f} MB; a worker writing them into fresh torch shared memory (so the "
-              f"main process gets them without a copy) pays {fresh_s:.3f} CPU s, into its reused shared blocks (ours) {block_s:.3f} s, "
-              f"in-process into reused heap memory {heap_s:.3f} s")
+        print(
+            f"images of a {config_name} episode: {megabytes:.0f} MB; a worker writing them into fresh torch shared memory (so the "
+            f"main process gets them without a copy) pays {fresh_s:.3f} CPU s, into its reused shared blocks (ours) {block_s:.3f} s, "
+            f"in-process into reused heap memory {heap_s:.3f} s"
+        )
     load = scene_load_seconds(dataset, default)
-    print(f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a default episode; "
-          f"make_loader's SceneGroupedOrder loads each scene once per worker instead of once per episode")
+    print(
+        f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a default episode; "
+        f"make_loader's SceneGroupedOrder loads each scene once per worker instead of once per episode"
+    )
     memory_episodes = 2 * args.scenes
     memory_peaks = []
-    for memory_config, scene_ids in ((replace(default, episodes_per_scene=memory_episodes), [plans[0].scene_id]),
-                                     (replace(default, episodes_per_scene=2), None)):
+    for memory_config, scene_ids in (
+        (replace(default, episodes_per_scene=memory_episodes), [plans[0].scene_id]),
+        (replace(default, episodes_per_scene=2), None),
+    ):
         loader = WarmLoader(dataset, memory_config, 1, scene_ids=scene_ids)
         memory_peaks.append(loader.peak_rss())
         loader.close()
     one_scene_peak, all_scene_peak = memory_peaks
     peak = max([one_scene_peak, all_scene_peak] + [v[3] for v in loader_rows])
-    print(f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run above {peak:.0f} MB "
-          f"(scene cache of 2: independent of dataset size; target < 1024 MB)")
+    print(
+        f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run above {peak:.0f} MB "
+        f"(scene cache of 2: independent of dataset size; target < 1024 MB)"
+    )
     met[f"{name}: peak RSS per worker < 1 GB"] = peak < 1024
     rng = np.random.default_rng(0)
     long_scene = 5578
     long_draws = [np.sort(rng.choice(long_scene, 31, replace=False)) for _ in plans]
     ours_draws = [np.array([p.target_frame, *p.context_frames]) for p in plans]  # frame index == row (every frame kept)
-    io = {rows: (rows_read_per_row_used(args.frames, ours_draws, rows), rows_read_per_row_used(long_scene, long_draws, rows))
-          for rows in sorted({FRAMES_PER_ROW_GROUP, 8, 64})}
-    print("frame rows read per frame used: " + "; ".join(f"{rows} frames per row group: {a:.1f} ({args.frames}-frame scenes), "
-                                                      f"{b:.1f} ({long_scene}-frame scene)" for rows, (a, b) in io.items()))
+    io = {
+        rows: (
+            rows_read_per_row_used(args.frames, ours_draws, rows),
+            rows_read_per_row_used(long_scene, long_draws, rows),
+        )
+        for rows in sorted({FRAMES_PER_ROW_GROUP, 8, 64})
+    }
+    print(
+        "frame rows read per frame used: "
+        + "; ".join(
+            f"{rows} frames per row group: {a:.1f} ({args.frames}-frame scenes), {b:.1f} ({long_scene}-frame scene)"
+            for rows, (a, b) in io.items()
+        )
+    )
     return met
 
 
@@ -494,9 +600,23 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=16)
-    parser.add_argument("--cases", default="light,real", help="comma-separated: light (today's synthetic rooms), real (real-size scenes)")
-    parser.add_argument("--repeats", type=int, default=3, help="runs of each full-resolution loader row (twice that for the other configs), in turn with an in-process build (one more at the end); the best of each counts")
-    parser.add_argument("--keep", type=Path, default=None, help="build the datasets here and reuse them on later runs (default: a temporary folder)")
+    parser.add_argument(
+        "--cases",
+        default="light,real",
+        help="comma-separated: light (today's synthetic rooms), real (real-size scenes)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs of each full-resolution loader row (twice that for the other configs), in turn with an in-process build (one more at the end); the best of each counts",
+    )
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="build the datasets here and reuse them on later runs (default: a temporary folder)",
+    )
     args = parser.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     if args.scenes < 4:
@@ -511,8 +631,10 @@ def main() -> None:
         for case in cases:
             met.update(run_case(case, root / case, args, real_size=case == "real"))
     print("\ntargets: " + "; ".join(f"{target}: {'met' if ok else 'MISSED'}" for target, ok in met.items()))
-    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers "
-          f"cannot run in parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent figure")
+    print(
+        f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers "
+        f"cannot run in parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent figure"
+    )
 
 
 if __name__ == "__main__":

@@ -74,8 +74,9 @@ print(json.dumps({"seconds": wall, "scenes": len(report.scenes_written), "empty_
 
 def run(engine: str, cpus: int, root: Path, out: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
-    proc = subprocess.run([sys.executable, "-c", _CHILD, engine, str(cpus), str(root), str(out)], capture_output=True,
-                          text=True, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, engine, str(cpus), str(root), str(out)], capture_output=True, text=True, cwd=REPO
+    )
     if proc.returncode:
         raise SystemExit(proc.stderr)
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -95,20 +96,35 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         t = time.perf_counter()
-        release = write_scannet_release(work / "raw", scenes=args.scenes, frames=args.frames, distinct_views=8, seed=2,
-                                        real_size=args.real_size)
+        release = write_scannet_release(
+            work / "raw", scenes=args.scenes, frames=args.frames, distinct_views=8, seed=2, real_size=args.real_size
+        )
         print(f"wrote {args.scenes} scenes x {args.frames} frames in {time.perf_counter() - t:.1f} s")
-        print(f"\n{'CPUs':>4} {'local scenes/s':>15} {'ray scenes/s':>13} {'ray / local time':>17} "
-              f"{'overhead per scene':>19} {'empty Ray task':>15}")
+        print(
+            f"\n{'CPUs':>4} {'local scenes/s':>15} {'ray scenes/s':>13} {'ray / local time':>17} "
+            f"{'overhead per scene':>19} {'empty Ray task':>15}"
+        )
         for cpus in (1, 2):
-            local = min((run("local", cpus, release.root, work / f"local{cpus}") for _ in range(args.repeats)), key=lambda r: r["seconds"])
-            ray = min((run("ray", cpus, release.root, work / f"ray{cpus}") for _ in range(args.repeats)), key=lambda r: r["seconds"])
+            local = min(
+                (run("local", cpus, release.root, work / f"local{cpus}") for _ in range(args.repeats)),
+                key=lambda r: r["seconds"],
+            )
+            ray = min(
+                (run("ray", cpus, release.root, work / f"ray{cpus}") for _ in range(args.repeats)),
+                key=lambda r: r["seconds"],
+            )
             assert shard_bytes(work / f"local{cpus}") == shard_bytes(work / f"ray{cpus}"), "engines disagree"
             n = local["scenes"]
             overhead_ms = (ray["seconds"] - (local["seconds"] - local["pool_start_s"])) / n * 1000
-            print(f"{cpus:>4} {n / local['seconds']:>15.2f} {n / ray['seconds']:>13.2f} {ray['seconds'] / local['seconds']:>16.2f}x "
-                  f"{overhead_ms:>16.0f} ms {ray['empty_task_ms']:>12.1f} ms"
-                  + (f"   (local includes {local['pool_start_s']:.1f} s of pool start-up)" if local["pool_start_s"] else ""))
+            print(
+                f"{cpus:>4} {n / local['seconds']:>15.2f} {n / ray['seconds']:>13.2f} {ray['seconds'] / local['seconds']:>16.2f}x "
+                f"{overhead_ms:>16.0f} ms {ray['empty_task_ms']:>12.1f} ms"
+                + (
+                    f"   (local includes {local['pool_start_s']:.1f} s of pool start-up)"
+                    if local["pool_start_s"]
+                    else ""
+                )
+            )
         print("\ntarget: ray / local time <= 1.2x at equal CPUs (shards byte-identical between engines: checked)")
 
 

@@ -54,15 +54,18 @@ def plain_read(path: Path) -> tuple[float, float]:
         with open(path, "rb", buffering=0) as f:
             while f.read(8 << 20):
                 pass
+
     return timed(read)
 
 
 def copy_file(path: Path, target: Path) -> tuple[float, float]:
     """Writing the same bytes once, durably (copy + fsync): the floor for any ingest that stores them."""
+
     def copy() -> None:
         shutil.copyfile(path, target)
         with open(target, "rb") as f:
             os.fsync(f.fileno())
+
     result = timed(copy)
     target.unlink()
     return result
@@ -118,8 +121,12 @@ def ours(root: Path, out: Path, workers: int = 1) -> dict:
     """Our ingest in a fresh process; CPU seconds include its worker processes (they are its children)."""
     shutil.rmtree(out, ignore_errors=True)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(out), str(workers)], capture_output=True, text=True,
-                          cwd=Path(__file__).resolve().parents[1])
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(root), str(out), str(workers)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     if proc.returncode:
         raise SystemExit(proc.stderr)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -145,22 +152,34 @@ def one_scene_rows(name: str, release, work: Path, baseline_frames: int) -> dict
     shutil.rmtree(work / f"sensreader-{name}")
     runs = [ours(release.root, work / f"ours-{name}") for _ in range(2)]
     best = min(runs, key=lambda r: r["seconds"])
-    return {"frames": n, "mb_per_frame": sens.stat().st_size / n / 1e6, "plain": (n / plain[0], n / plain[1]),
-            "copy": (n / copy[0], n / max(copy[1], 1e-9)), "sensreader": (base_n / base_wall, base_n / base_cpu),
-            "ours": (n / best["seconds"], n / min(r["cpu_seconds"] for r in runs)), "peak_rss_mb": best["peak_rss_mb"]}
+    return {
+        "frames": n,
+        "mb_per_frame": sens.stat().st_size / n / 1e6,
+        "plain": (n / plain[0], n / plain[1]),
+        "copy": (n / copy[0], n / max(copy[1], 1e-9)),
+        "sensreader": (base_n / base_wall, base_n / base_cpu),
+        "ours": (n / best["seconds"], n / min(r["cpu_seconds"] for r in runs)),
+        "peak_rss_mb": best["peak_rss_mb"],
+    }
 
 
 def print_rows(name: str, r: dict) -> None:
     print(f"\n{name}: {r['frames']} frames, {r['mb_per_frame'] * 1000:.0f} KB a frame")
     print(f"  {'method':<28} {'frames/s (wall)':>16} {'frames per CPU-s':>17}")
-    labels = {"plain": "plain sequential read", "copy": "copy + fsync of the .sens", "sensreader": "SensReader-style export",
-              "ours": "g3dlf-data ingest"}
+    labels = {
+        "plain": "plain sequential read",
+        "copy": "copy + fsync of the .sens",
+        "sensreader": "SensReader-style export",
+        "ours": "g3dlf-data ingest",
+    }
     for key, label in labels.items():
         wall, cpu = r[key]
         print(f"  {label:<28} {wall:>16.1f} {cpu:>17.1f}")
     ours_wall, ours_cpu = r["ours"]
     print(f"  copy + fsync / ours:      {r['copy'][0] / ours_wall:.2f}x wall (target <= 1.3x)")
-    print(f"  ours / SensReader-style:  {ours_wall / r['sensreader'][0]:.1f}x wall, {ours_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x)")
+    print(
+        f"  ours / SensReader-style:  {ours_wall / r['sensreader'][0]:.1f}x wall, {ours_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x)"
+    )
     print(f"  plain read / ours:        {r['plain'][0] / ours_wall:.2f}x wall")
 
 
@@ -178,10 +197,19 @@ def main() -> None:
         def release(name: str, frames: int, scenes: int = 1, real_size: bool = True):
             t = time.perf_counter()
             sizes = {} if real_size else {"color_size": FULL_COLOR, "depth_size": FULL_DEPTH}
-            made = write_scannet_release(work / name, scenes=scenes, frames=frames, distinct_views=args.distinct_views,
-                                         seed=1, real_size=real_size, **sizes)
+            made = write_scannet_release(
+                work / name,
+                scenes=scenes,
+                frames=frames,
+                distinct_views=args.distinct_views,
+                seed=1,
+                real_size=real_size,
+                **sizes,
+            )
             mb = sens_of(made).stat().st_size / 1e6
-            print(f"wrote {name}: {scenes} scene(s) x {frames} frames ({mb:.0f} MB .sens each) in {time.perf_counter() - t:.1f} s")
+            print(
+                f"wrote {name}: {scenes} scene(s) x {frames} frames ({mb:.0f} MB .sens each) in {time.perf_counter() - t:.1f} s"
+            )
             return made
 
         real = release("real", args.frames)
@@ -189,8 +217,10 @@ def main() -> None:
         small = release("real-small", max(args.frames // 4, 50))
         two = release("real-two", max(args.frames // 2, 50), scenes=2)
 
-        rows = {"real-size": one_scene_rows("real", real, work, args.baseline_frames),
-                "light": one_scene_rows("light", light, work, args.baseline_frames)}
+        rows = {
+            "real-size": one_scene_rows("real", real, work, args.baseline_frames),
+            "light": one_scene_rows("light", light, work, args.baseline_frames),
+        }
         for name, r in rows.items():
             print_rows(name, r)
 
@@ -199,12 +229,20 @@ def main() -> None:
         for workers in (1, 2):
             r = ours(two.root, work / f"two-{workers}", workers)
             warm = r["seconds"] - r["pool_start_s"]
-            print(f"  --workers {workers}: {2 / r['seconds']:.3f} scenes/s, {frames_two / r['seconds']:.0f} frames/s wall, "
-                  f"{frames_two / r['cpu_seconds']:.0f} frames per CPU-s"
-                  + (f" (includes {r['pool_start_s']:.1f} s of pool start-up; {frames_two / warm:.0f} frames/s without)" if r["pool_start_s"] else ""))
+            print(
+                f"  --workers {workers}: {2 / r['seconds']:.3f} scenes/s, {frames_two / r['seconds']:.0f} frames/s wall, "
+                f"{frames_two / r['cpu_seconds']:.0f} frames per CPU-s"
+                + (
+                    f" (includes {r['pool_start_s']:.1f} s of pool start-up; {frames_two / warm:.0f} frames/s without)"
+                    if r["pool_start_s"]
+                    else ""
+                )
+            )
         low = ours(small.root, work / "ours-small")
-        print(f"\npeak RSS of ingest: {low['peak_rss_mb']:.0f} MB at {max(args.frames // 4, 50)} frames, "
-              f"{rows['real-size']['peak_rss_mb']:.0f} MB at {args.frames} frames (real-size; must not grow with frames)")
+        print(
+            f"\npeak RSS of ingest: {low['peak_rss_mb']:.0f} MB at {max(args.frames // 4, 50)} frames, "
+            f"{rows['real-size']['peak_rss_mb']:.0f} MB at {args.frames} frames (real-size; must not grow with frames)"
+        )
 
 
 if __name__ == "__main__":

@@ -38,12 +38,17 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipelines.ingest_driver import ingest  # noqa: E402
 from g3dlf_data.synth.structured3d import write_structured3d  # noqa: E402
+from pipelines.ingest_driver import ingest  # noqa: E402
 from pipelines.sources.structured3d import Options  # noqa: E402
 
 TARGET_RATIO = 2.0
-PROFILED_FILES = ("pipelines/sources/structured3d.py", "g3dlf_data/scan/fusion.py", "g3dlf_data/dataset/shards.py", "g3dlf_data/scan/geometry.py")
+PROFILED_FILES = (
+    "pipelines/sources/structured3d.py",
+    "g3dlf_data/scan/fusion.py",
+    "g3dlf_data/dataset/shards.py",
+    "g3dlf_data/scan/geometry.py",
+)
 
 
 def perspective_views(scene_dir: Path) -> list[Path]:
@@ -87,8 +92,15 @@ def pointcept_style_export(views: list[Path], out: Path) -> float:
         coord = (camera @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
         folder = out / f"{view.parents[2].name}_{view.name}"
         folder.mkdir(parents=True)
-        for name, array in (("color", color), ("depth", depth), ("semantic", semantic), ("instance", instance),
-                            ("pose", pose), ("intrinsics", k), ("coord", coord)):
+        for name, array in (
+            ("color", color),
+            ("depth", depth),
+            ("semantic", semantic),
+            ("instance", instance),
+            ("pose", pose),
+            ("intrinsics", k),
+            ("coord", coord),
+        ):
             np.save(folder / f"{name}.npy", array)
     return time.perf_counter() - start
 
@@ -134,12 +146,22 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = args.keep or Path(tmp)
         start = time.perf_counter()
-        release = write_structured3d(work / "raw", rooms=args.rooms, views_per_room=args.views_per_room, size=(width, height),
-                                     panorama=False, seed=1)
+        release = write_structured3d(
+            work / "raw",
+            rooms=args.rooms,
+            views_per_room=args.views_per_room,
+            size=(width, height),
+            panorama=False,
+            seed=1,
+        )
         views = perspective_views(release.scenes[0].folder)
         size_mb = warm_cache(views) / 1e6
-        print(f"wrote {len(views)} perspective views at {width}x{height} ({size_mb:.0f} MB) in {time.perf_counter() - start:.1f} s")
-        warmup = write_structured3d(work / "warmup_raw", rooms=1, views_per_room=2, size=(width, height), panorama=False, seed=2)
+        print(
+            f"wrote {len(views)} perspective views at {width}x{height} ({size_mb:.0f} MB) in {time.perf_counter() - start:.1f} s"
+        )
+        warmup = write_structured3d(
+            work / "warmup_raw", rooms=1, views_per_room=2, size=(width, height), panorama=False, seed=2
+        )
         our_ingest(warmup.root, work / "warmup")  # imports and first-call costs out of the timed run
         ours_s = our_ingest(release.root, work / "ours")
         baseline_s = pointcept_style_export(views, work / "pointcept")

@@ -26,9 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from g3dlf_data.dataset.catalog import build_catalog  # noqa: E402
+from g3dlf_data.dataset.shards import write_scene  # noqa: E402
 from g3dlf_data.regions.queries import _SEARCH, NEAR_GRID_BREAK_EVEN, RegionQueries  # noqa: E402
 from g3dlf_data.scan.scene import Frame, Instance, Intrinsics, PointCloud, Scene  # noqa: E402
-from g3dlf_data.dataset.shards import write_scene  # noqa: E402
 
 ROOM = np.array([8.0, 6.0, 3.0])
 FRAMES = 64
@@ -40,10 +40,17 @@ def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generato
     sizes = rng.uniform(0.2, 1.2, (num_instances, 3))
     owner = rng.integers(-1, num_instances, num_points)
     owner[rng.random(num_points) < 0.1] = -1
-    xyz = np.where(owner[:, None] >= 0, centres[owner] + (rng.random((num_points, 3)) - 0.5) * sizes[owner],
-                   rng.uniform(0, ROOM, (num_points, 3)))
-    points = PointCloud(xyz.astype(np.float32), np.zeros((num_points, 3), np.uint8), owner.astype(np.int32),
-                        np.zeros(num_points, np.int16))
+    xyz = np.where(
+        owner[:, None] >= 0,
+        centres[owner] + (rng.random((num_points, 3)) - 0.5) * sizes[owner],
+        rng.uniform(0, ROOM, (num_points, 3)),
+    )
+    points = PointCloud(
+        xyz.astype(np.float32),
+        np.zeros((num_points, 3), np.uint8),
+        owner.astype(np.int32),
+        np.zeros(num_points, np.int16),
+    )
     instances = [Instance(i, f"object{i}", f"object{i}", 40) for i in range(num_instances)]
     depth_k = Intrinsics(320, 240, 288.0, 288.0, 159.5, 119.5)
 
@@ -57,8 +64,18 @@ def synthetic_scene(num_points: int, num_instances: int, rng: np.random.Generato
             pose[:3, :3] = np.column_stack([right, [0, 0, -1], forward])
             pose[:3, 3] = [4.0, 3.0, 1.4]
             depth = np.full((240, 320), 3000, np.uint16)
-            yield Frame(i, pose, True, b"\xff\xd8\xff\xd9", "jpeg", depth_k, zlib.compress(depth.tobytes(), 4), "zlib_u16le",
-                        depth_k, 1000.0)
+            yield Frame(
+                i,
+                pose,
+                True,
+                b"\xff\xd8\xff\xd9",
+                "jpeg",
+                depth_k,
+                zlib.compress(depth.tobytes(), 4),
+                "zlib_u16le",
+                depth_k,
+                1000.0,
+            )
 
     return Scene("bench0000_00", "scannet", "train", frames, points, instances, [], {"raw_to_world": np.eye(4)})
 
@@ -79,13 +96,15 @@ def timed(run, repeats: int) -> tuple[float, float, float]:
     return (*percentiles(wall), percentiles(cpu)[0])
 
 
-def brute_force_instance_at(xyz: np.ndarray, ids: np.ndarray, query: np.ndarray, max_dist: float, chunk: int = 256) -> np.ndarray:
+def brute_force_instance_at(
+    xyz: np.ndarray, ids: np.ndarray, query: np.ndarray, max_dist: float, chunk: int = 256
+) -> np.ndarray:
     out = np.full(len(query), -1, dtype=np.int32)
     for s in range(0, len(query), chunk):
-        d2 = ((query[s:s + chunk, None, :] - xyz[None, :, :]) ** 2).sum(-1)
+        d2 = ((query[s : s + chunk, None, :] - xyz[None, :, :]) ** 2).sum(-1)
         nearest = d2.argmin(1)
-        ok = d2[np.arange(len(nearest)), nearest] <= max_dist ** 2
-        out[s:s + chunk][ok] = ids[nearest[ok]]
+        ok = d2[np.arange(len(nearest)), nearest] <= max_dist**2
+        out[s : s + chunk][ok] = ids[nearest[ok]]
     return out
 
 
@@ -113,19 +132,29 @@ def main() -> None:
             kinds = {
                 "point (r=1 m)": lambda: q.near_point(sid, rng.uniform(0, ROOM), 1.0),
                 "box (2 m cube)": lambda: (lambda c: q.in_box(sid, c - 1, c + 1))(rng.uniform(0, ROOM)),
-                "bev (16.8 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=16.8, yaw=rng.uniform(-np.pi, np.pi)),
-                "bev (4 m, yaw)": lambda: q.in_bev(sid, *rng.uniform(0, ROOM[:2]), size=4.0, yaw=rng.uniform(-np.pi, np.pi)),
+                "bev (16.8 m, yaw)": lambda: q.in_bev(
+                    sid, *rng.uniform(0, ROOM[:2]), size=16.8, yaw=rng.uniform(-np.pi, np.pi)
+                ),
+                "bev (4 m, yaw)": lambda: q.in_bev(
+                    sid, *rng.uniform(0, ROOM[:2]), size=4.0, yaw=rng.uniform(-np.pi, np.pi)
+                ),
                 "frame, new frames": lambda: q.in_view(sid, next(fresh_frames)),
                 "frame, recent frames": lambda: q.in_view(sid, int(rng.integers(0, 8))),
             }
-            print(f"scene: {args.points} points, {args.instances} instances, {FRAMES} frames; first load of the scene's points: {load_ms:.1f} ms")
+            print(
+                f"scene: {args.points} points, {args.instances} instances, {FRAMES} frames; first load of the scene's points: {load_ms:.1f} ms"
+            )
             print(f"{'query':<22} {'p50 ms':>8} {'p95 ms':>8} {'p50 CPU ms':>11}   (target p50 < 5 ms)")
             figures = {}
             for name, run in kinds.items():
                 if name != "frame, new frames":
                     run()
-                figures[name] = p50, p95, cpu50 = timed(run, FRAMES - 1 if name == "frame, new frames" else args.queries)
-                print(f"{name:<22} {p50:8.2f} {p95:8.2f} {cpu50:11.2f}   {'OK' if p50 < 5 else 'MISSED'}{'' if cpu50 < 5 else ' (CPU too)'}")
+                figures[name] = p50, p95, cpu50 = timed(
+                    run, FRAMES - 1 if name == "frame, new frames" else args.queries
+                )
+                print(
+                    f"{name:<22} {p50:8.2f} {p95:8.2f} {cpu50:11.2f}   {'OK' if p50 < 5 else 'MISSED'}{'' if cpu50 < 5 else ' (CPU too)'}"
+                )
 
             pts = q.points(sid)
             lookup = rng.uniform(0, ROOM, (args.lookup_points, 3)).astype(np.float32)
@@ -150,19 +179,26 @@ def main() -> None:
             brute_rate = len(sample) / (time.perf_counter() - t)
             agree = float((brute == ours[:2000]).mean())
             rate, cpu_rate = max(rates), max(cpu_rates)
-            print(f"instance_at: {rate / 1e6:.2f} M points/s wall-clock, {cpu_rate / 1e6:.2f} M points per CPU-second "
-                  f"(all threads; target >= 1 M/s), {max(one_core) / 1e6:.2f} M points/s with one KD-tree thread; "
-                  f"vs brute-force numpy {brute_rate / 1e3:.1f} k points/s -> {rate / brute_rate:.0f}x; agreement {agree:.4f}")
-            print(f"instance_at: the grid answers {by_grid:.1%} of these points, the KD-tree searches the rest; it took "
-                  f"{build_s:.2f} CPU s to build, once per scene and radius, after calls of {NEAR_GRID_BREAK_EVEN:g} points a "
-                  f"cell (here {NEAR_GRID_BREAK_EVEN * pts._layout(0.5).size / 1e6:.1f} M) went to the KD-tree alone: "
-                  f"{tree_rate / 1e6:.2f} M points/s on the first call (building the KD-tree too)")
+            print(
+                f"instance_at: {rate / 1e6:.2f} M points/s wall-clock, {cpu_rate / 1e6:.2f} M points per CPU-second "
+                f"(all threads; target >= 1 M/s), {max(one_core) / 1e6:.2f} M points/s with one KD-tree thread; "
+                f"vs brute-force numpy {brute_rate / 1e3:.1f} k points/s -> {rate / brute_rate:.0f}x; agreement {agree:.4f}"
+            )
+            print(
+                f"instance_at: the grid answers {by_grid:.1%} of these points, the KD-tree searches the rest; it took "
+                f"{build_s:.2f} CPU s to build, once per scene and radius, after calls of {NEAR_GRID_BREAK_EVEN:g} points a "
+                f"cell (here {NEAR_GRID_BREAK_EVEN * pts._layout(0.5).size / 1e6:.1f} M) went to the KD-tree alone: "
+                f"{tree_rate / 1e6:.2f} M points/s on the first call (building the KD-tree too)"
+            )
             new_p50, _, new_cpu = figures["frame, new frames"]
-            print(f"margin: instance_at x{rate / 1e6:.1f} the 1 M/s target wall-clock, x{cpu_rate / 1e6:.1f} per CPU-second (so it "
-                  f"holds with one free core); frame, new frames p50 x{5 / new_p50:.1f} under 5 ms wall-clock, x{5 / new_cpu:.1f} in CPU "
-                  f"(a busy machine inflates wall-clock, not CPU ms; the CPU ms hold on any 2-core machine as fast per core as this one)")
+            print(
+                f"margin: instance_at x{rate / 1e6:.1f} the 1 M/s target wall-clock, x{cpu_rate / 1e6:.1f} per CPU-second (so it "
+                f"holds with one free core); frame, new frames p50 x{5 / new_p50:.1f} under 5 ms wall-clock, x{5 / new_cpu:.1f} in CPU "
+                f"(a busy machine inflates wall-clock, not CPU ms; the CPU ms hold on any 2-core machine as fast per core as this one)"
+            )
             if agree < 1:
                 raise SystemExit("instance_at disagrees with the brute-force nearest point")
+
 
 if __name__ == "__main__":
     main()

@@ -52,7 +52,9 @@ def box_depth(pose: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
     """z-depth (H, W) of the inside walls, floor and ceiling of the room box, seen from inside."""
     height, width = DEPTH_SIZE
     fx, fy, cx, cy = intrinsics[:4].tolist()
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij"
+    )
     camera = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)  # z = 1: the ray parameter is z-depth
     direction = camera @ pose[:3, :3].T
     origin = pose[:3, 3]
@@ -61,7 +63,9 @@ def box_depth(pose: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
     return exit_t.min(-1).values
 
 
-def synthetic_context(config: G3DLFConfig, device: torch.device, seed: int = 0) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+def synthetic_context(
+    config: G3DLFConfig, device: torch.device, seed: int = 0
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     """Context frames on a 1 m circle around the room centre, looking outwards; plus a target pose and its intrinsics."""
     generator = torch.Generator().manual_seed(seed)
     height, width = DEPTH_SIZE
@@ -127,9 +131,11 @@ def bench_config(name: str, device: torch.device, repeats: int) -> list[tuple[st
         # warm-up, untimed: builds the field's k-NN indices (one per search radius), allocator, kernels
         kept = sparse_model.render_view_rays(field, view).evaluated.sum().item()
         sparse_model.forward_bev(field, bev)
-        print(f"[{name}] field: {len(field)} feature points; view: {config.view.grid ** 2} rays x {config.view.num_samples} samples, "
-              f"{kept} samples through MLP_view when sparse; parameters: {sum(p.numel() for p in sparse_model.parameters()) / 1e6:.1f} M",
-              flush=True)
+        print(
+            f"[{name}] field: {len(field)} feature points; view: {config.view.grid**2} rays x {config.view.num_samples} samples, "
+            f"{kept} samples through MLP_view when sparse; parameters: {sum(p.numel() for p in sparse_model.parameters()) / 1e6:.1f} M",
+            flush=True,
+        )
         for path, sampling, run, count in paths:
             seconds = seconds_per_call(run, count, device)
             rows.append((name, path, sampling, seconds))
@@ -146,13 +152,22 @@ def main() -> None:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device visible to torch")
-    print(f"device: {torch.cuda.get_device_name(device) if device.type == 'cuda' else f'cpu ({torch.get_num_threads()} threads)'}")
+    print(
+        f"device: {torch.cuda.get_device_name(device) if device.type == 'cuda' else f'cpu ({torch.get_num_threads()} threads)'}"
+    )
     configs = args.configs or ("paper" if device.type == "cuda" else "tiny,paper")
     rows = [row for name in configs.split(",") for row in bench_config(name.strip(), device, args.repeats)]
 
-    print(f"\n{'config':<7} {'path':<14} {'sampling':<8} {'FPS':>9}" + (f" {'paper RTX 4090':>15}" if device.type == "cuda" else ""))
+    print(
+        f"\n{'config':<7} {'path':<14} {'sampling':<8} {'FPS':>9}"
+        + (f" {'paper RTX 4090':>15}" if device.type == "cuda" else "")
+    )
     for name, path, sampling, seconds in rows:
-        paper = f" {PAPER_RTX4090_FPS[path]:>15.1f}" if device.type == "cuda" and name == "paper" and sampling == "sparse" else ""
+        paper = (
+            f" {PAPER_RTX4090_FPS[path]:>15.1f}"
+            if device.type == "cuda" and name == "paper" and sampling == "sparse"
+            else ""
+        )
         print(f"{name:<7} {path:<14} {sampling:<8} {1 / seconds:>9.2f}{paper}")
     for name in dict.fromkeys(row[0] for row in rows):
         timing = {(path, sampling): seconds for config, path, sampling, seconds in rows if config == name}

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.scan.geometry import pixel_rays
 from g3dlf_data.scan.mesh_raycast import ColorIdTable, RaycastRenderer, TexturedMesh, load_glb
-from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.synth.hm3d import write_hm3d
 from pipelines.sources.hm3d import VIEWS_PER_PANORAMA, Options, camera_to_world, parse_semantic_txt, pinhole_intrinsics
 
@@ -33,7 +33,9 @@ RGB_SUBDIVISIONS = 6  # the house's 116 RGB triangles x 4^6 = 475,136
 CAMERA_SPOTS = np.array([[2.0, 1.5, 1.25], [5.6, 2.9, 1.25], [1.4, 2.2, 1.25], [6.0, 1.0, 1.25]])
 
 
-def trimesh_first_hits(mesh: TexturedMesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+def trimesh_first_hits(
+    mesh: TexturedMesh, origins: np.ndarray, directions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """First hits with trimesh: (face, distance, Open3D-style barycentrics), inf distance on a miss."""
     import trimesh
     from trimesh.triangles import points_to_barycentric
@@ -56,7 +58,9 @@ def trimesh_first_hits(mesh: TexturedMesh, origins: np.ndarray, directions: np.n
     return face, distance, barycentric, how
 
 
-def trimesh_render_pixels(color_mesh: TexturedMesh, label_mesh: TexturedMesh, table: ColorIdTable, origins, directions, ray_length):
+def trimesh_render_pixels(
+    color_mesh: TexturedMesh, label_mesh: TexturedMesh, table: ColorIdTable, origins, directions, ray_length
+):
     """What `RaycastRenderer.render_views` computes, for a subset of pixels, with trimesh casts."""
     face, distance, barycentric, how = trimesh_first_hits(color_mesh, origins, directions)
     hit = face >= 0
@@ -81,12 +85,19 @@ def main() -> None:
         scene = write_hm3d(Path(folder), rgb_subdivisions=RGB_SUBDIVISIONS).scenes[0]
         color_mesh, label_mesh = load_glb(scene.glb), load_glb(scene.semantic_glb)
         objects = parse_semantic_txt(scene.semantic_txt, SceneReport(scene.scene_id))
-    table = ColorIdTable.from_colors(np.array([o.color for o in objects], dtype=np.uint8), np.array([o.instance_id for o in objects]))
-    print(f"mesh: {len(color_mesh.faces):,} RGB triangles, {len(label_mesh.faces):,} semantic triangles; views {intrinsics.width}x{intrinsics.height}")
+    table = ColorIdTable.from_colors(
+        np.array([o.color for o in objects], dtype=np.uint8), np.array([o.instance_id for o in objects])
+    )
+    print(
+        f"mesh: {len(color_mesh.faces):,} RGB triangles, {len(label_mesh.faces):,} semantic triangles; views {intrinsics.width}x{intrinsics.height}"
+    )
 
     start = time.perf_counter()
     renderer = RaycastRenderer(color_mesh, label_mesh, table)
-    poses = [camera_to_world(CAMERA_SPOTS[(k // VIEWS_PER_PANORAMA) % len(CAMERA_SPOTS)], 2 * np.pi * k / VIEWS_PER_PANORAMA) for k in range(args.views)]
+    poses = [
+        camera_to_world(CAMERA_SPOTS[(k // VIEWS_PER_PANORAMA) % len(CAMERA_SPOTS)], 2 * np.pi * k / VIEWS_PER_PANORAMA)
+        for k in range(args.views)
+    ]
     first = renderer.render(intrinsics, poses[0])  # builds the BVH, which Open3D does lazily on first use
     print(f"BVH build + first view: {time.perf_counter() - start:.2f} s")
     start = time.perf_counter()

@@ -28,28 +28,47 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
 from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
 from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab  # noqa: E402
 from model.config import get_config  # noqa: E402
 from model.feature_cache import embed_dataset  # noqa: E402
 from model.train import load_training_clip, train, train_config  # noqa: E402
+from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
 
 
 def build_dataset(root: Path, scenes: int) -> Path:
-    release = write_scannet_release(root / "raw", scenes=scenes, frames=40, color_size=(320, 240), depth_size=(160, 120), seed=0)
+    release = write_scannet_release(
+        root / "raw", scenes=scenes, frames=40, color_size=(320, 240), depth_size=(160, 120), seed=0
+    )
     dataset = root / "dataset"
-    ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-           progress=False)
+    ingest(
+        "scannet",
+        release.root,
+        dataset,
+        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
+        progress=False,
+    )
     save_vocab(dataset, build_vocab(dataset))
     return dataset
 
 
-def episodes_per_second(dataset: Path, out: Path, args: argparse.Namespace, config_name: str, use_cache: bool) -> tuple[float, bool]:
+def episodes_per_second(
+    dataset: Path, out: Path, args: argparse.Namespace, config_name: str, use_cache: bool
+) -> tuple[float, bool]:
     """(median episodes/s over the steps after the first, whether the run read the cache)."""
-    result = train(dataset, out, train_config(config_name, args.batch_size), steps=args.steps, clip_dir=args.clip,
-                   workers=args.workers, checkpoint_every=args.steps, device="cpu", use_cache=use_cache, progress=False,
-                   echo=lambda message: None)
+    result = train(
+        dataset,
+        out,
+        train_config(config_name, args.batch_size),
+        steps=args.steps,
+        clip_dir=args.clip,
+        workers=args.workers,
+        checkpoint_every=args.steps,
+        device="cpu",
+        use_cache=use_cache,
+        progress=False,
+        echo=lambda message: None,
+    )
     rates = [json.loads(line)["episodes_per_s"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     return statistics.median(rates[1:]), result.used_cache
 
@@ -72,10 +91,14 @@ def main() -> None:
         dataset = build_dataset(root, args.scenes)
         clip, record = load_training_clip(get_config(config_name), load_vocab(dataset), args.clip)
         summary = embed_dataset(dataset, clip, progress=False)
-        print(f"dataset: {args.scenes} synthetic ScanNet scene(s), 320x240 colour, ingested and embedded "
-              f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {record['kind']} ({record['directory']})")
-        print(f"config {config_name}, CPU ({torch.get_num_threads()} threads), batch {args.batch_size}, {args.steps} steps, "
-              f"{args.workers} DataLoader worker(s)")
+        print(
+            f"dataset: {args.scenes} synthetic ScanNet scene(s), 320x240 colour, ingested and embedded "
+            f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {record['kind']} ({record['directory']})"
+        )
+        print(
+            f"config {config_name}, CPU ({torch.get_num_threads()} threads), batch {args.batch_size}, {args.steps} steps, "
+            f"{args.workers} DataLoader worker(s)"
+        )
         uncached, _ = episodes_per_second(dataset, root / "run-encoder", args, config_name, use_cache=False)
         print(f"  frozen encoder: {uncached:7.2f} episodes/s")
         cached, used = episodes_per_second(dataset, root / "run-cache", args, config_name, use_cache=True)

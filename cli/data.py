@@ -13,10 +13,27 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import (CACHE_HELP, RegionBev, RegionBox, RegionFrame, RegionPoint, RegionRadius, RegionSize, RegionYaw, existing_folder, parse_size, region_options_given, region_query, run_app, use_cache_dir)
+from cli.options import (
+    CACHE_HELP,
+    RegionBev,
+    RegionBox,
+    RegionFrame,
+    RegionPoint,
+    RegionRadius,
+    RegionSize,
+    RegionYaw,
+    existing_folder,
+    parse_size,
+    region_options_given,
+    region_query,
+    run_app,
+    use_cache_dir,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
-synth_app = typer.Typer(no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format.")
+synth_app = typer.Typer(
+    no_args_is_help=True, help="Write small synthetic scenes in each dataset's exact native format."
+)
 ingest_app = typer.Typer(no_args_is_help=True, help="Convert raw release files into Parquet shards + a DuckDB catalog.")
 catalog_app = typer.Typer(no_args_is_help=True, help="Manage the DuckDB catalog of a dataset.")
 app.add_typer(synth_app, name="synth")
@@ -38,19 +55,34 @@ class OutputFormat(str, Enum):
 # ---- synth ----------------------------------------------------------------------------------------
 @synth_app.command("scannet")
 def synth_scannet(
-    out: Path = typer.Argument(..., help="Folder to write the release tree into (scans/, TSV, splits, ScanRefer/, SceneVerse/)."),
+    out: Path = typer.Argument(
+        ..., help="Folder to write the release tree into (scans/, TSV, splits, ScanRefer/, SceneVerse/)."
+    ),
     scenes: int = typer.Option(2, min=1, help="Number of scenes."),
     frames: int = typer.Option(40, min=1, help="Frames per scene."),
-    color_size: Optional[str] = typer.Option(None, help="Colour resolution (default 640x480; the real sensor, and --real-size: 1296x968)."),
-    depth_size: Optional[str] = typer.Option(None, help="Depth resolution (default 320x240; the real sensor, and --real-size: 640x480)."),
+    color_size: Optional[str] = typer.Option(
+        None, help="Colour resolution (default 640x480; the real sensor, and --real-size: 1296x968)."
+    ),
+    depth_size: Optional[str] = typer.Option(
+        None, help="Depth resolution (default 320x240; the real sensor, and --real-size: 640x480)."
+    ),
     seed: int = typer.Option(0),
-    real_size: bool = typer.Option(False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."),
+    real_size: bool = typer.Option(
+        False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."
+    ),
 ) -> None:
     """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
-    release = write_scannet_release(out, scenes=scenes, frames=frames, color_size=color_size and parse_size(color_size),
-                                    depth_size=depth_size and parse_size(depth_size), seed=seed, real_size=real_size)
+    release = write_scannet_release(
+        out,
+        scenes=scenes,
+        frames=frames,
+        color_size=color_size and parse_size(color_size),
+        depth_size=depth_size and parse_size(depth_size),
+        seed=seed,
+        real_size=real_size,
+    )
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
     typer.echo(f"  ReferIt3D (Nr3D, Sr3D): {', '.join(map(str, release.referit3d_files))}")
@@ -59,21 +91,26 @@ def synth_scannet(
 @synth_app.command("structured3d")
 def synth_structured3d(
     out: Path = typer.Argument(..., help="Folder to write Structured3D/ (and metadata/) into."),
-    scenes: int = typer.Option(1, min=1), rooms: int = typer.Option(2, min=1), views_per_room: int = typer.Option(3, min=1),
+    scenes: int = typer.Option(1, min=1),
+    rooms: int = typer.Option(2, min=1),
+    views_per_room: int = typer.Option(3, min=1),
     size: str = typer.Option("160x90", help="Perspective view resolution (the release: 1280x720)."),
     seed: int = typer.Option(0),
 ) -> None:
     """Structured3D scenes: perspective + panorama renderings, bbox_3d.json, annotation_3d.json."""
     from g3dlf_data.synth.structured3d import write_structured3d
 
-    release = write_structured3d(out, scenes=scenes, rooms=rooms, views_per_room=views_per_room, size=parse_size(size), seed=seed)
+    release = write_structured3d(
+        out, scenes=scenes, rooms=rooms, views_per_room=views_per_room, size=parse_size(size), seed=seed
+    )
     typer.echo(f"wrote {scenes} Structured3D scene(s) under {release.root}")
 
 
 @synth_app.command("hm3d")
 def synth_hm3d(
     out: Path = typer.Argument(..., help="Folder to write the HM3D scene folders into."),
-    scenes: int = typer.Option(1, min=1), seed: int = typer.Option(0),
+    scenes: int = typer.Option(1, min=1),
+    seed: int = typer.Option(0),
 ) -> None:
     """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt."""
     from g3dlf_data.synth.hm3d import write_hm3d
@@ -84,7 +121,9 @@ def synth_hm3d(
 
 # ---- catalog / info / validate --------------------------------------------------------------------
 @catalog_app.command("rebuild")
-def catalog_rebuild(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix.")) -> None:
+def catalog_rebuild(
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
+) -> None:
     """Recreate manifest.json and catalog.duckdb from the shards alone."""
     from g3dlf_data.dataset.catalog import build_catalog
 
@@ -92,7 +131,10 @@ def catalog_rebuild(dataset: str = typer.Argument(..., callback=existing_folder,
 
 
 @app.command()
-def info(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."), as_json: bool = typer.Option(False, "--json")) -> None:
+def info(
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
     """Counts, sizes, sources and conventions of a dataset."""
     from g3dlf_data.dataset.validate import dataset_info
 
@@ -102,8 +144,10 @@ def info(dataset: str = typer.Argument(..., callback=existing_folder, help="Data
         return
     typer.echo(f"dataset {data['dataset']}  (schema v{data['schema_version']}, {data['bytes'] / 1e6:.1f} MB)")
     for source, c in data["sources"].items():
-        typer.echo(f"  {source}: {c['scenes']} scenes, {c['frames']} frames ({c['valid_frames']} with valid pose), "
-                   f"{c['points']} points, {c['instances']} instances, {c['descriptions']} descriptions")
+        typer.echo(
+            f"  {source}: {c['scenes']} scenes, {c['frames']} frames ({c['valid_frames']} with valid pose), "
+            f"{c['points']} points, {c['instances']} instances, {c['descriptions']} descriptions"
+        )
     for d in data["descriptions"]:
         typer.echo(f"  {d['count']:>8}  {d['granularity']:<15} {d['source']}")
     typer.echo("conventions:")
@@ -113,17 +157,21 @@ def info(dataset: str = typer.Argument(..., callback=existing_folder, help="Data
 
 
 @app.command()
-def validate(dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
-             checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes)."),
-             reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
-             sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check.")) -> None:
+def validate(
+    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
+    checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes)."),
+    reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
+    sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check."),
+) -> None:
     """Check checksums, schemas, referential integrity and frame/point agreement; exit 1 on any problem."""
     from g3dlf_data.dataset.validate import validate_dataset
 
     result = validate_dataset(dataset, checksums=checksums, reprojection=reprojection, sample_frames=sample_frames)
     for row in result.reprojection:
         if row["pixels_compared"]:
-            typer.echo(f"re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frame(s)")
+            typer.echo(
+                f"re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frame(s)"
+            )
     for w in result.warnings:
         typer.echo(f"warning: {w}")
     for p in result.problems:
@@ -145,19 +193,37 @@ def query_region(
     bev: RegionBev = None,
     size: RegionSize = 16.8,
     yaw: RegionYaw = 0.0,
-    granularity: Optional[List[str]] = typer.Option(None, help="object_caption | referral | scene_caption (repeatable)."),
+    granularity: Optional[List[str]] = typer.Option(
+        None, help="object_caption | referral | scene_caption (repeatable)."
+    ),
     source: Optional[List[str]] = typer.Option(None, help="Description source, e.g. scanrefer (repeatable)."),
     min_points: int = typer.Option(1, min=1, help="Points an instance needs inside the region to count."),
     fmt: OutputFormat = typer.Option(OutputFormat.table, "--format"),
     max_texts: int = typer.Option(3, help="Descriptions shown per instance in table format."),
-    png: Optional[Path] = typer.Option(None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."),
+    png: Optional[Path] = typer.Option(
+        None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."
+    ),
 ) -> None:
     """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about them."""
     chosen = region_options_given(point, box, frame, bev)
     if len(chosen) != 1:
-        raise typer.BadParameter("give exactly one of --point, --box, --frame, --bev" + (f" (got {', '.join(chosen)})" if chosen else ""))
-    result = region_query(dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw,
-                          granularity=granularity or None, source=source or None, min_points=min_points)
+        raise typer.BadParameter(
+            "give exactly one of --point, --box, --frame, --bev" + (f" (got {', '.join(chosen)})" if chosen else "")
+        )
+    result = region_query(
+        dataset,
+        scene,
+        point=point,
+        radius=radius,
+        box=box,
+        frame=frame,
+        bev=bev,
+        size=size,
+        yaw=yaw,
+        granularity=granularity or None,
+        source=source or None,
+        min_points=min_points,
+    )
     from g3dlf_data.regions.result_format import format_result
 
     typer.echo(format_result(result, fmt.value, max_texts))
@@ -169,8 +235,10 @@ def query_region(
 
 # ---- demo -----------------------------------------------------------------------------------------
 @app.command()
-def demo(out: Path = typer.Option(Path("demo_out"), help="Working folder for the demo."),
-         workers: int = typer.Option(2, min=1)) -> None:
+def demo(
+    out: Path = typer.Option(Path("demo_out"), help="Working folder for the demo."),
+    workers: int = typer.Option(2, min=1),
+) -> None:
     """Synthesise a small release, ingest it with its language, validate, and run one query of each kind."""
     from pipelines.data_demo import run_demo
 

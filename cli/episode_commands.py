@@ -16,7 +16,9 @@ from cli.options import existing_folder
 
 
 def vocab(
-    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."),
+    dataset: str = typer.Argument(
+        ..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."
+    ),
     min_count: int = typer.Option(1, "--min-count", min=1, help="Instances a category needs to be kept."),
 ) -> None:
     """Build the object vocabulary (normalised category names, counts, stable ids) into DATASET/vocab.json."""
@@ -34,10 +36,18 @@ def vocab(
 
 
 def training_frames(
-    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested)."),
-    min_side: int = typer.Option(240, "--min-side", min=1,
-                                 help="Colour size episodes decode (EpisodeConfig.color_min_side; 240 = the reference's 320x240 frames)."),
-    scene: Optional[list[str]] = typer.Option(None, "--scene", help="Only these scene ids (repeatable); default: every scene."),
+    dataset: str = typer.Argument(
+        ..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested)."
+    ),
+    min_side: int = typer.Option(
+        240,
+        "--min-side",
+        min=1,
+        help="Colour size episodes decode (EpisodeConfig.color_min_side; 240 = the reference's 320x240 frames).",
+    ),
+    scene: Optional[list[str]] = typer.Option(
+        None, "--scene", help="Only these scene ids (repeatable); default: every scene."
+    ),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes, one scene each at a time."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
@@ -45,36 +55,48 @@ def training_frames(
     cost a third of the CPU. Scenes already done for the current frames are kept; rerun after an interruption."""
     from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 
-    results = build_training_frames(dataset, color_min_side=min_side, scene_ids=scene, workers=workers, progress=progress)
+    results = build_training_frames(
+        dataset, color_min_side=min_side, scene_ids=scene, workers=workers, progress=progress
+    )
     built = [r for r in results if r.status == "built"]
-    typer.echo(f"{dataset.rstrip('/')}/{DIRECTORY}: {len(built)} scene(s) built, {len(results) - len(built)} already up to date; "
-               f"{sum(r.frames for r in results)} frames, {sum(r.bytes for r in results) / 1e6:.1f} MB (colour >= {min_side} px)")
+    typer.echo(
+        f"{dataset.rstrip('/')}/{DIRECTORY}: {len(built)} scene(s) built, {len(results) - len(built)} already up to date; "
+        f"{sum(r.frames for r in results)} frames, {sum(r.bytes for r in results) / 1e6:.1f} MB (colour >= {min_side} px)"
+    )
 
 
 def render_episode(
-    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix with vocab.json."),
+    dataset: str = typer.Argument(
+        ..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix with vocab.json."
+    ),
     scene: str = typer.Option(..., help="Scene id."),
     seed: int = typer.Option(0, min=0, help="Episode seed: the same seed draws the same frames and texts."),
     index: int = typer.Option(0, min=0, help="Episode number within the scene (another draw for the same seed)."),
     out: Path = typer.Option(Path("episode.png"), "--out", help="PNG to write."),
-    context_frames: Optional[int] = typer.Option(None, min=1, help="Override K, the number of context views (all sources)."),
+    context_frames: Optional[int] = typer.Option(
+        None, min=1, help="Override K, the number of context views (all sources)."
+    ),
 ) -> None:
     """Draw one training episode: target view + its 12x12 ray labels, the BEV window with a legend, and the texts."""
     from dataclasses import replace
 
-    from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
     from g3dlf_data.inspection.pictures import render_episode as draw
+    from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
 
     config = EpisodeConfig()
     if context_frames is not None:
-        config = replace(config, sources={s: replace(v, context_frames=context_frames) for s, v in config.sources.items()})
+        config = replace(
+            config, sources={s: replace(v, context_frames=context_frames) for s, v in config.sources.items()}
+        )
     config = replace(config, episodes_per_scene=index + 1)
     episode = EpisodeSampler(dataset, config, seed=seed, scene_ids=[scene]).episode(index)
     path = draw(episode, out)
     c = episode.counters
-    typer.echo(f"wrote {path}: scene {scene}, target frame {episode.target.frame_index}, {c['context_used']} context view(s), "
-               f"{c['rays_annotated']}/{c['rays']} rays and {c['bev_cells_annotated']} BEV cells annotated, "
-               f"{len(episode.instances)} instance(s) seen; flags: {', '.join(episode.flags) or 'none'}")
+    typer.echo(
+        f"wrote {path}: scene {scene}, target frame {episode.target.frame_index}, {c['context_used']} context view(s), "
+        f"{c['rays_annotated']}/{c['rays']} rays and {c['bev_cells_annotated']} BEV cells annotated, "
+        f"{len(episode.instances)} instance(s) seen; flags: {', '.join(episode.flags) or 'none'}"
+    )
 
 
 def register(app: typer.Typer) -> None:

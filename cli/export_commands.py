@@ -16,12 +16,18 @@ from cli.options import existing_folder, parse_size
 
 
 def export_reference_command(
-    dataset: str = typer.Argument(..., callback=existing_folder, help="An ingested g3dlf-data dataset (folder or s3://bucket/prefix)."),
-    out: Path = typer.Argument(..., file_okay=False, help="Folder to write the reference layout into (its data/ folder)."),
+    dataset: str = typer.Argument(
+        ..., callback=existing_folder, help="An ingested g3dlf-data dataset (folder or s3://bucket/prefix)."
+    ),
+    out: Path = typer.Argument(
+        ..., file_okay=False, help="Folder to write the reference layout into (its data/ folder)."
+    ),
     scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scene ids (repeatable); default all."),
     every: int = typer.Option(20, min=1, help="Keep raw frame indices 0, every, 2*every, ... (the reference uses 20)."),
     size: str = typer.Option("320x240", help="Exported frame size WIDTHxHEIGHT (the reference expects 320x240)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the reference-layout files already in OUT instead of refusing."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the reference-layout files already in OUT instead of refusing."
+    ),
     progress: bool = typer.Option(True, help="Show a progress bar over frames."),
 ) -> None:
     """Export frames_square, SceneVerse-style point clouds and labels, the align matrices and 3dff_*_annotations.json.
@@ -32,8 +38,9 @@ def export_reference_command(
     """
     from pipelines.reference_export import export_reference
 
-    result = export_reference(dataset, out, scenes=scene or None, every=every, size=parse_size(size),
-                              overwrite=overwrite, progress=progress)
+    result = export_reference(
+        dataset, out, scenes=scene or None, every=every, size=parse_size(size), overwrite=overwrite, progress=progress
+    )
     typer.echo(result.summary())
 
 

@@ -26,25 +26,40 @@ class Engine(str, Enum):
 
 
 ENGINE_HELP = "Where scenes run: local worker processes, or Ray tasks (pip install 'g3dlf-data\\[ray]')."
-RAY_ADDRESS_HELP = ("Ray cluster to run on with --engine ray: 'auto' (a local `ray start` cluster) or HOST:PORT; "
-                    "default: a new local one of --workers CPUs.")
-ROW_GROUP_HELP = ("Frames per Parquet row group, the unit every frame read fetches: 1 (default) fetches only the frame "
-                  "itself; N > 1 makes footers N times smaller but reads up to N frames per random frame.")
-OPTION_HELP = ("Set a field of the source's reader options, KEY=VALUE (repeatable; YAML values such as null, true, 2e-4 or a list in square brackets); "
-               "applied after the flags above. A typo is named with its near matches.")
+RAY_ADDRESS_HELP = (
+    "Ray cluster to run on with --engine ray: 'auto' (a local `ray start` cluster) or HOST:PORT; "
+    "default: a new local one of --workers CPUs."
+)
+ROW_GROUP_HELP = (
+    "Frames per Parquet row group, the unit every frame read fetches: 1 (default) fetches only the frame "
+    "itself; N > 1 makes footers N times smaller but reads up to N frames per random frame."
+)
+OPTION_HELP = (
+    "Set a field of the source's reader options, KEY=VALUE (repeatable; YAML values such as null, true, 2e-4 or a list in square brackets); "
+    "applied after the flags above. A typo is named with its near matches."
+)
 
 
 def shared_options(
-    out: Optional[str] = typer.Option(None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."),
-    scanrefer: Optional[str] = typer.Option(None, callback=existing_file, help="ScanRefer_filtered*.json (or s3://...)."),
-    referit3d: Optional[List[str]] = typer.Option(None, "--referit3d", callback=existing_files,
-                                                  help="ReferIt3D nr3d.csv / sr3d*.csv (repeatable; or s3://...)."),
-    sceneverse: Optional[str] = typer.Option(None, callback=existing_folder, help="SceneVerse root (holding {dataset}/; or s3://...)."),
+    out: Optional[str] = typer.Option(
+        None, "--out", help="Dataset directory or s3://bucket/prefix to create or extend."
+    ),
+    scanrefer: Optional[str] = typer.Option(
+        None, callback=existing_file, help="ScanRefer_filtered*.json (or s3://...)."
+    ),
+    referit3d: Optional[List[str]] = typer.Option(
+        None, "--referit3d", callback=existing_files, help="ReferIt3D nr3d.csv / sr3d*.csv (repeatable; or s3://...)."
+    ),
+    sceneverse: Optional[str] = typer.Option(
+        None, callback=existing_folder, help="SceneVerse root (holding {dataset}/; or s3://...)."
+    ),
     option: Optional[List[str]] = typer.Option(None, "--option", metavar="KEY=VALUE", help=OPTION_HELP),
     workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
     split: Optional[str] = typer.Option(None, help="Only scenes of this split ({splits})."),
     scene: Optional[List[str]] = typer.Option(None, help="Only these scene ids (repeatable)."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="List the raw files each scene needs and the estimated output size; write nothing."
+    ),
     progress: bool = typer.Option(True, help="Show a progress bar."),
     engine: Engine = typer.Option(Engine.local, help=ENGINE_HELP),
     ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
@@ -56,33 +71,53 @@ def shared_options(
 # ---- the sources' own convenience flags: each returns Options fields (None: not given, the dataclass default holds)
 def scannet_flags(
     frame_skip: Optional[int] = typer.Option(None, min=1, help="Keep every k-th frame of each .sens (default 1)."),
-    labels_tsv: Optional[str] = typer.Option(None, callback=existing_file, help="scannetv2-labels.combined.tsv (default: found beside scans/)."),
+    labels_tsv: Optional[str] = typer.Option(
+        None, callback=existing_file, help="scannetv2-labels.combined.tsv (default: found beside scans/)."
+    ),
 ) -> dict[str, Any]:
     return {"frame_skip": frame_skip, "labels_tsv": labels_tsv}
 
 
 def structured3d_flags(
-    views: Optional[str] = typer.Option(None, help="Which renderings to ingest, comma-separated (default perspective,panorama)."),
+    views: Optional[str] = typer.Option(
+        None, help="Which renderings to ingest, comma-separated (default perspective,panorama)."
+    ),
     voxel_size: Optional[float] = typer.Option(None, help="Voxel size (m) of the fused point cloud (default 0.05)."),
-    errata: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."),
+    errata: Optional[Path] = typer.Option(
+        None, exists=True, dir_okay=False, help="metadata/errata.txt (default: found beside the data)."
+    ),
 ) -> dict[str, Any]:
     chosen = None if views is None else tuple(v.strip() for v in views.split(",") if v.strip())
     return {"views": chosen, "voxel_size": voxel_size, "errata": str(errata) if errata else None}
 
 
 def hm3d_flags(
-    crosswalk: Optional[Path] = typer.Option(None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."),
-    views_per_scene: Optional[int] = typer.Option(None, min=1, help="12-view panoramas rendered per scene (default 4)."),
+    crosswalk: Optional[Path] = typer.Option(
+        None, exists=True, file_okay=False, help="SceneVerse HM3D_tgtID2objID/ folder."
+    ),
+    views_per_scene: Optional[int] = typer.Option(
+        None, min=1, help="12-view panoramas rendered per scene (default 4)."
+    ),
     size: Optional[str] = typer.Option(None, help="Rendered view resolution WIDTHxHEIGHT (default 640x480)."),
     seed: Optional[int] = typer.Option(None, help="Seed of the panorama positions and point sampling (default 0)."),
 ) -> dict[str, Any]:
     width, height = parse_size(size) if size else (None, None)
-    return {"crosswalk_dir": str(crosswalk) if crosswalk else None, "views_per_scene": views_per_scene,
-            "width": width, "height": height, "seed": seed}
+    return {
+        "crosswalk_dir": str(crosswalk) if crosswalk else None,
+        "views_per_scene": views_per_scene,
+        "width": width,
+        "height": height,
+        "seed": seed,
+    }
 
 
-SOURCE_FLAGS: dict[str, Callable[..., dict[str, Any]]] = {"scannet": scannet_flags, "structured3d": structured3d_flags,
-                                                          "hm3d": hm3d_flags}
+SOURCE_FLAGS: dict[str, Callable[..., dict[str, Any]]] = {
+    "scannet": scannet_flags,
+    "structured3d": structured3d_flags,
+    "hm3d": hm3d_flags,
+}
+
+
 def _parameters(function: Callable) -> list[inspect.Parameter]:
     return list(inspect.signature(function, eval_str=True).parameters.values())
 
@@ -102,10 +137,17 @@ def ingest_command(source: RegisteredSource) -> Callable[..., None]:
     own_flags = SOURCE_FLAGS.get(source.name, lambda: {})
     own = _parameters(own_flags)
     not_taken = {name for name in LANGUAGE_INPUTS if name not in source.language_inputs}
-    shared = [_with_help(p, dataset=source.sceneverse_dataset, splits="|".join(source.splits))
-              for p in _parameters(shared_options) if p.name not in not_taken]
-    root = inspect.Parameter("root", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=str,
-                             default=typer.Argument(..., callback=existing_folder, help=source.root_help))
+    shared = [
+        _with_help(p, dataset=source.sceneverse_dataset, splits="|".join(source.splits))
+        for p in _parameters(shared_options)
+        if p.name not in not_taken
+    ]
+    root = inspect.Parameter(
+        "root",
+        inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        annotation=str,
+        default=typer.Argument(..., callback=existing_folder, help=source.root_help),
+    )
 
     def command(**given: Any) -> None:
         from g3dlf_data.overrides import apply_overrides
@@ -121,12 +163,27 @@ def ingest_command(source: RegisteredSource) -> Callable[..., None]:
     return command
 
 
-def run_ingest(source: str, root: str, options: Any, *, out: Optional[str] = None, scanrefer: Optional[str] = None,
-               referit3d: Optional[List[str]] = None, sceneverse: Optional[str] = None, scene: Optional[List[str]] = None,
-               split: Optional[str] = None, workers: int = 1, dry_run: bool = False, progress: bool = True,
-               engine: Engine = Engine.local, ray_address: Optional[str] = None, frames_per_row_group: int = 1) -> None:
+def run_ingest(
+    source: str,
+    root: str,
+    options: Any,
+    *,
+    out: Optional[str] = None,
+    scanrefer: Optional[str] = None,
+    referit3d: Optional[List[str]] = None,
+    sceneverse: Optional[str] = None,
+    scene: Optional[List[str]] = None,
+    split: Optional[str] = None,
+    workers: int = 1,
+    dry_run: bool = False,
+    progress: bool = True,
+    engine: Engine = Engine.local,
+    ray_address: Optional[str] = None,
+    frames_per_row_group: int = 1,
+) -> None:
     """Ingest (or with ``dry_run`` plan) one source's scenes and print the outcome."""
-    from pipelines.ingest_driver import LanguageInputs, dry_run as plan, ingest
+    from pipelines.ingest_driver import LanguageInputs, ingest
+    from pipelines.ingest_driver import dry_run as plan
 
     if dry_run:
         total = 0
@@ -140,8 +197,20 @@ def run_ingest(source: str, root: str, options: Any, *, out: Optional[str] = Non
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
     language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
-    report = ingest(source, root, out, options, language=language, scenes=scene, split=split, workers=workers,
-                    progress=progress, engine=engine.value, ray_address=ray_address, frames_per_row_group=frames_per_row_group)
+    report = ingest(
+        source,
+        root,
+        out,
+        options,
+        language=language,
+        scenes=scene,
+        split=split,
+        workers=workers,
+        progress=progress,
+        engine=engine.value,
+        ray_address=ray_address,
+        frames_per_row_group=frames_per_row_group,
+    )
     typer.echo(report.summary())
     typer.echo(f"report: {out.rstrip('/')}/reports/ingest-{source}.json")
     if report.scenes_failed:

@@ -60,8 +60,10 @@ def existing_files(values: list[str] | None) -> list[str] | None:
     return None if values is None else [existing_file(v) for v in values]
 
 
-CACHE_HELP = ("Local read-through cache for remote datasets (catalogs, Parquet footers; bounded, LRU). "
-              "Default: $G3DLF_DATA_CACHE, else $XDG_CACHE_HOME/g3dlf-data.")
+CACHE_HELP = (
+    "Local read-through cache for remote datasets (catalogs, Parquet footers; bounded, LRU). "
+    "Default: $G3DLF_DATA_CACHE, else $XDG_CACHE_HOME/g3dlf-data."
+)
 
 
 def use_cache_dir(cache: str | None) -> None:
@@ -72,9 +74,13 @@ def use_cache_dir(cache: str | None) -> None:
 
 
 # The region-query options, declared once for every command that takes one (`query-region`, `view`)
-RegionPoint = Annotated[Optional[Tuple[float, float, float]], typer.Option(help="Sphere centre X Y Z (world frame, metres).")]
+RegionPoint = Annotated[
+    Optional[Tuple[float, float, float]], typer.Option(help="Sphere centre X Y Z (world frame, metres).")
+]
 RegionRadius = Annotated[float, typer.Option(help="Sphere radius in metres (with --point).")]
-RegionBox = Annotated[Optional[Tuple[float, float, float, float, float, float]], typer.Option(help="XMIN YMIN ZMIN XMAX YMAX ZMAX.")]
+RegionBox = Annotated[
+    Optional[Tuple[float, float, float, float, float, float]], typer.Option(help="XMIN YMIN ZMIN XMAX YMAX ZMAX.")
+]
 RegionFrame = Annotated[Optional[int], typer.Option(help="Frame index: instances visible in that camera view.")]
 RegionBev = Annotated[Optional[Tuple[float, float]], typer.Option(help="BEV window centre X Y.")]
 RegionSize = Annotated[float, typer.Option(help="BEV window side in metres (with --bev).")]
@@ -83,11 +89,26 @@ RegionYaw = Annotated[float, typer.Option(help="BEV window rotation in radians (
 
 def region_options_given(point=None, box=None, frame: int | None = None, bev=None) -> list[str]:
     """The region-query options set on a command line, by flag name (`region_query` runs the one given)."""
-    return [name for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev)) if value is not None]
+    return [
+        name
+        for name, value in (("--point", point), ("--box", box), ("--frame", frame), ("--bev", bev))
+        if value is not None
+    ]
 
 
-def region_query(dataset: str, scene: str, *, point=None, radius: float = 1.0, box=None, frame: int | None = None,
-                 bev=None, size: float = 16.8, yaw: float = 0.0, **filters):
+def region_query(
+    dataset: str,
+    scene: str,
+    *,
+    point=None,
+    radius: float = 1.0,
+    box=None,
+    frame: int | None = None,
+    bev=None,
+    size: float = 16.8,
+    yaw: float = 0.0,
+    **filters,
+):
     """Run the one region query the options name (``--point``/``--box``/``--frame``/``--bev``) on ``dataset``."""
     from g3dlf_data.regions.queries import RegionQueries
 

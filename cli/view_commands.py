@@ -11,17 +11,33 @@ from typing import Optional
 
 import typer
 
-from cli.options import (RegionBev, RegionBox, RegionFrame, RegionPoint, RegionRadius, RegionSize, RegionYaw, existing_folder,
-                         region_options_given, region_query)
+from cli.options import (
+    RegionBev,
+    RegionBox,
+    RegionFrame,
+    RegionPoint,
+    RegionRadius,
+    RegionSize,
+    RegionYaw,
+    existing_folder,
+    region_options_given,
+    region_query,
+)
 
 
 def view(
-    dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."),
+    dataset: str = typer.Argument(
+        ..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."
+    ),
     scene: str = typer.Option(..., help="Scene id."),
     out: Path = typer.Option(Path("scene.rrd"), "--out", dir_okay=False, help="Rerun recording to write (.rrd)."),
-    frames: int = typer.Option(20, "--frames", min=1, help="Show every K-th usable frame (pinhole, valid pose): frustum, image, depth."),
+    frames: int = typer.Option(
+        20, "--frames", min=1, help="Show every K-th usable frame (pinhole, valid pose): frustum, image, depth."
+    ),
     depth_step: int = typer.Option(4, min=1, help="Back-project every N-th depth pixel along each axis."),
-    episode_seed: Optional[int] = typer.Option(None, min=0, help="Also show the BEV window of this training episode (needs vocab.json)."),
+    episode_seed: Optional[int] = typer.Option(
+        None, min=0, help="Also show the BEV window of this training episode (needs vocab.json)."
+    ),
     point: RegionPoint = None,
     radius: RegionRadius = 1.0,
     box: RegionBox = None,
@@ -41,9 +57,19 @@ def view(
 
     result = None
     if chosen:
-        result = region_query(dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw)
-    summary = write_recording(dataset, scene, out, every=frames, depth_step=depth_step, region=result, episode_seed=episode_seed,
-                              progress=progress)
+        result = region_query(
+            dataset, scene, point=point, radius=radius, box=box, frame=frame, bev=bev, size=size, yaw=yaw
+        )
+    summary = write_recording(
+        dataset,
+        scene,
+        out,
+        every=frames,
+        depth_step=depth_step,
+        region=result,
+        episode_seed=episode_seed,
+        progress=progress,
+    )
     typer.echo(summary.text())
     if spawn:
         open_viewer(out)

@@ -32,8 +32,15 @@ _PUBLIC = {
     "EpisodeSampler": "g3dlf_data.training.episodes",
     "make_loader": "g3dlf_data.training.loader",
 }
-__all__ = ["DatasetReader", "EpisodeConfig", "EpisodeSampler", "RegionQueries", "make_loader", "open_catalog",
-           "validate_dataset"]
+__all__ = [
+    "DatasetReader",
+    "EpisodeConfig",
+    "EpisodeSampler",
+    "RegionQueries",
+    "make_loader",
+    "open_catalog",
+    "validate_dataset",
+]
 
 if TYPE_CHECKING:
     from g3dlf_data.dataset.catalog import open_catalog

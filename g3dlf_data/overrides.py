@@ -47,8 +47,10 @@ def apply_overrides(config: T, assignments: Sequence[str], *, what: str = "--opt
         top = key.split(".")[0]
         if key not in known and not any(k.startswith(key + ".") or key.startswith(k + ".") for k in known):
             near = difflib.get_close_matches(key, known, n=3, cutoff=0.5) or difflib.get_close_matches(top, known, n=3)
-            raise DatasetError(f"{what} {assignment!r}: {label} has no setting {key!r}"
-                               f" (near: {', '.join(near) or 'none'}; all: {', '.join(known)})")
+            raise DatasetError(
+                f"{what} {assignment!r}: {label} has no setting {key!r}"
+                f" (near: {', '.join(near) or 'none'}; all: {', '.join(known)})"
+            )
         try:
             base = OmegaConf.merge(base, OmegaConf.from_dotlist([f"{key}={value}"]))
         except OmegaConfBaseException as err:

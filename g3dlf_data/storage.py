@@ -87,8 +87,8 @@ class S3Path:
         self.key = posixpath.normpath(key).lstrip("/") if key.strip("/") else ""
 
     @classmethod
-    def parse(cls, uri: str) -> "S3Path":
-        bucket, _, key = uri[len(S3_PREFIX):].partition("/")
+    def parse(cls, uri: str) -> S3Path:
+        bucket, _, key = uri[len(S3_PREFIX) :].partition("/")
         return cls(bucket, key)
 
     # pure path arithmetic
@@ -104,13 +104,13 @@ class S3Path:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, S3Path) and (self.bucket, self.key) == (other.bucket, other.key)
 
-    def __lt__(self, other: "S3Path") -> bool:
+    def __lt__(self, other: S3Path) -> bool:
         return (self.bucket, self.key) < (other.bucket, other.key)
 
     def __hash__(self) -> int:
         return hash((self.bucket, self.key))
 
-    def __truediv__(self, other: str | os.PathLike) -> "S3Path":
+    def __truediv__(self, other: str | os.PathLike) -> S3Path:
         return S3Path(self.bucket, posixpath.join(self.key, str(PurePosixPath(other))))
 
     @property
@@ -131,28 +131,31 @@ class S3Path:
         return PurePosixPath(self.key).suffix
 
     @property
-    def parent(self) -> "S3Path":
+    def parent(self) -> S3Path:
         return S3Path(self.bucket, str(PurePosixPath(self.key).parent)) if self.key else self
 
-    def with_name(self, name: str) -> "S3Path":
+    def with_name(self, name: str) -> S3Path:
         return S3Path(self.bucket, str(PurePosixPath(self.key).with_name(name)))
 
-    def with_suffix(self, suffix: str) -> "S3Path":
+    def with_suffix(self, suffix: str) -> S3Path:
         return S3Path(self.bucket, str(PurePosixPath(self.key).with_suffix(suffix)))
 
-    def relative_to(self, other: "S3Path") -> PurePosixPath:
+    def relative_to(self, other: S3Path) -> PurePosixPath:
         if not self.is_relative_to(other):
             raise ValueError(f"{self} is not under {other}")
         return PurePosixPath(self.key).relative_to(other.key or ".")
 
     def is_relative_to(self, other: object) -> bool:
-        return (isinstance(other, S3Path) and other.bucket == self.bucket
-                and (not other.key or self.key == other.key or self.key.startswith(other.key + "/")))
+        return (
+            isinstance(other, S3Path)
+            and other.bucket == self.bucket
+            and (not other.key or self.key == other.key or self.key.startswith(other.key + "/"))
+        )
 
     def as_posix(self) -> str:
         return str(self)
 
-    def resolve(self) -> "S3Path":
+    def resolve(self) -> S3Path:
         return self
 
     # requests
@@ -177,13 +180,15 @@ class S3Path:
 
     def _list(self, recursive: bool) -> list[pafs.FileInfo]:
         with translate_errors(self):
-            return s3_filesystem().get_file_info(pafs.FileSelector(self.fs_path, allow_not_found=True, recursive=recursive))
+            return s3_filesystem().get_file_info(
+                pafs.FileSelector(self.fs_path, allow_not_found=True, recursive=recursive)
+            )
 
-    def iterdir(self) -> Iterator["S3Path"]:
+    def iterdir(self) -> Iterator[S3Path]:
         for info in sorted(self._list(recursive=False), key=lambda i: i.path):
             yield _from_fs_path(info.path)
 
-    def glob(self, pattern: str) -> Iterator["S3Path"]:
+    def glob(self, pattern: str) -> Iterator[S3Path]:
         """Like pathlib's glob for patterns of fixed depth (``*`` never crosses a ``/``; no ``**``)."""
         depth = len(PurePosixPath(pattern).parts)
         for info in sorted(self._list(recursive=depth > 1), key=lambda i: i.path):
@@ -191,7 +196,7 @@ class S3Path:
             if len(relative.parts) == depth and relative.match(pattern):
                 yield self / relative
 
-    def rglob(self, pattern: str) -> Iterator["S3Path"]:
+    def rglob(self, pattern: str) -> Iterator[S3Path]:
         for info in sorted(self._list(recursive=True), key=lambda i: i.path):
             child = _from_fs_path(info.path)
             if fnmatch.fnmatchcase(child.name, pattern):
@@ -204,14 +209,22 @@ class S3Path:
     def read_text(self, encoding: str = "utf-8", errors: str = "strict") -> str:
         return self.read_bytes().decode(encoding, errors)
 
-    def open(self, mode: str = "rb", buffering: int = -1, encoding: str | None = None, errors: str | None = None,
-             newline: str | None = None):
+    def open(
+        self,
+        mode: str = "rb",
+        buffering: int = -1,
+        encoding: str | None = None,
+        errors: str | None = None,
+        newline: str | None = None,
+    ):
         """Binary read: a seekable file whose reads are ranged GETs. Text read: the object decoded whole."""
         if mode in ("rb", "br"):
             with translate_errors(self):
                 return s3_filesystem().open_input_file(self.fs_path)
         if mode in ("r", "rt"):
-            return io.TextIOWrapper(io.BytesIO(self.read_bytes()), encoding=encoding or "utf-8", errors=errors, newline=newline)
+            return io.TextIOWrapper(
+                io.BytesIO(self.read_bytes()), encoding=encoding or "utf-8", errors=errors, newline=newline
+            )
         raise ValueError(f"{self}: mode {mode!r} is not supported on object storage; write with g3dlf_data.storage")
 
     def write_bytes(self, data: bytes) -> int:
@@ -255,8 +268,18 @@ def as_path(location: str | os.PathLike | S3Path) -> StoragePath:
 
 # ---- filesystems ----------------------------------------------------------------------------------
 CHECKSUM_ENV = "AWS_REQUEST_CHECKSUM_CALCULATION"
-_S3_SETTINGS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",
-                "AWS_PROFILE", "AWS_DEFAULT_REGION", "AWS_REGION", CHECKSUM_ENV, "AWS_CONFIG_FILE")
+_S3_SETTINGS = (
+    "AWS_ENDPOINT_URL_S3",
+    "AWS_ENDPOINT_URL",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_PROFILE",
+    "AWS_DEFAULT_REGION",
+    "AWS_REGION",
+    CHECKSUM_ENV,
+    "AWS_CONFIG_FILE",
+)
 _s3_filesystems: dict[tuple, pafs.S3FileSystem] = {}
 _s3_lock = threading.Lock()
 
@@ -279,9 +302,14 @@ def s3_filesystem() -> pafs.S3FileSystem:
             with _checksum_default():
                 # allow_delayed_open: an object smaller than one upload part goes up in a single PUT when it
                 # is closed, not CreateMultipartUpload + UploadPart + CompleteMultipartUpload.
-                fs = pafs.S3FileSystem(endpoint_override=endpoint_url(), region=region, connect_timeout=CONNECT_TIMEOUT_S,
-                                       request_timeout=REQUEST_TIMEOUT_S, allow_delayed_open=True,
-                                       retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS))
+                fs = pafs.S3FileSystem(
+                    endpoint_override=endpoint_url(),
+                    region=region,
+                    connect_timeout=CONNECT_TIMEOUT_S,
+                    request_timeout=REQUEST_TIMEOUT_S,
+                    allow_delayed_open=True,
+                    retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=MAX_ATTEMPTS),
+                )
             _s3_filesystems.clear()
             _s3_filesystems[settings] = fs
     return fs
@@ -331,14 +359,39 @@ def storage_error(location: StoragePath | str, err: OSError) -> StorageError:
     bucket = location.bucket if isinstance(location, S3Path) else ""
     if "NO_SUCH_BUCKET" in text or "NoSuchBucket" in text:
         return StorageError(f"{uri}: bucket {bucket!r} does not exist; create it or correct the URI")
-    if any(code in text for code in ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", "InvalidAccessKeyId",
-                                     "SignatureDoesNotMatch", "AccessDenied", "EXPIRED_TOKEN", "HTTP response code: 403")):
-        return StorageError(f"{uri}: access denied (wrong or missing credentials, or no permission); check AWS_ACCESS_KEY_ID / "
-                            "AWS_SECRET_ACCESS_KEY / AWS_PROFILE and the bucket policy")
-    if any(code in text for code in ("NETWORK_CONNECTION", "curlCode", "Could not connect", "Couldn't connect", "timed out",
-                                     "Timeout was reached", "Connection refused")):
-        return StorageError(f"{uri}: object store {endpoint_url() or 'AWS S3'} unreachable ({MAX_ATTEMPTS} attempts, "
-                            f"{CONNECT_TIMEOUT_S:.0f} s connect timeout); check AWS_ENDPOINT_URL and the network")
+    if any(
+        code in text
+        for code in (
+            "ACCESS_DENIED",
+            "INVALID_ACCESS_KEY_ID",
+            "SIGNATURE_DOES_NOT_MATCH",
+            "InvalidAccessKeyId",
+            "SignatureDoesNotMatch",
+            "AccessDenied",
+            "EXPIRED_TOKEN",
+            "HTTP response code: 403",
+        )
+    ):
+        return StorageError(
+            f"{uri}: access denied (wrong or missing credentials, or no permission); check AWS_ACCESS_KEY_ID / "
+            "AWS_SECRET_ACCESS_KEY / AWS_PROFILE and the bucket policy"
+        )
+    if any(
+        code in text
+        for code in (
+            "NETWORK_CONNECTION",
+            "curlCode",
+            "Could not connect",
+            "Couldn't connect",
+            "timed out",
+            "Timeout was reached",
+            "Connection refused",
+        )
+    ):
+        return StorageError(
+            f"{uri}: object store {endpoint_url() or 'AWS S3'} unreachable ({MAX_ATTEMPTS} attempts, "
+            f"{CONNECT_TIMEOUT_S:.0f} s connect timeout); check AWS_ENDPOINT_URL and the network"
+        )
     if isinstance(err, FileNotFoundError) or "NO_SUCH_KEY" in text or "NoSuchKey" in text:
         if bucket and not _bucket_exists(bucket):  # a HEAD on a missing bucket's key is a bare 404
             return StorageError(f"{uri}: bucket {bucket!r} does not exist; create it or correct the URI")
@@ -631,7 +684,7 @@ def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
 
 
 # ---- Parquet --------------------------------------------------------------------------------------
-def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> "pq.ParquetFile":
+def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> pq.ParquetFile:
     """A `pyarrow.parquet.ParquetFile` on a local file or object (footer read now, data on demand)."""
     import pyarrow.parquet as pq
 
@@ -642,7 +695,7 @@ def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> "pq.ParquetF
         return pq.ParquetFile(s3_filesystem().open_input_file(path.fs_path), **kwargs)
 
 
-def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> "pa.Table":
+def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> pa.Table:
     """`pyarrow.parquet.read_table` on a local file or object.
 
     On object storage an object of at most `WHOLE_READ_BYTES` is fetched in one GET and parsed in memory
@@ -662,7 +715,7 @@ def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> "pa.Table":
         return pq.read_table(source, **kwargs)
 
 
-def parquet_dataset(locations: list[StoragePath], schema: "pa.Schema") -> "pyarrow.dataset.Dataset":
+def parquet_dataset(locations: list[StoragePath], schema: pa.Schema) -> pyarrow.dataset.Dataset:
     """One `pyarrow.dataset` over many Parquet files of one store (scanned in parallel, lazily)."""
     import pyarrow.dataset as ds
 

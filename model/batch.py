@@ -49,7 +49,9 @@ VOCAB_PROMPT = "The {}"  # the reference's category prompt (ObjectNav, commented
 CLIP_CHUNK = 64  # images or texts per frozen CLIP forward
 
 
-def episode_config(config: G3DLFConfig, context_frames: dict[str, int | None], episodes_per_scene: int) -> EpisodeConfig:
+def episode_config(
+    config: G3DLFConfig, context_frames: dict[str, int | None], episodes_per_scene: int
+) -> EpisodeConfig:
     """Episode settings whose ray grid, BEV window and radii are the network's, so episode labels
     line up with the rays the network renders; colour is decoded as `color_min_side_for` says."""
     return EpisodeConfig(
@@ -69,7 +71,7 @@ def episode_config(config: G3DLFConfig, context_frames: dict[str, int | None], e
 def category_embeddings(clip: ClipEncoder, names: Sequence[str]) -> torch.Tensor:
     """(C, D) L2-normalised CLIP text embeddings of "The <name>" for the vocabulary, in id order."""
     prompts = [VOCAB_PROMPT.format(name) for name in names]
-    eot = torch.cat([clip.encode_text(prompts[i:i + CLIP_CHUNK]).eot for i in range(0, len(prompts), CLIP_CHUNK)])
+    eot = torch.cat([clip.encode_text(prompts[i : i + CLIP_CHUNK]).eot for i in range(0, len(prompts), CLIP_CHUNK)])
     return torch.nn.functional.normalize(eot.float(), dim=-1)
 
 
@@ -83,9 +85,11 @@ class NetworkBatch:
     bev: dict[str, torch.Tensor]
     supervision: dict[str, torch.Tensor]
 
-    def to(self, device: torch.device | str) -> "NetworkBatch":
+    def to(self, device: torch.device | str) -> NetworkBatch:
         parts = (self.context, self.view, self.panorama, self.bev, self.supervision)
-        return NetworkBatch(*({key: value.to(device, non_blocking=True) for key, value in part.items()} for part in parts))
+        return NetworkBatch(
+            *({key: value.to(device, non_blocking=True) for key, value in part.items()} for part in parts)
+        )
 
 
 def _per_frame(value: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
@@ -113,8 +117,9 @@ class FrameFeatures:
         self.cached_frames = 0
         self.encoded_frames = 0
 
-    def __call__(self, scene_ids: Sequence[str], frame_indices: Sequence[np.ndarray],
-                 colors: Sequence[list[torch.Tensor]]) -> list[ImageFeatures]:
+    def __call__(
+        self, scene_ids: Sequence[str], frame_indices: Sequence[np.ndarray], colors: Sequence[list[torch.Tensor]]
+    ) -> list[ImageFeatures]:
         """Per request (a scene's frames and their (H, W, 3) uint8 colours): float32 features on CLIP's device."""
         out: list[ImageFeatures | None] = [None] * len(scene_ids)
         missing: list[int] = []  # requests the cache does not hold
@@ -124,7 +129,9 @@ class FrameFeatures:
                 missing.append(request)
             else:
                 device = self.clip.device
-                out[request] = ImageFeatures(found.patches.to(device, torch.float32), found.image.to(device, torch.float32))
+                out[request] = ImageFeatures(
+                    found.patches.to(device, torch.float32), found.image.to(device, torch.float32)
+                )
                 self.cached_frames += len(indices)
         if missing:
             encoded = self.encode([image for request in missing for image in colors[request]])
@@ -144,7 +151,7 @@ class FrameFeatures:
             groups.setdefault(tuple(picture.shape), []).append(row)
         for rows in groups.values():
             for start in range(0, len(rows), CLIP_CHUNK):
-                chunk = rows[start:start + CLIP_CHUNK]
+                chunk = rows[start : start + CLIP_CHUNK]
                 pixels = torch.stack([images[r] for r in chunk]).permute(0, 3, 1, 2)
                 features = self.clip.encode_images(pixels)
                 patches[chunk], image[chunk] = features.patches.float(), features.image.float()
@@ -162,9 +169,13 @@ class TextTable:
         self.tokens = torch.zeros(len(unique), length, dim, device=clip.device)
         self.mask = torch.zeros(len(unique), length, dtype=torch.bool, device=clip.device)
         for start in range(0, len(unique), CLIP_CHUNK):
-            features = clip.encode_text(unique[start:start + CLIP_CHUNK])
+            features = clip.encode_text(unique[start : start + CLIP_CHUNK])
             end = start + len(features.eot)
-            self.eot[start:end], self.tokens[start:end], self.mask[start:end] = features.eot.float(), features.tokens.float(), features.mask
+            self.eot[start:end], self.tokens[start:end], self.mask[start:end] = (
+                features.eot.float(),
+                features.tokens.float(),
+                features.mask,
+            )
 
     def rows(self, texts: Sequence[str]) -> torch.Tensor:
         return torch.tensor([self.row[t] for t in texts], dtype=torch.long, device=self.eot.device)
@@ -174,18 +185,30 @@ def _episode_texts(episode: dict) -> tuple[list[str], str | None, list[tuple[int
     """(panorama texts, the long text, [(BEV instance id, its text)]) of one episode."""
     in_view, in_bev = episode["instance_in_view"].tolist(), episode["instance_in_bev"].tolist()
     view_texts = [texts for texts, seen in zip(episode["view_texts"], in_view) if seen and texts]
-    bev = [(int(i), texts[0]) for i, texts, seen in zip(episode["instance_id"].tolist(), episode["bev_texts"], in_bev) if seen and texts]
+    bev = [
+        (int(i), texts[0])
+        for i, texts, seen in zip(episode["instance_id"].tolist(), episode["bev_texts"], in_bev)
+        if seen and texts
+    ]
     return [t for texts in view_texts for t in texts], (view_texts[0][0] if view_texts else None), bev
 
 
 class BatchBuilder:
     """Turns one step's episodes into a `NetworkBatch` (see the module docstring)."""
 
-    def __init__(self, config: G3DLFConfig, clip: ClipEncoder, vocab_embeddings: torch.Tensor, cache: FeatureCache | None = None,
-                 tasks: Sequence[str] = tuple(TASK_TERMS)) -> None:
+    def __init__(
+        self,
+        config: G3DLFConfig,
+        clip: ClipEncoder,
+        vocab_embeddings: torch.Tensor,
+        cache: FeatureCache | None = None,
+        tasks: Sequence[str] = tuple(TASK_TERMS),
+    ) -> None:
         if clip.embed_dim != config.feature_dim or clip.patch_grid != config.clip.patch_grid:
-            raise ValueError(f"CLIP gives {clip.patch_grid}x{clip.patch_grid} patches of {clip.embed_dim}-d; model config "
-                             f"{config.name!r} needs {config.clip.patch_grid}x{config.clip.patch_grid} of {config.feature_dim}-d")
+            raise ValueError(
+                f"CLIP gives {clip.patch_grid}x{clip.patch_grid} patches of {clip.embed_dim}-d; model config "
+                f"{config.name!r} needs {config.clip.patch_grid}x{config.clip.patch_grid} of {config.feature_dim}-d"
+            )
         self.config = config
         self.clip = clip
         self.vocab_embeddings = vocab_embeddings
@@ -194,21 +217,30 @@ class BatchBuilder:
 
     def __call__(self, episodes: Sequence[dict], forward_index: torch.Tensor) -> NetworkBatch:
         """``forward_index`` (B,): the panorama view that faces each target's direction."""
-        rays = self.config.view.grid ** 2
+        rays = self.config.view.grid**2
         for episode in episodes:
             if episode["ray_label"].numel() != rays or episode["bev_label"].shape[-1] != self.config.bev.grid:
-                raise ValueError(f"episode of scene {episode['scene_id']} has a {tuple(episode['ray_label'].shape)} ray grid and "
-                                 f"{tuple(episode['bev_label'].shape)} BEV; build episodes with model.batch.episode_config")
+                raise ValueError(
+                    f"episode of scene {episode['scene_id']} has a {tuple(episode['ray_label'].shape)} ray grid and "
+                    f"{tuple(episode['bev_label'].shape)} BEV; build episodes with model.batch.episode_config"
+                )
         features = self.features(
             [e["scene_id"] for e in episodes],
             [np.concatenate([[e["target_frame_index"]], e["context_frame_index"].numpy()]) for e in episodes],
-            [[e["target_color"], *_per_frame(e["context_color"])] for e in episodes])
+            [[e["target_color"], *_per_frame(e["context_color"])] for e in episodes],
+        )
         context = self._context(episodes, [f.patches[1:] for f in features])
         target_pose = torch.stack([e["target_camera_to_world"] for e in episodes]).float()
-        target_camera = _cameras(torch.stack([e["target_depth_K"] for e in episodes]), _sizes([e["target_depth_units"] for e in episodes]))
+        target_camera = _cameras(
+            torch.stack([e["target_depth_K"] for e in episodes]), _sizes([e["target_depth_units"] for e in episodes])
+        )
         target_clip = torch.stack([f.image[0] for f in features])
         bev_center = torch.stack([e["bev_center"] for e in episodes]).float()
-        bev = {"center": bev_center[:, :2], "yaw": torch.tensor([float(e["bev_yaw"]) for e in episodes]), "top": bev_center[:, 2]}
+        bev = {
+            "center": bev_center[:, :2],
+            "yaw": torch.tensor([float(e["bev_yaw"]) for e in episodes]),
+            "top": bev_center[:, 2],
+        }
         supervision = {
             "vocab_embeddings": self.vocab_embeddings,
             "view_ray_vocab": torch.stack([e["ray_label"].reshape(-1) for e in episodes]).long(),
@@ -219,8 +251,13 @@ class BatchBuilder:
             **self._regions(episodes),
             **self._language(episodes),
         }
-        return NetworkBatch(context, view_inputs(target_pose, target_camera, self.config),
-                            panorama_inputs(target_pose, target_camera, forward_index, self.config), bev, supervision)
+        return NetworkBatch(
+            context,
+            view_inputs(target_pose, target_camera, self.config),
+            panorama_inputs(target_pose, target_camera, forward_index, self.config),
+            bev,
+            supervision,
+        )
 
     def _context(self, episodes: Sequence[dict], patches: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         depths = [_per_frame(e["context_depth_units"]) for e in episodes]
@@ -247,15 +284,19 @@ class BatchBuilder:
             out["image_intrinsics"][b, :count] = _cameras(episode["context_color_K"], _sizes(color))
             scale = episode["context_depth_scale"].reshape(-1)
             for k, d in enumerate(depth):
-                out["depth"][b, k, :d.shape[0], :d.shape[1]] = d.to(torch.float32) / scale[k]  # metres
+                out["depth"][b, k, : d.shape[0], : d.shape[1]] = d.to(torch.float32) / scale[k]  # metres
         return out
 
     def _regions(self, episodes: Sequence[dict]) -> dict[str, torch.Tensor]:
         """CLIP features of the episodes' region crops, their region-token index and pooled BEV cell (-1: none)."""
         batch, dim, device = len(episodes), self.clip.embed_dim, self.clip.device
         grid, side = self.config.view.grid, self.config.bev.grid // self.config.bev.conv_kernel
-        out = {"view_region_clip": torch.zeros(batch, dim, device=device), "bev_crop_clip": torch.zeros(batch, dim, device=device),
-               "view_region_index": torch.full((batch,), -1, dtype=torch.long), "bev_crop_cell": torch.full((batch,), -1, dtype=torch.long)}
+        out = {
+            "view_region_clip": torch.zeros(batch, dim, device=device),
+            "bev_crop_clip": torch.zeros(batch, dim, device=device),
+            "view_region_index": torch.full((batch,), -1, dtype=torch.long),
+            "bev_crop_cell": torch.full((batch,), -1, dtype=torch.long),
+        }
         with_crop = [b for b, e in enumerate(episodes) if int(e["region_instance"]) >= 0]
         if not with_crop or not {"view", "bev"} & set(self.tasks):
             return out
@@ -278,8 +319,14 @@ class BatchBuilder:
             per_episode = [([], None, bev) for _, _, bev in per_episode]
         if "bev" not in self.tasks:
             per_episode = [(pano, long, []) for pano, long, _ in per_episode]
-        table = TextTable(self.clip, [t for pano, long, bev in per_episode
-                                      for t in [*pano, *([long] if long else []), *(text for _, text in bev)]])
+        table = TextTable(
+            self.clip,
+            [
+                t
+                for pano, long, bev in per_episode
+                for t in [*pano, *([long] if long else []), *(text for _, text in bev)]
+            ],
+        )
         batch, device = len(episodes), table.eot.device
         dim, length = self.clip.embed_dim, self.clip.context_length
         texts = max(1, max(len(pano) for pano, _, _ in per_episode))
@@ -297,13 +344,16 @@ class BatchBuilder:
         for b, (pano, long, bev) in enumerate(per_episode):
             if pano:
                 rows = table.rows(pano)
-                out["pano_text"][b, :len(pano)], out["pano_text_valid"][b, :len(pano)] = table.eot[rows], True
+                out["pano_text"][b, : len(pano)], out["pano_text_valid"][b, : len(pano)] = table.eot[rows], True
             if long:
                 row = table.row[long]
                 out["pano_long_text"][b], out["pano_long_text_mask"][b] = table.tokens[row], table.mask[row]
             if bev:
                 rows = table.rows([t for _, t in bev])
-                out["bev_text_instance"][b, :len(bev)] = torch.tensor([i for i, _ in bev], device=device)
-                out["bev_text"][b, :len(bev)] = table.eot[rows]
-                out["bev_long_text"][b, :len(bev)], out["bev_long_text_mask"][b, :len(bev)] = table.tokens[rows], table.mask[rows]
+                out["bev_text_instance"][b, : len(bev)] = torch.tensor([i for i, _ in bev], device=device)
+                out["bev_text"][b, : len(bev)] = table.eot[rows]
+                out["bev_long_text"][b, : len(bev)], out["bev_long_text_mask"][b, : len(bev)] = (
+                    table.tokens[rows],
+                    table.mask[rows],
+                )
         return out

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from g3dlf_data.storage import atomic_write_text
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import atomic_write_text
 from model.config import G3DLFConfig
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -79,8 +79,17 @@ def step_name(step: int) -> str:
     return f"step-{step:08d}"
 
 
-def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: Any,
-                    rng: list[dict[str, Any]], position: dict[str, Any], config: G3DLFConfig, identity: dict[str, Any]) -> Path:
+def save_checkpoint(
+    run_dir: str | Path,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scaler: Any,
+    rng: list[dict[str, Any]],
+    position: dict[str, Any],
+    config: G3DLFConfig,
+    identity: dict[str, Any],
+) -> Path:
     """Write the checkpoint of ``step`` atomically, point ``latest.json`` at it, keep it and the previous one."""
     folder = Path(run_dir) / CHECKPOINTS_DIR
     folder.mkdir(parents=True, exist_ok=True)
@@ -90,10 +99,29 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, opti
     partial.mkdir()
     try:
         save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, partial / MODEL_FILE)
-        (partial / CONFIG_FILE).write_text(json.dumps({"format": FORMAT_NAME, "version": FORMAT_VERSION, "step": step,
-                                                      "model_config": config.to_dict(), "identity": identity}, indent=1) + "\n")
-        torch.save({"step": step, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(), "rng": rng, "position": position},
-                   partial / STATE_FILE)
+        (partial / CONFIG_FILE).write_text(
+            json.dumps(
+                {
+                    "format": FORMAT_NAME,
+                    "version": FORMAT_VERSION,
+                    "step": step,
+                    "model_config": config.to_dict(),
+                    "identity": identity,
+                },
+                indent=1,
+            )
+            + "\n"
+        )
+        torch.save(
+            {
+                "step": step,
+                "optimizer": optimizer.state_dict(),
+                "scaler": scaler.state_dict(),
+                "rng": rng,
+                "position": position,
+            },
+            partial / STATE_FILE,
+        )
         for file in partial.iterdir():
             with open(file, "rb") as f:
                 os.fsync(f.fileno())
@@ -119,7 +147,9 @@ def _read_latest(folder: Path) -> dict:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
-        raise InputError(path, f"not valid JSON ({err})", "restore it or delete the run's checkpoints folder to start over") from err
+        raise InputError(
+            path, f"not valid JSON ({err})", "restore it or delete the run's checkpoints folder to start over"
+        ) from err
     return data if isinstance(data, dict) else {}
 
 
@@ -131,32 +161,57 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
         return None
     path = folder / name
     if not path.is_dir():
-        raise InputError(folder / LATEST_FILE, f"names {name}, which does not exist", "restore the folder or start a new run")
+        raise InputError(
+            folder / LATEST_FILE, f"names {name}, which does not exist", "restore the folder or start a new run"
+        )
     return path
 
 
-def load_checkpoint(path: str | Path, config: G3DLFConfig, map_location: str | torch.device = "cpu") -> TrainingCheckpoint:
+def load_checkpoint(
+    path: str | Path, config: G3DLFConfig, map_location: str | torch.device = "cpu"
+) -> TrainingCheckpoint:
     """Read a checkpoint folder and check it was written for ``config`` (the same model, every field)."""
     path = Path(path)
     for name in (MODEL_FILE, CONFIG_FILE, STATE_FILE):
         if not (path / name).is_file():
-            raise InputError(path / name, "missing: not a complete training checkpoint",
-                             "resume from another checkpoint or start a new run")
+            raise InputError(
+                path / name,
+                "missing: not a complete training checkpoint",
+                "resume from another checkpoint or start a new run",
+            )
     try:
         meta = json.loads((path / CONFIG_FILE).read_text(encoding="utf-8"))
         stored = G3DLFConfig.from_dict(meta["model_config"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise InputError(path / CONFIG_FILE, f"not a readable {FORMAT_NAME} config ({err})", "resume from another checkpoint") from err
+        raise InputError(
+            path / CONFIG_FILE, f"not a readable {FORMAT_NAME} config ({err})", "resume from another checkpoint"
+        ) from err
     if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
-        raise InputError(path / CONFIG_FILE, f"not a {FORMAT_NAME} v{FORMAT_VERSION} checkpoint "
-                         f"(found {meta.get('format')!r} v{meta.get('version')})", "resume from another checkpoint")
+        raise InputError(
+            path / CONFIG_FILE,
+            f"not a {FORMAT_NAME} v{FORMAT_VERSION} checkpoint (found {meta.get('format')!r} v{meta.get('version')})",
+            "resume from another checkpoint",
+        )
     if stored != config:
         differ = differences(stored.to_dict(), config.to_dict())
-        raise InputError(path / CONFIG_FILE, f"checkpoint is for model config {stored.name!r}, not the {config.name!r} config of this run "
-                         f"({'; '.join(differ[:6])})", "resume with the config the checkpoint was trained with, or start a new run")
+        raise InputError(
+            path / CONFIG_FILE,
+            f"checkpoint is for model config {stored.name!r}, not the {config.name!r} config of this run "
+            f"({'; '.join(differ[:6])})",
+            "resume with the config the checkpoint was trained with, or start a new run",
+        )
     state = torch.load(path / STATE_FILE, map_location=map_location, weights_only=True)
-    return TrainingCheckpoint(path, int(state["step"]), stored, meta["identity"], load_file(path / MODEL_FILE, device=str(map_location)),
-                              state["optimizer"], state["scaler"], state["rng"], state["position"])
+    return TrainingCheckpoint(
+        path,
+        int(state["step"]),
+        stored,
+        meta["identity"],
+        load_file(path / MODEL_FILE, device=str(map_location)),
+        state["optimizer"],
+        state["scaler"],
+        state["rng"],
+        state["position"],
+    )
 
 
 def differences(have: dict, want: dict, prefix: str = "") -> list[str]:

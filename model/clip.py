@@ -31,8 +31,8 @@ import torch.nn.functional as F
 from tokenizers import pre_tokenizers
 from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
 
-from g3dlf_data.storage import atomic_directory
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import atomic_directory
 from model.config import ClipConfig
 
 # OpenAI CLIP's normalisation (the same for every released CLIP checkpoint).
@@ -58,12 +58,28 @@ def hf_clip_config(config: ClipConfig, tokenizer: CLIPTokenizer | None = None) -
     """A ``transformers`` CLIPConfig with this architecture; special token ids follow the tokenizer."""
     special = {}
     if tokenizer is not None:
-        special = dict(bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
-    text = dict(vocab_size=config.vocab_size, hidden_size=config.text_width, intermediate_size=4 * config.text_width,
-                num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
-                max_position_embeddings=config.context_length, **special)
-    vision = dict(hidden_size=config.vision_width, intermediate_size=4 * config.vision_width, num_hidden_layers=config.vision_layers,
-                  num_attention_heads=config.vision_heads, image_size=config.image_size, patch_size=config.patch_size)
+        special = dict(
+            bos_token_id=tokenizer.bos_token_id,
+            eos_token_id=tokenizer.eos_token_id,
+            pad_token_id=tokenizer.pad_token_id,
+        )
+    text = dict(
+        vocab_size=config.vocab_size,
+        hidden_size=config.text_width,
+        intermediate_size=4 * config.text_width,
+        num_hidden_layers=config.text_layers,
+        num_attention_heads=config.text_heads,
+        max_position_embeddings=config.context_length,
+        **special,
+    )
+    vision = dict(
+        hidden_size=config.vision_width,
+        intermediate_size=4 * config.vision_width,
+        num_hidden_layers=config.vision_layers,
+        num_attention_heads=config.vision_heads,
+        image_size=config.image_size,
+        patch_size=config.patch_size,
+    )
     return CLIPConfig(text_config=text, vision_config=vision, projection_dim=config.embed_dim)
 
 
@@ -88,7 +104,7 @@ class ClipEncoder:
     def dtype(self) -> torch.dtype:
         return self.model.visual_projection.weight.dtype
 
-    def to(self, *args, **kwargs) -> "ClipEncoder":
+    def to(self, *args, **kwargs) -> ClipEncoder:
         """Move / cast the weights (``.to("cuda")``, ``.to(torch.float16)``); returns self."""
         self.model.to(*args, **kwargs)
         self.__dict__.pop("weights_hash", None)
@@ -108,7 +124,9 @@ class ClipEncoder:
             pixels = pixels / 255.0
         size = (self.image_size, self.image_size)
         if tuple(pixels.shape[-2:]) != size:
-            pixels = F.interpolate(pixels, size=size, mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
+            pixels = F.interpolate(pixels, size=size, mode="bicubic", align_corners=False, antialias=True).clamp_(
+                0.0, 1.0
+            )
         mean = torch.tensor(CLIP_MEAN, device=self.device).view(1, 3, 1, 1)
         std = torch.tensor(CLIP_STD, device=self.device).view(1, 3, 1, 1)
         return ((pixels - mean) / std).to(self.dtype)
@@ -125,9 +143,16 @@ class ClipEncoder:
     def tokenize(self, texts: list[str]) -> dict[str, torch.Tensor]:
         """Token ids and attention mask, padded/truncated to the context length (77), end token kept."""
         if self.tokenizer is None:
-            raise ValueError("this ClipEncoder has no tokenizer; build it with load_clip() or tiny_clip(config, tokenizer)")
-        batch = self.tokenizer(list(texts), padding="max_length", truncation=True, max_length=self.context_length, return_tensors="pt")
-        return {"input_ids": batch["input_ids"].to(self.device), "attention_mask": batch["attention_mask"].to(self.device)}
+            raise ValueError(
+                "this ClipEncoder has no tokenizer; build it with load_clip() or tiny_clip(config, tokenizer)"
+            )
+        batch = self.tokenizer(
+            list(texts), padding="max_length", truncation=True, max_length=self.context_length, return_tensors="pt"
+        )
+        return {
+            "input_ids": batch["input_ids"].to(self.device),
+            "attention_mask": batch["attention_mask"].to(self.device),
+        }
 
     @torch.no_grad()
     def encode_text(self, texts: list[str]) -> TextFeatures:
@@ -218,7 +243,9 @@ def load_clip(local_dir: str | Path, expected: ClipConfig | None = None) -> Clip
         model = CLIPModel.from_pretrained(root, config=config, local_files_only=True)
         tokenizer = CLIPTokenizer.from_pretrained(root, local_files_only=True)
     except Exception as err:  # noqa: BLE001 - any failure here is a broken directory; say which, keep the cause
-        raise InputError(root, f"could not load the CLIP weights or tokenizer ({type(err).__name__}: {err})", hint) from err
+        raise InputError(
+            root, f"could not load the CLIP weights or tokenizer ({type(err).__name__}: {err})", hint
+        ) from err
     return ClipEncoder(model, tokenizer)
 
 
@@ -231,8 +258,11 @@ def _check_architecture(config_path: Path, found: CLIPConfig, expected: ClipConf
     }
     wrong = [f"{key} is {have}, the model config needs {want}" for key, (have, want) in pairs.items() if have != want]
     if wrong:
-        raise InputError(config_path, "CLIP architecture does not match the model config: " + "; ".join(wrong),
-                         "use the CLIP the config names (paper: openai/clip-vit-large-patch14-336) or a matching config")
+        raise InputError(
+            config_path,
+            "CLIP architecture does not match the model config: " + "; ".join(wrong),
+            "use the CLIP the config names (paper: openai/clip-vit-large-patch14-336) or a matching config",
+        )
 
 
 def tiny_vocabulary_clip(config: ClipConfig, corpus: list[str], seed: int = 0) -> ClipEncoder:
@@ -259,14 +289,21 @@ def save_clip(encoder: ClipEncoder, out_dir: str | Path) -> Path:
         from transformers import CLIPImageProcessor as ImageProcessor
 
     if encoder.tokenizer is None:
-        raise ValueError("save_clip needs a ClipEncoder with a tokenizer (texts could not be encoded from the directory)")
+        raise ValueError(
+            "save_clip needs a ClipEncoder with a tokenizer (texts could not be encoded from the directory)"
+        )
     out = Path(out_dir)
     with atomic_directory(out) as partial:
         encoder.model.save_pretrained(partial, safe_serialization=True)
         encoder.tokenizer.save_pretrained(partial)
         side = encoder.image_size
-        ImageProcessor(size={"height": side, "width": side}, do_center_crop=False, crop_size={"height": side, "width": side},
-                       image_mean=list(CLIP_MEAN), image_std=list(CLIP_STD)).save_pretrained(partial)
+        ImageProcessor(
+            size={"height": side, "width": side},
+            do_center_crop=False,
+            crop_size={"height": side, "width": side},
+            image_mean=list(CLIP_MEAN),
+            image_std=list(CLIP_STD),
+        ).save_pretrained(partial)
     return out
 
 

@@ -42,9 +42,14 @@ class ClipConfig:
     context_length: int = 77
 
     def __post_init__(self) -> None:
-        _require(self.image_size % self.patch_size == 0, f"clip.image_size {self.image_size} is not a multiple of clip.patch_size {self.patch_size}")
-        _require(self.vision_width % self.vision_heads == 0 and self.text_width % self.text_heads == 0,
-                 "clip widths must be multiples of their head counts")
+        _require(
+            self.image_size % self.patch_size == 0,
+            f"clip.image_size {self.image_size} is not a multiple of clip.patch_size {self.patch_size}",
+        )
+        _require(
+            self.vision_width % self.vision_heads == 0 and self.text_width % self.text_heads == 0,
+            "clip widths must be multiples of their head counts",
+        )
 
     @property
     def patch_grid(self) -> int:
@@ -68,8 +73,14 @@ class FieldConfig:
 
     def __post_init__(self) -> None:
         _require(self.neighbours >= 1, f"field.neighbours must be >= 1, got {self.neighbours}")
-        _require(self.radius_mode in RADIUS_MODES, f"field.radius_mode must be one of {RADIUS_MODES}, got {self.radius_mode!r}")
-        _require(self.occupancy_voxel > 0 and self.max_candidates > 0, "field.occupancy_voxel and field.max_candidates must be > 0")
+        _require(
+            self.radius_mode in RADIUS_MODES,
+            f"field.radius_mode must be one of {RADIUS_MODES}, got {self.radius_mode!r}",
+        )
+        _require(
+            self.occupancy_voxel > 0 and self.max_candidates > 0,
+            "field.occupancy_voxel and field.max_candidates must be > 0",
+        )
 
 
 @dataclass(frozen=True)
@@ -103,7 +114,10 @@ class ViewConfig:
     def __post_init__(self) -> None:
         _require(self.grid >= 1 and self.num_samples >= 2, "view.grid must be >= 1 and view.num_samples >= 2")
         _require(self.far > self.near >= 0, f"view needs 0 <= near < far, got near={self.near} far={self.far}")
-        _require(1 <= self.kept_samples <= self.num_samples, f"view.kept_samples must be in [1, num_samples], got {self.kept_samples}")
+        _require(
+            1 <= self.kept_samples <= self.num_samples,
+            f"view.kept_samples must be in [1, num_samples], got {self.kept_samples}",
+        )
         _require(self.radius > 0, f"view.radius must be > 0, got {self.radius}")
         _require(self.panorama_views >= 1, "view.panorama_views must be >= 1")
 
@@ -128,8 +142,14 @@ class BEVConfig:
     conv_kernel: int = 7  # non-overlapping conv: 168 -> 24 tokens per side
 
     def __post_init__(self) -> None:
-        _require(self.grid % self.conv_kernel == 0, f"bev.grid {self.grid} is not a multiple of bev.conv_kernel {self.conv_kernel}")
-        _require(1 <= self.kept_samples <= self.num_samples, f"bev.kept_samples must be in [1, num_samples], got {self.kept_samples}")
+        _require(
+            self.grid % self.conv_kernel == 0,
+            f"bev.grid {self.grid} is not a multiple of bev.conv_kernel {self.conv_kernel}",
+        )
+        _require(
+            1 <= self.kept_samples <= self.num_samples,
+            f"bev.kept_samples must be in [1, num_samples], got {self.kept_samples}",
+        )
         _require(self.radius > 0 and self.cell > 0 and self.depth > 0, "bev.radius, bev.cell and bev.depth must be > 0")
 
     @property
@@ -165,9 +185,14 @@ class LossConfig:
     ray_label_rule: str = "from_data"  # "max_proxy_density": label a ray by its densest sample (reference)
 
     def __post_init__(self) -> None:
-        _require(self.fine_grained_loss in FINE_GRAINED_LOSSES,
-                 f"loss.fine_grained_loss must be one of {FINE_GRAINED_LOSSES}, got {self.fine_grained_loss!r}")
-        _require(self.ray_label_rule in RAY_LABEL_RULES, f"loss.ray_label_rule must be one of {RAY_LABEL_RULES}, got {self.ray_label_rule!r}")
+        _require(
+            self.fine_grained_loss in FINE_GRAINED_LOSSES,
+            f"loss.fine_grained_loss must be one of {FINE_GRAINED_LOSSES}, got {self.fine_grained_loss!r}",
+        )
+        _require(
+            self.ray_label_rule in RAY_LABEL_RULES,
+            f"loss.ray_label_rule must be one of {RAY_LABEL_RULES}, got {self.ray_label_rule!r}",
+        )
         _require(0 < self.hard_fraction <= 1, f"loss.hard_fraction must be in (0, 1], got {self.hard_fraction}")
         _require(self.bev_window % 2 == 1, f"loss.bev_window must be odd, got {self.bev_window}")
 
@@ -185,8 +210,10 @@ class G3DLFConfig:
     loss: LossConfig
 
     def __post_init__(self) -> None:
-        _require(self.feature_dim % self.transformer.heads == 0,
-                 f"feature_dim {self.feature_dim} is not a multiple of transformer.heads {self.transformer.heads}")
+        _require(
+            self.feature_dim % self.transformer.heads == 0,
+            f"feature_dim {self.feature_dim} is not a multiple of transformer.heads {self.transformer.heads}",
+        )
 
     @property
     def feature_dim(self) -> int:
@@ -197,10 +224,10 @@ class G3DLFConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "G3DLFConfig":
+    def from_dict(cls, data: dict[str, Any]) -> G3DLFConfig:
         return _build(cls, data)
 
-    def replace(self, **sections: Any) -> "G3DLFConfig":
+    def replace(self, **sections: Any) -> G3DLFConfig:
         """Copy with whole sections swapped, e.g. ``cfg.replace(view=replace(cfg.view, sparse=False))``."""
         return replace(self, **sections)
 
@@ -218,23 +245,41 @@ def _build(cls: type, data: dict[str, Any]) -> Any:
 
 
 _SECTION_TYPES: dict[tuple[type, str], type] = {
-    (G3DLFConfig, "clip"): ClipConfig, (G3DLFConfig, "field"): FieldConfig, (G3DLFConfig, "view"): ViewConfig,
-    (G3DLFConfig, "bev"): BEVConfig, (G3DLFConfig, "transformer"): TransformerConfig, (G3DLFConfig, "loss"): LossConfig,
-    (ViewConfig, "mlp"): MLPConfig, (BEVConfig, "mlp"): MLPConfig,
+    (G3DLFConfig, "clip"): ClipConfig,
+    (G3DLFConfig, "field"): FieldConfig,
+    (G3DLFConfig, "view"): ViewConfig,
+    (G3DLFConfig, "bev"): BEVConfig,
+    (G3DLFConfig, "transformer"): TransformerConfig,
+    (G3DLFConfig, "loss"): LossConfig,
+    (ViewConfig, "mlp"): MLPConfig,
+    (BEVConfig, "mlp"): MLPConfig,
 }
 
 
 def paper() -> G3DLFConfig:
     """The paper's model: 768-d, ViT-L/14@336 CLIP (24 x 24 patches), 12 x 12 x 501 view rays, 168 x 168 x 17 BEV."""
-    return G3DLFConfig("paper", ClipConfig(), FieldConfig(), ViewConfig(), BEVConfig(), TransformerConfig(), LossConfig())
+    return G3DLFConfig(
+        "paper", ClipConfig(), FieldConfig(), ViewConfig(), BEVConfig(), TransformerConfig(), LossConfig()
+    )
 
 
 def tiny() -> G3DLFConfig:
     """Same structure at toy sizes: 32-d random CLIP (4 x 4 patches), 4 x 4 x 101 view rays, 42 x 42 BEV (6 x 6 tokens)."""
     return G3DLFConfig(
         "tiny",
-        ClipConfig(image_size=32, patch_size=8, embed_dim=32, vision_width=32, vision_layers=2, vision_heads=2,
-                   text_width=32, text_layers=2, text_heads=2, vocab_size=1024, context_length=16),
+        ClipConfig(
+            image_size=32,
+            patch_size=8,
+            embed_dim=32,
+            vision_width=32,
+            vision_layers=2,
+            vision_heads=2,
+            text_width=32,
+            text_layers=2,
+            text_heads=2,
+            vocab_size=1024,
+            context_length=16,
+        ),
         FieldConfig(),
         ViewConfig(grid=4, num_samples=101, kept_samples=8, mlp=MLPConfig(2, 2)),
         BEVConfig(grid=42, cell=0.2, mlp=MLPConfig(1, 1)),

@@ -20,9 +20,17 @@ from model.config import TransformerConfig
 
 
 def transformer(dim: int, config: TransformerConfig) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(d_model=dim, nhead=config.heads, dim_feedforward=config.ffn, dropout=config.dropout,
-                                       activation="gelu", batch_first=True)
-    return nn.TransformerEncoder(layer, config.layers, norm=nn.LayerNorm(dim, eps=config.final_norm_eps), enable_nested_tensor=False)
+    layer = nn.TransformerEncoderLayer(
+        d_model=dim,
+        nhead=config.heads,
+        dim_feedforward=config.ffn,
+        dropout=config.dropout,
+        activation="gelu",
+        batch_first=True,
+    )
+    return nn.TransformerEncoder(
+        layer, config.layers, norm=nn.LayerNorm(dim, eps=config.final_norm_eps), enable_nested_tensor=False
+    )
 
 
 def _embedding(*shape: int) -> nn.Parameter:

@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 
-from g3dlf_data.storage import atomic_directory, atomic_path, atomic_write_text
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import atomic_directory, atomic_path, atomic_write_text
 from model.config import CONFIGS, G3DLFConfig
 
 if TYPE_CHECKING:
@@ -58,9 +58,18 @@ class ModelInfo:
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        clip = None if self.clip_hash is None and self.clip_dir is None else {"weights_hash": self.clip_hash, "directory": self.clip_dir}
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "config": self.config.to_dict(), "clip": clip,
-                "provenance": self.provenance}
+        clip = (
+            None
+            if self.clip_hash is None and self.clip_dir is None
+            else {"weights_hash": self.clip_hash, "directory": self.clip_dir}
+        )
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "config": self.config.to_dict(),
+            "clip": clip,
+            "provenance": self.provenance,
+        }
 
 
 @lru_cache(maxsize=8)
@@ -81,10 +90,16 @@ def shape_problems(found: Mapping[str, tuple[int, ...]], expected: Mapping[str, 
     """Missing keys, unexpected keys and wrong sizes of ``found`` against ``expected`` (empty = they match)."""
     missing = sorted(set(expected) - set(found))
     unexpected = sorted(set(found) - set(expected))
-    wrong = [f"{name} {tuple(found[name])} (expected {tuple(expected[name])})"
-             for name in sorted(set(found) & set(expected)) if tuple(found[name]) != tuple(expected[name])]
-    return [f"{label} {_listed(names)}" for label, names in
-            (("missing keys:", missing), ("unexpected keys:", unexpected), ("wrong sizes:", wrong)) if names]
+    wrong = [
+        f"{name} {tuple(found[name])} (expected {tuple(expected[name])})"
+        for name in sorted(set(found) & set(expected))
+        if tuple(found[name]) != tuple(expected[name])
+    ]
+    return [
+        f"{label} {_listed(names)}"
+        for label, names in (("missing keys:", missing), ("unexpected keys:", unexpected), ("wrong sizes:", wrong))
+        if names
+    ]
 
 
 def fitting_configs(found: Mapping[str, tuple[int, ...]], shapes_of=expected_shapes) -> list[str]:
@@ -92,7 +107,9 @@ def fitting_configs(found: Mapping[str, tuple[int, ...]], shapes_of=expected_sha
     return [name for name, make in CONFIGS.items() if not shape_problems(found, shapes_of(make()))]
 
 
-def mismatch_message(found: Mapping[str, tuple[int, ...]], config: G3DLFConfig, problems: list[str], shapes_of=expected_shapes) -> str:
+def mismatch_message(
+    found: Mapping[str, tuple[int, ...]], config: G3DLFConfig, problems: list[str], shapes_of=expected_shapes
+) -> str:
     """One line: which config was asked for, what differs, and which built-in config the tensors fit instead."""
     fits = [name for name in fitting_configs(found, shapes_of) if CONFIGS[name]() != config]
     instead = f"; they fit the built-in config {', '.join(repr(n) for n in fits)} instead" if fits else ""
@@ -105,13 +122,24 @@ def check_config(found: G3DLFConfig, expected: G3DLFConfig, where: str | Path) -
 
     differences = settings_differences(found.to_dict(), expected.to_dict())
     if differences:
-        raise InputError(where, f"model config {found.name!r} does not match the requested config {expected.name!r} "
-                                f"({_listed(differences)})",
-                         f"use a model trained with config {expected.name!r}, or ask for config {found.name!r}")
+        raise InputError(
+            where,
+            f"model config {found.name!r} does not match the requested config {expected.name!r} "
+            f"({_listed(differences)})",
+            f"use a model trained with config {expected.name!r}, or ask for config {found.name!r}",
+        )
 
 
-def export_model(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, out_dir: str | Path, *, clip_hash: str | None = None,
-                 clip_dir: str | Path | None = None, provenance: dict[str, Any] | None = None, source: str | Path = "state dict") -> Path:
+def export_model(
+    state_dict: Mapping[str, torch.Tensor],
+    config: G3DLFConfig,
+    out_dir: str | Path,
+    *,
+    clip_hash: str | None = None,
+    clip_dir: str | Path | None = None,
+    provenance: dict[str, Any] | None = None,
+    source: str | Path = "state dict",
+) -> Path:
     """Write ``state_dict`` (exactly the tensors of ``G3DLF(config)``) and ``config`` as a model directory.
 
     Refuses (InputError naming ``source``) a state dict that does not fit the config, e.g. one that still
@@ -122,8 +150,11 @@ def export_model(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, ou
     found = {name: tuple(tensor.shape) for name, tensor in state_dict.items()}
     problems = shape_problems(found, expected_shapes(config))
     if problems:
-        raise InputError(source, mismatch_message(found, config, problems),
-                         "export the g3D-LF network's own state dict (G3DLF.state_dict()) with the config it was built from")
+        raise InputError(
+            source,
+            mismatch_message(found, config, problems),
+            "export the g3D-LF network's own state dict (G3DLF.state_dict()) with the config it was built from",
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tensors = {name: tensor.detach().to("cpu").contiguous().clone() for name, tensor in state_dict.items()}
@@ -138,11 +169,14 @@ def export_model(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, ou
     return out
 
 
-def save_model(model: "G3DLF", out_dir: str | Path, *, clip_dir: str | Path | None = None,
-               provenance: dict[str, Any] | None = None) -> Path:
+def save_model(
+    model: G3DLF, out_dir: str | Path, *, clip_dir: str | Path | None = None, provenance: dict[str, Any] | None = None
+) -> Path:
     """`export_model` for a live network; records its CLIP's weights hash when it has one."""
     clip_hash = model.clip.weights_hash if model.clip is not None else None
-    return export_model(model.state_dict(), model.config, out_dir, clip_hash=clip_hash, clip_dir=clip_dir, provenance=provenance)
+    return export_model(
+        model.state_dict(), model.config, out_dir, clip_hash=clip_hash, clip_dir=clip_dir, provenance=provenance
+    )
 
 
 def read_model_info(model_dir: str | Path) -> ModelInfo:
@@ -159,10 +193,15 @@ def read_model_info(model_dir: str | Path) -> ModelInfo:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise InputError(path, f"not readable JSON ({err})", hint) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise InputError(path, f"not a {FORMAT} config (format is {data.get('format') if isinstance(data, dict) else None!r})", hint)
+        raise InputError(
+            path, f"not a {FORMAT} config (format is {data.get('format') if isinstance(data, dict) else None!r})", hint
+        )
     if data.get("format_version") != FORMAT_VERSION:
-        raise InputError(path, f"format_version {data.get('format_version')!r} is not supported (this version reads {FORMAT_VERSION})",
-                         "re-export the model with this version of g3dlf")
+        raise InputError(
+            path,
+            f"format_version {data.get('format_version')!r} is not supported (this version reads {FORMAT_VERSION})",
+            "re-export the model with this version of g3dlf",
+        )
     try:
         config = G3DLFConfig.from_dict(data["config"])
     except (KeyError, TypeError, ValueError) as err:
@@ -173,7 +212,9 @@ def read_model_info(model_dir: str | Path) -> ModelInfo:
     return ModelInfo(config, clip.get("weights_hash"), directory, dict(data.get("provenance") or {}))
 
 
-def read_model_weights(model_dir: str | Path, info: ModelInfo | None = None) -> tuple[dict[str, torch.Tensor], ModelInfo]:
+def read_model_weights(
+    model_dir: str | Path, info: ModelInfo | None = None
+) -> tuple[dict[str, torch.Tensor], ModelInfo]:
     """The state dict of a model directory, checked against its config.json."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -190,13 +231,21 @@ def read_model_weights(model_dir: str | Path, info: ModelInfo | None = None) -> 
     found = {name: tuple(tensor.shape) for name, tensor in state.items()}
     problems = shape_problems(found, expected_shapes(info.config))
     if problems:
-        raise InputError(path, mismatch_message(found, info.config, problems) + f" (the config of {CONFIG_FILE})",
-                         "the weights and config.json come from different models; re-export the model")
+        raise InputError(
+            path,
+            mismatch_message(found, info.config, problems) + f" (the config of {CONFIG_FILE})",
+            "the weights and config.json come from different models; re-export the model",
+        )
     return state, info
 
 
-def load_model(model_dir: str | Path, *, expected: G3DLFConfig | None = None, clip: "ClipEncoder | None" = None,
-               device: str | torch.device = "cpu") -> "G3DLF":
+def load_model(
+    model_dir: str | Path,
+    *,
+    expected: G3DLFConfig | None = None,
+    clip: ClipEncoder | None = None,
+    device: str | torch.device = "cpu",
+) -> G3DLF:
     """The `G3DLF` of a model directory, in eval mode on ``device``.
 
     ``expected``: refuse a model whose config differs (both names and the differing settings in the
@@ -238,13 +287,22 @@ def read_export_source(path: str | Path, expected: G3DLFConfig | None = None) ->
     if (path / CONFIG_FILE).is_file() and _format_of(path / CONFIG_FILE) != training.FORMAT_NAME:
         state, info = read_model_weights(path)
         clip_dir = Path(info.clip_dir) if info.clip_dir else None
-        source = ExportSource(state, info.config, info.clip_hash, {**info.provenance, "exported_from": str(path.resolve())}, clip_dir,
-                              clip_dir is not None and clip_dir.is_relative_to(path.resolve()))
+        source = ExportSource(
+            state,
+            info.config,
+            info.clip_hash,
+            {**info.provenance, "exported_from": str(path.resolve())},
+            clip_dir,
+            clip_dir is not None and clip_dir.is_relative_to(path.resolve()),
+        )
     else:
         folder = path if (path / training.CONFIG_FILE).is_file() else training.latest_checkpoint(path)
         if folder is None:
-            raise InputError(path, "not a model directory, a training checkpoint or a run directory with checkpoints",
-                             "pass RUN/checkpoints/step-N, a run directory (its latest checkpoint is used) or a model directory")
+            raise InputError(
+                path,
+                "not a model directory, a training checkpoint or a run directory with checkpoints",
+                "pass RUN/checkpoints/step-N, a run directory (its latest checkpoint is used) or a model directory",
+            )
         source = _read_training_checkpoint(folder, training)
     if expected is not None:
         check_config(source.config, expected, path)
@@ -266,10 +324,16 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
     try:
         stored = G3DLFConfig.from_dict(json.loads(meta_path.read_text(encoding="utf-8"))["model_config"])
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise InputError(meta_path, f"not a readable training checkpoint config ({err})", "export another checkpoint of the run") from None
+        raise InputError(
+            meta_path, f"not a readable training checkpoint config ({err})", "export another checkpoint of the run"
+        ) from None
     loaded = training.load_checkpoint(folder, stored)
     provenance = {"kind": "training checkpoint", "checkpoint": str(folder.resolve()), "step": loaded.step}
-    clip_dir, own = _run_clip(folder.resolve().parent.parent) if folder.resolve().parent.name == training.CHECKPOINTS_DIR else (None, False)
+    clip_dir, own = (
+        _run_clip(folder.resolve().parent.parent)
+        if folder.resolve().parent.name == training.CHECKPOINTS_DIR
+        else (None, False)
+    )
     return ExportSource(loaded.model, loaded.config, loaded.identity.get("clip_hash"), provenance, clip_dir, own)
 
 
@@ -303,14 +367,20 @@ def write_export(source: ExportSource, out_dir: str | Path, clip_dir: str | Path
         clip_hash, recorded = encoder.weights_hash, Path(clip_dir)
     elif source.clip_dir is not None and source.clip_is_own:
         recorded = _copy_clip(source.clip_dir, Path(out_dir) / MODEL_CLIP_DIR)
-        check_clip(ModelInfo(source.config, clip_hash), load_clip(recorded, expected=source.config.clip), source.clip_dir)
-    return export_model(source.state_dict, source.config, out_dir, clip_hash=clip_hash, clip_dir=recorded, provenance=source.provenance)
+        check_clip(
+            ModelInfo(source.config, clip_hash), load_clip(recorded, expected=source.config.clip), source.clip_dir
+        )
+    return export_model(
+        source.state_dict, source.config, out_dir, clip_hash=clip_hash, clip_dir=recorded, provenance=source.provenance
+    )
 
 
 def _copy_clip(source_dir: Path, target: Path) -> Path:
     """Copy a CLIP directory to ``target`` (through a hidden partial folder, so ``target`` is complete or absent)."""
     if not source_dir.is_dir():
-        raise InputError(source_dir, "the CLIP directory the run records is missing", "restore it, or export with --clip DIR")
+        raise InputError(
+            source_dir, "the CLIP directory the run records is missing", "restore it, or export with --clip DIR"
+        )
     if target.resolve() == source_dir.resolve():
         return target
     with atomic_directory(target) as partial:
@@ -318,7 +388,7 @@ def _copy_clip(source_dir: Path, target: Path) -> Path:
     return target
 
 
-def load_model_clip(model_dir: str | Path, clip_dir: str | Path | None = None) -> "ClipEncoder":
+def load_model_clip(model_dir: str | Path, clip_dir: str | Path | None = None) -> ClipEncoder:
     """The CLIP to query a model with: ``clip_dir``, or the one the model records (its own ``clip/`` or a path);
     either must have the weights the model was trained on (`check_clip` in `load_model`)."""
     from model.clip import load_clip
@@ -326,19 +396,28 @@ def load_model_clip(model_dir: str | Path, clip_dir: str | Path | None = None) -
     info = read_model_info(model_dir)
     if clip_dir is None:
         if info.clip_dir is None:
-            raise InputError(Path(model_dir) / CONFIG_FILE, "the model records no CLIP directory",
-                             "pass --clip DIR (the Hugging Face layout of the CLIP it was trained with)")
+            raise InputError(
+                Path(model_dir) / CONFIG_FILE,
+                "the model records no CLIP directory",
+                "pass --clip DIR (the Hugging Face layout of the CLIP it was trained with)",
+            )
         if not Path(info.clip_dir).is_dir():
             known = f" (weights hash {info.clip_hash[:12]}...)" if info.clip_hash else ""
-            raise InputError(info.clip_dir, f"the CLIP directory the model records is missing{known}",
-                             "pass --clip DIR with the CLIP it was trained with, or re-export the model")
+            raise InputError(
+                info.clip_dir,
+                f"the CLIP directory the model records is missing{known}",
+                "pass --clip DIR with the CLIP it was trained with, or re-export the model",
+            )
         clip_dir = info.clip_dir
     return load_clip(clip_dir, expected=info.config.clip)
 
 
-def check_clip(info: ModelInfo, clip: "ClipEncoder", where: str | Path) -> None:
+def check_clip(info: ModelInfo, clip: ClipEncoder, where: str | Path) -> None:
     """Refuse CLIP weights other than the ones the field was trained on (when the model records them)."""
     if info.clip_hash is not None and clip.weights_hash != info.clip_hash:
-        raise InputError(where, f"the model was trained on CLIP weights {info.clip_hash[:12]}..., the CLIP given has "
-                                f"{clip.weights_hash[:12]}...", "pass the CLIP directory the model was trained with (--clip DIR)")
-
+        raise InputError(
+            where,
+            f"the model was trained on CLIP weights {info.clip_hash[:12]}..., the CLIP given has "
+            f"{clip.weights_hash[:12]}...",
+            "pass the CLIP directory the model was trained with (--clip DIR)",
+        )

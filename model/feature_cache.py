@@ -30,12 +30,11 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from g3dlf_data.storage import atomic_path, atomic_write_text, remove_partials
-from g3dlf_data.training.episodes import color_min_side_for, decode_views
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.manifest import MANIFEST, manifest_digest
 from g3dlf_data.dataset.reader import DatasetReader, FrameTable
-from g3dlf_data.storage import S3Path, as_path, cache_dir
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.storage import S3Path, as_path, atomic_path, atomic_write_text, cache_dir, remove_partials
+from g3dlf_data.training.episodes import color_min_side_for, decode_views
 from model.clip import ClipEncoder, ImageFeatures
 
 FEATURES_DIR = "features"
@@ -52,8 +51,10 @@ def dataset_fingerprint(dataset_dir: str | Path | S3Path) -> str:
     try:
         return manifest_digest(dataset_dir)
     except DatasetError:
-        raise DatasetError(f"{as_path(dataset_dir) / MANIFEST}: missing; {dataset_dir} is not an ingested dataset "
-                           "(run `g3dlf-data ingest` first)") from None
+        raise DatasetError(
+            f"{as_path(dataset_dir) / MANIFEST}: missing; {dataset_dir} is not an ingested dataset "
+            "(run `g3dlf-data ingest` first)"
+        ) from None
 
 
 def cache_directory(dataset_dir: str | Path | S3Path, clip_hash: str, root: str | Path | None = None) -> Path:
@@ -61,14 +62,25 @@ def cache_directory(dataset_dir: str | Path | S3Path, clip_hash: str, root: str 
     storage (the cache is local, memory-mapped files), ``<storage cache>/features/<manifest sha256>``."""
     if root is None:
         dataset = as_path(dataset_dir)
-        root = dataset / FEATURES_DIR if isinstance(dataset, Path) else cache_dir() / FEATURES_DIR / dataset_fingerprint(dataset)
+        root = (
+            dataset / FEATURES_DIR
+            if isinstance(dataset, Path)
+            else cache_dir() / FEATURES_DIR / dataset_fingerprint(dataset)
+        )
     return Path(root) / clip_hash
 
 
 def cache_key(clip: ClipEncoder, dataset_dir: str | Path) -> dict:
     """What a cache must match to stand in for the encoder: the weights, the grid, the decode rule and the data."""
-    return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "clip_hash": clip.weights_hash, "patch_grid": clip.patch_grid,
-            "embed_dim": clip.embed_dim, "color_min_side": color_min_side_for(clip.image_size), "dataset_manifest_sha256": dataset_fingerprint(dataset_dir)}
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "clip_hash": clip.weights_hash,
+        "patch_grid": clip.patch_grid,
+        "embed_dim": clip.embed_dim,
+        "color_min_side": color_min_side_for(clip.image_size),
+        "dataset_manifest_sha256": dataset_fingerprint(dataset_dir),
+    }
 
 
 # ---- a streaming safetensors writer -------------------------------------------------------------
@@ -79,13 +91,19 @@ class SafetensorsWriter:
     bytes, raw little-endian data), so `safetensors.safe_open` reads the result.
     """
 
-    def __init__(self, path: Path, tensors: dict[str, tuple[np.dtype, tuple[int, ...]]], metadata: dict[str, str]) -> None:
+    def __init__(
+        self, path: Path, tensors: dict[str, tuple[np.dtype, tuple[int, ...]]], metadata: dict[str, str]
+    ) -> None:
         header: dict = {"__metadata__": metadata}
         self.offsets: dict[str, tuple[int, np.dtype, tuple[int, ...]]] = {}
         offset = 0
         for name, (dtype, shape) in tensors.items():
             size = int(np.prod(shape)) * np.dtype(dtype).itemsize
-            header[name] = {"dtype": SAFETENSORS_DTYPES[np.dtype(dtype)], "shape": list(shape), "data_offsets": [offset, offset + size]}
+            header[name] = {
+                "dtype": SAFETENSORS_DTYPES[np.dtype(dtype)],
+                "shape": list(shape),
+                "data_offsets": [offset, offset + size],
+            }
             self.offsets[name] = (offset, np.dtype(dtype), shape)
             offset += size
         text = json.dumps(header, separators=(",", ":")).encode()
@@ -133,33 +151,49 @@ def _size_groups(frames: FrameTable, frame_indices: np.ndarray) -> Iterator[np.n
     """Positions in ``frame_indices`` grouped by image sizes (`decode_views` decodes one size at a time)."""
     table = frames.table
     rows = [frames.row(int(i)) for i in frame_indices]
-    sizes = np.column_stack([table[c].to_numpy()[rows] for c in ("color_width", "color_height", "depth_width", "depth_height")])
+    sizes = np.column_stack(
+        [table[c].to_numpy()[rows] for c in ("color_width", "color_height", "depth_width", "depth_height")]
+    )
     _, group = np.unique(sizes, axis=0, return_inverse=True)
     for g in range(group.max() + 1 if len(group) else 0):
         yield np.flatnonzero(group == g)
 
 
-def embed_scene(reader: DatasetReader, scene_id: str, clip: ClipEncoder, path: Path, metadata: dict[str, str],
-                chunk_frames: int = 32, on_frames: Callable[[int], None] = lambda n: None) -> int:
+def embed_scene(
+    reader: DatasetReader,
+    scene_id: str,
+    clip: ClipEncoder,
+    path: Path,
+    metadata: dict[str, str],
+    chunk_frames: int = 32,
+    on_frames: Callable[[int], None] = lambda n: None,
+) -> int:
     """Write the cache file of one scene (atomically); returns the number of frames cached."""
     frames = reader.frames(scene_id)
     indices = _eligible_frames(frames)
     grid, dim = clip.patch_grid, clip.embed_dim
-    tensors = {"frame_index": (np.dtype("int64"), (len(indices),)), "patches": (np.dtype("float16"), (len(indices), grid, grid, dim)),
-               "image": (np.dtype("float16"), (len(indices), dim))}
+    tensors = {
+        "frame_index": (np.dtype("int64"), (len(indices),)),
+        "patches": (np.dtype("float16"), (len(indices), grid, grid, dim)),
+        "image": (np.dtype("float16"), (len(indices), dim)),
+    }
     with atomic_path(path) as tmp:
         writer = SafetensorsWriter(tmp, tensors, metadata)
         try:
             writer.write_rows("frame_index", 0, indices)
             for start in range(0, len(indices), chunk_frames):
-                chunk = indices[start:start + chunk_frames]
+                chunk = indices[start : start + chunk_frames]
                 payloads = reader.read_frames(scene_id, chunk.tolist())
                 for positions in _size_groups(frames, chunk):
-                    views = decode_views(frames, chunk[positions].tolist(), payloads, color_min_side_for(clip.image_size))
+                    views = decode_views(
+                        frames, chunk[positions].tolist(), payloads, color_min_side_for(clip.image_size)
+                    )
                     features = clip.encode_images(torch.from_numpy(views.color).permute(0, 3, 1, 2))
                     patches = features.patches.to("cpu", torch.float16).numpy()
                     image = features.image.to("cpu", torch.float16).numpy()
-                    for position, row_patches, row_image in zip(positions, patches, image):  # rows of a size group need not be contiguous
+                    for position, row_patches, row_image in zip(
+                        positions, patches, image
+                    ):  # rows of a size group need not be contiguous
                         writer.write_rows("patches", start + int(position), row_patches[None])
                         writer.write_rows("image", start + int(position), row_image[None])
                 on_frames(len(chunk))
@@ -168,8 +202,15 @@ def embed_scene(reader: DatasetReader, scene_id: str, clip: ClipEncoder, path: P
     return len(indices)
 
 
-def embed_dataset(dataset_dir: str | Path, clip: ClipEncoder, *, root: str | Path | None = None, split: str | None = None,
-                  chunk_frames: int = 32, progress: bool = True) -> EmbedSummary:
+def embed_dataset(
+    dataset_dir: str | Path,
+    clip: ClipEncoder,
+    *,
+    root: str | Path | None = None,
+    split: str | None = None,
+    chunk_frames: int = 32,
+    progress: bool = True,
+) -> EmbedSummary:
     """Cache the CLIP features of every usable frame of the dataset (or one split); resumes an interrupted run."""
     from tqdm import tqdm
 
@@ -189,7 +230,9 @@ def embed_dataset(dataset_dir: str | Path, clip: ClipEncoder, *, root: str | Pat
     with tqdm(total=total, unit="frame", desc="embed", disable=not progress) as bar:
         for scene_id in pending:
             file = f"{scene_id}.safetensors"
-            count = embed_scene(reader, scene_id, clip, directory / file, {**metadata, "scene_id": scene_id}, chunk_frames, bar.update)
+            count = embed_scene(
+                reader, scene_id, clip, directory / file, {**metadata, "scene_id": scene_id}, chunk_frames, bar.update
+            )
             manifest["scenes"][scene_id] = {"file": file, "frames": count, "bytes": (directory / file).stat().st_size}
             atomic_write_text(directory / CACHE_MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
             written += count
@@ -211,7 +254,11 @@ def _read_manifest(directory: Path) -> dict | None:
 
 def _scene_complete(directory: Path, manifest: dict, scene_id: str) -> bool:
     entry = manifest["scenes"].get(scene_id)
-    return entry is not None and (directory / entry["file"]).is_file() and (directory / entry["file"]).stat().st_size == entry["bytes"]
+    return (
+        entry is not None
+        and (directory / entry["file"]).is_file()
+        and (directory / entry["file"]).stat().st_size == entry["bytes"]
+    )
 
 
 # ---- reading ------------------------------------------------------------------------------------
@@ -219,7 +266,7 @@ def _scene_complete(directory: Path, manifest: dict, scene_id: str) -> bool:
 class CacheStatus:
     """The cache found for a CLIP and dataset, or None with the reason it cannot be used."""
 
-    cache: "FeatureCache | None"
+    cache: FeatureCache | None
     message: str
 
 
@@ -265,7 +312,9 @@ class FeatureCache:
         position = np.searchsorted(cached, wanted).clip(0, max(len(cached) - 1, 0))
         if not len(cached) or not np.array_equal(cached[position], wanted):
             return None
-        return ImageFeatures(torch.from_numpy(np.asarray(patches[position])), torch.from_numpy(np.asarray(image[position])))
+        return ImageFeatures(
+            torch.from_numpy(np.asarray(patches[position])), torch.from_numpy(np.asarray(image[position]))
+        )
 
 
 def open_cache(dataset_dir: str | Path, clip: ClipEncoder, root: str | Path | None = None) -> CacheStatus:
@@ -277,6 +326,8 @@ def open_cache(dataset_dir: str | Path, clip: ClipEncoder, root: str | Path | No
     key = cache_key(clip, dataset_dir)
     stale = [k for k in KEY_FIELDS if manifest.get(k) != key[k]]
     if stale:
-        return CacheStatus(None, f"CLIP feature cache at {directory} does not match ({', '.join(stale)} differ); rerun `g3dlf embed`")
+        return CacheStatus(
+            None, f"CLIP feature cache at {directory} does not match ({', '.join(stale)} differ); rerun `g3dlf embed`"
+        )
     cache = FeatureCache(directory, manifest)
     return CacheStatus(cache, f"using the CLIP feature cache at {directory} ({len(cache.scenes)} scene(s))")

@@ -28,7 +28,9 @@ from typing import NamedTuple
 import torch
 
 SUBDIVISION = 2  # hash cells per search radius
-BLOCK_OFFSETS = torch.stack(torch.meshgrid(*[torch.arange(-SUBDIVISION, SUBDIVISION + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+BLOCK_OFFSETS = torch.stack(
+    torch.meshgrid(*[torch.arange(-SUBDIVISION, SUBDIVISION + 1)] * 3, indexing="ij"), -1
+).reshape(-1, 3)
 LOOKUP_CHUNK = 16384  # queries whose cell blocks are looked up at once
 
 
@@ -74,7 +76,9 @@ def lift_patches(
     """
     batch_size, frames, grid, grid_w, dim = patch_features.shape
     if grid != grid_w or depth.shape[:2] != (batch_size, frames):
-        raise ValueError(f"patch_features (B, F, G, G, D) {tuple(patch_features.shape)} and depth (B, F, H, W) {tuple(depth.shape)} disagree")
+        raise ValueError(
+            f"patch_features (B, F, G, G, D) {tuple(patch_features.shape)} and depth (B, F, H, W) {tuple(depth.shape)} disagree"
+        )
     device = patch_features.device
     depth = depth.to(device, torch.float32)
     pose = camera_to_world.to(device, torch.float32)
@@ -146,7 +150,9 @@ class VoxelHash:
     def _key(self, batch: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
         return ((batch * self.dims[0] + local[..., 0]) * self.dims[1] + local[..., 1]) * self.dims[2] + local[..., 2]
 
-    def query(self, queries: torch.Tensor, query_batch: torch.Tensor, k: int, radius: float | None = None) -> Neighbours:
+    def query(
+        self, queries: torch.Tensor, query_batch: torch.Tensor, k: int, radius: float | None = None
+    ) -> Neighbours:
         """The k nearest points strictly within ``radius`` (default: the index's) of each (Q, 3) query."""
         radius = self.radius if radius is None else float(radius)
         if radius > self.radius * (1 + 1e-6):
@@ -163,7 +169,7 @@ class VoxelHash:
         query_batch = query_batch.to(device).long()
         reach = (radius / self.cell) ** 2
         for start in range(0, len(on_grid), LOOKUP_CHUNK):
-            ids = on_grid[start:start + LOOKUP_CHUNK]
+            ids = on_grid[start : start + LOOKUP_CHUNK]
             cell_keys, which = torch.unique(self._key(query_batch[ids], local[ids]), return_inverse=True)
             block = cell_keys.unsqueeze(1) + self.offset_keys  # (U, block) keys around each distinct query cell
             slot = torch.searchsorted(self.keys, block).clamp(max=len(self.keys) - 1)
@@ -186,8 +192,11 @@ class VoxelHash:
             counts = counts.index_select(0, pairs)
             starts = cell_start[first:end].reshape(-1).index_select(0, pairs)
             pair = torch.repeat_interleave(counts)  # pair of each candidate
-            position = starts.index_select(0, pair) + torch.arange(len(pair), device=counts.device) \
+            position = (
+                starts.index_select(0, pair)
+                + torch.arange(len(pair), device=counts.device)
                 - (torch.cumsum(counts, 0) - counts).index_select(0, pair)
+            )
             owner = (first + torch.div(pairs, block, rounding_mode="floor")).index_select(0, pair)  # non-decreasing
             offset = self.sorted_xyz.index_select(0, position) - local_queries.index_select(0, owner)
             close = torch.nonzero(torch.linalg.vector_norm(offset, dim=1) < radius).squeeze(1)
@@ -217,7 +226,9 @@ def _block_gap_squared(fraction: torch.Tensor) -> torch.Tensor:
     [0, 1)^3 inside its cell) to the box of every cell of the block around it."""
     steps = torch.arange(-SUBDIVISION, SUBDIVISION + 1, device=fraction.device, dtype=fraction.dtype)
     f = fraction.unsqueeze(-1)  # (Q, 3, 1)
-    gap = torch.where(steps > 0, steps - f, torch.where(steps < 0, -steps - 1 + f, torch.zeros_like(f))) ** 2  # (Q, 3, 2s+1)
+    gap = (
+        torch.where(steps > 0, steps - f, torch.where(steps < 0, -steps - 1 + f, torch.zeros_like(f))) ** 2
+    )  # (Q, 3, 2s+1)
     total = gap[:, 0, :, None, None] + gap[:, 1, None, :, None] + gap[:, 2, None, None, :]
     return total.reshape(len(fraction), -1)
 
@@ -229,13 +240,24 @@ class FeatureField:
     dropped whenever points are added.
     """
 
-    def __init__(self, batch_size: int, feature_dim: int, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
-                 max_candidates: int = 2_000_000) -> None:
+    def __init__(
+        self,
+        batch_size: int,
+        feature_dim: int,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        max_candidates: int = 2_000_000,
+    ) -> None:
         self.batch_size = batch_size
         self.max_candidates = max_candidates
         empty = torch.zeros(0, device=device)
-        self.points = FeaturePoints(torch.zeros(0, feature_dim, device=device, dtype=dtype), torch.zeros(0, 3, device=device),
-                                    empty, empty, torch.zeros(0, dtype=torch.long, device=device))
+        self.points = FeaturePoints(
+            torch.zeros(0, feature_dim, device=device, dtype=dtype),
+            torch.zeros(0, 3, device=device),
+            empty,
+            empty,
+            torch.zeros(0, dtype=torch.long, device=device),
+        )
         self._indices: dict[tuple, VoxelHash] = {}
 
     def __len__(self) -> int:
@@ -245,11 +267,15 @@ class FeatureField:
     def device(self) -> torch.device:
         return self.points.xyz.device
 
-    def add(self, points: FeaturePoints) -> "FeatureField":
+    def add(self, points: FeaturePoints) -> FeatureField:
         """M_t = M_{t-1} U new points (in place; returns self)."""
         if len(points.xyz) and int(points.batch.max()) >= self.batch_size:
-            raise ValueError(f"points belong to scene {int(points.batch.max())} but the field holds {self.batch_size} scenes")
-        self.points = FeaturePoints(*[torch.cat([old, new.to(old.device, old.dtype)]) for old, new in zip(self.points, points)])
+            raise ValueError(
+                f"points belong to scene {int(points.batch.max())} but the field holds {self.batch_size} scenes"
+            )
+        self.points = FeaturePoints(
+            *[torch.cat([old, new.to(old.device, old.dtype)]) for old, new in zip(self.points, points)]
+        )
         self._indices.clear()
         return self
 
@@ -270,18 +296,28 @@ class FeatureField:
 
     def neighbours(self, queries: torch.Tensor, query_batch: torch.Tensor, k: int, radius: float) -> Neighbours:
         """k nearest feature points of each query's own scene, strictly within ``radius`` metres."""
-        index = self._index(("points", radius), lambda: VoxelHash(self.points.xyz, self.points.batch, radius, self.max_candidates))
+        index = self._index(
+            ("points", radius), lambda: VoxelHash(self.points.xyz, self.points.batch, radius, self.max_candidates)
+        )
         return index.query(queries, query_batch, k, radius)
 
-    def occupied(self, queries: torch.Tensor, query_batch: torch.Tensor, radius: float, radius_mode: str = "true",
-                 occupancy_voxel: float = 0.1) -> torch.Tensor:
+    def occupied(
+        self,
+        queries: torch.Tensor,
+        query_batch: torch.Tensor,
+        radius: float,
+        radius_mode: str = "true",
+        occupancy_voxel: float = 0.1,
+    ) -> torch.Tensor:
         """(Q,) bool: may a sample hold features? ``"true"``: a feature point lies within ``radius``.
         ``"squared"`` (reference): a voxel corner lies within sqrt(radius), i.e. squared distance < radius."""
         if radius_mode == "true":
             return self.neighbours(queries, query_batch, 1, radius).valid[:, 0]
         reach = math.sqrt(radius)
-        index = self._index(("corners", occupancy_voxel, reach),
-                            lambda: VoxelHash(*self._voxel_corners(occupancy_voxel), reach, self.max_candidates))
+        index = self._index(
+            ("corners", occupancy_voxel, reach),
+            lambda: VoxelHash(*self._voxel_corners(occupancy_voxel), reach, self.max_candidates),
+        )
         return index.query(queries, query_batch, 1, reach).valid[:, 0]
 
     def gather(self, index: torch.Tensor) -> FeaturePoints:

@@ -42,7 +42,9 @@ def contrastive_loss(a: torch.Tensor, b: torch.Tensor, logit_scale: float) -> to
     return F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)
 
 
-def distillation_loss(predicted: torch.Tensor, target: torch.Tensor, logit_scale: float = 10.0, cosine_weight: float = 1.0) -> torch.Tensor:
+def distillation_loss(
+    predicted: torch.Tensor, target: torch.Tensor, logit_scale: float = 10.0, cosine_weight: float = 1.0
+) -> torch.Tensor:
     """CLIP knowledge distillation: InfoNCE of predicted (N, D) against ground-truth CLIP features plus mean(1 - cos)."""
     if len(predicted) == 0:
         return _empty_loss(predicted)
@@ -50,8 +52,14 @@ def distillation_loss(predicted: torch.Tensor, target: torch.Tensor, logit_scale
     return contrastive_loss(predicted, target, logit_scale) + cosine_weight * (1.0 - cosine).mean()
 
 
-def object_loss(ray_features: torch.Tensor, targets: torch.Tensor, vocabulary: torch.Tensor, logit_scale: float = 100.0,
-                hard_fraction: float = 0.1, hard_weight: float = 1.0) -> torch.Tensor:
+def object_loss(
+    ray_features: torch.Tensor,
+    targets: torch.Tensor,
+    vocabulary: torch.Tensor,
+    logit_scale: float = 100.0,
+    hard_fraction: float = 0.1,
+    hard_weight: float = 1.0,
+) -> torch.Tensor:
     """Balanced vocabulary CE. ray_features (G, R, D) for G views or BEV maps, targets (G, R) vocab
     indices (-1 = ignore), vocabulary (C, D). Per group with n labelled rays: mean CE +
     hard_weight * mean of the max(1, floor(hard_fraction * n)) largest CEs; groups are averaged."""
@@ -75,8 +83,13 @@ def object_loss(ray_features: torch.Tensor, targets: torch.Tensor, vocabulary: t
     return per_group[count > 0].mean()
 
 
-def view_choice_loss(view_tokens: torch.Tensor, texts: torch.Tensor, text_valid: torch.Tensor, target_view: torch.Tensor,
-                     logit_scale: float = 100.0) -> torch.Tensor:
+def view_choice_loss(
+    view_tokens: torch.Tensor,
+    texts: torch.Tensor,
+    text_valid: torch.Tensor,
+    target_view: torch.Tensor,
+    logit_scale: float = 100.0,
+) -> torch.Tensor:
     """Panorama-text alignment: each valid text (B, T, D) must pick view ``target_view`` (B,) of its
     panorama's tokens (B, V, D): mean CE over the valid texts."""
     if not bool(text_valid.any()):
@@ -86,7 +99,9 @@ def view_choice_loss(view_tokens: torch.Tensor, texts: torch.Tensor, text_valid:
     return F.cross_entropy(logits[text_valid], target[text_valid])
 
 
-def localisation_loss(tokens: torch.Tensor, crop_features: torch.Tensor, target_cell: torch.Tensor, logit_scale: float = 10.0) -> torch.Tensor:
+def localisation_loss(
+    tokens: torch.Tensor, crop_features: torch.Tensor, target_cell: torch.Tensor, logit_scale: float = 10.0
+) -> torch.Tensor:
     """BEV visual localisation: CE(s * cos(crop (B, D), tokens (B, T, D)), cell (B,)) over rows with cell >= 0."""
     valid = target_cell >= 0
     if not bool(valid.any()):
@@ -95,8 +110,9 @@ def localisation_loss(tokens: torch.Tensor, crop_features: torch.Tensor, target_
     return F.cross_entropy(logits[valid], target_cell[valid])
 
 
-def fine_grained_similarity(visual: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
-                            visual_mask: torch.Tensor | None = None) -> torch.Tensor:
+def fine_grained_similarity(
+    visual: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, visual_mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """FineSim (I, J): for visual tokens i (I, V, D) and text tokens j (J, L, D), the mean of the
     L_j largest cosine similarities among all valid (visual token, text token) pairs, where L_j
     is text j's number of valid tokens."""
@@ -110,8 +126,14 @@ def fine_grained_similarity(visual: torch.Tensor, text: torch.Tensor, text_mask:
     return torch.where(top, ranked, torch.zeros_like(ranked)).sum(-1) / length.clamp(min=1).to(ranked.dtype)
 
 
-def fine_grained_loss(visual: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, visual_mask: torch.Tensor | None = None,
-                      logit_scale: float = 100.0, mode: str = "intended") -> torch.Tensor:
+def fine_grained_loss(
+    visual: torch.Tensor,
+    text: torch.Tensor,
+    text_mask: torch.Tensor,
+    visual_mask: torch.Tensor | None = None,
+    logit_scale: float = 100.0,
+    mode: str = "intended",
+) -> torch.Tensor:
     """Long-text contrastive over N paired (visual tokens (N, V, D), text tokens (N, L, D)):
     CE over visuals for each text + CE over texts for each visual, on s * FineSim.
 
@@ -141,7 +163,9 @@ class RegionTokens(NamedTuple):
     valid: torch.Tensor  # (B, M) bool: the region id is real and covers some pixel
 
 
-def region_tokens(tokens: torch.Tensor, pixel_instance: torch.Tensor, region_ids: torch.Tensor, kernel: int, window: int) -> RegionTokens:
+def region_tokens(
+    tokens: torch.Tensor, pixel_instance: torch.Tensor, region_ids: torch.Tensor, kernel: int, window: int
+) -> RegionTokens:
     """Pool BEV tokens (B, T*T, D) over instance regions.
 
     pixel_instance: (B, G*G) instance id of each BEV pixel (-1 none, G = T * kernel, row-major);
@@ -150,9 +174,11 @@ def region_tokens(tokens: torch.Tensor, pixel_instance: torch.Tensor, region_ids
     token cell holding most of the instance (first one on ties).
     """
     batch, cells, dim = tokens.shape
-    side = int(round(cells ** 0.5))
+    side = int(round(cells**0.5))
     grid = side * kernel
-    masks = (pixel_instance.view(batch, 1, grid, grid) == region_ids.view(batch, -1, 1, 1)) & (region_ids >= 0).view(batch, -1, 1, 1)
+    masks = (pixel_instance.view(batch, 1, grid, grid) == region_ids.view(batch, -1, 1, 1)) & (region_ids >= 0).view(
+        batch, -1, 1, 1
+    )
     regions = masks.shape[1]
     share = F.avg_pool2d(masks.reshape(-1, 1, grid, grid).to(tokens.dtype), kernel).reshape(batch, regions, cells)
     total = share.sum(-1)

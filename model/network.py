@@ -55,24 +55,39 @@ from model.clip import ClipEncoder, TextFeatures
 from model.config import G3DLFConfig
 from model.encoders import BEVEncoder, PanoramaEncoder, ViewEncoder
 from model.field import FeatureField, VoxelHash, lift_patches
-from model.losses import (contrastive_loss, distillation_loss, fine_grained_loss, localisation_loss, object_loss, region_tokens,
-                          view_choice_loss)
+from model.losses import (
+    contrastive_loss,
+    distillation_loss,
+    fine_grained_loss,
+    localisation_loss,
+    object_loss,
+    region_tokens,
+    view_choice_loss,
+)
 from model.render import FieldMLP, Rays, RenderedRays, camera_rays, panorama_rays, render_bev, render_view
 
 CLIP_IMAGE_CHUNK = 32  # context images per CLIP forward
 
 
-def view_inputs(camera_to_world: torch.Tensor, intrinsics: torch.Tensor, config: G3DLFConfig) -> dict[str, torch.Tensor]:
+def view_inputs(
+    camera_to_world: torch.Tensor, intrinsics: torch.Tensor, config: G3DLFConfig
+) -> dict[str, torch.Tensor]:
     """The ``view`` dict for target cameras (B, 4, 4) with camera vectors (B, 6)."""
     rays = camera_rays(camera_to_world, intrinsics, config.view.grid)
     return {"ray_origins": rays.origins, "ray_directions": rays.directions, "yaw": rays.yaw}
 
 
-def panorama_inputs(camera_to_world: torch.Tensor, intrinsics: torch.Tensor, forward_index: torch.Tensor,
-                    config: G3DLFConfig) -> dict[str, torch.Tensor]:
+def panorama_inputs(
+    camera_to_world: torch.Tensor, intrinsics: torch.Tensor, forward_index: torch.Tensor, config: G3DLFConfig
+) -> dict[str, torch.Tensor]:
     """The ``panorama`` dict: the camera turned in place in ``panorama_step_deg`` steps."""
     rays = panorama_rays(camera_to_world, intrinsics, config.view, forward_index)
-    return {"ray_origins": rays.origins, "ray_directions": rays.directions, "yaw": rays.yaw, "forward_index": forward_index}
+    return {
+        "ray_origins": rays.origins,
+        "ray_directions": rays.directions,
+        "yaw": rays.yaw,
+        "forward_index": forward_index,
+    }
 
 
 class G3DLF(nn.Module):
@@ -82,14 +97,16 @@ class G3DLF(nn.Module):
     def __init__(self, config: G3DLFConfig, clip: ClipEncoder | None = None) -> None:
         super().__init__()
         if clip is not None and (clip.embed_dim != config.feature_dim or clip.patch_grid != config.clip.patch_grid):
-            raise ValueError(f"CLIP gives {clip.patch_grid}x{clip.patch_grid} patches of {clip.embed_dim}-d, config {config.name!r} "
-                             f"needs {config.clip.patch_grid}x{config.clip.patch_grid} of {config.feature_dim}-d")
+            raise ValueError(
+                f"CLIP gives {clip.patch_grid}x{clip.patch_grid} patches of {clip.embed_dim}-d, config {config.name!r} "
+                f"needs {config.clip.patch_grid}x{config.clip.patch_grid} of {config.feature_dim}-d"
+            )
         self.config = config
         self.clip = clip
         dim, k = config.feature_dim, config.field.neighbours
         self.view_mlp = FieldMLP(dim, k, config.view.mlp)
         self.bev_mlp = FieldMLP(dim, k, config.bev.mlp)
-        self.view_encoder = ViewEncoder(dim, config.view.grid ** 2, config.transformer)
+        self.view_encoder = ViewEncoder(dim, config.view.grid**2, config.transformer)
         self.panorama_encoder = PanoramaEncoder(dim, config.view.panorama_views, config.transformer)
         self.bev_encoder = BEVEncoder(dim, config.bev.grid, config.bev.conv_kernel, config.transformer)
 
@@ -110,17 +127,33 @@ class G3DLF(nn.Module):
             patches = context["patch_features"].to(self.device)
         else:
             patches = self._encode_context_images(context["images"])
-        field = FeatureField(batch, self.config.feature_dim, self.device, patches.dtype, self.config.field.max_candidates)
-        points = lift_patches(patches.detach(), context["depth"], context["camera_to_world"], context["depth_intrinsics"],
-                              context.get("image_intrinsics"), context.get("frame_valid"), self.config.field.min_depth)
+        field = FeatureField(
+            batch, self.config.feature_dim, self.device, patches.dtype, self.config.field.max_candidates
+        )
+        points = lift_patches(
+            patches.detach(),
+            context["depth"],
+            context["camera_to_world"],
+            context["depth_intrinsics"],
+            context.get("image_intrinsics"),
+            context.get("frame_valid"),
+            self.config.field.min_depth,
+        )
         return field.add(points)
 
     def _encode_context_images(self, images: torch.Tensor) -> torch.Tensor:
         if self.clip is None:
-            raise ValueError("context has 'images' but the model has no ClipEncoder: pass clip= or give 'patch_features'")
+            raise ValueError(
+                "context has 'images' but the model has no ClipEncoder: pass clip= or give 'patch_features'"
+            )
         batch, frames = images.shape[:2]
         flat = images.reshape(batch * frames, *images.shape[2:])
-        patches = torch.cat([self.clip.encode_images(flat[i:i + CLIP_IMAGE_CHUNK]).patches for i in range(0, len(flat), CLIP_IMAGE_CHUNK)])
+        patches = torch.cat(
+            [
+                self.clip.encode_images(flat[i : i + CLIP_IMAGE_CHUNK]).patches
+                for i in range(0, len(flat), CLIP_IMAGE_CHUNK)
+            ]
+        )
         return patches.reshape(batch, frames, *patches.shape[1:])
 
     def encode_text(self, texts: list[str]) -> TextFeatures:
@@ -130,25 +163,44 @@ class G3DLF(nn.Module):
         return self.clip.encode_text(texts)
 
     # ----------------------------------------------------------------------------------- tasks
-    def render_view_rays(self, field: FeatureField, view: dict[str, torch.Tensor], scene: torch.Tensor | None = None) -> RenderedRays:
+    def render_view_rays(
+        self, field: FeatureField, view: dict[str, torch.Tensor], scene: torch.Tensor | None = None
+    ) -> RenderedRays:
         """Ray features of (B, R) view rays (the "rays for view" output), no encoder."""
-        rays = Rays(view["ray_origins"].to(self.device), view["ray_directions"].to(self.device), view["yaw"].to(self.device))
+        rays = Rays(
+            view["ray_origins"].to(self.device), view["ray_directions"].to(self.device), view["yaw"].to(self.device)
+        )
         return render_view(field, self.view_mlp, rays, self.config.view, self.config.field, scene)
 
-    def forward_view(self, field: FeatureField, view: dict[str, torch.Tensor], supervision: dict[str, Any] | None = None) -> dict[str, Any]:
+    def forward_view(
+        self, field: FeatureField, view: dict[str, torch.Tensor], supervision: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         rendered = self.render_view_rays(field, view)
         view_token, regions = self.view_encoder(rendered.features)
-        out = {"view": view_token, "regions": regions, "ray_features": rendered.features, "depth": rendered.depth, "rendered": rendered}
-        out["labels"], out["losses"] = self._view_losses(rendered, view_token, regions, self._supervision(supervision)) \
-            if supervision else (None, {})
+        out = {
+            "view": view_token,
+            "regions": regions,
+            "ray_features": rendered.features,
+            "depth": rendered.depth,
+            "rendered": rendered,
+        }
+        out["labels"], out["losses"] = (
+            self._view_losses(rendered, view_token, regions, self._supervision(supervision))
+            if supervision
+            else (None, {})
+        )
         return out
 
-    def forward_panorama(self, field: FeatureField, panorama: dict[str, torch.Tensor],
-                         supervision: dict[str, Any] | None = None) -> dict[str, Any]:
+    def forward_panorama(
+        self, field: FeatureField, panorama: dict[str, torch.Tensor], supervision: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         origins = panorama["ray_origins"]
         batch, views = origins.shape[:2]
-        flat = {"ray_origins": origins.flatten(0, 1), "ray_directions": panorama["ray_directions"].flatten(0, 1),
-                "yaw": panorama["yaw"].flatten(0, 1)}
+        flat = {
+            "ray_origins": origins.flatten(0, 1),
+            "ray_directions": panorama["ray_directions"].flatten(0, 1),
+            "yaw": panorama["yaw"].flatten(0, 1),
+        }
         scene = torch.arange(batch, device=self.device).repeat_interleave(views)
         with torch.set_grad_enabled(self.config.view.panorama_grad and torch.is_grad_enabled()):
             rendered = self.render_view_rays(field, flat, scene)
@@ -156,29 +208,50 @@ class G3DLF(nn.Module):
         tokens = self.panorama_encoder(view_tokens)
         out = {"panorama": tokens, "view_tokens": view_tokens}
         forward_index = panorama["forward_index"].to(self.device).long()
-        out["losses"] = self._panorama_losses(tokens, forward_index, self._supervision(supervision)) if supervision else {}
+        out["losses"] = (
+            self._panorama_losses(tokens, forward_index, self._supervision(supervision)) if supervision else {}
+        )
         return out
 
     def render_bev_rays(self, field: FeatureField, bev: dict[str, torch.Tensor]) -> RenderedRays:
         """BEV ray features (B, G*G) (the "rays for BEV" output), no conv / encoder."""
-        return render_bev(field, self.bev_mlp, bev["center"].to(self.device), bev["yaw"].to(self.device), bev["top"].to(self.device),
-                          self.config.bev, self.config.field)
+        return render_bev(
+            field,
+            self.bev_mlp,
+            bev["center"].to(self.device),
+            bev["yaw"].to(self.device),
+            bev["top"].to(self.device),
+            self.config.bev,
+            self.config.field,
+        )
 
-    def forward_bev(self, field: FeatureField, bev: dict[str, torch.Tensor], supervision: dict[str, Any] | None = None) -> dict[str, Any]:
+    def forward_bev(
+        self, field: FeatureField, bev: dict[str, torch.Tensor], supervision: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         rendered = self.render_bev_rays(field, bev)
         tokens = self.bev_encoder(rendered.features)
         out = {"bev": tokens, "bev_features": rendered.features, "depth": rendered.depth, "rendered": rendered}
-        out["labels"], out["losses"] = self._bev_losses(rendered, tokens, self._supervision(supervision)) if supervision else (None, {})
+        out["labels"], out["losses"] = (
+            self._bev_losses(rendered, tokens, self._supervision(supervision)) if supervision else (None, {})
+        )
         return out
 
-    def forward(self, context: dict[str, torch.Tensor], view: dict[str, torch.Tensor] | None = None,
-                panorama: dict[str, torch.Tensor] | None = None, bev: dict[str, torch.Tensor] | None = None,
-                supervision: dict[str, Any] | None = None) -> dict[str, Any]:
+    def forward(
+        self,
+        context: dict[str, torch.Tensor],
+        view: dict[str, torch.Tensor] | None = None,
+        panorama: dict[str, torch.Tensor] | None = None,
+        bev: dict[str, torch.Tensor] | None = None,
+        supervision: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         """Build the field once and run the tasks given; returns {"field", "view", "panorama", "bev", "losses", "loss"}."""
         field = self.build_field(context)
         out: dict[str, Any] = {"field": field, "losses": {}}
-        for name, inputs, run in (("view", view, self.forward_view), ("panorama", panorama, self.forward_panorama),
-                                  ("bev", bev, self.forward_bev)):
+        for name, inputs, run in (
+            ("view", view, self.forward_view),
+            ("panorama", panorama, self.forward_panorama),
+            ("bev", bev, self.forward_bev),
+        ):
             if inputs is not None:
                 out[name] = run(field, inputs, supervision)
                 out["losses"].update(out[name]["losses"])
@@ -189,7 +262,9 @@ class G3DLF(nn.Module):
     def _supervision(self, supervision: dict[str, Any]) -> dict[str, Any]:
         return {key: value.to(self.device) if torch.is_tensor(value) else value for key, value in supervision.items()}
 
-    def _ray_labels(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float) -> torch.Tensor | None:
+    def _ray_labels(
+        self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float
+    ) -> torch.Tensor | None:
         """Vocab index per ray: from the data side, or with ``max_proxy_density`` from the ray's densest
         sample. Either way -1 (ignored) for rays without features: their rendered feature is zero and
         says nothing (the reference's -100)."""
@@ -197,12 +272,16 @@ class G3DLF(nn.Module):
         labels = given if from_data else self._densest_sample_labels(rendered, supervision, radius)
         return None if labels is None else torch.where(rendered.has_features, labels.to(self.device).long(), -1)
 
-    def _densest_sample_labels(self, rendered: RenderedRays, supervision: dict[str, Any], radius: float) -> torch.Tensor | None:
+    def _densest_sample_labels(
+        self, rendered: RenderedRays, supervision: dict[str, Any], radius: float
+    ) -> torch.Tensor | None:
         """The vocab index of the instance point nearest to each ray's densest sample (within ``radius``, else -1)."""
         if "instance_xyz" not in supervision:
             if "vocab_embeddings" in supervision:
-                raise ValueError("loss.ray_label_rule='max_proxy_density' labels rays itself: give 'instance_xyz' (B, P, 3) and "
-                                 "'instance_vocab' (B, P) in the supervision, or use ray_label_rule='from_data' with per-ray labels")
+                raise ValueError(
+                    "loss.ray_label_rule='max_proxy_density' labels rays itself: give 'instance_xyz' (B, P, 3) and "
+                    "'instance_vocab' (B, P) in the supervision, or use ray_label_rule='from_data' with per-ray labels"
+                )
             return None
         vocab = supervision["instance_vocab"].long()
         keep = vocab >= 0
@@ -212,26 +291,47 @@ class G3DLF(nn.Module):
         nearest = index.query(rendered.densest_xyz.reshape(-1, 3), query_batch, 1, radius).index[:, 0]
         return torch.where(nearest >= 0, vocab[keep][nearest.clamp(min=0)], -1).reshape(batch, rays)
 
-    def _object_term(self, rendered: RenderedRays, given: torch.Tensor | None, supervision: dict[str, Any], radius: float,
-                     name: str, losses: dict[str, torch.Tensor]) -> torch.Tensor | None:
+    def _object_term(
+        self,
+        rendered: RenderedRays,
+        given: torch.Tensor | None,
+        supervision: dict[str, Any],
+        radius: float,
+        name: str,
+        losses: dict[str, torch.Tensor],
+    ) -> torch.Tensor | None:
         """The rays' labels (`_ray_labels`); adds their object loss to ``losses`` as ``name`` when there is a vocabulary."""
         labels = self._ray_labels(rendered, given, supervision, radius)
         if labels is not None and "vocab_embeddings" in supervision:
             loss = self.config.loss
-            losses[name] = object_loss(rendered.features, labels.long(), supervision["vocab_embeddings"], loss.object_logit_scale,
-                                       loss.hard_fraction, loss.hard_weight)
+            losses[name] = object_loss(
+                rendered.features,
+                labels.long(),
+                supervision["vocab_embeddings"],
+                loss.object_logit_scale,
+                loss.hard_fraction,
+                loss.hard_weight,
+            )
         return labels
 
     def _distill(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return distillation_loss(predicted, target, self.config.loss.distill_logit_scale, self.config.loss.distill_cosine_weight)
+        return distillation_loss(
+            predicted, target, self.config.loss.distill_logit_scale, self.config.loss.distill_cosine_weight
+        )
 
     def _fine_grained(self, visual, text, text_mask, visual_mask=None) -> torch.Tensor:
         loss = self.config.loss
-        return fine_grained_loss(visual, text, text_mask, visual_mask, loss.fine_grained_logit_scale, loss.fine_grained_loss)
+        return fine_grained_loss(
+            visual, text, text_mask, visual_mask, loss.fine_grained_logit_scale, loss.fine_grained_loss
+        )
 
-    def _view_losses(self, rendered, view_token, regions, supervision) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
+    def _view_losses(
+        self, rendered, view_token, regions, supervision
+    ) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
         losses = {}
-        labels = self._object_term(rendered, supervision.get("view_ray_vocab"), supervision, self.config.view.radius, "view_object", losses)
+        labels = self._object_term(
+            rendered, supervision.get("view_ray_vocab"), supervision, self.config.view.radius, "view_object", losses
+        )
         if "view_clip" in supervision:
             losses["view_clip"] = self._distill(view_token, supervision["view_clip"])
         if "view_region_clip" in supervision:
@@ -247,8 +347,13 @@ class G3DLF(nn.Module):
         if "pano_clip" in supervision:
             losses["pano_clip"] = self._distill(forward_tokens, supervision["pano_clip"])
         if "pano_text" in supervision:
-            losses["pano_text"] = view_choice_loss(tokens, supervision["pano_text"], supervision["pano_text_valid"].bool(), forward_index,
-                                                   self.config.loss.text_logit_scale)
+            losses["pano_text"] = view_choice_loss(
+                tokens,
+                supervision["pano_text"],
+                supervision["pano_text_valid"].bool(),
+                forward_index,
+                self.config.loss.text_logit_scale,
+            )
         if "pano_long_text" in supervision:
             mask = supervision["pano_long_text_mask"].bool()
             rows = mask.any(-1)
@@ -257,19 +362,34 @@ class G3DLF(nn.Module):
 
     def _bev_losses(self, rendered, tokens, supervision) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
         losses = {}
-        labels = self._object_term(rendered, supervision.get("bev_ray_vocab"), supervision, self.config.bev.radius, "bev_object", losses)
+        labels = self._object_term(
+            rendered, supervision.get("bev_ray_vocab"), supervision, self.config.bev.radius, "bev_object", losses
+        )
         if "bev_crop_clip" in supervision:
-            losses["bev_clip"] = localisation_loss(tokens, supervision["bev_crop_clip"], supervision["bev_crop_cell"].long(),
-                                                   self.config.loss.distill_logit_scale)
+            losses["bev_clip"] = localisation_loss(
+                tokens,
+                supervision["bev_crop_clip"],
+                supervision["bev_crop_cell"].long(),
+                self.config.loss.distill_logit_scale,
+            )
         if "bev_text" in supervision:
-            regions = region_tokens(tokens, supervision["bev_instance"].long(), supervision["bev_text_instance"].long(),
-                                    self.config.bev.conv_kernel, self.config.loss.bev_window)
+            regions = region_tokens(
+                tokens,
+                supervision["bev_instance"].long(),
+                supervision["bev_text_instance"].long(),
+                self.config.bev.conv_kernel,
+                self.config.loss.bev_window,
+            )
             valid = regions.valid
-            losses["bev_text"] = contrastive_loss(regions.mean[valid], supervision["bev_text"][valid], self.config.loss.text_logit_scale) \
-                if bool(valid.any()) else tokens.sum() * 0.0
+            losses["bev_text"] = (
+                contrastive_loss(regions.mean[valid], supervision["bev_text"][valid], self.config.loss.text_logit_scale)
+                if bool(valid.any())
+                else tokens.sum() * 0.0
+            )
             if "bev_long_text" in supervision:
                 mask = supervision["bev_long_text_mask"].bool()
                 rows = valid & mask.any(-1)
-                losses["bev_long_text"] = self._fine_grained(regions.window[rows], supervision["bev_long_text"][rows], mask[rows],
-                                                             regions.window_valid[rows])
+                losses["bev_long_text"] = self._fine_grained(
+                    regions.window[rows], supervision["bev_long_text"][rows], mask[rows], regions.window_valid[rows]
+                )
         return labels, losses

@@ -63,10 +63,10 @@ from typing import Any, Mapping
 
 import torch
 
-from g3dlf_data.storage import atomic_path, sha256_of
 from g3dlf_data.errors import InputError
+from g3dlf_data.storage import atomic_path, sha256_of
 from model.config import CONFIGS, G3DLFConfig
-from model.export import export_model, expected_shapes, mismatch_message, read_model_weights, shape_problems
+from model.export import expected_shapes, export_model, mismatch_message, read_model_weights, shape_problems
 
 TCNN_ALIGNMENT = 16
 TCNN_LEAKY_SLOPE = 0.01
@@ -95,10 +95,24 @@ TCNN_NETWORKS: tuple[tuple[str, str], ...] = (
     ("bev_mlp.decoder.", "bev_tcnn_decoder.params"),
 )
 # Feature_Fields.state_dict() order: its own parameters, then its modules as registered in __init__.
-REFERENCE_ORDER = ("class_embedding", "positional_embedding", "panorama_positional_embedding", "bev_positional_embedding",
-                   "tcnn_encoder.", "tcnn_decoder.", "fcd_position_embedding.", "fcd_aggregation.", "view_encoder.",
-                   "panorama_encoder.", "bev_tcnn_encoder.", "bev_tcnn_decoder.", "bev_fcd_position_embedding.",
-                   "bev_fcd_aggregation.", "bev_enc_conv.", "bev_encoder.")
+REFERENCE_ORDER = (
+    "class_embedding",
+    "positional_embedding",
+    "panorama_positional_embedding",
+    "bev_positional_embedding",
+    "tcnn_encoder.",
+    "tcnn_decoder.",
+    "fcd_position_embedding.",
+    "fcd_aggregation.",
+    "view_encoder.",
+    "panorama_encoder.",
+    "bev_tcnn_encoder.",
+    "bev_tcnn_decoder.",
+    "bev_fcd_position_embedding.",
+    "bev_fcd_aggregation.",
+    "bev_enc_conv.",
+    "bev_encoder.",
+)
 
 
 def _matches(name: str, pattern: str) -> bool:
@@ -108,7 +122,7 @@ def _matches(name: str, pattern: str) -> bool:
 def _rename(name: str, rules: tuple[tuple[str, str], ...]) -> str | None:
     for source, target in rules:
         if _matches(name, source):
-            return target + name[len(source):]
+            return target + name[len(source) :]
     return None
 
 
@@ -119,7 +133,7 @@ def _order(name: str) -> int:
 def tcnn_layers(shapes: Mapping[str, tuple[int, ...]], prefix: str) -> list[tuple[str, tuple[int, int]]]:
     """Our Linear weights of one stack, in forward order: [(name, (out, in)), ...]."""
     names = [name for name in shapes if name.startswith(prefix) and name.endswith(".weight")]
-    layers = sorted(names, key=lambda name: int(name[len(prefix):].split(".")[0]))
+    layers = sorted(names, key=lambda name: int(name[len(prefix) :].split(".")[0]))
     return [(name, tuple(shapes[name])) for name in layers]
 
 
@@ -150,14 +164,20 @@ def reference_shapes(config: G3DLFConfig) -> dict[str, tuple[int, ...]]:
 def _check_tcnn_compatible(config: G3DLFConfig) -> None:
     """Refuse settings a tcnn CutlassMLP cannot express (the flat vector would load but compute something else)."""
     if config.feature_dim % TCNN_ALIGNMENT:
-        raise ValueError(f"config {config.name!r}: feature dim {config.feature_dim} is not a multiple of {TCNN_ALIGNMENT}; "
-                         "tiny-cuda-nn would pad the MLP inputs, which this converter does not model")
+        raise ValueError(
+            f"config {config.name!r}: feature dim {config.feature_dim} is not a multiple of {TCNN_ALIGNMENT}; "
+            "tiny-cuda-nn would pad the MLP inputs, which this converter does not model"
+        )
     slopes = {config.view.mlp.negative_slope, config.bev.mlp.negative_slope}
     if slopes != {TCNN_LEAKY_SLOPE}:
-        raise ValueError(f"config {config.name!r}: MLP LeakyReLU slopes {sorted(slopes)}; tiny-cuda-nn's LeakyReLU has slope {TCNN_LEAKY_SLOPE}")
+        raise ValueError(
+            f"config {config.name!r}: MLP LeakyReLU slopes {sorted(slopes)}; tiny-cuda-nn's LeakyReLU has slope {TCNN_LEAKY_SLOPE}"
+        )
 
 
-def to_reference(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, tcnn_dtype: torch.dtype = torch.float32) -> dict[str, torch.Tensor]:
+def to_reference(
+    state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, tcnn_dtype: torch.dtype = torch.float32
+) -> dict[str, torch.Tensor]:
     """Our state dict (checked against ``config``) -> the reference ``3dff.pth`` dict, in ``Feature_Fields`` key order."""
     _check_tcnn_compatible(config)
     ours = expected_shapes(config)
@@ -179,15 +199,20 @@ def to_reference(state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, tc
     return {key: out[key] for key in reference_shapes(config)}
 
 
-def from_reference(reference: Mapping[str, torch.Tensor], config: G3DLFConfig, source: str | Path = "3dff.pth") -> dict[str, torch.Tensor]:
+def from_reference(
+    reference: Mapping[str, torch.Tensor], config: G3DLFConfig, source: str | Path = "3dff.pth"
+) -> dict[str, torch.Tensor]:
     """The reference dict -> our state dict (float32). InputError naming ``source`` lists missing /
     unexpected keys and wrong sizes, and which built-in config the file fits instead."""
     _check_tcnn_compatible(config)
     found = {name: tuple(tensor.shape) for name, tensor in reference.items()}
     problems = shape_problems(found, reference_shapes(config))
     if problems:
-        raise InputError(source, mismatch_message(found, config, problems, reference_shapes),
-                         f"import with the config the file was trained with ({', '.join(sorted(CONFIGS))})")
+        raise InputError(
+            source,
+            mismatch_message(found, config, problems, reference_shapes),
+            f"import with the config the file was trained with ({', '.join(sorted(CONFIGS))})",
+        )
     ours = expected_shapes(config)
     out: dict[str, torch.Tensor] = {}
     for prefix, key in TCNN_NETWORKS:
@@ -196,7 +221,7 @@ def from_reference(reference: Mapping[str, torch.Tensor], config: G3DLFConfig, s
         layers = tcnn_layers(ours, prefix)
         for index, (name, (rows, cols)) in enumerate(layers):
             stored = padded_rows(rows) if index == len(layers) - 1 else rows
-            out[name] = flat[start:start + stored * cols].reshape(stored, cols)[:rows].clone()
+            out[name] = flat[start : start + stored * cols].reshape(stored, cols)[:rows].clone()
             start += stored * cols
     reverse = tuple((target, source_name) for source_name, target in RENAMES)
     for name, tensor in reference.items():
@@ -222,35 +247,61 @@ def load_reference_file(path: str | Path) -> dict[str, torch.Tensor]:
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "file does not exist", "pass the 3dff.pth downloaded from the g3D-LF release or written by export-reference")
+        raise InputError(
+            path,
+            "file does not exist",
+            "pass the 3dff.pth downloaded from the g3D-LF release or written by export-reference",
+        )
     if not zipfile.is_zipfile(path):
-        raise InputError(path, "not a torch.save zip container (torch >= 1.6 writes one; the reference used torch 1.13)",
-                         "the file is truncated or not a .pth; re-download it")
+        raise InputError(
+            path,
+            "not a torch.save zip container (torch >= 1.6 writes one; the reference used torch 1.13)",
+            "the file is truncated or not a .pth; re-download it",
+        )
     try:
         data: Any = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         names = _unsafe_globals(path)
-        reason = next((line.strip() for line in str(err).split("WeightsUnpickler error:", 1)[-1].splitlines() if line.strip()), "no detail")
+        reason = next(
+            (line.strip() for line in str(err).split("WeightsUnpickler error:", 1)[-1].splitlines() if line.strip()),
+            "no detail",
+        )
         detail = f"refusing to unpickle {', '.join(names)}" if names else f"refusing to unpickle it ({reason})"
-        raise InputError(path, f"{detail}: only tensors and plain containers are loaded (torch.load weights_only=True)",
-                         "a 3dff.pth is a flat dict of tensors; a training ckpt.iter*.pth also pickles a habitat Config: "
-                         "extract its feature_fields tensors with the reference convert_ckpt.py, where you trust the file") from None
+        raise InputError(
+            path,
+            f"{detail}: only tensors and plain containers are loaded (torch.load weights_only=True)",
+            "a 3dff.pth is a flat dict of tensors; a training ckpt.iter*.pth also pickles a habitat Config: "
+            "extract its feature_fields tensors with the reference convert_ckpt.py, where you trust the file",
+        ) from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError) as err:
         first_line = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(path, f"not a readable torch.save file ({first_line})", "re-download the file") from None
     if isinstance(data, dict) and isinstance(data.get("state_dict"), dict):
         data = data["state_dict"]
     if not isinstance(data, dict):
-        raise InputError(path, f"holds a {type(data).__name__}, not a dict of tensors", "pass a 3dff.pth (the output of convert_ckpt.py)")
+        raise InputError(
+            path,
+            f"holds a {type(data).__name__}, not a dict of tensors",
+            "pass a 3dff.pth (the output of convert_ckpt.py)",
+        )
     prefixed = [name for name in data if isinstance(name, str) and name.startswith(TRAINING_PREFIXES)]
     if prefixed:
-        data = {re.sub("^(" + "|".join(map(re.escape, TRAINING_PREFIXES)) + ")", "", name): value for name, value in data.items()
-                if name in prefixed}
-    not_tensors = [f"{name} ({type(value).__name__})" for name, value in data.items()
-                   if not (torch.is_tensor(value) and value.is_floating_point())]
+        data = {
+            re.sub("^(" + "|".join(map(re.escape, TRAINING_PREFIXES)) + ")", "", name): value
+            for name, value in data.items()
+            if name in prefixed
+        }
+    not_tensors = [
+        f"{name} ({type(value).__name__})"
+        for name, value in data.items()
+        if not (torch.is_tensor(value) and value.is_floating_point())
+    ]
     if not_tensors:
-        raise InputError(path, f"entries that are not floating-point tensors: {', '.join(map(str, not_tensors[:12]))}",
-                         "pass a 3dff.pth (the output of convert_ckpt.py)")
+        raise InputError(
+            path,
+            f"entries that are not floating-point tensors: {', '.join(map(str, not_tensors[:12]))}",
+            "pass a 3dff.pth (the output of convert_ckpt.py)",
+        )
     return data
 
 
@@ -260,13 +311,17 @@ def export_reference(model_dir: str | Path, out_path: str | Path, tcnn_dtype: to
     try:
         reference = to_reference(state, info.config, tcnn_dtype)
     except ValueError as err:
-        raise InputError(Path(model_dir) / "config.json", str(err), "only tcnn-compatible configs (paper, tiny) convert") from None
+        raise InputError(
+            Path(model_dir) / "config.json", str(err), "only tcnn-compatible configs (paper, tiny) convert"
+        ) from None
     with atomic_path(out_path) as tmp:
         torch.save(reference, tmp)
     return Path(out_path)
 
 
-def import_reference(path: str | Path, config: G3DLFConfig, out_dir: str | Path, *, clip_dir: str | Path | None = None) -> Path:
+def import_reference(
+    path: str | Path, config: G3DLFConfig, out_dir: str | Path, *, clip_dir: str | Path | None = None
+) -> Path:
     """A reference ``3dff.pth`` trained with ``config`` -> a model directory (provenance: file name and sha256).
 
     The CLIP weights hash stays unknown (the reference used OpenAI's ViT-L/14@336 checkpoint; its Hugging

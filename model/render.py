@@ -86,7 +86,9 @@ def camera_rays(camera_to_world: torch.Tensor, intrinsics: torch.Tensor, grid: i
     return Rays(origins, directions, yaw_of(pose))
 
 
-def panorama_poses(camera_to_world: torch.Tensor, views: int, step_deg: float, forward_index: torch.Tensor) -> torch.Tensor:
+def panorama_poses(
+    camera_to_world: torch.Tensor, views: int, step_deg: float, forward_index: torch.Tensor
+) -> torch.Tensor:
     """(B, V, 4, 4): the camera turned about world z in place; view ``forward_index`` is the camera
     itself and view j is turned by (j - forward_index) * -step (clockwise seen from above), as in
     the reference's panorama."""
@@ -102,12 +104,18 @@ def panorama_poses(camera_to_world: torch.Tensor, views: int, step_deg: float, f
     return turned
 
 
-def panorama_rays(camera_to_world: torch.Tensor, intrinsics: torch.Tensor, view: ViewConfig, forward_index: torch.Tensor) -> Rays:
+def panorama_rays(
+    camera_to_world: torch.Tensor, intrinsics: torch.Tensor, view: ViewConfig, forward_index: torch.Tensor
+) -> Rays:
     """Rays of the ``view.panorama_views`` views of a panorama: (B, V, R, 3) and yaw (B, V)."""
     poses = panorama_poses(camera_to_world, view.panorama_views, view.panorama_step_deg, forward_index)
     batch, views = poses.shape[:2]
     rays = camera_rays(poses.reshape(-1, 4, 4), intrinsics.repeat_interleave(views, 0), view.grid)
-    return Rays(rays.origins.reshape(batch, views, -1, 3), rays.directions.reshape(batch, views, -1, 3), rays.yaw.reshape(batch, views))
+    return Rays(
+        rays.origins.reshape(batch, views, -1, 3),
+        rays.directions.reshape(batch, views, -1, 3),
+        rays.yaw.reshape(batch, views),
+    )
 
 
 def bev_rays(center: torch.Tensor, yaw: torch.Tensor, top: torch.Tensor, bev: BEVConfig) -> torch.Tensor:
@@ -127,7 +135,9 @@ def bev_rays(center: torch.Tensor, yaw: torch.Tensor, top: torch.Tensor, bev: BE
     xy = center.to(torch.float32).view(-1, 1, 2) + forward * forward_m.view(1, -1, 1) + right * right_m.view(1, -1, 1)
     below = torch.linspace(0.0, bev.depth, bev.num_samples, device=device)
     z = top.to(device, torch.float32).view(-1, 1, 1) - below.view(1, 1, -1)
-    return torch.cat([xy.unsqueeze(2).expand(-1, -1, bev.num_samples, -1), z.unsqueeze(-1).expand(-1, xy.shape[1], -1, -1)], -1)
+    return torch.cat(
+        [xy.unsqueeze(2).expand(-1, -1, bev.num_samples, -1), z.unsqueeze(-1).expand(-1, xy.shape[1], -1, -1)], -1
+    )
 
 
 def leaky_stack(in_dim: int, width: int, out_dim: int, hidden_layers: int, negative_slope: float) -> nn.Sequential:
@@ -146,7 +156,9 @@ class FieldMLP(nn.Module):
     def __init__(self, feature_dim: int, neighbours: int, mlp: MLPConfig) -> None:
         super().__init__()
         self.position_embedding = nn.Sequential(nn.Linear(6, feature_dim), nn.LayerNorm(feature_dim, eps=1e-12))
-        self.aggregation = nn.Sequential(nn.Linear(neighbours * feature_dim, feature_dim), nn.LayerNorm(feature_dim, eps=1e-12))
+        self.aggregation = nn.Sequential(
+            nn.Linear(neighbours * feature_dim, feature_dim), nn.LayerNorm(feature_dim, eps=1e-12)
+        )
         self.encoder = leaky_stack(feature_dim, feature_dim, feature_dim + 1, mlp.encoder_layers, mlp.negative_slope)
         self.decoder = leaky_stack(feature_dim, feature_dim, feature_dim, mlp.decoder_layers, mlp.negative_slope)
 
@@ -158,8 +170,14 @@ class FieldMLP(nn.Module):
         return self.decoder(feature) + feature, density
 
 
-def neighbour_descriptors(field: FeatureField, index: torch.Tensor, sample_xyz: torch.Tensor, ray_azimuth: torch.Tensor,
-                          yaw: torch.Tensor, invalid_offset: float) -> tuple[torch.Tensor, torch.Tensor]:
+def neighbour_descriptors(
+    field: FeatureField,
+    index: torch.Tensor,
+    sample_xyz: torch.Tensor,
+    ray_azimuth: torch.Tensor,
+    yaw: torch.Tensor,
+    invalid_offset: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Neighbour features (S, k, D) and 6-d descriptors (S, k, 6) of samples (S, 3) with neighbour
     ``index`` (S, k) (-1 = missing), the ray's azimuth (S,) and the camera / agent yaw (S,)."""
     points = field.gather(index)
@@ -168,7 +186,9 @@ def neighbour_descriptors(field: FeatureField, index: torch.Tensor, sample_xyz: 
     cos_yaw, sin_yaw = torch.cos(yaw).unsqueeze(1), torch.sin(yaw).unsqueeze(1)
     right = offset[..., 0] * sin_yaw - offset[..., 1] * cos_yaw
     forward = offset[..., 0] * cos_yaw + offset[..., 1] * sin_yaw
-    relative = torch.where(valid, torch.stack([right, forward, offset[..., 2]], -1), torch.full_like(offset, invalid_offset))
+    relative = torch.where(
+        valid, torch.stack([right, forward, offset[..., 2]], -1), torch.full_like(offset, invalid_offset)
+    )
     angle = points.azimuth - ray_azimuth.unsqueeze(1)
     extra = torch.stack([torch.sin(angle), torch.cos(angle), points.scale], -1) * valid
     features = points.features * valid
@@ -183,8 +203,15 @@ class SampleSelection(NamedTuple):
     has_features: torch.Tensor  # (M,) bool
 
 
-def select_samples(field: FeatureField, sample_xyz: torch.Tensor, sample_batch: torch.Tensor, radius: float, kept: int,
-                   sparse: bool, field_config: FieldConfig) -> SampleSelection:
+def select_samples(
+    field: FeatureField,
+    sample_xyz: torch.Tensor,
+    sample_batch: torch.Tensor,
+    radius: float,
+    kept: int,
+    sparse: bool,
+    field_config: FieldConfig,
+) -> SampleSelection:
     """k-NN of every sample of (M, N, 3) rays, then sparse sampling (module docstring, step 2)."""
     rays, samples = sample_xyz.shape[:2]
     k = field_config.neighbours
@@ -213,8 +240,9 @@ def select_samples(field: FeatureField, sample_xyz: torch.Tensor, sample_batch: 
     return SampleSelection(sample_index, neighbours, evaluated, densest, occupied.any(-1))
 
 
-def view_weights(raw_density: torch.Tensor, evaluated: torch.Tensor, sample_index: torch.Tensor, num_samples: int,
-                 spacing: float) -> tuple[torch.Tensor, torch.Tensor]:
+def view_weights(
+    raw_density: torch.Tensor, evaluated: torch.Tensor, sample_index: torch.Tensor, num_samples: int, spacing: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 2 weights of the kept samples (M, K) and their activated density sigma (0 where not evaluated)."""
     sigma = torch.where(evaluated, F.softplus(raw_density), torch.zeros_like(raw_density))
     delta = torch.where(sample_index == num_samples - 1, LAST_SAMPLE_DELTA, spacing).to(sigma.dtype)
@@ -230,20 +258,39 @@ def bev_weights(raw_density: torch.Tensor, evaluated: torch.Tensor) -> torch.Ten
     return torch.softmax(logits, -1) * evaluated
 
 
-def composite(weights: torch.Tensor, kept_depth: torch.Tensor, rows: torch.Tensor, columns: torch.Tensor,
-              sample_features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def composite(
+    weights: torch.Tensor,
+    kept_depth: torch.Tensor,
+    rows: torch.Tensor,
+    columns: torch.Tensor,
+    sample_features: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """L2-normalised weighted feature sum (M, D) and weighted depth (M,) of rays whose evaluated
     samples (``rows``, ``columns``) carry ``sample_features`` (S, D); the others contribute zero."""
     weighted = weights[rows, columns].unsqueeze(1) * sample_features
-    feature = torch.zeros(len(weights), sample_features.shape[1], device=weights.device, dtype=weighted.dtype).index_add(0, rows, weighted)
+    feature = torch.zeros(
+        len(weights), sample_features.shape[1], device=weights.device, dtype=weighted.dtype
+    ).index_add(0, rows, weighted)
     feature = feature / torch.linalg.vector_norm(feature, dim=-1, keepdim=True).clamp(min=1e-7)
     depth = (weights * kept_depth).sum(-1) / weights.sum(-1).clamp(min=1e-7)
     return feature, depth
 
 
-def render_rays(field: FeatureField, mlp: FieldMLP, sample_xyz: torch.Tensor, sample_batch: torch.Tensor, ray_azimuth: torch.Tensor,
-                yaw: torch.Tensor, sample_depth: torch.Tensor, radius: float, kept: int, sparse: bool, field_config: FieldConfig,
-                compositing: str, spacing: float = 0.0) -> RenderedRays:
+def render_rays(
+    field: FeatureField,
+    mlp: FieldMLP,
+    sample_xyz: torch.Tensor,
+    sample_batch: torch.Tensor,
+    ray_azimuth: torch.Tensor,
+    yaw: torch.Tensor,
+    sample_depth: torch.Tensor,
+    radius: float,
+    kept: int,
+    sparse: bool,
+    field_config: FieldConfig,
+    compositing: str,
+    spacing: float = 0.0,
+) -> RenderedRays:
     """Render M rays with N samples each: sample_xyz (M, N, 3), sample_batch / ray_azimuth / yaw (M,),
     sample_depth (N,) the depth of each sample along its ray; compositing "view" or "bev". Only
     evaluated samples are materialised as (S, D) features."""
@@ -254,9 +301,10 @@ def render_rays(field: FeatureField, mlp: FieldMLP, sample_xyz: torch.Tensor, sa
     dtype = mlp.aggregation[0].weight.dtype
     outputs, densities = [], []
     for start in range(0, len(rows), MLP_CHUNK):
-        r, c = rows[start:start + MLP_CHUNK], columns[start:start + MLP_CHUNK]
-        features, descriptors = neighbour_descriptors(field, selection.neighbours.index[r, c], kept_xyz[r, c], ray_azimuth[r], yaw[r],
-                                                      field_config.invalid_offset)
+        r, c = rows[start : start + MLP_CHUNK], columns[start : start + MLP_CHUNK]
+        features, descriptors = neighbour_descriptors(
+            field, selection.neighbours.index[r, c], kept_xyz[r, c], ray_azimuth[r], yaw[r], field_config.invalid_offset
+        )
         feature, density = mlp(features.to(dtype), descriptors.to(dtype))
         outputs.append(feature)
         densities.append(density)
@@ -266,18 +314,34 @@ def render_rays(field: FeatureField, mlp: FieldMLP, sample_xyz: torch.Tensor, sa
     if outputs:
         raw_density = raw_density.index_put((rows, columns), torch.cat(densities).to(dtype))  # (autocast may give fp16)
     if compositing == "view":
-        weights, density = view_weights(raw_density, selection.evaluated, selection.sample_index, len(sample_depth), spacing)
+        weights, density = view_weights(
+            raw_density, selection.evaluated, selection.sample_index, len(sample_depth), spacing
+        )
     else:
         weights, density = bev_weights(raw_density, selection.evaluated), raw_density
     kept_depth = sample_depth.to(sample_xyz.device, dtype)[selection.sample_index]
     feature, depth = composite(weights, kept_depth, rows, columns, sample_features)
     densest_xyz = sample_xyz[torch.arange(rays, device=sample_xyz.device), selection.densest]
-    return RenderedRays(feature, depth, weights, density, selection.sample_index, selection.evaluated, densest_xyz,
-                        selection.has_features)
+    return RenderedRays(
+        feature,
+        depth,
+        weights,
+        density,
+        selection.sample_index,
+        selection.evaluated,
+        densest_xyz,
+        selection.has_features,
+    )
 
 
-def render_view(field: FeatureField, mlp: FieldMLP, rays: Rays, view: ViewConfig, field_config: FieldConfig,
-                scene: torch.Tensor | None = None) -> RenderedRays:
+def render_view(
+    field: FeatureField,
+    mlp: FieldMLP,
+    rays: Rays,
+    view: ViewConfig,
+    field_config: FieldConfig,
+    scene: torch.Tensor | None = None,
+) -> RenderedRays:
     """Render (B, R) camera rays: uniform z-depth samples over [near, far], alpha compositing.
     ``scene`` (B,): the field scene of each row of rays (default: row b renders scene b)."""
     batch, count = rays.origins.shape[:2]
@@ -287,19 +351,51 @@ def render_view(field: FeatureField, mlp: FieldMLP, rays: Rays, view: ViewConfig
     yaw = rays.yaw.to(xyz.device).view(-1, 1).expand(-1, count).reshape(-1)
     scene = torch.arange(batch, device=xyz.device) if scene is None else scene.to(xyz.device)
     sample_batch = scene.repeat_interleave(count)
-    out = render_rays(field, mlp, xyz.reshape(batch * count, view.num_samples, 3), sample_batch, ray_azimuth, yaw, depth, view.radius,
-                      view.kept_samples, view.sparse, field_config, "view", view.spacing)
+    out = render_rays(
+        field,
+        mlp,
+        xyz.reshape(batch * count, view.num_samples, 3),
+        sample_batch,
+        ray_azimuth,
+        yaw,
+        depth,
+        view.radius,
+        view.kept_samples,
+        view.sparse,
+        field_config,
+        "view",
+        view.spacing,
+    )
     return RenderedRays(*[value.reshape(batch, count, *value.shape[1:]) for value in out])
 
 
-def render_bev(field: FeatureField, mlp: FieldMLP, center: torch.Tensor, yaw: torch.Tensor, top: torch.Tensor, bev: BEVConfig,
-               field_config: FieldConfig) -> RenderedRays:
+def render_bev(
+    field: FeatureField,
+    mlp: FieldMLP,
+    center: torch.Tensor,
+    yaw: torch.Tensor,
+    top: torch.Tensor,
+    bev: BEVConfig,
+    field_config: FieldConfig,
+) -> RenderedRays:
     """Render the (B, G*G) vertical rays of BEV maps; a ray's azimuth is the agent's yaw."""
     xyz = bev_rays(center, yaw, top, bev)
     batch, count = xyz.shape[:2]
     yaw = yaw.to(xyz.device, torch.float32).view(-1, 1).expand(-1, count).reshape(-1)
     sample_batch = torch.arange(batch, device=xyz.device).repeat_interleave(count)
     below = torch.linspace(0.0, bev.depth, bev.num_samples, device=xyz.device)
-    out = render_rays(field, mlp, xyz.reshape(batch * count, bev.num_samples, 3), sample_batch, yaw, yaw, below, bev.radius,
-                      bev.kept_samples, bev.sparse, field_config, "bev")
+    out = render_rays(
+        field,
+        mlp,
+        xyz.reshape(batch * count, bev.num_samples, 3),
+        sample_batch,
+        yaw,
+        yaw,
+        below,
+        bev.radius,
+        bev.kept_samples,
+        bev.sparse,
+        field_config,
+        "bev",
+    )
     return RenderedRays(*[value.reshape(batch, count, *value.shape[1:]) for value in out])

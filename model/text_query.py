@@ -42,13 +42,25 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from g3dlf_data.dataset.reader import DatasetReader, FrameTable
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.inspection.pictures import (
+    INK,
+    color_bar,
+    color_of,
+    font,
+    instance_colors,
+    instance_edges,
+    sample_top_view,
+    save_png,
+    side_by_side,
+    stacked,
+    text_panel,
+    upscale,
+)
+from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
 from g3dlf_data.training.episodes import Views, color_min_side_for, decode_views, usable_frames
-from g3dlf_data.errors import DatasetError
-from g3dlf_data.inspection.pictures import (INK, color_bar, color_of, font, instance_colors, instance_edges, sample_top_view, save_png, side_by_side,
-                                 stacked, text_panel, upscale)
-from g3dlf_data.dataset.reader import DatasetReader, FrameTable
-from g3dlf_data.scan.scene import Intrinsics
 from model.config import BEVConfig
 from model.field import FeatureField
 from model.network import view_inputs
@@ -63,7 +75,9 @@ HEAT_SIDE_PX = 512
 HEAT_BLEND = 0.6  # heat colour weight over the top view or the frame's colour image
 NO_SCORE_FADE = 0.55  # rays without a score: what is under them, this much towards white
 LABEL_INSIDE_PX = 24  # cells at least this big get their rank written inside
-INSTANCE_RADIUS_M = 0.4  # a top cell names the nearest annotated point within this of its rendered point (as the BEV labels)
+INSTANCE_RADIUS_M = (
+    0.4  # a top cell names the nearest annotated point within this of its rendered point (as the BEV labels)
+)
 TOP_VIEW_CELL_M = 0.05
 TOP_VIEW_LIGHTEN = 0.35  # instance colours of the top view, this much towards white, so the heat reads over them
 LEGEND_WIDTH_PX = 300
@@ -104,8 +118,9 @@ class BEVWindow:
         return np.asarray(self.center) + ahead[..., None] * forward + aside[..., None] * right
 
 
-def whole_scene_window(xyz: np.ndarray, bev: BEVConfig, yaw: float = math.pi / 2, top: float | None = None,
-                       margin_cells: int = 2) -> BEVWindow:
+def whole_scene_window(
+    xyz: np.ndarray, bev: BEVConfig, yaw: float = math.pi / 2, top: float | None = None, margin_cells: int = 2
+) -> BEVWindow:
     """The window centred on the scene's points with as many cells as cover their extent along the heading and
     across it (plus ``margin_cells`` on each side), made to differ from the tiles it is rendered as by an even number
     of cells, so its cells line up with theirs."""
@@ -145,7 +160,9 @@ class QueryResult:
     json: Path
 
 
-def context_frame_indices(frames: FrameTable, exclude: int | None = None, limit: int | None = DEFAULT_CONTEXT_FRAMES) -> np.ndarray:
+def context_frame_indices(
+    frames: FrameTable, exclude: int | None = None, limit: int | None = DEFAULT_CONTEXT_FRAMES
+) -> np.ndarray:
     """Usable frames (valid pose, pinhole, the scene's usual sizes) without ``exclude``, at most ``limit``
     of them evenly spread over the sequence (None or 0: all)."""
     usable = usable_frames(frames.table)
@@ -159,14 +176,15 @@ def _camera_vector(k: Intrinsics) -> list[float]:
     return [k.fx, k.fy, k.cx, k.cy, k.width, k.height]
 
 
-def decode_scene_views(reader: DatasetReader, scene_id: str, frames: FrameTable, frame_indices: np.ndarray,
-                       color_min_side: int | None) -> Views:
+def decode_scene_views(
+    reader: DatasetReader, scene_id: str, frames: FrameTable, frame_indices: np.ndarray, color_min_side: int | None
+) -> Views:
     """Decode the chosen frames (colour reduced in the DCT domain while at least ``color_min_side``)."""
     payloads = reader.read_frames(scene_id, frame_indices.tolist())
     return decode_views(frames, frame_indices.tolist(), payloads, color_min_side)
 
 
-def build_scene_field(model: "G3DLF", views: Views) -> FeatureField:
+def build_scene_field(model: G3DLF, views: Views) -> FeatureField:
     """The feature field of one scene from decoded context views (CLIP patch features lifted with depth)."""
     context = {
         "images": torch.from_numpy(views.color).permute(0, 3, 1, 2).unsqueeze(0),
@@ -179,7 +197,7 @@ def build_scene_field(model: "G3DLF", views: Views) -> FeatureField:
         return model.build_field(context)
 
 
-def text_feature(model: "G3DLF", text: str) -> torch.Tensor:
+def text_feature(model: G3DLF, text: str) -> torch.Tensor:
     """(D,) L2-normalised CLIP end-of-text embedding of ``text``."""
     eot = model.encode_text([text]).eot[0].float()
     return eot / torch.linalg.vector_norm(eot).clamp(min=1e-7)
@@ -190,7 +208,7 @@ def _scores(features: torch.Tensor, has_features: torch.Tensor, text: torch.Tens
     return np.where(has_features.cpu().numpy(), scores, np.nan)
 
 
-def bev_heat(model: "G3DLF", field: FeatureField, window: BEVWindow, text: torch.Tensor) -> HeatMap:
+def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.Tensor) -> HeatMap:
     """Score the rays of the BEV map of ``window``: BEV maps of the model's size tile it around its centre and
     the window's cells are cut from their middle; a cell's world point is its centre at the rendered depth below ``top``."""
     bev = model.config.bev
@@ -205,22 +223,26 @@ def bev_heat(model: "G3DLF", field: FeatureField, window: BEVWindow, text: torch
     top = torch.tensor([window.top], dtype=torch.float32)
     for tile_row in range(tiles[0]):
         for tile_col in range(tiles[1]):
-            center = torch.from_numpy(tiled.world_xy(np.array([(tile_row + 0.5) * side]), np.array([(tile_col + 0.5) * side]), bev)).float()
+            center = torch.from_numpy(
+                tiled.world_xy(np.array([(tile_row + 0.5) * side]), np.array([(tile_col + 0.5) * side]), bev)
+            ).float()
             with torch.no_grad():
                 rendered = model.render_bev_rays(field, {"center": center, "yaw": yaw, "top": top})
             has = rendered.has_features[0].cpu().numpy()
             xy = bev_rays(center, yaw, top, bev)[0, :, 0, :2].double().numpy()
             z = window.top - rendered.depth[0].double().cpu().numpy()
-            block = np.s_[tile_row * side:(tile_row + 1) * side, tile_col * side:(tile_col + 1) * side]
+            block = np.s_[tile_row * side : (tile_row + 1) * side, tile_col * side : (tile_col + 1) * side]
             scores[block] = _scores(rendered.features[0], rendered.has_features[0], text).reshape(side, side)
             world[block] = np.where(has[:, None], np.column_stack([xy, z]), np.nan).reshape(side, side, 3)
             has_features[block] = has.reshape(side, side)
     first_row, first_col = (tiled.size[0] - rows) // 2, (tiled.size[1] - cols) // 2
-    crop = np.s_[first_row:first_row + rows, first_col:first_col + cols]
+    crop = np.s_[first_row : first_row + rows, first_col : first_col + cols]
     return HeatMap("bev", scores[crop], world[crop], has_features[crop])
 
 
-def view_heat(model: "G3DLF", field: FeatureField, camera_to_world: np.ndarray, intrinsics: Intrinsics, text: torch.Tensor) -> HeatMap:
+def view_heat(
+    model: G3DLF, field: FeatureField, camera_to_world: np.ndarray, intrinsics: Intrinsics, text: torch.Tensor
+) -> HeatMap:
     """Score the rays of a novel view from ``camera_to_world`` framing the image of ``intrinsics`` (the depth
     camera, as the trainer's view rays); a ray's world point is origin + direction * rendered z-depth."""
     pose = torch.from_numpy(np.asarray(camera_to_world, dtype=np.float32)).unsqueeze(0)
@@ -232,17 +254,29 @@ def view_heat(model: "G3DLF", field: FeatureField, camera_to_world: np.ndarray, 
     world = view["ray_origins"][0].double().numpy() + view["ray_directions"][0].double().numpy() * depth
     world = np.where(has.cpu().numpy()[:, None], world, np.nan)
     side = model.config.view.grid
-    return HeatMap("view", _scores(rendered.features[0], has, text).reshape(side, side), world.reshape(side, side, 3),
-                   has.cpu().numpy().reshape(side, side))
+    return HeatMap(
+        "view",
+        _scores(rendered.features[0], has, text).reshape(side, side),
+        world.reshape(side, side, 3),
+        has.cpu().numpy().reshape(side, side),
+    )
 
 
 def top_cells(heat: HeatMap, count: int = DEFAULT_TOP_CELLS) -> list[dict[str, Any]]:
     """The ``count`` best-scoring cells (rays with features only), best first: rank, row, col, score, world xyz."""
     flat = np.where(heat.has_features, heat.scores, -np.inf).reshape(-1)
-    best = np.argsort(-flat, kind="stable")[:min(count, int(heat.has_features.sum()))]
+    best = np.argsort(-flat, kind="stable")[: min(count, int(heat.has_features.sum()))]
     rows, cols = np.unravel_index(best, heat.grid)
-    return [{"rank": rank + 1, "row": int(r), "col": int(c), "score": round(float(heat.scores[r, c]), 6),
-             "world": [round(float(v), 4) for v in heat.world[r, c]]} for rank, (r, c) in enumerate(zip(rows, cols))]
+    return [
+        {
+            "rank": rank + 1,
+            "row": int(r),
+            "col": int(c),
+            "score": round(float(heat.scores[r, c]), 6),
+            "world": [round(float(v), 4) for v in heat.world[r, c]],
+        }
+        for rank, (r, c) in enumerate(zip(rows, cols))
+    ]
 
 
 @dataclass
@@ -254,10 +288,12 @@ class ScenePoints:
     categories: dict[int, str]
 
     @classmethod
-    def read(cls, reader: DatasetReader, scene_id: str) -> "ScenePoints":
+    def read(cls, reader: DatasetReader, scene_id: str) -> ScenePoints:
         points = reader.points(scene_id)
         xyz = np.column_stack([points[c] for c in ("x", "y", "z")]).astype(np.float64)
-        return cls(xyz, points["instance_id"], {int(i["instance_id"]): i["category"] for i in reader.instances(scene_id)})
+        return cls(
+            xyz, points["instance_id"], {int(i["instance_id"]): i["category"] for i in reader.instances(scene_id)}
+        )
 
     def name_instances(self, cells: list[dict[str, Any]], radius: float = INSTANCE_RADIUS_M) -> None:
         """Add ``instance`` ({instance_id, category}, or None) to each cell: the nearest annotated point within ``radius``."""
@@ -268,11 +304,15 @@ class ScenePoints:
             for cell in cells:
                 cell["instance"] = None
             return
-        distance, index = cKDTree(self.xyz[annotated]).query(np.array([c["world"] for c in cells]), distance_upper_bound=radius)
+        distance, index = cKDTree(self.xyz[annotated]).query(
+            np.array([c["world"] for c in cells]), distance_upper_bound=radius
+        )
         ids = self.instance_id[annotated]
         for cell, d, i in zip(cells, distance, index):
             found = int(ids[i]) if np.isfinite(d) else None
-            cell["instance"] = None if found is None else {"instance_id": found, "category": self.categories.get(found, "?")}
+            cell["instance"] = (
+                None if found is None else {"instance_id": found, "category": self.categories.get(found, "?")}
+            )
 
 
 def instances_under(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -280,7 +320,9 @@ def instances_under(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
     named: dict[int, dict[str, Any]] = {}
     for cell in cells:
         if cell.get("instance"):
-            entry = named.setdefault(cell["instance"]["instance_id"], {**cell["instance"], "ranks": [], "best_score": cell["score"]})
+            entry = named.setdefault(
+                cell["instance"]["instance_id"], {**cell["instance"], "ranks": [], "best_score": cell["score"]}
+            )
             entry["ranks"].append(cell["rank"])
     return list(named.values())
 
@@ -290,21 +332,32 @@ def cell_pixels(heat: HeatMap) -> int:
     return max(1, HEAT_SIDE_PX // max(heat.grid))
 
 
-def bev_background(points: ScenePoints, window: BEVWindow, bev: BEVConfig, shape: tuple[int, int], factor: int) -> np.ndarray:
+def bev_background(
+    points: ScenePoints, window: BEVWindow, bev: BEVConfig, shape: tuple[int, int], factor: int
+) -> np.ndarray:
     """(H, W, 3) uint8 top view of the scene under a BEV map's pixels: instance colours (lightened) of the highest point
     below the rays' top, with dark outlines where instances meet."""
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    rows, cols = np.mgrid[0 : shape[0], 0 : shape[1]]
     world = window.world_xy((rows + 0.5) / factor, (cols + 0.5) / factor, bev)
     below = points.xyz[:, 2] <= window.top
-    colors, instance = sample_top_view(points.xyz[below], instance_colors(points.instance_id[below]), points.instance_id[below], world,
-                                       cell_m=TOP_VIEW_CELL_M)
+    colors, instance = sample_top_view(
+        points.xyz[below],
+        instance_colors(points.instance_id[below]),
+        points.instance_id[below],
+        world,
+        cell_m=TOP_VIEW_CELL_M,
+    )
     colors = np.round(colors * (1.0 - TOP_VIEW_LIGHTEN) + 255.0 * TOP_VIEW_LIGHTEN).astype(np.uint8)
     colors[instance_edges(instance)] = INK
     return colors
 
 
-def heat_picture(heat: HeatMap, cells: list[dict[str, Any]], background: np.ndarray | None = None,
-                 labels: list[tuple[float, float, str]] = ()) -> Image.Image:
+def heat_picture(
+    heat: HeatMap,
+    cells: list[dict[str, Any]],
+    background: np.ndarray | None = None,
+    labels: list[tuple[float, float, str]] = (),
+) -> Image.Image:
     """(H * cell_px, W * cell_px) RGB map: inferno heat blended over ``background`` (an RGB image of any size:
     the top view or the frame; None: plain grey), rays without a score showing the background faded, the top
     cells outlined and numbered, and ``labels`` (x, y pixel, text: the named instances) written on it."""
@@ -317,8 +370,11 @@ def heat_picture(heat: HeatMap, cells: list[dict[str, Any]], background: np.ndar
     factor = cell_pixels(heat)
     picture = np.asarray(upscale(np.ascontiguousarray(colors), factor), dtype=np.float32)
     height, width = picture.shape[:2]
-    under = np.full((height, width, 3), 170.0, np.float32) if background is None else \
-        cv2.resize(background, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    under = (
+        np.full((height, width, 3), 170.0, np.float32)
+        if background is None
+        else cv2.resize(background, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    )
     scored = np.repeat(np.repeat(valid, factor, 0), factor, 1)[..., None]
     faded = under * (1.0 - NO_SCORE_FADE) + 255.0 * NO_SCORE_FADE
     picture = np.where(scored, picture * HEAT_BLEND + under * (1.0 - HEAT_BLEND), faded)
@@ -330,12 +386,21 @@ def heat_picture(heat: HeatMap, cells: list[dict[str, Any]], background: np.ndar
         if factor >= LABEL_INSIDE_PX:  # big cells: outline and number inside
             half = factor / 2 - 1
             draw.rectangle([x - half, y - half, x + half, y + half], outline=(255, 255, 255), width=2)
-            draw.text((x, y), str(cell["rank"]), fill=INK, font=face, anchor="mm", stroke_width=2, stroke_fill=(255, 255, 255))
+            draw.text(
+                (x, y), str(cell["rank"]), fill=INK, font=face, anchor="mm", stroke_width=2, stroke_fill=(255, 255, 255)
+            )
         else:  # small cells: a ring around the cell, the number beside it
             radius = max(factor, 5)
             draw.ellipse([x - radius, y - radius, x + radius, y + radius], outline=(255, 255, 255), width=1)
-            draw.text((x + radius + 1, y - radius), str(cell["rank"]), fill=INK, font=face, anchor="ls", stroke_width=2,
-                      stroke_fill=(255, 255, 255))
+            draw.text(
+                (x + radius + 1, y - radius),
+                str(cell["rank"]),
+                fill=INK,
+                font=face,
+                anchor="ls",
+                stroke_width=2,
+                stroke_fill=(255, 255, 255),
+            )
     placed: list[tuple[float, float, float, float]] = []
     for x, y, label in labels:  # moved down a line while they would cover one already written
         box = draw.textbbox((x, y), label, font=font(13), anchor="mm", stroke_width=3)
@@ -347,8 +412,9 @@ def heat_picture(heat: HeatMap, cells: list[dict[str, Any]], background: np.ndar
     return image
 
 
-def instance_labels(points: ScenePoints, cells: list[dict[str, Any]], window: BEVWindow, bev: BEVConfig,
-                    factor: int) -> list[tuple[float, float, str]]:
+def instance_labels(
+    points: ScenePoints, cells: list[dict[str, Any]], window: BEVWindow, bev: BEVConfig, factor: int
+) -> list[tuple[float, float, str]]:
     """(x, y pixel, "id category") at the top-view centre (mean of the points below the rays' top) of each instance the top
     cells name, for a BEV map of ``factor`` pixels per cell."""
     out = []
@@ -370,11 +436,18 @@ def heat_colors(level: np.ndarray) -> np.ndarray:
     import cv2
 
     index = np.round(np.clip(level, 0.0, 1.0) * 255).astype(np.uint8)
-    return np.ascontiguousarray(cv2.applyColorMap(index.reshape(-1, 1), cv2.COLORMAP_INFERNO)[:, 0, ::-1].reshape(*index.shape, 3))
+    return np.ascontiguousarray(
+        cv2.applyColorMap(index.reshape(-1, 1), cv2.COLORMAP_INFERNO)[:, 0, ::-1].reshape(*index.shape, 3)
+    )
 
 
-def query_picture(heat: HeatMap, cells: list[dict[str, Any]], title: str, background: np.ndarray | None,
-                  labels: list[tuple[float, float, str]] = ()) -> tuple[Image.Image, list[int]]:
+def query_picture(
+    heat: HeatMap,
+    cells: list[dict[str, Any]],
+    title: str,
+    background: np.ndarray | None,
+    labels: list[tuple[float, float, str]] = (),
+) -> tuple[Image.Image, list[int]]:
     """The map (`heat_picture`) under a title, with a colour bar of the score range and a legend naming the top cells;
     and where the map lies in it: [left, top, width, height] pixels."""
     low, high = score_range(heat)
@@ -383,12 +456,21 @@ def query_picture(heat: HeatMap, cells: list[dict[str, Any]], title: str, backgr
     legend: list = []
     for cell in cells:
         named = cell.get("instance")
-        label = f"{named['category']} (instance {named['instance_id']})" if named else f"no instance within {INSTANCE_RADIUS_M:g} m"
-        legend.append((f"#{cell['rank']}   {cell['score']:.3f}   {label}", color_of(named["instance_id"]) if named else None))
+        label = (
+            f"{named['category']} (instance {named['instance_id']})"
+            if named
+            else f"no instance within {INSTANCE_RADIUS_M:g} m"
+        )
+        legend.append(
+            (f"#{cell['rank']}   {cell['score']:.3f}   {label}", color_of(named["instance_id"]) if named else None)
+        )
     if not cells:
         legend.append("no ray met a feature point")
-    legend += ["", "score: cosine similarity of the ray's rendered feature with the text's CLIP embedding",
-               "faded: rays without feature points"]
+    legend += [
+        "",
+        "score: cosine similarity of the ray's rendered feature with the text's CLIP embedding",
+        "faded: rays without feature points",
+    ]
     panel = text_panel(legend, LEGEND_WIDTH_PX, title="top cells: score, instance under it")
     body = side_by_side([heat_map, bar, panel])
     header = text_panel([title], body.width, size=15)
@@ -399,24 +481,41 @@ def _check_target_frame(frames: FrameTable, dataset_dir: StoragePath, scene_id: 
     """Refuse novel-view frames that are absent or cannot frame a view."""
     hit = np.flatnonzero(frames.frame_index == frame_index)
     if not len(hit):
-        raise DatasetError(f"{dataset_dir}: scene {scene_id} has no frame {frame_index} "
-                           f"(frames {int(frames.frame_index.min())}..{int(frames.frame_index.max())})")
+        raise DatasetError(
+            f"{dataset_dir}: scene {scene_id} has no frame {frame_index} "
+            f"(frames {int(frames.frame_index.min())}..{int(frames.frame_index.max())})"
+        )
     row = int(hit[0])
     if not frames.pose_valid[row] or frames.intrinsics(row, "color").model != "pinhole":
-        raise DatasetError(f"{dataset_dir}: scene {scene_id} frame {frame_index} has no valid pose or is not a pinhole view; "
-                           "pick another frame")
+        raise DatasetError(
+            f"{dataset_dir}: scene {scene_id} frame {frame_index} has no valid pose or is not a pinhole view; "
+            "pick another frame"
+        )
 
 
-def run_query(dataset_dir: str | StoragePath, scene_id: str, model: "G3DLF", text: str, out_png: str | Path, *,
-              bev: BEVWindow | None = None, frame: int | None = None, context_limit: int | None = DEFAULT_CONTEXT_FRAMES,
-              top_count: int = DEFAULT_TOP_CELLS) -> QueryResult:
+def run_query(
+    dataset_dir: str | StoragePath,
+    scene_id: str,
+    model: G3DLF,
+    text: str,
+    out_png: str | Path,
+    *,
+    bev: BEVWindow | None = None,
+    frame: int | None = None,
+    context_limit: int | None = DEFAULT_CONTEXT_FRAMES,
+    top_count: int = DEFAULT_TOP_CELLS,
+) -> QueryResult:
     """Build the scene's field, render the BEV map of ``bev`` (without a centre, or with neither ``bev`` nor ``frame``:
     the whole scene) or the novel view of ``frame``, score every ray against ``text``, write the heat-map PNG and
     ``out_png`` with suffix ``.json`` (the settings, the top cells and the instances under them)."""
     if bev is not None and frame is not None:
-        raise ValueError("give at most one of bev= (a BEVWindow) or frame= (a frame index); neither queries the whole scene")
+        raise ValueError(
+            "give at most one of bev= (a BEVWindow) or frame= (a frame index); neither queries the whole scene"
+        )
     if model.clip is None:
-        raise ValueError("the model has no CLIP encoder: load it with load_model(model_dir, clip=load_model_clip(model_dir))")
+        raise ValueError(
+            "the model has no CLIP encoder: load it with load_model(model_dir, clip=load_model_clip(model_dir))"
+        )
     dataset_dir = as_path(dataset_dir)
     reader = DatasetReader(dataset_dir)
     frames = reader.frames(scene_id)
@@ -424,47 +523,86 @@ def run_query(dataset_dir: str | StoragePath, scene_id: str, model: "G3DLF", tex
         _check_target_frame(frames, dataset_dir, scene_id, frame)
     indices = context_frame_indices(frames, frame, context_limit)
     if not len(indices):
-        raise DatasetError(f"{dataset_dir}: scene {scene_id} has no usable context frames (valid pose, pinhole) to build the field from")
+        raise DatasetError(
+            f"{dataset_dir}: scene {scene_id} has no usable context frames (valid pose, pinhole) to build the field from"
+        )
     points = ScenePoints.read(reader, scene_id)
-    field = build_scene_field(model, decode_scene_views(reader, scene_id, frames, indices, color_min_side_for(model.clip.image_size)))
+    field = build_scene_field(
+        model, decode_scene_views(reader, scene_id, frames, indices, color_min_side_for(model.clip.image_size))
+    )
     query = text_feature(model, text)
     config = model.config.bev
     if frame is None:
         bev = bev or BEVWindow()
-        top = float(np.median(frames.camera_to_world[np.isin(frames.frame_index, indices), 2, 3])) if bev.top is None else bev.top
+        top = (
+            float(np.median(frames.camera_to_world[np.isin(frames.frame_index, indices), 2, 3]))
+            if bev.top is None
+            else bev.top
+        )
         whole = bev.center is None
         if whole and not len(points.xyz):
-            raise DatasetError(f"{dataset_dir}: scene {scene_id} has no points to frame a whole-scene query; pass --bev X Y or --frame N")
-        bev = whole_scene_window(points.xyz, config, bev.yaw, top) if whole else BEVWindow(bev.center, bev.yaw, top, bev.size)
+            raise DatasetError(
+                f"{dataset_dir}: scene {scene_id} has no points to frame a whole-scene query; pass --bev X Y or --frame N"
+            )
+        bev = (
+            whole_scene_window(points.xyz, config, bev.yaw, top)
+            if whole
+            else BEVWindow(bev.center, bev.yaw, top, bev.size)
+        )
         where = "whole scene" if whole else "BEV map"
         heat = bev_heat(model, field, bev, query)
         factor = cell_pixels(heat)
         background = bev_background(points, bev, config, (heat.grid[0] * factor, heat.grid[1] * factor), factor)
         extent = [n * config.cell for n in bev.cells(config)]
-        settings = {"mode": "bev", "window": "whole scene" if whole else "centred", "center": [round(v, 4) for v in bev.center],
-                    "yaw_deg": round(math.degrees(bev.yaw), 6), "top": round(top, 4), "cells": list(bev.cells(config)), "cell_m": config.cell,
-                    "extent_m": [round(v, 4) for v in extent], "orientation": "row 0 ahead of yaw, column 0 on its left"}
-        title = (f'"{text}"  |  {scene_id}  |  {where}: centre ({bev.center[0]:.2f}, {bev.center[1]:.2f}), {extent[0]:.1f} x {extent[1]:.1f} m, '
-                 f"yaw {math.degrees(bev.yaw):.1f} deg, rays down from z {top:.2f} m, cells {config.cell:g} m")
+        settings = {
+            "mode": "bev",
+            "window": "whole scene" if whole else "centred",
+            "center": [round(v, 4) for v in bev.center],
+            "yaw_deg": round(math.degrees(bev.yaw), 6),
+            "top": round(top, 4),
+            "cells": list(bev.cells(config)),
+            "cell_m": config.cell,
+            "extent_m": [round(v, 4) for v in extent],
+            "orientation": "row 0 ahead of yaw, column 0 on its left",
+        }
+        title = (
+            f'"{text}"  |  {scene_id}  |  {where}: centre ({bev.center[0]:.2f}, {bev.center[1]:.2f}), {extent[0]:.1f} x {extent[1]:.1f} m, '
+            f"yaw {math.degrees(bev.yaw):.1f} deg, rays down from z {top:.2f} m, cells {config.cell:g} m"
+        )
     else:
         target = decode_scene_views(reader, scene_id, frames, np.array([frame]), None)
         heat = view_heat(model, field, target.camera_to_world[0], target.depth_intrinsics[0], query)
         background = target.color[0]
-        settings = {"mode": "view", "frame": int(frame), "rays": "through the centres of a grid split of the depth image (as in training)"}
+        settings = {
+            "mode": "view",
+            "frame": int(frame),
+            "rays": "through the centres of a grid split of the depth image (as in training)",
+        }
         title = f'"{text}"  |  {scene_id}  |  novel view from frame {frame}, {heat.grid[0]}x{heat.grid[1]} rays'
     cells = top_cells(heat, top_count)
     points.name_instances(cells)
-    labels = instance_labels(points, cells, bev, config, cell_pixels(heat)) if frame is None else []  # views: the legend names them
+    labels = (
+        instance_labels(points, cells, bev, config, cell_pixels(heat)) if frame is None else []
+    )  # views: the legend names them
     out_png = Path(out_png)
     picture, map_box = query_picture(heat, cells, title, background, labels)
     save_png(picture, out_png)
     out_json = out_png.with_suffix(".json")
     summary = {
-        "text": text, "dataset": str(dataset_dir), "scene_id": scene_id, **settings, "grid": list(heat.grid),
-        "cell_px": cell_pixels(heat), "map_px": map_box, "context_frames": indices.tolist(), "rays_with_features": int(heat.has_features.sum()),
+        "text": text,
+        "dataset": str(dataset_dir),
+        "scene_id": scene_id,
+        **settings,
+        "grid": list(heat.grid),
+        "cell_px": cell_pixels(heat),
+        "map_px": map_box,
+        "context_frames": indices.tolist(),
+        "rays_with_features": int(heat.has_features.sum()),
         "score": "cosine similarity of the rendered ray feature with the text's CLIP embedding",
         "score_range": [round(v, 6) for v in score_range(heat)] if cells else None,
-        "config": model.config.name, "png": out_png.name, "top_cells": cells,
+        "config": model.config.name,
+        "png": out_png.name,
+        "top_cells": cells,
         "instance_rule": f"nearest annotated point within {INSTANCE_RADIUS_M:g} m of the cell's rendered world point",
         "instances_under_top_cells": instances_under(cells),
     }

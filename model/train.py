@@ -46,11 +46,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from g3dlf_data.storage import atomic_write_text
-from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
-from g3dlf_data.errors import DatasetError, G3dlfError, InputError
 from g3dlf_data.dataset.reader import DatasetReader
-from g3dlf_data.storage import StoragePath, as_path
+from g3dlf_data.errors import DatasetError, G3dlfError, InputError
+from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
 from g3dlf_data.training.loader import episode_to_dict, for_transfer, load_episode
 from g3dlf_data.training.training_frames import scenes_with_markers
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
@@ -83,8 +82,12 @@ class TrainConfig:
 
     model: str = "paper"
     source_weights: dict[str, float] = field(default_factory=lambda: {"scannet": 1.0, "structured3d": 1.0, "hm3d": 1.0})
-    batch_size: dict[str, int] = field(default_factory=lambda: {"scannet": 8, "structured3d": 4, "hm3d": 2})  # reference, per GPU
-    context_frames: dict[str, int | None] = field(default_factory=lambda: {"scannet": 30, "structured3d": None, "hm3d": None})
+    batch_size: dict[str, int] = field(
+        default_factory=lambda: {"scannet": 8, "structured3d": 4, "hm3d": 2}
+    )  # reference, per GPU
+    context_frames: dict[str, int | None] = field(
+        default_factory=lambda: {"scannet": 30, "structured3d": None, "hm3d": None}
+    )
     split: str | None = "train"
     lr: float = 1e-4
     eps: float = 1e-5
@@ -95,8 +98,14 @@ class TrainConfig:
     amp: bool = True  # autocast + GradScaler, CUDA only
 
     def __post_init__(self) -> None:
-        problems = [f"unknown loss term {k!r} (choose from {', '.join(LOSS_TERMS)})" for k in self.loss_weights if k not in LOSS_TERMS]
-        problems += [f"source {s!r} has a weight but no batch size" for s in self.source_weights if s not in self.batch_size]
+        problems = [
+            f"unknown loss term {k!r} (choose from {', '.join(LOSS_TERMS)})"
+            for k in self.loss_weights
+            if k not in LOSS_TERMS
+        ]
+        problems += [
+            f"source {s!r} has a weight but no batch size" for s in self.source_weights if s not in self.batch_size
+        ]
         problems += [f"batch size of {s!r} must be >= 1" for s, b in self.batch_size.items() if b < 1]
         problems += [f"weight of {s!r} must be >= 0" for s, w in self.source_weights.items() if w < 0]
         if problems:
@@ -115,7 +124,7 @@ class TrainConfig:
         return json.loads(json.dumps(asdict(self)))
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         return cls(**{**data, "betas": tuple(data["betas"])})
 
 
@@ -125,7 +134,11 @@ def train_config(model: str, batch_size: int | None = None) -> TrainConfig:
     get_config(model)  # unknown names fail here
     config = TrainConfig(model=model)
     if model == "tiny":
-        config = replace(config, batch_size=dict.fromkeys(config.batch_size, 2), context_frames=dict.fromkeys(config.context_frames, 8))
+        config = replace(
+            config,
+            batch_size=dict.fromkeys(config.batch_size, 2),
+            context_frames=dict.fromkeys(config.context_frames, 8),
+        )
     if batch_size is not None:
         config = replace(config, batch_size=dict.fromkeys(config.batch_size, batch_size))
     return config
@@ -145,8 +158,15 @@ class Schedule:
     frames each pass (`EpisodeSampler` maps index i to scene i mod n). Ranks never share a slot.
     """
 
-    def __init__(self, sources: Sequence[str], weights: Sequence[float], batch_size: dict[str, int], scenes: dict[str, int],
-                 world_size: int, seed: int) -> None:
+    def __init__(
+        self,
+        sources: Sequence[str],
+        weights: Sequence[float],
+        batch_size: dict[str, int],
+        scenes: dict[str, int],
+        world_size: int,
+        seed: int,
+    ) -> None:
         total = float(sum(weights))
         if total <= 0:
             raise TrainingError("every source with training scenes has weight 0 in TrainConfig.source_weights")
@@ -154,7 +174,9 @@ class Schedule:
         self.probabilities = np.asarray(weights, dtype=np.float64) / total
         self.batch_size, self.scenes, self.world_size, self.seed = dict(batch_size), dict(scenes), world_size, seed
         self._blocks: list[np.ndarray] = []  # source number per step, SCHEDULE_BLOCK steps each
-        self._counts: list[np.ndarray] = [np.zeros(len(self.sources), dtype=np.int64)]  # steps per source before each block
+        self._counts: list[np.ndarray] = [
+            np.zeros(len(self.sources), dtype=np.int64)
+        ]  # steps per source before each block
 
     def _block(self, block: int) -> np.ndarray:
         while len(self._blocks) <= block:
@@ -202,7 +224,9 @@ class StepEpisodes(Dataset):
 
     def __getitem__(self, step: int) -> dict:
         source, indices = self.schedule.episodes(int(step), self.rank)
-        return for_transfer({"step": int(step), "source": source, "episodes": [load_episode(self.samplers[source], i) for i in indices]})
+        return for_transfer(
+            {"step": int(step), "source": source, "episodes": [load_episode(self.samplers[source], i) for i in indices]}
+        )
 
 
 # ---- processes ----------------------------------------------------------------------------------
@@ -217,7 +241,7 @@ class Distributed:
     owns_group: bool
 
     @classmethod
-    def setup(cls, device: str | None) -> "Distributed":
+    def setup(cls, device: str | None) -> Distributed:
         rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
         kind = device or ("cuda" if torch.cuda.is_available() else "cpu")
         if kind not in ("cpu", "cuda"):
@@ -268,18 +292,31 @@ class Distributed:
 
 
 # ---- CLIP, vocabulary, run identity ---------------------------------------------------------------
-def load_training_clip(config: G3DLFConfig, vocab: Vocabulary, clip_dir: str | Path | None) -> tuple[ClipEncoder, dict[str, Any]]:
+def load_training_clip(
+    config: G3DLFConfig, vocab: Vocabulary, clip_dir: str | Path | None
+) -> tuple[ClipEncoder, dict[str, Any]]:
     """(the frozen CLIP, its record for ``run.json``): a local directory, recorded by absolute path and weights
     hash, or for ``tiny`` the seeded random tiny CLIP with a tokenizer built from the vocabulary's prompts,
     recorded as the run's own ``RUN/clip/`` (which `save_run_clip` writes) and its hash."""
     if clip_dir is not None:
         encoder = load_clip(clip_dir, expected=config.clip)
-        return encoder, {"kind": "directory", "directory": str(Path(clip_dir).resolve()), "weights_hash": encoder.weights_hash}
+        return encoder, {
+            "kind": "directory",
+            "directory": str(Path(clip_dir).resolve()),
+            "weights_hash": encoder.weights_hash,
+        }
     if config.name != "tiny":
-        raise TrainingError(f"--config {config.name} needs --clip DIR: a local Hugging Face CLIP directory "
-                            "(openai/clip-vit-large-patch14-336, downloaded once elsewhere); nothing is downloaded")
+        raise TrainingError(
+            f"--config {config.name} needs --clip DIR: a local Hugging Face CLIP directory "
+            "(openai/clip-vit-large-patch14-336, downloaded once elsewhere); nothing is downloaded"
+        )
     encoder = tiny_vocabulary_clip(config.clip, [f"The {name}" for name in vocab.names], seed=TINY_CLIP_SEED)
-    return encoder, {"kind": "tiny random", "seed": TINY_CLIP_SEED, "directory": RUN_CLIP_DIR, "weights_hash": encoder.weights_hash}
+    return encoder, {
+        "kind": "tiny random",
+        "seed": TINY_CLIP_SEED,
+        "directory": RUN_CLIP_DIR,
+        "weights_hash": encoder.weights_hash,
+    }
 
 
 def save_run_clip(run_dir: Path, clip: ClipEncoder, record: dict[str, Any]) -> None:
@@ -289,10 +326,18 @@ def save_run_clip(run_dir: Path, clip: ClipEncoder, record: dict[str, Any]) -> N
         save_clip(clip, run_dir / RUN_CLIP_DIR)
 
 
-def run_identity(config: TrainConfig, model_config: G3DLFConfig, data_sha256: str, seed: int, clip_hash: str, world_size: int) -> dict:
+def run_identity(
+    config: TrainConfig, model_config: G3DLFConfig, data_sha256: str, seed: int, clip_hash: str, world_size: int
+) -> dict:
     """What a resumed run must share with the run it continues."""
-    return {"train_config": config.to_dict(), "model_config": model_config.to_dict(), "data_manifest_sha256": data_sha256,
-            "seed": seed, "clip_hash": clip_hash, "world_size": world_size}
+    return {
+        "train_config": config.to_dict(),
+        "model_config": model_config.to_dict(),
+        "data_manifest_sha256": data_sha256,
+        "seed": seed,
+        "clip_hash": clip_hash,
+        "world_size": world_size,
+    }
 
 
 def _check_run_dir(run_dir: Path, identity: dict, resume: bool) -> dict | None:
@@ -305,13 +350,18 @@ def _check_run_dir(run_dir: Path, identity: dict, resume: bool) -> dict | None:
     except json.JSONDecodeError as err:
         raise InputError(path, f"not valid JSON ({err})", "restore it or choose another --out") from err
     if not resume:
-        raise InputError(path, "this directory already holds a training run", "pass --resume to continue it, or choose another --out")
+        raise InputError(
+            path, "this directory already holds a training run", "pass --resume to continue it, or choose another --out"
+        )
     if stored.get("format") != RUN_FORMAT or not isinstance(stored.get("identity"), dict):
         raise InputError(path, f"not a {RUN_FORMAT} file", "choose another --out")
     differ = differences(stored["identity"], identity)
     if differ:
-        raise InputError(path, "belongs to a different run (" + "; ".join(differ[:6]) + (" ..." if len(differ) > 6 else "") + ")",
-                         "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another --out")
+        raise InputError(
+            path,
+            "belongs to a different run (" + "; ".join(differ[:6]) + (" ..." if len(differ) > 6 else "") + ")",
+            "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another --out",
+        )
     return stored
 
 
@@ -324,7 +374,11 @@ class MetricsLog:
         self.jsonl_path, self.csv_path = run_dir / METRICS_JSONL, run_dir / METRICS_CSV
         rows = []
         if keep_until > 0 and self.jsonl_path.is_file():
-            rows = [row for row in map(json.loads, self.jsonl_path.read_text(encoding="utf-8").splitlines()) if row["step"] <= keep_until]
+            rows = [
+                row
+                for row in map(json.loads, self.jsonl_path.read_text(encoding="utf-8").splitlines())
+                if row["step"] <= keep_until
+            ]
         atomic_write_text(self.jsonl_path, "".join(json.dumps(row) + "\n" for row in rows))
         with open(self.csv_path.with_suffix(".csv.tmp"), "w", newline="", encoding="utf-8") as f:
             writer = csv.DictWriter(f, METRIC_COLUMNS, extrasaction="ignore")
@@ -359,10 +413,24 @@ class TrainResult:
     used_cache: bool
 
 
-def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, *, steps: int, seed: int = 0, resume: bool = False,
-          clip_dir: str | Path | None = None, workers: int = 0, checkpoint_every: int = 1000, device: str | None = None,
-          cache_root: str | Path | None = None, use_cache: bool = True, scene_cache: int = 16, progress: bool = True,
-          echo: Callable[[str], None] = print) -> TrainResult:
+def train(
+    data: str | Path | StoragePath,
+    out: str | Path,
+    config: TrainConfig,
+    *,
+    steps: int,
+    seed: int = 0,
+    resume: bool = False,
+    clip_dir: str | Path | None = None,
+    workers: int = 0,
+    checkpoint_every: int = 1000,
+    device: str | None = None,
+    cache_root: str | Path | None = None,
+    use_cache: bool = True,
+    scene_cache: int = 16,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> TrainResult:
     """Train until ``steps`` optimizer steps (counting those of a resumed run) and return the model.
 
     ``scene_cache``: scenes each episode sampler keeps loaded per process (points, KD-tree, frame
@@ -377,7 +445,9 @@ def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, 
         model_config = get_config(config.model)
         clip, clip_record = load_training_clip(model_config, vocab, clip_dir)
         clip.to(dist.device)
-        identity = run_identity(config, model_config, dataset_fingerprint(data), seed, clip.weights_hash, dist.world_size)
+        identity = run_identity(
+            config, model_config, dataset_fingerprint(data), seed, clip.weights_hash, dist.world_size
+        )
         stored = _check_run_dir(run_dir, identity, resume)
         checkpoint_path = latest_checkpoint(run_dir) if stored is not None else None
         dist.barrier()  # every rank has read the run directory before rank 0 writes to it
@@ -385,8 +455,20 @@ def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, 
             run_dir.mkdir(parents=True, exist_ok=True)
             save_run_clip(run_dir, clip, clip_record)  # before run.json: a run that looks started has its CLIP
         if dist.main and stored is None:
-            atomic_write_text(run_dir / RUN_FILE, json.dumps({"format": RUN_FORMAT, "version": RUN_VERSION, "identity": identity,
-                                                              "data": str(data.resolve()), "clip": clip_record}, indent=1) + "\n")
+            atomic_write_text(
+                run_dir / RUN_FILE,
+                json.dumps(
+                    {
+                        "format": RUN_FORMAT,
+                        "version": RUN_VERSION,
+                        "identity": identity,
+                        "data": str(data.resolve()),
+                        "clip": clip_record,
+                    },
+                    indent=1,
+                )
+                + "\n",
+            )
         if resume and stored is None:
             say(f"nothing to resume in {run_dir}: starting a new run")
 
@@ -395,13 +477,18 @@ def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, 
             status = open_cache(data, clip, cache_root)
             cache = status.cache
             say(status.message + ("" if cache else "; running the frozen CLIP encoder instead"))
-        builder = BatchBuilder(model_config, clip, category_embeddings(clip, vocab.names).to(dist.device), cache, config.tasks())
-        samplers, schedule, episodes_config = _episode_sources(data, config, model_config, seed, dist.world_size, scene_cache, say)
+        builder = BatchBuilder(
+            model_config, clip, category_embeddings(clip, vocab.names).to(dist.device), cache, config.tasks()
+        )
+        samplers, schedule, episodes_config = _episode_sources(
+            data, config, model_config, seed, dist.world_size, scene_cache, say
+        )
 
         torch.manual_seed(seed)  # the same initial weights on every rank
         model = G3DLF(model_config).to(dist.device)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas,
-                                      weight_decay=config.weight_decay)
+        optimizer = torch.optim.AdamW(
+            model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas, weight_decay=config.weight_decay
+        )
         amp = config.amp and dist.device.type == "cuda"
         scaler = torch.amp.GradScaler(dist.device.type, enabled=amp)
         start = 0
@@ -413,16 +500,32 @@ def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, 
                 scaler.load_state_dict(checkpoint.scaler)
             start = checkpoint.step
             if checkpoint.position["steps_per_source"] != schedule.steps_before(start):
-                raise InputError(checkpoint_path, "sampler position does not match this run's schedule", "start a new run")
+                raise InputError(
+                    checkpoint_path, "sampler position does not match this run's schedule", "start a new run"
+                )
             say(f"resuming {run_dir} from {checkpoint_path.name} (step {start})")
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dist.device] if dist.device.type == "cuda" else None,
-                                                        find_unused_parameters=len(config.tasks()) < len(TASK_TERMS)) \
-            if dist.world_size > 1 else model
-        loop = _Loop(config, model_config, model, net, optimizer, scaler, builder, schedule, dist, amp, run_dir, identity)
+        net = (
+            torch.nn.parallel.DistributedDataParallel(
+                model,
+                device_ids=[dist.device] if dist.device.type == "cuda" else None,
+                find_unused_parameters=len(config.tasks()) < len(TASK_TERMS),
+            )
+            if dist.world_size > 1
+            else model
+        )
+        loop = _Loop(
+            config, model_config, model, net, optimizer, scaler, builder, schedule, dist, amp, run_dir, identity
+        )
 
-        loader = DataLoader(StepEpisodes(samplers, schedule, dist.rank), sampler=range(start, steps), batch_size=None,
-                            collate_fn=_steps_as_is, num_workers=workers, generator=torch.Generator().manual_seed(seed),
-                            **(dict(multiprocessing_context="spawn", prefetch_factor=2, persistent_workers=False) if workers else {}))
+        loader = DataLoader(
+            StepEpisodes(samplers, schedule, dist.rank),
+            sampler=range(start, steps),
+            batch_size=None,
+            collate_fn=_steps_as_is,
+            num_workers=workers,
+            generator=torch.Generator().manual_seed(seed),
+            **(dict(multiprocessing_context="spawn", prefetch_factor=2, persistent_workers=False) if workers else {}),
+        )
         batches = iter(loader)  # before the RNG is set: starting workers must not shift the dropout stream
         if checkpoint_path is not None:
             set_rng_state(checkpoint.rng[dist.rank])
@@ -432,16 +535,27 @@ def train(data: str | Path | StoragePath, out: str | Path, config: TrainConfig, 
             torch.manual_seed(rank_seed)
             np.random.seed(rank_seed)
         loop.run(batches, start, steps, checkpoint_every, progress, say)
-        say(f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features of rank 0: "
+        say(
+            f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features of rank 0: "
             f"{builder.features.cached_frames} frame(s) from the cache, {builder.features.encoded_frames} encoded); "
-            f"metrics in {run_dir / METRICS_JSONL} and {run_dir / METRICS_CSV}")
-        return TrainResult(run_dir, model, builder, episodes_config, start, max(start, steps), loop.skipped, cache is not None)
+            f"metrics in {run_dir / METRICS_JSONL} and {run_dir / METRICS_CSV}"
+        )
+        return TrainResult(
+            run_dir, model, builder, episodes_config, start, max(start, steps), loop.skipped, cache is not None
+        )
     finally:
         dist.close()
 
 
-def _episode_sources(data: StoragePath, config: TrainConfig, model_config: G3DLFConfig, seed: int, world_size: int, scene_cache: int,
-                     say: Callable[[str], None]) -> tuple[dict[str, EpisodeSampler], Schedule, EpisodeConfig]:
+def _episode_sources(
+    data: StoragePath,
+    config: TrainConfig,
+    model_config: G3DLFConfig,
+    seed: int,
+    world_size: int,
+    scene_cache: int,
+    say: Callable[[str], None],
+) -> tuple[dict[str, EpisodeSampler], Schedule, EpisodeConfig]:
     """One `EpisodeSampler` per source that has scenes in the training split and a weight, and the schedule."""
     episodes_config = episode_config(model_config, config.context_frames, PASSES_PER_SCENE)
     reader = DatasetReader(data)
@@ -449,23 +563,39 @@ def _episode_sources(data: StoragePath, config: TrainConfig, model_config: G3DLF
     for source, weight in config.source_weights.items():
         scene_ids = reader.scene_ids(source=source, split=config.split)
         if not scene_ids or weight <= 0:
-            say(f"source {source}: {'weight 0' if scene_ids else 'no scenes in split ' + repr(config.split)}; not trained on")
+            say(
+                f"source {source}: {'weight 0' if scene_ids else 'no scenes in split ' + repr(config.split)}; not trained on"
+            )
             continue
-        sampler = EpisodeSampler(data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache)
+        sampler = EpisodeSampler(
+            data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache
+        )
         samplers[source] = sampler
         reasons = "; ".join(f"{s}: {r}" for s, r in list(sampler.skipped_scenes.items())[:3])
         skipped = f", {len(sampler.skipped_scenes)} left out ({reasons})" if sampler.skipped_scenes else ""
-        say(f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch {config.batch_size[source]}{skipped}")
+        say(
+            f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch {config.batch_size[source]}{skipped}"
+        )
     if not samplers:
-        raise DatasetError(f"{data}: no scenes to train on in split {config.split!r} for the sources {sorted(config.source_weights)}")
+        raise DatasetError(
+            f"{data}: no scenes to train on in split {config.split!r} for the sources {sorted(config.source_weights)}"
+        )
     scenes = [scene_id for sampler in samplers.values() for scene_id, _, _ in sampler.scenes]
     missing = len(set(scenes) - scenes_with_markers(data))
     if missing:
-        say(f"training frames: {missing} of {len(scenes)} scene(s) have none, so their episodes decode full-size frames (about 3x "
-            f"the CPU): run `g3dlf-data training-frames {data} --min-side {episodes_config.color_min_side}` once")
+        say(
+            f"training frames: {missing} of {len(scenes)} scene(s) have none, so their episodes decode full-size frames (about 3x "
+            f"the CPU): run `g3dlf-data training-frames {data} --min-side {episodes_config.color_min_side}` once"
+        )
     names = sorted(samplers)
-    schedule = Schedule(names, [config.source_weights[s] for s in names], config.batch_size,
-                        {s: len(samplers[s].scenes) for s in names}, world_size, seed)
+    schedule = Schedule(
+        names,
+        [config.source_weights[s] for s in names],
+        config.batch_size,
+        {s: len(samplers[s].scenes) for s in names},
+        world_size,
+        seed,
+    )
     return samplers, schedule, episodes_config
 
 
@@ -490,15 +620,23 @@ class _Loop:
     def __post_init__(self) -> None:
         self.tasks = self.config.tasks()
         self.trained = [term for task in self.tasks for term in TASK_TERMS[task]]  # the terms the tasks run compute
-        self.weights = torch.tensor([self.config.loss_weights.get(t, 1.0) for t in self.trained], device=self.dist.device)
+        self.weights = torch.tensor(
+            [self.config.loss_weights.get(t, 1.0) for t in self.trained], device=self.dist.device
+        )
         self.parameters = [p for p in self.model.parameters() if p.requires_grad]
 
     def step(self, step: int, episodes: list[dict]) -> list[float]:
         """One optimizer step on this rank's episodes; returns the loss terms and total, averaged over ranks."""
-        forward = self.schedule.forward_views(step, self.dist.rank, len(episodes), self.model_config.view.panorama_views)
+        forward = self.schedule.forward_views(
+            step, self.dist.rank, len(episodes), self.model_config.view.panorama_views
+        )
         batch = self.builder(episodes, forward).to(self.dist.device)
         with torch.autocast(self.dist.device.type, dtype=torch.float16, enabled=self.amp):
-            out = self.net(batch.context, *(getattr(batch, task) if task in self.tasks else None for task in TASK_TERMS), batch.supervision)
+            out = self.net(
+                batch.context,
+                *(getattr(batch, task) if task in self.tasks else None for task in TASK_TERMS),
+                batch.supervision,
+            )
         terms = torch.stack([out["losses"][term].float() for term in self.trained])
         total = (terms * self.weights).sum()
         if self.dist.all_true(bool(torch.isfinite(total))):
@@ -512,9 +650,14 @@ class _Loop:
             self.scaler.update()
         else:
             self.skipped += 1
-            bad = ", ".join(t for t, v in zip(self.trained, terms.tolist()) if not math.isfinite(v)) or "on another rank"
-            warnings.warn(f"step {step + 1}: loss is not finite ({bad}); step skipped ({self.skipped} skipped so far)", RuntimeWarning,
-                          stacklevel=3)
+            bad = (
+                ", ".join(t for t, v in zip(self.trained, terms.tolist()) if not math.isfinite(v)) or "on another rank"
+            )
+            warnings.warn(
+                f"step {step + 1}: loss is not finite ({bad}); step skipped ({self.skipped} skipped so far)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         self.optimizer.zero_grad(set_to_none=True)
         return self.dist.mean(torch.cat([terms.detach(), total.detach().view(1)])).tolist()
 
@@ -523,18 +666,39 @@ class _Loop:
         rng = self.dist.gather(rng_state())
         saved = None
         if self.dist.main:
-            position = {"step": step, "steps_per_source": self.schedule.steps_before(step), "skipped_steps": self.skipped}
-            saved = save_checkpoint(self.run_dir, step, self.model, self.optimizer, self.scaler, rng, position, self.model_config,
-                                    self.identity)
+            position = {
+                "step": step,
+                "steps_per_source": self.schedule.steps_before(step),
+                "skipped_steps": self.skipped,
+            }
+            saved = save_checkpoint(
+                self.run_dir,
+                step,
+                self.model,
+                self.optimizer,
+                self.scaler,
+                rng,
+                position,
+                self.model_config,
+                self.identity,
+            )
         self.dist.barrier()
         return saved
 
-    def run(self, batches, start: int, steps: int, checkpoint_every: int, progress: bool, say: Callable[[str], None]) -> None:
+    def run(
+        self, batches, start: int, steps: int, checkpoint_every: int, progress: bool, say: Callable[[str], None]
+    ) -> None:
         from tqdm import tqdm
 
         metrics = MetricsLog(self.run_dir, start) if self.dist.main else None
-        bar = tqdm(total=steps, initial=min(start, steps), unit="step", desc="train", disable=not (progress and self.dist.main),
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=steps,
+            initial=min(start, steps),
+            unit="step",
+            desc="train",
+            disable=not (progress and self.dist.main),
+            dynamic_ncols=True,
+        )
         last = time.perf_counter()
         try:
             for step in range(start, steps):
@@ -544,12 +708,30 @@ class _Loop:
                 episodes = len(item["episodes"]) * self.dist.world_size
                 episodes_per_s, last = episodes / max(now - last, 1e-9), now
                 if metrics is not None:
-                    row = {"step": step + 1, "source": item["source"], "episodes": episodes, **dict.fromkeys(LOSS_TERMS),
-                           **dict(zip(self.trained, values)), "total": values[-1], "lr": self.optimizer.param_groups[0]["lr"],
-                           "episodes_per_s": episodes_per_s, "skipped_steps": self.skipped}
+                    row = {
+                        "step": step + 1,
+                        "source": item["source"],
+                        "episodes": episodes,
+                        **dict.fromkeys(LOSS_TERMS),
+                        **dict(zip(self.trained, values)),
+                        "total": values[-1],
+                        "lr": self.optimizer.param_groups[0]["lr"],
+                        "episodes_per_s": episodes_per_s,
+                        "skipped_steps": self.skipped,
+                    }
                     metrics.write(row)
-                    shown = {t.replace("_object", ""): f"{row[t]:.3f}" for t in ("view_object", "bev_object") if row[t] is not None}
-                    bar.set_postfix(loss=f"{values[-1]:.3f}", **shown, eps=f"{episodes_per_s:.2f}/s", skipped=self.skipped, refresh=False)
+                    shown = {
+                        t.replace("_object", ""): f"{row[t]:.3f}"
+                        for t in ("view_object", "bev_object")
+                        if row[t] is not None
+                    }
+                    bar.set_postfix(
+                        loss=f"{values[-1]:.3f}",
+                        **shown,
+                        eps=f"{episodes_per_s:.2f}/s",
+                        skipped=self.skipped,
+                        refresh=False,
+                    )
                 bar.update(1)
                 if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
                     saved = self.save(step + 1)
@@ -576,8 +758,15 @@ class RayAccuracy:
 
 
 @torch.no_grad()
-def evaluate_rays(model: G3DLF, builder: BatchBuilder, sampler: EpisodeSampler, episodes: Sequence[int], kind: str = "view",
-                  batch_size: int = 4, min_rays: int = 1) -> RayAccuracy:
+def evaluate_rays(
+    model: G3DLF,
+    builder: BatchBuilder,
+    sampler: EpisodeSampler,
+    episodes: Sequence[int],
+    kind: str = "view",
+    batch_size: int = 4,
+    min_rays: int = 1,
+) -> RayAccuracy:
     """Ray-category accuracy of ``model`` on the given episodes (``kind`` "view": target-view rays, "bev": BEV rays).
 
     Categories with fewer than ``min_rays`` labelled rays count in ``top1`` but not in ``balanced_top1``
@@ -587,7 +776,7 @@ def evaluate_rays(model: G3DLF, builder: BatchBuilder, sampler: EpisodeSampler, 
     predicted, labels = [], []
     try:
         for start in range(0, len(episodes), batch_size):
-            items = [episode_to_dict(sampler.episode(i)) for i in episodes[start:start + batch_size]]
+            items = [episode_to_dict(sampler.episode(i)) for i in episodes[start : start + batch_size]]
             batch = builder(items, torch.zeros(len(items), dtype=torch.long)).to(model.device)
             field_ = model.build_field(batch.context)
             if kind == "view":
@@ -602,9 +791,16 @@ def evaluate_rays(model: G3DLF, builder: BatchBuilder, sampler: EpisodeSampler, 
         model.train(was_training)
     guess, truth = torch.cat(predicted).numpy(), torch.cat(labels).numpy()
     if not len(truth):
-        raise DatasetError(f"no labelled {kind} ray with a feature point in {len(episodes)} episode(s): nothing to evaluate")
+        raise DatasetError(
+            f"no labelled {kind} ray with a feature point in {len(episodes)} episode(s): nothing to evaluate"
+        )
     classes, counts = np.unique(truth, return_counts=True)
     counted = classes[counts >= min_rays]
     recall = [float((guess[truth == c] == c).mean()) for c in counted]
-    return RayAccuracy(len(truth), float((guess == truth).mean()), float(np.mean(recall)) if recall else 0.0,
-                       float(counts.max() / counts.sum()), counted.tolist())
+    return RayAccuracy(
+        len(truth),
+        float((guess == truth).mean()),
+        float(np.mean(recall)) if recall else 0.0,
+        float(counts.max() / counts.sum()),
+        counted.tolist(),
+    )

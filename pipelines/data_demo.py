@@ -14,12 +14,11 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-
-from pipelines.ingest_driver import LanguageInputs, ingest
-from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.dataset.reader import DatasetReader
-from g3dlf_data.regions.result_format import format_result
 from g3dlf_data.dataset.validate import dataset_info, validate_dataset
+from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.regions.result_format import format_result
+from pipelines.ingest_driver import LanguageInputs, ingest
 
 DEMO_HM3D_NUMBER = 1  # HM3D scenes 0-799 are the train split: every source of the demo has a scene to train on
 
@@ -34,8 +33,10 @@ def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[s
 
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
-    echo(f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
-         "HM3D-Semantics")
+    echo(
+        f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
+        "HM3D-Semantics"
+    )
     release = write_scannet_release(raw / "scannet", scenes=2, frames=frames)
     structured3d = write_structured3d(raw / "structured3d", scenes=1)
     habitat = write_hm3d(raw / "hm3d", scenes=1, first_number=DEMO_HM3D_NUMBER)
@@ -44,14 +45,20 @@ def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[s
     report = ingest("scannet", release.root, dataset, language=language, workers=workers)
     echo(report.summary())
     echo(ingest("structured3d", structured3d.root, dataset, workers=workers).summary())
-    echo(ingest("hm3d", habitat.root, dataset, hm3d.Options(views_per_scene=2, width=320, height=240), workers=workers).summary())
+    echo(
+        ingest(
+            "hm3d", habitat.root, dataset, hm3d.Options(views_per_scene=2, width=320, height=240), workers=workers
+        ).summary()
+    )
     echo("3/4 validating")
     result = validate_dataset(dataset)
     echo(("OK" if result.ok else "FAILED") + ": " + ", ".join(f"{n} {k}" for k, n in result.checked.items()))
     for problem in result.problems:
         echo(f"  PROBLEM: {problem}")
     for row in result.reprojection:
-        echo(f"   re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frames")
+        echo(
+            f"   re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frames"
+        )
     info = dataset_info(dataset)
     echo(f"   {info['bytes'] / 1e6:.1f} MB in {sum(t['files'] for t in info['tables'].values())} shard files")
     echo("4/4 querying one scene of each source")
@@ -71,7 +78,9 @@ __all__ = ["run_demo"]
 
 def _demo_queries(q: RegionQueries, reader: DatasetReader, scene_id: str):
     """A point, box, view and BEV query around the scene's largest furniture-like instance."""
-    instances = [i for i in reader.instances(scene_id) if i["category"] not in ("wall", "floor", "ceiling") and i["point_count"]]
+    instances = [
+        i for i in reader.instances(scene_id) if i["category"] not in ("wall", "floor", "ceiling") and i["point_count"]
+    ]
     target = max(instances, key=lambda i: i["point_count"])
     centre = [round(target[c], 2) for c in ("cx", "cy", "cz")]
     lo = [round(target[c] - 0.05, 2) for c in ("xmin", "ymin", "zmin")]
@@ -79,7 +88,9 @@ def _demo_queries(q: RegionQueries, reader: DatasetReader, scene_id: str):
     yield f"--point {' '.join(map(str, centre))} --radius 0.5", q.near_point(scene_id, centre, 0.5)
     yield f"--box {' '.join(map(str, lo + hi))}", q.in_box(scene_id, lo, hi)
     frames = reader.frames(scene_id)
-    pinhole = [r for r in range(len(frames)) if frames.pose_valid[r] and frames.table["camera_model"][r].as_py() == "pinhole"]
+    pinhole = [
+        r for r in range(len(frames)) if frames.pose_valid[r] and frames.table["camera_model"][r].as_py() == "pinhole"
+    ]
     if pinhole:
         row = pinhole[0]
         x, y = (round(float(v), 2) for v in frames.camera_to_world[row][:2, 3])

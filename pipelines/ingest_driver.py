@@ -37,7 +37,15 @@ from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP, SceneWrite
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files
 from pipelines.annotations.join import LanguageInputs, load_language
-from pipelines.scene_tasks import DryRunScene, SceneOutcome, SceneTask, finish_scene, ingest_scene, plan_scene, start_scene
+from pipelines.scene_tasks import (
+    DryRunScene,
+    SceneOutcome,
+    SceneTask,
+    finish_scene,
+    ingest_scene,
+    plan_scene,
+    start_scene,
+)
 from pipelines.sources import scan_source
 
 ENGINES = ("local", "ray")
@@ -46,9 +54,14 @@ ENGINES = ("local", "ray")
 LEGACY_FRAMES_PER_ROW_GROUP = 8  # the default before 1 (fingerprints of that time do not record it)
 
 
-def options_fingerprint(source: str, options: Any, language: LanguageInputs,
-                        frames_per_row_group: int = FRAMES_PER_ROW_GROUP) -> str:
-    settings = {"source": source, "options": asdict(options) if is_dataclass(options) else {}, "language": language.identity()}
+def options_fingerprint(
+    source: str, options: Any, language: LanguageInputs, frames_per_row_group: int = FRAMES_PER_ROW_GROUP
+) -> str:
+    settings = {
+        "source": source,
+        "options": asdict(options) if is_dataclass(options) else {},
+        "language": language.identity(),
+    }
     if frames_per_row_group != LEGACY_FRAMES_PER_ROW_GROUP:  # absent for the old 8-frame layout, whose datasets keep
         settings["frames_per_row_group"] = frames_per_row_group  # resuming at 8; any other layout rewrites their scenes
     return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -75,17 +88,24 @@ def dataset_lock(out: StoragePath) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def select_scenes(source: str, root: StoragePath, options: Any, scenes: list[str] | None, split: str | None) -> list[str]:
+def select_scenes(
+    source: str, root: StoragePath, options: Any, scenes: list[str] | None, split: str | None
+) -> list[str]:
     """The scene ids to ingest: every one found under ``root``, or those of ``scenes`` and of ``split``."""
     registered = scan_source(source)
     found = registered.reader.discover_scenes(root, options)
     if not found:
-        raise DatasetError(f"{root}: no {source} scenes found; point the command at the release root (see README, 'Raw files needed')")
+        raise DatasetError(
+            f"{root}: no {source} scenes found; point the command at the release root (see README, 'Raw files needed')"
+        )
     if scenes:
         unknown = [s for s in scenes if s not in found]
         if unknown:
             near = {s: difflib.get_close_matches(s, found, n=3) for s in unknown}
-            raise DatasetError(f"{root}: scene(s) not found: " + "; ".join(f"{s} (near: {', '.join(m) or 'none'})" for s, m in near.items()))
+            raise DatasetError(
+                f"{root}: scene(s) not found: "
+                + "; ".join(f"{s} (near: {', '.join(m) or 'none'})" for s, m in near.items())
+            )
         found = [s for s in found if s in scenes]
     if split:
         if split not in registered.splits:
@@ -96,15 +116,30 @@ def select_scenes(source: str, root: StoragePath, options: Any, scenes: list[str
     return found
 
 
-def dry_run(source: str, root: str | Path | S3Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None) -> list[DryRunScene]:
+def dry_run(
+    source: str, root: str | Path | S3Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None
+) -> list[DryRunScene]:
     """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
-    return [plan_scene(source, root, scene_id, options) for scene_id in select_scenes(source, root, options, scenes, split)]
+    return [
+        plan_scene(source, root, scene_id, options) for scene_id in select_scenes(source, root, options, scenes, split)
+    ]
 
 
-def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, options: Any = None, *,
-           language: LanguageInputs | None = None, scenes: list[str] | None = None, split: str | None = None,
-           workers: int = 1, progress: bool = True, engine: str = "local", ray_address: str | None = None,
-           frames_per_row_group: int = FRAMES_PER_ROW_GROUP) -> IngestReport:
+def ingest(
+    source: str,
+    root: str | Path | S3Path,
+    out: str | Path | S3Path,
+    options: Any = None,
+    *,
+    language: LanguageInputs | None = None,
+    scenes: list[str] | None = None,
+    split: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    engine: str = "local",
+    ray_address: str | None = None,
+    frames_per_row_group: int = FRAMES_PER_ROW_GROUP,
+) -> IngestReport:
     """Ingest every selected scene of ``source`` under ``root`` into the dataset ``out``.
 
     Returns the run's report (also written to ``out/reports``). Scene-level failures do not stop
@@ -136,8 +171,17 @@ def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, opt
         if scene_id not in all_found:
             near = difflib.get_close_matches(scene_id, sorted(all_found), n=1)
             sources = sorted({d.source for d in items})
-            file_report.entries.append(ReportEntry(scene_id, "annotation", "skipped", "unknown_scene", ",".join(sources),
-                                                   len(items), f"no such scan under the ingest root (near: {near[0] if near else 'none'})"))
+            file_report.entries.append(
+                ReportEntry(
+                    scene_id,
+                    "annotation",
+                    "skipped",
+                    "unknown_scene",
+                    ",".join(sources),
+                    len(items),
+                    f"no such scan under the ingest root (near: {near[0] if near else 'none'})",
+                )
+            )
     report.add(file_report)
     fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
 
@@ -147,12 +191,27 @@ def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, opt
         tasks = []
         for scene_id in selected:
             marker = done.get(scene_id)
-            if marker is not None and marker.get("fingerprint") == fingerprint and all(f["path"] in present for f in marker["files"]):
+            if (
+                marker is not None
+                and marker.get("fingerprint") == fingerprint
+                and all(f["path"] in present for f in marker["files"])
+            ):
                 report.scenes_resumed.append(scene_id)
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue
-            tasks.append(SceneTask(source, str(root), scene_id, options, by_scene.get(scene_id, []), str(out), fingerprint,
-                                   str(language.sceneverse) if language.sceneverse else None, frames_per_row_group))
+            tasks.append(
+                SceneTask(
+                    source,
+                    str(root),
+                    scene_id,
+                    options,
+                    by_scene.get(scene_id, []),
+                    str(out),
+                    fingerprint,
+                    str(language.sceneverse) if language.sceneverse else None,
+                    frames_per_row_group,
+                )
+            )
         try:
             for outcome in _run_tasks(tasks, workers, progress, engine, ray_address):
                 report.entries.extend(outcome.entries)
@@ -170,8 +229,9 @@ def ingest(source: str, root: str | Path | S3Path, out: str | Path | S3Path, opt
     return report
 
 
-def _run_tasks(tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local",
-               ray_address: str | None = None) -> Iterator[SceneOutcome]:
+def _run_tasks(
+    tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local", ray_address: str | None = None
+) -> Iterator[SceneOutcome]:
     """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures, frames/s)."""
     from tqdm import tqdm
 

@@ -30,7 +30,9 @@ WORKER_DEATH_RETRIES = 3
 # whole-file inputs (meshes, HM3D's glb, Structured3D's fused views).
 TASK_BASE_MEMORY = 512 << 20
 RAW_BYTES_PER_MEMORY_BYTE = 8
-START_HINT = "start one with `ray start --head` and pass the address it prints (or 'auto' on that machine) to --ray-address"
+START_HINT = (
+    "start one with `ray start --head` and pass the address it prints (or 'auto' on that machine) to --ray-address"
+)
 
 
 def ray_module():
@@ -38,8 +40,9 @@ def ray_module():
     try:
         import ray
     except ImportError as err:
-        raise G3dlfError(f"--engine ray needs Ray, which is not installed ({err}); "
-                         "install it with: pip install 'g3dlf-data[ray]'") from None
+        raise G3dlfError(
+            f"--engine ray needs Ray, which is not installed ({err}); install it with: pip install 'g3dlf-data[ray]'"
+        ) from None
     return ray
 
 
@@ -53,7 +56,9 @@ def check_reachable(address: str | None, timeout_s: float = 10.0) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as err:
-        raise G3dlfError(f"could not reach the Ray cluster at {address} ({err.strerror or err}); {START_HINT}") from None
+        raise G3dlfError(
+            f"could not reach the Ray cluster at {address} ({err.strerror or err}); {START_HINT}"
+        ) from None
 
 
 def preflight(address: str | None) -> None:
@@ -109,12 +114,21 @@ def run_on_ray(tasks: list[SceneTask], *, address: str | None = None, num_cpus: 
 
 def _outcome(ray, ref, task: SceneTask, memory: int) -> SceneOutcome:
     """The task's outcome; a worker that died on every attempt fails this scene alone."""
-    system_failures = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                       ray.exceptions.OutOfMemoryError, ray.exceptions.LocalRayletDiedError)
+    system_failures = (
+        ray.exceptions.WorkerCrashedError,
+        ray.exceptions.NodeDiedError,
+        ray.exceptions.OutOfMemoryError,
+        ray.exceptions.LocalRayletDiedError,
+    )
     try:
         return ray.get(ref)
     except system_failures as err:
         first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        return SceneOutcome(task.scene_id, "failed", message=(
-            f"{task.scene_id}: the Ray worker died on all {WORKER_DEATH_RETRIES + 1} attempts ({type(err).__name__}: "
-            f"{first_line}); the task asked for {memory / 2**30:.1f} GiB: check the nodes' memory, then rerun to retry it"))
+        return SceneOutcome(
+            task.scene_id,
+            "failed",
+            message=(
+                f"{task.scene_id}: the Ray worker died on all {WORKER_DEATH_RETRIES + 1} attempts ({type(err).__name__}: "
+                f"{first_line}); the task asked for {memory / 2**30:.1f} GiB: check the nodes' memory, then rerun to retry it"
+            ),
+        )

@@ -65,12 +65,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from g3dlf_data.storage import atomic_path, atomic_write_bytes, atomic_write_text, remove_partials
-from g3dlf_data.errors import DatasetError
-from g3dlf_data.scan.imaging import decode_color, decode_depth, encode_png_u16
 from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.dataset.report import ReportEntry, SceneReport
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.scan.imaging import decode_color, decode_depth, encode_png_u16
 from g3dlf_data.scan.scene import UNANNOTATED, Intrinsics
+from g3dlf_data.storage import atomic_path, atomic_write_bytes, atomic_write_text, remove_partials
 
 FRAMES_DIR = "ScanNet/scannet_train_images/frames_square"
 ALIGN_FILE = "ScanNet/scannet_align_matrix.json"
@@ -122,10 +122,14 @@ class ExportResult:
 
     def summary(self) -> str:
         frames = sum(s.frames_written for s in self.scenes)
-        lines = [f"export-reference -> {self.out}: {len(self.scenes)} scene(s) exported ({frames} frames), "
-                 f"{len(self.scenes_kept)} earlier scene(s) kept"]
+        lines = [
+            f"export-reference -> {self.out}: {len(self.scenes)} scene(s) exported ({frames} frames), "
+            f"{len(self.scenes_kept)} earlier scene(s) kept"
+        ]
         for s in self.scenes:
-            lines.append(f"  {s.scene_id} ({s.source}): {s.frames_written} frames, {s.descriptions_written} descriptions")
+            lines.append(
+                f"  {s.scene_id} ({s.source}): {s.frames_written} frames, {s.descriptions_written} descriptions"
+            )
             for e in s.entries:
                 lines.append(f"    {e.action} {e.count} {e.item} {e.reason}: {e.detail}")
         return "\n".join(lines)
@@ -142,7 +146,9 @@ def matrix_text(matrix: np.ndarray) -> str:
 def export_intrinsics(depth: Intrinsics, width: int, height: int) -> Intrinsics:
     """Intrinsics of a ``width`` x ``height`` resize of the depth image (pixel centres preserved)."""
     sx, sy = width / depth.width, height / depth.height
-    return Intrinsics(width, height, depth.fx * sx, depth.fy * sy, (depth.cx + 0.5) * sx - 0.5, (depth.cy + 0.5) * sy - 0.5)
+    return Intrinsics(
+        width, height, depth.fx * sx, depth.fy * sy, (depth.cx + 0.5) * sx - 0.5, (depth.cy + 0.5) * sy - 0.5
+    )
 
 
 def reference_intrinsic_matrix(frame_intrinsics: Intrinsics) -> np.ndarray:
@@ -206,7 +212,9 @@ def _read_record(out: Path) -> dict | None:
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
-        raise DatasetError(f"{path}: export record is not valid JSON ({err}); pass --overwrite to export afresh") from None
+        raise DatasetError(
+            f"{path}: export record is not valid JSON ({err}); pass --overwrite to export afresh"
+        ) from None
     if record.get("format") != RECORD_FORMAT:
         raise DatasetError(f"{path}: not a g3dlf-data export record; choose another OUT or pass --overwrite")
     return record
@@ -225,7 +233,11 @@ def _remove(path: Path) -> None:
 
 
 def _remove_scene_files(out: Path, scene_id: str) -> None:
-    for path in (out / FRAMES_DIR / scene_id, out / POINTS_DIR / f"{scene_id}.pth", out / LABELS_DIR / f"{scene_id}.pth"):
+    for path in (
+        out / FRAMES_DIR / scene_id,
+        out / POINTS_DIR / f"{scene_id}.pth",
+        out / LABELS_DIR / f"{scene_id}.pth",
+    ):
         _remove(path)
 
 
@@ -233,7 +245,9 @@ def _conflicts(record: dict | None, out: Path, settings: ExportSettings, fingerp
     """Why exporting into ``out`` would mix two different exports (empty: merging is safe)."""
     if record is None:
         foreign = [p for p in LAYOUT_PATHS if (out / p).exists()]
-        return [f"{out} holds reference-layout files not written by g3dlf-data ({', '.join(foreign)})"] if foreign else []
+        return (
+            [f"{out} holds reference-layout files not written by g3dlf-data ({', '.join(foreign)})"] if foreign else []
+        )
     reasons = []
     if record["settings"] != asdict(settings):
         reasons.append(f"{out} holds an export made with {record['settings']}, this run asks for {asdict(settings)}")
@@ -268,42 +282,77 @@ def _planned_frames(frames: FrameTable, every: int, report: SceneReport, scene_i
     multiple = frames.frame_index % every == 0
     invalid = frames.frame_index[multiple & ~frames.pose_valid]
     if len(invalid):
-        report.skip("frame", "invalid_pose", scene_id, len(invalid), f"frames {invalid[:20].tolist()} have no valid pose (tracking lost)")
+        report.skip(
+            "frame",
+            "invalid_pose",
+            scene_id,
+            len(invalid),
+            f"frames {invalid[:20].tolist()} have no valid pose (tracking lost)",
+        )
     chosen = np.sort(frames.frame_index[multiple & frames.pose_valid])
     if not len(chosen):
         return chosen
     expected = np.arange(0, chosen.max() + 1, every)
     absent = np.setdiff1d(expected, frames.frame_index)
     if len(absent):
-        report.skip("frame", "not_ingested", scene_id, len(absent),
-                    f"frames {absent[:20].tolist()} are not in the dataset (ingested with a frame_skip that does not divide {every}?)")
+        report.skip(
+            "frame",
+            "not_ingested",
+            scene_id,
+            len(absent),
+            f"frames {absent[:20].tolist()} are not in the dataset (ingested with a frame_skip that does not divide {every}?)",
+        )
     read = reference_frames(chosen, every)
     if len(read) < len(chosen):
-        report.flag("frame", "reference_gap", scene_id, len(chosen) - len(read),
-                    f"the reference trainer reads k = 0, {every}, ... until the first missing file (k = {len(read) * every}), "
-                    f"so it will not see the {len(chosen) - len(read)} frame(s) after it")
+        report.flag(
+            "frame",
+            "reference_gap",
+            scene_id,
+            len(chosen) - len(read),
+            f"the reference trainer reads k = 0, {every}, ... until the first missing file (k = {len(read) * every}), "
+            f"so it will not see the {len(chosen) - len(read)} frame(s) after it",
+        )
     return chosen
 
 
-def _export_frames(reader: DatasetReader, scene_id: str, frames: FrameTable, chosen: np.ndarray, raw_to_world: np.ndarray,
-                   settings: ExportSettings, folder: Path, bar, report: SceneReport) -> int:
+def _export_frames(
+    reader: DatasetReader,
+    scene_id: str,
+    frames: FrameTable,
+    chosen: np.ndarray,
+    raw_to_world: np.ndarray,
+    settings: ExportSettings,
+    folder: Path,
+    bar,
+    report: SceneReport,
+) -> int:
     import cv2
 
     world_to_raw = np.linalg.inv(raw_to_world)
     meta = frames.table.select(["depth_encoding", "depth_scale"]).to_pylist()
     written_intrinsics: Intrinsics | None = None
     for start in range(0, len(chosen), FRAME_BATCH):
-        batch = chosen[start:start + FRAME_BATCH].tolist()
+        batch = chosen[start : start + FRAME_BATCH].tolist()
         payloads = reader.read_frames(scene_id, batch, ("color", "depth"))
         for k in batch:
             row = frames.row(k)
             depth_intrinsics = frames.intrinsics(row, "depth")
-            depth = decode_depth(payloads[k]["depth"], meta[row]["depth_encoding"], depth_intrinsics.width, depth_intrinsics.height)
-            color, depth_mm = resize_frame(decode_color(payloads[k]["color"]), depth_in_mm(depth, meta[row]["depth_scale"]),
-                                           settings.width, settings.height)
-            ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(color[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality])
+            depth = decode_depth(
+                payloads[k]["depth"], meta[row]["depth_encoding"], depth_intrinsics.width, depth_intrinsics.height
+            )
+            color, depth_mm = resize_frame(
+                decode_color(payloads[k]["color"]),
+                depth_in_mm(depth, meta[row]["depth_scale"]),
+                settings.width,
+                settings.height,
+            )
+            ok, jpeg = cv2.imencode(
+                ".jpg", np.ascontiguousarray(color[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality]
+            )
             if not ok:
-                raise DatasetError(f"{reader.dataset_dir}: scene {scene_id} frame {k}: colour could not be JPEG-encoded")
+                raise DatasetError(
+                    f"{reader.dataset_dir}: scene {scene_id} frame {k}: colour could not be JPEG-encoded"
+                )
             atomic_write_bytes(folder / "color" / f"{k}.jpg", jpeg.tobytes())
             atomic_write_bytes(folder / "depth" / f"{k}.png", encode_png_u16(depth_mm))
             atomic_write_text(folder / "pose" / f"{k}.txt", matrix_text(world_to_raw @ frames.camera_to_world[row]))
@@ -312,8 +361,13 @@ def _export_frames(reader: DatasetReader, scene_id: str, frames: FrameTable, cho
                 written_intrinsics = intrinsics
                 atomic_write_text(folder / "intrinsic_depth.txt", matrix_text(reference_intrinsic_matrix(intrinsics)))
             elif not np.allclose(intrinsics.matrix(), written_intrinsics.matrix()):
-                report.flag("frame", "intrinsics_vary", scene_id, detail=f"frame {k} has other depth intrinsics than frame {chosen[0]}; "
-                            "intrinsic_depth.txt holds the first frame's")
+                report.flag(
+                    "frame",
+                    "intrinsics_vary",
+                    scene_id,
+                    detail=f"frame {k} has other depth intrinsics than frame {chosen[0]}; "
+                    "intrinsic_depth.txt holds the first frame's",
+                )
             bar.update()
     return len(chosen)
 
@@ -333,28 +387,62 @@ def _export_points(reader: DatasetReader, scene_id: str, out: Path) -> None:
     instance = p["instance_id"].astype(np.int64)
     instance[instance == UNANNOTATED] = SCENEVERSE_UNANNOTATED
     _save_torch(out / POINTS_DIR / f"{scene_id}.pth", (xyz, rgb, p["nyu40_id"].astype(np.int64), instance))
-    labels = {int(i["instance_id"]): str(i["raw_category"]) for i in sorted(reader.instances(scene_id), key=lambda i: i["instance_id"])}
+    labels = {
+        int(i["instance_id"]): str(i["raw_category"])
+        for i in sorted(reader.instances(scene_id), key=lambda i: i["instance_id"])
+    }
     _save_torch(out / LABELS_DIR / f"{scene_id}.pth", labels)
 
 
-def _export_scene(reader: DatasetReader, scene_id: str, info: dict, frames: FrameTable | None, plan: np.ndarray | None,
-                  settings: ExportSettings, out: Path, bar, report: SceneReport) -> tuple[SceneExport, dict[str, list[list[str]]]]:
+def _export_scene(
+    reader: DatasetReader,
+    scene_id: str,
+    info: dict,
+    frames: FrameTable | None,
+    plan: np.ndarray | None,
+    settings: ExportSettings,
+    out: Path,
+    bar,
+    report: SceneReport,
+) -> tuple[SceneExport, dict[str, list[list[str]]]]:
     """Frames and points (ScanNet) of one scene; returns its result and its 3dff annotation entries."""
     result = SceneExport(scene_id, info["source"])
     if frames is not None:
-        result.frames_written = _export_frames(reader, scene_id, frames, plan, info["raw_to_world"], settings,
-                                               out / FRAMES_DIR / scene_id, bar, report)
+        result.frames_written = _export_frames(
+            reader, scene_id, frames, plan, info["raw_to_world"], settings, out / FRAMES_DIR / scene_id, bar, report
+        )
         _export_points(reader, scene_id, out)
     else:
-        report.skip("frame", "not_in_reference_layout", scene_id, int(info["num_frames"]),
-                    "the reference reads Structured3D views from the release and renders HM3D live; frames_square is ScanNet-only")
-        report.skip("point", "not_in_reference_layout", scene_id, int(info["num_points"]),
-                    "the reference loads SceneVerse point clouds for ScanNet only")
+        report.skip(
+            "frame",
+            "not_in_reference_layout",
+            scene_id,
+            int(info["num_frames"]),
+            "the reference reads Structured3D views from the release and renders HM3D live; frames_square is ScanNet-only",
+        )
+        report.skip(
+            "point",
+            "not_in_reference_layout",
+            scene_id,
+            int(info["num_points"]),
+            "the reference loads SceneVerse point clouds for ScanNet only",
+        )
     entries, scene_level = annotation_entries(reader.descriptions(scene_id))
     if scene_level:
-        report.skip("annotation", "scene_level", scene_id, scene_level, "scene captions have no instance key in 3dff_*_annotations.json")
+        report.skip(
+            "annotation",
+            "scene_level",
+            scene_id,
+            scene_level,
+            "scene captions have no instance key in 3dff_*_annotations.json",
+        )
     if not entries:
-        report.flag("annotation", "no_descriptions", scene_id, detail="no instance has a description: the scene is not in 3dff_*_annotations.json")
+        report.flag(
+            "annotation",
+            "no_descriptions",
+            scene_id,
+            detail="no instance has a description: the scene is not in 3dff_*_annotations.json",
+        )
     result.descriptions_written = sum(len(v) for v in entries.values())
     result.entries = report.entries
     return result, entries
@@ -374,8 +462,16 @@ def _selected_scenes(reader: DatasetReader, scenes: Sequence[str] | None) -> lis
     return list(dict.fromkeys(scenes))
 
 
-def export_reference(dataset_dir: str | Path, out: str | Path, *, scenes: Sequence[str] | None = None, every: int = 20,
-                     size: tuple[int, int] = (320, 240), overwrite: bool = False, progress: bool = True) -> ExportResult:
+def export_reference(
+    dataset_dir: str | Path,
+    out: str | Path,
+    *,
+    scenes: Sequence[str] | None = None,
+    every: int = 20,
+    size: tuple[int, int] = (320, 240),
+    overwrite: bool = False,
+    progress: bool = True,
+) -> ExportResult:
     """Write the reference trainer's layout for ``scenes`` (default: all) of ``dataset_dir`` under ``out``.
 
     Raises DatasetError for an unknown scene (with near matches), bad settings, or an ``out`` holding a
@@ -400,8 +496,10 @@ def export_reference(dataset_dir: str | Path, out: str | Path, *, scenes: Sequen
         record = _read_record(out)
         conflicts = _conflicts(record, out, settings, fingerprints)
         if conflicts:
-            raise DatasetError("; ".join(conflicts) + ". Export into an empty folder, or pass --overwrite to replace the "
-                               "reference-layout files there (other files under OUT are left alone)")
+            raise DatasetError(
+                "; ".join(conflicts) + ". Export into an empty folder, or pass --overwrite to replace the "
+                "reference-layout files there (other files under OUT are left alone)"
+            )
     out.mkdir(parents=True, exist_ok=True)
     remove_partials(out)
 
@@ -411,8 +509,15 @@ def export_reference(dataset_dir: str | Path, out: str | Path, *, scenes: Sequen
             _remove_scene_files(out, scene_id)
             del earlier[scene_id]
     infos = {s: reader.scene(s) for s in selected}
-    pending = {s: {"status": "pending", "source": infos[s]["source"], "dataset": str(reader.dataset_dir.resolve()),
-                   "fingerprint": fingerprints[s]} for s in selected}
+    pending = {
+        s: {
+            "status": "pending",
+            "source": infos[s]["source"],
+            "dataset": str(reader.dataset_dir.resolve()),
+            "fingerprint": fingerprints[s],
+        }
+        for s in selected
+    }
     _write_record(out, settings, {**earlier, **pending})
 
     tables = {s: reader.frames(s) for s in selected if infos[s]["source"] == SCANNET}
@@ -420,17 +525,30 @@ def export_reference(dataset_dir: str | Path, out: str | Path, *, scenes: Sequen
     plans = {s: _planned_frames(tables[s], every, reports[s], s) for s in tables}
     annotations: dict[str, dict[str, dict]] = {}
     exported = []
-    with tqdm(total=sum(len(p) for p in plans.values()), unit="frame", desc="export-reference", disable=not progress) as bar:
+    with tqdm(
+        total=sum(len(p) for p in plans.values()), unit="frame", desc="export-reference", disable=not progress
+    ) as bar:
         for scene_id in selected:
-            result, entries = _export_scene(reader, scene_id, infos[scene_id], tables.get(scene_id), plans.get(scene_id),
-                                            settings, out, bar, reports[scene_id])
+            result, entries = _export_scene(
+                reader,
+                scene_id,
+                infos[scene_id],
+                tables.get(scene_id),
+                plans.get(scene_id),
+                settings,
+                out,
+                bar,
+                reports[scene_id],
+            )
             if entries:
                 annotations.setdefault(result.source, {})[scene_id] = entries
             exported.append(result)
     alignments = {s: infos[s]["raw_to_world"].tolist() for s in tables}
 
-    complete = {s: {**pending[s], "status": "complete", "frames": r.frames_written, "report": [asdict(e) for e in r.entries]}
-                for s, r in zip(selected, exported)}
+    complete = {
+        s: {**pending[s], "status": "complete", "frames": r.frames_written, "report": [asdict(e) for e in r.entries]}
+        for s, r in zip(selected, exported)
+    }
     scenes_now = {**earlier, **complete}
     for source, path in ANNOTATION_FILES.items():
         keep = {s for s, e in earlier.items() if e["source"] == source}

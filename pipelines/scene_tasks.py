@@ -60,8 +60,13 @@ def start_scene(task: SceneTask) -> SceneWrite | SceneOutcome:
         scene.descriptions = join_descriptions(scene, task.descriptions, report)
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
-        return shards.start_scene(as_path(task.out), scene, report.entries, fingerprint=task.fingerprint,
-                                  frames_per_row_group=task.frames_per_row_group)
+        return shards.start_scene(
+            as_path(task.out),
+            scene,
+            report.entries,
+            fingerprint=task.fingerprint,
+            frames_per_row_group=task.frames_per_row_group,
+        )
 
     return _scene_step(task, report.entries, write_rows)
 
@@ -105,5 +110,10 @@ def plan_scene(source: str, root: StoragePath, scene_id: str, options: Any) -> D
     reader = scan_source(source).reader
     root = as_path(root)
     paths = reader.required_files(root, scene_id, options)
-    files = [(str(p.relative_to(root)) if p.is_relative_to(root) else str(p), p.stat().st_size if p.exists() else -1) for p in paths]
-    return DryRunScene(scene_id, files, int(reader.estimate_output_bytes(root, scene_id, options, [size for _, size in files])))
+    files = [
+        (str(p.relative_to(root)) if p.is_relative_to(root) else str(p), p.stat().st_size if p.exists() else -1)
+        for p in paths
+    ]
+    return DryRunScene(
+        scene_id, files, int(reader.estimate_output_bytes(root, scene_id, options, [size for _, size in files]))
+    )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import re
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import pyarrow as pa
@@ -44,16 +44,18 @@ def _arrow_type(spec: str) -> pa.DataType:
     raise SchemaError(f"unknown column type {spec!r} in schemas/tables-v*.json")
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema_document(version: int = SCHEMA_VERSION) -> dict:
     """The schema file as data (conventions, tables, columns with units and docs)."""
     path = _SCHEMA_DIR / f"tables-v{version}.json"
     if not path.exists():
-        raise SchemaError(f"schema version {version} is not known to this g3dlf-data (no {path.name}); upgrade g3dlf-data")
+        raise SchemaError(
+            f"schema version {version} is not known to this g3dlf-data (no {path.name}); upgrade g3dlf-data"
+        )
     return json.loads(path.read_text())
 
 
-@lru_cache(maxsize=None)
+@cache
 def table_schema(table: str, version: int = SCHEMA_VERSION) -> pa.Schema:
     """Arrow schema of ``table``, with the schema version in its metadata."""
     doc = schema_document(version)
@@ -79,7 +81,9 @@ def check_table(table: str, data: pa.Table | pa.Schema, where: str = "", version
         )
     for want, got in zip(expected, actual):
         if not got.type.equals(want.type):
-            raise SchemaError(f"table {table}{place}: column {want.name} is {got.type}, schema v{version} says {want.type}")
+            raise SchemaError(
+                f"table {table}{place}: column {want.name} is {got.type}, schema v{version} says {want.type}"
+            )
     if isinstance(data, pa.Table):
         for want in expected:
             if not want.nullable and data.column(want.name).null_count:

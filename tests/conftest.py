@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
-from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
 from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
 
 DEPTH_INTRINSICS = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
 
@@ -45,8 +45,9 @@ def make_scene(scene_id: str = "scene0000_00") -> Scene:
     far_table = grid_cube((-3.0, -2.0, 0.0), (-2.0, -1.0, 0.8))  # id 7, negative coordinates
     clutter = grid_cube((5, 5, 0), (5.5, 5.5, 0.5))  # unannotated
     xyz = np.concatenate([chair, hidden_box, far_table, clutter]).astype(np.float32)
-    ids = np.concatenate([np.full(len(chair), 3), np.full(len(hidden_box), 5), np.full(len(far_table), 7),
-                          np.full(len(clutter), -1)]).astype(np.int32)
+    ids = np.concatenate(
+        [np.full(len(chair), 3), np.full(len(hidden_box), 5), np.full(len(far_table), 7), np.full(len(clutter), -1)]
+    ).astype(np.int32)
     nyu = np.select([ids == 3, ids == 5, ids == 7], [5, 29, 7], 0).astype(np.int16)
     points = PointCloud(xyz, np.full((len(xyz), 3), 128, np.uint8), ids, nyu)
     poses = [camera_looking_plus_y((0.5, -3.0, 0.5)), np.full((4, 4), np.nan), camera_looking_plus_y((0.5, -2.0, 0.5))]
@@ -56,20 +57,37 @@ def make_scene(scene_id: str = "scene0000_00") -> Scene:
         for i, pose in enumerate(poses):
             valid = bool(np.isfinite(pose).all())
             depth = chair_front_depth(pose) if valid else np.zeros((60, 80), np.uint16)
-            yield Frame(i * 10, pose, valid, jpeg, "jpeg", Intrinsics(160, 120, 120.0, 120.0, 79.5, 59.5),
-                        zlib.compress(depth.astype("<u2").tobytes(), 4), "zlib_u16le", DEPTH_INTRINSICS, 1000.0,
-                        timestamp_us=i * 33333)
+            yield Frame(
+                i * 10,
+                pose,
+                valid,
+                jpeg,
+                "jpeg",
+                Intrinsics(160, 120, 120.0, 120.0, 79.5, 59.5),
+                zlib.compress(depth.astype("<u2").tobytes(), 4),
+                "zlib_u16le",
+                DEPTH_INTRINSICS,
+                1000.0,
+                timestamp_us=i * 33333,
+            )
 
-    instances = [Instance(3, "chair", "chair", 5, "chair", 2, "3"), Instance(5, "box", "box", 29, "box", 26, "5"),
-                 Instance(7, "coffee table", "table", 7, "table", 356, "7")]
+    instances = [
+        Instance(3, "chair", "chair", 5, "chair", 2, "3"),
+        Instance(5, "box", "box", 29, "box", 26, "5"),
+        Instance(7, "coffee table", "table", 7, "table", 356, "7"),
+    ]
     descriptions = [
         Description("scanrefer:a", "the chair in front of the box", "referral", "scanrefer", 3, [5], "chair"),
-        Description("sceneverse/ssg_obj_caption_gpt:b", "a grey chair", "object_caption", "sceneverse/ssg_obj_caption_gpt", 3),
+        Description(
+            "sceneverse/ssg_obj_caption_gpt:b", "a grey chair", "object_caption", "sceneverse/ssg_obj_caption_gpt", 3
+        ),
         Description("scanrefer:c", "the low table far from the chair", "referral", "scanrefer", 7, [3], "table"),
         Description("sceneverse/scene_cap:d", "a small room with a chair", "scene_caption", "sceneverse/scene_cap"),
     ]
     transforms = {"raw_to_world": np.eye(4), "raw_to_aligned": np.eye(4)}
-    return Scene(scene_id, "scannet", "train", frames, points, instances, descriptions, transforms, {"sceneType": "Office"})
+    return Scene(
+        scene_id, "scannet", "train", frames, points, instances, descriptions, transforms, {"sceneType": "Office"}
+    )
 
 
 @pytest.fixture()

@@ -29,16 +29,26 @@ _buckets = itertools.count()
 
 def aws_env(endpoint: str, access_key: str, secret_key: str) -> dict[str, str]:
     """The standard AWS variables that point a client (ours included) at ``endpoint`` with these keys."""
-    return {"AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": access_key, "AWS_SECRET_ACCESS_KEY": secret_key,
-            "AWS_DEFAULT_REGION": "us-east-1"}
+    return {
+        "AWS_ENDPOINT_URL": endpoint,
+        "AWS_ACCESS_KEY_ID": access_key,
+        "AWS_SECRET_ACCESS_KEY": secret_key,
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }
 
 
 def boto3_client(endpoint: str, access_key: str, secret_key: str, config=None):
     """A boto3 S3 client of the tests' own (to set up and inspect buckets), not of the code under test."""
     import boto3
 
-    return boto3.client("s3", endpoint_url=endpoint, aws_access_key_id=access_key, aws_secret_access_key=secret_key,
-                        region_name="us-east-1", config=config)
+    return boto3.client(
+        "s3",
+        endpoint_url=endpoint,
+        aws_access_key_id=access_key,
+        aws_secret_access_key=secret_key,
+        region_name="us-east-1",
+        config=config,
+    )
 
 
 @dataclass(frozen=True)
@@ -98,12 +108,17 @@ class RestartableServer:
             headers = {k[5:].replace("_", "-").lower(): v for k, v in environ.items() if k.startswith("HTTP_")}
             if environ.get("CONTENT_LENGTH"):
                 headers["content-length"] = environ["CONTENT_LENGTH"]
-            self.requests.append(Request(environ["REQUEST_METHOD"], environ.get("PATH_INFO", ""), environ.get("QUERY_STRING", ""),
-                                         headers))
+            self.requests.append(
+                Request(
+                    environ["REQUEST_METHOD"], environ.get("PATH_INFO", ""), environ.get("QUERY_STRING", ""), headers
+                )
+            )
             return moto(environ, start_response)
 
         logging.getLogger("werkzeug").setLevel(logging.ERROR)  # not a line per request
-        self._httpd = make_server("127.0.0.1", self.port, recording_app, threaded=True, request_handler=MotoRequestHandler)
+        self._httpd = make_server(
+            "127.0.0.1", self.port, recording_app, threaded=True, request_handler=MotoRequestHandler
+        )
         self.port = self._httpd.server_port
         threading.Thread(target=self._httpd.serve_forever, daemon=True).start()
         return S3Server("127.0.0.1", self.port, self.requests)
@@ -171,9 +186,21 @@ class SeaweedFS:
     data in ``folder``, with ``bucket`` created and one identity (``access_key``, ``secret_key``); ``cpus``
     pins it to those CPUs. Prometheus metrics (requests answered, bytes sent per bucket) at `metrics_url`."""
 
-    def __init__(self, folder: Path, bucket: str, access_key: str = "seaweed-test", secret_key: str = "seaweed-secret",
-                 cpus: set[int] | None = None) -> None:
-        self.folder, self.bucket, self.access_key, self.secret_key, self.cpus = Path(folder), bucket, access_key, secret_key, cpus
+    def __init__(
+        self,
+        folder: Path,
+        bucket: str,
+        access_key: str = "seaweed-test",
+        secret_key: str = "seaweed-secret",
+        cpus: set[int] | None = None,
+    ) -> None:
+        self.folder, self.bucket, self.access_key, self.secret_key, self.cpus = (
+            Path(folder),
+            bucket,
+            access_key,
+            secret_key,
+            cpus,
+        )
         self.port, self.metrics_port = free_port(), free_port()
         self.process: subprocess.Popen | None = None
 
@@ -188,19 +215,49 @@ class SeaweedFS:
     def env(self) -> dict[str, str]:
         return aws_env(self.endpoint, self.access_key, self.secret_key)
 
-    def start(self, timeout_s: float = 60) -> "SeaweedFS":
+    def start(self, timeout_s: float = 60) -> SeaweedFS:
         self.folder.mkdir(parents=True, exist_ok=True)
-        ports = {flag: free_port() for flag in ("master.port", "master.port.grpc", "volume.port", "volume.port.grpc",
-                                                "filer.port", "filer.port.grpc", "s3.port.grpc", "s3.port.iceberg",
-                                                "s3.port.lance", "admin.port", "admin.port.grpc")}
-        command = [str(WEED), "mini", f"-dir={self.folder}", "-ip=127.0.0.1", "-ip.bind=127.0.0.1", f"-bucket={self.bucket}",
-                   "-admin.ui=false", "-webdav=false", f"-s3.port={self.port}", f"-metricsPort={self.metrics_port}",
-                   *(f"-{flag}={port}" for flag, port in ports.items())]
+        ports = {
+            flag: free_port()
+            for flag in (
+                "master.port",
+                "master.port.grpc",
+                "volume.port",
+                "volume.port.grpc",
+                "filer.port",
+                "filer.port.grpc",
+                "s3.port.grpc",
+                "s3.port.iceberg",
+                "s3.port.lance",
+                "admin.port",
+                "admin.port.grpc",
+            )
+        }
+        command = [
+            str(WEED),
+            "mini",
+            f"-dir={self.folder}",
+            "-ip=127.0.0.1",
+            "-ip.bind=127.0.0.1",
+            f"-bucket={self.bucket}",
+            "-admin.ui=false",
+            "-webdav=false",
+            f"-s3.port={self.port}",
+            f"-metricsPort={self.metrics_port}",
+            *(f"-{flag}={port}" for flag, port in ports.items()),
+        ]
         cpus = self.cpus
-        self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                        env={**os.environ, "AWS_ACCESS_KEY_ID": self.access_key,
-                                             "AWS_SECRET_ACCESS_KEY": self.secret_key},  # its one identity
-                                        preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
+        self.process = subprocess.Popen(
+            command,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env={
+                **os.environ,
+                "AWS_ACCESS_KEY_ID": self.access_key,
+                "AWS_SECRET_ACCESS_KEY": self.secret_key,
+            },  # its one identity
+            preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None,
+        )
         deadline = time.monotonic() + timeout_s
         while True:  # up once a signed HeadBucket succeeds: the gateway answers and the bucket exists
             try:
@@ -215,8 +272,12 @@ class SeaweedFS:
     def client(self):
         from botocore.config import Config
 
-        return boto3_client(self.endpoint, self.access_key, self.secret_key,
-                            Config(retries={"max_attempts": 1}, connect_timeout=2, read_timeout=10))
+        return boto3_client(
+            self.endpoint,
+            self.access_key,
+            self.secret_key,
+            Config(retries={"max_attempts": 1}, connect_timeout=2, read_timeout=10),
+        )
 
     def stop(self) -> None:
         if self.process is not None:

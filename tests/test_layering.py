@@ -37,8 +37,13 @@ def imported_modules(path: Path) -> list[tuple[int, str]]:
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found += [(node.lineno, f"{node.module}.{alias.name}") for alias in node.names]
-        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
-              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
             found.append((node.lineno, node.args[0].value))
     return found
 
@@ -92,8 +97,12 @@ def rank(module: str) -> tuple[int, int]:
 
 
 def upward_imports(graph: dict[str, set[str]], lines: dict[tuple[str, str], int]) -> list[str]:
-    return sorted(f"{a} (line {lines[a, b]}) imports {b}, a layer above it" for a, targets in graph.items() for b in targets
-                  if rank(b) > rank(a) and not b.startswith(a + "."))
+    return sorted(
+        f"{a} (line {lines[a, b]}) imports {b}, a layer above it"
+        for a, targets in graph.items()
+        for b in targets
+        if rank(b) > rank(a) and not b.startswith(a + ".")
+    )
 
 
 def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -139,9 +148,17 @@ def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_scan_sees_every_kind_of_import(tmp_path):
     sample = tmp_path / "sample.py"
-    sample.write_text("import cli.data\nfrom cli import options\ndef f():\n    import importlib\n"
-                      "    importlib.import_module('cli.model')\n    from clinic import x\n")
-    assert sorted(m for _, m in imported_modules(sample)) == ["cli.data", "cli.model", "cli.options", "clinic.x", "importlib"]
+    sample.write_text(
+        "import cli.data\nfrom cli import options\ndef f():\n    import importlib\n"
+        "    importlib.import_module('cli.model')\n    from clinic import x\n"
+    )
+    assert sorted(m for _, m in imported_modules(sample)) == [
+        "cli.data",
+        "cli.model",
+        "cli.options",
+        "clinic.x",
+        "importlib",
+    ]
 
 
 def write_tree(root: Path, files: dict[str, str]) -> None:
@@ -152,19 +169,34 @@ def write_tree(root: Path, files: dict[str, str]) -> None:
 
 
 def test_checkers_find_an_upward_import_and_a_circle(tmp_path):
-    write_tree(tmp_path, {
-        "schemas/__init__.py": "",
-        "g3dlf_data/__init__.py": "", "g3dlf_data/errors.py": "",
-        "g3dlf_data/scan/__init__.py": "", "g3dlf_data/scan/scene.py": "from g3dlf_data.dataset import reader\n",
-        "g3dlf_data/dataset/__init__.py": "", "g3dlf_data/dataset/reader.py": "def f():\n    import g3dlf_data.scan.scene\n",
-        "pipelines/__init__.py": "", "pipelines/a.py": "from pipelines import b\n", "pipelines/b.py": "import pipelines.a\n",
-        "model/__init__.py": "import cli.data\n", "cli/__init__.py": "", "cli/data.py": "from model import x\n",
-    })
+    write_tree(
+        tmp_path,
+        {
+            "schemas/__init__.py": "",
+            "g3dlf_data/__init__.py": "",
+            "g3dlf_data/errors.py": "",
+            "g3dlf_data/scan/__init__.py": "",
+            "g3dlf_data/scan/scene.py": "from g3dlf_data.dataset import reader\n",
+            "g3dlf_data/dataset/__init__.py": "",
+            "g3dlf_data/dataset/reader.py": "def f():\n    import g3dlf_data.scan.scene\n",
+            "pipelines/__init__.py": "",
+            "pipelines/a.py": "from pipelines import b\n",
+            "pipelines/b.py": "import pipelines.a\n",
+            "model/__init__.py": "import cli.data\n",
+            "cli/__init__.py": "",
+            "cli/data.py": "from model import x\n",
+        },
+    )
     graph, lines = import_graph(tmp_path)
-    assert upward_imports(graph, lines) == ["g3dlf_data.scan.scene (line 1) imports g3dlf_data.dataset.reader, a layer above it",
-                                            "model (line 1) imports cli.data, a layer above it"]
-    assert import_circles(graph) == [["cli.data", "model"], ["g3dlf_data.dataset.reader", "g3dlf_data.scan.scene"],
-                                     ["pipelines.a", "pipelines.b"]]
+    assert upward_imports(graph, lines) == [
+        "g3dlf_data.scan.scene (line 1) imports g3dlf_data.dataset.reader, a layer above it",
+        "model (line 1) imports cli.data, a layer above it",
+    ]
+    assert import_circles(graph) == [
+        ["cli.data", "model"],
+        ["g3dlf_data.dataset.reader", "g3dlf_data.scan.scene"],
+        ["pipelines.a", "pipelines.b"],
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- the repository
@@ -172,7 +204,12 @@ def test_checkers_find_an_upward_import_and_a_circle(tmp_path):
 
 def test_the_scan_walks_the_whole_project():
     graph, _ = import_graph(ROOT)
-    assert len(graph) > 70 and {"g3dlf_data.dataset.reader", "pipelines.sources.scannet", "model.train", "cli.data"} <= set(graph)
+    assert len(graph) > 70 and {
+        "g3dlf_data.dataset.reader",
+        "pipelines.sources.scannet",
+        "model.train",
+        "cli.data",
+    } <= set(graph)
 
 
 def test_no_module_imports_a_layer_above_its_own():

@@ -24,10 +24,18 @@ import duckdb
 import pyarrow as pa
 
 import schemas
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest_and_digest, write_manifest
-from g3dlf_data.storage import (S3Path, StoragePath, as_path, atomic_path, local_copy, parquet_dataset, parquet_file,
-                                read_parquet)
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.storage import (
+    S3Path,
+    StoragePath,
+    as_path,
+    atomic_path,
+    local_copy,
+    parquet_dataset,
+    parquet_file,
+    read_parquet,
+)
 
 CATALOG = "catalog.duckdb"
 # Written in the oldest storage format with everything the catalog uses, so DuckDB 1.1 and newer (the PyPI
@@ -62,10 +70,19 @@ def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
             rows["num_rows"].append(group.num_rows)
             rows["frame_min"].append(stats.min if stats is not None and stats.has_min_max else None)
             rows["frame_max"].append(stats.max if stats is not None and stats.has_min_max else None)
-    return pa.table(rows, schema=pa.schema([
-        ("scene_id", pa.string()), ("file", pa.string()), ("row_group", pa.int32()), ("num_rows", pa.int64()),
-        ("frame_min", pa.int32()), ("frame_max", pa.int32()),
-    ]))
+    return pa.table(
+        rows,
+        schema=pa.schema(
+            [
+                ("scene_id", pa.string()),
+                ("file", pa.string()),
+                ("row_group", pa.int32()),
+                ("num_rows", pa.int64()),
+                ("frame_min", pa.int32()),
+                ("frame_max", pa.int32()),
+            ]
+        ),
+    )
 
 
 def _search_path_sql(dataset_dir: Path) -> str:
@@ -94,9 +111,24 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             con.register("_incoming", _frame_row_groups(dataset_dir, files))
             con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
             con.unregister("_incoming")
-            con.register("_incoming", pa.Table.from_pylist(files) if files else pa.table(
-                {k: pa.array([], t) for k, t in (("path", pa.string()), ("table", pa.string()), ("scene_id", pa.string()),
-                                                  ("rows", pa.int64()), ("bytes", pa.int64()), ("sha256", pa.string()))}))
+            con.register(
+                "_incoming",
+                pa.Table.from_pylist(files)
+                if files
+                else pa.table(
+                    {
+                        k: pa.array([], t)
+                        for k, t in (
+                            ("path", pa.string()),
+                            ("table", pa.string()),
+                            ("scene_id", pa.string()),
+                            ("rows", pa.int64()),
+                            ("bytes", pa.int64()),
+                            ("sha256", pa.string()),
+                        )
+                    }
+                ),
+            )
             con.execute('CREATE TABLE files AS SELECT path, "table", scene_id, "rows", bytes, sha256 FROM _incoming')
             con.unregister("_incoming")
             for view in _VIEWS:
@@ -111,9 +143,13 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
                     con.unregister("_incoming")
             con.execute("CREATE INDEX instances_scene ON instances (scene_id, instance_id)")
             con.execute("CREATE TABLE meta (key VARCHAR, value VARCHAR)")
-            con.executemany("INSERT INTO meta VALUES (?, ?)", [
-                ("schema_version", str(schemas.SCHEMA_VERSION)), ("manifest_sha256", digest),
-            ])
+            con.executemany(
+                "INSERT INTO meta VALUES (?, ?)",
+                [
+                    ("schema_version", str(schemas.SCHEMA_VERSION)),
+                    ("manifest_sha256", digest),
+                ],
+            )
         finally:
             con.close()
     return target

@@ -11,8 +11,8 @@ import json
 import os
 
 import schemas
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.shards import COMPLETE_DIR
+from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, StoragePath, as_path, atomic_write_text
 
 MANIFEST = "manifest.json"
@@ -28,7 +28,9 @@ def read_markers(dataset_dir: str | os.PathLike | S3Path) -> dict[str, dict]:
             try:
                 marker = json.loads(path.read_text())
             except json.JSONDecodeError as err:
-                raise DatasetError(f"{path}: completion marker is not valid JSON ({err}); delete it and rerun ingest for that scene") from err
+                raise DatasetError(
+                    f"{path}: completion marker is not valid JSON ({err}); delete it and rerun ingest for that scene"
+                ) from err
             markers[marker["scene_id"]] = marker
     return markers
 
@@ -70,10 +72,14 @@ def manifest_bytes(dataset_dir: StoragePath) -> bytes:
         return path.read_bytes()
     except (FileNotFoundError, NotADirectoryError):
         if (dataset_dir / COMPLETE_DIR).is_dir():
-            raise DatasetError(f"{dataset_dir}: half-written dataset ({MANIFEST} missing, scenes present): an ingest was "
-                               f"interrupted; rerun the same ingest to finish it, or `g3dlf-data catalog rebuild {dataset_dir}` "
-                               "to index the complete scenes") from None
-        raise DatasetError(f"{dataset_dir}: not a g3dlf-data dataset (no {MANIFEST}); create one with `g3dlf-data ingest ...`") from None
+            raise DatasetError(
+                f"{dataset_dir}: half-written dataset ({MANIFEST} missing, scenes present): an ingest was "
+                f"interrupted; rerun the same ingest to finish it, or `g3dlf-data catalog rebuild {dataset_dir}` "
+                "to index the complete scenes"
+            ) from None
+        raise DatasetError(
+            f"{dataset_dir}: not a g3dlf-data dataset (no {MANIFEST}); create one with `g3dlf-data ingest ...`"
+        ) from None
 
 
 def manifest_digest(dataset_dir: str | os.PathLike | S3Path) -> str:
@@ -93,7 +99,9 @@ def load_manifest_and_digest(dataset_dir: str | os.PathLike | S3Path) -> tuple[d
     try:
         manifest = json.loads(raw)
     except json.JSONDecodeError as err:
-        raise DatasetError(f"{path}: not valid JSON ({err}); run `g3dlf-data catalog rebuild {dataset_dir}` to rewrite it") from err
+        raise DatasetError(
+            f"{path}: not valid JSON ({err}); run `g3dlf-data catalog rebuild {dataset_dir}` to rewrite it"
+        ) from err
     if manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{path}: not a g3dlf-data manifest (format={manifest.get('format')!r})")
     if manifest.get("schema_version") != schemas.SCHEMA_VERSION:

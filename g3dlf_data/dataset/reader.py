@@ -26,16 +26,45 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.manifest import load_manifest
+from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.scene import Intrinsics
-from g3dlf_data.storage import (S3Path, StoragePath, as_path, find_cached, open_input, parquet_dataset, read_parquet,
-                                store_cached, translate_errors)
+from g3dlf_data.storage import (
+    S3Path,
+    StoragePath,
+    as_path,
+    find_cached,
+    open_input,
+    parquet_dataset,
+    read_parquet,
+    store_cached,
+    translate_errors,
+)
 
-FRAME_METADATA = ("frame_index", "view_name", "timestamp_us", "pose_valid", "camera_to_world", "camera_model",
-                  "color_width", "color_height", "color_fx", "color_fy", "color_cx", "color_cy",
-                  "depth_width", "depth_height", "depth_fx", "depth_fy", "depth_cx", "depth_cy",
-                  "color_encoding", "depth_encoding", "depth_scale", "depth_kind")
+FRAME_METADATA = (
+    "frame_index",
+    "view_name",
+    "timestamp_us",
+    "pose_valid",
+    "camera_to_world",
+    "camera_model",
+    "color_width",
+    "color_height",
+    "color_fx",
+    "color_fy",
+    "color_cx",
+    "color_cy",
+    "depth_width",
+    "depth_height",
+    "depth_fx",
+    "depth_fy",
+    "depth_cx",
+    "depth_cy",
+    "color_encoding",
+    "depth_encoding",
+    "depth_scale",
+    "depth_kind",
+)
 _CACHED_FRAME_COLUMNS = ("scene_id", *FRAME_METADATA)  # what `DatasetReader` keeps of a remote frames part
 
 
@@ -59,7 +88,7 @@ class FramePart:
     remote: pa.NativeFile | None = None  # on object storage: the open object, so a read costs no HEAD
 
     @classmethod
-    def open(cls, path: StoragePath, sha256: str) -> "FramePart":
+    def open(cls, path: StoragePath, sha256: str) -> FramePart:
         remote = None
         if isinstance(path, S3Path):
             remote = open_input(path)
@@ -83,7 +112,9 @@ class FramePart:
     def read_row_groups(self, groups: list[int], columns: list[str]) -> pa.Table:
         """The rows of ``groups`` (ascending), in that order."""
         if self.remote is None:
-            return pq.ParquetFile(self.path, metadata=self.metadata, memory_map=True).read_row_groups(groups, columns=columns)
+            return pq.ParquetFile(self.path, metadata=self.metadata, memory_map=True).read_row_groups(
+                groups, columns=columns
+            )
         with translate_errors(self.path):
             fetched = self._fetch(*self.coalesced_ranges(groups))
             return pq.ParquetFile(fetched, metadata=self.metadata).read_row_groups(groups, columns=columns)
@@ -130,8 +161,14 @@ def _cached_footer(source: pa.NativeFile, path: S3Path, sha256: str) -> pq.FileM
     return metadata
 
 
-def read_frame_rows(parts: Sequence[FramePart], frame_indices: Sequence[int], columns: Sequence[str], where: str, *,
-                    ordered: bool = True) -> pa.Table:
+def read_frame_rows(
+    parts: Sequence[FramePart],
+    frame_indices: Sequence[int],
+    columns: Sequence[str],
+    where: str,
+    *,
+    ordered: bool = True,
+) -> pa.Table:
     """The rows of the wanted frames from frames-like part files (in the order asked, ``frame_index``
     always included), reading only the row groups that hold them; a missing frame is an error naming ``where``.
     ``ordered=False`` returns the row groups as read (every row of them, in file order), without the copy
@@ -157,10 +194,14 @@ def binary_values(column: pa.ChunkedArray) -> list[memoryview | None]:
     out: list[memoryview | None] = []
     for chunk in column.chunks:
         _, offsets, data = chunk.buffers()
-        bounds = np.frombuffer(offsets, np.int32 if chunk.type == pa.binary() else np.int64)[chunk.offset:chunk.offset + len(chunk) + 1]
+        bounds = np.frombuffer(offsets, np.int32 if chunk.type == pa.binary() else np.int64)[
+            chunk.offset : chunk.offset + len(chunk) + 1
+        ]
         whole = memoryview(data) if data is not None else memoryview(b"")
         valid = chunk.is_valid().to_numpy(zero_copy_only=False)
-        out.extend(whole[a:b] if ok else None for a, b, ok in zip(bounds[:-1].tolist(), bounds[1:].tolist(), valid.tolist()))
+        out.extend(
+            whole[a:b] if ok else None for a, b, ok in zip(bounds[:-1].tolist(), bounds[1:].tolist(), valid.tolist())
+        )
     return out
 
 
@@ -185,9 +226,15 @@ class FrameTable:
 
     def intrinsics(self, row: int, which: str = "depth") -> Intrinsics:
         t = self.table
-        return Intrinsics(t[f"{which}_width"][row].as_py(), t[f"{which}_height"][row].as_py(), t[f"{which}_fx"][row].as_py(),
-                          t[f"{which}_fy"][row].as_py(), t[f"{which}_cx"][row].as_py(), t[f"{which}_cy"][row].as_py(),
-                          t["camera_model"][row].as_py())
+        return Intrinsics(
+            t[f"{which}_width"][row].as_py(),
+            t[f"{which}_height"][row].as_py(),
+            t[f"{which}_fx"][row].as_py(),
+            t[f"{which}_fy"][row].as_py(),
+            t[f"{which}_cx"][row].as_py(),
+            t[f"{which}_cy"][row].as_py(),
+            t["camera_model"][row].as_py(),
+        )
 
 
 class DatasetReader:
@@ -238,14 +285,20 @@ class DatasetReader:
 
     def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
         rows = self._scene_rows.values()
-        return sorted(r["scene_id"] for r in rows if (source is None or r["source"] == source) and (split is None or r["split"] == split))
+        return sorted(
+            r["scene_id"]
+            for r in rows
+            if (source is None or r["source"] == source) and (split is None or r["split"] == split)
+        )
 
     def check_scene(self, scene_id: str) -> None:
         if scene_id not in self._scene_rows:
             known = self.scene_ids()
             near = difflib.get_close_matches(scene_id, known, n=5, cutoff=0.5)
-            raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; " +
-                               (f"near matches: {', '.join(near)}" if near else f"the dataset has {len(known)} scene(s)"))
+            raise DatasetError(
+                f"{self.dataset_dir}: unknown scene {scene_id!r}; "
+                + (f"near matches: {', '.join(near)}" if near else f"the dataset has {len(known)} scene(s)")
+            )
 
     def scene(self, scene_id: str) -> dict:
         """The scene's row with ``transforms`` and ``metadata`` decoded and 4x4 arrays for matrices."""
@@ -274,7 +327,9 @@ class DatasetReader:
         after the first read (keyed by the part's sha256: never stale). With one frame per row group a
         part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
         every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
-        cached, hit = find_cached("frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet")
+        cached, hit = find_cached(
+            "frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet"
+        )
         if hit:
             return pq.read_table(cached)
         table = read_parquet(path, columns=list(_CACHED_FRAME_COLUMNS))
@@ -304,18 +359,26 @@ class DatasetReader:
         ends = np.searchsorted(scene, scene_ids, side="right")
         return {s: table.slice(a, b - a) for s, a, b in zip(scene_ids, starts, ends)}
 
-    def read_frames(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = ("color", "depth")) -> dict[int, dict]:
+    def read_frames(
+        self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = ("color", "depth")
+    ) -> dict[int, dict]:
         """``{frame_index: {column: value}}`` for the wanted frames, reading only the row groups that hold them."""
         table = self.read_frame_table(scene_id, frame_indices, columns)
         values = {c: table[c].to_pylist() for c in columns}
-        return {index: {c: values[c][row] for c in columns} for row, index in enumerate(table["frame_index"].to_pylist())}
+        return {
+            index: {c: values[c][row] for c in columns} for row, index in enumerate(table["frame_index"].to_pylist())
+        }
 
-    def read_frame_table(self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = FRAME_METADATA) -> pa.Table:
+    def read_frame_table(
+        self, scene_id: str, frame_indices: Sequence[int], columns: Sequence[str] = FRAME_METADATA
+    ) -> pa.Table:
         """The rows of the wanted frames (in the order asked, ``frame_index`` always included), read from
         only the row groups that hold them: one `ParquetFile.read_row_groups` per part file, with footers
         and row-group frame ranges kept per scene (`frame_parts`), so a read costs no footer parse."""
         self.check_scene(scene_id)
-        return read_frame_rows(self.frame_parts(scene_id), frame_indices, columns, f"{self.dataset_dir}: scene {scene_id}")
+        return read_frame_rows(
+            self.frame_parts(scene_id), frame_indices, columns, f"{self.dataset_dir}: scene {scene_id}"
+        )
 
     def part_digests(self, table: str, scene_id: str) -> list[str]:
         """The sha256 (from the manifest) of each part file of ``table`` for the scene, in path order."""

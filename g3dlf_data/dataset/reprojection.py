@@ -30,9 +30,9 @@ from typing import Sequence
 
 import numpy as np
 
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.scan.geometry import invert_rigid, transform_points
 from g3dlf_data.scan.imaging import decode_depth, decode_png_u16
-from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.scan.scene import INSTANCE_IMAGE_BACKGROUND, UNANNOTATED, Intrinsics
 
 DEPTH_TOLERANCE_M = 0.05
@@ -63,7 +63,9 @@ def depth_agrees(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
     return np.abs(predicted - measured) <= np.maximum(DEPTH_TOLERANCE_M, DEPTH_TOLERANCE_RELATIVE * measured)
 
 
-def project(xyz: np.ndarray, camera_to_world: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def project(
+    xyz: np.ndarray, camera_to_world: np.ndarray, intrinsics: Intrinsics
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel (col, row), z-depth and range of world points; a mask of those that land in the image.
 
     Pinhole: OpenCV camera, pixel index = pixel coordinate (``col = floor(fx x/z + cx + 0.5)``).
@@ -111,7 +113,9 @@ def _cell_size(intrinsics: Intrinsics, spacing: float, near_distance: float) -> 
     return int(np.clip(np.ceil(pixels_per_radian * GAP_SPACINGS * spacing / near_distance), 1, MAX_CELL_PX))
 
 
-def visible_points(col: np.ndarray, row: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, cell: int) -> np.ndarray:
+def visible_points(
+    col: np.ndarray, row: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, cell: int
+) -> np.ndarray:
     """Indices of the points that win the z-buffer of their cell and are not occluded by a neighbouring cell."""
     from scipy.ndimage import minimum_filter
 
@@ -124,13 +128,23 @@ def visible_points(col: np.ndarray, row: np.ndarray, depth: np.ndarray, intrinsi
     zbuffer = np.full(cells_x * cells_y, np.inf)
     zbuffer[cell_of[winners]] = depth[winners]
     wrap = "wrap" if intrinsics.model == "equirectangular" else "nearest"
-    nearest = minimum_filter(zbuffer.reshape(cells_y, cells_x), size=3, mode=("nearest", wrap)).reshape(-1)[cell_of[winners]]
+    nearest = minimum_filter(zbuffer.reshape(cells_y, cells_x), size=3, mode=("nearest", wrap)).reshape(-1)[
+        cell_of[winners]
+    ]
     return winners[depth[winners] <= nearest + np.maximum(DEPTH_TOLERANCE_M, DEPTH_TOLERANCE_RELATIVE * nearest)]
 
 
-def frame_agreement(xyz: np.ndarray, instance_id: np.ndarray, camera_to_world: np.ndarray, intrinsics: Intrinsics,
-                    depth_m: np.ndarray, depth_kind: str, instance_image: np.ndarray | None, spacing: float,
-                    frame_index: int = -1) -> FrameScore:
+def frame_agreement(
+    xyz: np.ndarray,
+    instance_id: np.ndarray,
+    camera_to_world: np.ndarray,
+    intrinsics: Intrinsics,
+    depth_m: np.ndarray,
+    depth_kind: str,
+    instance_image: np.ndarray | None,
+    spacing: float,
+    frame_index: int = -1,
+) -> FrameScore:
     """Score one frame: ``"instance"`` when ``instance_image`` is given, else ``"depth"`` (see the module doc)."""
     col, row, z, distance, inside = project(xyz, camera_to_world, intrinsics)
     predicted = (distance if depth_kind == "range" else z)[inside]
@@ -162,7 +176,9 @@ def _sample(frame_indices: np.ndarray, count: int, seed: int) -> list[int]:
     return sorted(np.random.default_rng(seed).choice(frame_indices, size=count, replace=False).tolist())
 
 
-def reprojection_agreement(dataset_dir: str | Path | DatasetReader, scene_id: str, sample_frames: int = 8, seed: int = 0) -> dict:
+def reprojection_agreement(
+    dataset_dir: str | Path | DatasetReader, scene_id: str, sample_frames: int = 8, seed: int = 0
+) -> dict:
     """Agreement of one scene: ``{scene_id, source, measure, frames_checked, pixels_compared, agreement, worst_frame, frames}``.
 
     ``measure`` is "instance" when a sampled frame has an instance image (then only those frames are
@@ -175,8 +191,16 @@ def reprojection_agreement(dataset_dir: str | Path | DatasetReader, scene_id: st
     points = reader.points(scene_id, ("x", "y", "z", "instance_id"))
     xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
     chosen = _sample(frames.frame_index[frames.pose_valid], sample_frames, seed)
-    result = {"scene_id": scene_id, "source": source, "measure": "none", "frames_checked": 0, "pixels_compared": 0,
-              "agreement": float("nan"), "worst_frame": None, "frames": {}}
+    result = {
+        "scene_id": scene_id,
+        "source": source,
+        "measure": "none",
+        "frames_checked": 0,
+        "pixels_compared": 0,
+        "agreement": float("nan"),
+        "worst_frame": None,
+        "frames": {},
+    }
     if not chosen or not len(xyz):
         return result
     payloads = reader.read_frames(scene_id, chosen, ("depth", "instance"))
@@ -190,34 +214,64 @@ def reprojection_agreement(dataset_dir: str | Path | DatasetReader, scene_id: st
         encoded = payloads[index]
         depth = decode_depth(encoded["depth"], meta[row]["depth_encoding"], intrinsics.width, intrinsics.height)
         instance = decode_png_u16(encoded["instance"]) if with_instance else None
-        scores.append(frame_agreement(xyz, points["instance_id"], frames.camera_to_world[row], intrinsics,
-                                      depth / meta[row]["depth_scale"], meta[row]["depth_kind"], instance, spacing, index))
+        scores.append(
+            frame_agreement(
+                xyz,
+                points["instance_id"],
+                frames.camera_to_world[row],
+                intrinsics,
+                depth / meta[row]["depth_scale"],
+                meta[row]["depth_kind"],
+                instance,
+                spacing,
+                index,
+            )
+        )
     counted = sum(s.counted for s in scores)
     per_frame = {s.frame_index: round(s.agreement, 4) for s in scores if s.counted}
-    result.update(measure=scores[0].measure, frames_checked=len(scores), pixels_compared=counted, frames=per_frame,
-                  agreement=sum(s.agreeing for s in scores) / counted if counted else float("nan"),
-                  worst_frame=min(per_frame, key=per_frame.get) if per_frame else None)
+    result.update(
+        measure=scores[0].measure,
+        frames_checked=len(scores),
+        pixels_compared=counted,
+        frames=per_frame,
+        agreement=sum(s.agreeing for s in scores) / counted if counted else float("nan"),
+        worst_frame=min(per_frame, key=per_frame.get) if per_frame else None,
+    )
     return result
 
 
-def scene_agreements(dataset_dir: str | Path, sample_frames: int = 8, seed: int = 0, scene_ids: Sequence[str] | None = None) -> list[dict]:
+def scene_agreements(
+    dataset_dir: str | Path, sample_frames: int = 8, seed: int = 0, scene_ids: Sequence[str] | None = None
+) -> list[dict]:
     """`reprojection_agreement` of every scene (or of ``scene_ids``), in scene order."""
     reader = DatasetReader(dataset_dir)
-    return [reprojection_agreement(reader, scene_id, sample_frames, seed) for scene_id in (scene_ids or reader.scene_ids())]
+    return [
+        reprojection_agreement(reader, scene_id, sample_frames, seed) for scene_id in (scene_ids or reader.scene_ids())
+    ]
 
 
-def validate_reprojection(dataset_dir: str | Path, problems: list[str], warnings: list[str], *, sample_frames: int = 8,
-                          seed: int = 0, min_agreement: float = MIN_AGREEMENT) -> list[dict]:
+def validate_reprojection(
+    dataset_dir: str | Path,
+    problems: list[str],
+    warnings: list[str],
+    *,
+    sample_frames: int = 8,
+    seed: int = 0,
+    min_agreement: float = MIN_AGREEMENT,
+) -> list[dict]:
     """For ``validate``: append a problem per scene scoring below ``min_agreement`` and a warning per
     scene that could not be scored; returns the per-scene rows of `scene_agreements`."""
     rows = scene_agreements(dataset_dir, sample_frames, seed)
     for r in rows:
         if r["measure"] == "none" or not r["pixels_compared"]:
-            warnings.append(f"{r['scene_id']}: re-projection not checked (no posed frame, no point, or no point lands in a sampled frame)")
+            warnings.append(
+                f"{r['scene_id']}: re-projection not checked (no posed frame, no point, or no point lands in a sampled frame)"
+            )
         elif r["agreement"] < min_agreement:
             problems.append(
                 f"{r['scene_id']}: points and frames disagree on re-projection ({r['measure']} agreement {r['agreement']:.2f} "
                 f"over {r['frames_checked']} frame(s), worst frame {r['worst_frame']} at {r['frames'][r['worst_frame']]:.2f}; "
                 f"expected >= {min_agreement}): a camera pose, axis convention or unit is likely wrong; re-ingest the scene "
-                "after checking its pipeline's pose conversion")
+                "after checking its pipeline's pose conversion"
+            )
     return rows

@@ -32,9 +32,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.storage import StorageError, StoragePath, as_path, atomic_write_text, fsync_file, open_output, remove_tree, temp_path_for
 from g3dlf_data.dataset.report import ReportEntry
 from g3dlf_data.scan.scene import UNANNOTATED, Frame, Scene
+from g3dlf_data.storage import (
+    StorageError,
+    StoragePath,
+    as_path,
+    atomic_write_text,
+    fsync_file,
+    open_output,
+    remove_tree,
+    temp_path_for,
+)
 
 COMPLETE_DIR = "_complete"
 # A frame read fetches whole row groups, and an episode's frames are drawn at random from the scene: with one
@@ -159,7 +168,14 @@ class TableShardWriter:
     Parts are written under temporary names; `commit_parts` makes a whole scene visible at once.
     """
 
-    def __init__(self, dataset_dir: StoragePath, table: str, scene_id: str, row_group_rows: int, max_file_bytes: int = MAX_FILE_BYTES):
+    def __init__(
+        self,
+        dataset_dir: StoragePath,
+        table: str,
+        scene_id: str,
+        row_group_rows: int,
+        max_file_bytes: int = MAX_FILE_BYTES,
+    ):
         self.dataset_dir = dataset_dir
         self.table = table
         self.scene_id = scene_id
@@ -182,11 +198,16 @@ class TableShardWriter:
             # skipping the rest halves the write cost per row group and shrinks the footer by 40%.
             # Blob columns (image bytes) get no compression, statistics or page index either, and the
             # access unit is the row group, so no page index.
-            self._writer_options = dict(compression="none", use_dictionary=False,
-                                        write_statistics=[c for c in ("scene_id", "frame_index") if c in plain],
-                                        write_page_index=False)
+            self._writer_options = dict(
+                compression="none",
+                use_dictionary=False,
+                write_statistics=[c for c in ("scene_id", "frame_index") if c in plain],
+                write_page_index=False,
+            )
         else:
-            self._writer_options = dict(compression="zstd", use_dictionary=plain, write_statistics=plain, write_page_index=True)
+            self._writer_options = dict(
+                compression="zstd", use_dictionary=plain, write_statistics=plain, write_page_index=True
+            )
 
     def _part_path(self) -> StoragePath:
         return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
@@ -203,8 +224,14 @@ class TableShardWriter:
         self._stream.close()
         self._sink.close()
         final = self._part_path()
-        info = ShardFile(final.relative_to(self.dataset_dir).as_posix(), self.table, self.scene_id,
-                         self._rows_in_part, self._sink.size, self._sink.hexdigest())
+        info = ShardFile(
+            final.relative_to(self.dataset_dir).as_posix(),
+            self.table,
+            self.scene_id,
+            self._rows_in_part,
+            self._sink.size,
+            self._sink.hexdigest(),
+        )
         self.parts.append(_Part(self._sink.path, final, info))
         self._writer = self._stream = self._sink = None
 
@@ -322,9 +349,14 @@ def points_to_table(scene: Scene) -> pa.Table:
         {
             "scene_id": pa.array(np.full(n, scene.scene_id, dtype=object), pa.string()),
             "point_index": np.arange(n, dtype=np.int32),
-            "x": p.xyz[:, 0].astype(np.float32), "y": p.xyz[:, 1].astype(np.float32), "z": p.xyz[:, 2].astype(np.float32),
-            "red": p.rgb[:, 0].astype(np.uint8), "green": p.rgb[:, 1].astype(np.uint8), "blue": p.rgb[:, 2].astype(np.uint8),
-            "instance_id": p.instance_id.astype(np.int32), "nyu40_id": p.nyu40_id.astype(np.int16),
+            "x": p.xyz[:, 0].astype(np.float32),
+            "y": p.xyz[:, 1].astype(np.float32),
+            "z": p.xyz[:, 2].astype(np.float32),
+            "red": p.rgb[:, 0].astype(np.uint8),
+            "green": p.rgb[:, 1].astype(np.uint8),
+            "blue": p.rgb[:, 2].astype(np.uint8),
+            "instance_id": p.instance_id.astype(np.int32),
+            "nyu40_id": p.nyu40_id.astype(np.int16),
             "segment_id": minus_one if p.segment_id is None else p.segment_id.astype(np.int32),
             "room_id": minus_one if p.room_id is None else p.room_id.astype(np.int32),
         },
@@ -399,13 +431,18 @@ def scene_row(scene: Scene, num_frames: int, num_valid: int) -> pa.Table:
     raw_to_world = scene.transforms.get("raw_to_world", np.eye(4))
     return pa.table(
         {
-            "scene_id": [scene.scene_id], "source": [scene.source], "split": [scene.split],
+            "scene_id": [scene.scene_id],
+            "source": [scene.source],
+            "split": [scene.split],
             "raw_to_world": [_matrix_list(raw_to_world)],
             "transforms_json": [json.dumps(transforms, sort_keys=True)],
             "metadata_json": [json.dumps(scene.metadata, sort_keys=True)],
-            "num_frames": [num_frames], "num_valid_frames": [num_valid],
-            "num_points": [len(scene.points)], "num_instances": [len(scene.instances)],
-            "num_descriptions": [len(scene.descriptions)], "raw_files": [sorted(scene.raw_files)],
+            "num_frames": [num_frames],
+            "num_valid_frames": [num_valid],
+            "num_points": [len(scene.points)],
+            "num_instances": [len(scene.instances)],
+            "num_descriptions": [len(scene.descriptions)],
+            "raw_files": [sorted(scene.raw_files)],
         },
         schema=schemas.table_schema("scenes"),
     )
@@ -438,8 +475,15 @@ class SceneWrite:
     to the disk or the store. `finish` closes them, commits them and writes the scene's marker, last; `abort`
     removes everything of the scene. Holds the writers and the scene's report entries, not the scene."""
 
-    def __init__(self, dataset_dir: StoragePath, scene_id: str, source: str, writers: list[TableShardWriter],
-                 report_entries: list[ReportEntry], fingerprint: str) -> None:
+    def __init__(
+        self,
+        dataset_dir: StoragePath,
+        scene_id: str,
+        source: str,
+        writers: list[TableShardWriter],
+        report_entries: list[ReportEntry],
+        fingerprint: str,
+    ) -> None:
         self.dataset_dir, self.scene_id, self.source = dataset_dir, scene_id, source
         self.writers, self.report_entries, self.fingerprint = writers, report_entries, fingerprint
 
@@ -458,7 +502,9 @@ class SceneWrite:
                 "files": [asdict(part.info) for part in parts],
                 "report": [asdict(e) for e in self.report_entries],
             }
-            atomic_write_text(marker_path(self.dataset_dir, self.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n")
+            atomic_write_text(
+                marker_path(self.dataset_dir, self.scene_id), json.dumps(marker, indent=1, sort_keys=True) + "\n"
+            )
         except BaseException:
             self.abort()
             raise
@@ -478,8 +524,15 @@ class SceneWrite:
             pass
 
 
-def start_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
-                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> SceneWrite:
+def start_scene(
+    dataset_dir: str | StoragePath,
+    scene: Scene,
+    report_entries: list[ReportEntry],
+    *,
+    fingerprint: str = "",
+    frames_per_row_group: int = FRAMES_PER_ROW_GROUP,
+    max_file_bytes: int = MAX_FILE_BYTES,
+) -> SceneWrite:
     """Write all rows of ``scene``'s tables; `SceneWrite.finish` on the result closes the parts and writes the
     marker (`write_scene` does both). A sequential ingest finishes one scene while it reads the next.
 
@@ -518,9 +571,22 @@ def start_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: li
     return write
 
 
-def write_scene(dataset_dir: str | StoragePath, scene: Scene, report_entries: list[ReportEntry], *, fingerprint: str = "",
-                frames_per_row_group: int = FRAMES_PER_ROW_GROUP, max_file_bytes: int = MAX_FILE_BYTES) -> dict:
+def write_scene(
+    dataset_dir: str | StoragePath,
+    scene: Scene,
+    report_entries: list[ReportEntry],
+    *,
+    fingerprint: str = "",
+    frames_per_row_group: int = FRAMES_PER_ROW_GROUP,
+    max_file_bytes: int = MAX_FILE_BYTES,
+) -> dict:
     """Write all tables of ``scene`` and then its completion marker (`start_scene`, then `SceneWrite.finish`);
     returns the marker's content."""
-    return start_scene(dataset_dir, scene, report_entries, fingerprint=fingerprint, frames_per_row_group=frames_per_row_group,
-                       max_file_bytes=max_file_bytes).finish()
+    return start_scene(
+        dataset_dir,
+        scene,
+        report_entries,
+        fingerprint=fingerprint,
+        frames_per_row_group=frames_per_row_group,
+        max_file_bytes=max_file_bytes,
+    ).finish()

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import schemas
 from g3dlf_data.dataset.catalog import open_catalog
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest
+from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, as_path, list_files, parquet_file, sha256_of
 
 
@@ -36,25 +36,35 @@ class ValidationResult:
 _INTEGRITY_CHECKS = {
     "descriptions naming an unknown instance": (
         "SELECT d.scene_id, d.description_id, d.instance_id FROM descriptions d LEFT JOIN instances i "
-        "ON d.scene_id = i.scene_id AND d.instance_id = i.instance_id WHERE d.instance_id IS NOT NULL AND i.instance_id IS NULL"),
+        "ON d.scene_id = i.scene_id AND d.instance_id = i.instance_id WHERE d.instance_id IS NOT NULL AND i.instance_id IS NULL"
+    ),
     "descriptions naming an unknown anchor": (
         "SELECT d.scene_id, d.description_id, a.anchor FROM (SELECT scene_id, description_id, unnest(anchor_instance_ids) AS anchor "
         "FROM descriptions) a JOIN descriptions d USING (scene_id, description_id) LEFT JOIN instances i "
-        "ON a.scene_id = i.scene_id AND a.anchor = i.instance_id WHERE i.instance_id IS NULL"),
+        "ON a.scene_id = i.scene_id AND a.anchor = i.instance_id WHERE i.instance_id IS NULL"
+    ),
     "descriptions of an unknown scene": (
-        "SELECT d.scene_id, d.description_id, NULL FROM descriptions d ANTI JOIN scenes s USING (scene_id)"),
+        "SELECT d.scene_id, d.description_id, NULL FROM descriptions d ANTI JOIN scenes s USING (scene_id)"
+    ),
     "instances without points": (
         "SELECT i.scene_id, i.instance_id, i.point_count FROM instances i LEFT JOIN "
         "(SELECT scene_id, instance_id, count(*) AS n FROM points WHERE instance_id >= 0 GROUP BY ALL) p "
-        "USING (scene_id, instance_id) WHERE coalesce(p.n, 0) = 0 OR p.n <> i.point_count"),
+        "USING (scene_id, instance_id) WHERE coalesce(p.n, 0) = 0 OR p.n <> i.point_count"
+    ),
     "points naming an unknown instance": (
         "SELECT p.scene_id, p.instance_id, count(*) FROM points p ANTI JOIN instances i USING (scene_id, instance_id) "
-        "WHERE p.instance_id >= 0 GROUP BY ALL"),
+        "WHERE p.instance_id >= 0 GROUP BY ALL"
+    ),
 }
 
 
-def validate_dataset(dataset_dir: str | os.PathLike | S3Path, *, checksums: bool = True, reprojection: bool = True,
-                     sample_frames: int = 8) -> ValidationResult:
+def validate_dataset(
+    dataset_dir: str | os.PathLike | S3Path,
+    *,
+    checksums: bool = True,
+    reprojection: bool = True,
+    sample_frames: int = 8,
+) -> ValidationResult:
     dataset_dir = as_path(dataset_dir)
     result = ValidationResult(str(dataset_dir))
     manifest = load_manifest(dataset_dir)
@@ -84,7 +94,9 @@ def validate_dataset(dataset_dir: str | os.PathLike | S3Path, *, checksums: bool
         for path in list_files(dataset_dir / table):
             rel = path.relative_to(dataset_dir).as_posix()
             if rel not in listed:
-                result.warnings.append(f"{path}: not in {MANIFEST} (left over from an interrupted ingest; safe to delete)")
+                result.warnings.append(
+                    f"{path}: not in {MANIFEST} (left over from an interrupted ingest; safe to delete)"
+                )
     try:
         con = open_catalog(dataset_dir)
     except DatasetError as err:
@@ -117,17 +129,28 @@ def dataset_info(dataset_dir: str | os.PathLike | S3Path) -> dict:
     try:
         per_source = con.execute(
             "SELECT source, count(*), sum(num_frames), sum(num_valid_frames), sum(num_points), sum(num_instances), "
-            "sum(num_descriptions) FROM scenes GROUP BY source ORDER BY source").fetchall()
+            "sum(num_descriptions) FROM scenes GROUP BY source ORDER BY source"
+        ).fetchall()
         language = con.execute(
-            "SELECT granularity, source, count(*) FROM descriptions GROUP BY ALL ORDER BY granularity, source").fetchall()
+            "SELECT granularity, source, count(*) FROM descriptions GROUP BY ALL ORDER BY granularity, source"
+        ).fetchall()
         scenes = [r[0] for r in con.execute("SELECT scene_id FROM scenes ORDER BY scene_id").fetchall()]
     finally:
         con.close()
     return {
         "dataset": str(dataset_dir),
         "schema_version": manifest["schema_version"],
-        "sources": {r[0]: {"scenes": r[1], "frames": int(r[2] or 0), "valid_frames": int(r[3] or 0), "points": int(r[4] or 0),
-                           "instances": int(r[5] or 0), "descriptions": int(r[6] or 0)} for r in per_source},
+        "sources": {
+            r[0]: {
+                "scenes": r[1],
+                "frames": int(r[2] or 0),
+                "valid_frames": int(r[3] or 0),
+                "points": int(r[4] or 0),
+                "instances": int(r[5] or 0),
+                "descriptions": int(r[6] or 0),
+            }
+            for r in per_source
+        },
         "descriptions": [{"granularity": g, "source": s, "count": n} for g, s, n in language],
         "tables": manifest["tables"],
         "bytes": sum(t["bytes"] for t in manifest["tables"].values()),

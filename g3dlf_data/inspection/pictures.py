@@ -33,9 +33,33 @@ BACKGROUND: Color = (242, 242, 242)
 INK: Color = (20, 20, 20)
 GRID_LINE: Color = (190, 190, 190)
 # Kelly's colours of maximum contrast (less white, black and grey), in his order: neighbours differ most.
-PALETTE = np.array([(int(h[0:2], 16), int(h[2:4], 16), int(h[4:6], 16)) for h in (
-    "F3C300", "875692", "F38400", "A1CAF1", "BE0032", "C2B280", "008856", "E68FAC", "0067A5", "F99379",
-    "604E97", "F6A600", "B3446C", "DCD300", "882D17", "8DB600", "654522", "E25822", "2B3D26")], dtype=np.uint8)
+PALETTE = np.array(
+    [
+        (int(h[0:2], 16), int(h[2:4], 16), int(h[4:6], 16))
+        for h in (
+            "F3C300",
+            "875692",
+            "F38400",
+            "A1CAF1",
+            "BE0032",
+            "C2B280",
+            "008856",
+            "E68FAC",
+            "0067A5",
+            "F99379",
+            "604E97",
+            "F6A600",
+            "B3446C",
+            "DCD300",
+            "882D17",
+            "8DB600",
+            "654522",
+            "E25822",
+            "2B3D26",
+        )
+    ],
+    dtype=np.uint8,
+)
 Line = str | tuple[str, Color | None]
 
 
@@ -89,9 +113,13 @@ def label_grid(instance: np.ndarray, occupied: np.ndarray, cell_px: int = 32) ->
             color = colors[r, c]
             draw.text(((c + 0.5) * cell_px, (r + 0.5) * cell_px), text, fill=_ink_on(color), font=small, anchor="mm")
     for k in range(rows + 1):
-        draw.line([(0, k * cell_px - (k == rows)), (cols * cell_px, k * cell_px - (k == rows))], fill=GRID_LINE, width=1)
+        draw.line(
+            [(0, k * cell_px - (k == rows)), (cols * cell_px, k * cell_px - (k == rows))], fill=GRID_LINE, width=1
+        )
     for k in range(cols + 1):
-        draw.line([(k * cell_px - (k == cols), 0), (k * cell_px - (k == cols), rows * cell_px)], fill=GRID_LINE, width=1)
+        draw.line(
+            [(k * cell_px - (k == cols), 0), (k * cell_px - (k == cols), rows * cell_px)], fill=GRID_LINE, width=1
+        )
     return image
 
 
@@ -107,7 +135,9 @@ def _wrap(text: str, width_px: float, face: ImageFont.FreeTypeFont) -> list[str]
     return lines + [current] if current else lines or [""]
 
 
-def text_panel(lines: Iterable[Line], width: int, *, size: int = 14, title: str = "", max_height: int | None = None) -> Image.Image:
+def text_panel(
+    lines: Iterable[Line], width: int, *, size: int = 14, title: str = "", max_height: int | None = None
+) -> Image.Image:
     """Wrapped lines of text; a line given as (text, colour) gets a colour swatch (legends)."""
     face, bold = font(size), font(size + 2)
     pad, swatch, step = 8, size, int(size * 1.35)
@@ -149,7 +179,9 @@ def titled(image: Image.Image, title: str, size: int = 15) -> Image.Image:
 
 
 def side_by_side(images: Sequence[Image.Image], gap: int = 12) -> Image.Image:
-    out = Image.new("RGB", (sum(i.width for i in images) + gap * (len(images) - 1), max(i.height for i in images)), BACKGROUND)
+    out = Image.new(
+        "RGB", (sum(i.width for i in images) + gap * (len(images) - 1), max(i.height for i in images)), BACKGROUND
+    )
     x = 0
     for image in images:
         out.paste(image, (x, 0))
@@ -158,7 +190,9 @@ def side_by_side(images: Sequence[Image.Image], gap: int = 12) -> Image.Image:
 
 
 def stacked(images: Sequence[Image.Image], gap: int = 12) -> Image.Image:
-    out = Image.new("RGB", (max(i.width for i in images), sum(i.height for i in images) + gap * (len(images) - 1)), BACKGROUND)
+    out = Image.new(
+        "RGB", (max(i.width for i in images), sum(i.height for i in images) + gap * (len(images) - 1)), BACKGROUND
+    )
     y = 0
     for image in images:
         out.paste(image, (0, y))
@@ -188,8 +222,15 @@ def instance_edges(instance: np.ndarray) -> np.ndarray:
     return edges
 
 
-def sample_top_view(xyz: np.ndarray, colors: np.ndarray, instance_id: np.ndarray, world_xy: np.ndarray, *, cell_m: float = 0.05,
-                    fill_m: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+def sample_top_view(
+    xyz: np.ndarray,
+    colors: np.ndarray,
+    instance_id: np.ndarray,
+    world_xy: np.ndarray,
+    *,
+    cell_m: float = 0.05,
+    fill_m: float = 0.15,
+) -> tuple[np.ndarray, np.ndarray]:
     """The scene seen from above at world positions ``world_xy`` (..., 2): (colour (..., 3) uint8, instance id (...)) of the
     highest point in the ``cell_m`` cell under each position (white / -2 where no point is; gaps up to ``fill_m``
     between sparse points are filled from the nearest cell), so maps of any heading and scale can be drawn over it."""
@@ -198,7 +239,7 @@ def sample_top_view(xyz: np.ndarray, colors: np.ndarray, instance_id: np.ndarray
     shape = world_xy.shape[:-1]
     where = np.asarray(world_xy, dtype=np.float64).reshape(-1, 2)
     lo = where.min(0) - cell_m
-    width, height = (np.ceil((where.max(0) + cell_m - lo) / cell_m).astype(int) + 1)
+    width, height = np.ceil((where.max(0) + cell_m - lo) / cell_m).astype(int) + 1
     xyz = np.asarray(xyz, dtype=np.float64)
     cell = np.floor((xyz[:, :2] - lo) / cell_m).astype(np.int64)
     inside = (cell >= 0).all(1) & (cell[:, 0] < width) & (cell[:, 1] < height)
@@ -224,7 +265,7 @@ def save_png(image: Image.Image, out_png: str | Path) -> Path:
 
 
 # ---- the episode picture -------------------------------------------------------------------------
-def _target_with_rays(episode: "Episode", width: int) -> Image.Image:
+def _target_with_rays(episode: Episode, width: int) -> Image.Image:
     """Target RGB with a dot per ray, placed by projecting the ray into the colour camera."""
     target, rays = episode.target, episode.rays
     k = target.color_intrinsics
@@ -247,11 +288,13 @@ def _target_with_rays(episode: "Episode", width: int) -> Image.Image:
         x0, y0, x1, y1 = (c * scale for c in episode.region.box)
         draw.rectangle([x0, y0, x1 - 1, y1 - 1], outline=INK, width=5)
         draw.rectangle([x0 + 1, y0 + 1, x1 - 2, y1 - 2], outline=(255, 255, 255), width=3)
-        draw.text((x0 + 6, y0 + 4), "crop", fill=INK, font=font(13), anchor="lt", stroke_width=2, stroke_fill=(255, 255, 255))
+        draw.text(
+            (x0 + 6, y0 + 4), "crop", fill=INK, font=font(13), anchor="lt", stroke_width=2, stroke_fill=(255, 255, 255)
+        )
     return image
 
 
-def _bev_picture(episode: "Episode", factor: int, window: tuple[int, int, int, int] | None = None) -> Image.Image:
+def _bev_picture(episode: Episode, factor: int, window: tuple[int, int, int, int] | None = None) -> Image.Image:
     """BEV cells ``window`` = (row0, row1, col0, col1) coloured by instance, the camera as a red arrow
     (pointing up = forward), and each instance's pooled BEV cell boxed in its colour with its id."""
     bev = episode.bev
@@ -261,7 +304,9 @@ def _bev_picture(episode: "Episode", factor: int, window: tuple[int, int, int, i
     image = upscale(label_image(bev.instance[r0:r1, c0:c1], occupied[r0:r1, c0:c1]), factor)
     draw = ImageDraw.Draw(image)
     cx, cy, arrow = (cells / 2 - c0) * factor, (cells / 2 - r0) * factor, int(np.clip(1.5 * factor, 6, 12))
-    draw.polygon([(cx, cy - 2 * arrow), (cx - arrow, cy + arrow), (cx + arrow, cy + arrow)], fill=(230, 30, 30), outline=INK)
+    draw.polygon(
+        [(cx, cy - 2 * arrow), (cx - arrow, cy + arrow), (cx + arrow, cy + arrow)], fill=(230, 30, 30), outline=INK
+    )
     for inst in episode.instances:
         if inst.bev_cell[0] < 0:
             continue
@@ -270,18 +315,36 @@ def _bev_picture(episode: "Episode", factor: int, window: tuple[int, int, int, i
         x0, y0 = (inst.bev_cell[1] * bev.pool - c0) * factor, (inst.bev_cell[0] * bev.pool - r0) * factor
         draw.rectangle([x0 - 1, y0 - 1, x0 + side, y0 + side], outline=INK, width=1)
         draw.rectangle([x0, y0, x0 + side - 1, y0 + side - 1], outline=color, width=2)
-        draw.text((x0 + side + 2, y0 + side / 2), str(inst.instance_id), fill=INK, font=font(13), anchor="lm",
-                  stroke_width=2, stroke_fill=(255, 255, 255))
+        draw.text(
+            (x0 + side + 2, y0 + side / 2),
+            str(inst.instance_id),
+            fill=INK,
+            font=font(13),
+            anchor="lm",
+            stroke_width=2,
+            stroke_fill=(255, 255, 255),
+        )
     if episode.region is not None and episode.region.bev_cell[0] >= 0:  # where BEV localisation must find the crop
         side = bev.pool * factor
-        x0, y0 = (episode.region.bev_cell[1] * bev.pool - c0) * factor, (episode.region.bev_cell[0] * bev.pool - r0) * factor
+        x0, y0 = (
+            (episode.region.bev_cell[1] * bev.pool - c0) * factor,
+            (episode.region.bev_cell[0] * bev.pool - r0) * factor,
+        )
         draw.rectangle([x0 - 2, y0 - 2, x0 + side + 1, y0 + side + 1], outline=INK, width=3)
         draw.rectangle([x0, y0, x0 + side - 1, y0 + side - 1], outline=(255, 255, 255), width=1)
-        draw.text((x0 + side / 2, y0 - 3), "crop", fill=INK, font=font(12), anchor="mb", stroke_width=2, stroke_fill=(255, 255, 255))
+        draw.text(
+            (x0 + side / 2, y0 - 3),
+            "crop",
+            fill=INK,
+            font=font(12),
+            anchor="mb",
+            stroke_width=2,
+            stroke_fill=(255, 255, 255),
+        )
     return image
 
 
-def _zoom_window(episode: "Episode", side_px: int, margin: int = 6) -> tuple[tuple[int, int, int, int], int]:
+def _zoom_window(episode: Episode, side_px: int, margin: int = 6) -> tuple[tuple[int, int, int, int], int]:
     """The occupied part of the BEV (plus the camera) as a square window, and the enlargement that fills ``side_px``."""
     cells = episode.bev.instance.shape[0]
     rows, cols = np.nonzero(np.isfinite(episode.bev.surface[..., 0]))
@@ -293,16 +356,18 @@ def _zoom_window(episode: "Episode", side_px: int, margin: int = 6) -> tuple[tup
     return (r0, r0 + span, c0, c0 + span), max(1, side_px // span)
 
 
-def _region_line(episode: "Episode") -> str:
+def _region_line(episode: Episode) -> str:
     region = episode.region
     if region is None:
         return "region crop: none (only sources in EpisodeConfig.region_crop_sources with an instance in view get one)"
     category = next((i.category for i in episode.instances if i.instance_id == region.instance_id), "?")
     bev = f"BEV cell {region.bev_cell}" if region.bev_cell[0] >= 0 else "no BEV cell (no depth in the crop)"
-    return f"region crop: instance {region.instance_id} ({category}), box {region.box}, region token {region.cell}, {bev}"
+    return (
+        f"region crop: instance {region.instance_id} ({category}), box {region.box}, region token {region.cell}, {bev}"
+    )
 
 
-def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int = 420, bev_factor: int = 3) -> Path:
+def render_episode(episode: Episode, out_png: str | Path, *, view_width: int = 420, bev_factor: int = 3) -> Path:
     """The episode picture: target view + its ray labels, BEV window + legend, and the selected descriptions."""
     rays = episode.rays
     cell_px = max(16, view_width // rays.instance.shape[1])
@@ -318,8 +383,12 @@ def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int =
         titled(bev, f"BEV window {cells}x{cells} x {episode.bev.cell_m:g} m; arrow = camera, up = forward"),
     ]
     if zoom >= 2 * bev_factor:
-        panels.append(titled(_bev_picture(episode, zoom, window),
-                             f"BEV zoom: rows {window[0]}-{window[1] - 1}, cols {window[2]}-{window[3] - 1}; boxes = {pooled}x{pooled} cell"))
+        panels.append(
+            titled(
+                _bev_picture(episode, zoom, window),
+                f"BEV zoom: rows {window[0]}-{window[1] - 1}, cols {window[2]}-{window[3] - 1}; boxes = {pooled}x{pooled} cell",
+            )
+        )
     top = side_by_side(panels)
     legend: list[Line] = []
     for inst in episode.instances:
@@ -333,7 +402,12 @@ def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int =
         chosen = inst.view_texts or inst.bev_texts
         if chosen:
             color = color_of(inst.instance_id)
-            texts.append((f"{inst.instance_id} {inst.category}: {len(inst.view_texts)} view text(s), {len(inst.bev_texts)} BEV text(s)", color))
+            texts.append(
+                (
+                    f"{inst.instance_id} {inst.category}: {len(inst.view_texts)} view text(s), {len(inst.bev_texts)} BEV text(s)",
+                    color,
+                )
+            )
             texts += [f"- [{t['granularity']}, {t['source']}] {t['text']}" for t in chosen]
     if not texts:
         texts = ["(no descriptions for the instances seen)"]
@@ -349,8 +423,12 @@ def render_episode(episode: "Episode", out_png: str | Path, *, view_width: int =
         _region_line(episode),
     ]
     width = top.width
-    bottom = side_by_side([text_panel(legend, width // 3, title="instances (colour = id in every panel)"),
-                           text_panel(texts, width - width // 3 - 12, title="selected descriptions", max_height=900)])
+    bottom = side_by_side(
+        [
+            text_panel(legend, width // 3, title="instances (colour = id in every panel)"),
+            text_panel(texts, width - width // 3 - 12, title="selected descriptions", max_height=900),
+        ]
+    )
     return save_png(stacked([text_panel(header, width, size=15), top, bottom]), out_png)
 
 
@@ -368,9 +446,19 @@ def _fill_gaps(raster: np.ndarray, occupied: np.ndarray, max_cells: float) -> np
     return out
 
 
-def draw_scene_bev(xyz: np.ndarray, instance_id: np.ndarray, categories: dict[int, str], highlight: set[int], out_png: str | Path, *,
-                   cell_m: float = 0.05, fill_m: float = 0.15, max_side_px: int = 800, z_max: float | None = None,
-                   title: str = "") -> Path:
+def draw_scene_bev(
+    xyz: np.ndarray,
+    instance_id: np.ndarray,
+    categories: dict[int, str],
+    highlight: set[int],
+    out_png: str | Path,
+    *,
+    cell_m: float = 0.05,
+    fill_m: float = 0.15,
+    max_side_px: int = 800,
+    z_max: float | None = None,
+    title: str = "",
+) -> Path:
     """Top view of a whole scene (x right, y up) with the ``highlight`` instances in full colour, the rest faded.
 
     Each cell shows its highest point (below ``z_max`` when given, to look under ceilings); gaps up to
@@ -418,8 +506,15 @@ def draw_scene_bev(xyz: np.ndarray, instance_id: np.ndarray, categories: dict[in
             (x0, y1), (x1, y0) = pixel(*pts[:, :2].min(0)), pixel(*pts[:, :2].max(0))
             box = [x0, y0, x1 + factor, y1 + factor]
             draw.rectangle(box, outline=INK, width=2)
-            draw.text(((box[0] + box[2]) / 2, (box[1] + box[3]) / 2), str(instance), fill=INK, font=font(16), anchor="mm",
-                      stroke_width=3, stroke_fill=(255, 255, 255))
+            draw.text(
+                ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2),
+                str(instance),
+                fill=INK,
+                font=font(16),
+                anchor="mm",
+                stroke_width=3,
+                stroke_fill=(255, 255, 255),
+            )
     bar = factor / cell_m
     base = height * factor + margin / 2
     draw.line([(10, base), (10 + bar, base)], fill=INK, width=3)
@@ -440,5 +535,11 @@ def draw_region_result(dataset_dir: str | Path, result, out_png: str | Path) -> 
     xyz = np.stack([points["x"], points["y"], points["z"]], axis=1)
     categories = {i["instance_id"]: i["category"] for i in reader.instances(result.scene_id)}
     region = {k: [round(v, 2) for v in val] if isinstance(val, list) else val for k, val in result.region.items()}
-    return draw_scene_bev(xyz, points["instance_id"], categories, {h.instance_id for h in result.instances}, out_png,
-                          title=f"{result.scene_id} {json.dumps(region)}: {len(result.instances)} instance(s)")
+    return draw_scene_bev(
+        xyz,
+        points["instance_id"],
+        categories,
+        {h.instance_id for h in result.instances},
+        out_png,
+        title=f"{result.scene_id} {json.dumps(region)}: {len(result.instances)} instance(s)",
+    )

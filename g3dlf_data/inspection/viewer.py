@@ -41,17 +41,17 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
-from g3dlf_data.storage import S3Path, StoragePath, atomic_path
+from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.errors import DatasetError, G3dlfError
+from g3dlf_data.inspection.pictures import UNANNOTATED_COLOR, instance_colors
 from g3dlf_data.scan.geometry import camera_rays, transform_points
 from g3dlf_data.scan.imaging import decode_color, decode_depth
-from g3dlf_data.inspection.pictures import UNANNOTATED_COLOR, instance_colors
-from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.scan.scene import UNANNOTATED
+from g3dlf_data.storage import S3Path, StoragePath, atomic_path
 
 if TYPE_CHECKING:
-    from g3dlf_data.training.episodes import Episode
     from g3dlf_data.regions.queries import RegionResult
+    from g3dlf_data.training.episodes import Episode
 
 UNANNOTATED_CLASS = 65535  # Rerun class ids are uint16; instance ids must stay below this
 MEDIA_TYPES = {"jpeg": "image/jpeg", "png": "image/png"}
@@ -64,7 +64,9 @@ def _rerun():
     try:
         import rerun
     except ImportError:
-        raise G3dlfError("the viewer needs the Rerun SDK, which is not installed; run: pip install 'g3dlf-data[viewer]'") from None
+        raise G3dlfError(
+            "the viewer needs the Rerun SDK, which is not installed; run: pip install 'g3dlf-data[viewer]'"
+        ) from None
     return rerun
 
 
@@ -84,10 +86,14 @@ class RecordingSummary:
 
     def text(self) -> str:
         left = ", ".join(f"{n} {why}" for why, n in self.frames_left_out.items() if n) or "none"
-        lines = [f"wrote {self.path}: scene {self.scene_id}, {self.points} points, {self.instances} instance boxes, "
-                 f"{len(self.frames_logged)} camera frame(s) with images and {self.depth_points} depth points (frames left out: {left})"]
+        lines = [
+            f"wrote {self.path}: scene {self.scene_id}, {self.points} points, {self.instances} instance boxes, "
+            f"{len(self.frames_logged)} camera frame(s) with images and {self.depth_points} depth points (frames left out: {left})"
+        ]
         if self.query_instances is not None:
-            lines.append(f"  query: {len(self.query_instances)} instance(s) highlighted: {', '.join(map(str, self.query_instances)) or 'none'}")
+            lines.append(
+                f"  query: {len(self.query_instances)} instance(s) highlighted: {', '.join(map(str, self.query_instances)) or 'none'}"
+            )
         if self.episode_target is not None:
             lines.append(f"  episode: BEV window around target frame {self.episode_target}")
         return "\n".join(lines)
@@ -98,8 +104,17 @@ def _dataset_name(dataset_dir: StoragePath) -> str:
     return dataset_dir.name if isinstance(dataset_dir, S3Path) else dataset_dir.resolve().name
 
 
-def write_recording(dataset_dir: str | Path, scene_id: str, out: str | Path, *, every: int = 20, depth_step: int = 4,
-                    region: "RegionResult | None" = None, episode_seed: int | None = None, progress: bool = False) -> RecordingSummary:
+def write_recording(
+    dataset_dir: str | Path,
+    scene_id: str,
+    out: str | Path,
+    *,
+    every: int = 20,
+    depth_step: int = 4,
+    region: RegionResult | None = None,
+    episode_seed: int | None = None,
+    progress: bool = False,
+) -> RecordingSummary:
     """Write the scene's recording to ``out`` (see the module docstring for its entities); ``every``-th usable frame."""
     if every < 1 or depth_step < 1:
         raise ValueError(f"every and depth_step must be >= 1, got {every} and {depth_step}")
@@ -128,11 +143,17 @@ def write_recording(dataset_dir: str | Path, scene_id: str, out: str | Path, *, 
 def open_viewer(recording: str | Path) -> None:
     """Open ``recording`` in the Rerun viewer, detached; a clear error where there is no display to show it on."""
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise G3dlfError(f"no display to open the viewer on ($DISPLAY and $WAYLAND_DISPLAY are unset); the recording is "
-                         f"written: copy {recording} to a machine with a display and run `rerun {Path(recording).name}` there")
+        raise G3dlfError(
+            f"no display to open the viewer on ($DISPLAY and $WAYLAND_DISPLAY are unset); the recording is "
+            f"written: copy {recording} to a machine with a display and run `rerun {Path(recording).name}` there"
+        )
     _rerun()
-    subprocess.Popen([sys.executable, "-m", "rerun_cli", str(recording)], start_new_session=True,
-                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.Popen(
+        [sys.executable, "-m", "rerun_cli", str(recording)],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 # ---- the scene ------------------------------------------------------------------------------------
@@ -156,15 +177,22 @@ class _SceneData:
     frames: FrameTable
 
     @classmethod
-    def load(cls, reader: DatasetReader, scene_id: str) -> "_SceneData":
+    def load(cls, reader: DatasetReader, scene_id: str) -> _SceneData:
         points = reader.points(scene_id)
         instances = {r["instance_id"]: r for r in sorted(reader.instances(scene_id), key=lambda r: r["instance_id"])}
         ids = np.concatenate([np.fromiter(instances, dtype=np.int64, count=len(instances)), points["instance_id"]])
         out_of_range = ids[(ids < UNANNOTATED) | (ids >= UNANNOTATED_CLASS)]
         if len(out_of_range):
-            raise DatasetError(f"{reader.dataset_dir}: scene {scene_id} has instance id {int(out_of_range[0])}; "
-                               f"the viewer shows ids 0..{UNANNOTATED_CLASS - 1} only")
-        return cls(np.stack([points["x"], points["y"], points["z"]], 1), points["instance_id"], instances, reader.frames(scene_id))
+            raise DatasetError(
+                f"{reader.dataset_dir}: scene {scene_id} has instance id {int(out_of_range[0])}; "
+                f"the viewer shows ids 0..{UNANNOTATED_CLASS - 1} only"
+            )
+        return cls(
+            np.stack([points["x"], points["y"], points["z"]], 1),
+            points["instance_id"],
+            instances,
+            reader.frames(scene_id),
+        )
 
     def label(self, instance_id: int) -> str:
         return f"{instance_id} {self.instances[instance_id]['category']}"
@@ -177,27 +205,53 @@ class _SceneData:
         return rr.Boxes3D(centers=(lo + hi) / 2, half_sizes=(hi - lo) / 2, class_ids=class_ids(instance_ids), **style)
 
 
-def _log_scene(rec, rr, reader: DatasetReader, scene: dict, data: _SceneData, out: Path, every: int, depth_step: int,
-               progress: bool) -> RecordingSummary:
+def _log_scene(
+    rec,
+    rr,
+    reader: DatasetReader,
+    scene: dict,
+    data: _SceneData,
+    out: Path,
+    every: int,
+    depth_step: int,
+    progress: bool,
+) -> RecordingSummary:
     scene_id = scene["scene_id"]
     ids = list(data.instances)
-    rec.log("/", rr.AnnotationContext([(i, data.label(i), tuple(int(c) for c in instance_colors(i))) for i in ids]
-                                      + [(UNANNOTATED_CLASS, "unannotated", UNANNOTATED_COLOR)]), static=True)
+    rec.log(
+        "/",
+        rr.AnnotationContext(
+            [(i, data.label(i), tuple(int(c) for c in instance_colors(i))) for i in ids]
+            + [(UNANNOTATED_CLASS, "unannotated", UNANNOTATED_COLOR)]
+        ),
+        static=True,
+    )
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/points", rr.Points3D(data.xyz, class_ids=class_ids(data.instance_id), radii=0.01), static=True)
     rec.log("world/instances", data.boxes(rr, ids, labels=[data.label(i) for i in ids]), static=True)
 
     frames = data.frames
     if frames.pose_valid.any():
-        rec.log("world/trajectory", rr.LineStrips3D([frames.camera_to_world[frames.pose_valid][:, :3, 3]], radii=0.005,
-                                                    colors=[(90, 90, 90)]), static=True)
+        rec.log(
+            "world/trajectory",
+            rr.LineStrips3D([frames.camera_to_world[frames.pose_valid][:, :3, 3]], radii=0.005, colors=[(90, 90, 90)]),
+            static=True,
+        )
     pinhole = np.asarray(frames.table["camera_model"].to_pylist()) == "pinhole"
     usable = np.flatnonzero(frames.pose_valid & pinhole)
     chosen = usable[::every]
-    summary = RecordingSummary(out, scene_id, len(data.xyz), len(ids), frames.frame_index[chosen].tolist(),
-                               {"without a valid pose": int((~frames.pose_valid).sum()),
-                                "not pinhole (panoramas)": int((frames.pose_valid & ~pinhole).sum()),
-                                f"between the shown ones (every {every})": len(usable) - len(chosen)})
+    summary = RecordingSummary(
+        out,
+        scene_id,
+        len(data.xyz),
+        len(ids),
+        frames.frame_index[chosen].tolist(),
+        {
+            "without a valid pose": int((~frames.pose_valid).sum()),
+            "not pinhole (panoramas)": int((frames.pose_valid & ~pinhole).sum()),
+            f"between the shown ones (every {every})": len(usable) - len(chosen),
+        },
+    )
     for row, color, depth in _frame_payloads(reader, scene_id, frames, chosen, progress):
         rec.set_time("frame", sequence=int(frames.frame_index[row]))
         _log_camera(rec, rr, "world/camera", frames, row, color)
@@ -209,19 +263,23 @@ def _log_scene(rec, rr, reader: DatasetReader, scene: dict, data: _SceneData, ou
         summary.depth_points += len(cloud)
     rec.reset_time()
     rec.log("scene", rr.TextDocument(_scene_text(scene, summary, every), media_type=rr.MediaType.MARKDOWN), static=True)
-    rec.log("descriptions", rr.TextDocument(_descriptions_text(reader.descriptions(scene_id), data),
-                                            media_type=rr.MediaType.MARKDOWN), static=True)
+    rec.log(
+        "descriptions",
+        rr.TextDocument(_descriptions_text(reader.descriptions(scene_id), data), media_type=rr.MediaType.MARKDOWN),
+        static=True,
+    )
     return summary
 
 
-def _frame_payloads(reader: DatasetReader, scene_id: str, frames: FrameTable, rows: np.ndarray,
-                    progress: bool) -> Iterator[tuple[int, bytes, bytes]]:
+def _frame_payloads(
+    reader: DatasetReader, scene_id: str, frames: FrameTable, rows: np.ndarray, progress: bool
+) -> Iterator[tuple[int, bytes, bytes]]:
     """(row, colour bytes, depth bytes) of the chosen frame rows, read `FRAME_BATCH` frames at a time."""
     from tqdm import tqdm
 
     with tqdm(total=len(rows), desc=f"{scene_id} frames", unit="frame", disable=not progress) as bar:
         for start in range(0, len(rows), FRAME_BATCH):
-            batch = rows[start:start + FRAME_BATCH]
+            batch = rows[start : start + FRAME_BATCH]
             table = reader.read_frame_table(scene_id, frames.frame_index[batch].tolist(), ("color", "depth"))
             yield from zip(batch.tolist(), table["color"].to_pylist(), table["depth"].to_pylist())
             bar.update(len(batch))
@@ -232,8 +290,17 @@ def _log_camera(rec, rr, path: str, frames: FrameTable, row: int, color: bytes |
     pose = frames.camera_to_world[row]
     k = frames.intrinsics(row, "color")
     rec.log(path, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]), static=static)
-    rec.log(f"{path}/image", rr.Pinhole(focal_length=[k.fx, k.fy], principal_point=[k.cx, k.cy], resolution=[k.width, k.height],
-                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=FRUSTUM_DEPTH_M), static=static)
+    rec.log(
+        f"{path}/image",
+        rr.Pinhole(
+            focal_length=[k.fx, k.fy],
+            principal_point=[k.cx, k.cy],
+            resolution=[k.width, k.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=FRUSTUM_DEPTH_M,
+        ),
+        static=static,
+    )
     if color is not None:
         encoding = frames.table["color_encoding"][row].as_py()
         rec.log(f"{path}/image", rr.EncodedImage(contents=color, media_type=MEDIA_TYPES.get(encoding)), static=static)
@@ -248,7 +315,7 @@ def depth_cloud(frames: FrameTable, row: int, color: bytes, depth: bytes, step: 
         image = decode_color(color)
     except DatasetError as err:
         raise DatasetError(f"frame {int(frames.frame_index[row])}: {err}") from None
-    v, u = np.mgrid[step // 2:k.height:step, step // 2:k.width:step]
+    v, u = np.mgrid[step // 2 : k.height : step, step // 2 : k.width : step]
     metres = units[v, u].astype(np.float64) / t["depth_scale"][row].as_py()
     hit = metres > 0
     rays = camera_rays(u[hit].astype(np.float64), v[hit].astype(np.float64), k)
@@ -262,13 +329,15 @@ def depth_cloud(frames: FrameTable, row: int, color: bytes, depth: bytes, step: 
 
 def _scene_text(scene: dict, summary: RecordingSummary, every: int) -> str:
     left = "".join(f"\n- {n} {why}" for why, n in summary.frames_left_out.items() if n)
-    return (f"# {scene['scene_id']}\n\nsource **{scene['source']}**, split **{scene['split']}**: {scene['num_frames']} frames "
-            f"({scene['num_valid_frames']} with a valid pose), {scene['num_points']} points, {scene['num_instances']} instances, "
-            f"{scene['num_descriptions']} descriptions.\n\n"
-            f"Camera frames shown (every {every}-th usable frame, timeline `frame`): {len(summary.frames_logged)}; "
-            f"left out:{left or ' none'}\n\n"
-            "World frame: z-up metres. Cameras: OpenCV (x right, y down, z forward), `camera_to_world` of the frames table. "
-            "Class id = instance id; boxes are the instances table's AABBs.\n")
+    return (
+        f"# {scene['scene_id']}\n\nsource **{scene['source']}**, split **{scene['split']}**: {scene['num_frames']} frames "
+        f"({scene['num_valid_frames']} with a valid pose), {scene['num_points']} points, {scene['num_instances']} instances, "
+        f"{scene['num_descriptions']} descriptions.\n\n"
+        f"Camera frames shown (every {every}-th usable frame, timeline `frame`): {len(summary.frames_logged)}; "
+        f"left out:{left or ' none'}\n\n"
+        "World frame: z-up metres. Cameras: OpenCV (x right, y down, z forward), `camera_to_world` of the frames table. "
+        "Class id = instance id; boxes are the instances table's AABBs.\n"
+    )
 
 
 def _descriptions_text(descriptions: Sequence[dict], data: _SceneData) -> str:
@@ -277,19 +346,27 @@ def _descriptions_text(descriptions: Sequence[dict], data: _SceneData) -> str:
         by_instance.setdefault(d["instance_id"], []).append(d)
     lines = [f"# Descriptions ({len(descriptions)})"]
     for instance_id in sorted(by_instance, key=lambda i: (i is not None, i if i is not None else 0)):
-        heading = "scene" if instance_id is None else data.label(instance_id) if instance_id in data.instances else f"{instance_id} (no instance row)"
+        heading = (
+            "scene"
+            if instance_id is None
+            else data.label(instance_id)
+            if instance_id in data.instances
+            else f"{instance_id} (no instance row)"
+        )
         lines.append(f"\n## {heading}\n")
         lines += [_text_line(d) for d in by_instance[instance_id]]
     return "\n".join(lines) + "\n"
 
 
 # ---- a region query -------------------------------------------------------------------------------
-def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: "RegionResult") -> list[int]:
+def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: RegionResult) -> list[int]:
     """The region's shape, the matched instances (boxes, points) and the result as text; returns their ids."""
     region = result.region
     kind = region["kind"]
     if kind == "sphere":
-        shape = rr.Ellipsoids3D(centers=[region["center"]], half_sizes=[[region["radius"]] * 3], colors=[HIGHLIGHT], line_radii=0.01)
+        shape = rr.Ellipsoids3D(
+            centers=[region["center"]], half_sizes=[[region["radius"]] * 3], colors=[HIGHLIGHT], line_radii=0.01
+        )
     elif kind == "box":
         lo, hi = np.asarray(region["min"]), np.asarray(region["max"])
         shape = rr.Boxes3D(centers=[(lo + hi) / 2], half_sizes=[(hi - lo) / 2], colors=[HIGHLIGHT], radii=0.01)
@@ -297,8 +374,13 @@ def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: "Regio
         z = data.xyz[:, 2]
         z_lo, z_hi = region.get("z_range", (float(z.min()), float(z.max())) if len(z) else (0.0, 0.0))
         half = region["size"] / 2
-        shape = rr.Boxes3D(centers=[[*region["center"], (z_lo + z_hi) / 2]], half_sizes=[[half, half, (z_hi - z_lo) / 2]],
-                           rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=region["yaw"])], colors=[HIGHLIGHT], radii=0.01)
+        shape = rr.Boxes3D(
+            centers=[[*region["center"], (z_lo + z_hi) / 2]],
+            half_sizes=[[half, half, (z_hi - z_lo) / 2]],
+            rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=region["yaw"])],
+            colors=[HIGHLIGHT],
+            radii=0.01,
+        )
     elif kind == "view":
         index = region["frame_index"]
         color = reader.read_frames(result.scene_id, [index], ("color",))[index]["color"]
@@ -309,19 +391,42 @@ def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: "Regio
     if shape is not None:
         rec.log("world/query/region", shape, static=True)
     matched = [h.instance_id for h in result.instances]
-    rec.log("world/query/instances", data.boxes(rr, matched, colors=[HIGHLIGHT] * len(matched), radii=0.015, labels=[
-        f"{h.instance_id} {h.category}: {h.points_in_region}/{h.point_count} points" for h in result.instances]), static=True)
+    rec.log(
+        "world/query/instances",
+        data.boxes(
+            rr,
+            matched,
+            colors=[HIGHLIGHT] * len(matched),
+            radii=0.015,
+            labels=[
+                f"{h.instance_id} {h.category}: {h.points_in_region}/{h.point_count} points" for h in result.instances
+            ],
+        ),
+        static=True,
+    )
     mine = np.isin(data.instance_id, np.array(matched, dtype=np.int64))
-    rec.log("world/query/points", rr.Points3D(data.xyz[mine], class_ids=class_ids(data.instance_id[mine]), radii=0.02), static=True)
+    rec.log(
+        "world/query/points",
+        rr.Points3D(data.xyz[mine], class_ids=class_ids(data.instance_id[mine]), radii=0.02),
+        static=True,
+    )
     rec.log("query", rr.TextDocument(region_text(result), media_type=rr.MediaType.MARKDOWN), static=True)
     return matched
 
 
-def region_text(result: "RegionResult") -> str:
+def region_text(result: RegionResult) -> str:
     """Markdown of a region result: the region, each instance with its points in the region and its texts, the scene's captions."""
-    lines = [f"# Query on {result.scene_id}", "", f"region `{json.dumps(result.region)}`: {len(result.instances)} instance(s)"]
+    lines = [
+        f"# Query on {result.scene_id}",
+        "",
+        f"region `{json.dumps(result.region)}`: {len(result.instances)} instance(s)",
+    ]
     for h in result.instances:
-        lines += ["", f"## {h.instance_id} {h.category} ({h.points_in_region} of {h.point_count} points in the region)", ""]
+        lines += [
+            "",
+            f"## {h.instance_id} {h.category} ({h.points_in_region} of {h.point_count} points in the region)",
+            "",
+        ]
         lines += [_text_line(d) for d in h.descriptions] or ["- (no descriptions)"]
     if result.scene_descriptions:
         lines += ["", "## scene", ""] + [_text_line(d) for d in result.scene_descriptions]
@@ -329,13 +434,13 @@ def region_text(result: "RegionResult") -> str:
 
 
 # ---- a training episode ---------------------------------------------------------------------------
-def _episode(dataset_dir: str | Path, scene_id: str, seed: int) -> "Episode":
+def _episode(dataset_dir: str | Path, scene_id: str, seed: int) -> Episode:
     from g3dlf_data.training.episodes import EpisodeSampler
 
     return EpisodeSampler(dataset_dir, seed=seed, scene_ids=[scene_id]).episode(0)
 
 
-def bev_corners(episode: "Episode") -> np.ndarray:
+def bev_corners(episode: Episode) -> np.ndarray:
     """(5, 3) closed outline of the episode's BEV window at the camera height (forward-left, forward-right, ...)."""
     bev = episode.bev
     half = bev.instance.shape[0] * bev.cell_m / 2
@@ -345,26 +450,45 @@ def bev_corners(episode: "Episode") -> np.ndarray:
     return np.column_stack([np.array(xy), np.full(5, bev.center[2])])
 
 
-def _log_episode(rec, rr, episode: "Episode") -> None:
+def _log_episode(rec, rr, episode: Episode) -> None:
     bev = episode.bev
-    rec.log("world/episode/window", rr.LineStrips3D([bev_corners(episode)], colors=[HIGHLIGHT], radii=0.02), static=True)
+    rec.log(
+        "world/episode/window", rr.LineStrips3D([bev_corners(episode)], colors=[HIGHLIGHT], radii=0.02), static=True
+    )
     occupied = np.isfinite(bev.surface[..., 0])
-    rec.log("world/episode/bev", rr.Points3D(bev.surface[occupied], class_ids=class_ids(bev.instance[occupied]), radii=bev.cell_m / 2),
-            static=True)
+    rec.log(
+        "world/episode/bev",
+        rr.Points3D(bev.surface[occupied], class_ids=class_ids(bev.instance[occupied]), radii=bev.cell_m / 2),
+        static=True,
+    )
     target = episode.target
     pose, k = target.camera_to_world, target.color_intrinsics
     rec.log("world/episode/target", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]), static=True)
-    rec.log("world/episode/target/image", rr.Pinhole(focal_length=[k.fx, k.fy], principal_point=[k.cx, k.cy], resolution=[k.width, k.height],
-                                                     camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=FRUSTUM_DEPTH_M), static=True)
+    rec.log(
+        "world/episode/target/image",
+        rr.Pinhole(
+            focal_length=[k.fx, k.fy],
+            principal_point=[k.cx, k.cy],
+            resolution=[k.width, k.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=FRUSTUM_DEPTH_M,
+        ),
+        static=True,
+    )
     rec.log("world/episode/target/image", rr.Image(target.color), static=True)
     rec.log("episode/bev", rr.SegmentationImage(class_ids(bev.instance)), static=True)
-    lines = [f"# Episode {episode.index} (seed {episode.seed}) of {episode.scene_id}", "",
-             f"target frame {target.frame_index}, {len(episode.context)} context views; BEV window {bev.instance.shape[0]}x"
-             f"{bev.instance.shape[1]} cells of {bev.cell_m:g} m, yaw {bev.yaw:.3f} rad (row 0 forward, column 0 left); "
-             f"flags: {', '.join(episode.flags) or 'none'}"]
+    lines = [
+        f"# Episode {episode.index} (seed {episode.seed}) of {episode.scene_id}",
+        "",
+        f"target frame {target.frame_index}, {len(episode.context)} context views; BEV window {bev.instance.shape[0]}x"
+        f"{bev.instance.shape[1]} cells of {bev.cell_m:g} m, yaw {bev.yaw:.3f} rad (row 0 forward, column 0 left); "
+        f"flags: {', '.join(episode.flags) or 'none'}",
+    ]
     for i in episode.instances:
         seen = " and ".join(w for w, s in (("view", i.in_view), ("BEV", i.in_bev)) if s)
         lines += ["", f"## {i.instance_id} {i.category} (in {seen})", ""]
-        texts = {d["description_id"]: d for d in i.view_texts + i.bev_texts}.values()  # the BEV text is also a view text
+        texts = {
+            d["description_id"]: d for d in i.view_texts + i.bev_texts
+        }.values()  # the BEV text is also a view text
         lines += [_text_line(d) for d in texts] or ["- (no texts)"]
     rec.log("episode/texts", rr.TextDocument("\n".join(lines) + "\n", media_type=rr.MediaType.MARKDOWN), static=True)

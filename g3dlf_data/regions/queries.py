@@ -13,19 +13,19 @@ about a millisecond.
 from __future__ import annotations
 
 import difflib
+import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-import os
 from functools import cached_property
 from typing import Sequence
 
 import numpy as np
 
 from g3dlf_data.dataset.catalog import open_catalog
+from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.geometry import camera_rays, invert_rigid, transform_points
 from g3dlf_data.scan.imaging import decode_depth
-from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.scan.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.storage import S3Path, as_path, read_parquet
 
@@ -212,12 +212,14 @@ class ScenePoints:
 
         layout = self._layout(radius)
         shape, half, reach, edge = np.array(layout.shape), layout.half, layout.reach, 1 / float(layout.inverse_cell)
-        point_cells = np.floor((self.xyz - layout.origin.astype(np.float64)) * float(layout.inverse_cell)).astype(np.int64)
+        point_cells = np.floor((self.xyz - layout.origin.astype(np.float64)) * float(layout.inverse_cell)).astype(
+            np.int64
+        )
         nearest = np.full(shape, np.inf, dtype=np.float32)
         second = np.full(shape, np.inf, dtype=np.float32)
         label = np.full(shape, UNANNOTATED, dtype=np.int32)
         for instance, start, count in zip(self.ids.tolist(), self.starts.tolist(), self.counts.tolist()):
-            cells = point_cells[start:start + count]
+            cells = point_cells[start : start + count]
             low, high = np.maximum(cells.min(0) - reach, 0), np.minimum(cells.max(0) + reach + 1, shape)
             empty = np.ones(high - low, dtype=bool)
             empty[tuple((cells - low).T)] = False
@@ -263,7 +265,9 @@ class ScenePoints:
         order = np.argsort(key)
         search, bounds = search[order], _SEARCH + 1 - known[search[order]]
         splits = np.flatnonzero(np.diff(bounds)) + 1
-        for part, steps in zip(np.split(search, splits), bounds[np.concatenate([[0], splits])].tolist() if len(search) else []):
+        for part, steps in zip(
+            np.split(search, splits), bounds[np.concatenate([[0], splits])].tolist() if len(search) else []
+        ):
             self._search(query, part, radius * steps / NEAR_GRID_SEARCH_BOUNDS, workers, out)
         return out
 
@@ -287,8 +291,14 @@ class _Instances:
     def overlapping(self, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
         """Positions of instances whose AABB meets the box [lo, hi]."""
         b = self.boxes
-        return np.flatnonzero((b[:, 3] >= lo[0]) & (b[:, 0] <= hi[0]) & (b[:, 4] >= lo[1]) & (b[:, 1] <= hi[1])
-                              & (b[:, 5] >= lo[2]) & (b[:, 2] <= hi[2]))
+        return np.flatnonzero(
+            (b[:, 3] >= lo[0])
+            & (b[:, 0] <= hi[0])
+            & (b[:, 4] >= lo[1])
+            & (b[:, 1] <= hi[1])
+            & (b[:, 5] >= lo[2])
+            & (b[:, 2] <= hi[2])
+        )
 
     def corners(self, positions: np.ndarray) -> np.ndarray:
         """(len(positions), 8, 3) AABB corners."""
@@ -303,7 +313,9 @@ class _SceneCache:
     descriptions: dict  # instance_id (None = scene level) -> list of description dicts
     frames: FrameTable | None = None  # frame metadata, loaded on the first view query
     depth_views: dict = field(default_factory=dict)  # frame row -> (depth intrinsics, depth kind), parsed once
-    depth_m: OrderedDict = field(default_factory=OrderedDict)  # frame index -> (h, w) float32 metres, recent view queries
+    depth_m: OrderedDict = field(
+        default_factory=OrderedDict
+    )  # frame index -> (h, w) float32 metres, recent view queries
 
 
 class RegionQueries:
@@ -320,7 +332,7 @@ class RegionQueries:
     def close(self) -> None:
         self.con.close()
 
-    def __enter__(self) -> "RegionQueries":
+    def __enter__(self) -> RegionQueries:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -330,7 +342,11 @@ class RegionQueries:
     def check_scene(self, scene_id: str) -> None:
         if scene_id not in self._scene_ids:
             near = difflib.get_close_matches(scene_id, sorted(self._scene_ids), n=5, cutoff=0.5)
-            hint = f"near matches: {', '.join(near)}" if near else f"the dataset has {len(self._scene_ids)} scene(s); list them with `g3dlf-data info`"
+            hint = (
+                f"near matches: {', '.join(near)}"
+                if near
+                else f"the dataset has {len(self._scene_ids)} scene(s); list them with `g3dlf-data info`"
+            )
             raise DatasetError(f"{self.dataset_dir}: unknown scene {scene_id!r}; {hint}")
 
     def _scene(self, scene_id: str) -> _SceneCache:
@@ -339,23 +355,42 @@ class RegionQueries:
         if scene_id in self._cache:
             self._cache.move_to_end(scene_id)
             return self._cache[scene_id]
-        files = [r[0] for r in self.con.execute(
-            "SELECT path FROM files WHERE \"table\" = 'points' AND scene_id = ? ORDER BY path", [scene_id]).fetchall()]
+        files = [
+            r[0]
+            for r in self.con.execute(
+                "SELECT path FROM files WHERE \"table\" = 'points' AND scene_id = ? ORDER BY path", [scene_id]
+            ).fetchall()
+        ]
         tables = [read_parquet(self.dataset_dir / f, columns=["x", "y", "z", "instance_id"]) for f in files]
         xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}
         for r in self.con.execute(
-                "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
-                "FROM descriptions WHERE scene_id = ? ORDER BY description_id", [scene_id]).fetchall():
-            descriptions.setdefault(r[0], []).append({"description_id": r[1], "granularity": r[2], "source": r[3],
-                                                      "target_category": r[4], "anchor_instance_ids": list(r[5]), "text": r[6]})
+            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
+            "FROM descriptions WHERE scene_id = ? ORDER BY description_id",
+            [scene_id],
+        ).fetchall():
+            descriptions.setdefault(r[0], []).append(
+                {
+                    "description_id": r[1],
+                    "granularity": r[2],
+                    "source": r[3],
+                    "target_category": r[4],
+                    "anchor_instance_ids": list(r[5]),
+                    "text": r[6],
+                }
+            )
         rows = self.con.execute(
             "SELECT instance_id, xmin, ymin, zmin, xmax, ymax, zmax, point_count, category, raw_category, nyu40_id "
-            "FROM instances WHERE scene_id = ? AND point_count > 0 ORDER BY instance_id", [scene_id]).fetchall()
-        instances = _Instances(np.array([r[0] for r in rows], dtype=np.int32),
-                               np.array([r[1:7] for r in rows], dtype=np.float64).reshape(-1, 6),
-                               np.array([r[7] for r in rows], dtype=np.int64), [tuple(r[8:]) for r in rows])
+            "FROM instances WHERE scene_id = ? AND point_count > 0 ORDER BY instance_id",
+            [scene_id],
+        ).fetchall()
+        instances = _Instances(
+            np.array([r[0] for r in rows], dtype=np.int32),
+            np.array([r[1:7] for r in rows], dtype=np.float64).reshape(-1, 6),
+            np.array([r[7] for r in rows], dtype=np.int64),
+            [tuple(r[8:]) for r in rows],
+        )
         entry = _SceneCache(ScenePoints(xyz, ids), instances, descriptions)
         self._cache[scene_id] = entry
         if len(self._cache) > self._cache_scenes:
@@ -369,8 +404,17 @@ class RegionQueries:
         """Positions (in the scene's instance arrays) of instances whose AABB meets the box [lo, hi]."""
         return self._scene(scene_id).instances.overlapping(lo, hi)
 
-    def _region(self, scene_id: str, region: dict, candidates: np.ndarray, inside_fn, min_points: int,
-                granularity: Sequence[str] | None, source: Sequence[str] | None, convex: bool = True) -> RegionResult:
+    def _region(
+        self,
+        scene_id: str,
+        region: dict,
+        candidates: np.ndarray,
+        inside_fn,
+        min_points: int,
+        granularity: Sequence[str] | None,
+        source: Sequence[str] | None,
+        convex: bool = True,
+    ) -> RegionResult:
         """Exact point-level test of the candidates' points, then attach their descriptions.
 
         For a convex region an instance whose 8 AABB corners are all inside has all its points inside,
@@ -399,13 +443,23 @@ class RegionQueries:
                 instance_id = int(inst.ids[position])
                 category, raw, nyu40 = inst.labels[position]
                 texts = [d for d in cache.descriptions.get(instance_id, []) if wanted(d)]
-                hits.append(InstanceHit(instance_id, category, raw, nyu40, count, int(inst.point_count[position]), texts))
+                hits.append(
+                    InstanceHit(instance_id, category, raw, nyu40, count, int(inst.point_count[position]), texts)
+                )
         hits.sort(key=lambda h: (-h.points_in_region, h.instance_id))
         return RegionResult(scene_id, region, hits, [d for d in cache.descriptions.get(None, []) if wanted(d)])
 
     # ---- region kinds -------------------------------------------------------------------------
-    def near_point(self, scene_id: str, center: Sequence[float], radius: float, *, min_points: int = 1,
-                   granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+    def near_point(
+        self,
+        scene_id: str,
+        center: Sequence[float],
+        radius: float,
+        *,
+        min_points: int = 1,
+        granularity: Sequence[str] | None = None,
+        source: Sequence[str] | None = None,
+    ) -> RegionResult:
         """Instances with points within ``radius`` metres of ``center``."""
         if radius <= 0:
             raise DatasetError(f"--radius must be positive, got {radius}")
@@ -415,27 +469,61 @@ class RegionQueries:
         def inside(xyz: np.ndarray) -> np.ndarray:
             return (xyz[:, 0] - c[0]) ** 2 + (xyz[:, 1] - c[1]) ** 2 + (xyz[:, 2] - c[2]) ** 2 <= radius * radius
 
-        return self._region(scene_id, {"kind": "sphere", "center": c.tolist(), "radius": radius}, candidates, inside,
-                            min_points, granularity, source)
+        return self._region(
+            scene_id,
+            {"kind": "sphere", "center": c.tolist(), "radius": radius},
+            candidates,
+            inside,
+            min_points,
+            granularity,
+            source,
+        )
 
-    def in_box(self, scene_id: str, lo: Sequence[float], hi: Sequence[float], *, min_points: int = 1,
-               granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+    def in_box(
+        self,
+        scene_id: str,
+        lo: Sequence[float],
+        hi: Sequence[float],
+        *,
+        min_points: int = 1,
+        granularity: Sequence[str] | None = None,
+        source: Sequence[str] | None = None,
+    ) -> RegionResult:
         """Instances with points inside the axis-aligned box [lo, hi]."""
         lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         if (hi_a < lo_a).any():
-            raise DatasetError(f"--box needs XMIN YMIN ZMIN XMAX YMAX ZMAX with each min <= max, got {list(lo)} {list(hi)}")
+            raise DatasetError(
+                f"--box needs XMIN YMIN ZMIN XMAX YMAX ZMAX with each min <= max, got {list(lo)} {list(hi)}"
+            )
         candidates = self._candidates(scene_id, lo_a, hi_a)
 
         def inside(xyz: np.ndarray) -> np.ndarray:
             x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
             return (x >= lo_a[0]) & (x <= hi_a[0]) & (y >= lo_a[1]) & (y <= hi_a[1]) & (z >= lo_a[2]) & (z <= hi_a[2])
 
-        return self._region(scene_id, {"kind": "box", "min": lo_a.tolist(), "max": hi_a.tolist()}, candidates, inside,
-                            min_points, granularity, source)
+        return self._region(
+            scene_id,
+            {"kind": "box", "min": lo_a.tolist(), "max": hi_a.tolist()},
+            candidates,
+            inside,
+            min_points,
+            granularity,
+            source,
+        )
 
-    def in_bev(self, scene_id: str, x: float, y: float, *, size: float = BEV_SIZE_M, yaw: float = 0.0,
-               z_range: tuple[float, float] | None = None, min_points: int = 1,
-               granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+    def in_bev(
+        self,
+        scene_id: str,
+        x: float,
+        y: float,
+        *,
+        size: float = BEV_SIZE_M,
+        yaw: float = 0.0,
+        z_range: tuple[float, float] | None = None,
+        min_points: int = 1,
+        granularity: Sequence[str] | None = None,
+        source: Sequence[str] | None = None,
+    ) -> RegionResult:
         """Instances inside a square bird's-eye window of ``size`` metres centred at (x, y), rotated by ``yaw``."""
         if size <= 0:
             raise DatasetError(f"--size must be positive, got {size}")
@@ -443,7 +531,9 @@ class RegionQueries:
         c, s = np.cos(yaw), np.sin(yaw)
         reach = half * (abs(c) + abs(s))
         z_lo, z_hi = z_range if z_range is not None else (-np.inf, np.inf)
-        candidates = self._candidates(scene_id, (x - reach, y - reach, max(z_lo, -1e30)), (x + reach, y + reach, min(z_hi, 1e30)))
+        candidates = self._candidates(
+            scene_id, (x - reach, y - reach, max(z_lo, -1e30)), (x + reach, y + reach, min(z_hi, 1e30))
+        )
 
         def inside(xyz: np.ndarray) -> np.ndarray:
             dx, dy = xyz[:, 0] - x, xyz[:, 1] - y
@@ -455,8 +545,16 @@ class RegionQueries:
             region["z_range"] = list(z_range)
         return self._region(scene_id, region, candidates, inside, min_points, granularity, source)
 
-    def in_view(self, scene_id: str, frame_index: int, *, depth_tolerance: float = 0.1, min_points: int = 1,
-                granularity: Sequence[str] | None = None, source: Sequence[str] | None = None) -> RegionResult:
+    def in_view(
+        self,
+        scene_id: str,
+        frame_index: int,
+        *,
+        depth_tolerance: float = 0.1,
+        min_points: int = 1,
+        granularity: Sequence[str] | None = None,
+        source: Sequence[str] | None = None,
+    ) -> RegionResult:
         """Instances visible in a frame: points that project into its depth image in front of the camera
         and agree with the measured depth (within ``depth_tolerance`` metres, or 5 % of the depth)."""
         cache = self._scene(scene_id)
@@ -468,12 +566,16 @@ class RegionQueries:
         except DatasetError as err:
             raise DatasetError(f"scene {scene_id}: {err}; ingest may have kept only every k-th frame") from None
         if not frames.pose_valid[row]:
-            raise DatasetError(f"scene {scene_id} frame {frame_index} has no valid pose (tracking lost); pick another frame")
+            raise DatasetError(
+                f"scene {scene_id} frame {frame_index} has no valid pose (tracking lost); pick another frame"
+            )
         if row not in cache.depth_views:
             cache.depth_views[row] = frames.intrinsics(row, "depth"), frames.table["depth_kind"][row].as_py()
         intr, kind = cache.depth_views[row]
         if intr.model != "pinhole" or kind != "z":
-            raise DatasetError(f"scene {scene_id} frame {frame_index} is a {intr.model} view; --frame needs a pinhole z-depth view")
+            raise DatasetError(
+                f"scene {scene_id} frame {frame_index} is a {intr.model} view; --frame needs a pinhole z-depth view"
+            )
         pose = frames.camera_to_world[row]
         depth = self._depth_m(scene_id, cache, row, frame_index, intr)
         far = float(depth.max()) if depth.size else 0.0
@@ -507,8 +609,16 @@ class RegionQueries:
             out[ok[seen]] = True
             return out
 
-        return self._region(scene_id, {"kind": "view", "frame_index": frame_index}, candidates, visible, min_points,
-                            granularity, source, convex=False)
+        return self._region(
+            scene_id,
+            {"kind": "view", "frame_index": frame_index},
+            candidates,
+            visible,
+            min_points,
+            granularity,
+            source,
+            convex=False,
+        )
 
     def _depth_m(self, scene_id: str, cache: _SceneCache, row: int, frame_index: int, intr: Intrinsics) -> np.ndarray:
         """A frame's depth in float32 metres, read and decoded once for the last `DEPTH_FRAMES_CACHED` frames queried."""
@@ -540,14 +650,24 @@ def _affine_row(xyz: np.ndarray, row: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cull_outside_frustum(instances: _Instances, candidates: np.ndarray, intr: Intrinsics, camera_to_world: np.ndarray,
-                         far: float) -> np.ndarray:
+def _cull_outside_frustum(
+    instances: _Instances, candidates: np.ndarray, intr: Intrinsics, camera_to_world: np.ndarray, far: float
+) -> np.ndarray:
     """Drop instances whose AABB lies wholly outside one plane of the view frustum (exact, conservative)."""
     if not len(candidates):
         return candidates
-    cam = transform_points(invert_rigid(camera_to_world), instances.corners(candidates).reshape(-1, 3)).reshape(-1, 8, 3)
+    cam = transform_points(invert_rigid(camera_to_world), instances.corners(candidates).reshape(-1, 3)).reshape(
+        -1, 8, 3
+    )
     # inward normals of the planes through the camera centre: u >= 0, u <= w, v >= 0, v <= h, z >= 0
-    normals = np.array([[intr.fx, 0, intr.cx], [-intr.fx, 0, intr.width - intr.cx],
-                        [0, intr.fy, intr.cy], [0, -intr.fy, intr.height - intr.cy], [0, 0, 1]])
+    normals = np.array(
+        [
+            [intr.fx, 0, intr.cx],
+            [-intr.fx, 0, intr.width - intr.cx],
+            [0, intr.fy, intr.cy],
+            [0, -intr.fy, intr.height - intr.cy],
+            [0, 0, 1],
+        ]
+    )
     outside = ((cam @ normals.T) < 0).all(1).any(1) | (cam[:, :, 2] > far).all(1)
     return candidates[~outside]

@@ -86,7 +86,9 @@ class VoxelFusion:
         self.compact_rows = compact_rows
         self._voxel_keys = np.zeros(0, np.int64)
         self._voxel_sums = np.zeros((0, _SUMS), np.float64)
-        self._label_counts = {name: (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)) for name in _LABELS}
+        self._label_counts = {
+            name: (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)) for name in _LABELS
+        }
         self._pending: list[tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]] = []
         self._pending_rows = 0
         self.points_added = 0
@@ -102,13 +104,22 @@ class VoxelFusion:
         return (cells[:, 0] << (2 * _AXIS_BITS)) | (cells[:, 1] << _AXIS_BITS) | cells[:, 2]
 
     def add(
-        self, xyz: np.ndarray, rgb: np.ndarray, instance: np.ndarray | None, semantic: np.ndarray | None, room: np.ndarray | None
+        self,
+        xyz: np.ndarray,
+        rgb: np.ndarray,
+        instance: np.ndarray | None,
+        semantic: np.ndarray | None,
+        room: np.ndarray | None,
     ) -> None:
         """Add one batch: (N, 3) metres, (N, 3) 0-255 colours and (N,) integer labels (None: no vote)."""
         xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
         rgb = np.asarray(rgb).reshape(-1, 3)
         labels = {"instance": instance, "semantic": semantic, "room": room}
-        labels = {name: np.asarray(values, dtype=np.int64).reshape(-1) for name, values in labels.items() if values is not None}
+        labels = {
+            name: np.asarray(values, dtype=np.int64).reshape(-1)
+            for name, values in labels.items()
+            if values is not None
+        }
         if len(rgb) != len(xyz) or any(len(values) != len(xyz) for values in labels.values()):
             raise ValueError("xyz, rgb and label arrays must have one row per point")
         if not len(xyz):
@@ -131,12 +142,15 @@ class VoxelFusion:
         sums = np.concatenate([self._voxel_sums, *(batch[1] for batch in self._pending)])
         self._voxel_keys, inverse = np.unique(keys, return_inverse=True)
         self._voxel_sums = np.stack(
-            [np.bincount(inverse, weights=sums[:, column], minlength=len(self._voxel_keys)) for column in range(_SUMS)], axis=1
+            [np.bincount(inverse, weights=sums[:, column], minlength=len(self._voxel_keys)) for column in range(_SUMS)],
+            axis=1,
         )
         for name in _LABELS:
             parts = [self._label_counts[name], *(batch[2][name] for batch in self._pending if name in batch[2])]
             keys, labels, counts = (np.concatenate(column) for column in zip(*parts))
-            self._label_counts[name] = _count_pairs(np.searchsorted(self._voxel_keys, keys), self._voxel_keys, labels, counts)
+            self._label_counts[name] = _count_pairs(
+                np.searchsorted(self._voxel_keys, keys), self._voxel_keys, labels, counts
+            )
         self._pending = []
         self._pending_rows = 0
 

@@ -51,7 +51,9 @@ def pixel_rays(intrinsics: Intrinsics, step: int = 1) -> np.ndarray:
     return camera_rays(uu, vv, intrinsics)
 
 
-def backproject_depth(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def backproject_depth(
+    depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """World points of every pixel with a depth reading: returns ((M, 3) float64 points, (M,) flat pixel indices)."""
     rays = pixel_rays(intrinsics).reshape(-1, 3)
     depth = depth_m.reshape(-1)
@@ -60,7 +62,9 @@ def backproject_depth(depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_wor
     return transform_points(camera_to_world, cam), valid
 
 
-def project_points(xyz_world: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_points(
+    xyz_world: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Project world points into a pinhole camera.
 
     Returns integer pixel (col, row) arrays and the camera z of each point; points behind the

@@ -75,22 +75,33 @@ def decode_color(data: bytes, reduction: int = 1, out: np.ndarray | None = None)
             height, width, _, _ = simplejpeg.decode_jpeg_header(data)
             size = (-(-height // reduction), -(-width // reduction))
             if out is not None and out.shape != (*size, 3):
-                raise DatasetError(f"colour payload decodes to {size[1]}x{size[0]}, expected {out.shape[1]}x{out.shape[0]}")
+                raise DatasetError(
+                    f"colour payload decodes to {size[1]}x{size[0]}, expected {out.shape[1]}x{out.shape[0]}"
+                )
             image = simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=size[0], min_width=size[1], buffer=out)
         except ValueError as err:
             raise DatasetError(f"colour payload does not decode as JPEG ({err})") from None
         if image.shape[:2] != size:  # libjpeg scales in eighths; these sizes are exact 1/r scales
-            raise DatasetError(f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {size[1]}x{size[0]}")
+            raise DatasetError(
+                f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {size[1]}x{size[0]}"
+            )
         return image
     import cv2
 
-    flags = {1: cv2.IMREAD_COLOR_RGB, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+    flags = {
+        1: cv2.IMREAD_COLOR_RGB,
+        2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags[reduction] | cv2.IMREAD_COLOR_RGB)
     if image is None:
         raise DatasetError("colour payload does not decode as JPEG/PNG")
     if out is None:
         return image
     if out.shape != image.shape:
-        raise DatasetError(f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {out.shape[1]}x{out.shape[0]}")
+        raise DatasetError(
+            f"colour payload decodes to {image.shape[1]}x{image.shape[0]}, expected {out.shape[1]}x{out.shape[0]}"
+        )
     out[...] = image
     return out

@@ -55,7 +55,9 @@ class TexturedMesh:
         self._texels = np.concatenate([np.asarray(t, dtype=np.uint8).reshape(-1, 3) for t in self.textures])
         self._offsets = np.concatenate([[0], np.cumsum(heights * widths)[:-1]])
         self._heights, self._widths = heights, widths
-        self.textures = [self._texels[o : o + h * w].reshape(h, w, 3) for o, h, w in zip(self._offsets, heights, widths)]
+        self.textures = [
+            self._texels[o : o + h * w].reshape(h, w, 3) for o, h, w in zip(self._offsets, heights, widths)
+        ]
 
     @cached_property
     def face_areas(self) -> np.ndarray:
@@ -105,21 +107,37 @@ def read_glb_json(path: Path) -> dict:
             raise InputError(path, "not a binary glTF file (no 'glTF' magic)", "pass the .glb as downloaded")
         version, _total, chunk_length, chunk_type = struct.unpack("<IIII", header[4:20])
         if version != 2 or chunk_type != GLB_JSON_CHUNK:
-            raise InputError(path, f"unsupported glb (version {version}, first chunk 0x{chunk_type:08X})", "only glTF 2.0 binaries are read")
+            raise InputError(
+                path,
+                f"unsupported glb (version {version}, first chunk 0x{chunk_type:08X})",
+                "only glTF 2.0 binaries are read",
+            )
         try:
             return json.loads(handle.read(chunk_length))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise InputError(path, f"glb JSON chunk does not parse ({err})", "the file is truncated or corrupt: download it again") from err
+            raise InputError(
+                path, f"glb JSON chunk does not parse ({err})", "the file is truncated or corrupt: download it again"
+            ) from err
 
 
 def check_textures_decodable(path: Path, gltf: dict) -> None:
     """Reject Basis-Universal/KTX2 textures (HM3D's ``*.basis.glb``), which trimesh cannot decode."""
     extensions = set(gltf.get("extensionsUsed", [])) | set(gltf.get("extensionsRequired", []))
     basis_extensions = sorted(e for e in extensions if "basis" in e.lower())
-    odd_images = sorted({img.get("mimeType", "") for img in gltf.get("images", []) if img.get("mimeType", "image/png") not in DECODABLE_IMAGE_TYPES})
+    odd_images = sorted(
+        {
+            img.get("mimeType", "")
+            for img in gltf.get("images", [])
+            if img.get("mimeType", "image/png") not in DECODABLE_IMAGE_TYPES
+        }
+    )
     if basis_extensions or odd_images:
         found = ", ".join(basis_extensions + odd_images)
-        raise InputError(path, f"textures are Basis-Universal/KTX2 compressed ({found}) and cannot be decoded", "use the JPG-textured <id>.glb of the hm3d-<split>-glb-v0.2 release instead of the habitat .basis.glb")
+        raise InputError(
+            path,
+            f"textures are Basis-Universal/KTX2 compressed ({found}) and cannot be decoded",
+            "use the JPG-textured <id>.glb of the hm3d-<split>-glb-v0.2 release instead of the habitat .basis.glb",
+        )
 
 
 def load_glb(path: Path) -> TexturedMesh:
@@ -137,7 +155,11 @@ def load_glb(path: Path) -> TexturedMesh:
     try:
         scene = trimesh.load_scene(path, file_type="glb", process=False)
     except Exception as err:  # trimesh raises many types for broken files
-        raise InputError(path, f"trimesh cannot load the glb ({type(err).__name__}: {err})", "the file is truncated or corrupt: download it again") from err
+        raise InputError(
+            path,
+            f"trimesh cannot load the glb ({type(err).__name__}: {err})",
+            "the file is truncated or corrupt: download it again",
+        ) from err
 
     vertices, faces, uvs, face_texture, textures = [], [], [], [], []
     untextured_faces = skipped = 0
@@ -166,7 +188,11 @@ def load_glb(path: Path) -> TexturedMesh:
     if total_faces == 0:
         raise InputError(path, "the glb holds no triangles", "pass the scene mesh, not an empty or point-only file")
     if untextured_faces == total_faces:
-        raise InputError(path, "no texture: no primitive has a baseColorTexture with TEXCOORD_0 UVs", "HM3D v0.2 RGB and semantic glbs are textured; vertex-coloured (v0.1) semantic meshes are not supported")
+        raise InputError(
+            path,
+            "no texture: no primitive has a baseColorTexture with TEXCOORD_0 UVs",
+            "HM3D v0.2 RGB and semantic glbs are textured; vertex-coloured (v0.1) semantic meshes are not supported",
+        )
     return TexturedMesh(
         vertices=np.concatenate(vertices),
         faces=np.concatenate(faces).astype(np.int32),
@@ -207,7 +233,7 @@ class ColorIdTable:
     ids: np.ndarray  # (K,) int32
 
     @classmethod
-    def from_colors(cls, colors: np.ndarray, ids: np.ndarray) -> "ColorIdTable":
+    def from_colors(cls, colors: np.ndarray, ids: np.ndarray) -> ColorIdTable:
         keys = pack_rgb(np.asarray(colors).reshape(-1, 3))
         ids = np.asarray(ids, dtype=np.int32)
         keep = keys != 0
@@ -247,7 +273,10 @@ def _raycasting_scene(mesh: TexturedMesh):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)), o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
+    )
     return scene
 
 
@@ -270,7 +299,9 @@ class RaycastRenderer:
     Each mesh's BVH is built once here and reused by every call.
     """
 
-    def __init__(self, color_mesh: TexturedMesh, label_mesh: TexturedMesh | None = None, label_table: ColorIdTable | None = None) -> None:
+    def __init__(
+        self, color_mesh: TexturedMesh, label_mesh: TexturedMesh | None = None, label_table: ColorIdTable | None = None
+    ) -> None:
         if (label_mesh is None) != (label_table is None):
             raise ValueError("label_mesh and label_table go together")
         self.color_mesh, self.label_mesh, self.label_table = color_mesh, label_mesh, label_table
@@ -319,17 +350,24 @@ class RaycastRenderer:
             label_hits = _cast(self._label_scene, origins, directions)
             ids = np.full(len(hit), UNANNOTATED, dtype=np.int32)
             label_hit = label_hits.hit
-            ids[label_hit] = self.label_table.lookup(self.label_mesh.colors_at(label_hits.face[label_hit], label_hits.barycentric[label_hit]))
+            ids[label_hit] = self.label_table.lookup(
+                self.label_mesh.colors_at(label_hits.face[label_hit], label_hits.barycentric[label_hit])
+            )
 
         shape = (len(poses), intrinsics.height, intrinsics.width)
-        return [RenderedView(r, d, i) for r, d, i in zip(rgb.reshape(*shape, 3), depth.reshape(shape), ids.reshape(shape))]
+        return [
+            RenderedView(r, d, i) for r, d, i in zip(rgb.reshape(*shape, 3), depth.reshape(shape), ids.reshape(shape))
+        ]
 
 
-def sample_surface(mesh: TexturedMesh, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_surface(
+    mesh: TexturedMesh, count: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Area-weighted uniform surface samples: ((N, 3) float64 points, (N,) faces, (N, 2) Open3D barycentrics)."""
     cumulative = np.cumsum(mesh.face_areas)
-    faces = np.minimum(np.searchsorted(cumulative, rng.random(count) * cumulative[-1], side="right"), len(cumulative) - 1)
+    faces = np.minimum(
+        np.searchsorted(cumulative, rng.random(count) * cumulative[-1], side="right"), len(cumulative) - 1
+    )
     root, split = np.sqrt(rng.random(count)), rng.random(count)
     barycentric = np.column_stack([root * (1.0 - split), root * split])
     return mesh.points_at(faces, barycentric), faces, barycentric
-

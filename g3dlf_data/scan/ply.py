@@ -81,7 +81,11 @@ def read_ply(path: str | Path, elements: Iterable[str] | None = None) -> dict[st
         wanted = set(e.name for e in header.elements) if elements is None else set(elements)
         absent = sorted(wanted - {e.name for e in header.elements})
         if absent:
-            raise InputError(path, f"PLY has no element {', '.join(absent)}", f"its elements are: {', '.join(e.name for e in header.elements)}")
+            raise InputError(
+                path,
+                f"PLY has no element {', '.join(absent)}",
+                f"its elements are: {', '.join(e.name for e in header.elements)}",
+            )
         arrays: dict[str, np.ndarray] = {}
         for element in header.elements:
             if not wanted - arrays.keys():
@@ -117,9 +121,15 @@ def _parse_header(f: BinaryIO, path: Path) -> PlyHeader:
         if keyword == "format":
             fmt = words[1] if len(words) > 1 else ""
             if fmt == "ascii":
-                raise InputError(path, "ASCII PLY is not supported", "convert it to binary_little_endian (ScanNet releases binary meshes)")
+                raise InputError(
+                    path,
+                    "ASCII PLY is not supported",
+                    "convert it to binary_little_endian (ScanNet releases binary meshes)",
+                )
             if fmt not in BYTE_ORDERS:
-                raise InputError(path, f"unknown PLY format {fmt!r}", "expected binary_little_endian or binary_big_endian")
+                raise InputError(
+                    path, f"unknown PLY format {fmt!r}", "expected binary_little_endian or binary_big_endian"
+                )
         elif keyword in ("comment", "obj_info"):
             comments.append(raw.decode("utf-8", errors="replace").strip()[len(keyword) :].strip())
         elif keyword == "element":
@@ -166,7 +176,11 @@ def _element_dtype(f: BinaryIO, path: Path, element: PlyElement, order: str) -> 
         f.seek(cursor)
         prefix = f.read(count_type.itemsize)
         if len(prefix) < count_type.itemsize:
-            raise InputError(path, f"truncated: element {element.name!r} ends before its first record at byte offset {cursor}", REDOWNLOAD_HINT)
+            raise InputError(
+                path,
+                f"truncated: element {element.name!r} ends before its first record at byte offset {cursor}",
+                REDOWNLOAD_HINT,
+            )
         length = int(np.frombuffer(prefix, count_type)[0])
         fields.append((_count_field(prop.name), count_type))
         fields.append((prop.name, order + prop.dtype, (length,)))
@@ -207,7 +221,9 @@ def _read_element(f: BinaryIO, path: Path, element: PlyElement, order: str) -> n
 
 def _scalar_dtype(element: PlyElement, order: str) -> np.dtype:
     """Dtype of an empty element (lists of length 0: nothing to peek at)."""
-    return np.dtype([(p.name, order + p.dtype, (0,)) if p.count_dtype else (p.name, order + p.dtype) for p in element.properties])
+    return np.dtype(
+        [(p.name, order + p.dtype, (0,)) if p.count_dtype else (p.name, order + p.dtype) for p in element.properties]
+    )
 
 
 def _skip_element(f: BinaryIO, path: Path, element: PlyElement, order: str) -> None:

@@ -109,5 +109,7 @@ def load_pth(path: Path) -> object:
         except (RuntimeError, EOFError, OSError, KeyError, ValueError) as err:
             first_line = str(err).splitlines()[0] if str(err) else "no detail"
             raise InputError(
-                path, f"corrupt torch.save file ({type(err).__name__}: {first_line})", "re-download or re-extract the file"
+                path,
+                f"corrupt torch.save file ({type(err).__name__}: {first_line})",
+                "re-download or re-extract the file",
             ) from None

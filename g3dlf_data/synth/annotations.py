@@ -33,8 +33,17 @@ from g3dlf_data.synth.scannet_truth import SynthObject, SynthScene
 
 SCENEVERSE_UNANNOTATED = -100
 COLOR_NAMES = {
-    "white": (235, 235, 235), "grey": (128, 128, 128), "black": (35, 35, 35), "brown": (140, 95, 60), "beige": (205, 190, 160),
-    "red": (200, 55, 50), "orange": (220, 130, 60), "yellow": (225, 215, 90), "green": (70, 140, 80), "blue": (60, 90, 170), "purple": (140, 100, 165),
+    "white": (235, 235, 235),
+    "grey": (128, 128, 128),
+    "black": (35, 35, 35),
+    "brown": (140, 95, 60),
+    "beige": (205, 190, 160),
+    "red": (200, 55, 50),
+    "orange": (220, 130, 60),
+    "yellow": (225, 215, 90),
+    "green": (70, 140, 80),
+    "blue": (60, 90, 170),
+    "purple": (140, 100, 165),
 }
 TOKEN_PATTERN = re.compile(r"\d+(?:\.\d+)?|[a-z]+|[^\sa-z\d]")
 
@@ -96,7 +105,11 @@ def referrals(scene: SynthScene) -> list[Referral]:
         anchor = others[int(np.argmin(gaps))]
         gap = min(gaps)
         color = _color_name(scene.room.objects[target.object_id].color)
-        out.append(Referral(target, anchor, _relation(target.aabb, anchor.aabb, gap), gap, color, _placement(target.aabb, scene)))
+        out.append(
+            Referral(
+                target, anchor, _relation(target.aabb, anchor.aabb, gap), gap, color, _placement(target.aabb, scene)
+            )
+        )
     return out
 
 
@@ -159,20 +172,55 @@ def write_scanrefer(root: Path, scenes: Sequence[SynthScene]) -> Path:
     return path
 
 
-NR3D_COLUMNS = ("assignmentid", "stimulus_id", "utterance", "correct_guess", "speaker_id", "listener_id", "scan_id", "instance_type",
-                "target_id", "tokens", "dataset", "mentions_target_class", "uses_object_lang", "uses_spatial_lang", "uses_color_lang",
-                "uses_shape_lang")
-SR3D_COLUMNS = ("scan_id", "target_id", "distractor_ids", "utterance", "stimulus_id", "coarse_reference_type", "reference_type",
-                "instance_type", "anchors_types", "anchor_ids", "tokens", "dataset", "mentions_target_class", "correct_guess")
-SR3D_REFERENCE = {"on top of": ("support", "on"), "under": ("vertical", "below"), "next to": ("horizontal", "closest"),
-                  "near": ("horizontal", "closest")}
+NR3D_COLUMNS = (
+    "assignmentid",
+    "stimulus_id",
+    "utterance",
+    "correct_guess",
+    "speaker_id",
+    "listener_id",
+    "scan_id",
+    "instance_type",
+    "target_id",
+    "tokens",
+    "dataset",
+    "mentions_target_class",
+    "uses_object_lang",
+    "uses_spatial_lang",
+    "uses_color_lang",
+    "uses_shape_lang",
+)
+SR3D_COLUMNS = (
+    "scan_id",
+    "target_id",
+    "distractor_ids",
+    "utterance",
+    "stimulus_id",
+    "coarse_reference_type",
+    "reference_type",
+    "instance_type",
+    "anchors_types",
+    "anchor_ids",
+    "tokens",
+    "dataset",
+    "mentions_target_class",
+    "correct_guess",
+)
+SR3D_REFERENCE = {
+    "on top of": ("support", "on"),
+    "under": ("vertical", "below"),
+    "next to": ("horizontal", "closest"),
+    "near": ("horizontal", "closest"),
+}
 
 
 def _stimulus_id(scene: SynthScene, target: SynthObject) -> str:
     """``<scan>-<class with '_'>-<objects of the class>-<target>-<distractors...>``, as ReferIt3D builds it."""
     same = [obj.object_id for obj in scene.objects if obj.label == target.label]
     distractors = [i for i in same if i != target.object_id]
-    return "-".join([scene.scene_id, target.label.replace(" ", "_"), str(len(same)), str(target.object_id), *map(str, distractors)])
+    return "-".join(
+        [scene.scene_id, target.label.replace(" ", "_"), str(len(same)), str(target.object_id), *map(str, distractors)]
+    )
 
 
 def write_referit3d(root: Path, scenes: Sequence[SynthScene]) -> tuple[Path, Path]:
@@ -184,15 +232,52 @@ def write_referit3d(root: Path, scenes: Sequence[SynthScene]) -> tuple[Path, Pat
         for ref in referrals(scene):
             target, anchor = ref.target, ref.anchor
             stimulus = _stimulus_id(scene, target)
-            distractors = [obj.object_id for obj in scene.objects if obj.label == target.label and obj.object_id != target.object_id]
+            distractors = [
+                obj.object_id
+                for obj in scene.objects
+                if obj.label == target.label and obj.object_id != target.object_id
+            ]
             spoken = f"the {ref.color} {target.label} {ref.placement}, {ref.relation} the {anchor.label}"
-            nr3d.append([f"A{len(nr3d):05d}", stimulus, spoken, "True", f"speaker{len(nr3d) % 3}", f"listener{len(nr3d) % 4}",
-                         scene.scene_id, target.label, target.object_id, repr(tokenize(spoken)), "nr3d", "True", "True",
-                         "True", "True", "False"])
+            nr3d.append(
+                [
+                    f"A{len(nr3d):05d}",
+                    stimulus,
+                    spoken,
+                    "True",
+                    f"speaker{len(nr3d) % 3}",
+                    f"listener{len(nr3d) % 4}",
+                    scene.scene_id,
+                    target.label,
+                    target.object_id,
+                    repr(tokenize(spoken)),
+                    "nr3d",
+                    "True",
+                    "True",
+                    "True",
+                    "True",
+                    "False",
+                ]
+            )
             coarse, fine = SR3D_REFERENCE[ref.relation]
             templated = f"the {target.label} that is {ref.relation} the {anchor.label}"
-            sr3d.append([scene.scene_id, target.object_id, repr(distractors), templated, stimulus, coarse, fine, target.label,
-                         repr([anchor.label]), repr([anchor.object_id]), repr(tokenize(templated)), "sr3d", "True", "True"])
+            sr3d.append(
+                [
+                    scene.scene_id,
+                    target.object_id,
+                    repr(distractors),
+                    templated,
+                    stimulus,
+                    coarse,
+                    fine,
+                    target.label,
+                    repr([anchor.label]),
+                    repr([anchor.object_id]),
+                    repr(tokenize(templated)),
+                    "sr3d",
+                    "True",
+                    "True",
+                ]
+            )
     paths = root / "nr3d.csv", root / "sr3d.csv"
     for path, columns, rows in zip(paths, (NR3D_COLUMNS, SR3D_COLUMNS), (nr3d, sr3d)):
         with open(path, "w", encoding="utf-8", newline="") as f:
@@ -204,11 +289,15 @@ def write_referit3d(root: Path, scenes: Sequence[SynthScene]) -> tuple[Path, Pat
 
 def _scene_caption(scene: SynthScene, refs: list[Referral]) -> list[str]:
     counts = Counter(obj.label for obj in scene.objects if obj.label not in STRUCTURE_LABELS)
-    listing = ", ".join(f"{n} {_plural(label)}" if n > 1 else _with_article(label) for label, n in sorted(counts.items()))
+    listing = ", ".join(
+        f"{n} {_plural(label)}" if n > 1 else _with_article(label) for label, n in sorted(counts.items())
+    )
     kind = scene.room.scene_type.split(" / ")[0].lower()
     first = f"this {kind} has {listing}."
     stacked = [f"a {r.target.label} stands on the {r.anchor.label}" for r in refs if r.relation == "on top of"]
-    second = f"the room is about {scene.room.width:.1f} by {scene.room.depth:.1f} meters" + (f", and {stacked[0]}." if stacked else ".")
+    second = f"the room is about {scene.room.width:.1f} by {scene.room.depth:.1f} meters" + (
+        f", and {stacked[0]}." if stacked else "."
+    )
     return [first, second]
 
 

@@ -128,7 +128,9 @@ def write_hm3d(
     return SynthHM3D(out, written, config)
 
 
-def _write_scene(out: Path, number: int, rng: np.random.Generator, *, layout: str, rgb_subdivisions: int, crlf: bool) -> SynthHM3DScene:
+def _write_scene(
+    out: Path, number: int, rng: np.random.Generator, *, layout: str, rgb_subdivisions: int, crlf: bool
+) -> SynthHM3DScene:
     hm3d_id = "".join(rng.choice(ID_ALPHABET, 11))
     scene_id = f"{number:05d}-{hm3d_id}"
     split = _split_of(number)
@@ -144,7 +146,15 @@ def _write_scene(out: Path, number: int, rng: np.random.Generator, *, layout: st
     semantic_atlas, cell_origin = _semantic_atlas(objects, rug_cell)
     uv_of_cell = _cell_uvs(cell_origin, semantic_atlas.shape)
 
-    scene = SynthHM3DScene(scene_id, hm3d_id, split, rgb_dir / f"{hm3d_id}.glb", semantic_dir / f"{hm3d_id}.semantic.glb", semantic_dir / f"{hm3d_id}.semantic.txt", objects)
+    scene = SynthHM3DScene(
+        scene_id,
+        hm3d_id,
+        split,
+        rgb_dir / f"{hm3d_id}.glb",
+        semantic_dir / f"{hm3d_id}.semantic.glb",
+        semantic_dir / f"{hm3d_id}.semantic.txt",
+        objects,
+    )
     semantic_mesh = _mesh_of(quads, uv_of_cell)
     scene.semantic_faces = len(semantic_mesh[1])
     semantic_translation = np.array([0.7, -0.3, 0.2])
@@ -181,7 +191,9 @@ def _house(rng: np.random.Generator) -> tuple[list[SynthObject], list[_Quad], in
     quads: list[_Quad] = []
 
     def add(category: str, region: int, lo, hi, color, **flags) -> int:
-        objects.append(SynthObject(len(objects) + 1, category, region, color, np.array(lo, float), np.array(hi, float), **flags))
+        objects.append(
+            SynthObject(len(objects) + 1, category, region, color, np.array(lo, float), np.array(hi, float), **flags)
+        )
         return len(objects) - 1
 
     floor0 = add("floor", 0, (0.0, 0.0, 0.0), (4.0, 4.0, 0.0), colors[0])
@@ -253,7 +265,9 @@ def _cell_uvs(cell_origin: np.ndarray, atlas_shape: tuple[int, ...]) -> np.ndarr
     top, left = cell_origin[:, 0] + 1, cell_origin[:, 1] + 1
     u0, u1 = left / width, (left + CELL_INNER) / width
     v1, v0 = 1.0 - top / height, 1.0 - (top + CELL_INNER) / height
-    return np.stack([np.stack([u0, v0], -1), np.stack([u1, v0], -1), np.stack([u1, v1], -1), np.stack([u0, v1], -1)], axis=1)
+    return np.stack(
+        [np.stack([u0, v0], -1), np.stack([u1, v0], -1), np.stack([u1, v1], -1), np.stack([u0, v1], -1)], axis=1
+    )
 
 
 def _mesh_of(quads: list[_Quad], uv_of_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -265,7 +279,9 @@ def _mesh_of(quads: list[_Quad], uv_of_cell: np.ndarray) -> tuple[np.ndarray, np
     return vertices, faces, uvs
 
 
-def _subdivided(mesh: tuple[np.ndarray, np.ndarray, np.ndarray], times: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _subdivided(
+    mesh: tuple[np.ndarray, np.ndarray, np.ndarray], times: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from trimesh.remesh import subdivide
 
     vertices, faces, uvs = mesh
@@ -275,7 +291,9 @@ def _subdivided(mesh: tuple[np.ndarray, np.ndarray, np.ndarray], times: int) -> 
     return vertices, faces, uvs
 
 
-def _rgb_texture(semantic_atlas: np.ndarray, objects: list[SynthObject], rng: np.random.Generator, *, stripes: bool) -> bytes:
+def _rgb_texture(
+    semantic_atlas: np.ndarray, objects: list[SynthObject], rng: np.random.Generator, *, stripes: bool
+) -> bytes:
     """A JPEG photo-like texture on the semantic layout: per-object paint, a checker (or stripe) pattern and noise."""
     from PIL import Image
 
@@ -345,7 +363,9 @@ def _textured_mesh(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray, ima
     import trimesh
     from trimesh.visual.material import PBRMaterial
 
-    material = PBRMaterial(baseColorTexture=image, baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0)
+    material = PBRMaterial(
+        baseColorTexture=image, baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0
+    )
     visual = trimesh.visual.TextureVisuals(uv=uvs, material=material)
     return trimesh.Trimesh(_stored(vertices, translation), faces, visual=visual, process=False)
 
@@ -357,10 +377,17 @@ def _semantic_glb(mesh: tuple[np.ndarray, np.ndarray, np.ndarray], atlas: np.nda
 
     vertices, faces, uvs = mesh
     scene = trimesh.Scene()
-    scene.add_geometry(_textured_mesh(vertices, faces, uvs, Image.fromarray(atlas), translation), node_name="semantic", geom_name="semantic", transform=_node_transform(translation))
+    scene.add_geometry(
+        _textured_mesh(vertices, faces, uvs, Image.fromarray(atlas), translation),
+        node_name="semantic",
+        geom_name="semantic",
+        transform=_node_transform(translation),
+    )
 
     def unlit_nearest(gltf: dict) -> None:
-        gltf["samplers"] = [{"magFilter": GL_NEAREST, "minFilter": GL_NEAREST, "wrapS": GL_CLAMP_TO_EDGE, "wrapT": GL_CLAMP_TO_EDGE}]
+        gltf["samplers"] = [
+            {"magFilter": GL_NEAREST, "minFilter": GL_NEAREST, "wrapS": GL_CLAMP_TO_EDGE, "wrapT": GL_CLAMP_TO_EDGE}
+        ]
         for texture in gltf["textures"]:
             texture["sampler"] = 0
         for material in gltf["materials"]:
@@ -377,7 +404,12 @@ def _rgb_glb(nodes: list) -> bytes:
     scene = trimesh.Scene()
     for name, vertices, faces, uvs, jpeg, translation in nodes:
         image = Image.open(io.BytesIO(jpeg))  # format "JPEG": trimesh embeds the bytes without re-encoding
-        scene.add_geometry(_textured_mesh(vertices, faces, uvs, image, translation), node_name=name, geom_name=name, transform=_node_transform(translation))
+        scene.add_geometry(
+            _textured_mesh(vertices, faces, uvs, image, translation),
+            node_name=name,
+            geom_name=name,
+            transform=_node_transform(translation),
+        )
     return scene.export(file_type="glb")
 
 

@@ -65,20 +65,70 @@ CATALOGUE: dict[str, FurnitureSpec] = {
         FurnitureSpec("table", (0.9, 0.8, 0.72), (1.6, 1.0, 0.76), "free", (180, 130, 80)),
         FurnitureSpec("coffee table", (0.9, 0.5, 0.4), (1.2, 0.6, 0.45), "free", (100, 70, 45)),
         FurnitureSpec("trash can", (0.28, 0.28, 0.4), (0.34, 0.34, 0.5), "free", (90, 100, 90)),
-        FurnitureSpec("chair", (0.42, 0.45, 0.85), (0.48, 0.52, 0.95), "beside", (200, 60, 50), ("table", "desk", "coffee table")),
+        FurnitureSpec(
+            "chair", (0.42, 0.45, 0.85), (0.48, 0.52, 0.95), "beside", (200, 60, 50), ("table", "desk", "coffee table")
+        ),
         FurnitureSpec("office chair", (0.5, 0.5, 0.9), (0.6, 0.6, 1.1), "beside", (40, 40, 45), ("desk", "table")),
-        FurnitureSpec("lamp", (0.22, 0.22, 0.4), (0.32, 0.32, 0.6), "on", (240, 220, 120), ("nightstand", "desk", "table")),
+        FurnitureSpec(
+            "lamp", (0.22, 0.22, 0.4), (0.32, 0.32, 0.6), "on", (240, 220, 120), ("nightstand", "desk", "table")
+        ),
         FurnitureSpec("pillow", (0.45, 0.32, 0.12), (0.6, 0.4, 0.16), "on", (235, 235, 240), ("bed", "couch")),
-        FurnitureSpec("box", (0.28, 0.25, 0.18), (0.5, 0.4, 0.35), "on", (190, 150, 90), ("cabinet", "table", "desk", "nightstand")),
+        FurnitureSpec(
+            "box",
+            (0.28, 0.25, 0.18),
+            (0.5, 0.4, 0.35),
+            "on",
+            (190, 150, 90),
+            ("cabinet", "table", "desk", "nightstand"),
+        ),
     )
 }
 CLUTTER = FurnitureSpec("clutter", (0.15, 0.15, 0.1), (0.45, 0.4, 0.4), "free", (120, 120, 110))
 
 # Scene type (ScanNet's sceneType spelling) -> (width range, depth range) in metres and furniture to place, in order.
 SCENE_TYPES: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[str, ...]]] = {
-    "Bedroom / Hotel": ((3.8, 5.0), (3.6, 4.6), ("door", "bed", "nightstand", "nightstand", "cabinet", "desk", "trash can", "office chair", "lamp", "lamp", "pillow", "pillow", "box")),
-    "Living room / Lounge": ((4.5, 6.0), (4.0, 5.2), ("door", "couch", "bookshelf", "cabinet", "coffee table", "table", "chair", "chair", "pillow", "lamp", "box")),
-    "Office": ((4.2, 5.8), (3.8, 5.0), ("door", "desk", "desk", "bookshelf", "cabinet", "table", "trash can", "office chair", "office chair", "chair", "lamp", "box")),
+    "Bedroom / Hotel": (
+        (3.8, 5.0),
+        (3.6, 4.6),
+        (
+            "door",
+            "bed",
+            "nightstand",
+            "nightstand",
+            "cabinet",
+            "desk",
+            "trash can",
+            "office chair",
+            "lamp",
+            "lamp",
+            "pillow",
+            "pillow",
+            "box",
+        ),
+    ),
+    "Living room / Lounge": (
+        (4.5, 6.0),
+        (4.0, 5.2),
+        ("door", "couch", "bookshelf", "cabinet", "coffee table", "table", "chair", "chair", "pillow", "lamp", "box"),
+    ),
+    "Office": (
+        (4.2, 5.8),
+        (3.8, 5.0),
+        (
+            "door",
+            "desk",
+            "desk",
+            "bookshelf",
+            "cabinet",
+            "table",
+            "trash can",
+            "office chair",
+            "office chair",
+            "chair",
+            "lamp",
+            "box",
+        ),
+    ),
     "Bathroom": ((3.0, 3.6), (2.8, 3.3), ("door", "toilet", "sink", "cabinet", "trash can", "box")),
 }
 STRUCTURE_LABELS = ("floor", "wall")
@@ -183,8 +233,11 @@ def _spacing_for(objects: list[RoomObject], vertices: int) -> float:
     """The ``spacing`` whose mesh of ``objects`` has the most vertices not above ``vertices`` (bisection)."""
 
     def count(spacing: float) -> int:
-        return sum((_grid_steps(u, _object_spacing(obj, spacing)) + 1) * (_grid_steps(v, _object_spacing(obj, spacing)) + 1)
-                   for obj in objects for _, u, v in _box_faces(obj))
+        return sum(
+            (_grid_steps(u, _object_spacing(obj, spacing)) + 1) * (_grid_steps(v, _object_spacing(obj, spacing)) + 1)
+            for obj in objects
+            for _, u, v in _box_faces(obj)
+        )
 
     fine, coarse = 1e-3, 1.0
     for _ in range(40):
@@ -193,7 +246,9 @@ def _spacing_for(objects: list[RoomObject], vertices: int) -> float:
     return coarse
 
 
-def _object_mesh(obj: RoomObject, spacing: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _object_mesh(
+    obj: RoomObject, spacing: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices (aligned frame), triangles and textured, lit vertex colours of one object."""
     rotation = np.eye(3)
     rotation[:2, :2] = yaw_rotation(obj.yaw)
@@ -208,7 +263,9 @@ def _object_mesh(obj: RoomObject, spacing: float, rng: np.random.Generator) -> t
     xyz, normal = np.concatenate(vertices), np.concatenate(normals)
     # Stripes along a random direction plus noise read as wood grain / fabric once JPEG-compressed.
     direction = rng.normal(size=3)
-    stripes = 0.08 * np.sin(2 * np.pi * (xyz @ (direction / np.linalg.norm(direction))) / rng.uniform(0.04, 0.3) + rng.uniform(0, 2 * np.pi))
+    stripes = 0.08 * np.sin(
+        2 * np.pi * (xyz @ (direction / np.linalg.norm(direction))) / rng.uniform(0.04, 0.3) + rng.uniform(0, 2 * np.pi)
+    )
     texture = 1.0 + stripes + rng.normal(0.0, 0.035, len(xyz))
     shade = 0.65 + 0.35 * np.abs(normal @ (LIGHT_DIRECTION / np.linalg.norm(LIGHT_DIRECTION)))
     colors = np.clip(obj.color * (shade * texture)[:, None], 0, 255).astype(np.uint8)
@@ -244,13 +301,33 @@ def _jittered_color(spec: FurnitureSpec, rng: np.random.Generator) -> np.ndarray
 
 def _structure(width: float, depth: float, height: float, rng: np.random.Generator) -> list[RoomObject]:
     """Floor and four walls (one-sided, facing into the room, in one paint colour)."""
-    floor_color = np.clip(rng.choice([(150, 110, 75), (120, 120, 125), (190, 170, 140)]) + rng.integers(-15, 16, 3), 0, 255)
+    floor_color = np.clip(
+        rng.choice([(150, 110, 75), (120, 120, 125), (190, 170, 140)]) + rng.integers(-15, 16, 3), 0, 255
+    )
     paint = np.array([225, 220, 205]) + rng.integers(-25, 16, 3)
-    objects = [RoomObject("floor", np.array([0.0, 0.0, 0.0]), np.array([width, depth, 0.0]), 0.0, floor_color.astype(np.uint8), faces=FLOOR_FACES)]
+    objects = [
+        RoomObject(
+            "floor",
+            np.array([0.0, 0.0, 0.0]),
+            np.array([width, depth, 0.0]),
+            0.0,
+            floor_color.astype(np.uint8),
+            faces=FLOOR_FACES,
+        )
+    ]
     # (centre xy, length, yaw that turns the wall's local +y into the room)
-    for (x, y), length, yaw in (((0, -depth / 2), width, 0.0), ((width / 2, 0), depth, np.pi / 2), ((0, depth / 2), width, np.pi), ((-width / 2, 0), depth, -np.pi / 2)):
+    for (x, y), length, yaw in (
+        ((0, -depth / 2), width, 0.0),
+        ((width / 2, 0), depth, np.pi / 2),
+        ((0, depth / 2), width, np.pi),
+        ((-width / 2, 0), depth, -np.pi / 2),
+    ):
         color = np.clip(paint + rng.integers(-6, 7, 3), 0, 255).astype(np.uint8)
-        objects.append(RoomObject("wall", np.array([x, y, height / 2]), np.array([length, 0.0, height]), yaw, color, faces=WALL_FACES))
+        objects.append(
+            RoomObject(
+                "wall", np.array([x, y, height / 2]), np.array([length, 0.0, height]), yaw, color, faces=WALL_FACES
+            )
+        )
     return objects
 
 
@@ -258,7 +335,14 @@ def _inside_room(footprint: np.ndarray, width: float, depth: float) -> bool:
     return bool(np.all(np.abs(footprint) <= np.array([width / 2, depth / 2]) + 1e-6))
 
 
-def _propose(spec: FurnitureSpec, size: np.ndarray, objects: list[RoomObject], width: float, depth: float, rng: np.random.Generator) -> tuple[np.ndarray, float, int | None] | None:
+def _propose(
+    spec: FurnitureSpec,
+    size: np.ndarray,
+    objects: list[RoomObject],
+    width: float,
+    depth: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, float, int | None] | None:
     """A candidate (centre, yaw, index of the support/neighbour) for ``spec``, or None if it has no support."""
     if spec.placement == "wall":
         walls = [obj for obj in objects if obj.label == "wall"]
@@ -294,7 +378,15 @@ def _propose(spec: FurnitureSpec, size: np.ndarray, objects: list[RoomObject], w
     return np.array([*xy, size[2] / 2]), float(support.yaw + side * np.pi / 2 + turn), support_index
 
 
-def _place(spec: FurnitureSpec, objects: list[RoomObject], width: float, depth: float, rng: np.random.Generator, annotated: bool = True, attempts: int = 60) -> RoomObject | None:
+def _place(
+    spec: FurnitureSpec,
+    objects: list[RoomObject],
+    width: float,
+    depth: float,
+    rng: np.random.Generator,
+    annotated: bool = True,
+    attempts: int = 60,
+) -> RoomObject | None:
     """Rejection-sample a pose for ``spec`` that stays inside the room and clear of its neighbours."""
     for _ in range(attempts):
         size = rng.uniform(spec.size_min, spec.size_max)
@@ -303,16 +395,29 @@ def _place(spec: FurnitureSpec, objects: list[RoomObject], width: float, depth: 
             return None
         center, yaw, anchor = proposal
         on = spec.placement == "on"
-        candidate = RoomObject(spec.label, center, size, yaw, _jittered_color(spec, rng), annotated=annotated, rests_on=anchor if on else None)
+        candidate = RoomObject(
+            spec.label,
+            center,
+            size,
+            yaw,
+            _jittered_color(spec, rng),
+            annotated=annotated,
+            rests_on=anchor if on else None,
+        )
         footprint = candidate.footprint()
         # Things on the floor clear the other floor furniture (bar the one they stand beside, which they may
         # touch); things on a support clear the others on it.
         neighbours = [
             obj
             for index, obj in enumerate(objects)
-            if obj.label not in STRUCTURE_LABELS and (obj.rests_on == anchor if on else obj.rests_on is None and index != anchor)
+            if obj.label not in STRUCTURE_LABELS
+            and (obj.rests_on == anchor if on else obj.rests_on is None and index != anchor)
         ]
-        if (on or _inside_room(footprint, width, depth)) and not any(_rectangles_overlap(footprint, obj.footprint(), 0.02) for obj in neighbours if _may_touch(candidate, obj, 0.02)):
+        if (on or _inside_room(footprint, width, depth)) and not any(
+            _rectangles_overlap(footprint, obj.footprint(), 0.02)
+            for obj in neighbours
+            if _may_touch(candidate, obj, 0.02)
+        ):
             return candidate
     return None
 
@@ -338,7 +443,11 @@ def generate_room(
     if scene_type is None:
         scene_type = list(SCENE_TYPES)[rng.integers(len(SCENE_TYPES))]
     (w_lo, w_hi), (d_lo, d_hi), furniture = SCENE_TYPES[scene_type]
-    width, depth, height = rng.uniform(w_lo, w_hi) * extent_scale, rng.uniform(d_lo, d_hi) * extent_scale, rng.uniform(2.4, 2.8)
+    width, depth, height = (
+        rng.uniform(w_lo, w_hi) * extent_scale,
+        rng.uniform(d_lo, d_hi) * extent_scale,
+        rng.uniform(2.4, 2.8),
+    )
     objects = _structure(width, depth, height, rng)
     wanted = annotated_objects if annotated_objects is not None else len(objects) + len(furniture)
     tries = len(furniture) if annotated_objects is None else 4 * annotated_objects
@@ -346,7 +455,14 @@ def generate_room(
         if len(objects) >= wanted:
             break
         # Past the first pass the room is crowded: fewer tries per placement keep a full room quick to fill.
-        placed = _place(CATALOGUE[furniture[attempt % len(furniture)]], objects, width, depth, rng, attempts=60 if attempt < len(furniture) else 12)
+        placed = _place(
+            CATALOGUE[furniture[attempt % len(furniture)]],
+            objects,
+            width,
+            depth,
+            rng,
+            attempts=60 if attempt < len(furniture) else 12,
+        )
         if placed is not None:
             objects.append(placed)
     for _ in range(clutter):
@@ -381,7 +497,9 @@ class RenderedView:
     """The ray hits of one view; each image is computed from them on first access (so a colour-only or
     depth-only caller pays for nothing else)."""
 
-    def __init__(self, hits: dict, shape: tuple[int, int], triangle_colors: np.ndarray, triangle_object: np.ndarray) -> None:
+    def __init__(
+        self, hits: dict, shape: tuple[int, int], triangle_colors: np.ndarray, triangle_object: np.ndarray
+    ) -> None:
         triangle = hits["primitive_ids"].numpy()
         self._miss = triangle == o3d.t.geometry.RaycastingScene.INVALID_ID
         self._triangle = np.where(self._miss, 0, triangle)
@@ -422,11 +540,15 @@ class RoomRenderer:
     def __init__(self, room: Room) -> None:
         self.room = room
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(room.vertices.astype(np.float32)), o3d.core.Tensor(room.triangles.astype(np.uint32)))
+        self._scene.add_triangles(
+            o3d.core.Tensor(room.vertices.astype(np.float32)), o3d.core.Tensor(room.triangles.astype(np.uint32))
+        )
         self._triangle_object = room.vertex_object[room.triangles[:, 0]]
         # Rows: colour at corner 0 (+0.5 to round), then the steps to corners 1 and 2: rgb = c0 + u*d1 + v*d2.
         corners = room.colors[room.triangles].astype(np.float32)
-        self._triangle_colors = np.concatenate([corners[:, 0] + 0.5, corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], 1).T.copy()
+        self._triangle_colors = np.concatenate(
+            [corners[:, 0] + 0.5, corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], 1
+        ).T.copy()
         self._pixel_rays: dict[Intrinsics, np.ndarray] = {}
         self._threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
@@ -464,7 +586,9 @@ def look_at(positions: np.ndarray, targets: np.ndarray, roll: np.ndarray) -> np.
     return poses
 
 
-def _trajectory_keys(room: Room, count: int, heights: tuple[float, float], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+def _trajectory_keys(
+    room: Room, count: int, heights: tuple[float, float], rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Key positions in free space (ordered around the room so the path loops) and a look-at target for
     each; None when too few free positions turned up."""
     tall = [obj for obj in room.objects if obj.label not in STRUCTURE_LABELS and obj.top > heights[0] - 0.3]
@@ -490,7 +614,9 @@ def _trajectory_keys(room: Room, count: int, heights: tuple[float, float], rng: 
     return positions, np.array(targets)
 
 
-def scan_trajectory(room: Room, frames: int, rng: np.random.Generator, *, heights: tuple[float, float] = (1.2, 1.6), attempts: int = 50) -> np.ndarray:
+def scan_trajectory(
+    room: Room, frames: int, rng: np.random.Generator, *, heights: tuple[float, float] = (1.2, 1.6), attempts: int = 50
+) -> np.ndarray:
     """(frames, 4, 4) OpenCV camera_to_world poses (aligned frame) of a smooth hand-held loop through the room.
 
     Key poses are splined (periodic cubic) so consecutive frames move a little; a path that would pass
@@ -506,12 +632,19 @@ def scan_trajectory(room: Room, frames: int, rng: np.random.Generator, *, height
         roll = rng.normal(0, 0.05, keys)
         knots = np.linspace(0.0, 1.0, keys + 1)
         samples = np.arange(frames) / frames
-        splined = [CubicSpline(knots, np.concatenate([values, values[:1]]), bc_type="periodic")(samples) for values in (positions, targets, roll)]
+        splined = [
+            CubicSpline(knots, np.concatenate([values, values[:1]]), bc_type="periodic")(samples)
+            for values in (positions, targets, roll)
+        ]
         path, looked_at, rolled = splined
-        path[:, :2] = np.clip(path[:, :2], -np.array([room.width, room.depth]) / 2 + 0.3, np.array([room.width, room.depth]) / 2 - 0.3)
+        path[:, :2] = np.clip(
+            path[:, :2], -np.array([room.width, room.depth]) / 2 + 0.3, np.array([room.width, room.depth]) / 2 - 0.3
+        )
         forward = looked_at - path
         steep = np.abs(forward[:, 2]) > 0.85 * np.linalg.norm(forward, axis=1)
         blocked = any((obj.distance(path) < 0.15).any() for obj in furniture)
         if not steep.any() and not blocked and np.linalg.norm(forward, axis=1).min() > 0.5:
             return look_at(path, looked_at, rolled)
-    raise RuntimeError(f"no collision-free camera path found in a {room.width:.1f} x {room.depth:.1f} m {room.scene_type} after {attempts} tries")
+    raise RuntimeError(
+        f"no collision-free camera path found in a {room.width:.1f} x {room.depth:.1f} m {room.scene_type} after {attempts} tries"
+    )

@@ -34,9 +34,6 @@ from g3dlf_data.synth.room import Room, RoomRenderer, generate_room, scan_trajec
 from g3dlf_data.synth.scannet_truth import LABEL_ROWS, NYU40_OF_LABEL, TSV_COLUMNS, SynthObject, SynthScene
 
 
-
-
-
 class Calibration(NamedTuple):
     """A typical ScanNet camera at its native size; `scannet_intrinsics` scales it to the asked size."""
 
@@ -73,11 +70,22 @@ class SensorNoise:
         return np.clip(noise, 0, 255).astype(np.uint8)
 
     def depth(self, depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        noisy = depth_m + rng.normal(0.0, 1.0, depth_m.shape).astype(np.float32) * (self.depth_per_m2 * depth_m * depth_m)
+        noisy = depth_m + rng.normal(0.0, 1.0, depth_m.shape).astype(np.float32) * (
+            self.depth_per_m2 * depth_m * depth_m
+        )
         return np.where(depth_m > 0, noisy, 0.0)
 
 
-SEGS_PARAMS = {"kThresh": "0.01", "segMinVerts": "20", "minPoints": "750", "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001", "minLength": "0.02", "maxLength": "1"}
+SEGS_PARAMS = {
+    "kThresh": "0.01",
+    "segMinVerts": "20",
+    "minPoints": "750",
+    "maxPoints": "30000",
+    "thinThresh": "0.05",
+    "flatThresh": "0.001",
+    "minLength": "0.02",
+    "maxLength": "1",
+}
 
 
 @dataclass(frozen=True)
@@ -98,7 +106,14 @@ def scannet_intrinsics(size: tuple[int, int], calibration: Calibration, rng: np.
     (native_w, native_h), (mx, my) = calibration.native_size, calibration.principal_point
     width, height = size
     focal = calibration.focal * rng.uniform(0.99, 1.01)
-    return Intrinsics(width, height, focal * width / native_w, focal * height / native_h, mx * width / native_w, my * height / native_h)
+    return Intrinsics(
+        width,
+        height,
+        focal * width / native_w,
+        focal * height / native_h,
+        mx * width / native_w,
+        my * height / native_h,
+    )
 
 
 def _format_matrix(matrix: np.ndarray) -> str:
@@ -130,11 +145,26 @@ def segment_indices(room: Room, rng: np.random.Generator) -> np.ndarray:
     return root_of_segment[segment]
 
 
-def write_ply(path: Path, vertices: np.ndarray, colors: np.ndarray, triangles: np.ndarray, labels: np.ndarray | None = None) -> None:
+def write_ply(
+    path: Path, vertices: np.ndarray, colors: np.ndarray, triangles: np.ndarray, labels: np.ndarray | None = None
+) -> None:
     """Binary little-endian PLY as ScanNet ships it: _vh_clean_2.ply, or labels.ply when ``labels`` is given."""
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
-    header = ["ply", "format binary_little_endian 1.0", f"comment {'VCGLIB' if labels is None else 'MLIB'} generated", f"element vertex {len(vertices)}"]
-    header += ["property float x", "property float y", "property float z", "property uchar red", "property uchar green", "property uchar blue", "property uchar alpha"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"comment {'VCGLIB' if labels is None else 'MLIB'} generated",
+        f"element vertex {len(vertices)}",
+    ]
+    header += [
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "property uchar alpha",
+    ]
     if labels is not None:
         fields.append(("label", "<u2"))
         header.append("property ushort label")
@@ -166,7 +196,13 @@ def _imu_records(count: int, duration_us: int, rng: np.random.Generator) -> byte
     """``count`` 128-byte IMU records: rotationRate, acceleration, magneticField, attitude, gravity (3 x f64 each), uint64 µs."""
     gravity = np.array([0.0, -0.99, -0.12]) + rng.normal(0, 0.01, (count, 3))
     values = np.concatenate(
-        [rng.normal(0, 0.2, (count, 3)), gravity + rng.normal(0, 0.02, (count, 3)), rng.normal([22.0, -4.0, -38.0], 2.0, (count, 3)), rng.normal(0, 0.3, (count, 3)), gravity],
+        [
+            rng.normal(0, 0.2, (count, 3)),
+            gravity + rng.normal(0, 0.02, (count, 3)),
+            rng.normal([22.0, -4.0, -38.0], 2.0, (count, 3)),
+            rng.normal(0, 0.3, (count, 3)),
+            gravity,
+        ],
         axis=1,
     )
     records = np.zeros(count, dtype=[("values", "<f8", (15,)), ("timestamp", "<u8")])
@@ -176,7 +212,13 @@ def _imu_records(count: int, duration_us: int, rng: np.random.Generator) -> byte
 
 
 def _encode_view(
-    renderer: RoomRenderer, color: Intrinsics, depth: Intrinsics, camera_to_world: np.ndarray, jpeg_quality: int, noise: SensorNoise | None, rng: np.random.Generator
+    renderer: RoomRenderer,
+    color: Intrinsics,
+    depth: Intrinsics,
+    camera_to_world: np.ndarray,
+    jpeg_quality: int,
+    noise: SensorNoise | None,
+    rng: np.random.Generator,
 ) -> tuple[bytes, bytes]:
     """A JPEG of the colour view and the zlib (level 4, header 78 5E) uint16-mm depth of the depth view,
     both with ``noise`` added first when given."""
@@ -216,7 +258,19 @@ def write_sens(
         stream.write(struct.pack("<IQ", 4, len(SENSOR_NAME)) + SENSOR_NAME)
         for matrix in (_intrinsic_matrix(color), np.eye(4), _intrinsic_matrix(depth), np.eye(4)):
             stream.write(matrix.astype("<f4").tobytes())
-        stream.write(struct.pack("<iiIIIIfQ", COMPRESSION_JPEG, COMPRESSION_ZLIB_USHORT, color.width, color.height, depth.width, depth.height, DEPTH_SHIFT, len(raw_poses)))
+        stream.write(
+            struct.pack(
+                "<iiIIIIfQ",
+                COMPRESSION_JPEG,
+                COMPRESSION_ZLIB_USHORT,
+                color.width,
+                color.height,
+                depth.width,
+                depth.height,
+                DEPTH_SHIFT,
+                len(raw_poses),
+            )
+        )
         payloads: list[tuple[bytes, bytes]] = []
         for index, raw_pose in enumerate(raw_poses):
             if index < distinct_views:
@@ -235,10 +289,22 @@ def write_scene_info(path: Path, scene: SynthScene, *, imu_records: int, with_co
     """sceneXXXX_YY.txt: ``key = value`` lines in alphabetical key order; test scenes have no axisAlignment."""
     color, depth, num_frames = scene.color_intrinsics, scene.depth_intrinsics, len(scene.aligned_poses)
     info = {
-        "colorHeight": color.height, "colorWidth": color.width, "depthHeight": depth.height, "depthWidth": depth.width,
-        "fx_color": f"{color.fx:f}", "fx_depth": f"{depth.fx:f}", "fy_color": f"{color.fy:f}", "fy_depth": f"{depth.fy:f}",
-        "mx_color": f"{color.cx:f}", "mx_depth": f"{depth.cx:f}", "my_color": f"{color.cy:f}", "my_depth": f"{depth.cy:f}",
-        "numColorFrames": num_frames, "numDepthFrames": num_frames, "numIMUmeasurements": imu_records, "sceneType": scene.room.scene_type,
+        "colorHeight": color.height,
+        "colorWidth": color.width,
+        "depthHeight": depth.height,
+        "depthWidth": depth.width,
+        "fx_color": f"{color.fx:f}",
+        "fx_depth": f"{depth.fx:f}",
+        "fy_color": f"{color.fy:f}",
+        "fy_depth": f"{depth.fy:f}",
+        "mx_color": f"{color.cx:f}",
+        "mx_depth": f"{depth.cx:f}",
+        "my_color": f"{color.cy:f}",
+        "my_depth": f"{depth.cy:f}",
+        "numColorFrames": num_frames,
+        "numDepthFrames": num_frames,
+        "numIMUmeasurements": imu_records,
+        "sceneType": scene.room.scene_type,
     }
     if scene.split != "test":
         info["axisAlignment"] = _format_matrix(scene.axis_alignment)
@@ -251,15 +317,33 @@ def write_annotation_files(scene: SynthScene, rng: np.random.Generator) -> None:
     """labels.ply, segs.json and aggregation.json of a train/val scene."""
     sid, room = scene.scene_id, scene.room
     labels = scene.vertex_nyu40()
-    write_ply(scene.scene_dir / f"{sid}_vh_clean_2.labels.ply", scene.raw_vertices(), NYU40_PALETTE[labels], room.triangles, labels)
+    write_ply(
+        scene.scene_dir / f"{sid}_vh_clean_2.labels.ply",
+        scene.raw_vertices(),
+        NYU40_PALETTE[labels],
+        room.triangles,
+        labels,
+    )
     seg_indices = segment_indices(room, rng)
     segs_name = f"{sid}_vh_clean_2.0.010000.segs.json"
-    (scene.scene_dir / segs_name).write_text(json.dumps({"params": SEGS_PARAMS, "sceneId": f"{sid}_vh_clean_2", "segIndices": seg_indices.tolist()}))
+    (scene.scene_dir / segs_name).write_text(
+        json.dumps({"params": SEGS_PARAMS, "sceneId": f"{sid}_vh_clean_2", "segIndices": seg_indices.tolist()})
+    )
     groups = [
-        {"id": obj.object_id, "objectId": obj.object_id, "segments": np.unique(seg_indices[room.vertex_object == obj.object_id]).tolist(), "label": obj.label}
+        {
+            "id": obj.object_id,
+            "objectId": obj.object_id,
+            "segments": np.unique(seg_indices[room.vertex_object == obj.object_id]).tolist(),
+            "label": obj.label,
+        }
         for obj in scene.objects
     ]
-    aggregation = {"sceneId": f"scannet.{sid}", "appId": "Aggregator.v2", "segGroups": groups, "segmentsFile": f"scannet.{segs_name}"}
+    aggregation = {
+        "sceneId": f"scannet.{sid}",
+        "appId": "Aggregator.v2",
+        "segGroups": groups,
+        "segmentsFile": f"scannet.{segs_name}",
+    }
     (scene.scene_dir / f"{sid}.aggregation.json").write_text(json.dumps(aggregation))
 
 
@@ -292,7 +376,11 @@ def write_scene(
         scene_dir=scene_dir,
         room=room,
         axis_alignment=alignment,
-        objects=[SynthObject(i, obj.label, NYU40_OF_LABEL[obj.label], room.object_aabb(i)) for i, obj in enumerate(room.objects) if obj.annotated],
+        objects=[
+            SynthObject(i, obj.label, NYU40_OF_LABEL[obj.label], room.object_aabb(i))
+            for i, obj in enumerate(room.objects)
+            if obj.annotated
+        ],
         aligned_poses=aligned_poses,
         invalid_pose_frames=invalid_pose_frames,
         color_intrinsics=scannet_intrinsics(color_size, COLOR_CALIBRATION, rng),
@@ -301,10 +389,21 @@ def write_scene(
     raw_poses = np.linalg.inv(alignment) @ aligned_poses
     raw_poses[list(invalid_pose_frames)] = -np.inf
     write_sens(
-        scene_dir / f"{scene_id}.sens", RoomRenderer(room), scene.color_intrinsics, scene.depth_intrinsics, raw_poses, aligned_poses,
-        jpeg_quality=jpeg_quality, distinct_views=distinct_views, imu_records=imu_records, noise=SensorNoise() if real_size else None, rng=rng,
+        scene_dir / f"{scene_id}.sens",
+        RoomRenderer(room),
+        scene.color_intrinsics,
+        scene.depth_intrinsics,
+        raw_poses,
+        aligned_poses,
+        jpeg_quality=jpeg_quality,
+        distinct_views=distinct_views,
+        imu_records=imu_records,
+        noise=SensorNoise() if real_size else None,
+        rng=rng,
     )
-    write_scene_info(scene_dir / f"{scene_id}.txt", scene, imu_records=imu_records, with_color_to_depth=with_color_to_depth)
+    write_scene_info(
+        scene_dir / f"{scene_id}.txt", scene, imu_records=imu_records, with_color_to_depth=with_color_to_depth
+    )
     write_ply(scene_dir / f"{scene_id}_vh_clean_2.ply", scene.raw_vertices(), room.colors, room.triangles)
     if split != "test":
         write_annotation_files(scene, rng)
@@ -362,7 +461,14 @@ def write_scannet_release(
     invalid = tuple(sorted(set(invalid_pose_frames if invalid_pose_frames is not None else (frames // 3,))))
     val = val_scenes if val_scenes is not None else (max(1, round(scenes / 5)) if scenes > 1 else 0)
     views = frames if distinct_views is None else min(distinct_views, frames)
-    if scenes < 1 or frames < 1 or not 0 <= val <= scenes or test_scenes < 0 or views < 1 or any(not 0 <= i < frames for i in invalid):
+    if (
+        scenes < 1
+        or frames < 1
+        or not 0 <= val <= scenes
+        or test_scenes < 0
+        or views < 1
+        or any(not 0 <= i < frames for i in invalid)
+    ):
         raise ValueError(
             "need scenes >= 1, frames >= 1, 0 <= val_scenes <= scenes, test_scenes >= 0, distinct_views >= 1 and "
             f"invalid_pose_frames within [0, {frames}); got scenes={scenes}, frames={frames}, val_scenes={val}, "
@@ -375,9 +481,18 @@ def write_scannet_release(
         scans_dir = out / ("scans_test" if split == "test" else "scans")
         written.append(
             write_scene(
-                scans_dir, f"scene{index:04d}_00", split, rng,
-                frames=frames, color_size=color_size, depth_size=depth_size, jpeg_quality=jpeg_quality,
-                invalid_pose_frames=invalid, distinct_views=views, imu_records=imu_records, with_color_to_depth=index % 2 == 0,
+                scans_dir,
+                f"scene{index:04d}_00",
+                split,
+                rng,
+                frames=frames,
+                color_size=color_size,
+                depth_size=depth_size,
+                jpeg_quality=jpeg_quality,
+                invalid_pose_frames=invalid,
+                distinct_views=views,
+                imu_records=imu_records,
+                with_color_to_depth=index % 2 == 0,
                 real_size=real_size,
             )
         )

@@ -33,9 +33,19 @@ import numpy as np
 from g3dlf_data.scan.geometry import equirect_rays
 from g3dlf_data.scan.labels import LABELIDS_SPELLING, NYU40_CLASSES, NYU40_PALETTE
 
-
 WALL, FLOOR, CEILING = 1, 2, 22
-FURNITURE_CLASSES = (3, 4, 5, 6, 7, 14, 17, 32, 35, 39)  # cabinet, bed, chair, sofa, table, desk, dresser, night stand, lamp, otherfurniture
+FURNITURE_CLASSES = (
+    3,
+    4,
+    5,
+    6,
+    7,
+    14,
+    17,
+    32,
+    35,
+    39,
+)  # cabinet, bed, chair, sofa, table, desk, dresser, night stand, lamp, otherfurniture
 ROOM_TYPES = ("living room", "kitchen", "bedroom", "bathroom", "study", "office")
 BACKGROUND = 65535
 ROOM_HEIGHT_MM = (2600.0, 3000.0)
@@ -47,10 +57,23 @@ FURNITURE_HEIGHT_MM = (400.0, 1100.0)
 PERSPECTIVE_XFOV = 0.6981  # half-angle, radians (~40 degrees)
 
 _BOX_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
-_BOX_FACES = np.array([  # outward-wound triangles over _BOX_SIGNS corners
-    [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-    [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],
-], dtype=np.uint32)
+_BOX_FACES = np.array(
+    [  # outward-wound triangles over _BOX_SIGNS corners
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ],
+    dtype=np.uint32,
+)
 
 
 @dataclass(frozen=True)
@@ -116,7 +139,9 @@ class _Mesh:
     albedo: list[np.ndarray] = field(default_factory=list)
     furniture: list[np.ndarray] = field(default_factory=list)
 
-    def add_box(self, corners: np.ndarray, semantic: np.ndarray, instance: int, albedo: np.ndarray, furniture: bool) -> None:
+    def add_box(
+        self, corners: np.ndarray, semantic: np.ndarray, instance: int, albedo: np.ndarray, furniture: bool
+    ) -> None:
         offset = sum(len(v) for v in self.vertices)
         self.vertices.append(corners)
         self.faces.append(_BOX_FACES + offset)
@@ -132,7 +157,9 @@ class _Mesh:
         keep = np.concatenate(self.furniture) <= with_furniture
         faces = np.concatenate(self.faces)[keep]
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.concatenate(self.vertices).astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(np.concatenate(self.vertices).astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+        )
         labels = {name: np.concatenate(getattr(self, name))[keep] for name in ("semantic", "instance", "albedo")}
         return scene, labels
 
@@ -210,7 +237,9 @@ def _write_images(folder: Path, render: dict[str, np.ndarray], instance: bool, l
     if lights:
         tints = {"coldlight": (0.9, 0.95, 1.0), "warmlight": (1.0, 0.93, 0.85)}
         for name, tint in tints.items():
-            (folder / f"rgb_{name}.png").write_bytes(_png_rgb(np.clip(render["rgb"] * np.array(tint), 0, 255).astype(np.uint8), alpha=True))
+            (folder / f"rgb_{name}.png").write_bytes(
+                _png_rgb(np.clip(render["rgb"] * np.array(tint), 0, 255).astype(np.uint8), alpha=True)
+            )
     (folder / "semantic.png").write_bytes(palette_png(render["semantic"]))
     (folder / "depth.png").write_bytes(_png_u16(render["depth"]))
     (folder / "albedo.png").write_bytes(_png_rgb(render["albedo"]))
@@ -260,13 +289,25 @@ def _room_annotation(room_id: int, room_type: str, lo: np.ndarray, hi: np.ndarra
         annotation["junctions"].append({"ID": junction_base + index, "coordinate": corner.round(3).tolist()})
     edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.abs(_BOX_SIGNS[a] - _BOX_SIGNS[b]).sum() == 2]
     for index, (a, b) in enumerate(edges):
-        annotation["lines"].append({"ID": line_base + index, "point": corners[a].round(3).tolist(), "direction": (corners[b] - corners[a]).round(3).tolist()})
+        annotation["lines"].append(
+            {
+                "ID": line_base + index,
+                "point": corners[a].round(3).tolist(),
+                "direction": (corners[b] - corners[a]).round(3).tolist(),
+            }
+        )
     annotation["_line_junctions"].extend([(junction_base + a, junction_base + b) for a, b in edges])
     plane_ids = []
     for axis, side, plane_type, normal, point in _room_planes(lo, hi):
         plane_id = len(annotation["planes"])
-        annotation["planes"].append({"ID": plane_id, "type": plane_type, "normal": normal.tolist(), "offset": float(-normal @ point)})
-        on_plane = [line_base + i for i, (a, b) in enumerate(edges) if _BOX_SIGNS[a][axis] == side and _BOX_SIGNS[b][axis] == side]
+        annotation["planes"].append(
+            {"ID": plane_id, "type": plane_type, "normal": normal.tolist(), "offset": float(-normal @ point)}
+        )
+        on_plane = [
+            line_base + i
+            for i, (a, b) in enumerate(edges)
+            if _BOX_SIGNS[a][axis] == side and _BOX_SIGNS[b][axis] == side
+        ]
         annotation["_plane_lines"].append(on_plane)
         plane_ids.append(plane_id)
     annotation["semantics"].append({"ID": room_id, "type": room_type, "planeID": plane_ids})
@@ -280,26 +321,59 @@ def _finish_annotation(annotation: dict) -> dict:
     line_junctions = np.zeros((len(annotation["lines"]), len(annotation["junctions"])), np.int64)
     for line, (a, b) in enumerate(annotation.pop("_line_junctions")):
         line_junctions[line, [a, b]] = 1
-    return {**annotation, "planeLineMatrix": plane_lines.tolist(), "lineJunctionMatrix": line_junctions.tolist(), "cuboids": [], "manhattan": []}
+    return {
+        **annotation,
+        "planeLineMatrix": plane_lines.tolist(),
+        "lineJunctionMatrix": line_junctions.tolist(),
+        "cuboids": [],
+        "manhattan": [],
+    }
 
 
-def _perspective_layout(lo: np.ndarray, hi: np.ndarray, world_to_camera: np.ndarray, eye: np.ndarray, k: np.ndarray, width: int, height: int, junction_base: int) -> dict:
+def _perspective_layout(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    world_to_camera: np.ndarray,
+    eye: np.ndarray,
+    k: np.ndarray,
+    width: int,
+    height: int,
+    junction_base: int,
+) -> dict:
     """layout.json: the room corners' pixels and the six room planes in camera coordinates."""
     corners = _room_corners(lo, hi)
     camera_points = (corners - eye) @ world_to_camera.T
     with np.errstate(divide="ignore", invalid="ignore"):
         pixels = camera_points @ k.T
         pixels = pixels[:, :2] / pixels[:, 2:3]
-    visible = (camera_points[:, 2] > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
+    visible = (
+        (camera_points[:, 2] > 0)
+        & (pixels[:, 0] >= 0)
+        & (pixels[:, 0] < width)
+        & (pixels[:, 1] >= 0)
+        & (pixels[:, 1] < height)
+    )
     junctions = [
-        {"ID": junction_base + i, "coordinate": np.nan_to_num(pixels[i]).round().astype(int).tolist(), "isvisible": bool(visible[i])}
+        {
+            "ID": junction_base + i,
+            "coordinate": np.nan_to_num(pixels[i]).round().astype(int).tolist(),
+            "isvisible": bool(visible[i]),
+        }
         for i in range(len(corners))
     ]
     planes = []
     for _, _, plane_type, normal, point in _room_planes(lo, hi):
         camera_normal = world_to_camera @ normal
-        planes.append({"ID": len(planes), "visible_mask": [], "amodal_mask": [], "normal": camera_normal.round(6).tolist(),
-                       "offset": float(-camera_normal @ (world_to_camera @ (point - eye))), "type": plane_type})
+        planes.append(
+            {
+                "ID": len(planes),
+                "visible_mask": [],
+                "amodal_mask": [],
+                "normal": camera_normal.round(6).tolist(),
+                "offset": float(-camera_normal @ (world_to_camera @ (point - eye))),
+                "type": plane_type,
+            }
+        )
     return {"junctions": junctions, "planes": planes}
 
 
@@ -314,54 +388,99 @@ class _Pinhole:
     rays: np.ndarray  # (H, W, 3)
 
     @classmethod
-    def of_size(cls, width: int, height: int) -> "_Pinhole":
+    def of_size(cls, width: int, height: int) -> _Pinhole:
         yfov = float(np.round(np.arctan(np.tan(PERSPECTIVE_XFOV) * height / width), 6))
-        k = np.array([[width / 2 / np.tan(PERSPECTIVE_XFOV), 0, width / 2], [0, height / 2 / np.tan(yfov), height / 2], [0, 0, 1]])
+        k = np.array(
+            [
+                [width / 2 / np.tan(PERSPECTIVE_XFOV), 0, width / 2],
+                [0, height / 2 / np.tan(yfov), height / 2],
+                [0, 0, 1],
+            ]
+        )
         cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
         return cls(width, height, yfov, k, np.stack([cols, rows, np.ones_like(cols)], -1) @ np.linalg.inv(k).T)
 
 
-def _furnish(mesh: _Mesh, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, room_id: int, count: int, boxes: list[dict]) -> list[SynthObject]:
+def _furnish(
+    mesh: _Mesh, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, room_id: int, count: int, boxes: list[dict]
+) -> list[SynthObject]:
     """Put ``count`` furniture boxes into the room's corners; appends their bbox_3d entries to ``boxes``."""
     objects = []
     for corner in range(count):
-        half = np.array([rng.uniform(*FURNITURE_HALF_MM), rng.uniform(*FURNITURE_HALF_MM), rng.uniform(*FURNITURE_HEIGHT_MM) / 2]).round()
+        half = np.array(
+            [rng.uniform(*FURNITURE_HALF_MM), rng.uniform(*FURNITURE_HALF_MM), rng.uniform(*FURNITURE_HEIGHT_MM) / 2]
+        ).round()
         yaw = float(rng.choice([0.0, 0.35]))
         reach = np.hypot(half[0], half[1]) + 100.0  # clear of the walls whatever the yaw
-        centre = np.array([hi[0] - reach if corner & 1 else lo[0] + reach, hi[1] - reach if corner & 2 else lo[1] + reach, half[2]])
+        centre = np.array(
+            [hi[0] - reach if corner & 1 else lo[0] + reach, hi[1] - reach if corner & 2 else lo[1] + reach, half[2]]
+        )
         corners, basis = _box_corners(centre, half, yaw)
         instance_id = len(boxes)  # 0, 1, 2, ... across the scene: 0 is an object, not background
         nyu40_id = int(rng.choice(FURNITURE_CLASSES))
-        mesh.add_box(corners, np.array(nyu40_id), instance_id, rng.integers(40, 230, 3).astype(np.uint8), furniture=True)
-        boxes.append({"ID": instance_id, "basis": basis.round(6).tolist(), "coeffs": half.tolist(), "centroid": centre.round(3).tolist()})
+        mesh.add_box(
+            corners, np.array(nyu40_id), instance_id, rng.integers(40, 230, 3).astype(np.uint8), furniture=True
+        )
+        boxes.append(
+            {
+                "ID": instance_id,
+                "basis": basis.round(6).tolist(),
+                "coeffs": half.tolist(),
+                "centroid": centre.round(3).tolist(),
+            }
+        )
         objects.append(SynthObject(instance_id, nyu40_id, room_id, corners.min(0) / 1000, corners.max(0) / 1000))
     return objects
 
 
-def _write_panorama(room_dir: Path, mesh: _Mesh, camera: np.ndarray, size: tuple[int, int], configurations: list[tuple[str, bool]], lo: np.ndarray, hi: np.ndarray) -> SynthView:
+def _write_panorama(
+    room_dir: Path,
+    mesh: _Mesh,
+    camera: np.ndarray,
+    size: tuple[int, int],
+    configurations: list[tuple[str, bool]],
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> SynthView:
     width, height = size
     directions = equirect_rays(width, height)  # unit length: t_hit is the range
     for configuration, with_furniture in configurations:
-        _write_images(room_dir / "panorama" / configuration, _render(mesh, camera, directions, with_furniture), with_furniture, lights=True)
+        _write_images(
+            room_dir / "panorama" / configuration,
+            _render(mesh, camera, directions, with_furniture),
+            with_furniture,
+            lights=True,
+        )
     (room_dir / "panorama" / "camera_xyz.txt").write_text(" ".join(f"{v:.10g}" for v in camera), encoding="utf-8")
     layout = _equirect_pixel(_room_corners(lo, hi), camera, width, height)
     order = np.lexsort((layout[:, 1], layout[:, 0]))  # left to right, ceiling before floor
-    (room_dir / "panorama" / "layout.txt").write_text("".join(f"{c:.0f} {r:.0f}\n" for c, r in layout[order]), encoding="utf-8")
+    (room_dir / "panorama" / "layout.txt").write_text(
+        "".join(f"{c:.0f} {r:.0f}\n" for c, r in layout[order]), encoding="utf-8"
+    )
     to_world = np.eye(4)
     to_world[:3, 3] = camera / 1000
     return SynthView(int(room_dir.name), "panorama", room_dir / "panorama" / "full", to_world, width, height)
 
 
 def _write_perspective(
-    folder: Path, mesh: _Mesh, eye: np.ndarray, toward: np.ndarray, pinhole: _Pinhole, configurations: list[tuple[str, bool]],
-    lo: np.ndarray, hi: np.ndarray, junction_base: int,
+    folder: Path,
+    mesh: _Mesh,
+    eye: np.ndarray,
+    toward: np.ndarray,
+    pinhole: _Pinhole,
+    configurations: list[tuple[str, bool]],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    junction_base: int,
 ) -> SynthView:
     """Render one position into ``perspective/<configuration>/<position>`` for each configuration."""
     up = np.array([0.0, 0.0, 1.0])  # not orthogonal to a tilted view direction, as a reader must allow
     world_to_camera = _look_at(eye, toward, up)
     directions = pinhole.rays @ world_to_camera  # world directions with unit camera-z: t_hit is z-depth
     pose = " ".join(f"{v:.10g}" for v in [*eye, *toward, *up, PERSPECTIVE_XFOV, pinhole.yfov, 1])
-    layout = json.dumps(_perspective_layout(lo, hi, world_to_camera, eye, pinhole.k, pinhole.width, pinhole.height, junction_base))
+    layout = json.dumps(
+        _perspective_layout(lo, hi, world_to_camera, eye, pinhole.k, pinhole.width, pinhole.height, junction_base)
+    )
     for configuration, with_furniture in configurations:
         target = folder.parent.parent / configuration / folder.name
         _write_images(target, _render(mesh, eye, directions, with_furniture), with_furniture, lights=False)
@@ -378,7 +497,12 @@ def _write_errata(result: SynthStructured3D) -> None:
     first = result.scenes[0]
     result.errata_rooms = [(first.scene_id, first.rooms[-1].room_id)]
     result.errata_scenes = [result.scenes[-1].scene_id] if len(result.scenes) > 1 else []
-    lines = ["# invalid scene", *result.errata_scenes, "# self-intersection layout", *(f"{s}_room_{r}" for s, r in result.errata_rooms)]
+    lines = [
+        "# invalid scene",
+        *result.errata_scenes,
+        "# self-intersection layout",
+        *(f"{s}_room_{r}" for s, r in result.errata_rooms),
+    ]
     result.errata_path = result.metadata / "errata.txt"
     result.errata_path.write_text("\n".join(lines), encoding="utf-8")
 
@@ -411,22 +535,40 @@ def write_structured3d(
     result = SynthStructured3D(out / "Structured3D", out / "metadata", [])
     result.metadata.mkdir(parents=True, exist_ok=True)
     names = {**NYU40_CLASSES, **LABELIDS_SPELLING}
-    (result.metadata / "labelids.txt").write_text("\n".join(f"{i}\t{names[i]}" for i in sorted(names)), encoding="utf-8")
+    (result.metadata / "labelids.txt").write_text(
+        "\n".join(f"{i}\t{names[i]}" for i in sorted(names)), encoding="utf-8"
+    )
     pinhole = _Pinhole.of_size(*size)
     configurations = [("full", True)] + ([("empty", False)] if empty else [])
     shell_semantics = _shell_semantics()
-    shell_colours = np.select([shell_semantics[:, None] == FLOOR, shell_semantics[:, None] == CEILING], [(150, 110, 70), (240, 240, 240)], (200, 196, 188)).astype(np.uint8)
+    shell_colours = np.select(
+        [shell_semantics[:, None] == FLOOR, shell_semantics[:, None] == CEILING],
+        [(150, 110, 70), (240, 240, 240)],
+        (200, 196, 188),
+    ).astype(np.uint8)
     room_ids = rng.choice(np.arange(100, 1_000_000), size=scenes * rooms, replace=False)
     for scene_index, scene_number in enumerate(range(first_scene, first_scene + scenes)):
         scene_id = f"scene_{scene_number:05d}"
         scene_dir = result.root / scene_id
-        annotation: dict = {"junctions": [], "lines": [], "planes": [], "semantics": [], "_plane_lines": [], "_line_junctions": []}
+        annotation: dict = {
+            "junctions": [],
+            "lines": [],
+            "planes": [],
+            "semantics": [],
+            "_plane_lines": [],
+            "_line_junctions": [],
+        }
         boxes: list[dict] = []
         scene = SynthScene(scene_id, scene_dir, [], [])
         x_start = 0.0
         for room_id in room_ids[scene_index * rooms : (scene_index + 1) * rooms].tolist():
             lo = np.array([x_start, 0.0, 0.0])
-            hi = lo + np.array([rng.uniform(*ROOM_SIZE_MM), rng.uniform(*ROOM_SIZE_MM), rng.uniform(*ROOM_HEIGHT_MM)]).round()
+            hi = (
+                lo
+                + np.array(
+                    [rng.uniform(*ROOM_SIZE_MM), rng.uniform(*ROOM_SIZE_MM), rng.uniform(*ROOM_HEIGHT_MM)]
+                ).round()
+            )
             x_start = hi[0] + ROOM_GAP_MM
             room = SynthRoom(room_id, ROOM_TYPES[int(rng.integers(len(ROOM_TYPES)))], lo / 1000, hi / 1000)
             junction_base = len(annotation["junctions"])
@@ -445,7 +587,9 @@ def write_structured3d(
                 target = (looked_at.aabb_min + looked_at.aabb_max) / 2 * 1000 + np.r_[rng.uniform(-200, 200, 2), 0.0]
                 toward = (target - eye).round(1)  # mm long, not unit
                 folder = room_dir / "perspective" / "full" / str(position)
-                room.views.append(_write_perspective(folder, mesh, eye, toward, pinhole, configurations, lo, hi, junction_base))
+                room.views.append(
+                    _write_perspective(folder, mesh, eye, toward, pinhole, configurations, lo, hi, junction_base)
+                )
             scene.rooms.append(room)
             scene.objects.extend(objects)
         (scene_dir / "annotation_3d.json").write_text(json.dumps(_finish_annotation(annotation)), encoding="utf-8")

@@ -71,23 +71,23 @@ from __future__ import annotations
 import difflib
 import math
 from collections import OrderedDict
-from functools import partial
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
 
+from g3dlf_data.dataset.reader import FRAME_METADATA, DatasetReader, FrameTable, binary_values, read_frame_rows
+from g3dlf_data.dataset.reprojection import depth_agrees, project
 from g3dlf_data.errors import DatasetError
+from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.geometry import camera_rays, cell_centres, invert_rigid, transform_points
 from g3dlf_data.scan.imaging import REFERENCE_FRAME_MIN_SIDE, decode_color, decode_depth, reduction_for
-from g3dlf_data.regions.queries import ScenePoints
-from g3dlf_data.dataset.reader import FRAME_METADATA, DatasetReader, FrameTable, binary_values, read_frame_rows
+from g3dlf_data.scan.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.storage import as_path
 from g3dlf_data.training.training_frames import TrainingFrames
-from g3dlf_data.dataset.reprojection import depth_agrees, project
-from g3dlf_data.scan.scene import GRANULARITIES, UNANNOTATED, Intrinsics
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
 
 NO_LABEL = -1
@@ -132,7 +132,9 @@ class EpisodeConfig:
     bev_texts_per_instance: int = 1
     granularities: tuple[str, ...] = ("object_caption", "referral")
     color_min_side: int | None = REFERENCE_FRAME_MIN_SIDE
-    training_frames: bool = True  # read the dataset's training frames where they match (`g3dlf_data.training.training_frames`)
+    training_frames: bool = (
+        True  # read the dataset's training frames where they match (`g3dlf_data.training.training_frames`)
+    )
     region_crop_sources: tuple[str, ...] = ("structured3d",)
     region_crop_size: tuple[float, float] = (336 / 720, 448 / 1280)  # (height, width) as fractions of the image
 
@@ -151,7 +153,11 @@ class EpisodeConfig:
             problems.append(f"region_crop_size fractions must be in (0, 1], got {self.region_crop_size}")
         if min(self.view_radius_m, self.bev_cell_m, self.bev_span_m, self.bev_radius_m) <= 0:
             problems.append("radii, cell size and span must be positive")
-        problems += [f"unknown granularity {g!r} (choose from {', '.join(GRANULARITIES)})" for g in self.granularities if g not in GRANULARITIES]
+        problems += [
+            f"unknown granularity {g!r} (choose from {', '.join(GRANULARITIES)})"
+            for g in self.granularities
+            if g not in GRANULARITIES
+        ]
         if problems:
             raise ValueError("invalid EpisodeConfig: " + "; ".join(problems))
 
@@ -192,8 +198,16 @@ class Views:
         return len(self.frame_index)
 
     def __getitem__(self, k: int) -> View:
-        return View(int(self.frame_index[k]), self.camera_to_world[k], self.color[k], self.color_intrinsics[k], self.depth_units[k],
-                    float(self.depth_scale[k]), self.depth_intrinsics[k], self.depth_kind[k])
+        return View(
+            int(self.frame_index[k]),
+            self.camera_to_world[k],
+            self.color[k],
+            self.color_intrinsics[k],
+            self.depth_units[k],
+            float(self.depth_scale[k]),
+            self.depth_intrinsics[k],
+            self.depth_kind[k],
+        )
 
     def depth_m(self) -> np.ndarray:
         """(K, h, w) float32 metres."""
@@ -301,17 +315,35 @@ def highest_per_cell(cell: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.nd
     return sorted_cells[first], order[first]
 
 
-def _z_depth_at(depth: np.ndarray, depth_scale: float, depth_kind: str, intrinsics: Intrinsics, u: np.ndarray, v: np.ndarray,
-                rays: np.ndarray) -> np.ndarray:
+def _z_depth_at(
+    depth: np.ndarray,
+    depth_scale: float,
+    depth_kind: str,
+    intrinsics: Intrinsics,
+    u: np.ndarray,
+    v: np.ndarray,
+    rays: np.ndarray,
+) -> np.ndarray:
     """float64 z-depth in metres (0 = no reading) of the depth pixels holding (u, v), whose camera rays (z = 1) are ``rays``."""
     col = np.clip(np.floor(u + 0.5).astype(np.int64), 0, intrinsics.width - 1)
     row = np.clip(np.floor(v + 0.5).astype(np.int64), 0, intrinsics.height - 1)
-    reading = (depth[row, col] / np.float32(depth_scale)).astype(np.float64)  # float32 metres, as a whole-image conversion gives
+    reading = (depth[row, col] / np.float32(depth_scale)).astype(
+        np.float64
+    )  # float32 metres, as a whole-image conversion gives
     return reading / np.linalg.norm(rays, axis=-1) if depth_kind == "range" else reading
 
 
-def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndarray, points: ScenePoints, *,
-             shape: tuple[int, int] = (12, 12), radius: float = 0.5, depth_kind: str = "z", depth_scale: float = 1.0) -> RayGrid:
+def ray_grid(
+    depth: np.ndarray,
+    intrinsics: Intrinsics,
+    camera_to_world: np.ndarray,
+    points: ScenePoints,
+    *,
+    shape: tuple[int, int] = (12, 12),
+    radius: float = 0.5,
+    depth_kind: str = "z",
+    depth_scale: float = 1.0,
+) -> RayGrid:
     """Rays through the cell centres of a ``shape`` subdivision of the depth image (metres = ``depth`` /
     ``depth_scale``), with GT surface and instance."""
     rows, cols = shape
@@ -326,13 +358,30 @@ def ray_grid(depth: np.ndarray, intrinsics: Intrinsics, camera_to_world: np.ndar
     surface[has_surface] = transform_points(camera_to_world, rays[has_surface] * z_depth[has_surface, None])
     instance = np.full((rows, cols), UNANNOTATED, dtype=np.int32)
     instance[has_surface] = points.nearest_instance(surface[has_surface], radius)
-    return RayGrid(camera_to_world[:3, 3].copy(), np.stack([uu, vv], -1), directions, z_depth.astype(np.float32), surface,
-                   instance, np.full((rows, cols), NO_LABEL, dtype=np.int32))
+    return RayGrid(
+        camera_to_world[:3, 3].copy(),
+        np.stack([uu, vv], -1),
+        directions,
+        z_depth.astype(np.float32),
+        surface,
+        instance,
+        np.full((rows, cols), NO_LABEL, dtype=np.int32),
+    )
 
 
-def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: float, *, cells: int = 168,
-               cell_m: float = 0.1, span_m: float = 1.6, radius: float = 0.4, instance_id: np.ndarray | None = None,
-               allocate: Allocator = np.empty) -> BevWindow:
+def bev_window(
+    xyz: np.ndarray,
+    points: ScenePoints,
+    center: np.ndarray,
+    yaw: float,
+    *,
+    cells: int = 168,
+    cell_m: float = 0.1,
+    span_m: float = 1.6,
+    radius: float = 0.4,
+    instance_id: np.ndarray | None = None,
+    allocate: Allocator = np.empty,
+) -> BevWindow:
     """The BEV window of all scene points ``xyz`` around ``center``, turned by ``yaw`` (see module docstring).
 
     With ``instance_id`` (N,) of ``xyz``, an annotated top point is its own nearest annotated point
@@ -344,11 +393,14 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
     row = np.floor(cells / 2 - (dx * c + dy * s) / cell_m)
     col = np.floor(cells / 2 - (-dx * s + dy * c) / cell_m)
     z = xyz[:, 2]
-    inside = np.flatnonzero((row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (z <= center[2]) & (z >= center[2] - span_m))
+    inside = np.flatnonzero(
+        (row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (z <= center[2]) & (z >= center[2] - span_m)
+    )
     occupied, first = highest_per_cell((row[inside] * cells + col[inside]).astype(np.int64), z[inside])
     top = xyz[inside[first]]
-    surface, instance, label = allocate_together(allocate, [((cells * cells, 3), np.float32), ((cells * cells,), np.int32),
-                                                            ((cells, cells), np.int32)])
+    surface, instance, label = allocate_together(
+        allocate, [((cells * cells, 3), np.float32), ((cells * cells,), np.int32), ((cells, cells), np.int32)]
+    )
     surface.fill(np.nan)
     surface[occupied] = top
     labels = np.full(len(top), UNANNOTATED, dtype=np.int32)
@@ -361,8 +413,14 @@ def bev_window(xyz: np.ndarray, points: ScenePoints, center: np.ndarray, yaw: fl
     instance.fill(UNANNOTATED)
     instance[occupied] = labels
     label.fill(NO_LABEL)
-    return BevWindow(np.asarray(center, dtype=np.float64).copy(), float(yaw), cell_m, surface.reshape(cells, cells, 3),
-                     instance.reshape(cells, cells), label)
+    return BevWindow(
+        np.asarray(center, dtype=np.float64).copy(),
+        float(yaw),
+        cell_m,
+        surface.reshape(cells, cells, 3),
+        instance.reshape(cells, cells),
+        label,
+    )
 
 
 def allocate_together(allocate: Allocator, specs: Sequence[tuple[tuple, type]]) -> list[np.ndarray]:
@@ -371,7 +429,9 @@ def allocate_together(allocate: Allocator, specs: Sequence[tuple[tuple, type]]) 
     nbytes = [math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in specs]
     starts = np.cumsum([0, *(-(-n // 64) * 64 for n in nbytes)]).tolist()
     buffer = allocate((starts[-1],), np.uint8)
-    return [buffer[start:start + n].view(dtype).reshape(shape) for (shape, dtype), start, n in zip(specs, starts, nbytes)]
+    return [
+        buffer[start : start + n].view(dtype).reshape(shape) for (shape, dtype), start, n in zip(specs, starts, nbytes)
+    ]
 
 
 CROP_DEPTH_SAMPLES = 24  # the crop's depth is back-projected on this grid (the reference's patch grid)
@@ -379,12 +439,24 @@ CROP_DEPTH_SAMPLES = 24  # the crop's depth is back-projected on this grid (the 
 
 def _camera_to_pixels(camera: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """(N, 2) pixel coordinates (u, v; pixel centres at integers) of camera-frame points with z > 0."""
-    return np.stack([intrinsics.fx * camera[:, 0] / camera[:, 2] + intrinsics.cx,
-                     intrinsics.fy * camera[:, 1] / camera[:, 2] + intrinsics.cy], -1)
+    return np.stack(
+        [
+            intrinsics.fx * camera[:, 0] / camera[:, 2] + intrinsics.cx,
+            intrinsics.fy * camera[:, 1] / camera[:, 2] + intrinsics.cy,
+        ],
+        -1,
+    )
 
 
-def region_crop(target: View, instance_xyz: np.ndarray, instance_id: int, bev: BevWindow, *, grid: tuple[int, int] = (12, 12),
-                size: tuple[float, float] = (336 / 720, 448 / 1280)) -> RegionCrop | None:
+def region_crop(
+    target: View,
+    instance_xyz: np.ndarray,
+    instance_id: int,
+    bev: BevWindow,
+    *,
+    grid: tuple[int, int] = (12, 12),
+    size: tuple[float, float] = (336 / 720, 448 / 1280),
+) -> RegionCrop | None:
     """The crop of ``target`` around the visible part of an instance (world points ``instance_xyz``);
     None when the target depth sees none of its points."""
     col, row, z, distance, inside = project(instance_xyz, target.camera_to_world, target.depth_intrinsics)
@@ -409,8 +481,15 @@ def crop_points(target: View, box: tuple[int, int, int, int], samples: int = CRO
     """World points of the depth readings on a ``samples`` x ``samples`` grid over a colour-image box."""
     rays = camera_rays(*cell_centres(box, (samples, samples)), target.color_intrinsics).reshape(-1, 3)
     depth_pixels = _camera_to_pixels(rays, target.depth_intrinsics)
-    z = _z_depth_at(target.depth_units, target.depth_scale, target.depth_kind, target.depth_intrinsics, depth_pixels[:, 0],
-                    depth_pixels[:, 1], rays)
+    z = _z_depth_at(
+        target.depth_units,
+        target.depth_scale,
+        target.depth_kind,
+        target.depth_intrinsics,
+        depth_pixels[:, 0],
+        depth_pixels[:, 1],
+        rays,
+    )
     keep = z > 0
     return transform_points(target.camera_to_world, rays[keep] * z[keep, None])
 
@@ -453,8 +532,13 @@ def pooled_instance_cells(instance: np.ndarray, instance_ids: np.ndarray, pool: 
     return out
 
 
-def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, missing: int = NO_LABEL,
-            out: np.ndarray | None = None) -> np.ndarray:
+def _lookup(
+    keys: np.ndarray,
+    table_keys: np.ndarray,
+    table_values: np.ndarray,
+    missing: int = NO_LABEL,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """Vectorised dict lookup: ``table_values`` at ``keys`` in the sorted ``table_keys``, ``missing`` elsewhere
     (int32, written into ``out`` when given)."""
     if out is None:
@@ -467,8 +551,16 @@ def _lookup(keys: np.ndarray, table_keys: np.ndarray, table_values: np.ndarray, 
     return out
 
 
-def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dict[int, dict], color_min_side: int | None,
-                 allocate: Allocator = np.empty, *, prepared_color: bool = False, prepared_depth: bool = False) -> Views:
+def decode_views(
+    frames: FrameTable,
+    frame_indices: Sequence[int],
+    payloads: dict[int, dict],
+    color_min_side: int | None,
+    allocate: Allocator = np.empty,
+    *,
+    prepared_color: bool = False,
+    prepared_depth: bool = False,
+) -> Views:
     """Decode frames of one image size straight into stacked arrays from ``allocate`` (no per-view copies but
     the first view's colour): colour as RGB (reduced in the DCT domain when ``color_min_side`` allows, see
     `decode_color`) and depth as stored (uint16). ``prepared_color`` / ``prepared_depth``: the payloads are
@@ -495,15 +587,35 @@ def decode_views(frames: FrameTable, frame_indices: Sequence[int], payloads: dic
         except DatasetError as err:
             raise DatasetError(f"frame {index}: {err}") from None
         if (depth_k[k].height, depth_k[k].width) != depth.shape[1:]:
-            raise DatasetError(f"frame {index}: depth of {depth_k[k].width}x{depth_k[k].height}, unlike the episode's other views")
+            raise DatasetError(
+                f"frame {index}: depth of {depth_k[k].width}x{depth_k[k].height}, unlike the episode's other views"
+            )
         encoding = "zlib_u16le" if prepared_depth else table["depth_encoding"][row].as_py()
         depth[k] = decode_depth(payloads[index]["depth"], encoding, depth_k[k].width, depth_k[k].height)
     sx, sy = color.shape[2] / first.width, color.shape[1] / first.height
-    decoded = [Intrinsics(color.shape[2], color.shape[1], k.fx * sx, k.fy * sy, (k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5, k.model)
-               for k in color_k]
+    decoded = [
+        Intrinsics(
+            color.shape[2],
+            color.shape[1],
+            k.fx * sx,
+            k.fy * sy,
+            (k.cx + 0.5) * sx - 0.5,
+            (k.cy + 0.5) * sy - 0.5,
+            k.model,
+        )
+        for k in color_k
+    ]
     scale = table["depth_scale"].to_numpy()[rows].astype(np.float32)
-    return Views(np.asarray(frame_indices, dtype=np.int64), frames.camera_to_world[rows], color, decoded, depth, scale, depth_k,
-                 [table["depth_kind"][r].as_py() for r in rows])
+    return Views(
+        np.asarray(frame_indices, dtype=np.int64),
+        frames.camera_to_world[rows],
+        color,
+        decoded,
+        depth,
+        scale,
+        depth_k,
+        [table["depth_kind"][r].as_py() for r in rows],
+    )
 
 
 def _subsampled(k: Intrinsics, r: int) -> Intrinsics:
@@ -527,15 +639,27 @@ class _SceneState:
     descriptions: dict[int, list[dict]]  # instance id -> descriptions, by description_id
 
 
-USABILITY_COLUMNS = ("frame_index", "pose_valid", "camera_model", "color_width", "color_height", "depth_width", "depth_height")
+USABILITY_COLUMNS = (
+    "frame_index",
+    "pose_valid",
+    "camera_model",
+    "color_width",
+    "color_height",
+    "depth_width",
+    "depth_height",
+)
 
 
 def usable_frames(table: pa.Table) -> np.ndarray:
     """Frame indices of the pinhole views with valid poses and the scene's most common image sizes,
     from a frames table with (at least) `USABILITY_COLUMNS`."""
     index = table["frame_index"].to_numpy()
-    sizes = np.column_stack([table[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")])
-    candidate = table["pose_valid"].to_numpy(zero_copy_only=False) & (np.asarray(table["camera_model"].to_pylist()) == "pinhole")
+    sizes = np.column_stack(
+        [table[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")]
+    )
+    candidate = table["pose_valid"].to_numpy(zero_copy_only=False) & (
+        np.asarray(table["camera_model"].to_pylist()) == "pinhole"
+    )
     if not candidate.any():
         return index[candidate]
     kinds, counts = np.unique(sizes[candidate], axis=0, return_counts=True)
@@ -549,8 +673,16 @@ class EpisodeSampler:
     handed to `spawn` DataLoader workers.
     """
 
-    def __init__(self, dataset_dir: str | Path, config: EpisodeConfig | None = None, split: str | None = None, seed: int = 0, *,
-                 scene_ids: Sequence[str] | None = None, cache_scenes: int = 2):
+    def __init__(
+        self,
+        dataset_dir: str | Path,
+        config: EpisodeConfig | None = None,
+        split: str | None = None,
+        seed: int = 0,
+        *,
+        scene_ids: Sequence[str] | None = None,
+        cache_scenes: int = 2,
+    ):
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.dataset_dir = as_path(dataset_dir)
@@ -563,11 +695,17 @@ class EpisodeSampler:
         splits = sorted({r["split"] for r in rows.values()})
         if split is not None and split not in splits:
             near = difflib.get_close_matches(split, splits, n=1)
-            raise DatasetError(f"{self.dataset_dir}: no scenes in split {split!r}; splits present: {', '.join(splits) or 'none'}"
-                               + (f" (did you mean {near[0]!r}?)" if near else ""))
+            raise DatasetError(
+                f"{self.dataset_dir}: no scenes in split {split!r}; splits present: {', '.join(splits) or 'none'}"
+                + (f" (did you mean {near[0]!r}?)" if near else "")
+            )
         for scene_id in scene_ids or ():
             reader.check_scene(scene_id)
-        chosen = [s for s in (sorted(scene_ids) if scene_ids is not None else sorted(rows)) if split is None or rows[s]["split"] == split]
+        chosen = [
+            s
+            for s in (sorted(scene_ids) if scene_ids is not None else sorted(rows))
+            if split is None or rows[s]["split"] == split
+        ]
         # usable frames of every scene from one scan of the small metadata columns; pickled to the workers
         self._usable = {s: usable_frames(t) for s, t in reader.frame_columns(chosen, USABILITY_COLUMNS).items()}
         self.skipped_scenes: dict[str, str] = {}
@@ -581,8 +719,10 @@ class EpisodeSampler:
                 self.scenes.append((scene_id, row["source"], row["split"]))
         if not self.scenes:
             why = "; ".join(f"{s}: {r}" for s, r in list(self.skipped_scenes.items())[:5])
-            raise DatasetError(f"{self.dataset_dir}: no scene{f' in split {split!r}' if split else ''} can make an episode"
-                               + (f" ({why})" if why else ""))
+            raise DatasetError(
+                f"{self.dataset_dir}: no scene{f' in split {split!r}' if split else ''} can make an episode"
+                + (f" ({why})" if why else "")
+            )
         self._scene_info = {scene_id: (source, split_name) for scene_id, source, split_name in self.scenes}
         self._reader: DatasetReader | None = None
         self._training: TrainingFrames | None = None
@@ -627,10 +767,17 @@ class EpisodeSampler:
         for d in sorted(reader.descriptions(scene_id), key=lambda d: d["description_id"]):
             if d["instance_id"] is not None and d["granularity"] in self.config.granularities:
                 descriptions.setdefault(int(d["instance_id"]), []).append(
-                    {k: d[k] for k in ("description_id", "text", "granularity", "source")})
-        state = _SceneState(xyz, cols["instance_id"], ScenePoints(xyz, cols["instance_id"]), label_ids,
-                            self.vocab.indices([r["category"] for r in instances]),
-                            {int(r["instance_id"]): r["category"] for r in instances}, descriptions)
+                    {k: d[k] for k in ("description_id", "text", "granularity", "source")}
+                )
+        state = _SceneState(
+            xyz,
+            cols["instance_id"],
+            ScenePoints(xyz, cols["instance_id"]),
+            label_ids,
+            self.vocab.indices([r["category"] for r in instances]),
+            {int(r["instance_id"]): r["category"] for r in instances},
+            descriptions,
+        )
         self._cache[scene_id] = state
         while len(self._cache) > self.cache_scenes:
             self._cache.popitem(last=False)
@@ -660,16 +807,35 @@ class EpisodeSampler:
         scene_id, (source, split) = plan.scene_id, self._scene_info[plan.scene_id]
         state = self._scene(scene_id)
         if plan.target_frame in plan.context_frames or not plan.context_frames:
-            raise DatasetError(f"scene {scene_id}: an episode needs context frames other than its target "
-                               f"(target {plan.target_frame}, context {list(plan.context_frames)})")
+            raise DatasetError(
+                f"scene {scene_id}: an episode needs context frames other than its target "
+                f"(target {plan.target_frame}, context {list(plan.context_frames)})"
+            )
         target, context = self._views(plan, allocate)
 
-        rays = ray_grid(target.depth_units, target.depth_intrinsics, target.camera_to_world, state.points, shape=cfg.ray_grid,
-                        radius=cfg.view_radius_m, depth_kind=target.depth_kind, depth_scale=target.depth_scale)
+        rays = ray_grid(
+            target.depth_units,
+            target.depth_intrinsics,
+            target.camera_to_world,
+            state.points,
+            shape=cfg.ray_grid,
+            radius=cfg.view_radius_m,
+            depth_kind=target.depth_kind,
+            depth_scale=target.depth_scale,
+        )
         rays.label = _lookup(rays.instance, state.label_ids, state.label_values)
-        bev = bev_window(state.xyz, state.points, target.camera_to_world[:3, 3], camera_yaw(target.camera_to_world), cells=cfg.bev_cells,
-                         cell_m=cfg.bev_cell_m, span_m=cfg.bev_span_m, radius=cfg.bev_radius_m, instance_id=state.instance_id,
-                         allocate=allocate)
+        bev = bev_window(
+            state.xyz,
+            state.points,
+            target.camera_to_world[:3, 3],
+            camera_yaw(target.camera_to_world),
+            cells=cfg.bev_cells,
+            cell_m=cfg.bev_cell_m,
+            span_m=cfg.bev_span_m,
+            radius=cfg.bev_radius_m,
+            instance_id=state.instance_id,
+            allocate=allocate,
+        )
         _lookup(bev.instance, state.label_ids, state.label_values, out=bev.label)
         bev.pool = cfg.bev_pool
         instances = self._language(plan, state, rays, bev)
@@ -695,15 +861,35 @@ class EpisodeSampler:
             "instances_without_text": sum(not (i.view_texts or i.bev_texts) for i in instances),
             "region_crops": int(region is not None),
         }
-        flags = [name for name, raised in (
-            ("too_few_context_frames", counters["context_shortfall"] > 0),
-            ("no_annotated_instances", counters["annotated_points"] == 0),
-            ("target_depth_empty", not target.depth_units.any()),
-            ("unknown_category", any(i.label < 0 for i in instances)),
-        ) if raised]
-        return Episode(plan.index, self.seed, scene_id, source, split, context, target, rays, bev, instances, counters, flags, region)
+        flags = [
+            name
+            for name, raised in (
+                ("too_few_context_frames", counters["context_shortfall"] > 0),
+                ("no_annotated_instances", counters["annotated_points"] == 0),
+                ("target_depth_empty", not target.depth_units.any()),
+                ("unknown_category", any(i.label < 0 for i in instances)),
+            )
+            if raised
+        ]
+        return Episode(
+            plan.index,
+            self.seed,
+            scene_id,
+            source,
+            split,
+            context,
+            target,
+            rays,
+            bev,
+            instances,
+            counters,
+            flags,
+            region,
+        )
 
-    def _region(self, plan: EpisodePlan, source: str, state: _SceneState, target: View, rays: RayGrid, bev: BevWindow) -> RegionCrop | None:
+    def _region(
+        self, plan: EpisodePlan, source: str, state: _SceneState, target: View, rays: RayGrid, bev: BevWindow
+    ) -> RegionCrop | None:
         """The region crop of a source that has one: an instance of the ray grid drawn from ``default_rng([seed, i, 2])``."""
         seen = np.unique(rays.instance[rays.instance >= 0])
         if source not in self.config.region_crop_sources or not len(seen):
@@ -727,19 +913,35 @@ class EpisodeSampler:
         prepared = self.training_frames.part(scene_id) if self.training_frames is not None else None
         where, parts = f"{self.dataset_dir}: scene {scene_id}", self.reader.frame_parts(scene_id)
         if prepared is None:
-            metadata = images = read_frame_rows(parts, frames_wanted, (*FRAME_METADATA, "color", "depth"), where, ordered=False)
+            metadata = images = read_frame_rows(
+                parts, frames_wanted, (*FRAME_METADATA, "color", "depth"), where, ordered=False
+            )
         else:  # from the source only metadata, and the target's full-resolution depth (the ray labels read it)
             target_row = read_frame_rows(parts, [target_index], (*FRAME_METADATA, "depth"), where)
-            metadata = pa.concat_tables([target_row.select(list(FRAME_METADATA)),
-                                         read_frame_rows(parts, context_indices, FRAME_METADATA, where, ordered=False)])
-            images = read_frame_rows([prepared], frames_wanted, ("color", "depth"), f"{where}: training frames", ordered=False)
+            metadata = pa.concat_tables(
+                [
+                    target_row.select(list(FRAME_METADATA)),
+                    read_frame_rows(parts, context_indices, FRAME_METADATA, where, ordered=False),
+                ]
+            )
+            images = read_frame_rows(
+                [prepared], frames_wanted, ("color", "depth"), f"{where}: training frames", ordered=False
+            )
         row_of = {index: row for row, index in enumerate(metadata["frame_index"].to_pylist())}
         frames = FrameTable(metadata.select(list(FRAME_METADATA)).take([row_of[i] for i in frames_wanted]))
         image_row = {index: row for row, index in enumerate(images["frame_index"].to_pylist())}
         color, depth = binary_values(images["color"]), binary_values(images["depth"])
-        payloads = {index: {"color": color[image_row[index]], "depth": depth[image_row[index]]} for index in frames_wanted}
-        decode = partial(decode_views, frames, payloads=payloads, color_min_side=self.config.color_min_side, allocate=allocate,
-                         prepared_color=prepared is not None)
+        payloads = {
+            index: {"color": color[image_row[index]], "depth": depth[image_row[index]]} for index in frames_wanted
+        }
+        decode = partial(
+            decode_views,
+            frames,
+            payloads=payloads,
+            color_min_side=self.config.color_min_side,
+            allocate=allocate,
+            prepared_color=prepared is not None,
+        )
         try:
             if prepared is None:
                 return decode([target_index])[0], decode(context_indices)
@@ -759,11 +961,21 @@ class EpisodeSampler:
         labels = _lookup(ids, state.label_ids, state.label_values)
         rng = np.random.default_rng([self.seed, plan.index, 1])
         out = []
-        for instance_id, cell, label, seen_view, seen_bev in zip(ids.tolist(), cells.tolist(), labels.tolist(),
-                                                                np.isin(ids, in_view).tolist(), np.isin(ids, in_bev).tolist()):
+        for instance_id, cell, label, seen_view, seen_bev in zip(
+            ids.tolist(), cells.tolist(), labels.tolist(), np.isin(ids, in_view).tolist(), np.isin(ids, in_bev).tolist()
+        ):
             texts = state.descriptions.get(instance_id, [])
             shuffled = [texts[k] for k in rng.permutation(len(texts))]
-            out.append(InstanceLanguage(instance_id, state.categories.get(instance_id, ""), label, seen_view, seen_bev,
-                                        (cell[0], cell[1]), shuffled[:cfg.view_texts_per_instance] if seen_view else [],
-                                        shuffled[:cfg.bev_texts_per_instance] if seen_bev else []))
+            out.append(
+                InstanceLanguage(
+                    instance_id,
+                    state.categories.get(instance_id, ""),
+                    label,
+                    seen_view,
+                    seen_bev,
+                    (cell[0], cell[1]),
+                    shuffled[: cfg.view_texts_per_instance] if seen_view else [],
+                    shuffled[: cfg.bev_texts_per_instance] if seen_bev else [],
+                )
+            )
         return out

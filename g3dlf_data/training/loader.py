@@ -35,9 +35,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 
+from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.training import shared_blocks
 from g3dlf_data.training.episodes import Episode, EpisodeConfig, EpisodeSampler, RegionCrop
-from g3dlf_data.scan.scene import Intrinsics
 
 
 def _k(intrinsics: Intrinsics) -> torch.Tensor:
@@ -117,7 +117,9 @@ def _attach_tensor(*fields) -> torch.Tensor:
 
 
 INLINE_TENSOR_BYTES = 1 << 20  # tensors smaller than this leave a worker by value, larger ones through shared memory
-BLOCK_TENSOR_MIN_BYTES = 64 << 10  # from this size a tensor already on a shared block leaves as a descriptor, whatever its size
+BLOCK_TENSOR_MIN_BYTES = (
+    64 << 10
+)  # from this size a tensor already on a shared block leaves as a descriptor, whatever its size
 
 
 def for_transfer(value: Any) -> Any:
@@ -196,27 +198,46 @@ def _reuse_freed_memory() -> None:
         mallopt(_M_TRIM_THRESHOLD, 2 * WORKER_MMAP_THRESHOLD)
 
 
-def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tensor] = torch.from_numpy) -> dict[str, Any]:
+def episode_to_dict(
+    episode: Episode, tensor: Callable[[np.ndarray], torch.Tensor] = torch.from_numpy
+) -> dict[str, Any]:
     """The episode as the flat dict documented in the module docstring; arrays become tensors through
     ``tensor`` (no copy either way)."""
     ctx, tgt, rays, bev, inst = episode.context, episode.target, episode.rays, episode.bev, episode.instances
     return {
-        "index": episode.index, "seed": episode.seed, "scene_id": episode.scene_id, "source": episode.source,
-        "split": episode.split, "flags": list(episode.flags), "counters": dict(episode.counters),
-        "context_frame_index": torch.from_numpy(ctx.frame_index), "context_camera_to_world": torch.from_numpy(ctx.camera_to_world),
-        "context_color": tensor(ctx.color), "context_color_K": _k_stack(ctx.color_intrinsics),
-        "context_depth_units": tensor(ctx.depth_units), "context_depth_scale": torch.from_numpy(ctx.depth_scale),
+        "index": episode.index,
+        "seed": episode.seed,
+        "scene_id": episode.scene_id,
+        "source": episode.source,
+        "split": episode.split,
+        "flags": list(episode.flags),
+        "counters": dict(episode.counters),
+        "context_frame_index": torch.from_numpy(ctx.frame_index),
+        "context_camera_to_world": torch.from_numpy(ctx.camera_to_world),
+        "context_color": tensor(ctx.color),
+        "context_color_K": _k_stack(ctx.color_intrinsics),
+        "context_depth_units": tensor(ctx.depth_units),
+        "context_depth_scale": torch.from_numpy(ctx.depth_scale),
         "context_depth_K": _k_stack(ctx.depth_intrinsics),
         "target_frame_index": tgt.frame_index,
         "target_camera_to_world": torch.from_numpy(tgt.camera_to_world),
-        "target_color": tensor(tgt.color), "target_color_K": _k(tgt.color_intrinsics),
-        "target_depth_units": tensor(tgt.depth_units), "target_depth_scale": tgt.depth_scale, "target_depth_K": _k(tgt.depth_intrinsics),
-        "ray_origin": torch.from_numpy(rays.origin), "ray_pixels": torch.from_numpy(rays.pixels),
-        "ray_directions": torch.from_numpy(rays.directions), "ray_depth": torch.from_numpy(rays.depth),
-        "ray_surface": torch.from_numpy(rays.surface), "ray_instance": torch.from_numpy(rays.instance),
+        "target_color": tensor(tgt.color),
+        "target_color_K": _k(tgt.color_intrinsics),
+        "target_depth_units": tensor(tgt.depth_units),
+        "target_depth_scale": tgt.depth_scale,
+        "target_depth_K": _k(tgt.depth_intrinsics),
+        "ray_origin": torch.from_numpy(rays.origin),
+        "ray_pixels": torch.from_numpy(rays.pixels),
+        "ray_directions": torch.from_numpy(rays.directions),
+        "ray_depth": torch.from_numpy(rays.depth),
+        "ray_surface": torch.from_numpy(rays.surface),
+        "ray_instance": torch.from_numpy(rays.instance),
         "ray_label": torch.from_numpy(rays.label),
-        "bev_center": torch.from_numpy(bev.center), "bev_yaw": bev.yaw, "bev_surface": torch.from_numpy(bev.surface),
-        "bev_instance": torch.from_numpy(bev.instance), "bev_label": torch.from_numpy(bev.label),
+        "bev_center": torch.from_numpy(bev.center),
+        "bev_yaw": bev.yaw,
+        "bev_surface": torch.from_numpy(bev.surface),
+        "bev_instance": torch.from_numpy(bev.instance),
+        "bev_label": torch.from_numpy(bev.label),
         "instance_id": torch.tensor([i.instance_id for i in inst], dtype=torch.int64),
         "instance_label": torch.tensor([i.label for i in inst], dtype=torch.int64),
         "instance_in_view": torch.tensor([i.in_view for i in inst], dtype=torch.bool),
@@ -232,17 +253,33 @@ def episode_to_dict(episode: Episode, tensor: Callable[[np.ndarray], torch.Tenso
 
 def _region_to_dict(region: RegionCrop | None) -> dict[str, torch.Tensor]:
     if region is None:
-        return {"region_instance": torch.tensor(-1), "region_box": torch.full((4,), -1), "region_cell": torch.full((2,), -1),
-                "region_bev_cell": torch.full((2,), -1)}
-    return {"region_instance": torch.tensor(region.instance_id), "region_box": torch.tensor(region.box),
-            "region_cell": torch.tensor(region.cell), "region_bev_cell": torch.tensor(region.bev_cell)}
+        return {
+            "region_instance": torch.tensor(-1),
+            "region_box": torch.full((4,), -1),
+            "region_cell": torch.full((2,), -1),
+            "region_bev_cell": torch.full((2,), -1),
+        }
+    return {
+        "region_instance": torch.tensor(region.instance_id),
+        "region_box": torch.tensor(region.box),
+        "region_cell": torch.tensor(region.cell),
+        "region_bev_cell": torch.tensor(region.bev_cell),
+    }
 
 
 class EpisodeDataset(Dataset):
     """Episode ``i`` of an `EpisodeSampler` as a dict; the sampler opens its reader lazily in each worker."""
 
-    def __init__(self, dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,
-                 scene_ids: Sequence[str] | None = None, cache_scenes: int = 2):
+    def __init__(
+        self,
+        dataset_dir: str | Path,
+        config: EpisodeConfig | None = None,
+        *,
+        split: str | None = None,
+        seed: int = 0,
+        scene_ids: Sequence[str] | None = None,
+        cache_scenes: int = 2,
+    ):
         self.sampler = EpisodeSampler(dataset_dir, config, split, seed, scene_ids=scene_ids, cache_scenes=cache_scenes)
 
     def __len__(self) -> int:
@@ -257,7 +294,9 @@ def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
     In a worker large stacks are built in shared memory directly (as torch's default_collate does)
     and the batch leaves through `for_transfer`."""
     if len(batch) == 1:  # a batch of one: views, no copies
-        return for_transfer({key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in batch[0].items()})
+        return for_transfer(
+            {key: value.unsqueeze(0) if isinstance(value, torch.Tensor) else [value] for key, value in batch[0].items()}
+        )
     in_worker = get_worker_info() is not None
     out: dict[str, Any] = {}
     for key in batch[0]:
@@ -282,8 +321,15 @@ class SceneGroupedOrder(Sampler[int]):
     shuffled first.
     """
 
-    def __init__(self, scenes: int, episodes_per_scene: int, *, workers: int = 0, batch_size: int = 1,
-                 generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        scenes: int,
+        episodes_per_scene: int,
+        *,
+        workers: int = 0,
+        batch_size: int = 1,
+        generator: torch.Generator | None = None,
+    ):
         self.scenes, self.episodes_per_scene = scenes, episodes_per_scene
         self.workers, self.batch_size, self.generator = max(1, workers), batch_size, generator
 
@@ -292,11 +338,13 @@ class SceneGroupedOrder(Sampler[int]):
 
     def __iter__(self):
         def order(n: int) -> list[int]:
-            return torch.randperm(n, generator=self.generator).tolist() if self.generator is not None else list(range(n))
+            return (
+                torch.randperm(n, generator=self.generator).tolist() if self.generator is not None else list(range(n))
+            )
 
         per_scene = self.episodes_per_scene
         scene_major = [scene + self.scenes * k for scene in order(self.scenes) for k in order(per_scene)]
-        batches = [scene_major[i:i + self.batch_size] for i in range(0, len(scene_major), self.batch_size)]
+        batches = [scene_major[i : i + self.batch_size] for i in range(0, len(scene_major), self.batch_size)]
         bounds = np.linspace(0, len(batches), self.workers + 1).round().astype(int)
         blocks = [batches[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
         for turn in range(max(len(block) for block in blocks)):
@@ -305,10 +353,21 @@ class SceneGroupedOrder(Sampler[int]):
                     yield from block[turn]
 
 
-def make_loader(dataset_dir: str | Path, config: EpisodeConfig | None = None, *, split: str | None = None, seed: int = 0,
-                scene_ids: Sequence[str] | None = None, batch_size: int = 1, num_workers: int = 0, shuffle: bool = False,
-                prefetch_factor: int = 2, persistent_workers: bool = False, cache_scenes: int = 2,
-                group_by_scene: bool = True) -> DataLoader:
+def make_loader(
+    dataset_dir: str | Path,
+    config: EpisodeConfig | None = None,
+    *,
+    split: str | None = None,
+    seed: int = 0,
+    scene_ids: Sequence[str] | None = None,
+    batch_size: int = 1,
+    num_workers: int = 0,
+    shuffle: bool = False,
+    prefetch_factor: int = 2,
+    persistent_workers: bool = False,
+    cache_scenes: int = 2,
+    group_by_scene: bool = True,
+) -> DataLoader:
     """A DataLoader over the episodes; ``shuffle`` uses a generator seeded from ``seed``, so orders repeat.
 
     ``group_by_scene`` (`SceneGroupedOrder`): each worker builds a scene's episodes one after another;
@@ -316,14 +375,33 @@ def make_loader(dataset_dir: str | Path, config: EpisodeConfig | None = None, *,
     (seed, i) only. With workers, prefer running an epoch to its end (or ``persistent_workers=True``) to
     abandoning the iterator mid-epoch: see `collate` for the torch shutdown race that can abort a busy worker.
     """
-    dataset = EpisodeDataset(dataset_dir, config, split=split, seed=seed, scene_ids=scene_ids, cache_scenes=cache_scenes)
-    parallel = dict(multiprocessing_context="spawn", prefetch_factor=prefetch_factor,
-                    persistent_workers=persistent_workers) if num_workers > 0 else {}
+    dataset = EpisodeDataset(
+        dataset_dir, config, split=split, seed=seed, scene_ids=scene_ids, cache_scenes=cache_scenes
+    )
+    parallel = (
+        dict(multiprocessing_context="spawn", prefetch_factor=prefetch_factor, persistent_workers=persistent_workers)
+        if num_workers > 0
+        else {}
+    )
     generator = torch.Generator().manual_seed(seed) if shuffle else None
     if group_by_scene:
         sampler = dataset.sampler
-        order = SceneGroupedOrder(len(sampler.scenes), sampler.config.episodes_per_scene, workers=num_workers,
-                                  batch_size=batch_size, generator=generator)
-        return DataLoader(dataset, batch_size=batch_size, sampler=order, num_workers=num_workers, collate_fn=collate, **parallel)
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, collate_fn=collate,
-                      generator=generator, **parallel)
+        order = SceneGroupedOrder(
+            len(sampler.scenes),
+            sampler.config.episodes_per_scene,
+            workers=num_workers,
+            batch_size=batch_size,
+            generator=generator,
+        )
+        return DataLoader(
+            dataset, batch_size=batch_size, sampler=order, num_workers=num_workers, collate_fn=collate, **parallel
+        )
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        collate_fn=collate,
+        generator=generator,
+        **parallel,
+    )

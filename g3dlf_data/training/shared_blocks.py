@@ -35,7 +35,9 @@ from typing import Any
 import numpy as np
 
 HEADER_BYTES = 64  # u64 generation last sent (written by the worker), u64 generation released (by the main process)
-POOL_BYTES = 416 << 20  # most a worker maps in blocks (in use or free): 3 full-resolution ScanNet episodes, a worker's in flight at prefetch_factor 2
+POOL_BYTES = (
+    416 << 20
+)  # most a worker maps in blocks (in use or free): 3 full-resolution ScanNet episodes, a worker's in flight at prefetch_factor 2
 _serials = itertools.count(1)
 
 
@@ -106,7 +108,7 @@ class BlockPool:
         self.blocks.append(block)
         return block
 
-    def describe(self, array: np.ndarray | Any) -> "SharedBlockArray | None":
+    def describe(self, array: np.ndarray | Any) -> SharedBlockArray | None:
         """The descriptor that sends ``array`` (a C-contiguous array on one of this pool's blocks), marking its
         block sent; None for any other array."""
         if not isinstance(array, np.ndarray) or not array.flags.c_contiguous:
@@ -118,8 +120,16 @@ class BlockPool:
                 if block.sent == block.released():  # first array of this block in this delivery: a new generation
                     block.sent += 1
                     struct.pack_into("<Q", block.buffer, 0, block.sent)
-                return SharedBlockArray(os.getpid(), block.fd, block.serial, block.sent, HEADER_BYTES + block.capacity, offset,
-                                        array.shape, array.dtype.str)
+                return SharedBlockArray(
+                    os.getpid(),
+                    block.fd,
+                    block.serial,
+                    block.sent,
+                    HEADER_BYTES + block.capacity,
+                    offset,
+                    array.shape,
+                    array.dtype.str,
+                )
         return None
 
     def close(self) -> None:
@@ -157,7 +167,7 @@ class _ReleasingMap(mmap.mmap):
             pass
 
 
-_maps: "weakref.WeakValueDictionary[tuple[int, int, int], _ReleasingMap]" = weakref.WeakValueDictionary()
+_maps: weakref.WeakValueDictionary[tuple[int, int, int], _ReleasingMap] = weakref.WeakValueDictionary()
 
 
 class SharedBlockArray:
@@ -165,7 +175,9 @@ class SharedBlockArray:
 
     __slots__ = ("pid", "fd", "serial", "generation", "size", "offset", "shape", "dtype")
 
-    def __init__(self, pid: int, fd: int, serial: int, generation: int, size: int, offset: int, shape: tuple, dtype: str):
+    def __init__(
+        self, pid: int, fd: int, serial: int, generation: int, size: int, offset: int, shape: tuple, dtype: str
+    ):
         self.pid, self.fd, self.serial, self.generation = pid, fd, serial, generation
         self.size, self.offset, self.shape, self.dtype = size, offset, shape, dtype
 
@@ -177,7 +189,9 @@ class SharedBlockArray:
         return attach, self.fields()
 
 
-def attach(pid: int, fd: int, serial: int, generation: int, size: int, offset: int, shape: tuple, dtype: str) -> np.ndarray:
+def attach(
+    pid: int, fd: int, serial: int, generation: int, size: int, offset: int, shape: tuple, dtype: str
+) -> np.ndarray:
     """The array a `SharedBlockArray` describes, on a (shared per block generation) `_ReleasingMap` of its block,
     opened through the worker's ``/proc/<pid>/fd/<fd>`` (a parent may open its children's files)."""
     key = (pid, serial, generation)
@@ -187,8 +201,9 @@ def attach(pid: int, fd: int, serial: int, generation: int, size: int, offset: i
         try:
             handle = os.open(path, os.O_RDWR)
         except OSError as err:
-            raise RuntimeError(f"cannot open the shared block {path} of DataLoader worker {pid} ({err.strerror}); "
-                               f"did the worker exit?") from err
+            raise RuntimeError(
+                f"cannot open the shared block {path} of DataLoader worker {pid} ({err.strerror}); did the worker exit?"
+            ) from err
         try:
             mapped = _ReleasingMap(handle, size)
         finally:

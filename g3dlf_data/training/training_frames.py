@@ -37,9 +37,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.errors import DatasetError
-from g3dlf_data.scan.imaging import REFERENCE_FRAME_MIN_SIDE, decode_color, decode_depth, encode_depth_zlib, reduction_for
 from g3dlf_data.dataset.reader import DatasetReader, FramePart
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.scan.imaging import (
+    REFERENCE_FRAME_MIN_SIDE,
+    decode_color,
+    decode_depth,
+    encode_depth_zlib,
+    reduction_for,
+)
 from g3dlf_data.storage import S3Path, StoragePath, as_path, atomic_path, atomic_write_text, list_files, sha256_of
 
 DIRECTORY = "training_frames"
@@ -48,8 +54,17 @@ FORMAT_VERSION = 1
 JPEG_QUALITY = 95
 FRAMES_PER_BATCH = 64  # source frames read and converted at a time (memory stays bounded on any scene)
 SCENES_OPEN = 8  # scenes whose training-frames footers a reader keeps
-SOURCE_COLUMNS = ("frame_index", "camera_model", "color_width", "color_height", "depth_width", "depth_height", "depth_encoding",
-                  "color", "depth")
+SOURCE_COLUMNS = (
+    "frame_index",
+    "camera_model",
+    "color_width",
+    "color_height",
+    "depth_width",
+    "depth_height",
+    "depth_encoding",
+    "color",
+    "depth",
+)
 
 
 @dataclass(frozen=True)
@@ -89,8 +104,12 @@ def read_marker(path: StoragePath) -> dict | None:
 
 
 def marker_matches(marker: dict | None, source: str, color_min_side: int) -> bool:
-    return (marker is not None and marker.get("version") == FORMAT_VERSION and marker.get("source_frames_sha256") == source
-            and marker.get("color_min_side") == color_min_side)
+    return (
+        marker is not None
+        and marker.get("version") == FORMAT_VERSION
+        and marker.get("source_frames_sha256") == source
+        and marker.get("color_min_side") == color_min_side
+    )
 
 
 def convert_frame(row: dict, color_min_side: int) -> dict:
@@ -100,16 +119,28 @@ def convert_frame(row: dict, color_min_side: int) -> dict:
     color_reduction = reduction_for(row["color_width"], row["color_height"], color_min_side)
     depth_reduction = reduction_for(row["depth_width"], row["depth_height"], color_min_side)
     rgb = decode_color(row["color"], color_reduction)
-    units = decode_depth(row["depth"], row["depth_encoding"], row["depth_width"], row["depth_height"])[::depth_reduction, ::depth_reduction]
-    return {"frame_index": row["frame_index"], "color_reduction": color_reduction,
-            "color_width": rgb.shape[1], "color_height": rgb.shape[0],
-            "color": simplejpeg.encode_jpeg(rgb, quality=JPEG_QUALITY, colorspace="RGB"),
-            "depth_reduction": depth_reduction, "depth_width": units.shape[1], "depth_height": units.shape[0],
-            "depth": encode_depth_zlib(units)}
+    units = decode_depth(row["depth"], row["depth_encoding"], row["depth_width"], row["depth_height"])[
+        ::depth_reduction, ::depth_reduction
+    ]
+    return {
+        "frame_index": row["frame_index"],
+        "color_reduction": color_reduction,
+        "color_width": rgb.shape[1],
+        "color_height": rgb.shape[0],
+        "color": simplejpeg.encode_jpeg(rgb, quality=JPEG_QUALITY, colorspace="RGB"),
+        "depth_reduction": depth_reduction,
+        "depth_width": units.shape[1],
+        "depth_height": units.shape[0],
+        "depth": encode_depth_zlib(units),
+    }
 
 
-def build_scene(dataset_dir: str | os.PathLike | S3Path, scene_id: str, color_min_side: int = REFERENCE_FRAME_MIN_SIDE,
-                reader: DatasetReader | None = None) -> SceneResult:
+def build_scene(
+    dataset_dir: str | os.PathLike | S3Path,
+    scene_id: str,
+    color_min_side: int = REFERENCE_FRAME_MIN_SIDE,
+    reader: DatasetReader | None = None,
+) -> SceneResult:
     """Write one scene's training frames (Parquet first, marker last); keep them when the marker already matches."""
     dataset_dir = as_path(dataset_dir)
     reader = reader or DatasetReader(dataset_dir)
@@ -125,19 +156,37 @@ def build_scene(dataset_dir: str | os.PathLike | S3Path, scene_id: str, color_mi
     where = f"{dataset_dir}: scene {scene_id}"
     with atomic_path(data_path) as tmp:
         # images are already compressed: no Parquet codec, no dictionary; statistics for frame_index only (row-group ranges)
-        with pq.ParquetWriter(tmp, schema, compression="none", use_dictionary=False, write_statistics=["frame_index"]) as writer:
+        with pq.ParquetWriter(
+            tmp, schema, compression="none", use_dictionary=False, write_statistics=["frame_index"]
+        ) as writer:
             for start in range(0, len(pinhole), FRAMES_PER_BATCH):
-                batch = reader.read_frame_table(scene_id, pinhole[start:start + FRAMES_PER_BATCH].tolist(), SOURCE_COLUMNS)
+                batch = reader.read_frame_table(
+                    scene_id, pinhole[start : start + FRAMES_PER_BATCH].tolist(), SOURCE_COLUMNS
+                )
                 try:
                     rows = [convert_frame(row, color_min_side) for row in batch.to_pylist()]
                 except DatasetError as err:
                     raise DatasetError(f"{where}: {err}; re-ingest the scene") from err
                 writer.write_table(pa.Table.from_pylist(rows, schema=schema), row_group_size=1)
         digest, size = sha256_of(tmp), tmp.stat().st_size
-    atomic_write_text(marker_path, json.dumps({
-        "format": FORMAT_NAME, "version": FORMAT_VERSION, "scene_id": scene_id, "color_min_side": color_min_side,
-        "jpeg_quality": JPEG_QUALITY, "source_frames_sha256": source, "frames": len(pinhole), "sha256": digest, "bytes": size,
-    }, indent=1) + "\n")
+    atomic_write_text(
+        marker_path,
+        json.dumps(
+            {
+                "format": FORMAT_NAME,
+                "version": FORMAT_VERSION,
+                "scene_id": scene_id,
+                "color_min_side": color_min_side,
+                "jpeg_quality": JPEG_QUALITY,
+                "source_frames_sha256": source,
+                "frames": len(pinhole),
+                "sha256": digest,
+                "bytes": size,
+            },
+            indent=1,
+        )
+        + "\n",
+    )
     return SceneResult(scene_id, "built", len(pinhole), size)
 
 
@@ -146,8 +195,14 @@ def _build_in_worker(dataset_dir: str, scene_ids: Sequence[str], color_min_side:
     return [build_scene(dataset_dir, scene_id, color_min_side, reader) for scene_id in scene_ids]
 
 
-def build_training_frames(dataset_dir: str | os.PathLike | S3Path, *, color_min_side: int = REFERENCE_FRAME_MIN_SIDE,
-                          scene_ids: Sequence[str] | None = None, workers: int = 1, progress: bool = True) -> list[SceneResult]:
+def build_training_frames(
+    dataset_dir: str | os.PathLike | S3Path,
+    *,
+    color_min_side: int = REFERENCE_FRAME_MIN_SIDE,
+    scene_ids: Sequence[str] | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> list[SceneResult]:
     """Training frames for every scene (or ``scene_ids``), ``workers`` processes; scenes whose training
     frames already match are kept, so a rerun after an interruption only does what is left."""
     from tqdm import tqdm
@@ -167,7 +222,9 @@ def build_training_frames(dataset_dir: str | os.PathLike | S3Path, *, color_min_
                 bar.update()
         else:
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                futures = [pool.submit(_build_in_worker, str(dataset_dir), [scene_id], color_min_side) for scene_id in wanted]
+                futures = [
+                    pool.submit(_build_in_worker, str(dataset_dir), [scene_id], color_min_side) for scene_id in wanted
+                ]
                 for future in futures:
                     results.extend(future.result())
                     bar.update()

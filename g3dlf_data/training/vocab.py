@@ -19,9 +19,9 @@ Rules (documented in the file itself too):
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections import defaultdict
-import os
 from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
@@ -108,9 +108,13 @@ class Vocabulary:
         }
 
     @classmethod
-    def from_json(cls, data: dict) -> "Vocabulary":
-        return cls([Category(**c) for c in data["categories"]], [ExcludedCategory(**e) for e in data["excluded"]],
-                   int(data["min_count"]), data.get("dataset_manifest_sha256", ""))
+    def from_json(cls, data: dict) -> Vocabulary:
+        return cls(
+            [Category(**c) for c in data["categories"]],
+            [ExcludedCategory(**e) for e in data["excluded"]],
+            int(data["min_count"]),
+            data.get("dataset_manifest_sha256", ""),
+        )
 
 
 def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> Vocabulary:
@@ -123,8 +127,10 @@ def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> 
     dataset_dir = as_path(dataset_dir)
     con = open_catalog(dataset_dir)
     try:
-        rows = con.execute("SELECT s.source, i.category, count(*) FROM instances i JOIN scenes s USING (scene_id) "
-                           "GROUP BY ALL ORDER BY ALL").fetchall()
+        rows = con.execute(
+            "SELECT s.source, i.category, count(*) FROM instances i JOIN scenes s USING (scene_id) "
+            "GROUP BY ALL ORDER BY ALL"
+        ).fetchall()
     finally:
         con.close()
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
@@ -137,7 +143,15 @@ def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> 
     for name in sorted(counts):
         total = sum(counts[name].values())
         per_source = dict(sorted(counts[name].items()))
-        reason = "empty" if not name else "placeholder" if name in PLACEHOLDER_NAMES else "below_min_count" if total < min_count else ""
+        reason = (
+            "empty"
+            if not name
+            else "placeholder"
+            if name in PLACEHOLDER_NAMES
+            else "below_min_count"
+            if total < min_count
+            else ""
+        )
         if reason:
             excluded.append(ExcludedCategory(name, total, per_source, sorted(spellings[name]), reason))
         else:
@@ -165,7 +179,9 @@ def load_vocab(dataset_dir: str | os.PathLike | S3Path) -> Vocabulary:
         raise DatasetError(f"{path}: vocabulary is not valid JSON ({err}); {rebuild} to rewrite it") from err
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME or data.get("version") != FORMAT_VERSION:
         found = (data.get("format"), data.get("version")) if isinstance(data, dict) else type(data).__name__
-        raise DatasetError(f"{path}: not a {FORMAT_NAME} v{FORMAT_VERSION} file (found {found}); {rebuild} to rewrite it")
+        raise DatasetError(
+            f"{path}: not a {FORMAT_NAME} v{FORMAT_VERSION} file (found {found}); {rebuild} to rewrite it"
+        )
     try:
         return Vocabulary.from_json(data)
     except (KeyError, TypeError) as err:

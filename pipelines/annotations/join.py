@@ -35,8 +35,15 @@ class LanguageInputs:
 
     def given(self) -> list[str]:
         """The names (`pipelines.sources.LANGUAGE_INPUTS`) of the inputs that are set."""
-        return [name for name, value in (("scanrefer", self.scanrefer), ("referit3d", self.referit3d),
-                                         ("sceneverse", self.sceneverse)) if value]
+        return [
+            name
+            for name, value in (
+                ("scanrefer", self.scanrefer),
+                ("referit3d", self.referit3d),
+                ("sceneverse", self.sceneverse),
+            )
+            if value
+        ]
 
     def identity(self) -> dict:
         """Names and sizes of the inputs: enough to tell a rerun with other annotations from a resume."""
@@ -45,7 +52,9 @@ class LanguageInputs:
             path = getattr(self, name)
             if path is not None:
                 files = [path] if path.is_file() else list_files(path)
-                out[name] = [[p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")]
+                out[name] = [
+                    [p.name, p.stat().st_size] for p in files if p.suffix in (".json", ".jsonl", ".pth", ".csv")
+                ]
         if self.referit3d:
             out["referit3d"] = [[p.name, p.stat().st_size] for p in self.referit3d]
         return out
@@ -54,8 +63,9 @@ class LanguageInputs:
 LANGUAGE_FLAGS = {"scanrefer": "--scanrefer", "referit3d": "--referit3d (Nr3D / Sr3D)", "sceneverse": "--sceneverse"}
 
 
-def load_language(source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any,
-                  report: SceneReport) -> dict[str, list[Description]]:
+def load_language(
+    source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport
+) -> dict[str, list[Description]]:
     """All descriptions of the given annotation files, keyed by our scene id."""
     for name in language.given():
         if name not in source.language_inputs:
@@ -90,13 +100,20 @@ def join_descriptions(scene: Scene, descriptions: list[Description], report: Sce
             continue
         missing = [a for a in d.anchor_instance_ids if a not in known]
         if missing:
-            report.flag("annotation", "unknown_anchor", d.source, detail=f"{d.description_id}: anchors {missing} dropped")
+            report.flag(
+                "annotation", "unknown_anchor", d.source, detail=f"{d.description_id}: anchors {missing} dropped"
+            )
             d.anchor_instance_ids = [a for a in d.anchor_instance_ids if a in known]
         seen.add(d.description_id)
         kept.append(d)
     for source, count in sorted(unknown.items()):
-        report.skip("annotation", "unknown_object", source, count=count,
-                    detail=f"target instance not among the scene's {len(known)} annotated instances")
+        report.skip(
+            "annotation",
+            "unknown_object",
+            source,
+            count=count,
+            detail=f"target instance not among the scene's {len(known)} annotated instances",
+        )
     return kept
 
 

@@ -27,8 +27,8 @@ import re
 from collections import defaultdict
 from pathlib import Path
 
-from g3dlf_data.errors import G3dlfError, InputError
 from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import G3dlfError, InputError
 from g3dlf_data.scan.scene import Description
 from g3dlf_data.storage import as_path
 
@@ -162,8 +162,11 @@ def _is_referit3d_csv(path: Path) -> bool:
 def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
     """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
     if _is_referit3d_csv(path):
-        raise InputError(path, "a ReferIt3D (Nr3D / Sr3D) CSV, not a ScanRefer JSON array",
-                         "pass nr3d.csv / sr3d*.csv with --referit3d FILE, and ScanRefer_filtered*.json with --scanrefer")
+        raise InputError(
+            path,
+            "a ReferIt3D (Nr3D / Sr3D) CSV, not a ScanRefer JSON array",
+            "pass nr3d.csv / sr3d*.csv with --referit3d FILE, and ScanRefer_filtered*.json with --scanrefer",
+        )
     records = read_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
     skipped = SkippedRecords(path)
     collector = DescriptionCollector()
@@ -205,8 +208,11 @@ def referit3d_family(path: Path) -> str:
     """``nr3d``, ``sr3d`` or ``sr3d+``: the family a ReferIt3D file name starts with (``sr3d+_train.csv`` -> ``sr3d+``)."""
     match = REFERIT3D_FAMILY.match(as_path(path).name.lower())
     if match is None:
-        raise InputError(path, "cannot tell which ReferIt3D family this file is: its name must start with nr3d, sr3d or sr3d+",
-                         "keep the released names (nr3d.csv, sr3d.csv, sr3d_train.csv, sr3d+.csv, ...)")
+        raise InputError(
+            path,
+            "cannot tell which ReferIt3D family this file is: its name must start with nr3d, sr3d or sr3d+",
+            "keep the released names (nr3d.csv, sr3d.csv, sr3d_train.csv, sr3d+.csv, ...)",
+        )
     return match.group(1)
 
 

@@ -24,8 +24,8 @@ from typing import Iterator
 
 import numpy as np
 
-from g3dlf_data.errors import InputError, MissingInput
 from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import InputError, MissingInput
 from g3dlf_data.scan.safe_load import load_pth
 from g3dlf_data.scan.scene import Description, Instance
 from g3dlf_data.storage import as_path
@@ -263,8 +263,10 @@ def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """xyz, rgb and instance ids from a ``(xyz, rgb, [semantic,] instance)`` tuple."""
     content = load_pth(path)
     if not isinstance(content, (tuple, list)) or len(content) not in (3, 4):
-        shape = f"a {type(content).__name__} of {len(content)}" if isinstance(content, (tuple, list)) else (
-            f"a {type(content).__name__}"
+        shape = (
+            f"a {type(content).__name__} of {len(content)}"
+            if isinstance(content, (tuple, list))
+            else (f"a {type(content).__name__}")
         )
         raise InputError(
             path,

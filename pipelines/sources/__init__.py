@@ -46,18 +46,33 @@ class RegisteredSource:
         return reader
 
 
-SOURCES: dict[str, RegisteredSource] = {source.name: source for source in (
-    RegisteredSource("scannet", "pipelines.sources.scannet",
-                     "Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language).",
-                     "The ScanNet release root (holding scans/) or scans/ itself (or s3://...).",
-                     "ScanNet", language_inputs=LANGUAGE_INPUTS),
-    RegisteredSource("structured3d", "pipelines.sources.structured3d",
-                     "Ingest Structured3D scenes (+ SceneVerse language).",
-                     "Folder holding scene_XXXXX/ (or its Structured3D/ parent; or s3://...).", "Structured3D"),
-    RegisteredSource("hm3d", "pipelines.sources.hm3d",
-                     "Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed).",
-                     "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).", "HM3D"),
-)}
+SOURCES: dict[str, RegisteredSource] = {
+    source.name: source
+    for source in (
+        RegisteredSource(
+            "scannet",
+            "pipelines.sources.scannet",
+            "Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language).",
+            "The ScanNet release root (holding scans/) or scans/ itself (or s3://...).",
+            "ScanNet",
+            language_inputs=LANGUAGE_INPUTS,
+        ),
+        RegisteredSource(
+            "structured3d",
+            "pipelines.sources.structured3d",
+            "Ingest Structured3D scenes (+ SceneVerse language).",
+            "Folder holding scene_XXXXX/ (or its Structured3D/ parent; or s3://...).",
+            "Structured3D",
+        ),
+        RegisteredSource(
+            "hm3d",
+            "pipelines.sources.hm3d",
+            "Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed).",
+            "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).",
+            "HM3D",
+        ),
+    )
+}
 SOURCE_NAMES = tuple(SOURCES)
 
 
@@ -67,8 +82,10 @@ def scan_source(name: str) -> RegisteredSource:
         return SOURCES[name]
     except KeyError:
         near = difflib.get_close_matches(name, SOURCE_NAMES, n=2)
-        raise DatasetError(f"unknown source {name!r}; choose one of {', '.join(SOURCE_NAMES)}"
-                           + (f" (near: {', '.join(near)})" if near else "")) from None
+        raise DatasetError(
+            f"unknown source {name!r}; choose one of {', '.join(SOURCE_NAMES)}"
+            + (f" (near: {', '.join(near)})" if near else "")
+        ) from None
 
 
 __all__ = ["LANGUAGE_INPUTS", "SOURCES", "SOURCE_NAMES", "RegisteredSource", "scan_source"]

@@ -44,8 +44,9 @@ class ScanSource(ABC):
         their sum."""
         return sum(max(size, 0) for size in file_sizes)
 
-    def sceneverse_join(self, descriptions_by_scan: dict[str, list[Description]], root: StoragePath, options: Any,
-                        report: SceneReport) -> dict[str, list[Description]]:
+    def sceneverse_join(
+        self, descriptions_by_scan: dict[str, list[Description]], root: StoragePath, options: Any, report: SceneReport
+    ) -> dict[str, list[Description]]:
         """SceneVerse descriptions keyed by SceneVerse scan id -> keyed by our scene id, with our instance ids.
         By default the two agree (ScanNet)."""
         return descriptions_by_scan

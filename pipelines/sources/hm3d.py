@@ -32,12 +32,21 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.mesh_raycast import ColorIdTable, RaycastRenderer, TexturedMesh, load_glb, pack_rgb, sample_surface
-from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.scan.scene import (
+    INSTANCE_IMAGE_BACKGROUND,
+    UNANNOTATED,
+    Description,
+    Frame,
+    Instance,
+    Intrinsics,
+    PointCloud,
+    Scene,
+)
 from g3dlf_data.storage import as_path, local_copy
 from pipelines.sources.base import ScanSource
-from g3dlf_data.scan.scene import INSTANCE_IMAGE_BACKGROUND, UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
 
 SOURCE_NAME = "hm3d"
 
@@ -123,7 +132,11 @@ def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
     root = as_path(root)
     match = SCENE_DIR.match(scene_id)
     if match is None:
-        raise InputError(root / scene_id, "not an HM3D scene dir name", "scene dirs are named %05d-<11-char id>, e.g. 00800-TEEsavR23oF")
+        raise InputError(
+            root / scene_id,
+            "not an HM3D scene dir name",
+            "scene dirs are named %05d-<11-char id>, e.g. 00800-TEEsavR23oF",
+        )
     hm3d_id = match.group(2)
     dirs = [c / scene_id for c in _containers(root)]
 
@@ -134,12 +147,20 @@ def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
     if glb is None:
         basis = find(f"{hm3d_id}.basis.glb")
         if basis is not None:
-            raise InputError(basis, "only the Basis-compressed .basis.glb is present and trimesh cannot decode its textures", f"download the JPG-textured hm3d-{split_of(scene_id) or '<split>'}-glb-v0.2 release and put {hm3d_id}.glb next to it")
+            raise InputError(
+                basis,
+                "only the Basis-compressed .basis.glb is present and trimesh cannot decode its textures",
+                f"download the JPG-textured hm3d-{split_of(scene_id) or '<split>'}-glb-v0.2 release and put {hm3d_id}.glb next to it",
+            )
     files = {name: find(name) for name in (f"{hm3d_id}.semantic.glb", f"{hm3d_id}.semantic.txt")}
     for name, path in [(f"{hm3d_id}.glb", glb), *files.items()]:
         if path is None:
             searched = ", ".join(str(d) for d in dirs if d.is_dir()) or str(root / scene_id)
-            raise InputError(root / scene_id / name, "missing", f"searched {searched}; the RGB glb comes from hm3d-<split>-glb-v0.2, the semantic files from hm3d-<split>-semantic-annots-v0.2")
+            raise InputError(
+                root / scene_id / name,
+                "missing",
+                f"searched {searched}; the RGB glb comes from hm3d-<split>-glb-v0.2, the semantic files from hm3d-<split>-semantic-annots-v0.2",
+            )
     return SceneFiles(glb, *files.values())
 
 
@@ -158,9 +179,17 @@ def parse_semantic_txt(path: Path, report: SceneReport) -> list[SemanticObject]:
     try:
         lines = as_path(path).read_bytes().decode("utf-8-sig").splitlines()
     except UnicodeDecodeError as err:
-        raise InputError(path, f"not UTF-8 text ({err.reason} at byte {err.start})", "pass the <id>.semantic.txt of the hm3d-<split>-semantic-annots-v0.2 release") from err
+        raise InputError(
+            path,
+            f"not UTF-8 text ({err.reason} at byte {err.start})",
+            "pass the <id>.semantic.txt of the hm3d-<split>-semantic-annots-v0.2 release",
+        ) from err
     if not lines or HEADER not in lines[0]:
-        raise InputError(path, f"missing header: line 1 must contain '{HEADER}'", "pass the <id>.semantic.txt of the hm3d-<split>-semantic-annots-v0.2 release")
+        raise InputError(
+            path,
+            f"missing header: line 1 must contain '{HEADER}'",
+            "pass the <id>.semantic.txt of the hm3d-<split>-semantic-annots-v0.2 release",
+        )
 
     objects: list[SemanticObject] = []
     seen_ids: set[int] = set()
@@ -174,10 +203,14 @@ def parse_semantic_txt(path: Path, report: SceneReport) -> list[SemanticObject]:
             report.skip("annotation", "malformed_line", path, detail=f"line {line_number}: {line[:80]}")
             continue
         reason = (
-            "duplicate_id" if parsed.instance_id in seen_ids
-            else "duplicate_color" if parsed.color in seen_colors
-            else "black_color" if parsed.color == (0, 0, 0)
-            else "id_out_of_range" if not 0 <= parsed.instance_id < INSTANCE_IMAGE_BACKGROUND
+            "duplicate_id"
+            if parsed.instance_id in seen_ids
+            else "duplicate_color"
+            if parsed.color in seen_colors
+            else "black_color"
+            if parsed.color == (0, 0, 0)
+            else "id_out_of_range"
+            if not 0 <= parsed.instance_id < INSTANCE_IMAGE_BACKGROUND
             else None
         )
         if reason:
@@ -212,26 +245,50 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     objects = parse_semantic_txt(files.semantic_txt, report)
     color_mesh = _load_mesh(files.glb, report)
     semantic_mesh = _load_mesh(files.semantic_glb, report)
-    table = ColorIdTable.from_colors(np.array([o.color for o in objects], dtype=np.uint8).reshape(-1, 3), np.array([o.instance_id for o in objects], dtype=np.int32))
+    table = ColorIdTable.from_colors(
+        np.array([o.color for o in objects], dtype=np.uint8).reshape(-1, 3),
+        np.array([o.instance_id for o in objects], dtype=np.int32),
+    )
     renderer = RaycastRenderer(color_mesh, semantic_mesh, table)
 
     scene_key = zlib.crc32(scene_id.encode())
-    points = _sample_points(renderer, objects, files, options, np.random.default_rng([options.seed, scene_key, 0]), report)
+    points = _sample_points(
+        renderer, objects, files, options, np.random.default_rng([options.seed, scene_key, 0]), report
+    )
     kept_ids = np.unique(points.instance_id[points.instance_id != UNANNOTATED])
     kept = set(kept_ids.tolist())
     instances = [
-        Instance(instance_id=o.instance_id, raw_category=o.category, category=o.category.strip().lower(), source_instance_id=str(o.instance_id), room_id=o.region)
-        for o in objects if o.instance_id in kept
+        Instance(
+            instance_id=o.instance_id,
+            raw_category=o.category,
+            category=o.category.strip().lower(),
+            source_instance_id=str(o.instance_id),
+            room_id=o.region,
+        )
+        for o in objects
+        if o.instance_id in kept
     ]
     pointless = [o.instance_id for o in objects if o.instance_id not in kept]
     if pointless:
-        report.skip("instance", "no_points", files.semantic_txt, count=len(pointless), detail=f"ids {pointless[:20]} have no surface in the semantic mesh")
+        report.skip(
+            "instance",
+            "no_points",
+            files.semantic_txt,
+            count=len(pointless),
+            detail=f"ids {pointless[:20]} have no surface in the semantic mesh",
+        )
 
     intrinsics = pinhole_intrinsics(options)
     panoramas = _panorama_poses(renderer, options, np.random.default_rng([options.seed, scene_key, 1]))
     missing = options.views_per_scene - len(panoramas)
     if missing > 0:
-        report.skip("frame", "no_free_floor", files.glb, count=missing * VIEWS_PER_PANORAMA, detail=f"found free floor for {len(panoramas)} of {options.views_per_scene} panoramas")
+        report.skip(
+            "frame",
+            "no_free_floor",
+            files.glb,
+            count=missing * VIEWS_PER_PANORAMA,
+            detail=f"found free floor for {len(panoramas)} of {options.views_per_scene} panoramas",
+        )
 
     relative = [str(p.relative_to(root)) for p in files]
     return Scene(
@@ -258,30 +315,67 @@ def _load_mesh(path: Path, report: SceneReport) -> TexturedMesh:
     stat = path.stat()  # trimesh needs a file: an object is downloaded once into the local cache
     mesh = load_glb(local_copy(path, key=f"{path}:{stat.st_size}:{stat.st_mtime}"))
     if mesh.untextured_faces:
-        report.flag("file", "untextured_faces", path, count=mesh.untextured_faces, detail="painted with their material's flat colour")
+        report.flag(
+            "file",
+            "untextured_faces",
+            path,
+            count=mesh.untextured_faces,
+            detail="painted with their material's flat colour",
+        )
     if mesh.skipped_geometries:
-        report.flag("file", "non_triangle_geometry", path, count=mesh.skipped_geometries, detail="point/line primitives left out")
+        report.flag(
+            "file",
+            "non_triangle_geometry",
+            path,
+            count=mesh.skipped_geometries,
+            detail="point/line primitives left out",
+        )
     return mesh
 
 
-def _sample_points(renderer: RaycastRenderer, objects: list[SemanticObject], files: SceneFiles, options: Options, rng: np.random.Generator, report: SceneReport) -> PointCloud:
+def _sample_points(
+    renderer: RaycastRenderer,
+    objects: list[SemanticObject],
+    files: SceneFiles,
+    options: Options,
+    rng: np.random.Generator,
+    report: SceneReport,
+) -> PointCloud:
     """Semantic-mesh surface samples: instance id per texel, RGB from the closest RGB surface, region as room."""
     semantic_mesh = renderer.label_mesh
-    count = options.num_points if options.num_points is not None else int(round(options.points_per_m2 * semantic_mesh.face_areas.sum()))
+    count = (
+        options.num_points
+        if options.num_points is not None
+        else int(round(options.points_per_m2 * semantic_mesh.face_areas.sum()))
+    )
     xyz, faces, barycentric = sample_surface(semantic_mesh, count, rng)
     texels = semantic_mesh.colors_at(faces, barycentric)
     instance_id = renderer.label_table.lookup(texels)
     unknown = (instance_id == UNANNOTATED) & (pack_rgb(texels) != 0)
     if unknown.any():
         colors = np.unique(pack_rgb(texels[unknown]))
-        report.flag("point", "unknown_color", files.semantic_glb, count=int(unknown.sum()), detail=f"{len(colors)} texel colour(s) not in the .txt, e.g. #{int(colors[0]):06X}; kept as unannotated")
+        report.flag(
+            "point",
+            "unknown_color",
+            files.semantic_glb,
+            count=int(unknown.sum()),
+            detail=f"{len(colors)} texel colour(s) not in the .txt, e.g. #{int(colors[0]):06X}; kept as unannotated",
+        )
 
     rgb, distance = renderer.closest_colors(xyz)
     far = int((distance > NO_RGB_SURFACE_M).sum())
     if far:
-        report.flag("point", "no_rgb_surface", files.glb, count=far, detail=f"over {NO_RGB_SURFACE_M} m from the RGB mesh; colour taken from its closest surface anyway")
+        report.flag(
+            "point",
+            "no_rgb_surface",
+            files.glb,
+            count=far,
+            detail=f"over {NO_RGB_SURFACE_M} m from the RGB mesh; colour taken from its closest surface anyway",
+        )
 
-    region_of = np.full(max([o.instance_id for o in objects], default=0) + 2, -1, dtype=np.int32)  # last slot: UNANNOTATED
+    region_of = np.full(
+        max([o.instance_id for o in objects], default=0) + 2, -1, dtype=np.int32
+    )  # last slot: UNANNOTATED
     for obj in objects:
         region_of[obj.instance_id] = obj.region
     return PointCloud(
@@ -296,7 +390,9 @@ def _sample_points(renderer: RaycastRenderer, objects: list[SemanticObject], fil
 def pinhole_intrinsics(options: Options) -> Intrinsics:
     """Square pixels, centred principal point, fx = W / (2 tan(hfov / 2)) as habitat's sensor."""
     focal = options.width / (2.0 * np.tan(np.radians(options.hfov_deg) / 2.0))
-    return Intrinsics(options.width, options.height, focal, focal, (options.width - 1) / 2.0, (options.height - 1) / 2.0)
+    return Intrinsics(
+        options.width, options.height, focal, focal, (options.width - 1) / 2.0, (options.height - 1) / 2.0
+    )
 
 
 def _panorama_poses(renderer: RaycastRenderer, options: Options, rng: np.random.Generator) -> list[np.ndarray]:
@@ -304,7 +400,10 @@ def _panorama_poses(renderer: RaycastRenderer, options: Options, rng: np.random.
     positions = _spread_out(_free_floor_positions(renderer, options, rng), options.views_per_scene)
     start_yaw = rng.random(len(positions)) * 2.0 * np.pi
     steps = np.arange(VIEWS_PER_PANORAMA) * 2.0 * np.pi / VIEWS_PER_PANORAMA
-    return [np.stack([camera_to_world(position, yaw0 + step) for step in steps]) for position, yaw0 in zip(positions, start_yaw)]
+    return [
+        np.stack([camera_to_world(position, yaw0 + step) for step in steps])
+        for position, yaw0 in zip(positions, start_yaw)
+    ]
 
 
 def camera_to_world(position: np.ndarray, yaw: float) -> np.ndarray:
@@ -332,7 +431,9 @@ def _free_floor_positions(renderer: RaycastRenderer, options: Options, rng: np.r
     on_level = _floor_level_test(mesh)
     wanted = VIEWPOINT_POOL_PER_VIEW * options.views_per_scene
     angles = np.arange(8) * np.pi / 4.0
-    probes = np.concatenate([np.column_stack([np.cos(angles), np.sin(angles), np.zeros(8)]), [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+    probes = np.concatenate(
+        [np.column_stack([np.cos(angles), np.sin(angles), np.zeros(8)]), [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]]
+    )
     accepted: list[np.ndarray] = []
     for _ in range(VIEWPOINT_ROUNDS):
         starts = low + rng.random((VIEWPOINT_BATCH, 3)) * (high - low)
@@ -387,7 +488,9 @@ def _spread_out(candidates: np.ndarray, count: int) -> np.ndarray:
     return candidates[chosen]
 
 
-def _render_frames(renderer: RaycastRenderer, intrinsics: Intrinsics, panoramas: list[np.ndarray], kept_ids: np.ndarray) -> Iterator[Frame]:
+def _render_frames(
+    renderer: RaycastRenderer, intrinsics: Intrinsics, panoramas: list[np.ndarray], kept_ids: np.ndarray
+) -> Iterator[Frame]:
     """Render one panorama at a time (one ray batch each) and encode its 12 views."""
     import cv2
 
@@ -418,7 +521,9 @@ def _render_frames(renderer: RaycastRenderer, intrinsics: Intrinsics, panoramas:
             )
 
 
-def sceneverse_join(descriptions_by_scan: dict[str, list[Description]], root: Path, options: Options, report: SceneReport) -> dict[str, list[Description]]:
+def sceneverse_join(
+    descriptions_by_scan: dict[str, list[Description]], root: Path, options: Options, report: SceneReport
+) -> dict[str, list[Description]]:
     """Map SceneVerse HM3D descriptions onto our scenes and HM3D instance ids.
 
     Scan ids are ``%05d-<id>`` house names (an ``HM3D_`` prefix or a room suffix is tolerated, the
@@ -435,10 +540,19 @@ def sceneverse_join(descriptions_by_scan: dict[str, list[Description]], root: Pa
         match = SCAN_ID.match(scan_id)
         scene_id = by_hm3d_id.get(match.group(2)) if match else None
         if scene_id is None or (match.group(1) and not scene_id.startswith(match.group(1))):
-            report.skip("annotation", "unknown_scene", root, count=len(descriptions), detail=f"SceneVerse scan {scan_id!r} matches no scene under the root")
+            report.skip(
+                "annotation",
+                "unknown_scene",
+                root,
+                count=len(descriptions),
+                detail=f"SceneVerse scan {scan_id!r} matches no scene under the root",
+            )
             continue
         crosswalk, crosswalk_file = _load_crosswalk(options.crosswalk_dir, scan_id, scene_id)
-        known_ids = {o.instance_id for o in parse_semantic_txt(locate_scene_files(root, scene_id).semantic_txt, SceneReport(scene_id))}
+        known_ids = {
+            o.instance_id
+            for o in parse_semantic_txt(locate_scene_files(root, scene_id).semantic_txt, SceneReport(scene_id))
+        }
         skipped = {"no_crosswalk": 0, "unknown_instance": 0}
         dropped_anchors = 0
         for description in descriptions:
@@ -452,13 +566,24 @@ def sceneverse_join(descriptions_by_scan: dict[str, list[Description]], root: Pa
             anchors = [crosswalk[a][0] for a in description.anchor_instance_ids if a in crosswalk]
             dropped_anchors += len(description.anchor_instance_ids) - len(anchors)
             joined.setdefault(scene_id, []).append(
-                replace(description, instance_id=target[0], anchor_instance_ids=anchors, target_category=description.target_category or target[1])
+                replace(
+                    description,
+                    instance_id=target[0],
+                    anchor_instance_ids=anchors,
+                    target_category=description.target_category or target[1],
+                )
             )
         for reason, count in skipped.items():
             if count:
                 report.skip("annotation", reason, crosswalk_file, count=count, detail=f"SceneVerse scan {scan_id}")
         if dropped_anchors:
-            report.flag("annotation", "no_crosswalk", crosswalk_file, count=dropped_anchors, detail=f"anchor ids of scan {scan_id} dropped")
+            report.flag(
+                "annotation",
+                "no_crosswalk",
+                crosswalk_file,
+                count=dropped_anchors,
+                detail=f"anchor ids of scan {scan_id} dropped",
+            )
     return joined
 
 
@@ -474,13 +599,18 @@ def _load_crosswalk(crosswalk_dir: str | None, scan_id: str, scene_id: str) -> t
         raw = json.loads(path.read_text(encoding="utf-8"))
         return {int(key): _crosswalk_entry(value) for key, value in raw.items()}, str(path)
     except (ValueError, TypeError, AttributeError, IndexError) as err:
-        raise InputError(path, f"not a SceneVerse HM3D crosswalk ({err})", 'expected {"<sceneverse target_id>": [hm3d_instance_id, "label"], ...} as in HM3D_tgtID2objID.zip') from err
+        raise InputError(
+            path,
+            f"not a SceneVerse HM3D crosswalk ({err})",
+            'expected {"<sceneverse target_id>": [hm3d_instance_id, "label"], ...} as in HM3D_tgtID2objID.zip',
+        ) from err
 
 
 def _crosswalk_entry(value) -> tuple[int, str]:
     if isinstance(value, (list, tuple)):
         return int(value[0]), str(value[1]) if len(value) > 1 else ""
     return int(value), ""
+
 
 class HM3DSource(ScanSource):
     """HM3D-Semantics v0.2: sampled instance points and ray-cast RGB-D panoramas."""

@@ -23,10 +23,10 @@ from typing import BinaryIO, Iterator, Sequence
 
 import numpy as np
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.geometry import transform_points
 from g3dlf_data.scan.ply import read_ply
-from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.scan.scene import UNANNOTATED, Frame, Instance, Intrinsics, PointCloud, Scene
 from g3dlf_data.storage import S3Path, as_path, open_input, relative_name
 from pipelines.sources.base import ScanSource
@@ -53,7 +53,13 @@ UNSUPPORTED_COMPRESSIONS = {-1: "unknown", 2: "occi_ushort"}  # names for error 
 _SENS_PREFIX = struct.Struct("<IQ")  # version, sensor-name length L
 _SENS_HEADER = struct.Struct("<64f2i4IfQ")  # 4 matrices, 2 compressions, 4 sizes, depth_shift, num_frames
 _FRAME_RECORD = np.dtype(
-    [("pose", "<f4", (16,)), ("timestamp_color", "<u8"), ("timestamp_depth", "<u8"), ("color_size", "<u8"), ("depth_size", "<u8")]
+    [
+        ("pose", "<f4", (16,)),
+        ("timestamp_color", "<u8"),
+        ("timestamp_depth", "<u8"),
+        ("color_size", "<u8"),
+        ("depth_size", "<u8"),
+    ]
 )  # the 96-byte record header before each frame's payloads
 _PAYLOAD_SIZES = struct.Struct("<2Q")  # color_size, depth_size at byte 80 of a record header
 _IMU_COUNT = struct.Struct("<Q")
@@ -98,7 +104,11 @@ def _scan_folders(root: Path) -> list[Path]:
     base = _dataset_root(root)
     folders = [base / SCANS, base / SCANS_TEST]
     if not any(f.is_dir() for f in folders):
-        raise InputError(root, "no scans/ or scans_test/ folder here", "point ingest at the download-scannet.py output folder (the one containing scans/)")
+        raise InputError(
+            root,
+            "no scans/ or scans_test/ folder here",
+            "point ingest at the download-scannet.py output folder (the one containing scans/)",
+        )
     return folders
 
 
@@ -108,7 +118,9 @@ def _scene_dir(root: Path, scene_id: str) -> tuple[Path, bool]:
     for folder in folders:
         if (folder / scene_id).is_dir():
             return folder / scene_id, folder.name == SCANS
-    raise InputError(folders[0] / scene_id, f"scene folder {scene_id} not found under scans/ or scans_test/", NEEDED_FILES_HINT)
+    raise InputError(
+        folders[0] / scene_id, f"scene folder {scene_id} not found under scans/ or scans_test/", NEEDED_FILES_HINT
+    )
 
 
 @dataclass(frozen=True)
@@ -121,7 +133,7 @@ class _SceneFiles:
     labels_mesh: Path
 
     @classmethod
-    def of(cls, scene_dir: Path) -> "_SceneFiles":
+    def of(cls, scene_dir: Path) -> _SceneFiles:
         stem = scene_dir / scene_dir.name
         return cls(
             sens=stem.with_name(f"{stem.name}.sens"),
@@ -200,13 +212,19 @@ def load_label_map(tsv_path: str | Path) -> dict[str, LabelRow]:
     header = [cell.strip() for cell in next(rows, [])]
     missing = [name for name in _TSV_COLUMNS if name not in header]
     if missing:
-        raise InputError(path, f"header row lacks column(s) {', '.join(missing)}", f"pass the 17-column {LABEL_TSV_NAME} from the ScanNet download")
+        raise InputError(
+            path,
+            f"header row lacks column(s) {', '.join(missing)}",
+            f"pass the 17-column {LABEL_TSV_NAME} from the ScanNet download",
+        )
     positions = [header.index(name) for name in _TSV_COLUMNS]
     labels: dict[str, LabelRow] = {}
     for line_number, cells in enumerate(rows, start=2):
         if not any(cell.strip() for cell in cells):
             continue
-        label_id, raw_category, category, nyu40_id, nyu40_class = (cells[i].strip() if i < len(cells) else "" for i in positions)
+        label_id, raw_category, category, nyu40_id, nyu40_class = (
+            cells[i].strip() if i < len(cells) else "" for i in positions
+        )
         row = LabelRow(
             scannet_label_id=_int_cell(label_id, -1, path, line_number, "id"),
             raw_category=raw_category,
@@ -224,7 +242,11 @@ def _int_cell(text: str, empty: int, path: Path, line_number: int, column: str) 
     try:
         return int(text)
     except ValueError:
-        raise InputError(path, f"line {line_number}: column {column} holds {text!r}, not an integer", f"pass an unmodified {LABEL_TSV_NAME}") from None
+        raise InputError(
+            path,
+            f"line {line_number}: column {column} holds {text!r}, not an integer",
+            f"pass an unmodified {LABEL_TSV_NAME}",
+        ) from None
 
 
 def load_splits(folder: str | Path) -> dict[str, str]:
@@ -242,7 +264,11 @@ def _split_lists(root: Path, options: Options) -> dict[str, str]:
     if options.split_dir is not None:
         folder = as_path(options.split_dir)
         if not any((folder / f"scannetv2_{s}.txt").is_file() for s in SPLITS):
-            raise InputError(folder, "holds none of scannetv2_train.txt, scannetv2_val.txt, scannetv2_test.txt", "point split_dir at ScanNet's Tasks/Benchmark folder")
+            raise InputError(
+                folder,
+                "holds none of scannetv2_train.txt, scannetv2_val.txt, scannetv2_test.txt",
+                "point split_dir at ScanNet's Tasks/Benchmark folder",
+            )
         return load_splits(folder)
     base = _dataset_root(root)
     for folder in (base / "Tasks" / "Benchmark", base, base.parent):
@@ -308,8 +334,12 @@ class SensFile:
                 "only ScanNet v2 .sens files (version 4) are supported; re-download the scene",
             )
         if name_length > MAX_SENSOR_NAME:
-            raise InputError(self.path, f"sensor name length {name_length} is implausible: not a .sens header", REDOWNLOAD_HINT)
-        self.sensor_name = self._read_exact(f, _SENS_PREFIX.size, name_length, size, "the header").decode("utf-8", errors="replace")
+            raise InputError(
+                self.path, f"sensor name length {name_length} is implausible: not a .sens header", REDOWNLOAD_HINT
+            )
+        self.sensor_name = self._read_exact(f, _SENS_PREFIX.size, name_length, size, "the header").decode(
+            "utf-8", errors="replace"
+        )
         body_offset = _SENS_PREFIX.size + name_length
         fields = _SENS_HEADER.unpack(self._read_exact(f, body_offset, _SENS_HEADER.size, size, "the header"))
         matrices = np.array(fields[:64], dtype=np.float64).reshape(4, 4, 4)
@@ -330,7 +360,10 @@ class SensFile:
                     f"unsupported {kind} compression type {value} ({name})",
                     f"supported: {', '.join(f'{k} {v}' for k, v in supported.items())}; ScanNet v2 uses jpeg colour and zlib_ushort depth, re-download the scene",
                 )
-        if min(self.color_width, self.color_height, self.depth_width, self.depth_height) <= 0 or not self.depth_shift > 0:
+        if (
+            min(self.color_width, self.color_height, self.depth_width, self.depth_height) <= 0
+            or not self.depth_shift > 0
+        ):
             raise InputError(self.path, "header has an empty image size or a non-positive depth_shift", REDOWNLOAD_HINT)
         return body_offset + _SENS_HEADER.size
 
@@ -391,7 +424,11 @@ class SensFile:
         raw_depth_size = self.depth_width * self.depth_height * 2
         with open_input(self.path, buffering=0) as f:
             for index in indices:
-                start, color_size, depth_size = int(self.payload_offsets[index]), int(self.color_sizes[index]), int(self.depth_sizes[index])
+                start, color_size, depth_size = (
+                    int(self.payload_offsets[index]),
+                    int(self.color_sizes[index]),
+                    int(self.depth_sizes[index]),
+                )
                 if self.color_compression == COLOR_RAW:
                     color_ok = color_size == raw_color_size
                 else:
@@ -425,7 +462,9 @@ class SensFile:
                 depth = f.read(int(self.depth_sizes[index]))
                 expected = int(self.color_sizes[index] + self.depth_sizes[index])
                 if len(color) + len(depth) < expected:  # the file shrank since it was opened
-                    raise self._truncated(f"frame {index} payloads", int(self.payload_offsets[index]), expected, len(color) + len(depth))
+                    raise self._truncated(
+                        f"frame {index} payloads", int(self.payload_offsets[index]), expected, len(color) + len(depth)
+                    )
                 yield index, color, depth
 
 
@@ -496,7 +535,9 @@ def _format_indices(indices: Sequence[int]) -> str:
     return ",".join(ranges) + (f",... (+{more} more ranges)" if more > 0 else "")
 
 
-def _frame_stream(sens: SensFile, axis_alignment: np.ndarray, frame_skip: int, report: SceneReport, sens_name: str) -> _SensFrameStream:
+def _frame_stream(
+    sens: SensFile, axis_alignment: np.ndarray, frame_skip: int, report: SceneReport, sens_name: str
+) -> _SensFrameStream:
     """Pick the wanted frames, check their payloads cheaply, align their poses, and report what is off."""
     wanted = np.arange(0, sens.num_frames, frame_skip, dtype=np.int64)
     defects = sens.frame_defects(wanted.tolist())
@@ -509,13 +550,25 @@ def _frame_stream(sens: SensFile, axis_alignment: np.ndarray, frame_skip: int, r
     world = np.full_like(raw_poses, np.nan)
     world[valid] = axis_alignment @ raw_poses[valid]
     if not valid.all():
-        report.flag("frame", "invalid_pose", sens_name, int((~valid).sum()), f"frames {_format_indices(kept[~valid])} (lost tracking: non-finite pose)")
+        report.flag(
+            "frame",
+            "invalid_pose",
+            sens_name,
+            int((~valid).sum()),
+            f"frames {_format_indices(kept[~valid])} (lost tracking: non-finite pose)",
+        )
     if kept.size and sens.color_compression == COLOR_RAW:
-        report.flag("frame", "raw_color_encoded_png", sens_name, int(kept.size), "raw RGB colour stored losslessly as PNG")
+        report.flag(
+            "frame", "raw_color_encoded_png", sens_name, int(kept.size), "raw RGB colour stored losslessly as PNG"
+        )
     if kept.size and sens.depth_compression == DEPTH_RAW:
-        report.flag("frame", "raw_depth_compressed", sens_name, int(kept.size), "raw uint16 depth stored as a zlib stream")
+        report.flag(
+            "frame", "raw_depth_compressed", sens_name, int(kept.size), "raw uint16 depth stored as a zlib stream"
+        )
     if sens.imu_truncated:
-        report.flag("file", "truncated_imu", sens_name, 1, "the IMU section after the frames is incomplete (frames are intact)")
+        report.flag(
+            "file", "truncated_imu", sens_name, 1, "the IMU section after the frames is incomplete (frames are intact)"
+        )
     return _SensFrameStream(sens, kept, world, valid)
 
 
@@ -527,7 +580,9 @@ def _load_json(path: Path) -> object:
     try:
         return json.loads(path.read_bytes())
     except json.JSONDecodeError as err:
-        raise InputError(path, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}", REDOWNLOAD_HINT) from None
+        raise InputError(
+            path, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}", REDOWNLOAD_HINT
+        ) from None
     except UnicodeDecodeError as err:
         raise InputError(path, f"not UTF-8 text ({err.reason} at byte {err.start})", REDOWNLOAD_HINT) from None
 
@@ -549,7 +604,11 @@ def _read_vertices(mesh_path: Path) -> np.ndarray:
     vertices = read_ply(mesh_path, ["vertex"])["vertex"]
     missing = [name for name in ("x", "y", "z", "red", "green", "blue") if name not in (vertices.dtype.names or ())]
     if missing:
-        raise InputError(mesh_path, f"vertices lack propert{'y' if len(missing) == 1 else 'ies'} {', '.join(missing)}", "pass the _vh_clean_2.ply of the release")
+        raise InputError(
+            mesh_path,
+            f"vertices lack propert{'y' if len(missing) == 1 else 'ies'} {', '.join(missing)}",
+            "pass the _vh_clean_2.ply of the release",
+        )
     return vertices
 
 
@@ -588,9 +647,13 @@ def _read_groups(aggregation_path: Path, report: SceneReport, aggregation_name: 
         try:
             object_id = int(raw_id)
         except (TypeError, ValueError):
-            raise InputError(aggregation_path, f"segGroups[{position}] has no integer objectId (found {raw_id!r})", REDOWNLOAD_HINT) from None
+            raise InputError(
+                aggregation_path, f"segGroups[{position}] has no integer objectId (found {raw_id!r})", REDOWNLOAD_HINT
+            ) from None
         if object_id < 0:
-            raise InputError(aggregation_path, f"segGroups[{position}] has negative objectId {object_id}", REDOWNLOAD_HINT)
+            raise InputError(
+                aggregation_path, f"segGroups[{position}] has negative objectId {object_id}", REDOWNLOAD_HINT
+            )
         segments = _int_array(entry.get("segments", []), aggregation_path, f"segGroups[{position}].segments")
         label = str(entry.get("label", "")).strip()
         if object_id in groups:
@@ -600,11 +663,19 @@ def _read_groups(aggregation_path: Path, report: SceneReport, aggregation_name: 
         else:
             groups[object_id] = _Group(object_id, str(raw_id), label, segments)
     if duplicated:
-        report.flag("annotation", "duplicate_group", aggregation_name, len(duplicated), f"merged repeated objectIds into their first group: {', '.join(duplicated)}")
+        report.flag(
+            "annotation",
+            "duplicate_group",
+            aggregation_name,
+            len(duplicated),
+            f"merged repeated objectIds into their first group: {', '.join(duplicated)}",
+        )
     return list(groups.values())
 
 
-def _vertex_instances(seg_indices: np.ndarray, groups: list[_Group], report: SceneReport, aggregation_name: str) -> np.ndarray:
+def _vertex_instances(
+    seg_indices: np.ndarray, groups: list[_Group], report: SceneReport, aggregation_name: str
+) -> np.ndarray:
     """(N,) int32 objectId per vertex through a segment -> objectId lookup; first group wins a shared segment."""
     segment_ids, vertex_segment = np.unique(seg_indices, return_inverse=True)
     segment_object = np.full(segment_ids.size, UNANNOTATED, dtype=np.int32)
@@ -625,18 +696,42 @@ def _vertex_instances(seg_indices: np.ndarray, groups: list[_Group], report: Sce
             overlapping.append(f"objectId {group.object_id}: {int(taken.sum())} kept by objectId {owners}")
         segment_object[position[~taken]] = group.object_id
     if missing:
-        report.flag("annotation", "missing_segments", aggregation_name, missing_count, f"segments named by a group but absent from segIndices: {'; '.join(missing)}")
+        report.flag(
+            "annotation",
+            "missing_segments",
+            aggregation_name,
+            missing_count,
+            f"segments named by a group but absent from segIndices: {'; '.join(missing)}",
+        )
     if overlapping:
-        report.flag("annotation", "overlapping_groups", aggregation_name, overlap_count, f"segments claimed by two groups, the first wins: {'; '.join(overlapping)}")
+        report.flag(
+            "annotation",
+            "overlapping_groups",
+            aggregation_name,
+            overlap_count,
+            f"segments claimed by two groups, the first wins: {'; '.join(overlapping)}",
+        )
     return segment_object[vertex_segment.reshape(-1)]
 
 
-def _instances(vertex_instance: np.ndarray, groups: list[_Group], label_map: dict[str, LabelRow], report: SceneReport, aggregation_name: str) -> list[Instance]:
+def _instances(
+    vertex_instance: np.ndarray,
+    groups: list[_Group],
+    label_map: dict[str, LabelRow],
+    report: SceneReport,
+    aggregation_name: str,
+) -> list[Instance]:
     """Instances of the groups that own at least one vertex, labelled through the TSV."""
     present = set(np.unique(vertex_instance[vertex_instance != UNANNOTATED]).tolist())
     empty = [g.object_id for g in groups if g.object_id not in present]
     if empty:
-        report.skip("instance", "empty_instance", aggregation_name, len(empty), f"groups with no vertices: objectIds {_format_indices(empty)}")
+        report.skip(
+            "instance",
+            "empty_instance",
+            aggregation_name,
+            len(empty),
+            f"groups with no vertices: objectIds {_format_indices(empty)}",
+        )
     instances: list[Instance] = []
     unknown: list[str] = []
     for group in sorted((g for g in groups if g.object_id in present), key=lambda g: g.object_id):
@@ -656,7 +751,13 @@ def _instances(vertex_instance: np.ndarray, groups: list[_Group], label_map: dic
             )
         )
     if unknown:
-        report.flag("instance", "unknown_category", aggregation_name, len(unknown), f"labels not in {LABEL_TSV_NAME}: {', '.join(sorted(set(unknown)))}")
+        report.flag(
+            "instance",
+            "unknown_category",
+            aggregation_name,
+            len(unknown),
+            f"labels not in {LABEL_TSV_NAME}: {', '.join(sorted(set(unknown)))}",
+        )
     return instances
 
 
@@ -668,7 +769,9 @@ def _labels_mesh_nyu40(labels_path: Path, vertices: np.ndarray) -> tuple[np.ndar
         return None, "has no 'label' vertex property"
     if labelled.shape[0] != vertices.shape[0]:
         return None, f"has {labelled.shape[0]} vertices, _vh_clean_2.ply has {vertices.shape[0]}"
-    if all(axis in names for axis in "xyz") and not all(np.allclose(labelled[axis], vertices[axis], atol=1e-4) for axis in "xyz"):
+    if all(axis in names for axis in "xyz") and not all(
+        np.allclose(labelled[axis], vertices[axis], atol=1e-4) for axis in "xyz"
+    ):
         return None, "vertices are not in the order of _vh_clean_2.ply"
     labels = labelled["label"]
     if labels.size and int(labels.max()) > 40:
@@ -703,7 +806,11 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
         if not path.is_file():
             looked = _label_tsv_candidates(root, options) if path.name == LABEL_TSV_NAME else [path]
             where = f" (looked in: {', '.join(str(p.parent) for p in looked)})" if len(looked) > 1 else ""
-            raise InputError(path, f"required file is missing{where}", NEEDED_FILES_HINT + (" (or pass Options.labels_tsv)" if path.name == LABEL_TSV_NAME else ""))
+            raise InputError(
+                path,
+                f"required file is missing{where}",
+                NEEDED_FILES_HINT + (" (or pass Options.labels_tsv)" if path.name == LABEL_TSV_NAME else ""),
+            )
 
     def name(path: Path) -> str:
         return relative_name(path, root)
@@ -712,16 +819,30 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     axis_alignment = _matrix(info, "axisAlignment", files.info)
     if axis_alignment is None:
         axis_alignment = np.eye(4)
-        report.flag("scene", "no_axis_alignment", name(files.info), 1, "no axisAlignment key: world = raw mesh frame (not axis-aligned)")
+        report.flag(
+            "scene",
+            "no_axis_alignment",
+            name(files.info),
+            1,
+            "no axisAlignment key: world = raw mesh frame (not axis-aligned)",
+        )
 
     sens = SensFile(files.sens)
     frames = _frame_stream(sens, axis_alignment, options.frame_skip, report, name(files.sens))
     listed_frames = info.get("numColorFrames", "")
     if listed_frames.isdigit() and int(listed_frames) != sens.num_frames:
-        report.flag("scene", "frame_count_mismatch", name(files.info), 1, f"numColorFrames = {listed_frames}, the .sens holds {sens.num_frames} frames")
+        report.flag(
+            "scene",
+            "frame_count_mismatch",
+            name(files.info),
+            1,
+            f"numColorFrames = {listed_frames}, the .sens holds {sens.num_frames} frames",
+        )
 
     vertices = _read_vertices(files.mesh)
-    xyz = transform_points(axis_alignment, np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64))
+    xyz = transform_points(
+        axis_alignment, np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64)
+    )
     rgb = np.stack([vertices["red"], vertices["green"], vertices["blue"]], axis=1).astype(np.uint8)
     vertex_instance = np.full(len(vertices), UNANNOTATED, dtype=np.int32)
     nyu40: np.ndarray | None = None
@@ -732,11 +853,19 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
         segment_id = seg_indices.astype(np.int32)
         groups = _read_groups(files.aggregation, report, name(files.aggregation))
         vertex_instance = _vertex_instances(seg_indices, groups, report, name(files.aggregation))
-        instances = _instances(vertex_instance, groups, load_label_map(_label_tsv(root, options)), report, name(files.aggregation))
+        instances = _instances(
+            vertex_instance, groups, load_label_map(_label_tsv(root, options)), report, name(files.aggregation)
+        )
         if files.labels_mesh in needed:
             nyu40, problem = _labels_mesh_nyu40(files.labels_mesh, vertices)
             if problem:
-                report.flag("file", "labels_ply_mismatch", name(files.labels_mesh), 1, f"{problem}; per-point nyu40 taken from the instances' TSV labels")
+                report.flag(
+                    "file",
+                    "labels_ply_mismatch",
+                    name(files.labels_mesh),
+                    1,
+                    f"{problem}; per-point nyu40 taken from the instances' TSV labels",
+                )
     if nyu40 is None:
         nyu40 = _instance_nyu40(vertex_instance, instances)
 
@@ -751,18 +880,31 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
         "color_extrinsic": " ".join(f"{v:.9g}" for v in sens.color_extrinsic.reshape(-1)),
         "depth_extrinsic": " ".join(f"{v:.9g}" for v in sens.depth_extrinsic.reshape(-1)),
     }
-    metadata.update({key: info[key] for key in ("numColorFrames", "numDepthFrames", "numIMUmeasurements", "colorToDepthExtrinsics") if key in info})  # .txt spelling
+    metadata.update(
+        {
+            key: info[key]
+            for key in ("numColorFrames", "numDepthFrames", "numIMUmeasurements", "colorToDepthExtrinsics")
+            if key in info
+        }
+    )  # .txt spelling
     return Scene(
         scene_id=scene_id,
         source=SOURCE_NAME,
         split=scene_split(root, scene_id, options),
         frames=frames,
-        points=PointCloud(xyz=xyz.astype(np.float32), rgb=rgb, instance_id=vertex_instance, nyu40_id=nyu40, segment_id=segment_id),
+        points=PointCloud(
+            xyz=xyz.astype(np.float32), rgb=rgb, instance_id=vertex_instance, nyu40_id=nyu40, segment_id=segment_id
+        ),
         instances=instances,
-        transforms={"raw_to_world": axis_alignment.copy(), "raw_to_aligned": axis_alignment.copy(), "aligned_to_world": np.eye(4)},
+        transforms={
+            "raw_to_world": axis_alignment.copy(),
+            "raw_to_aligned": axis_alignment.copy(),
+            "aligned_to_world": np.eye(4),
+        },
         metadata=metadata,
         raw_files=[name(p) for p in needed],
     )
+
 
 class ScanNetSource(ScanSource):
     """ScanNet v2: .sens streams, meshes, segments and aggregations."""

@@ -54,11 +54,11 @@ from typing import Iterator, Mapping
 
 import numpy as np
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError, SceneSkipped
 from g3dlf_data.scan.fusion import VoxelFusion, cap_points, majority_by_group
 from g3dlf_data.scan.geometry import camera_rays, equirect_rays, transform_points
 from g3dlf_data.scan.labels import NYU40_CLASSES
-from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.scan.scene import UNANNOTATED, Description, Frame, Instance, Intrinsics, PointCloud, Scene
 from g3dlf_data.storage import as_path
 from pipelines.sources.base import ScanSource
@@ -120,7 +120,11 @@ class View:
 
     @property
     def name(self) -> str:
-        return f"{self.room_id}/{PANORAMA}" if self.kind == PANORAMA else f"{self.room_id}/{PERSPECTIVE}/{self.folder.name}"
+        return (
+            f"{self.room_id}/{PANORAMA}"
+            if self.kind == PANORAMA
+            else f"{self.room_id}/{PERSPECTIVE}/{self.folder.name}"
+        )
 
     @property
     def instance_optional(self) -> bool:
@@ -131,7 +135,11 @@ class View:
         """pose, rgb, depth, semantic and (unless an optional one is absent) instance files."""
         instance = self.folder / INSTANCE_FILE
         keep_instance = not self.instance_optional or instance.is_file()
-        return [self.pose_file, *(self.folder / name for name in (RGB_FILE, DEPTH_FILE, SEMANTIC_FILE)), *([instance] if keep_instance else [])]
+        return [
+            self.pose_file,
+            *(self.folder / name for name in (RGB_FILE, DEPTH_FILE, SEMANTIC_FILE)),
+            *([instance] if keep_instance else []),
+        ]
 
 
 @dataclass(frozen=True)
@@ -158,7 +166,11 @@ def scenes_folder(root: Path) -> Path:
     for candidate in (root, root / "Structured3D"):
         if candidate.is_dir() and any(SCENE_PATTERN.fullmatch(p.name) and p.is_dir() for p in candidate.iterdir()):
             return candidate
-    raise InputError(root, "no scene_XXXXX folders found here or in Structured3D/", "pass the folder that holds the unzipped scene_%05d/ folders (or its Structured3D/ parent)")
+    raise InputError(
+        root,
+        "no scene_XXXXX folders found here or in Structured3D/",
+        "pass the folder that holds the unzipped scene_%05d/ folders (or its Structured3D/ parent)",
+    )
 
 
 def split_of(scene_id: str) -> str:
@@ -191,7 +203,11 @@ def discover_views(scene_dir: Path, views: tuple[str, ...]) -> list[View]:
     for room_dir in _numbered_folders(scene_dir / "2D_rendering"):
         room_id = int(room_dir.name)
         if (room_dir / PANORAMA / "full").is_dir():
-            found.append(View(len(found), room_id, PANORAMA, room_dir / PANORAMA / "full", room_dir / PANORAMA / "camera_xyz.txt"))
+            found.append(
+                View(
+                    len(found), room_id, PANORAMA, room_dir / PANORAMA / "full", room_dir / PANORAMA / "camera_xyz.txt"
+                )
+            )
         for position in _numbered_folders(room_dir / PERSPECTIVE / "full"):
             found.append(View(len(found), room_id, PERSPECTIVE, position, position / "camera_pose.txt"))
     return [view for view in found if view.kind in views]
@@ -205,7 +221,9 @@ def errata_path(root: Path, options: Options) -> Path | None:
     if options.errata is not None:
         path = as_path(options.errata)
         if not path.is_file():
-            raise InputError(path, "errata file not found", "fix Options.errata or leave it unset to look next to the data")
+            raise InputError(
+                path, "errata file not found", "fix Options.errata or leave it unset to look next to the data"
+            )
         return path
     root = as_path(root)
     for folder in (root, root.parent, root / "Structured3D"):
@@ -245,7 +263,11 @@ def parse_numbers(path: Path, text: str, counts: tuple[int, ...]) -> np.ndarray:
     except ValueError as err:
         raise ViewDefect("bad_camera_pose", path, f"not a list of numbers ({err})") from None
     if len(values) not in counts or not np.isfinite(values).all():
-        raise ViewDefect("bad_camera_pose", path, f"expected {' or '.join(map(str, counts))} finite numbers, found {len(values)}: {text.strip()[:80]!r}")
+        raise ViewDefect(
+            "bad_camera_pose",
+            path,
+            f"expected {' or '.join(map(str, counts))} finite numbers, found {len(values)}: {text.strip()[:80]!r}",
+        )
     return values
 
 
@@ -345,7 +367,11 @@ def _decode_semantic(path: Path, data: bytes) -> np.ndarray:
     except (OSError, ValueError, SyntaxError) as err:
         raise ViewDefect("undecodable_image", path, f"not a readable PNG ({err})") from None
     if mode not in ("P", "L"):
-        raise ViewDefect("semantic_not_palette", path, f"semantic.png is in mode {mode}, expected a palette (P) or 8-bit (L) image of NYU40 ids")
+        raise ViewDefect(
+            "semantic_not_palette",
+            path,
+            f"semantic.png is in mode {mode}, expected a palette (P) or 8-bit (L) image of NYU40 ids",
+        )
     return ids
 
 
@@ -363,7 +389,9 @@ def load_view(view: View) -> LoadedView:
     import cv2
 
     pose_text = _read_bytes(view.pose_file).decode("utf-8", errors="replace")
-    rgb_path, depth_path, semantic_path, instance_path = (view.folder / name for name in (RGB_FILE, DEPTH_FILE, SEMANTIC_FILE, INSTANCE_FILE))
+    rgb_path, depth_path, semantic_path, instance_path = (
+        view.folder / name for name in (RGB_FILE, DEPTH_FILE, SEMANTIC_FILE, INSTANCE_FILE)
+    )
     rgb = _decode_cv2(rgb_path, _read_bytes(rgb_path), cv2.IMREAD_COLOR)[:, :, ::-1]
     depth = _decode_cv2(depth_path, _read_bytes(depth_path), cv2.IMREAD_UNCHANGED)
     if view.instance_optional and not instance_path.is_file():
@@ -374,11 +402,17 @@ def load_view(view: View) -> LoadedView:
     sixteen_bit = [(depth_path, depth)] + ([(instance_path, instance)] if instance is not None else [])
     for path, image in sixteen_bit:
         if image.ndim != 2 or image.dtype != np.uint16:
-            raise ViewDefect("bad_image_format", path, f"expected a single-channel 16-bit PNG, found {image.dtype} with shape {image.shape}")
+            raise ViewDefect(
+                "bad_image_format",
+                path,
+                f"expected a single-channel 16-bit PNG, found {image.dtype} with shape {image.shape}",
+            )
     height, width = rgb.shape[:2]
     for path, image in sixteen_bit + [(semantic_path, semantic)]:
         if image.shape != (height, width):
-            raise ViewDefect("image_size_mismatch", path, f"{image.shape[1]}x{image.shape[0]} but {RGB_FILE} is {width}x{height}")
+            raise ViewDefect(
+                "image_size_mismatch", path, f"{image.shape[1]}x{image.shape[0]} but {RGB_FILE} is {width}x{height}"
+            )
     if not depth.any():
         raise ViewDefect("empty_depth", depth_path, "every depth pixel is 0 (no reading)")
     if view.kind == PERSPECTIVE:
@@ -399,23 +433,40 @@ def read_boxes(path: Path) -> dict[int, dict]:
         entries = json.loads(path.read_text(encoding="utf-8"))
         boxes = {int(entry["ID"]): entry for entry in entries}
         for entry in boxes.values():
-            if np.shape(entry["basis"]) != (3, 3) or np.shape(entry["coeffs"]) != (3,) or np.shape(entry["centroid"]) != (3,):
+            if (
+                np.shape(entry["basis"]) != (3, 3)
+                or np.shape(entry["coeffs"]) != (3,)
+                or np.shape(entry["centroid"]) != (3,)
+            ):
                 raise ValueError(f"box {entry['ID']} needs basis 3x3, coeffs [3] and centroid [3]")
     except (ValueError, TypeError, KeyError) as err:
-        raise InputError(path, f"not a list of {{ID, basis, coeffs, centroid}} boxes ({err})", "re-extract the file from the release archive") from None
+        raise InputError(
+            path,
+            f"not a list of {{ID, basis, coeffs, centroid}} boxes ({err})",
+            "re-extract the file from the release archive",
+        ) from None
     return boxes
 
 
 def read_room_types(path: Path, report: SceneReport, root: Path) -> dict[int, str] | None:
     """Room type per room id from ``annotation_3d.json`` semantics; None when the file is absent."""
     if not path.is_file():
-        report.flag("file", "missing_annotation_3d", _relative(path, root), detail="room types unknown; rooms are still taken from the 2D_rendering folders")
+        report.flag(
+            "file",
+            "missing_annotation_3d",
+            _relative(path, root),
+            detail="room types unknown; rooms are still taken from the 2D_rendering folders",
+        )
         return None
     try:
         semantics = json.loads(path.read_text(encoding="utf-8"))["semantics"]
         return {int(item["ID"]): str(item["type"]) for item in semantics}
     except (ValueError, TypeError, KeyError) as err:
-        raise InputError(path, f"annotation_3d.json has no readable semantics list ({err})", "re-extract the file from the release archive") from None
+        raise InputError(
+            path,
+            f"annotation_3d.json has no readable semantics list ({err})",
+            "re-extract the file from the release archive",
+        ) from None
 
 
 def _instances(cloud: PointCloud, boxes: Mapping[int, dict], report: SceneReport, bbox_file: str) -> list[Instance]:
@@ -429,17 +480,33 @@ def _instances(cloud: PointCloud, boxes: Mapping[int, dict], report: SceneReport
     for instance_id, room_id in zip(room_ids.tolist(), rooms.tolist()):
         nyu40_id = semantic_of.get(instance_id, 0)
         name = NYU40_CLASSES.get(nyu40_id, UNKNOWN_CATEGORY)
-        instances.append(Instance(instance_id, name, name, nyu40_id, NYU40_CLASSES.get(nyu40_id, ""), -1, str(instance_id), room_id))
+        instances.append(
+            Instance(instance_id, name, name, nyu40_id, NYU40_CLASSES.get(nyu40_id, ""), -1, str(instance_id), room_id)
+        )
     unlabelled = [i.instance_id for i in instances if i.nyu40_id == 0]
     if unlabelled:
-        report.flag("instance", "no_semantic_label", bbox_file, len(unlabelled), f"ids {unlabelled[:20]}: no point has a semantic id; category {UNKNOWN_CATEGORY!r}")
+        report.flag(
+            "instance",
+            "no_semantic_label",
+            bbox_file,
+            len(unlabelled),
+            f"ids {unlabelled[:20]}: no point has a semantic id; category {UNKNOWN_CATEGORY!r}",
+        )
     unseen = sorted(set(boxes) - set(room_ids.tolist()))
     if unseen:
-        report.flag("instance", "no_points", bbox_file, len(unseen), f"boxes seen in no usable view (ids {unseen[:20]}{' ...' if len(unseen) > 20 else ''})")
+        report.flag(
+            "instance",
+            "no_points",
+            bbox_file,
+            len(unseen),
+            f"boxes seen in no usable view (ids {unseen[:20]}{' ...' if len(unseen) > 20 else ''})",
+        )
     return instances
 
 
-def _instance_votes(image: np.ndarray | None, pixels: np.ndarray, known_ids: np.ndarray, view: View, report: SceneReport, root: Path) -> np.ndarray | None:
+def _instance_votes(
+    image: np.ndarray | None, pixels: np.ndarray, known_ids: np.ndarray, view: View, report: SceneReport, root: Path
+) -> np.ndarray | None:
     """Instance id per back-projected pixel: background and IDs absent from bbox_3d.json -> UNANNOTATED.
 
     None when the view has no instance image: its points then cast no instance vote in the fusion, so
@@ -447,19 +514,37 @@ def _instance_votes(image: np.ndarray | None, pixels: np.ndarray, known_ids: np.
     """
     path = _relative(view.folder / INSTANCE_FILE, root)
     if image is None:
-        report.flag("frame", "no_instance_image", path, detail="panorama without instance.png: kept for geometry and semantics, no instance labels")
+        report.flag(
+            "frame",
+            "no_instance_image",
+            path,
+            detail="panorama without instance.png: kept for geometry and semantics, no instance labels",
+        )
         return None
     instance = image.reshape(-1)[pixels].astype(np.int64)
     unknown = (instance != INSTANCE_BACKGROUND) & ~np.isin(instance, known_ids)
     if unknown.any():
         ids = np.unique(instance[unknown]).tolist()
-        report.flag("point", "unknown_instance", path, int(unknown.sum()), f"instance ids {ids[:20]} are not in bbox_3d.json; their points are unannotated")
+        report.flag(
+            "point",
+            "unknown_instance",
+            path,
+            int(unknown.sum()),
+            f"instance ids {ids[:20]} are not in bbox_3d.json; their points are unannotated",
+        )
     instance[(instance == INSTANCE_BACKGROUND) | unknown] = UNANNOTATED
     return instance
 
 
-def _fuse_view(fusion: VoxelFusion, view: View, loaded: LoadedView, known_ids: np.ndarray, report: SceneReport, root: Path,
-               voxel_size: float) -> None:
+def _fuse_view(
+    fusion: VoxelFusion,
+    view: View,
+    loaded: LoadedView,
+    known_ids: np.ndarray,
+    report: SceneReport,
+    root: Path,
+    voxel_size: float,
+) -> None:
     """Back-project one checked view and add its labelled points to the scene's fusion."""
     stride = fusion_stride(loaded.depth_mm, loaded.camera, voxel_size)
     xyz, pixels = backproject_view(loaded.depth_mm, loaded.camera, stride)
@@ -467,7 +552,13 @@ def _fuse_view(fusion: VoxelFusion, view: View, loaded: LoadedView, known_ids: n
     semantic = loaded.semantic.reshape(-1)[pixels].astype(np.int64)
     out_of_range = semantic > max(NYU40_CLASSES)
     if out_of_range.any():
-        report.flag("point", "semantic_out_of_range", _relative(view.folder / SEMANTIC_FILE, root), int(out_of_range.sum()), "semantic ids above 40 read as 0 (void)")
+        report.flag(
+            "point",
+            "semantic_out_of_range",
+            _relative(view.folder / SEMANTIC_FILE, root),
+            int(out_of_range.sum()),
+            "semantic ids above 40 read as 0 (void)",
+        )
         semantic[out_of_range] = 0
     fusion.add(xyz, loaded.rgb.reshape(-1, 3)[pixels], instance, semantic, np.full(len(xyz), view.room_id))
 
@@ -497,7 +588,11 @@ class FrameStream:
                 try:
                     payload[name] = path.read_bytes()
                 except OSError as err:
-                    raise InputError(path, f"could not be read again while writing frames ({err.strerror})", "keep the raw data in place during ingest") from None
+                    raise InputError(
+                        path,
+                        f"could not be read again while writing frames ({err.strerror})",
+                        "keep the raw data in place during ingest",
+                    ) from None
             yield Frame(
                 frame_index=view.frame_index,
                 camera_to_world=camera.camera_to_world.copy(),
@@ -554,10 +649,18 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     errata = read_errata(errata_path(root, options))
     raw_files = [_relative(errata.path, root)] if errata.path else []
     if errata.unparsed_lines:
-        report.flag("file", "errata_unparsed_line", raw_files[0], len(errata.unparsed_lines), f"ignored: {list(errata.unparsed_lines[:5])}")
+        report.flag(
+            "file",
+            "errata_unparsed_line",
+            raw_files[0],
+            len(errata.unparsed_lines),
+            f"ignored: {list(errata.unparsed_lines[:5])}",
+        )
     if scene_id in errata.scenes:
         report.skip("scene", "errata", raw_files[0], detail="scene listed as invalid in errata.txt")
-        raise SceneSkipped(f"{errata.path}: {scene_id} is listed as an invalid scene; remove the line from errata.txt (or point Options.errata elsewhere) to ingest it anyway")
+        raise SceneSkipped(
+            f"{errata.path}: {scene_id} is listed as an invalid scene; remove the line from errata.txt (or point Options.errata elsewhere) to ingest it anyway"
+        )
 
     bbox_file = scene_dir / "bbox_3d.json"
     boxes = read_boxes(bbox_file)
@@ -567,7 +670,11 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
 
     views = discover_views(scene_dir, options.views)
     if not views:
-        raise InputError(scene_dir / "2D_rendering", f"no {'/'.join(options.views)} 'full' renderings found", "unzip the Structured3D panorama/perspective 'full' archives into the scene folders")
+        raise InputError(
+            scene_dir / "2D_rendering",
+            f"no {'/'.join(options.views)} 'full' renderings found",
+            "unzip the Structured3D panorama/perspective 'full' archives into the scene folders",
+        )
     known_ids = np.array(sorted(boxes), dtype=np.int64)
     fusion = VoxelFusion(options.voxel_size)
     usable: list[UsableView] = []
@@ -578,7 +685,13 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             report.skip("frame", "errata", room_dir, len(room_views), f"room {room_id} listed as invalid in errata.txt")
             continue
         if room_types is not None and room_id not in room_types:
-            report.flag("frame", "unknown_room", room_dir, len(room_views), f"room {room_id} is not a semantics ID of annotation_3d.json")
+            report.flag(
+                "frame",
+                "unknown_room",
+                room_dir,
+                len(room_views),
+                f"room {room_id} is not a semantics ID of annotation_3d.json",
+            )
         for view in room_views:
             try:
                 loaded = load_view(view)
@@ -589,11 +702,21 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             usable.append(UsableView(view, loaded.camera, loaded.instance is not None))
             raw_files += [_relative(path, root) for path in view.files()]
     if not usable:
-        raise InputError(scene_dir / "2D_rendering", f"none of the {len(views)} views is usable (see the report for each)", "check the listed files; re-extract the archives if they are damaged")
+        raise InputError(
+            scene_dir / "2D_rendering",
+            f"none of the {len(views)} views is usable (see the report for each)",
+            "check the listed files; re-extract the archives if they are damaged",
+        )
 
     cloud = fusion.result()
     if options.max_points is not None and len(cloud) > options.max_points:
-        report.flag("point", "max_points", _relative(scene_dir, root), len(cloud) - options.max_points, f"fused cloud capped from {len(cloud)} to {options.max_points} points")
+        report.flag(
+            "point",
+            "max_points",
+            _relative(scene_dir, root),
+            len(cloud) - options.max_points,
+            f"fused cloud capped from {len(cloud)} to {options.max_points} points",
+        )
         cloud = cap_points(cloud, options.max_points, seed=int(scene_id.split("_")[1]))
     instances = _instances(cloud, boxes, report, _relative(bbox_file, root))
     metadata = {
@@ -627,7 +750,11 @@ def read_box_map(path: Path) -> dict[str, dict[int, int]]:
     except FileNotFoundError:
         raise InputError(path, "file not found", "fix Options.sceneverse_box_map or leave it unset") from None
     except (ValueError, TypeError, AttributeError) as err:
-        raise InputError(path, f"not a {{scan_id: {{box_index: bbox_3d ID}}}} JSON object ({err})", "write the map as that JSON object") from None
+        raise InputError(
+            path,
+            f"not a {{scan_id: {{box_index: bbox_3d ID}}}} JSON object ({err})",
+            "write the map as that JSON object",
+        ) from None
 
 
 def sceneverse_join(
@@ -658,36 +785,77 @@ def sceneverse_join(
         match = _SCAN_ID.fullmatch(scan_id)
         source = descriptions[0].source if descriptions else "sceneverse"
         if match is None or match.group(1) not in scenes:
-            reason, problem = ("unknown_scan_id", "is not scene_XXXXX_<roomID>") if match is None else ("unknown_scene", "names a scene absent under the root")
+            reason, problem = (
+                ("unknown_scan_id", "is not scene_XXXXX_<roomID>")
+                if match is None
+                else ("unknown_scene", "names a scene absent under the root")
+            )
             report.skip("annotation", reason, source, len(descriptions), f"SceneVerse scan id {scan_id!r} {problem}")
             continue
         scene_id, room_id = match.group(1), int(match.group(2))
         if not (scenes_dir / scene_id / "2D_rendering" / str(room_id)).is_dir():
-            report.flag("annotation", "unknown_room", source, len(descriptions), f"{scan_id}: no 2D_rendering/{room_id} folder in {scene_id}")
+            report.flag(
+                "annotation",
+                "unknown_room",
+                source,
+                len(descriptions),
+                f"{scan_id}: no 2D_rendering/{room_id} folder in {scene_id}",
+            )
         crosswalk = box_map.get(scan_id)
         if crosswalk is None:
-            report.flag("annotation", "unverified_box_index", source, len(descriptions), f"{scan_id}: SceneVerse box indices kept verbatim as instance ids (no box map entry)")
-            used = {i for d in descriptions for i in ([d.instance_id] if d.instance_id is not None else []) + d.anchor_instance_ids}
+            report.flag(
+                "annotation",
+                "unverified_box_index",
+                source,
+                len(descriptions),
+                f"{scan_id}: SceneVerse box indices kept verbatim as instance ids (no box map entry)",
+            )
+            used = {
+                i
+                for d in descriptions
+                for i in ([d.instance_id] if d.instance_id is not None else []) + d.anchor_instance_ids
+            }
             unverified_ids.setdefault(scene_id, {})[room_id] = used
             joined.setdefault(scene_id, []).extend(descriptions)
             continue
         for description in descriptions:
-            ids = ([] if description.instance_id is None else [description.instance_id]) + list(description.anchor_instance_ids)
+            ids = ([] if description.instance_id is None else [description.instance_id]) + list(
+                description.anchor_instance_ids
+            )
             missing = [i for i in ids if i not in crosswalk]
             if missing:
-                report.skip("annotation", "unplaced_instance", source, 1, f"{scan_id} {description.description_id}: box indices {missing} are not in the box map")
+                report.skip(
+                    "annotation",
+                    "unplaced_instance",
+                    source,
+                    1,
+                    f"{scan_id} {description.description_id}: box indices {missing} are not in the box map",
+                )
                 continue
-            joined.setdefault(scene_id, []).append(Description(
-                description.description_id, description.text, description.granularity, description.source,
-                None if description.instance_id is None else crosswalk[description.instance_id],
-                [crosswalk[i] for i in description.anchor_instance_ids], description.target_category,
-            ))
+            joined.setdefault(scene_id, []).append(
+                Description(
+                    description.description_id,
+                    description.text,
+                    description.granularity,
+                    description.source,
+                    None if description.instance_id is None else crosswalk[description.instance_id],
+                    [crosswalk[i] for i in description.anchor_instance_ids],
+                    description.target_category,
+                )
+            )
     for scene_id, rooms in sorted(unverified_ids.items()):
         rooms_per_id = Counter(i for ids in rooms.values() for i in ids)
         shared = sorted(i for i, count in rooms_per_id.items() if count > 1)
         if shared:
-            report.flag("annotation", "ambiguous_box_index", scene_id, len(shared), f"rooms {sorted(rooms)} of {scene_id} use the same box indices {shared[:20]}")
+            report.flag(
+                "annotation",
+                "ambiguous_box_index",
+                scene_id,
+                len(shared),
+                f"rooms {sorted(rooms)} of {scene_id} use the same box indices {shared[:20]}",
+            )
     return joined
+
 
 class Structured3DSource(ScanSource):
     """Structured3D: perspective and panorama renderings fused into a point cloud."""

@@ -19,8 +19,23 @@ runner = CliRunner()
 
 
 def test_query_region_negative_coordinates_as_typed(tiny_dataset):
-    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00",
-                                 "--point", "-2.5", "-1.5", "0.4", "--radius", "0.2", "--format", "json"])
+    result = runner.invoke(
+        app,
+        [
+            "query-region",
+            str(tiny_dataset),
+            "--scene",
+            "scene0000_00",
+            "--point",
+            "-2.5",
+            "-1.5",
+            "0.4",
+            "--radius",
+            "0.2",
+            "--format",
+            "json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     data = json.loads(result.output)
     assert data["region"] == {"kind": "sphere", "center": [-2.5, -1.5, 0.4], "radius": 0.2}
@@ -29,8 +44,26 @@ def test_query_region_negative_coordinates_as_typed(tiny_dataset):
 
 
 def test_query_region_box_csv_and_granularity_filter(tiny_dataset):
-    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--box", "-5", "-5", "-5", "5", "5", "5",
-                                 "--granularity", "object_caption", "--format", "csv"])
+    result = runner.invoke(
+        app,
+        [
+            "query-region",
+            str(tiny_dataset),
+            "--scene",
+            "scene0000_00",
+            "--box",
+            "-5",
+            "-5",
+            "-5",
+            "5",
+            "5",
+            "5",
+            "--granularity",
+            "object_caption",
+            "--format",
+            "csv",
+        ],
+    )
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(io.StringIO(result.output)))
     texts = [r["text"] for r in rows if r["text"]]
@@ -42,7 +75,22 @@ def test_query_region_frame_and_bev_table(tiny_dataset):
     result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--frame", "0"])
     assert result.exit_code == 0 and "-> 1 instance(s)" in result.output
     assert "      3  chair" in result.output
-    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--bev", "0", "0", "--size", "16.8", "--yaw", "-0.3"])
+    result = runner.invoke(
+        app,
+        [
+            "query-region",
+            str(tiny_dataset),
+            "--scene",
+            "scene0000_00",
+            "--bev",
+            "0",
+            "0",
+            "--size",
+            "16.8",
+            "--yaw",
+            "-0.3",
+        ],
+    )
     assert result.exit_code == 0 and "-> 3 instance(s)" in result.output
 
 
@@ -52,8 +100,24 @@ def test_query_region_needs_exactly_one_region(tiny_dataset):
 
 
 def test_unknown_scene_is_one_clear_line(tiny_dataset):
-    proc = subprocess.run([sys.executable, "-m", "cli.data", "query-region", str(tiny_dataset), "--scene", "scene0000_01",
-                           "--point", "0", "0", "0"], cwd=REPO, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.data",
+            "query-region",
+            str(tiny_dataset),
+            "--scene",
+            "scene0000_01",
+            "--point",
+            "0",
+            "0",
+            "0",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "unknown scene 'scene0000_01'" in proc.stderr and "scene0000_00" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -64,7 +128,11 @@ def test_info_and_validate(tiny_dataset):
     assert result.exit_code == 0 and "scannet: 2 scenes, 6 frames (4 with valid pose)" in result.output
     assert "camera_pose: camera_to_world" in result.output
     result = runner.invoke(app, ["validate", str(tiny_dataset)])
-    assert result.exit_code == 0 and "\nOK: " in result.output and "re-projection scene0000_00: depth agreement 1.000" in result.output
+    assert (
+        result.exit_code == 0
+        and "\nOK: " in result.output
+        and "re-projection scene0000_00: depth agreement 1.000" in result.output
+    )
     (tiny_dataset / "instances" / "scene0000_00" / "part-000.parquet").write_bytes(b"garbage")
     result = runner.invoke(app, ["validate", str(tiny_dataset)])
     assert result.exit_code == 1 and "PROBLEM" in result.output and "scene0000_00" in result.output
@@ -78,8 +146,10 @@ def test_catalog_rebuild(tiny_dataset):
 
 
 def test_help_starts_fast_without_heavy_imports():
-    code = ("import sys, cli.data as d; from typer.testing import CliRunner; CliRunner().invoke(d.app, ['--help']); "
-            "print(sorted(m for m in ('torch', 'open3d', 'pyarrow', 'duckdb', 'numpy', 'cv2') if m in sys.modules))")
+    code = (
+        "import sys, cli.data as d; from typer.testing import CliRunner; CliRunner().invoke(d.app, ['--help']); "
+        "print(sorted(m for m in ('torch', 'open3d', 'pyarrow', 'duckdb', 'numpy', 'cv2') if m in sys.modules))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
 
@@ -88,8 +158,23 @@ def test_query_region_png(tiny_dataset, tmp_path):
     import cv2
 
     out = tmp_path / "bev.png"
-    result = runner.invoke(app, ["query-region", str(tiny_dataset), "--scene", "scene0000_00", "--point", "0.5", "0.5", "0.5",
-                                 "--radius", "0.3", "--png", str(out)])
+    result = runner.invoke(
+        app,
+        [
+            "query-region",
+            str(tiny_dataset),
+            "--scene",
+            "scene0000_00",
+            "--point",
+            "0.5",
+            "0.5",
+            "0.5",
+            "--radius",
+            "0.3",
+            "--png",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     image = cv2.imread(str(out))
     assert image is not None and image.shape[0] > 50 and image.shape[1] > 50
@@ -98,19 +183,48 @@ def test_query_region_png(tiny_dataset, tmp_path):
 def test_ingest_scannet_with_referit3d_then_query_by_source(tmp_path):
     from g3dlf_data.synth.scannet import write_scannet_release
 
-    release = write_scannet_release(tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0)
+    release = write_scannet_release(
+        tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0
+    )
     nr3d, sr3d = release.referit3d_files
     dataset = tmp_path / "ds"
-    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--referit3d", str(nr3d),
-                                 "--referit3d", str(sr3d), "--no-progress"])
+    result = runner.invoke(
+        app,
+        [
+            "ingest",
+            "scannet",
+            str(release.root),
+            "--out",
+            str(dataset),
+            "--referit3d",
+            str(nr3d),
+            "--referit3d",
+            str(sr3d),
+            "--no-progress",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "ingest scannet: 1 scene(s) written" in result.output
     rows = list(csv.DictReader(open(nr3d, newline="")))
     scene = release.scenes[0]
     target = scene.objects[int(rows[0]["target_id"])]
     lo, hi = (" ".join(f"{v:.3f}" for v in corner) for corner in (target.aabb[0] - 0.01, target.aabb[1] + 0.01))
-    result = runner.invoke(app, ["query-region", str(dataset), "--scene", scene.scene_id, "--box", *lo.split(), *hi.split(),
-                                 "--source", "nr3d", "--format", "json"])
+    result = runner.invoke(
+        app,
+        [
+            "query-region",
+            str(dataset),
+            "--scene",
+            scene.scene_id,
+            "--box",
+            *lo.split(),
+            *hi.split(),
+            "--source",
+            "nr3d",
+            "--format",
+            "json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     hits = {h["instance_id"]: h for h in json.loads(result.output)["instances"]}
     texts = [(d["source"], d["text"]) for d in hits[target.object_id]["descriptions"]]
@@ -118,23 +232,46 @@ def test_ingest_scannet_with_referit3d_then_query_by_source(tmp_path):
     result = runner.invoke(app, ["info", str(dataset), "--json"])
     counts = {(d["source"], d["granularity"]): d["count"] for d in json.loads(result.output)["descriptions"]}
     assert counts == {("nr3d", "referral"): len(rows), ("sr3d", "referral"): len(rows)}  # every row joined, none lost
-    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(tmp_path / "bad"), "--scanrefer", str(nr3d)])
+    result = runner.invoke(
+        app, ["ingest", "scannet", str(release.root), "--out", str(tmp_path / "bad"), "--scanrefer", str(nr3d)]
+    )
     assert result.exit_code != 0 and "--referit3d FILE" in str(result.exception)
 
 
 def test_ingest_option_sets_any_reader_field_and_names_a_typo(tmp_path):
     from g3dlf_data.synth.scannet import write_scannet_release
 
-    release = write_scannet_release(tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0)
+    release = write_scannet_release(
+        tmp_path / "raw", scenes=1, frames=6, color_size=(64, 48), depth_size=(32, 24), val_scenes=0
+    )
     dataset = tmp_path / "ds"
-    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--no-progress",
-                                 "--option", "frame_skip=2", "--option", f"split_dir={release.root / 'Tasks' / 'Benchmark'}"])
+    result = runner.invoke(
+        app,
+        [
+            "ingest",
+            "scannet",
+            str(release.root),
+            "--out",
+            str(dataset),
+            "--no-progress",
+            "--option",
+            "frame_skip=2",
+            "--option",
+            f"split_dir={release.root / 'Tasks' / 'Benchmark'}",
+        ],
+    )
     assert result.exit_code == 0, result.output
     info = json.loads(runner.invoke(app, ["info", str(dataset), "--json"]).output)
     assert info["sources"]["scannet"]["frames"] == 3  # frames 0, 2, 4 of 6
-    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skp=2"])
-    assert result.exit_code != 0 and "'frame_skp'" in str(result.exception) and "near: frame_skip" in str(result.exception)
-    result = runner.invoke(app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skip=two"])
+    result = runner.invoke(
+        app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skp=2"]
+    )
+    assert (
+        result.exit_code != 0 and "'frame_skp'" in str(result.exception) and "near: frame_skip" in str(result.exception)
+    )
+    result = runner.invoke(
+        app, ["ingest", "scannet", str(release.root), "--out", str(dataset), "--option", "frame_skip=two"]
+    )
     assert result.exit_code != 0 and "frame_skip=two" in str(result.exception)
 
 
@@ -144,14 +281,22 @@ def test_ingest_hm3d_split_selects_by_scene_number(tmp_path):
     release = write_hm3d(tmp_path / "raw", scenes=2, first_number=799)  # 00799: train, 00800: val
     result = runner.invoke(app, ["ingest", "hm3d", str(release.root), "--split", "val", "--dry-run"])
     assert result.exit_code == 0, result.output
-    planned = [line.split()[0] for line in result.output.splitlines() if line and not line.startswith(" ") and "estimated output:" not in line]
+    planned = [
+        line.split()[0]
+        for line in result.output.splitlines()
+        if line and not line.startswith(" ") and "estimated output:" not in line
+    ]
     assert len(planned) == 1 and planned[0].startswith("00800-")
     result = runner.invoke(app, ["ingest", "hm3d", str(release.root), "--split", "vall", "--dry-run"])
     assert result.exit_code != 0 and "choose one of train, val, test" in str(result.exception)
 
 
 def test_language_flags_are_offered_only_where_they_annotate():
-    names = {name: {opt for param in command.params for opt in param.opts}
-             for name, command in typer.main.get_command(app).commands["ingest"].commands.items()}
+    names = {
+        name: {opt for param in command.params for opt in param.opts}
+        for name, command in typer.main.get_command(app).commands["ingest"].commands.items()
+    }
     assert {"--scanrefer", "--referit3d", "--sceneverse", "--option"} <= names["scannet"]
-    assert "--sceneverse" in names["hm3d"] and not {"--scanrefer", "--referit3d"} & (names["hm3d"] | names["structured3d"])
+    assert "--sceneverse" in names["hm3d"] and not {"--scanrefer", "--referit3d"} & (
+        names["hm3d"] | names["structured3d"]
+    )

@@ -69,23 +69,53 @@ def test_vocab_writes_the_file_and_reports_exclusions(scannet):
 def test_render_episode_writes_a_picture(scannet, tmp_path):
     assert runner.invoke(app(), ["vocab", str(scannet)]).exit_code == 0
     out = tmp_path / "ep.png"
-    result = runner.invoke(app(), ["render-episode", str(scannet), "--scene", "scene0000_00", "--seed", "3", "--out", str(out),
-                                   "--context-frames", "4"])
+    result = runner.invoke(
+        app(),
+        [
+            "render-episode",
+            str(scannet),
+            "--scene",
+            "scene0000_00",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--context-frames",
+            "4",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert f"wrote {out}: scene scene0000_00, target frame" in result.output and "4 context view(s)" in result.output
     image = np.asarray(Image.open(out).convert("RGB"))
     assert image.shape[0] > 500 and image.shape[1] > 1000 and image.std() > 10
     again = tmp_path / "again.png"
-    runner.invoke(app(), ["render-episode", str(scannet), "--scene", "scene0000_00", "--seed", "3", "--out", str(again),
-                          "--context-frames", "4"])
+    runner.invoke(
+        app(),
+        [
+            "render-episode",
+            str(scannet),
+            "--scene",
+            "scene0000_00",
+            "--seed",
+            "3",
+            "--out",
+            str(again),
+            "--context-frames",
+            "4",
+        ],
+    )
     assert again.read_bytes() == out.read_bytes()  # same seed, same episode, same picture
 
 
 def test_render_episode_errors_name_the_problem(scannet, tmp_path):
-    result = runner.invoke(app(), ["render-episode", str(scannet), "--scene", "scene0000_01", "--out", str(tmp_path / "x.png")])
+    result = runner.invoke(
+        app(), ["render-episode", str(scannet), "--scene", "scene0000_01", "--out", str(tmp_path / "x.png")]
+    )
     assert isinstance(result.exception, DatasetError) and "unknown scene 'scene0000_01'" in str(result.exception)
     (scannet / "vocab.json").unlink()
-    result = runner.invoke(app(), ["render-episode", str(scannet), "--scene", "scene0000_00", "--out", str(tmp_path / "x.png")])
+    result = runner.invoke(
+        app(), ["render-episode", str(scannet), "--scene", "scene0000_00", "--out", str(tmp_path / "x.png")]
+    )
     assert isinstance(result.exception, DatasetError)
     assert "vocab.json: no vocabulary; run `g3dlf-data vocab" in str(result.exception)
     assert not (tmp_path / "x.png").exists()

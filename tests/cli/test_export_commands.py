@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from cli.export_commands import register
 from g3dlf_data.errors import DatasetError
-from pipelines.ingest_driver import LanguageInputs, ingest
 from g3dlf_data.synth.scannet import write_scannet_release
+from pipelines.ingest_driver import LanguageInputs, ingest
 
 runner = CliRunner()
 
@@ -32,7 +32,9 @@ def app():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cli_export")
-    release = write_scannet_release(tmp / "raw", scenes=1, frames=6, color_size=(96, 72), depth_size=(64, 48), invalid_pose_frames=[5])
+    release = write_scannet_release(
+        tmp / "raw", scenes=1, frames=6, color_size=(96, 72), depth_size=(64, 48), invalid_pose_frames=[5]
+    )
     ingest("scannet", release.root, tmp / "ds", language=LanguageInputs(release.scanrefer_file), progress=False)
     return tmp / "ds", release
 
@@ -40,13 +42,17 @@ def dataset(tmp_path_factory):
 def test_export_writes_the_layout_and_a_summary(app, dataset, tmp_path):
     ds, release = dataset
     out = tmp_path / "out"
-    result = runner.invoke(app, ["export-reference", str(ds), str(out), "--every", "2", "--size", "32x24", "--no-progress"])
+    result = runner.invoke(
+        app, ["export-reference", str(ds), str(out), "--every", "2", "--size", "32x24", "--no-progress"]
+    )
     assert result.exit_code == 0, result.output
     assert "1 scene(s) exported (3 frames)" in result.output and "scene0000_00 (scannet): 3 frames" in result.output
     frames = out / "ScanNet" / "scannet_train_images" / "frames_square" / "scene0000_00"
     assert sorted(p.name for p in (frames / "pose").iterdir()) == ["0.txt", "2.txt", "4.txt"]
     intrinsic = np.loadtxt(frames / "intrinsic_depth.txt")
-    assert intrinsic[0, 0] == pytest.approx(release.scenes[0].depth_intrinsics.fx, abs=1e-5)  # twice the 32-px frames' fx
+    assert intrinsic[0, 0] == pytest.approx(
+        release.scenes[0].depth_intrinsics.fx, abs=1e-5
+    )  # twice the 32-px frames' fx
     assert list(json.loads((out / "ScanNet" / "scannet_align_matrix.json").read_text())) == ["scene0000_00"]
 
 
@@ -65,9 +71,13 @@ def test_scene_option_and_overwrite(app, dataset, tmp_path):
 
 def test_unknown_scene_is_refused_with_near_matches(app, dataset, tmp_path):
     ds, _ = dataset
-    result = runner.invoke(app, ["export-reference", str(ds), str(tmp_path / "out"), "--scene", "scene0000_01", "--no-progress"])
+    result = runner.invoke(
+        app, ["export-reference", str(ds), str(tmp_path / "out"), "--scene", "scene0000_01", "--no-progress"]
+    )
     assert isinstance(result.exception, DatasetError)
-    assert "unknown scene 'scene0000_01'" in str(result.exception) and "near matches: scene0000_00" in str(result.exception)
+    assert "unknown scene 'scene0000_01'" in str(result.exception) and "near matches: scene0000_00" in str(
+        result.exception
+    )
     assert not (tmp_path / "out").exists()
 
 

@@ -32,19 +32,43 @@ def test_help_lists_the_commands_without_importing_torch():
     for command in ("train", "embed", "version"):
         assert command in result.output
     probe = "import sys, cli.model; print(sorted(m for m in ('torch', 'transformers') if m in sys.modules))"
-    loaded = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-    if importlib.util.find_spec("cli.model_export_commands") is None:  # the export module is another engineer's to keep light
+    loaded = subprocess.run(
+        [sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    if (
+        importlib.util.find_spec("cli.model_export_commands") is None
+    ):  # the export module is another engineer's to keep light
         assert loaded == "[]"
 
 
 def test_embed_then_train_with_the_cache(dataset, tmp_path):
     embedded = runner.invoke(cli.model.app, ["embed", str(dataset), "--tiny", "--no-progress"])
     assert embedded.exit_code == 0, embedded.output
-    assert "cached" in embedded.output and "of 2 scene(s)" in embedded.output and str(dataset / "features") in embedded.output
+    assert (
+        "cached" in embedded.output
+        and "of 2 scene(s)" in embedded.output
+        and str(dataset / "features") in embedded.output
+    )
 
     out = tmp_path / "run"
-    args = ["train", "--data", str(dataset), "--config", "tiny", "--out", str(out), "--steps", "2", "--batch-size", "1",
-            "--checkpoint-every", "1", "--device", "cpu", "--no-progress"]
+    args = [
+        "train",
+        "--data",
+        str(dataset),
+        "--config",
+        "tiny",
+        "--out",
+        str(out),
+        "--steps",
+        "2",
+        "--batch-size",
+        "1",
+        "--checkpoint-every",
+        "1",
+        "--device",
+        "cpu",
+        "--no-progress",
+    ]
     trained = runner.invoke(cli.model.app, args)
     assert trained.exit_code == 0, trained.output
     assert "using the CLIP feature cache" in trained.output and f"metrics in {out / 'metrics.jsonl'}" in trained.output
@@ -63,8 +87,21 @@ def test_embed_needs_exactly_one_clip(dataset, tmp_path):
 
 
 def test_known_errors_print_one_line_and_exit_2(dataset, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(sys, "argv", ["g3dlf", "train", "--data", str(dataset), "--config", "paper", "--out", str(tmp_path / "run"),
-                                      "--no-progress"])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "g3dlf",
+            "train",
+            "--data",
+            str(dataset),
+            "--config",
+            "paper",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ],
+    )
     with pytest.raises(SystemExit) as exit_info:
         cli.model.main()
     assert exit_info.value.code == 2
@@ -98,18 +135,50 @@ def test_readme_sequence_train_export_query_without_clip(dataset, tmp_path):
     from g3dlf_data.dataset.reader import DatasetReader
 
     run_dir, model_dir = tmp_path / "RUN", tmp_path / "MODEL"
-    trained = runner.invoke(cli.model.app, ["train", "--data", str(dataset), "--config", "tiny", "--out", str(run_dir), "--steps", "2",
-                                            "--batch-size", "1", "--no-progress"])
+    trained = runner.invoke(
+        cli.model.app,
+        [
+            "train",
+            "--data",
+            str(dataset),
+            "--config",
+            "tiny",
+            "--out",
+            str(run_dir),
+            "--steps",
+            "2",
+            "--batch-size",
+            "1",
+            "--no-progress",
+        ],
+    )
     assert trained.exit_code == 0, trained.output
-    assert (run_dir / "clip" / "config.json").is_file() and json.loads((run_dir / "run.json").read_text())["clip"]["directory"] == "clip"
+    assert (run_dir / "clip" / "config.json").is_file() and json.loads((run_dir / "run.json").read_text())["clip"][
+        "directory"
+    ] == "clip"
     exported = runner.invoke(cli.model.app, ["export", str(run_dir), "--out", str(model_dir)])
     assert exported.exit_code == 0, exported.output
     assert json.loads((model_dir / "config.json").read_text())["clip"]["directory"] == "clip"
 
     scene = DatasetReader(dataset).scene_ids()[0]
     heat = tmp_path / "heat.png"
-    queried = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
-                                            "--frame", "10", "--out", str(heat)])
+    queried = runner.invoke(
+        cli.model.app,
+        [
+            "query",
+            str(dataset),
+            "--scene",
+            scene,
+            "--model",
+            str(model_dir),
+            "--text",
+            "chair",
+            "--frame",
+            "10",
+            "--out",
+            str(heat),
+        ],
+    )
     assert queried.exit_code == 0, queried.output
     assert f"wrote {heat} and {heat.with_suffix('.json')}: view of {scene}" in queried.output
     summary = json.loads(heat.with_suffix(".json").read_text())
@@ -117,12 +186,30 @@ def test_readme_sequence_train_export_query_without_clip(dataset, tmp_path):
     assert Image.open(heat).size[0] > summary["map_px"][2]
 
     whole = tmp_path / "whole.png"
-    queried = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
-                                            "--out", str(whole)])
+    queried = runner.invoke(
+        cli.model.app,
+        ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair", "--out", str(whole)],
+    )
     assert queried.exit_code == 0, queried.output
     assert f"whole-scene bev of {scene}" in queried.output and "best cell row" in queried.output
     summary = json.loads(whole.with_suffix(".json").read_text())
     assert summary["window"] == "whole scene" and all("instance" in c for c in summary["top_cells"])
-    both = runner.invoke(cli.model.app, ["query", str(dataset), "--scene", scene, "--model", str(model_dir), "--text", "chair",
-                                         "--frame", "10", "--bev", "0", "0"])
+    both = runner.invoke(
+        cli.model.app,
+        [
+            "query",
+            str(dataset),
+            "--scene",
+            scene,
+            "--model",
+            str(model_dir),
+            "--text",
+            "chair",
+            "--frame",
+            "10",
+            "--bev",
+            "0",
+            "0",
+        ],
+    )
     assert both.exit_code == 2 and "at most one of --bev X Y or --frame N" in both.output

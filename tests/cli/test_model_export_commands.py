@@ -84,7 +84,9 @@ def test_reference_round_trip_through_the_commands(setup):
     result = run("import-reference", tmp / "3dff.pth", "--config", "paper", "--out", tmp / "wrong")
     assert isinstance(result.exception, InputError)
     assert "weights do not fit config 'paper'; they fit the built-in config 'tiny' instead" in str(result.exception)
-    assert run("import-reference", tmp / "3dff.pth", "--config", "huge", "--out", tmp / "wrong").exit_code == 2  # not a choice
+    assert (
+        run("import-reference", tmp / "3dff.pth", "--config", "huge", "--out", tmp / "wrong").exit_code == 2
+    )  # not a choice
 
 
 class Payload:
@@ -104,16 +106,47 @@ def test_query_writes_the_heat_map_and_top_cells(setup):
     tmp = setup["tmp"]
     assert run("export", tmp / "model", "--out", tmp / "with_clip", "--clip", tmp / "clip").exit_code == 0
     out = tmp / "lamp.png"
-    result = run("query", setup["dataset"], "--scene", setup["scene_id"], "--model", tmp / "with_clip", "--text", "table lamp",
-                 "--bev", "-0.4", "0.2", "--out", out, "--cells", "3")
+    result = run(
+        "query",
+        setup["dataset"],
+        "--scene",
+        setup["scene_id"],
+        "--model",
+        tmp / "with_clip",
+        "--text",
+        "table lamp",
+        "--bev",
+        "-0.4",
+        "0.2",
+        "--out",
+        out,
+        "--cells",
+        "3",
+    )
     assert result.exit_code == 0, result.output
     assert f"wrote {out} and {out.with_suffix('.json')}: bev of {setup['scene_id']}" in result.output
     summary = json.loads(out.with_suffix(".json").read_text())
     assert summary["center"] == [-0.4, 0.2] and len(summary["top_cells"]) == 3
     assert all(abs(c["world"][0] + 0.4) <= 4.2 and abs(c["world"][1] - 0.2) <= 4.2 for c in summary["top_cells"])
-    assert summary["map_px"][2:] == [504, 504] and Image.open(out).size[0] > 504  # the map beside its colour bar and legend
-    result = run("query", setup["dataset"], "--scene", setup["scene_id"], "--model", tmp / "model", "--clip", tmp / "clip",
-                 "--text", "table lamp", "--frame", "2", "--out", tmp / "view.png")
+    assert (
+        summary["map_px"][2:] == [504, 504] and Image.open(out).size[0] > 504
+    )  # the map beside its colour bar and legend
+    result = run(
+        "query",
+        setup["dataset"],
+        "--scene",
+        setup["scene_id"],
+        "--model",
+        tmp / "model",
+        "--clip",
+        tmp / "clip",
+        "--text",
+        "table lamp",
+        "--frame",
+        "2",
+        "--out",
+        tmp / "view.png",
+    )
     assert result.exit_code == 0, result.output
     assert "view of" in result.output
     assert json.loads((tmp / "view.json").read_text())["frame"] == 2

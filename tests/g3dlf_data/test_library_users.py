@@ -24,7 +24,12 @@ REPO = Path(__file__).resolve().parents[2]
 SECTION = "## Using the shards from other tools"
 BIN = Path(sys.executable).parent
 # what each Python block leaves behind, in README order: pyarrow, duckdb, pandas, datasets
-BLOCK_RESULTS = [("instances", "points"), ("descriptions", "frames_per_scene"), ("instances", "chairs"), ("instances", "descriptions")]
+BLOCK_RESULTS = [
+    ("instances", "points"),
+    ("descriptions", "frames_per_scene"),
+    ("instances", "chairs"),
+    ("instances", "descriptions"),
+]
 
 # Appended to each block: its results as JSON rows, whichever library made them.
 DUMP = """
@@ -46,8 +51,8 @@ with open(_os.environ["SNIPPET_OUT"], "w") as _f:
 
 def readme_blocks() -> list[tuple[str, str]]:
     text = (REPO / "README.md").read_text()
-    section = text[text.index(SECTION):]
-    section = section[:section.index("\n## ", len(SECTION))]
+    section = text[text.index(SECTION) :]
+    section = section[: section.index("\n## ", len(SECTION))]
     return re.findall(r"```(\w+)\n(.*?)```", section, flags=re.S)
 
 
@@ -84,9 +89,17 @@ def rows_by(rows: list[dict], *keys: str) -> list[dict]:
 
 def run_block(code: str, names: tuple[str, ...], workdir: Path, tmp_path: Path) -> dict:
     out = tmp_path / "result.json"
-    env = {**os.environ, "SNIPPET_OUT": str(out), "SNIPPET_NAMES": ",".join(names), "HF_DATASETS_OFFLINE": "1",
-           "HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf")}
-    done = subprocess.run([sys.executable, "-c", code + DUMP], cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
+    env = {
+        **os.environ,
+        "SNIPPET_OUT": str(out),
+        "SNIPPET_NAMES": ",".join(names),
+        "HF_DATASETS_OFFLINE": "1",
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(tmp_path / "hf"),
+    }
+    done = subprocess.run(
+        [sys.executable, "-c", code + DUMP], cwd=workdir, env=env, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -108,12 +121,18 @@ def test_readme_snippet_reads_what_our_reader_reads(block, workdir, reader, tmp_
     assert len(scenes) == 2
     instances = expected_instances(reader)
     descriptions = [d for s in scenes for d in sorted(reader.descriptions(s), key=lambda d: d["description_id"])]
-    assert {d["granularity"] for d in descriptions} == {"object_caption", "referral", "scene_caption"}  # incl. null instance ids
+    assert {d["granularity"] for d in descriptions} == {
+        "object_caption",
+        "referral",
+        "scene_caption",
+    }  # incl. null instance ids
     if "instances" in got:
         assert rows_by(got["instances"], "scene_id", "instance_id") == instances and len(instances) == 6
     if "points" in got:  # one scene, four columns, in the stored order
         ours = reader.points("scene0000_00")
-        assert {c: [r[c] for r in got["points"]] for c in ("x", "y", "z", "instance_id")} == {c: v.tolist() for c, v in ours.items()}
+        assert {c: [r[c] for r in got["points"]] for c in ("x", "y", "z", "instance_id")} == {
+            c: v.tolist() for c, v in ours.items()
+        }
     if "chairs" in got:
         chairs = [r for r in instances if r["category"] == "chair"]
         assert rows_by(got["chairs"], "scene_id", "instance_id") == chairs and chairs
@@ -121,10 +140,21 @@ def test_readme_snippet_reads_what_our_reader_reads(block, workdir, reader, tmp_
         assert got["frames_per_scene"] == [[s, len(reader.frames(s))] for s in scenes]
     if "descriptions" in got and block == 1:  # duckdb: rows joined with their instance's category
         category = {(r["scene_id"], r["instance_id"]): r["category"] for r in instances}
-        assert got["descriptions"] == [[d["scene_id"], d["instance_id"], category.get((d["scene_id"], d["instance_id"])),
-                                        d["granularity"], d["source"], d["text"]] for d in descriptions]
+        assert got["descriptions"] == [
+            [
+                d["scene_id"],
+                d["instance_id"],
+                category.get((d["scene_id"], d["instance_id"])),
+                d["granularity"],
+                d["source"],
+                d["text"],
+            ]
+            for d in descriptions
+        ]
     elif "descriptions" in got:
-        assert rows_by(got["descriptions"], "scene_id", "description_id") == rows_by(descriptions, "scene_id", "description_id")
+        assert rows_by(got["descriptions"], "scene_id", "description_id") == rows_by(
+            descriptions, "scene_id", "description_id"
+        )
 
 
 def test_readme_duckdb_cli_line(workdir, reader):
@@ -132,15 +162,24 @@ def test_readme_duckdb_cli_line(workdir, reader):
         pytest.skip(f"the DuckDB CLI is not installed in {BIN} (pip install duckdb-cli, part of the dev extra)")
     lang, code = readme_blocks()[-1]
     lines = [l for l in code.splitlines() if l.strip() and not l.startswith("#")]
-    assert len(lines) == 2 and all(line.startswith(".venv/bin/duckdb ") for line in lines)  # the shards, then the catalog
+    assert len(lines) == 2 and all(
+        line.startswith(".venv/bin/duckdb ") for line in lines
+    )  # the shards, then the catalog
     counts: dict[str, int] = {}
     for r in expected_instances(reader):
         counts[r["category"]] = counts.get(r["category"], 0) + 1
     top = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[:5]
     for line in lines:
-        done = subprocess.run(["bash", "-c", line.replace(".venv/bin/", f"{BIN}/", 1)], cwd=workdir, capture_output=True,
-                              text=True, timeout=120)
+        done = subprocess.run(
+            ["bash", "-c", line.replace(".venv/bin/", f"{BIN}/", 1)],
+            cwd=workdir,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr
-        table = [[cell.strip() for cell in row.split("│")[1:-1]] for row in done.stdout.splitlines() if row.startswith("│")]
+        table = [
+            [cell.strip() for cell in row.split("│")[1:-1]] for row in done.stdout.splitlines() if row.startswith("│")
+        ]
         assert table[:2] == [["category", "n"], ["varchar", "int64"]]  # DuckDB's box: names, types, then the rows
         assert table[2:] == [[name, str(n)] for name, n in top]

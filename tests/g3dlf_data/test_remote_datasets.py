@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 import torch
 
-from g3dlf_data.training.episodes import USABILITY_COLUMNS, EpisodeSampler
-from g3dlf_data.errors import DatasetError
-from pipelines.ingest_driver import LanguageInputs, ingest
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest
-from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.dataset.reader import DatasetReader
-from g3dlf_data.storage import as_path
-from g3dlf_data.training.loader import episode_to_dict
 from g3dlf_data.dataset.validate import dataset_info, validate_dataset
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.storage import as_path
+from g3dlf_data.training.episodes import USABILITY_COLUMNS, EpisodeSampler
+from g3dlf_data.training.loader import episode_to_dict
 from g3dlf_data.training.vocab import build_vocab, save_vocab
+from pipelines.ingest_driver import LanguageInputs, ingest
 from tests.pipelines.test_ingest_driver import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
 from tests.s3_fixtures import RestartableServer, object_bytes, upload_tree
 
@@ -87,10 +87,12 @@ def test_bucket_dataset_is_byte_identical_and_answers_the_same(release, local_da
     frames = DatasetReader(local_dataset).frames(scene.scene_id)
     view = int(frames.frame_index[frames.pose_valid][1])
     with RegionQueries(out) as remote, RegionQueries(local_dataset) as local:
-        for query in (lambda q: q.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]),
-                      lambda q: q.near_point(scene.scene_id, np.mean(obj.aabb, 0), 1.5),
-                      lambda q: q.in_view(scene.scene_id, view),
-                      lambda q: q.in_bev(scene.scene_id, 0.0, 0.0)):
+        for query in (
+            lambda q: q.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]),
+            lambda q: q.near_point(scene.scene_id, np.mean(obj.aabb, 0), 1.5),
+            lambda q: q.in_view(scene.scene_id, view),
+            lambda q: q.in_bev(scene.scene_id, 0.0, 0.0),
+        ):
             assert query(remote).to_json() == query(local).to_json()
         sql = "SELECT scene_id, count(*), sum(x) FROM points WHERE instance_id >= 0 GROUP BY ALL ORDER BY ALL"
         assert remote.con.execute(sql).fetchall() == local.con.execute(sql).fetchall()  # the view over remote parts
@@ -100,7 +102,9 @@ def test_bucket_dataset_is_byte_identical_and_answers_the_same(release, local_da
     assert remote_reader.read_frames(scene.scene_id, wanted) == local_reader.read_frames(scene.scene_id, wanted)
     remote_episodes, local_episodes = EpisodeSampler(out), EpisodeSampler(local_dataset)
     for index in range(3):
-        assert same_values(episode_to_dict(remote_episodes.episode(index)), episode_to_dict(local_episodes.episode(index)))
+        assert same_values(
+            episode_to_dict(remote_episodes.episode(index)), episode_to_dict(local_episodes.episode(index))
+        )
 
 
 def test_bucket_catalog_and_footers_come_from_the_local_cache(local_dataset, s3_bucket, s3_server, release):
@@ -117,13 +121,16 @@ def test_bucket_catalog_and_footers_come_from_the_local_cache(local_dataset, s3_
         assert q.in_box(release.scenes[0].scene_id, (-9, -9, -9), (9, 9, 9)).instances
 
 
-def test_bucket_frame_metadata_is_read_once_then_comes_from_the_local_cache(local_dataset, s3_bucket, s3_server, release):
+def test_bucket_frame_metadata_is_read_once_then_comes_from_the_local_cache(
+    local_dataset, s3_bucket, s3_server, release
+):
     out = f"{s3_bucket}/ds"
     upload_tree(s3_server, local_dataset, out)
     scene_ids = [s.scene_id for s in release.scenes]
     local = DatasetReader(local_dataset)
     expected_frames = local.frames(scene_ids[0]).table
     expected_columns = local.frame_columns(scene_ids, USABILITY_COLUMNS)
+
     def same(a, b) -> bool:  # values compared as printed: NaN (invalid poses) equals NaN
         return a.schema == b.schema and repr(a.to_pydict()) == repr(b.to_pydict())
 
@@ -137,8 +144,21 @@ def test_bucket_frame_metadata_is_read_once_then_comes_from_the_local_cache(loca
 
 
 def ingest_command(release, out: str) -> list[str]:
-    return [sys.executable, "-m", "cli.data", "ingest", "scannet", str(release.root), "--out", out,
-            "--scanrefer", str(release.scanrefer_file), "--sceneverse", str(release.sceneverse_root.parent), "--no-progress"]
+    return [
+        sys.executable,
+        "-m",
+        "cli.data",
+        "ingest",
+        "scannet",
+        str(release.root),
+        "--out",
+        out,
+        "--scanrefer",
+        str(release.scanrefer_file),
+        "--sceneverse",
+        str(release.sceneverse_root.parent),
+        "--no-progress",
+    ]
 
 
 def markers(server, uri: str) -> list[str]:
@@ -183,7 +203,9 @@ def test_store_going_away_mid_ingest_fails_clearly_and_rerun_is_clean(release, l
     server.client().create_bucket(Bucket="restart")
     out = "s3://restart/ds"
     try:
-        proc = subprocess.Popen(ingest_command(release, out), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            ingest_command(release, out), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
         deadline = time.time() + 120
         while time.time() < deadline and proc.poll() is None and not markers(server, out):
             time.sleep(0.05)
@@ -205,14 +227,23 @@ def test_store_going_away_mid_ingest_fails_clearly_and_rerun_is_clean(release, l
 
 
 def test_cli_errors_on_bucket_are_one_line(s3_bucket):
-    run = subprocess.run([sys.executable, "-m", "cli.data", "info", "s3://no-such-bucket-anywhere/ds"], cwd=REPO,
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, "-m", "cli.data", "info", "s3://no-such-bucket-anywhere/ds"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 2
-    assert run.stderr.strip() == ("error: s3://no-such-bucket-anywhere/ds/manifest.json: bucket 'no-such-bucket-anywhere' "
-                                  "does not exist; create it or correct the URI")
-    run = subprocess.run([sys.executable, "-m", "cli.data", "validate", f"{s3_bucket}/empty"], cwd=REPO, capture_output=True, text=True)
+    assert run.stderr.strip() == (
+        "error: s3://no-such-bucket-anywhere/ds/manifest.json: bucket 'no-such-bucket-anywhere' "
+        "does not exist; create it or correct the URI"
+    )
+    run = subprocess.run(
+        [sys.executable, "-m", "cli.data", "validate", f"{s3_bucket}/empty"], cwd=REPO, capture_output=True, text=True
+    )
     assert run.returncode == 2 and run.stderr.strip().splitlines() == [
-        f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest ...`"]
+        f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest ...`"
+    ]
     assert as_path(s3_bucket).exists()
 
 
@@ -244,8 +275,12 @@ def test_cli_commands_take_bucket_datasets(local_dataset, s3_bucket, s3_server, 
     assert (tmp_path / "remote.png").read_bytes() == (tmp_path / "local.png").read_bytes()
     ok("export-reference", uri, str(tmp_path / "remote-ref"), "--every", "4", "--no-progress")
     ok("export-reference", str(local_dataset), str(tmp_path / "local-ref"), "--every", "4", "--no-progress")
-    exported = {p.relative_to(tmp_path / "local-ref").as_posix() for p in (tmp_path / "local-ref").rglob("*") if p.is_file()}
-    assert exported == {p.relative_to(tmp_path / "remote-ref").as_posix() for p in (tmp_path / "remote-ref").rglob("*") if p.is_file()}
+    exported = {
+        p.relative_to(tmp_path / "local-ref").as_posix() for p in (tmp_path / "local-ref").rglob("*") if p.is_file()
+    }
+    assert exported == {
+        p.relative_to(tmp_path / "remote-ref").as_posix() for p in (tmp_path / "remote-ref").rglob("*") if p.is_file()
+    }
     for name in exported - {"g3dlf-export.json"}:  # the record names the dataset it came from
         assert (tmp_path / "remote-ref" / name).read_bytes() == (tmp_path / "local-ref" / name).read_bytes(), name
 

@@ -7,15 +7,15 @@ import json
 
 import pytest
 
-from g3dlf_data.training.episodes import EpisodeSampler
-from pipelines.ingest_driver import ingest
 from g3dlf_data.dataset.manifest import MANIFEST
+from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.storage import StorageError, as_path
+from g3dlf_data.training.episodes import EpisodeSampler
 from g3dlf_data.training.loader import episode_to_dict
-from g3dlf_data.dataset.validate import validate_dataset
-from tests.pipelines.test_ingest_driver import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
+from pipelines.ingest_driver import ingest
 from tests.g3dlf_data.test_remote_datasets import local_dataset, same_values  # noqa: F401
+from tests.pipelines.test_ingest_driver import language, release, shard_bytes  # noqa: F401  (release: the same synthetic input)
 from tests.s3_fixtures import SeaweedFS
 
 
@@ -35,8 +35,11 @@ def stored_parts(weed: SeaweedFS, prefix: str) -> dict[str, bytes]:
     client = weed.client()
     pages = client.get_paginator("list_objects_v2").paginate(Bucket=weed.bucket, Prefix=prefix + "/")
     keys = sorted(o["Key"] for page in pages for o in page.get("Contents", []))
-    return {k.removeprefix(prefix + "/"): client.get_object(Bucket=weed.bucket, Key=k)["Body"].read()
-            for k in keys if k.endswith(".parquet") or k.endswith("/" + MANIFEST)}
+    return {
+        k.removeprefix(prefix + "/"): client.get_object(Bucket=weed.bucket, Key=k)["Body"].read()
+        for k in keys
+        if k.endswith(".parquet") or k.endswith("/" + MANIFEST)
+    }
 
 
 def test_dataset_on_seaweedfs_is_byte_identical_and_reads_the_same(release, local_dataset, weed):
@@ -52,12 +55,16 @@ def test_dataset_on_seaweedfs_is_byte_identical_and_reads_the_same(release, loca
     scene = release.scenes[0]
     obj = scene.objects[0]
     with RegionQueries(out) as remote, RegionQueries(local_dataset) as local:
-        assert remote.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]).to_json() == \
-            local.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]).to_json()
+        assert (
+            remote.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]).to_json()
+            == local.in_box(scene.scene_id, obj.aabb[0], obj.aabb[1]).to_json()
+        )
     as_path(f"{out}/vocab.json").write_bytes((local_dataset / "vocab.json").read_bytes())
     remote_episodes, local_episodes = EpisodeSampler(out), EpisodeSampler(local_dataset)
     for index in (0, 2):
-        assert same_values(episode_to_dict(remote_episodes.episode(index)), episode_to_dict(local_episodes.episode(index)))
+        assert same_values(
+            episode_to_dict(remote_episodes.episode(index)), episode_to_dict(local_episodes.episode(index))
+        )
 
     rerun = ingest("scannet", release.root, out, language=language(release), progress=False)
     assert sorted(rerun.scenes_resumed) == sorted(report.scenes_written) and not rerun.scenes_written

@@ -45,7 +45,9 @@ def test_file_operations_local_and_remote(remote, request, tmp_path):
     assert [p.name for p in (root / "_complete").glob("*.json")] == ["a.json", "b.json"]
     assert json.loads((root / "_complete" / "b.json").read_text()) == {"b": 1}
     assert [p.relative_to(root).as_posix() for p in storage.list_files(root / "points")] == [
-        "points/s1/part-000.parquet", "points/s10/part-000.parquet"]
+        "points/s1/part-000.parquet",
+        "points/s10/part-000.parquet",
+    ]
     assert storage.list_files(root / "nothing-here") == []
     with storage.open_input(root / "points" / "s1" / "part-000.parquet") as f:  # ranged reads on the bucket
         f.seek(5000)
@@ -92,7 +94,9 @@ def test_many_small_entries_keep_the_cache_near_its_limit(tmp_path, monkeypatch)
 
 
 def test_missing_bucket_and_key_are_one_line_errors(s3_bucket):
-    with pytest.raises(StorageError, match=r"^s3://no-such-bucket-here/x/manifest.json: bucket 'no-such-bucket-here' does not exist"):
+    with pytest.raises(
+        StorageError, match=r"^s3://no-such-bucket-here/x/manifest.json: bucket 'no-such-bucket-here' does not exist"
+    ):
         as_path("s3://no-such-bucket-here/x/manifest.json").read_bytes()
     with pytest.raises(MissingObjectError, match=r"/nope.json: no such object$"):
         as_path(s3_bucket + "/nope.json").read_bytes()
@@ -108,22 +112,33 @@ def test_unreachable_endpoint_fails_fast_with_one_line(monkeypatch):
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
     start = time.monotonic()
-    with pytest.raises(StorageError, match=rf"^s3://bkt/ds/manifest.json: object store http://127.0.0.1:{port} unreachable") as err:
+    with pytest.raises(
+        StorageError, match=rf"^s3://bkt/ds/manifest.json: object store http://127.0.0.1:{port} unreachable"
+    ) as err:
         as_path("s3://bkt/ds/manifest.json").read_bytes()
     assert time.monotonic() - start < 30 and "\n" not in str(err.value)
 
 
 def test_wrong_credentials_are_access_denied(s3_bucket, s3_server, monkeypatch):
     """moto checks signatures once its IAM authentication is switched on (its /moto-api/reset-auth)."""
+
     def set_auth(count: str) -> None:
-        urllib.request.urlopen(urllib.request.Request(f"{s3_server.endpoint}/moto-api/reset-auth", data=count.encode(),
-                                                      method="POST", headers={"Content-Type": "text/plain"})).read()
+        urllib.request.urlopen(
+            urllib.request.Request(
+                f"{s3_server.endpoint}/moto-api/reset-auth",
+                data=count.encode(),
+                method="POST",
+                headers={"Content-Type": "text/plain"},
+            )
+        ).read()
 
     set_auth("0")
     try:
         monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIANOTAREALKEY00000")
         monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "wrong")
-        with pytest.raises(StorageError, match=rf"^{s3_bucket}/ds/manifest.json: access denied \(wrong or missing credentials"):
+        with pytest.raises(
+            StorageError, match=rf"^{s3_bucket}/ds/manifest.json: access denied \(wrong or missing credentials"
+        ):
             as_path(s3_bucket + "/ds/manifest.json").read_bytes()
     finally:
         set_auth("inf")
@@ -139,7 +154,11 @@ def test_each_small_write_and_empty_prefix_delete_is_one_request(s3_bucket, s3_s
     put, listing = s3_server.requests_since(start)
     assert (put.method, put.path, put.query) == ("PUT", f"/{root.bucket}/ds/_complete/a.json", "")
     assert put.headers["content-length"] == "8" and "aws-chunked" not in put.headers.get("content-encoding", "")
-    assert listing.method == "GET" and "list-type=2" in listing.query and "prefix=ds%2Fframes%2Fscene0000_00" in listing.query
+    assert (
+        listing.method == "GET"
+        and "list-type=2" in listing.query
+        and "prefix=ds%2Fframes%2Fscene0000_00" in listing.query
+    )
     storage.atomic_write_bytes(root / "frames" / "scene0000_00" / "part-000.parquet", b"x")
     storage.remove_tree(root / "frames" / "scene0000_00")  # not empty: deleted
     assert not (root / "frames" / "scene0000_00" / "part-000.parquet").exists()
@@ -149,8 +168,10 @@ def test_each_small_write_and_empty_prefix_delete_is_one_request(s3_bucket, s3_s
 def test_a_checksum_mode_the_user_chose_is_kept(s3_bucket, s3_server, monkeypatch, tmp_path):
     config = tmp_path / "aws-config"
     config.write_text("[default]\nrequest_checksum_calculation = when_supported\n")
-    for configure in (lambda: monkeypatch.setenv(storage.CHECKSUM_ENV, "when_supported"),
-                      lambda: monkeypatch.setenv("AWS_CONFIG_FILE", str(config))):
+    for configure in (
+        lambda: monkeypatch.setenv(storage.CHECKSUM_ENV, "when_supported"),
+        lambda: monkeypatch.setenv("AWS_CONFIG_FILE", str(config)),
+    ):
         monkeypatch.delenv(storage.CHECKSUM_ENV, raising=False)
         configure()
         start = len(s3_server.requests)

@@ -13,8 +13,15 @@ from safetensors import safe_open
 
 import model.checkpoint as checkpoint_module
 from g3dlf_data.errors import InputError
-from model.checkpoint import (CHECKPOINTS_DIR, LATEST_FILE, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint,
-                              set_rng_state)
+from model.checkpoint import (
+    CHECKPOINTS_DIR,
+    LATEST_FILE,
+    latest_checkpoint,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from model.config import tiny
 from model.network import G3DLF
 
@@ -27,7 +34,7 @@ def trained_state(steps: int = 2):
     net = G3DLF(tiny())
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, eps=1e-5)
     for _ in range(steps):
-        loss = sum((p ** 2).sum() for p in net.parameters())
+        loss = sum((p**2).sum() for p in net.parameters())
         loss.backward()
         optimizer.step()
         optimizer.zero_grad()
@@ -35,7 +42,9 @@ def trained_state(steps: int = 2):
 
 
 def save(run_dir, step, net, optimizer, scaler, **position):
-    return save_checkpoint(run_dir, step, net, optimizer, scaler, [rng_state()], {"step": step, **position}, tiny(), IDENTITY)
+    return save_checkpoint(
+        run_dir, step, net, optimizer, scaler, [rng_state()], {"step": step, **position}, tiny(), IDENTITY
+    )
 
 
 def test_round_trip_restores_weights_optimizer_rng_and_position(tmp_path):
@@ -47,7 +56,11 @@ def test_round_trip_restores_weights_optimizer_rng_and_position(tmp_path):
     expected_draws = (torch.rand(5), np.random.rand(3), random.random())  # what the RNGs give right after the save
 
     loaded = load_checkpoint(path, tiny())
-    assert loaded.step == 7 and loaded.position == {"step": 7, "steps_per_source": {"scannet": 7}} and loaded.identity == IDENTITY
+    assert (
+        loaded.step == 7
+        and loaded.position == {"step": 7, "steps_per_source": {"scannet": 7}}
+        and loaded.identity == IDENTITY
+    )
     restored = G3DLF(tiny())
     restored.load_state_dict(loaded.model)
     for (name, a), b in zip(net.state_dict().items(), restored.state_dict().values()):

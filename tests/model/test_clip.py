@@ -58,11 +58,11 @@ def test_text_features_eot_and_tokens(clip):
     assert batch["input_ids"][1, -1] == clip.tokenizer.eos_token_id  # ... with the end-of-text token kept
     assert batch["input_ids"][0, lengths[0] - 1] == clip.tokenizer.eos_token_id
     assert batch["input_ids"][0, 0] == clip.tokenizer.bos_token_id
-    assert torch.all(text.tokens[0, lengths[0]:] == 0) and torch.all(text.tokens[0, :lengths[0]].abs().sum(-1) > 0)
+    assert torch.all(text.tokens[0, lengths[0] :] == 0) and torch.all(text.tokens[0, : lengths[0]].abs().sum(-1) > 0)
     with torch.no_grad():
         hidden = clip.model.text_model(**batch).last_hidden_state
         expected = clip.model.text_projection(hidden)
-    torch.testing.assert_close(text.tokens[0, :lengths[0]], expected[0, :lengths[0]])
+    torch.testing.assert_close(text.tokens[0, : lengths[0]], expected[0, : lengths[0]])
     torch.testing.assert_close(text.eot[0], expected[0, lengths[0] - 1])
     torch.testing.assert_close(text.eot[1], expected[1, 15])
 
@@ -111,7 +111,10 @@ def test_load_clip_errors_name_the_file_and_the_problem(clip, tmp_path):
     with pytest.raises(InputError, match="clip: could not load the CLIP weights or tokenizer"):
         load_clip(root)
     clip.model.save_pretrained(root)
-    with pytest.raises(InputError, match=r"config.json: CLIP architecture does not match.*projection_dim is 32, the model config needs 768"):
+    with pytest.raises(
+        InputError,
+        match=r"config.json: CLIP architecture does not match.*projection_dim is 32, the model config needs 768",
+    ):
         load_clip(root, expected=paper().clip)
     (root / "config.json").write_text("{not json", encoding="utf-8")
     with pytest.raises(InputError, match="config.json: not a readable CLIP config"):

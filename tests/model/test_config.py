@@ -17,7 +17,14 @@ def test_paper_config_has_the_papers_numbers():
     assert cfg.clip.patch_grid == 24 and cfg.clip.context_length == 77
     assert cfg.field.neighbours == 4 and cfg.field.radius_mode == "true"
     view = cfg.view
-    assert (view.grid, view.num_samples, view.near, view.far, view.kept_samples, view.radius) == (12, 501, 0.0, 10.0, 16, 0.5)
+    assert (view.grid, view.num_samples, view.near, view.far, view.kept_samples, view.radius) == (
+        12,
+        501,
+        0.0,
+        10.0,
+        16,
+        0.5,
+    )
     assert view.spacing == pytest.approx(0.02)
     assert (view.mlp.encoder_layers, view.mlp.decoder_layers, view.mlp.negative_slope) == (4, 4, 0.01)
     assert (view.panorama_views, view.panorama_step_deg, view.panorama_grad) == (12, 30.0, False)
@@ -28,13 +35,18 @@ def test_paper_config_has_the_papers_numbers():
     t = cfg.transformer
     assert (t.layers, t.heads, t.ffn) == (4, 12, 3072)
     loss = cfg.loss
-    assert (loss.fine_grained_loss, loss.ray_label_rule, loss.hard_fraction, loss.bev_window) == ("intended", "from_data", 0.1, 5)
+    assert (loss.fine_grained_loss, loss.ray_label_rule, loss.hard_fraction, loss.bev_window) == (
+        "intended",
+        "from_data",
+        0.1,
+        5,
+    )
 
 
 def test_tiny_config_keeps_the_structure_small():
     cfg = tiny()
     assert cfg.feature_dim == 32 and cfg.clip.patch_grid == 4
-    assert cfg.view.grid ** 2 == 16 and cfg.bev.token_grid == 6
+    assert cfg.view.grid**2 == 16 and cfg.bev.token_grid == 6
     assert cfg.feature_dim % cfg.transformer.heads == 0
     assert cfg.view.radius == 0.5 and cfg.bev.radius == 0.4  # radii stay real-world sizes
 

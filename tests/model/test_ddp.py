@@ -22,10 +22,14 @@ STEPS = 2
 
 def train_rank(rank: int, dataset: Path, out: Path, port: int, weights_dir: Path) -> None:
     """One torchrun-like process: the launcher's environment, then the ordinary trainer."""
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     result = run(dataset, out, steps=STEPS, checkpoint_every=1, device="cpu")
-    save_file({k: v.contiguous() for k, v in result.model.state_dict().items()}, weights_dir / f"rank{rank}.safetensors")
+    save_file(
+        {k: v.contiguous() for k, v in result.model.state_dict().items()}, weights_dir / f"rank{rank}.safetensors"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -52,4 +56,6 @@ def test_two_gloo_ranks_train_in_step(dataset, tmp_path):
     assert json.loads((out / "run.json").read_text())["identity"]["world_size"] == WORLD
     assert json.loads((out / "checkpoints" / "latest.json").read_text())["latest"] == "step-00000002"
     state = torch.load(out / "checkpoints" / "step-00000002" / "training.pt", weights_only=True)
-    assert len(state["rng"]) == WORLD and not torch.equal(state["rng"][0]["torch"], state["rng"][1]["torch"])  # dropout differs per rank
+    assert len(state["rng"]) == WORLD and not torch.equal(
+        state["rng"][0]["torch"], state["rng"][1]["torch"]
+    )  # dropout differs per rank

@@ -14,8 +14,16 @@ from safetensors.torch import load_file
 from g3dlf_data.errors import InputError
 from model.clip import tiny_clip
 from model.config import paper, tiny
-from model.export import (CONFIG_FILE, WEIGHTS_FILE, export_model, load_model, read_export_source, read_model_info, save_model,
-                          write_export)
+from model.export import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    export_model,
+    load_model,
+    read_export_source,
+    read_model_info,
+    save_model,
+    write_export,
+)
 from model.network import G3DLF, view_inputs
 
 
@@ -35,8 +43,12 @@ def fixed_inputs(config, seed: int = 0) -> dict:
     grid, dim = config.clip.patch_grid, config.feature_dim
     poses = torch.stack([camera_pose([0.0, 0.0, 1.2], 0.0), camera_pose([0.0, 0.3, 1.2], 0.2)])
     k = torch.tensor([8.0, 8.0, 7.5, 5.5, 16.0, 12.0])
-    context = {"patch_features": torch.randn(1, 2, grid, grid, dim, generator=generator),
-               "depth": torch.full((1, 2, 12, 16), 2.0), "camera_to_world": poses.unsqueeze(0), "depth_intrinsics": k.expand(1, 2, 6)}
+    context = {
+        "patch_features": torch.randn(1, 2, grid, grid, dim, generator=generator),
+        "depth": torch.full((1, 2, 12, 16), 2.0),
+        "camera_to_world": poses.unsqueeze(0),
+        "depth_intrinsics": k.expand(1, 2, 6),
+    }
     view = view_inputs(camera_pose([0.2, 0.1, 1.2], 0.1).unsqueeze(0), k.unsqueeze(0), config)
     bev = {"center": torch.tensor([[1.5, 0.0]]), "yaw": torch.tensor([0.0]), "top": torch.tensor([1.8])}
     return {"context": context, "view": view, "bev": bev}
@@ -45,7 +57,12 @@ def fixed_inputs(config, seed: int = 0) -> dict:
 def outputs(model: G3DLF, inputs: dict) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         out = model.eval()(inputs["context"], view=inputs["view"], bev=inputs["bev"])
-    return {"view": out["view"]["view"], "rays": out["view"]["ray_features"], "bev": out["bev"]["bev"], "bev_rays": out["bev"]["bev_features"]}
+    return {
+        "view": out["view"]["view"],
+        "rays": out["view"]["ray_features"],
+        "bev": out["bev"]["bev"],
+        "bev_rays": out["bev"]["bev_features"],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -83,12 +100,22 @@ def test_load_model_gives_identical_weights_and_outputs(model, model_dir):
 
 
 def test_export_refuses_a_state_dict_of_another_config(model, tmp_path):
-    with pytest.raises(InputError, match=r"run/ckpt: weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: "
-                                         r"missing keys: .*; wrong sizes: bev_encoder.conv.weight \(32, 32, 7, 7\) \(expected \(768, 768, 7, 7\)\)"):
+    with pytest.raises(
+        InputError,
+        match=r"run/ckpt: weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: "
+        r"missing keys: .*; wrong sizes: bev_encoder.conv.weight \(32, 32, 7, 7\) \(expected \(768, 768, 7, 7\)\)",
+    ):
         export_model(model.state_dict(), paper(), tmp_path / "out", source="run/ckpt")
-    with_clip = {**model.state_dict(), "clip.visual_projection.weight": torch.zeros(2, 2), "optimizer.step": torch.zeros(1)}
-    with pytest.raises(InputError, match=r"state dict: weights do not fit config 'tiny': unexpected keys: "
-                                         r"clip.visual_projection.weight, optimizer.step"):
+    with_clip = {
+        **model.state_dict(),
+        "clip.visual_projection.weight": torch.zeros(2, 2),
+        "optimizer.step": torch.zeros(1),
+    }
+    with pytest.raises(
+        InputError,
+        match=r"state dict: weights do not fit config 'tiny': unexpected keys: "
+        r"clip.visual_projection.weight, optimizer.step",
+    ):
         export_model(with_clip, tiny(), tmp_path / "out")
     incomplete = {name: t for name, t in model.state_dict().items() if name != "view_encoder.class_embedding"}
     with pytest.raises(InputError, match="missing keys: view_encoder.class_embedding"):
@@ -97,8 +124,11 @@ def test_export_refuses_a_state_dict_of_another_config(model, tmp_path):
 
 
 def test_load_model_refuses_another_config_naming_both(model_dir):
-    with pytest.raises(InputError, match=r"config.json: model config 'tiny' does not match the requested config 'paper' "
-                                         r"\(.*clip.embed_dim: 32 != 768.*\)\. use a model trained with config 'paper'"):
+    with pytest.raises(
+        InputError,
+        match=r"config.json: model config 'tiny' does not match the requested config 'paper' "
+        r"\(.*clip.embed_dim: 32 != 768.*\)\. use a model trained with config 'paper'",
+    ):
         load_model(model_dir, expected=paper())
     wider = replace(tiny(), view=replace(tiny().view, grid=5))
     with pytest.raises(InputError, match=r"does not match the requested config 'tiny' \(view.grid: 4 != 5\)"):
@@ -112,26 +142,35 @@ def test_weights_that_do_not_fit_config_json_are_refused(model_dir, tmp_path):
     data = json.loads((model_dir / CONFIG_FILE).read_text())
     data["config"]["view"]["grid"] = 3  # 10 view tokens instead of 17
     (other / CONFIG_FILE).write_text(json.dumps(data))
-    with pytest.raises(InputError, match=r"other/model.safetensors: weights do not fit config 'tiny'; they fit the built-in config 'tiny' instead: "
-                                         r"wrong sizes: view_encoder.positional_embedding \(17, 32\) \(expected \(10, 32\)\)"):
+    with pytest.raises(
+        InputError,
+        match=r"other/model.safetensors: weights do not fit config 'tiny'; they fit the built-in config 'tiny' instead: "
+        r"wrong sizes: view_encoder.positional_embedding \(17, 32\) \(expected \(10, 32\)\)",
+    ):
         load_model(other)
     data["config"] = paper().to_dict()
     (other / CONFIG_FILE).write_text(json.dumps(data))
-    with pytest.raises(InputError, match=r"weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: .*"
-                                         r"\(the config of config.json\)"):
+    with pytest.raises(
+        InputError,
+        match=r"weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: .*"
+        r"\(the config of config.json\)",
+    ):
         load_model(other)
 
 
-@pytest.mark.parametrize("damage, message", [
-    ("no_dir", r"nowhere: model directory does not exist"),
-    ("no_config", r"config.json: missing: not a g3dlf model directory"),
-    ("bad_json", r"config.json: not readable JSON"),
-    ("other_format", r"config.json: not a g3dlf-model config \(format is 'something'\)"),
-    ("new_version", r"config.json: format_version 2 is not supported"),
-    ("bad_config", r"config.json: invalid model config \(ViewConfig: unknown config keys \['rays'\]\)"),
-    ("no_weights", r"model.safetensors: missing: the model directory has a config but no weights"),
-    ("bad_weights", r"model.safetensors: not a readable safetensors file"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("no_dir", r"nowhere: model directory does not exist"),
+        ("no_config", r"config.json: missing: not a g3dlf model directory"),
+        ("bad_json", r"config.json: not readable JSON"),
+        ("other_format", r"config.json: not a g3dlf-model config \(format is 'something'\)"),
+        ("new_version", r"config.json: format_version 2 is not supported"),
+        ("bad_config", r"config.json: invalid model config \(ViewConfig: unknown config keys \['rays'\]\)"),
+        ("no_weights", r"model.safetensors: missing: the model directory has a config but no weights"),
+        ("bad_weights", r"model.safetensors: not a readable safetensors file"),
+    ],
+)
 def test_broken_model_directories_name_the_file_and_problem(model_dir, tmp_path, damage, message):
     root = tmp_path / ("nowhere" if damage == "no_dir" else "model")
     if damage != "no_dir":
@@ -156,8 +195,11 @@ def test_broken_model_directories_name_the_file_and_problem(model_dir, tmp_path,
 
 def test_clip_other_than_the_training_one_is_refused(model, model_dir):
     assert load_model(model_dir, clip=tiny_clip(tiny().clip, seed=0)).clip is not None
-    with pytest.raises(InputError, match=r"config.json: the model was trained on CLIP weights [0-9a-f]{12}\.\.\., the CLIP given has "
-                                         r"[0-9a-f]{12}\.\.\.\. pass the CLIP directory the model was trained with"):
+    with pytest.raises(
+        InputError,
+        match=r"config.json: the model was trained on CLIP weights [0-9a-f]{12}\.\.\., the CLIP given has "
+        r"[0-9a-f]{12}\.\.\.\. pass the CLIP directory the model was trained with",
+    ):
         load_model(model_dir, clip=tiny_clip(tiny().clip, seed=1))
 
 
@@ -197,13 +239,17 @@ def test_training_checkpoints_export_without_optimizer_state(model, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
     exported = load_model(out).state_dict()
     assert all(torch.equal(exported[k], v) for k, v in model.state_dict().items())
-    with pytest.raises(InputError, match=r"step-00000007: model config 'tiny' does not match the requested config 'paper'"):
+    with pytest.raises(
+        InputError, match=r"step-00000007: model config 'tiny' does not match the requested config 'paper'"
+    ):
         read_export_source(step_dir, expected=paper())
 
 
 def test_unknown_export_sources_are_refused(tmp_path):
     (tmp_path / "junk").mkdir()
-    with pytest.raises(InputError, match=r"junk: not a model directory, a training checkpoint or a run directory with checkpoints"):
+    with pytest.raises(
+        InputError, match=r"junk: not a model directory, a training checkpoint or a run directory with checkpoints"
+    ):
         read_export_source(tmp_path / "junk")
 
 
@@ -212,8 +258,17 @@ def write_run(run_dir, model, clip_record: dict) -> None:
     from model.checkpoint import rng_state, save_checkpoint
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    save_checkpoint(run_dir, 3, model, optimizer, torch.amp.GradScaler("cpu", enabled=False), [rng_state()], {}, tiny(),
-                    {"clip_hash": model.clip.weights_hash})
+    save_checkpoint(
+        run_dir,
+        3,
+        model,
+        optimizer,
+        torch.amp.GradScaler("cpu", enabled=False),
+        [rng_state()],
+        {},
+        tiny(),
+        {"clip_hash": model.clip.weights_hash},
+    )
     (run_dir / "run.json").write_text(json.dumps({"format": "g3dlf-run", "version": 1, "clip": clip_record}))
 
 
@@ -226,7 +281,9 @@ def test_a_runs_own_tiny_clip_travels_with_its_export(tmp_path):
     trained = G3DLF(tiny(), clip=clip)
     run_dir = tmp_path / "run"
     save_clip(clip, run_dir / "clip")
-    write_run(run_dir, trained, {"kind": "tiny random", "seed": 0, "directory": "clip", "weights_hash": clip.weights_hash})
+    write_run(
+        run_dir, trained, {"kind": "tiny random", "seed": 0, "directory": "clip", "weights_hash": clip.weights_hash}
+    )
     out = write_export(read_export_source(run_dir), tmp_path / "model")
     stored = json.loads((out / CONFIG_FILE).read_text())["clip"]
     assert stored == {"weights_hash": clip.weights_hash, "directory": "clip"}  # relative: the model directory can move
@@ -243,8 +300,11 @@ def test_a_runs_own_tiny_clip_travels_with_its_export(tmp_path):
     assert read_model_info(again).clip_dir == str((again / "clip").resolve())
 
     shutil.rmtree(moved / "clip")
-    with pytest.raises(InputError, match=rf"{moved / 'clip'}: the CLIP directory the model records is missing "
-                                         rf"\(weights hash {clip.weights_hash[:12]}\.\.\.\)\. pass --clip DIR"):
+    with pytest.raises(
+        InputError,
+        match=rf"{moved / 'clip'}: the CLIP directory the model records is missing "
+        rf"\(weights hash {clip.weights_hash[:12]}\.\.\.\)\. pass --clip DIR",
+    ):
         load_model_clip(moved)
 
 
@@ -253,9 +313,15 @@ def test_a_run_whose_clip_was_swapped_fails_to_export(tmp_path):
 
     clip = tiny_vocabulary_clip(tiny().clip, ["The chair"], seed=0)
     run_dir = tmp_path / "run"
-    write_run(run_dir, G3DLF(tiny(), clip=clip), {"kind": "tiny random", "directory": "clip", "weights_hash": clip.weights_hash})
+    write_run(
+        run_dir,
+        G3DLF(tiny(), clip=clip),
+        {"kind": "tiny random", "directory": "clip", "weights_hash": clip.weights_hash},
+    )
     save_clip(tiny_vocabulary_clip(tiny().clip, ["The chair"], seed=1), run_dir / "clip")
-    with pytest.raises(InputError, match=r"run/clip: the model was trained on CLIP weights [0-9a-f]{12}\.\.\., the CLIP given has"):
+    with pytest.raises(
+        InputError, match=r"run/clip: the model was trained on CLIP weights [0-9a-f]{12}\.\.\., the CLIP given has"
+    ):
         write_export(read_export_source(run_dir), tmp_path / "model")
 
 
@@ -268,7 +334,10 @@ def test_a_real_clip_is_recorded_by_path_and_hash_not_copied(model, tmp_path):
     run_dir = tmp_path / "run"
     write_run(run_dir, model, {"kind": "directory", "directory": str(real), "weights_hash": model.clip.weights_hash})
     out = write_export(read_export_source(run_dir), tmp_path / "model")
-    assert json.loads((out / CONFIG_FILE).read_text())["clip"] == {"weights_hash": model.clip.weights_hash, "directory": str(real)}
+    assert json.loads((out / CONFIG_FILE).read_text())["clip"] == {
+        "weights_hash": model.clip.weights_hash,
+        "directory": str(real),
+    }
     assert not (out / "clip").exists()
     assert load_model_clip(out).weights_hash == model.clip.weights_hash
     save_clip(tiny_vocabulary_clip(tiny().clip, ["a chair"], seed=2), real)  # the directory now holds other weights

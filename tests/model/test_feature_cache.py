@@ -9,15 +9,15 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from g3dlf_data.training.episodes import EpisodeSampler, decode_views
 from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.training.episodes import EpisodeSampler, decode_views
 from g3dlf_data.training.loader import episode_to_dict
 from g3dlf_data.training.vocab import load_vocab
 from model.batch import BatchBuilder, category_embeddings, episode_config
+from model.clip import tiny_clip
 from model.config import tiny
 from model.feature_cache import CACHE_MANIFEST, FEATURES_DIR, embed_dataset, open_cache
 from model.train import TINY_CLIP_SEED, load_training_clip
-from model.clip import tiny_clip
 from tests.model.test_train import run, write_dataset
 
 FP16 = dict(rtol=2e-3, atol=2e-3)  # float16 keeps ~3 significant digits
@@ -57,7 +57,9 @@ def test_embed_writes_every_usable_frame_with_its_features(dataset, clip, embedd
         assert f.metadata()["clip_hash"] == clip.weights_hash and f.metadata()["scene_id"] == scene_id
         assert torch.equal(f.get_tensor("frame_index"), torch.from_numpy(usable))
         patches, image = f.get_tensor("patches"), f.get_tensor("image")
-    assert patches.shape == (len(usable), 4, 4, 32) and patches.dtype == torch.float16 and image.shape == (len(usable), 32)
+    assert (
+        patches.shape == (len(usable), 4, 4, 32) and patches.dtype == torch.float16 and image.shape == (len(usable), 32)
+    )
 
     picked = usable[[3, 0, 5]]
     views = decode_views(frames, picked.tolist(), reader.read_frames(scene_id, picked.tolist()), clip.image_size)
@@ -67,7 +69,9 @@ def test_embed_writes_every_usable_frame_with_its_features(dataset, clip, embedd
     torch.testing.assert_close(found.patches.float(), fresh.patches, **FP16)
     torch.testing.assert_close(found.image.float(), fresh.image, **FP16)
     torch.testing.assert_close(found.patches, patches[[3, 0, 5]])
-    assert cache.lookup(scene_id, [int(frames.frame_index[~frames.pose_valid][0])]) is None  # not cached -> the encoder runs
+    assert (
+        cache.lookup(scene_id, [int(frames.frame_index[~frames.pose_valid][0])]) is None
+    )  # not cached -> the encoder runs
     assert cache.lookup("scene9999_00", picked[:1]) is None
 
 
@@ -77,7 +81,9 @@ def test_cached_and_encoded_training_batches_agree(dataset, clip, embedded):
     sampler = EpisodeSampler(dataset, episode_config(config, {"scannet": 4}, 10), seed=3)
     episodes = [episode_to_dict(sampler.episode(i)) for i in range(2)]
     forward = torch.tensor([0, 7])
-    trainer_clip, _ = load_training_clip(config, vocab, None)  # the trainer's tiny CLIP (with a tokenizer) has the same weights
+    trainer_clip, _ = load_training_clip(
+        config, vocab, None
+    )  # the trainer's tiny CLIP (with a tokenizer) has the same weights
     assert trainer_clip.weights_hash == clip.weights_hash
     embeddings = category_embeddings(trainer_clip, vocab.names)
     cached_builder = BatchBuilder(config, trainer_clip, embeddings, open_cache(dataset, clip).cache)
@@ -95,7 +101,9 @@ def test_cached_and_encoded_training_batches_agree(dataset, clip, embedded):
 def test_training_uses_a_matching_cache_and_says_so(dataset, embedded, tmp_path):
     messages = []
     result = run(dataset, tmp_path / "run", steps=2, echo=messages.append)
-    assert result.used_cache and result.builder.features.cached_frames == 8 and result.builder.features.encoded_frames == 0
+    assert (
+        result.used_cache and result.builder.features.cached_frames == 8 and result.builder.features.encoded_frames == 0
+    )
     assert any(m.startswith("using the CLIP feature cache") for m in messages)
 
     messages.clear()
@@ -106,14 +114,22 @@ def test_training_uses_a_matching_cache_and_says_so(dataset, embedded, tmp_path)
 def test_a_stale_or_foreign_cache_is_not_used(dataset, clip, embedded, tmp_path):
     other = tiny_clip(tiny().clip, seed=1)
     status = open_cache(dataset, other)
-    assert status.cache is None and "no CLIP feature cache for this CLIP" in status.message and other.weights_hash in status.message
+    assert (
+        status.cache is None
+        and "no CLIP feature cache for this CLIP" in status.message
+        and other.weights_hash in status.message
+    )
 
     manifest_path = embedded.directory / CACHE_MANIFEST
     original = manifest_path.read_text()
     try:
         manifest_path.write_text(json.dumps({**json.loads(original), "dataset_manifest_sha256": "0" * 64}))
         status = open_cache(dataset, clip)
-        assert status.cache is None and "dataset_manifest_sha256 differ" in status.message and "rerun `g3dlf embed`" in status.message
+        assert (
+            status.cache is None
+            and "dataset_manifest_sha256 differ" in status.message
+            and "rerun `g3dlf embed`" in status.message
+        )
         messages = []
         result = run(dataset, tmp_path / "run", steps=1, echo=messages.append)
         assert not result.used_cache and any("running the frozen CLIP encoder instead" in m for m in messages)

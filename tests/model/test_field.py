@@ -16,7 +16,12 @@ def camera_pose(position, yaw: float) -> torch.Tensor:
     forward = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
     right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0])
     pose = torch.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, torch.tensor([0.0, 0.0, -1.0]), forward, torch.tensor(position)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = (
+        right,
+        torch.tensor([0.0, 0.0, -1.0]),
+        forward,
+        torch.tensor(position),
+    )
     return pose
 
 
@@ -86,11 +91,15 @@ def test_lift_respects_frame_validity_image_intrinsics_and_batches():
 
 def test_field_grows_frame_by_frame_and_drops_stale_indices():
     field = FeatureField(batch_size=2, feature_dim=3)
-    first = FeaturePoints(torch.ones(2, 3), torch.tensor([[0.0, 0, 0], [5.0, 0, 0]]), torch.zeros(2), torch.ones(2), torch.tensor([0, 1]))
+    first = FeaturePoints(
+        torch.ones(2, 3), torch.tensor([[0.0, 0, 0], [5.0, 0, 0]]), torch.zeros(2), torch.ones(2), torch.tensor([0, 1])
+    )
     field.add(first)
     near = field.neighbours(torch.tensor([[0.1, 0, 0]]), torch.tensor([0]), 2, 0.5)
     assert near.index.tolist() == [[0, -1]]
-    second = FeaturePoints(torch.zeros(1, 3), torch.tensor([[0.0, 0.3, 0]]), torch.zeros(1), torch.ones(1), torch.tensor([0]))
+    second = FeaturePoints(
+        torch.zeros(1, 3), torch.tensor([[0.0, 0.3, 0]]), torch.zeros(1), torch.ones(1), torch.tensor([0])
+    )
     field.add(second)
     assert len(field) == 3 and field.points_per_scene().tolist() == [2, 1]
     near = field.neighbours(torch.tensor([[0.1, 0, 0]]), torch.tensor([0]), 2, 0.5)
@@ -121,7 +130,15 @@ def test_knn_matches_brute_force_with_true_distances(max_candidates):
 
 def test_radius_means_metres_and_squared_mode_reproduces_the_reference():
     field = FeatureField(batch_size=1, feature_dim=1)
-    field.add(FeaturePoints(torch.zeros(1, 1), torch.tensor([[0.0, 0.0, 0.0]]), torch.zeros(1), torch.ones(1), torch.zeros(1, dtype=torch.long)))
+    field.add(
+        FeaturePoints(
+            torch.zeros(1, 1),
+            torch.tensor([[0.0, 0.0, 0.0]]),
+            torch.zeros(1),
+            torch.ones(1),
+            torch.zeros(1, dtype=torch.long),
+        )
+    )
     queries = torch.tensor([[0.49, 0.0, 0.0], [0.51, 0.0, 0.0], [0.6, 0.0, 0.0], [0.8, 0.0, 0.0]])
     batch = torch.zeros(4, dtype=torch.long)
     found = field.neighbours(queries, batch, 1, 0.5)

@@ -27,13 +27,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from g3dlf_data.training.episodes import EpisodeSampler
-from pipelines.ingest_driver import LanguageInputs, ingest
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.synth.scannet import write_scannet_release
+from g3dlf_data.training.episodes import EpisodeSampler
 from g3dlf_data.training.vocab import build_vocab, save_vocab
 from model.batch import LOSS_TERMS
 from model.train import evaluate_rays, train, train_config
+from pipelines.ingest_driver import LanguageInputs, ingest
 
 SCENES, VAL_SCENES = 40, 8
 STEPS = 300
@@ -41,20 +41,46 @@ MIN_RAYS = 20
 
 
 def test_tiny_model_labels_rays_of_unseen_rooms(tmp_path):
-    release = write_scannet_release(tmp_path / "raw", scenes=SCENES, frames=12, color_size=(96, 72), depth_size=(64, 48), seed=0,
-                                    val_scenes=VAL_SCENES)
+    release = write_scannet_release(
+        tmp_path / "raw",
+        scenes=SCENES,
+        frames=12,
+        color_size=(96, 72),
+        depth_size=(64, 48),
+        seed=0,
+        val_scenes=VAL_SCENES,
+    )
     dataset = tmp_path / "dataset"
-    ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-           progress=False)
+    ingest(
+        "scannet",
+        release.root,
+        dataset,
+        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
+        progress=False,
+    )
     save_vocab(dataset, build_vocab(dataset))
     held_out = DatasetReader(dataset).scene_ids(split="val")
     assert len(held_out) == VAL_SCENES
 
     base = train_config("tiny", batch_size=8)
-    config = replace(base, lr=3e-3, context_frames=dict.fromkeys(base.context_frames, 11),
-                     loss_weights={**dict.fromkeys(LOSS_TERMS, 0.0), "view_object": 1.0})
-    result = train(dataset, tmp_path / "run", config, steps=STEPS, seed=0, workers=1, checkpoint_every=STEPS, scene_cache=SCENES,
-                   progress=False, echo=lambda message: None)
+    config = replace(
+        base,
+        lr=3e-3,
+        context_frames=dict.fromkeys(base.context_frames, 11),
+        loss_weights={**dict.fromkeys(LOSS_TERMS, 0.0), "view_object": 1.0},
+    )
+    result = train(
+        dataset,
+        tmp_path / "run",
+        config,
+        steps=STEPS,
+        seed=0,
+        workers=1,
+        checkpoint_every=STEPS,
+        scene_cache=SCENES,
+        progress=False,
+        echo=lambda message: None,
+    )
 
     losses = [json.loads(line)["view_object"] for line in (result.run_dir / "metrics.jsonl").read_text().splitlines()]
     assert len(losses) == STEPS
@@ -64,9 +90,11 @@ def test_tiny_model_labels_rays_of_unseen_rooms(tmp_path):
     assert sorted(s for s, _, _ in sampler.scenes) == held_out
     accuracy = evaluate_rays(result.model, result.builder, sampler, range(96), "view", batch_size=8, min_rays=MIN_RAYS)
     chance = 1.0 / len(accuracy.classes)
-    summary = (f"{accuracy.rays} rays, {len(accuracy.classes)} categories with >= {MIN_RAYS} rays: balanced top-1 "
-               f"{accuracy.balanced_top1:.3f} = {accuracy.balanced_top1 / chance:.2f}x chance; top-1 {accuracy.top1:.3f} "
-               f"vs majority {accuracy.majority_rate:.3f}")
+    summary = (
+        f"{accuracy.rays} rays, {len(accuracy.classes)} categories with >= {MIN_RAYS} rays: balanced top-1 "
+        f"{accuracy.balanced_top1:.3f} = {accuracy.balanced_top1 / chance:.2f}x chance; top-1 {accuracy.top1:.3f} "
+        f"vs majority {accuracy.majority_rate:.3f}"
+    )
     assert len(accuracy.classes) >= 8, summary
     assert accuracy.balanced_top1 >= 3 * chance, summary
     assert accuracy.top1 > accuracy.majority_rate + 0.05, summary

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from model.losses import (contrastive_loss, distillation_loss, fine_grained_loss, fine_grained_similarity, localisation_loss, object_loss,
-                          region_tokens, view_choice_loss)
+from model.losses import (
+    contrastive_loss,
+    distillation_loss,
+    fine_grained_loss,
+    fine_grained_similarity,
+    localisation_loss,
+    object_loss,
+    region_tokens,
+    view_choice_loss,
+)
 
 
 def unit(x):
@@ -106,7 +114,7 @@ def test_fine_grained_loss_intended_and_reference():
     for i in range(3):
         for j in range(3):
             sims = (unit(visual[i]) @ unit(text[j][mask[j]]).T).ravel()
-            scores[i, j] = 100 * np.sort(sims)[::-1][:mask[j].sum()].mean()
+            scores[i, j] = 100 * np.sort(sims)[::-1][: mask[j].sum()].mean()
     expected = ce(scores.T, np.arange(3)) + ce(scores, np.arange(3))
     got = fine_grained_loss(t(visual), t(text), torch.tensor(mask), logit_scale=100.0)
     assert float(got) == pytest.approx(expected, rel=1e-5)

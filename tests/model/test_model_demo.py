@@ -6,10 +6,10 @@ from __future__ import annotations
 import json
 from collections import Counter
 
-from pipelines.data_demo import run_demo as data_demo
 from g3dlf_data.dataset.reader import DatasetReader
 from model.model_demo import DEMO_STEPS
 from model.model_demo import run_demo as model_demo
+from pipelines.data_demo import run_demo as data_demo
 
 
 def test_the_demo_trains_on_all_three_sources(tmp_path):

@@ -11,8 +11,8 @@ import torch
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.errors import DatasetError
 from model.clip import load_clip, tiny_clip, write_tiny_tokenizer
 from model.config import tiny
 from model.export import load_model, save_model
@@ -31,13 +31,26 @@ def scene(tmp_path_factory):
     torch.manual_seed(0)
     save_model(G3DLF(tiny(), clip=clip), tmp / "model", clip_dir=tmp / "clip")
     model = load_model(tmp / "model", clip=load_clip(tmp / "clip", expected=tiny().clip))
-    return {"tmp": tmp, "dataset": tmp / "ds", "scene_id": release.scenes[0].scene_id, "release": release, "model": model,
-            "reader": DatasetReader(tmp / "ds")}
+    return {
+        "tmp": tmp,
+        "dataset": tmp / "ds",
+        "scene_id": release.scenes[0].scene_id,
+        "release": release,
+        "model": model,
+        "reader": DatasetReader(tmp / "ds"),
+    }
 
 
 def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
     center = (0.3, -0.2)
-    result = run_query(scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "bev.png", bev=BEVWindow(center))
+    result = run_query(
+        scene["dataset"],
+        scene["scene_id"],
+        scene["model"],
+        "table lamp",
+        scene["tmp"] / "bev.png",
+        bev=BEVWindow(center),
+    )
     bev = tiny().bev  # 42 x 42 cells of 0.2 m
     heat = result.heat
     assert heat.kind == "bev" and heat.grid == (42, 42)
@@ -49,12 +62,18 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
     assert result.context_frames == valid.tolist()  # 11 usable frames, fewer than the 30 allowed: all of them
     top = float(np.median(frames.camera_to_world[frames.pose_valid, 2, 3]))
     summary = json.loads(result.json.read_text())
-    assert summary["mode"] == "bev" and summary["center"] == list(center) and summary["top"] == pytest.approx(top, abs=1e-4)
+    assert (
+        summary["mode"] == "bev"
+        and summary["center"] == list(center)
+        and summary["top"] == pytest.approx(top, abs=1e-4)
+    )
     assert summary["rays_with_features"] == int(heat.has_features.sum()) and summary["grid"] == [42, 42]
     cells = summary["top_cells"]
     assert [c["rank"] for c in cells] == list(range(1, 11)) and cells == result.top_cells
     scores = [c["score"] for c in cells]
-    assert scores == sorted(scores, reverse=True) and scores[0] == pytest.approx(float(np.nanmax(heat.scores)), abs=1e-6)
+    assert scores == sorted(scores, reverse=True) and scores[0] == pytest.approx(
+        float(np.nanmax(heat.scores)), abs=1e-6
+    )
 
     xyz = np.column_stack([scene["reader"].points(scene["scene_id"], ("x", "y", "z"))[c] for c in "xyz"])
     surface = cKDTree(xyz)
@@ -70,7 +89,11 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
     for cell in cells:  # each top cell names the instance whose point is nearest its rendered point (within 0.4 m)
         ids = np.asarray(scene["reader"].points(scene["scene_id"])["instance_id"])
         distance, index = cKDTree(xyz[ids >= 0]).query(cell["world"])
-        expected = {"instance_id": int(ids[ids >= 0][index]), "category": instances[int(ids[ids >= 0][index])]} if distance <= 0.4 else None
+        expected = (
+            {"instance_id": int(ids[ids >= 0][index]), "category": instances[int(ids[ids >= 0][index])]}
+            if distance <= 0.4
+            else None
+        )
         assert cell["instance"] == expected
     named = summary["instances_under_top_cells"]
     assert sorted(r for entry in named for r in entry["ranks"]) == [c["rank"] for c in cells if c["instance"]]
@@ -78,7 +101,9 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
     left, top_px, width, height = summary["map_px"]
     assert (width, height) == (42 * 12, 42 * 12) and summary["cell_px"] == 12
     pixels = np.asarray(Image.open(result.png).convert("RGB")).astype(int)
-    assert pixels.shape[0] > top_px + height and pixels.shape[1] > left + width  # title above, colour bar and legend beside
+    assert (
+        pixels.shape[0] > top_px + height and pixels.shape[1] > left + width
+    )  # title above, colour bar and legend beside
     best = cells[0]
     # a scored cell is the inferno colour of its score blended over the top view; an unscored one shows the top view faded
     row, col = np.argwhere(~heat.has_features & (np.arange(42)[:, None] > 0))[0]
@@ -87,22 +112,35 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
 
 
 def test_bev_window_outside_the_scene_has_no_cells(scene):
-    result = run_query(scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "far.png",
-                       bev=BEVWindow((100.0, 100.0), yaw=0.0, top=1.5))
+    result = run_query(
+        scene["dataset"],
+        scene["scene_id"],
+        scene["model"],
+        "table lamp",
+        scene["tmp"] / "far.png",
+        bev=BEVWindow((100.0, 100.0), yaw=0.0, top=1.5),
+    )
     assert not result.heat.has_features.any() and result.top_cells == []
     summary = json.loads(result.json.read_text())
     assert summary["top_cells"] == [] and summary["score_range"] is None and summary["top"] == 1.5
     assert summary["instances_under_top_cells"] == []
     left, top_px, width, height = summary["map_px"]
-    window = np.asarray(Image.open(result.png).convert("RGB"))[top_px:top_px + height, left:left + width]
+    window = np.asarray(Image.open(result.png).convert("RGB"))[top_px : top_px + height, left : left + width]
     assert np.all(window == 255)  # nothing of the scene there, nothing scored: a blank map
 
 
 def test_novel_view_heat_map_rays_start_at_the_frame_camera(scene):
     frames = scene["reader"].frames(scene["scene_id"])
     frame = int(frames.frame_index[frames.pose_valid][2])
-    result = run_query(scene["dataset"], scene["scene_id"], scene["model"], "the chair by the wall", scene["tmp"] / "view.png",
-                       frame=frame, context_limit=5)
+    result = run_query(
+        scene["dataset"],
+        scene["scene_id"],
+        scene["model"],
+        "the chair by the wall",
+        scene["tmp"] / "view.png",
+        frame=frame,
+        context_limit=5,
+    )
     assert frame not in result.context_frames and len(result.context_frames) == 5
     heat = result.heat
     assert heat.kind == "view" and heat.grid == (4, 4) and heat.has_features.any()
@@ -112,7 +150,10 @@ def test_novel_view_heat_map_rays_start_at_the_frame_camera(scene):
     for cell in result.top_cells:
         camera = world_to_camera[:3, :3] @ np.array(cell["world"]) + world_to_camera[:3, 3]
         assert camera[2] > 0
-        u, v = k.fx * camera[0] / camera[2] + k.cx + 0.5, k.fy * camera[1] / camera[2] + k.cy + 0.5  # pixel edges at integers
+        u, v = (
+            k.fx * camera[0] / camera[2] + k.cx + 0.5,
+            k.fy * camera[1] / camera[2] + k.cy + 0.5,
+        )  # pixel edges at integers
         # the cell's ray goes through the centre of its quarter of the depth image
         assert u == pytest.approx((cell["col"] + 0.5) * k.width / 4, abs=1e-2)
         assert v == pytest.approx((cell["row"] + 0.5) * k.height / 4, abs=1e-2)
@@ -142,7 +183,14 @@ def test_bad_queries_say_what_is_wrong(scene):
         run_query(scene["dataset"], "scene9999_00", scene["model"], "lamp", scene["tmp"] / "bad.png", frame=0)
     without_clip = G3DLF(tiny())
     with pytest.raises(ValueError, match="the model has no CLIP encoder"):
-        run_query(scene["dataset"], scene["scene_id"], without_clip, "lamp", scene["tmp"] / "bad.png", bev=BEVWindow((0.0, 0.0)))
+        run_query(
+            scene["dataset"],
+            scene["scene_id"],
+            without_clip,
+            "lamp",
+            scene["tmp"] / "bad.png",
+            bev=BEVWindow((0.0, 0.0)),
+        )
     assert not (scene["tmp"] / "bad.png").exists()
 
 
@@ -156,7 +204,10 @@ def test_whole_scene_query_covers_the_extent_of_the_points(scene):
     assert summary["center"] == pytest.approx(((lo + hi) / 2).tolist(), abs=1e-3)
     rows, cols = summary["cells"]  # yaw 90: rows run along y, columns along x, 0.2 m cells, 2 cells of margin per side
     assert summary["extent_m"] == pytest.approx([rows * 0.2, cols * 0.2])
-    assert hi[1] - lo[1] + 0.8 <= rows * 0.2 <= hi[1] - lo[1] + 0.8 + 0.4 and hi[0] - lo[0] + 0.8 <= cols * 0.2 <= hi[0] - lo[0] + 0.8 + 0.4
+    assert (
+        hi[1] - lo[1] + 0.8 <= rows * 0.2 <= hi[1] - lo[1] + 0.8 + 0.4
+        and hi[0] - lo[0] + 0.8 <= cols * 0.2 <= hi[0] - lo[0] + 0.8 + 0.4
+    )
     heat = result.heat
     assert heat.grid == (rows, cols) and heat.has_features.any()
     world = heat.world[heat.has_features]
@@ -164,7 +215,9 @@ def test_whole_scene_query_covers_the_extent_of_the_points(scene):
     # the map's cells are those of the model's BEV map at the same centre: cell (r, c) looks down at these x, y
     window = whole_scene_window(np.column_stack([xy, np.zeros(len(xy))]), tiny().bev)
     r, c = np.argwhere(heat.has_features)[0]
-    assert heat.world[r, c, :2] == pytest.approx(window.world_xy(np.array(r + 0.5), np.array(c + 0.5), tiny().bev), abs=1e-3)
+    assert heat.world[r, c, :2] == pytest.approx(
+        window.world_xy(np.array(r + 0.5), np.array(c + 0.5), tiny().bev), abs=1e-3
+    )
     assert summary["map_px"][2:] == [cols * summary["cell_px"], rows * summary["cell_px"]]
 
 
@@ -172,7 +225,9 @@ def test_larger_windows_are_tiled_from_maps_of_the_model_size(scene):
     """A 42 x 62 cell window is cut from the middle of two maps side by side: its middle 42 columns are the plain map's."""
     model, args = scene["model"], (scene["dataset"], scene["scene_id"])
     plain = run_query(*args, model, "table lamp", scene["tmp"] / "plain.png", bev=BEVWindow((0.3, -0.2), top=1.2)).heat
-    wide = run_query(*args, model, "table lamp", scene["tmp"] / "wide.png", bev=BEVWindow((0.3, -0.2), top=1.2, size=(42, 62))).heat
+    wide = run_query(
+        *args, model, "table lamp", scene["tmp"] / "wide.png", bev=BEVWindow((0.3, -0.2), top=1.2, size=(42, 62))
+    ).heat
     assert wide.grid == (42, 62)
     np.testing.assert_array_equal(wide.has_features[:, 10:52], plain.has_features)
     np.testing.assert_allclose(wide.scores[:, 10:52], plain.scores, atol=1e-5)
@@ -183,7 +238,9 @@ def test_a_bucket_dataset_gives_the_local_heat_map(scene, s3_bucket, s3_server):
     from tests.s3_fixtures import upload_tree
 
     uri = upload_tree(s3_server, scene["dataset"], f"{s3_bucket}/ds")
-    local = run_query(scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "local.png", frame=5)
+    local = run_query(
+        scene["dataset"], scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "local.png", frame=5
+    )
     remote = run_query(uri, scene["scene_id"], scene["model"], "table lamp", scene["tmp"] / "remote.png", frame=5)
     assert np.array_equal(remote.heat.scores, local.heat.scores, equal_nan=True)
     assert remote.top_cells == local.top_cells

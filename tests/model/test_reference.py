@@ -16,7 +16,14 @@ from g3dlf_data.errors import InputError
 from model.config import MLPConfig, paper, tiny
 from model.export import load_model, read_model_weights, save_model
 from model.network import G3DLF
-from model.reference import export_reference, from_reference, import_reference, load_reference_file, reference_shapes, to_reference
+from model.reference import (
+    export_reference,
+    from_reference,
+    import_reference,
+    load_reference_file,
+    reference_shapes,
+    to_reference,
+)
 from tests.model.test_export import fixed_inputs, outputs
 
 
@@ -40,27 +47,34 @@ class ReferenceFeatureFields(nn.Module):
     def __init__(self, config) -> None:
         super().__init__()
         width, k = config.feature_dim, config.field.neighbours
-        scale = width ** -0.5
+        scale = width**-0.5
         view_mlp, bev_mlp, t = config.view.mlp, config.bev.mlp, config.transformer
         self.tcnn_encoder = TcnnStandIn(tcnn_size(width, width + 1, view_mlp.encoder_layers))
         self.tcnn_decoder = TcnnStandIn(tcnn_size(width, width, view_mlp.decoder_layers))
         self.fcd_position_embedding = nn.Sequential(nn.Linear(6, width), nn.LayerNorm(width, eps=1e-12))
         self.fcd_aggregation = nn.Sequential(nn.Linear(width * k, width), nn.LayerNorm(width, eps=1e-12))
         self.class_embedding = nn.Parameter(scale * torch.randn(1, width))
-        self.positional_embedding = nn.Parameter(scale * torch.randn(config.view.grid ** 2 + 1, width))
-        layer = nn.TransformerEncoderLayer(d_model=width, nhead=t.heads, dim_feedforward=t.ffn, dropout=0.1, activation="gelu", batch_first=True)
-        self.view_encoder = nn.TransformerEncoder(layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12), enable_nested_tensor=False)
+        self.positional_embedding = nn.Parameter(scale * torch.randn(config.view.grid**2 + 1, width))
+        layer = nn.TransformerEncoderLayer(
+            d_model=width, nhead=t.heads, dim_feedforward=t.ffn, dropout=0.1, activation="gelu", batch_first=True
+        )
+        self.view_encoder = nn.TransformerEncoder(
+            layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12), enable_nested_tensor=False
+        )
         self.panorama_positional_embedding = nn.Parameter(scale * torch.randn(12, width))
-        self.panorama_encoder = nn.TransformerEncoder(layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12),
-                                                      enable_nested_tensor=False)
+        self.panorama_encoder = nn.TransformerEncoder(
+            layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12), enable_nested_tensor=False
+        )
         self.bev_tcnn_encoder = TcnnStandIn(tcnn_size(width, width + 1, bev_mlp.encoder_layers))
         self.bev_tcnn_decoder = TcnnStandIn(tcnn_size(width, width, bev_mlp.decoder_layers))
         self.bev_fcd_position_embedding = nn.Sequential(nn.Linear(6, width), nn.LayerNorm(width, eps=1e-12))
         self.bev_fcd_aggregation = nn.Sequential(nn.Linear(width * k, width), nn.LayerNorm(width, eps=1e-12))
         kernel = config.bev.conv_kernel
         self.bev_enc_conv = nn.Conv2d(width, width, kernel_size=kernel, stride=kernel, bias=False)
-        self.bev_positional_embedding = nn.Parameter(scale * torch.randn(config.bev.token_grid ** 2, width))
-        self.bev_encoder = nn.TransformerEncoder(layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12), enable_nested_tensor=False)
+        self.bev_positional_embedding = nn.Parameter(scale * torch.randn(config.bev.token_grid**2, width))
+        self.bev_encoder = nn.TransformerEncoder(
+            layer, num_layers=t.layers, norm=nn.LayerNorm(width, eps=1e-12), enable_nested_tensor=False
+        )
 
 
 def tcnn_forward(flat: torch.Tensor, x: torch.Tensor, width: int, outputs_: int, hidden_layers: int) -> torch.Tensor:
@@ -70,7 +84,7 @@ def tcnn_forward(flat: torch.Tensor, x: torch.Tensor, width: int, outputs_: int,
     offset, h = 0, x
     for layer in range(hidden_layers + 1):
         rows = padded if layer == hidden_layers else width
-        matrix = flat[offset:offset + rows * width].view(rows, width)  # element (r, c) at offset + r * width + c
+        matrix = flat[offset : offset + rows * width].view(rows, width)  # element (r, c) at offset + r * width + c
         offset += rows * width
         h = h @ matrix.T
         if layer < hidden_layers:
@@ -103,7 +117,9 @@ def test_paper_sizes_and_keys_match_the_documented_reference_layout():
     assert shapes["class_embedding"] == (1, 768) and shapes["positional_embedding"] == (145, 768)
     assert shapes["panorama_positional_embedding"] == (12, 768) and shapes["bev_positional_embedding"] == (576, 768)
     assert shapes["bev_enc_conv.weight"] == (768, 768, 7, 7) and shapes["fcd_aggregation.0.weight"] == (768, 3072)
-    assert shapes["view_encoder.layers.3.self_attn.in_proj_weight"] == (2304, 768) and shapes["bev_encoder.norm.weight"] == (768,)
+    assert shapes["view_encoder.layers.3.self_attn.in_proj_weight"] == (2304, 768) and shapes[
+        "bev_encoder.norm.weight"
+    ] == (768,)
     with torch.device("meta"):
         reference = ReferenceFeatureFields(paper())
     assert {name: tuple(t.shape) for name, t in reference.state_dict().items()} == shapes
@@ -119,8 +135,12 @@ def test_exported_file_loads_strictly_into_the_reference_module_layout(model, mo
     reference.load_state_dict(exported, strict=True)
     assert list(exported) == list(reference.state_dict())
     torch.testing.assert_close(reference.bev_enc_conv.weight, model.bev_encoder.conv.weight, rtol=0, atol=0)
-    torch.testing.assert_close(reference.view_encoder.layers[1].linear2.weight, model.view_encoder.transformer.layers[1].linear2.weight,
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        reference.view_encoder.layers[1].linear2.weight,
+        model.view_encoder.transformer.layers[1].linear2.weight,
+        rtol=0,
+        atol=0,
+    )
 
 
 def test_tcnn_vectors_are_row_major_unpadded_inputs_and_padded_output_rows(model):
@@ -130,12 +150,14 @@ def test_tcnn_vectors_are_row_major_unpadded_inputs_and_padded_output_rows(model
     assert flat.shape == (32 * 32 * 2 + 48 * 32,) and flat.dtype == torch.float32
     assert torch.equal(flat[:1024].view(32, 32), encoder[0].weight.detach())  # not transposed
     assert flat[5] == encoder[0].weight[0, 5] and flat[32] == encoder[0].weight[1, 0]
-    assert torch.equal(flat[2048:2048 + 33 * 32].view(33, 32), encoder[4].weight.detach())
-    assert torch.all(flat[2048 + 33 * 32:] == 0)  # rows 33..47 of the output matrix: padding
+    assert torch.equal(flat[2048 : 2048 + 33 * 32].view(33, 32), encoder[4].weight.detach())
+    assert torch.all(flat[2048 + 33 * 32 :] == 0)  # rows 33..47 of the output matrix: padding
     x = torch.randn(7, 32)
     with torch.no_grad():
         torch.testing.assert_close(tcnn_forward(flat, x, 32, 33, 2), encoder(x))
-        torch.testing.assert_close(tcnn_forward(exported["bev_tcnn_decoder.params"], x, 32, 32, 1), model.bev_mlp.decoder(x))
+        torch.testing.assert_close(
+            tcnn_forward(exported["bev_tcnn_decoder.params"], x, 32, 32, 1), model.bev_mlp.decoder(x)
+        )
 
 
 def test_export_import_round_trip_is_exact(model, model_dir, expected, tmp_path):
@@ -147,7 +169,11 @@ def test_export_import_round_trip_is_exact(model, model_dir, expected, tmp_path)
     for key in expected:
         assert torch.equal(got[key], expected[key]), key
     state, info = read_model_weights(tmp_path / "imported")
-    assert info.provenance["kind"] == "reference" and info.provenance["file"] == "3dff.pth" and len(info.provenance["sha256"]) == 64
+    assert (
+        info.provenance["kind"] == "reference"
+        and info.provenance["file"] == "3dff.pth"
+        and len(info.provenance["sha256"]) == 64
+    )
     assert info.clip_hash is None
 
 
@@ -166,8 +192,12 @@ def test_a_released_reference_checkpoint_runs_here(tmp_path):
     released = ReferenceFeatureFields(tiny()).state_dict()
     torch.save(released, tmp_path / "3dff.pth")
     model = load_model(import_reference(tmp_path / "3dff.pth", tiny(), tmp_path / "model"))
-    torch.testing.assert_close(model.view_mlp.decoder[0].weight, released["tcnn_decoder.params"][:32 * 32].view(32, 32), rtol=0, atol=0)
-    torch.testing.assert_close(model.view_encoder.positional_embedding, released["positional_embedding"], rtol=0, atol=0)
+    torch.testing.assert_close(
+        model.view_mlp.decoder[0].weight, released["tcnn_decoder.params"][: 32 * 32].view(32, 32), rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        model.view_encoder.positional_embedding, released["positional_embedding"], rtol=0, atol=0
+    )
     out = outputs(model, fixed_inputs(tiny()))
     assert out["view"].shape == (1, 32) and out["bev"].shape == (1, 36, 32) and torch.isfinite(out["bev"]).all()
     # the output of a training checkpoint that kept the policy prefix, or its plain {"state_dict": ...}
@@ -182,13 +212,19 @@ def test_files_that_do_not_fit_the_config_list_every_problem(model, tmp_path):
     broken["tcnn_encoder.params"] = broken["tcnn_encoder.params"][:-16]
     broken["bev_encoder.extra.weight"] = torch.zeros(3)
     torch.save(broken, tmp_path / "broken.pth")
-    with pytest.raises(InputError, match=r"broken.pth: weights do not fit config 'tiny': missing keys: bev_enc_conv.weight; "
-                                         r"unexpected keys: bev_encoder.extra.weight; wrong sizes: tcnn_encoder.params \(3568,\) "
-                                         r"\(expected \(3584,\)\)\. import with the config"):
+    with pytest.raises(
+        InputError,
+        match=r"broken.pth: weights do not fit config 'tiny': missing keys: bev_enc_conv.weight; "
+        r"unexpected keys: bev_encoder.extra.weight; wrong sizes: tcnn_encoder.params \(3568,\) "
+        r"\(expected \(3584,\)\)\. import with the config",
+    ):
         import_reference(tmp_path / "broken.pth", tiny(), tmp_path / "out")
     torch.save(reference, tmp_path / "tiny.pth")
-    with pytest.raises(InputError, match=r"tiny.pth: weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: "
-                                         r".*wrong sizes: bev_enc_conv.weight \(32, 32, 7, 7\) \(expected \(768, 768, 7, 7\)\)"):
+    with pytest.raises(
+        InputError,
+        match=r"tiny.pth: weights do not fit config 'paper'; they fit the built-in config 'tiny' instead: "
+        r".*wrong sizes: bev_enc_conv.weight \(32, 32, 7, 7\) \(expected \(768, 768, 7, 7\)\)",
+    ):
         import_reference(tmp_path / "tiny.pth", paper(), tmp_path / "out")
     assert not (tmp_path / "out").exists()
 
@@ -211,21 +247,32 @@ class RunsACommand:
 def test_pickles_needing_other_globals_are_refused_without_running(tmp_path):
     marker = tmp_path / "ran"
     torch.save({"tcnn_encoder.params": torch.zeros(3), "payload": RunsACommand(marker)}, tmp_path / "evil.pth")
-    with pytest.raises(InputError, match=r"evil.pth: refusing to unpickle posix.system: only tensors and plain containers are loaded"):
+    with pytest.raises(
+        InputError, match=r"evil.pth: refusing to unpickle posix.system: only tensors and plain containers are loaded"
+    ):
         load_reference_file(tmp_path / "evil.pth")
     assert not marker.exists()
     torch.save({"state_dict": {}, "config": Config()}, tmp_path / "ckpt.iter50000.pth")
-    with pytest.raises(InputError, match=rf"ckpt.iter50000.pth: refusing to unpickle {re.escape(Config.__module__)}.Config: .*"
-                                         r"habitat Config: extract its feature_fields tensors with the reference convert_ckpt.py"):
+    with pytest.raises(
+        InputError,
+        match=rf"ckpt.iter50000.pth: refusing to unpickle {re.escape(Config.__module__)}.Config: .*"
+        r"habitat Config: extract its feature_fields tensors with the reference convert_ckpt.py",
+    ):
         load_reference_file(tmp_path / "ckpt.iter50000.pth")
 
 
-@pytest.mark.parametrize("content, message", [
-    ([torch.zeros(2)], r"holds a list, not a dict of tensors"),
-    ({"class_embedding": 3, "steps": torch.zeros(2, dtype=torch.long)}, r"entries that are not floating-point tensors: class_embedding \(int\), steps \(Tensor\)"),
-    (b"not a torch file", r"not a torch.save zip container"),
-    (None, r"file does not exist"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ([torch.zeros(2)], r"holds a list, not a dict of tensors"),
+        (
+            {"class_embedding": 3, "steps": torch.zeros(2, dtype=torch.long)},
+            r"entries that are not floating-point tensors: class_embedding \(int\), steps \(Tensor\)",
+        ),
+        (b"not a torch file", r"not a torch.save zip container"),
+        (None, r"file does not exist"),
+    ],
+)
 def test_unreadable_files_name_the_file_and_problem(tmp_path, content, message):
     path = tmp_path / "3dff.pth"
     if isinstance(content, bytes):

@@ -11,8 +11,19 @@ import torch
 
 from model.config import MLPConfig, paper, tiny
 from model.field import FeatureField, FeaturePoints
-from model.render import (FieldMLP, Rays, bev_rays, bev_weights, camera_rays, composite, neighbour_descriptors, panorama_rays, render_view,
-                          view_weights, yaw_of)
+from model.render import (
+    FieldMLP,
+    Rays,
+    bev_rays,
+    bev_weights,
+    camera_rays,
+    composite,
+    neighbour_descriptors,
+    panorama_rays,
+    render_view,
+    view_weights,
+    yaw_of,
+)
 
 
 def softplus(x):
@@ -33,12 +44,15 @@ def test_volume_rendering_weights_match_a_hand_computed_three_sample_ray():
     depth = (weights * depth_of_sample[index]).sum() / weights.sum()
 
     evaluated = torch.tensor([[True, True, False]])
-    got_weights, got_sigma = view_weights(torch.tensor(raw, dtype=torch.float32)[None], evaluated, torch.tensor(index)[None], 31, 0.1)
+    got_weights, got_sigma = view_weights(
+        torch.tensor(raw, dtype=torch.float32)[None], evaluated, torch.tensor(index)[None], 31, 0.1
+    )
     np.testing.assert_allclose(got_weights[0].numpy(), weights, rtol=1e-5)
     np.testing.assert_allclose(got_sigma[0].numpy(), sigma, rtol=1e-5)
     kept_depth = torch.tensor(depth_of_sample[index], dtype=torch.float32)[None]
-    got_feature, got_depth = composite(got_weights, kept_depth, torch.tensor([0, 0]), torch.tensor([0, 1]),
-                                       torch.tensor(features, dtype=torch.float32))
+    got_feature, got_depth = composite(
+        got_weights, kept_depth, torch.tensor([0, 0]), torch.tensor([0, 1]), torch.tensor(features, dtype=torch.float32)
+    )
     np.testing.assert_allclose(got_feature[0].numpy(), feature, rtol=1e-5)
     assert float(got_depth[0]) == pytest.approx(depth, rel=1e-5)
 
@@ -56,8 +70,13 @@ def test_bev_softmax_over_evaluated_samples_only():
     e1, e3 = math.exp(1.0), math.exp(3.0)
     torch.testing.assert_close(weights[0], torch.tensor([e1, 0.0, e3]) / (e1 + e3))
     assert torch.all(weights[1] == 0)
-    feature, depth = composite(weights, torch.tensor([[0.0, 0.5, 1.0]] * 2), torch.tensor([0, 0]), torch.tensor([0, 2]),
-                               torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
+    feature, depth = composite(
+        weights,
+        torch.tensor([[0.0, 0.5, 1.0]] * 2),
+        torch.tensor([0, 0]),
+        torch.tensor([0, 2]),
+        torch.tensor([[1.0, 0.0], [0.0, 1.0]]),
+    )
     torch.testing.assert_close(feature[0], torch.tensor([e1, e3]) / math.hypot(e1, e3))
     assert float(depth[0]) == pytest.approx(e3 / (e1 + e3))
     assert torch.all(feature[1] == 0) and float(depth[1]) == 0.0
@@ -65,10 +84,23 @@ def test_bev_softmax_over_evaluated_samples_only():
 
 def test_neighbour_descriptors_are_yaw_aligned_offsets_relative_angles_and_scale():
     field = FeatureField(batch_size=1, feature_dim=2)
-    field.add(FeaturePoints(torch.tensor([[3.0, 4.0]]), torch.tensor([[1.3, 1.4, 0.8]]), torch.tensor([1.0]), torch.tensor([0.7]),
-                            torch.zeros(1, dtype=torch.long)))
-    features, descriptors = neighbour_descriptors(field, torch.tensor([[0, -1]]), torch.tensor([[1.0, 1.0, 1.0]]),
-                                                  torch.tensor([0.25]), torch.tensor([math.pi / 2]), invalid_offset=10.0)
+    field.add(
+        FeaturePoints(
+            torch.tensor([[3.0, 4.0]]),
+            torch.tensor([[1.3, 1.4, 0.8]]),
+            torch.tensor([1.0]),
+            torch.tensor([0.7]),
+            torch.zeros(1, dtype=torch.long),
+        )
+    )
+    features, descriptors = neighbour_descriptors(
+        field,
+        torch.tensor([[0, -1]]),
+        torch.tensor([[1.0, 1.0, 1.0]]),
+        torch.tensor([0.25]),
+        torch.tensor([math.pi / 2]),
+        invalid_offset=10.0,
+    )
     # heading +y: right = +x, forward = +y, up = +z
     expected = torch.tensor([0.3, 0.4, -0.2, math.sin(0.75), math.cos(0.75), 0.7])
     torch.testing.assert_close(descriptors[0, 0], expected)
@@ -108,8 +140,12 @@ def test_bev_rays_row_zero_is_ahead_and_column_zero_on_the_left():
     samples = bev_rays(torch.tensor([[1.0, 2.0]]), torch.tensor([0.0]), torch.tensor([1.5]), bev)
     assert samples.shape == (1, 42 * 42, 17, 3)
     edge = (21 - 0.5) * 0.2
-    torch.testing.assert_close(samples[0, 0, 0], torch.tensor([1.0 + edge, 2.0 + edge, 1.5]))  # ahead (+x) and left (+y)
-    torch.testing.assert_close(samples[0, 41, 0, :2], torch.tensor([1.0 + edge, 2.0 - edge]))  # row 0, last column: right
+    torch.testing.assert_close(
+        samples[0, 0, 0], torch.tensor([1.0 + edge, 2.0 + edge, 1.5])
+    )  # ahead (+x) and left (+y)
+    torch.testing.assert_close(
+        samples[0, 41, 0, :2], torch.tensor([1.0 + edge, 2.0 - edge])
+    )  # row 0, last column: right
     torch.testing.assert_close(samples[0, 0, :, 2], torch.linspace(1.5, -0.1, 17))
     turned = bev_rays(torch.tensor([[0.0, 0.0]]), torch.tensor([math.pi / 2]), torch.tensor([0.0]), bev)
     torch.testing.assert_close(turned[0, 0, 0, :2], torch.tensor([-edge, edge]))  # facing +y: ahead is +y, left is -x
@@ -117,9 +153,15 @@ def test_bev_rays_row_zero_is_ahead_and_column_zero_on_the_left():
 
 def test_field_mlp_is_bias_free_leaky_relu_with_the_reference_shapes():
     mlp = FieldMLP(32, 4, MLPConfig(2, 3))
-    linears = [m for m in mlp.encoder if isinstance(m, torch.nn.Linear)] + [m for m in mlp.decoder if isinstance(m, torch.nn.Linear)]
+    linears = [m for m in mlp.encoder if isinstance(m, torch.nn.Linear)] + [
+        m for m in mlp.decoder if isinstance(m, torch.nn.Linear)
+    ]
     assert all(m.bias is None for m in linears)
-    assert [tuple(m.weight.shape) for m in mlp.encoder if isinstance(m, torch.nn.Linear)] == [(32, 32), (32, 32), (33, 32)]
+    assert [tuple(m.weight.shape) for m in mlp.encoder if isinstance(m, torch.nn.Linear)] == [
+        (32, 32),
+        (32, 32),
+        (33, 32),
+    ]
     assert len([m for m in mlp.decoder if isinstance(m, torch.nn.Linear)]) == 4
     assert all(m.negative_slope == 0.01 for m in mlp.encoder if isinstance(m, torch.nn.LeakyReLU))
     feature, density = mlp(torch.randn(5, 4, 32), torch.randn(5, 4, 6))
@@ -141,15 +183,26 @@ def wall_field() -> FeatureField:
     y, z = torch.meshgrid(axis, axis, indexing="ij")
     xyz = torch.stack([torch.full_like(y, 3.0), y, z], -1).reshape(-1, 3)
     field = FeatureField(batch_size=1, feature_dim=8)
-    field.add(FeaturePoints(torch.randn(len(xyz), 8, generator=torch.Generator().manual_seed(0)), xyz, torch.zeros(len(xyz)),
-                            torch.full((len(xyz),), 0.05), torch.zeros(len(xyz), dtype=torch.long)))
+    field.add(
+        FeaturePoints(
+            torch.randn(len(xyz), 8, generator=torch.Generator().manual_seed(0)),
+            xyz,
+            torch.zeros(len(xyz)),
+            torch.full((len(xyz),), 0.05),
+            torch.zeros(len(xyz), dtype=torch.long),
+        )
+    )
     return field
 
 
 def looking(yaw: float) -> torch.Tensor:
     pose = torch.eye(4)
     forward = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
-    pose[:3, 0], pose[:3, 1], pose[:3, 2] = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0]), torch.tensor([0.0, 0.0, -1.0]), forward
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = (
+        torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0]),
+        torch.tensor([0.0, 0.0, -1.0]),
+        forward,
+    )
     return pose
 
 
@@ -161,7 +214,11 @@ def test_sparse_sampling_sends_only_samples_near_features_through_the_mlp():
     mlp.register_forward_hook(lambda module, args, out: rows.append(len(args[0])))
     k = torch.tensor([[4.0, 4.0, 1.5, 1.5, 4.0, 4.0]])  # rays within +-0.375 of the axis: all of them meet the wall
     toward, away = camera_rays(looking(0.0)[None], k, 4), camera_rays(looking(math.pi)[None], k, 4)
-    rays = Rays(torch.cat([toward.origins, away.origins]), torch.cat([toward.directions, away.directions]), torch.cat([toward.yaw, away.yaw]))
+    rays = Rays(
+        torch.cat([toward.origins, away.origins]),
+        torch.cat([toward.directions, away.directions]),
+        torch.cat([toward.yaw, away.yaw]),
+    )
     field_two = FeatureField(batch_size=2, feature_dim=8)
     field_two.add(field.points).add(field.points._replace(batch=torch.ones_like(field.points.batch)))
     out = render_view(field_two, mlp, rays, cfg.view, cfg.field)

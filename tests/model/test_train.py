@@ -71,7 +71,9 @@ def test_resumed_run_repeats_the_uninterrupted_loss_curve(dataset, straight, tmp
     for x, y in zip(a, b):
         for term in (*LOSS_TERMS, "total"):
             assert math.isclose(x[term], y[term], rel_tol=1e-6, abs_tol=1e-7), (x["step"], term)
-    assert len({round(r["total"], 6) for r in a}) == STEPS  # the curve moves: equal values are not a coincidence of constants
+    assert (
+        len({round(r["total"], 6) for r in a}) == STEPS
+    )  # the curve moves: equal values are not a coincidence of constants
     for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
         torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7, msg=name)
 
@@ -84,7 +86,12 @@ def test_run_files_metrics_and_checkpoints(dataset, straight):
     assert identity["data_manifest_sha256"] == hashlib.sha256((dataset / "manifest.json").read_bytes()).hexdigest()
     assert identity["clip_hash"] == straight.builder.clip.weights_hash and len(identity["clip_hash"]) == 64
     assert identity["train_config"]["lr"] == 1e-4 and identity["model_config"]["name"] == "tiny"
-    assert stored["clip"] == {"kind": "tiny random", "seed": 0, "directory": "clip", "weights_hash": identity["clip_hash"]}
+    assert stored["clip"] == {
+        "kind": "tiny random",
+        "seed": 0,
+        "directory": "clip",
+        "weights_hash": identity["clip_hash"],
+    }
     saved = load_clip(run_dir / "clip", expected=tiny().clip)  # the run keeps its CLIP in the Hugging Face layout
     assert saved.weights_hash == identity["clip_hash"]
     texts = ["The chair", "a table lamp by the bed"]
@@ -100,7 +107,9 @@ def test_run_files_metrics_and_checkpoints(dataset, straight):
         assert row["episodes_per_s"] > 0 and all(math.isfinite(row[t]) for t in LOSS_TERMS)
         assert math.isclose(row["total"], sum(row[t] for t in LOSS_TERMS), rel_tol=1e-5)
         assert math.isclose(float(line["total"]), row["total"], rel_tol=1e-9)
-    assert rows[0]["view_object"] > 0 and rows[0]["bev_object"] > 0  # the synthetic rooms are labelled: object terms are live
+    assert (
+        rows[0]["view_object"] > 0 and rows[0]["bev_object"] > 0
+    )  # the synthetic rooms are labelled: object terms are live
 
     folder = run_dir / CHECKPOINTS_DIR
     assert sorted(p.name for p in folder.iterdir()) == [LATEST_FILE, "step-00000002", "step-00000004"]
@@ -131,7 +140,9 @@ def test_nan_loss_skips_the_step_counts_it_and_warns(dataset, tmp_path, monkeypa
         return out
 
     monkeypatch.setattr(model.network.G3DLF, "forward", poisoned)
-    with pytest.warns(RuntimeWarning, match=r"step 2: loss is not finite \(view_object\); step skipped \(1 skipped so far\)"):
+    with pytest.warns(
+        RuntimeWarning, match=r"step 2: loss is not finite \(view_object\); step skipped \(1 skipped so far\)"
+    ):
         result = run(dataset, tmp_path / "run", steps=3, checkpoint_every=100)
     rows = metrics(result.run_dir)
     assert [r["skipped_steps"] for r in rows] == [0, 1, 1] and result.skipped_steps == 1
@@ -144,7 +155,11 @@ def test_resuming_another_run_is_refused(dataset, straight, tmp_path):
     shutil.copytree(straight.run_dir, copy)
     with pytest.raises(InputError) as err:
         run(dataset, copy, resume=True, seed=1)
-    assert str(copy / "run.json") in str(err.value) and "different run" in str(err.value) and "seed: 0 != 1" in str(err.value)
+    assert (
+        str(copy / "run.json") in str(err.value)
+        and "different run" in str(err.value)
+        and "seed: 0 != 1" in str(err.value)
+    )
     with pytest.raises(InputError, match="train_config.batch_size.scannet: 1 != 2"):
         run(dataset, copy, replace(small_config(), batch_size=dict.fromkeys(small_config().batch_size, 2)), resume=True)
     with pytest.raises(InputError, match=r"run\.json: this directory already holds a training run\. pass --resume"):
@@ -167,15 +182,21 @@ def test_clip_directory_missing_or_mismatched(dataset, tmp_path):
     tiny_clip(config, tokenizer).model.save_pretrained(wrong)
     with pytest.raises(InputError) as err:
         run(dataset, tmp_path / "run", clip_dir=wrong)
-    assert str(wrong / "config.json") in str(err.value) and "vision image_size is 48, the model config needs 32" in str(err.value)
+    assert str(wrong / "config.json") in str(err.value) and "vision image_size is 48, the model config needs 32" in str(
+        err.value
+    )
     with pytest.raises(TrainingError, match="--config paper needs --clip DIR"):
         run(dataset, tmp_path / "run", replace(small_config(), model="paper"))
     assert not (tmp_path / "run").exists()
 
 
 def test_schedule_is_deterministic_disjoint_and_follows_the_weights():
-    schedule = Schedule(["hm3d", "scannet"], [1.0, 3.0], {"hm3d": 2, "scannet": 3}, {"hm3d": 4, "scannet": 5}, world_size=2, seed=7)
-    again = Schedule(["hm3d", "scannet"], [1.0, 3.0], {"hm3d": 2, "scannet": 3}, {"hm3d": 4, "scannet": 5}, world_size=2, seed=7)
+    schedule = Schedule(
+        ["hm3d", "scannet"], [1.0, 3.0], {"hm3d": 2, "scannet": 3}, {"hm3d": 4, "scannet": 5}, world_size=2, seed=7
+    )
+    again = Schedule(
+        ["hm3d", "scannet"], [1.0, 3.0], {"hm3d": 2, "scannet": 3}, {"hm3d": 4, "scannet": 5}, world_size=2, seed=7
+    )
     sources = [schedule.source(s) for s in range(3000)]
     assert 0.7 < sources.count("scannet") / 3000 < 0.8
     assert sources == [again.source(s) for s in range(3000)]
@@ -218,8 +239,10 @@ def test_train_says_how_to_build_missing_training_frames(dataset, tmp_path):
     messages: list[str] = []
     run(copy, tmp_path / "without", steps=1, echo=messages.append)
     hint = [m for m in messages if m.startswith("training frames:")]
-    assert hint == [f"training frames: 2 of 2 scene(s) have none, so their episodes decode full-size frames (about 3x the CPU): "
-                    f"run `g3dlf-data training-frames {copy} --min-side 32` once"]  # tiny's CLIP takes 32 px images
+    assert hint == [
+        f"training frames: 2 of 2 scene(s) have none, so their episodes decode full-size frames (about 3x the CPU): "
+        f"run `g3dlf-data training-frames {copy} --min-side 32` once"
+    ]  # tiny's CLIP takes 32 px images
     build_training_frames(copy, color_min_side=32, progress=False)
     messages.clear()
     result = run(copy, tmp_path / "with", steps=1, echo=messages.append)

@@ -26,6 +26,7 @@ def test_training_from_the_bucket_repeats_the_local_run(dataset, s3_bucket, s3_s
     local = run(dataset, tmp_path / "local", steps=2)
     remote = run(uri, tmp_path / "remote", steps=2)
     assert remote.steps == local.steps == 2
+
     def losses(run_dir: Path) -> list[dict]:
         return [{k: v for k, v in row.items() if k != "episodes_per_s"} for row in metrics(run_dir)]
 

@@ -14,15 +14,15 @@ from pathlib import Path
 
 import pytest
 
+from g3dlf_data.dataset.manifest import MANIFEST
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.errors import DatasetError
+from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.synth.scannet import write_scannet_release
 from pipelines.annotations.join import LanguageInputs, load_language
 from pipelines.ingest_driver import dry_run, ingest, options_fingerprint
 from pipelines.sources import scan_source
-from g3dlf_data.dataset.manifest import MANIFEST
-from g3dlf_data.regions.queries import RegionQueries
-from g3dlf_data.dataset.report import SceneReport
-from g3dlf_data.synth.scannet import write_scannet_release
-from g3dlf_data.dataset.validate import validate_dataset
 from pipelines.sources.scannet import Options
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,8 +30,9 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def release(tmp_path_factory):
-    return write_scannet_release(tmp_path_factory.mktemp("raw"), scenes=3, frames=12, color_size=(96, 72),
-                                 depth_size=(64, 48), seed=3)
+    return write_scannet_release(
+        tmp_path_factory.mktemp("raw"), scenes=3, frames=12, color_size=(96, 72), depth_size=(64, 48), seed=3
+    )
 
 
 def language(release) -> LanguageInputs:
@@ -39,8 +40,10 @@ def language(release) -> LanguageInputs:
 
 
 def shard_bytes(dataset: Path) -> dict[str, bytes]:
-    return {p.relative_to(dataset).as_posix(): p.read_bytes()
-            for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]}
+    return {
+        p.relative_to(dataset).as_posix(): p.read_bytes()
+        for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]
+    }
 
 
 def test_ingest_joins_language_and_reports(release, tmp_path):
@@ -117,8 +120,13 @@ def test_scene_without_sceneverse_scan_is_ingested_and_flagged(release, tmp_path
     victim = release.scenes[0].scene_id
     missing = sceneverse / "ScanNet" / "scan_data" / "pcd_with_global_alignment" / f"{victim}.pth"
     missing.unlink()
-    report = ingest("scannet", release.root, tmp_path / "ds", language=LanguageInputs(release.scanrefer_file, sceneverse),
-                    progress=False)
+    report = ingest(
+        "scannet",
+        release.root,
+        tmp_path / "ds",
+        language=LanguageInputs(release.scanrefer_file, sceneverse),
+        progress=False,
+    )
     assert sorted(report.scenes_written) == [s.scene_id for s in release.scenes] and not report.scenes_failed
     flagged = [e for e in report.entries if e.reason == "no_sceneverse_scan"]
     assert [e.scene_id for e in flagged] == [victim]
@@ -141,8 +149,21 @@ def test_killed_ingest_then_rerun_equals_uninterrupted(release, tmp_path):
     reference = tmp_path / "reference"
     ingest("scannet", release.root, reference, language=language(release), progress=False)
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "cli.data", "ingest", "scannet", str(release.root), "--out", str(out),
-           "--scanrefer", str(release.scanrefer_file), "--sceneverse", str(release.sceneverse_root.parent), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli.data",
+        "ingest",
+        "scannet",
+        str(release.root),
+        "--out",
+        str(out),
+        "--scanrefer",
+        str(release.scanrefer_file),
+        "--sceneverse",
+        str(release.sceneverse_root.parent),
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -166,8 +187,14 @@ def test_dry_run_lists_raw_files_and_writes_nothing(release, tmp_path):
     assert [p.scene_id for p in plans] == [s.scene_id for s in release.scenes]
     names = {Path(f).name for f, _ in plans[0].files}
     sid = plans[0].scene_id
-    assert {f"{sid}.sens", f"{sid}.txt", f"{sid}_vh_clean_2.ply", f"{sid}.aggregation.json",
-            f"{sid}_vh_clean_2.0.010000.segs.json", "scannetv2-labels.combined.tsv"} <= names
+    assert {
+        f"{sid}.sens",
+        f"{sid}.txt",
+        f"{sid}_vh_clean_2.ply",
+        f"{sid}.aggregation.json",
+        f"{sid}_vh_clean_2.0.010000.segs.json",
+        "scannetv2-labels.combined.tsv",
+    } <= names
     every_frame = dry_run("scannet", release.root, Options(frame_skip=1))[0].estimated_output_bytes
     sens_size = (release.scans_dir / sid / f"{sid}.sens").stat().st_size
     assert every_frame - plans[0].estimated_output_bytes == pytest.approx(sens_size * 0.9, rel=0.02)
@@ -186,12 +213,21 @@ def test_referit3d_files_are_part_of_the_language_fingerprint(release):
 
 def test_referit3d_annotates_scannet_only(release, tmp_path):
     with pytest.raises(DatasetError, match="--referit3d .* annotates ScanNet scenes only"):
-        load_language(scan_source("hm3d"), LanguageInputs(referit3d=release.referit3d_files), tmp_path, None, SceneReport(""))
+        load_language(
+            scan_source("hm3d"), LanguageInputs(referit3d=release.referit3d_files), tmp_path, None, SceneReport("")
+        )
 
 
 def test_a_dataset_of_the_old_8_frame_layout_is_rewritten_not_mixed(release):
     plain = language(release)
-    legacy = hashlib.sha256(json.dumps({"source": "scannet", "options": asdict(Options()), "language": plain.identity()},
-                                       sort_keys=True, default=str).encode()).hexdigest()[:16]
-    assert options_fingerprint("scannet", Options(), plain, frames_per_row_group=8) == legacy  # old datasets still resume at 8
+    legacy = hashlib.sha256(
+        json.dumps(
+            {"source": "scannet", "options": asdict(Options()), "language": plain.identity()},
+            sort_keys=True,
+            default=str,
+        ).encode()
+    ).hexdigest()[:16]
+    assert (
+        options_fingerprint("scannet", Options(), plain, frames_per_row_group=8) == legacy
+    )  # old datasets still resume at 8
     assert options_fingerprint("scannet", Options(), plain) != legacy  # the 1-frame default rewrites their scenes

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import pytest
 
-from g3dlf_data.errors import G3dlfError
-from pipelines.ingest_driver import ingest
 from g3dlf_data.dataset.manifest import MANIFEST
-from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.dataset.validate import validate_dataset
+from g3dlf_data.errors import G3dlfError
+from g3dlf_data.synth.scannet import write_scannet_release
+from pipelines.ingest_driver import ingest
 
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
@@ -45,8 +45,15 @@ def ray_address():
 def release(tmp_path_factory):
     """Three scenes long enough (160 frames) for a kill to land mid-scene (6 rendered views cycled, so
     images do not match poses: datasets are validated without the re-projection check)."""
-    return write_scannet_release(tmp_path_factory.mktemp("raw"), scenes=3, frames=160, color_size=(320, 240),
-                                 depth_size=(160, 120), distinct_views=6, seed=3)
+    return write_scannet_release(
+        tmp_path_factory.mktemp("raw"),
+        scenes=3,
+        frames=160,
+        color_size=(320, 240),
+        depth_size=(160, 120),
+        distinct_views=6,
+        seed=3,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +65,10 @@ def reference(release, tmp_path_factory) -> dict[str, bytes]:
 
 
 def shard_bytes(dataset: Path) -> dict[str, bytes]:
-    return {p.relative_to(dataset).as_posix(): p.read_bytes()
-            for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]}
+    return {
+        p.relative_to(dataset).as_posix(): p.read_bytes()
+        for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]
+    }
 
 
 def test_ray_and_local_engines_write_identical_bytes(ray_address, release, reference, tmp_path):
@@ -114,15 +123,30 @@ def test_bad_scene_fails_alone_without_retries(ray_address, release, tmp_path):
 
 def test_killed_driver_then_rerun_resumes(ray_address, release, reference, tmp_path):
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "cli.data", "ingest", "scannet", str(release.root), "--out", str(out),
-           "--engine", "ray", "--ray-address", ray_address, "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli.data",
+        "ingest",
+        "scannet",
+        str(release.root),
+        "--out",
+        str(out),
+        "--engine",
+        "ray",
+        "--ray-address",
+        ray_address,
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not list((out / "_complete").glob("*.json")):
         time.sleep(0.005)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert 1 <= len(list((out / "_complete").glob("*.json"))) < 3, "the kill should land between the first and last scene"
+    assert 1 <= len(list((out / "_complete").glob("*.json"))) < 3, (
+        "the kill should land between the first and last scene"
+    )
     assert not (out / MANIFEST).exists()
     rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr

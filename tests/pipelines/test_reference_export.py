@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines import reference_export as er
+from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.imaging import decode_color, decode_depth
-from pipelines.ingest_driver import LanguageInputs, ingest
-from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.scan.safe_load import load_pth
 from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.synth.structured3d import write_structured3d
+from pipelines import reference_export as er
+from pipelines.ingest_driver import LanguageInputs, ingest
 
 EVERY = 2
 SIZE = (32, 24)  # colour 96x72 -> 3x3 blocks, depth 64x48 -> 2x2 blocks
@@ -28,7 +28,13 @@ def scannet(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("export")
     release = write_scannet_release(tmp / "raw", scenes=2, frames=12, color_size=(96, 72), depth_size=(64, 48))
     dataset = tmp / "ds"
-    ingest("scannet", release.root, dataset, language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent), progress=False)
+    ingest(
+        "scannet",
+        release.root,
+        dataset,
+        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
+        progress=False,
+    )
     out = tmp / "out"
     result = er.export_reference(dataset, out, every=EVERY, size=SIZE, progress=False)
     return release, dataset, out, result
@@ -99,7 +105,9 @@ def test_reference_conventions_put_frame_points_on_the_scene(scannet):
     expected = truth.depth_intrinsics
     np.testing.assert_allclose([fx, fy], [expected.fx * 0.5, expected.fy * 0.5], rtol=1e-6)
     np.testing.assert_allclose([cx, cy], [(expected.cx + 0.5) * 0.5 - 0.5, (expected.cy + 0.5) * 0.5 - 0.5], atol=1e-5)
-    xyz = load_pth(out / "SceneVerse" / "ScanNet" / "scan_data" / "pcd_with_global_alignment" / f"{truth.scene_id}.pth")[0]
+    xyz = load_pth(
+        out / "SceneVerse" / "ScanNet" / "scan_data" / "pcd_with_global_alignment" / f"{truth.scene_id}.pth"
+    )[0]
     tree = cKDTree(xyz)
     align = np.array(json.loads((out / "ScanNet" / "scannet_align_matrix.json").read_text())[truth.scene_id])
     for k in (0, 8):
@@ -124,7 +132,9 @@ def test_point_cloud_and_labels_follow_the_sceneverse_layout(scannet):
         np.testing.assert_allclose(xyz, truth.room.vertices, atol=1e-4)  # axis-aligned, vertex order
         np.testing.assert_array_equal(rgb[:, 0], ours["red"].astype(np.float64))
         np.testing.assert_array_equal(instance, np.where(ours["instance_id"] == -1, -100, ours["instance_id"]))
-        assert (instance == -100).any() and set(np.unique(instance[instance >= 0])) == {o.object_id for o in truth.objects}
+        assert (instance == -100).any() and set(np.unique(instance[instance >= 0])) == {
+            o.object_id for o in truth.objects
+        }
         np.testing.assert_array_equal(sem, truth.vertex_nyu40().astype(np.int64))
         labels = load_pth(scan_data / "instance_id_to_label" / f"{truth.scene_id}.pth")
         assert labels == {o.object_id: o.label for o in truth.objects}
@@ -133,7 +143,9 @@ def test_point_cloud_and_labels_follow_the_sceneverse_layout(scannet):
 
 def test_annotations_are_keyed_by_scene_and_instance(scannet):
     release, dataset, out, result = scannet
-    annotations = json.loads((out / "SceneVerse" / "ScanNet" / "annotations" / "3dff_scannet_annotations.json").read_text())
+    annotations = json.loads(
+        (out / "SceneVerse" / "ScanNet" / "annotations" / "3dff_scannet_annotations.json").read_text()
+    )
     assert sorted(annotations) == list(SCENES)
     scanrefer = json.loads(release.scanrefer_file.read_text())
     record = next(r for r in scanrefer if r["scene_id"] == SCENES[1])
@@ -144,7 +156,9 @@ def test_annotations_are_keyed_by_scene_and_instance(scannet):
     reader = DatasetReader(dataset)
     for scene in result.scenes:
         per_instance = [d for d in reader.descriptions(scene.scene_id) if d["instance_id"] is not None]
-        assert sum(len(v) for v in annotations[scene.scene_id].values()) == len(per_instance) == scene.descriptions_written
+        assert (
+            sum(len(v) for v in annotations[scene.scene_id].values()) == len(per_instance) == scene.descriptions_written
+        )
         scene_level = [e for e in scene.entries if e.reason == "scene_level"]
         assert scene_level and scene_level[0].count == len(reader.descriptions(scene.scene_id)) - len(per_instance)
 
@@ -206,7 +220,11 @@ def test_damaged_export_record_is_named(scannet, tmp_path):
     (out / "g3dlf-export.json").write_text('{"format": "g3dlf-data export-ref')
     with pytest.raises(DatasetError) as err:
         er.export_reference(dataset, out, progress=False)
-    assert str(out / "g3dlf-export.json") in str(err.value) and "not valid JSON" in str(err.value) and "--overwrite" in str(err.value)
+    assert (
+        str(out / "g3dlf-export.json") in str(err.value)
+        and "not valid JSON" in str(err.value)
+        and "--overwrite" in str(err.value)
+    )
 
 
 def test_scene_from_other_data_is_refused(scannet, tmp_path):
@@ -248,7 +266,11 @@ def test_unknown_scene_names_near_matches_and_writes_nothing(scannet, tmp_path):
     _, dataset, _, _ = scannet
     with pytest.raises(DatasetError) as err:
         er.export_reference(dataset, tmp_path / "out", scenes=["scene0000_01"], progress=False)
-    assert str(dataset) in str(err.value) and "unknown scene 'scene0000_01'" in str(err.value) and "scene0000_00" in str(err.value)
+    assert (
+        str(dataset) in str(err.value)
+        and "unknown scene 'scene0000_01'" in str(err.value)
+        and "scene0000_00" in str(err.value)
+    )
     assert not (tmp_path / "out").exists()
 
 
@@ -261,26 +283,60 @@ def test_bad_settings_and_out_inside_dataset_are_refused(scannet):
 
 
 def test_structured3d_scene_gets_annotations_only(tmp_path):
-    release = write_structured3d(tmp_path / "raw", scenes=2, rooms=1, views_per_room=1, size=(32, 18), panorama=False, seed=2)
+    release = write_structured3d(
+        tmp_path / "raw", scenes=2, rooms=1, views_per_room=1, size=(32, 18), panorama=False, seed=2
+    )
     room = release.scenes[0].rooms[0].room_id
     target = release.scenes[0].objects[0].instance_id  # the object the only view looks at
     annotations = tmp_path / "SceneVerse" / "Structured3D" / "annotations"
     annotations.mkdir(parents=True)
-    (annotations / "ssg_ref_rel2_template.json").write_text(json.dumps([
-        {"item_id": "s3d_0", "scan_id": f"scene_00000_{room}", "target_id": target, "instance_type": "bed", "utterance": "the bed by the wall"},
-        {"item_id": "s3d_1", "scan_id": f"scene_00000_{room}", "target_id": str(target), "instance_type": "bed", "utterance": "a bed"},
-    ]))
+    (annotations / "ssg_ref_rel2_template.json").write_text(
+        json.dumps(
+            [
+                {
+                    "item_id": "s3d_0",
+                    "scan_id": f"scene_00000_{room}",
+                    "target_id": target,
+                    "instance_type": "bed",
+                    "utterance": "the bed by the wall",
+                },
+                {
+                    "item_id": "s3d_1",
+                    "scan_id": f"scene_00000_{room}",
+                    "target_id": str(target),
+                    "instance_type": "bed",
+                    "utterance": "a bed",
+                },
+            ]
+        )
+    )
     dataset = tmp_path / "ds"
-    ingest("structured3d", release.root, dataset, language=LanguageInputs(sceneverse=tmp_path / "SceneVerse"), progress=False)
+    ingest(
+        "structured3d",
+        release.root,
+        dataset,
+        language=LanguageInputs(sceneverse=tmp_path / "SceneVerse"),
+        progress=False,
+    )
     out = tmp_path / "out"
     result = er.export_reference(dataset, out, progress=False)
-    written = json.loads((out / "SceneVerse" / "Structured3D" / "annotations" / "3dff_structured3d_annotations.json").read_text())
-    assert written == {"scene_00000": {str(target): [["referral/sceneverse/ssg_ref_rel2_template", "the bed by the wall"],
-                                                     ["referral/sceneverse/ssg_ref_rel2_template", "a bed"]]}}
+    written = json.loads(
+        (out / "SceneVerse" / "Structured3D" / "annotations" / "3dff_structured3d_annotations.json").read_text()
+    )
+    assert written == {
+        "scene_00000": {
+            str(target): [
+                ["referral/sceneverse/ssg_ref_rel2_template", "the bed by the wall"],
+                ["referral/sceneverse/ssg_ref_rel2_template", "a bed"],
+            ]
+        }
+    }
     assert not (out / "ScanNet").exists() and not (out / "SceneVerse" / "ScanNet").exists()
     skipped = {(e.item, e.reason): e.count for e in result.scenes[0].entries}
     assert skipped[("frame", "not_in_reference_layout")] == 1 and skipped[("point", "not_in_reference_layout")] > 0
-    assert [e.reason for e in result.scenes[1].entries if e.item == "annotation"] == ["no_descriptions"]  # scene_00001: no text
+    assert [e.reason for e in result.scenes[1].entries if e.item == "annotation"] == [
+        "no_descriptions"
+    ]  # scene_00001: no text
 
 
 def test_helpers_convert_units_and_intrinsics():
@@ -290,7 +346,12 @@ def test_helpers_convert_units_and_intrinsics():
     from g3dlf_data.scan.scene import Intrinsics
 
     small = er.export_intrinsics(Intrinsics(640, 480, 577.0, 578.0, 319.5, 239.5), 320, 240)
-    assert (small.fx, small.fy, small.cx, small.cy) == (288.5, 289.0, 159.5, 119.5)  # centre of a 640-wide image stays central
+    assert (small.fx, small.fy, small.cx, small.cy) == (
+        288.5,
+        289.0,
+        159.5,
+        119.5,
+    )  # centre of a 640-wide image stays central
     np.testing.assert_allclose(er.reference_intrinsic_matrix(small)[:3, :3], [[577, 0, 319], [0, 578, 239], [0, 0, 1]])
     assert er.matrix_text(np.eye(4)).splitlines()[0] == "1.000000 0.000000 0.000000 0.000000"
     np.testing.assert_array_equal(er.reference_frames(np.array([0, 20, 60, 80]), 20), [0, 20])

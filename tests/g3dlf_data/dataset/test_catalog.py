@@ -5,21 +5,26 @@ import duckdb
 import pytest
 
 from g3dlf_data.dataset.catalog import CATALOG, build_catalog, open_catalog
-from g3dlf_data.errors import DatasetError
 from g3dlf_data.dataset.manifest import MANIFEST
 from g3dlf_data.dataset.validate import dataset_info, validate_dataset
+from g3dlf_data.errors import DatasetError
 
 
 def test_catalog_indexes_tables_and_views(tiny_dataset):
     con = open_catalog(tiny_dataset)
     assert con.execute("SELECT count(*) FROM scenes").fetchone()[0] == 2
     assert con.execute("SELECT count(*) FROM frames WHERE scene_id = ?", ["scene0001_00"]).fetchone()[0] == 3
-    row = con.execute("SELECT category, point_count, xmin, xmax FROM instances WHERE scene_id = ? AND instance_id = ?",
-                      ["scene0000_00", 7]).fetchone()
+    row = con.execute(
+        "SELECT category, point_count, xmin, xmax FROM instances WHERE scene_id = ? AND instance_id = ?",
+        ["scene0000_00", 7],
+    ).fetchone()
     assert row[0] == "table" and row[1] == 21 * 21 * 17 and row[2] == pytest.approx(-3.0)
-    groups = con.execute("SELECT file, row_group, frame_min, frame_max FROM frame_row_groups WHERE scene_id = ?",
-                         ["scene0000_00"]).fetchall()
-    assert groups == [("frames/scene0000_00/part-000.parquet", i, frame, frame) for i, frame in enumerate((0, 10, 20))]  # 1 a group
+    groups = con.execute(
+        "SELECT file, row_group, frame_min, frame_max FROM frame_row_groups WHERE scene_id = ?", ["scene0000_00"]
+    ).fetchall()
+    assert groups == [
+        ("frames/scene0000_00/part-000.parquet", i, frame, frame) for i, frame in enumerate((0, 10, 20))
+    ]  # 1 a group
     con.close()
 
 
@@ -62,7 +67,9 @@ def test_validate_passes_then_catches_corruption(tiny_dataset):
 
 def test_validate_checks_referential_integrity(tiny_dataset):
     con = duckdb.connect(str(tiny_dataset / CATALOG))
-    con.execute("UPDATE descriptions SET instance_id = 99 WHERE description_id = 'scanrefer:a' AND scene_id = 'scene0000_00'")
+    con.execute(
+        "UPDATE descriptions SET instance_id = 99 WHERE description_id = 'scanrefer:a' AND scene_id = 'scene0000_00'"
+    )
     con.execute("DELETE FROM instances WHERE scene_id = 'scene0001_00' AND instance_id = 5")
     con.close()
     problems = " | ".join(validate_dataset(tiny_dataset, checksums=False).problems)
@@ -73,6 +80,12 @@ def test_validate_checks_referential_integrity(tiny_dataset):
 
 def test_info_counts(tiny_dataset):
     info = dataset_info(tiny_dataset)
-    assert info["sources"]["scannet"] == {"scenes": 2, "frames": 6, "valid_frames": 4, "points": info["sources"]["scannet"]["points"],
-                                          "instances": 6, "descriptions": 8}
+    assert info["sources"]["scannet"] == {
+        "scenes": 2,
+        "frames": 6,
+        "valid_frames": 4,
+        "points": info["sources"]["scannet"]["points"],
+        "instances": 6,
+        "descriptions": 8,
+    }
     assert {d["granularity"] for d in info["descriptions"]} == {"referral", "object_caption", "scene_caption"}

@@ -1,18 +1,17 @@
 import dataclasses
 
 import numpy as np
-import pytest
-
-from g3dlf_data.errors import DatasetError
-from g3dlf_data.scan.imaging import decode_depth
 import pyarrow.parquet as pq
+import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
 from g3dlf_data.dataset.manifest import write_manifest
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.errors import DatasetError
+from g3dlf_data.scan.imaging import decode_depth
 from g3dlf_data.storage import as_path
-from tests.conftest import chair_front_depth, camera_looking_plus_y, make_scene
+from tests.conftest import camera_looking_plus_y, chair_front_depth, make_scene
 
 
 def test_reader_round_trips_scene_data(tiny_dataset):
@@ -45,15 +44,24 @@ def test_reader_errors(tiny_dataset):
 
 
 def test_frame_reads_touch_only_the_row_groups_holding_the_frames(tmp_path, monkeypatch):
-    write_scene(tmp_path, make_scene("scene0000_00"), [], frames_per_row_group=1)  # frames 0, 10, 20: one row group each
+    write_scene(
+        tmp_path, make_scene("scene0000_00"), [], frames_per_row_group=1
+    )  # frames 0, 10, 20: one row group each
     build_catalog(tmp_path)
     reader = DatasetReader(tmp_path)
     read = []
     original = pq.ParquetFile.read_row_groups
-    monkeypatch.setattr(pq.ParquetFile, "read_row_groups", lambda self, groups, **kw: read.append(list(groups)) or original(self, groups, **kw))
+    monkeypatch.setattr(
+        pq.ParquetFile,
+        "read_row_groups",
+        lambda self, groups, **kw: read.append(list(groups)) or original(self, groups, **kw),
+    )
     table = reader.read_frame_table("scene0000_00", [20, 0], ("pose_valid", "depth_width"))
     assert read == [[0, 2]]
-    assert table["frame_index"].to_pylist() == [20, 0] and table["pose_valid"].to_pylist() == [True, True]  # in the order asked
+    assert table["frame_index"].to_pylist() == [20, 0] and table["pose_valid"].to_pylist() == [
+        True,
+        True,
+    ]  # in the order asked
     assert list(reader.read_frames("scene0000_00", [10], ("depth_width",))) == [10]
     assert read[-1] == [1]
 
@@ -74,8 +82,12 @@ def scene_with_frames(count: int):
 
     def frames():
         for i in range(count):
-            yield dataclasses.replace(first, frame_index=i, camera_to_world=camera_looking_plus_y((0.5, -3.0 + 0.01 * i, 0.5)),
-                                      color=first.color + bytes([i]) * (100 + i))
+            yield dataclasses.replace(
+                first,
+                frame_index=i,
+                camera_to_world=camera_looking_plus_y((0.5, -3.0 + 0.01 * i, 0.5)),
+                color=first.color + bytes([i]) * (100 + i),
+            )
 
     return dataclasses.replace(base, frames=frames)
 
@@ -96,7 +108,9 @@ def test_scattered_frames_from_a_bucket_equal_the_local_read_in_one_ranged_get_p
     table = reader.read_frame_table("scene0000_00", wanted, columns)
     assert table.equals(expected) and table["frame_index"].to_pylist() == wanted
     requests = s3_server.requests_since(start)
-    assert {r.method for r in requests} == {"GET"} and all("/frames/scene0000_00/part-000.parquet" in r.path for r in requests)
+    assert {r.method for r in requests} == {"GET"} and all(
+        "/frames/scene0000_00/part-000.parquet" in r.path for r in requests
+    )
     first_last = [(0, 0), (3, 6), (15, 15), (20, 20)]  # row groups (= frames) of each range
     asked = sorted(tuple(int(b) for b in r.headers["range"].removeprefix("bytes=").split("-")) for r in requests)
     assert asked == [(int(part.byte_start[a]), int(part.byte_end[b]) - 1) for a, b in first_last]

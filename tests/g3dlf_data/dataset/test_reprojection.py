@@ -10,13 +10,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from g3dlf_data.dataset import reprojection as rp
-from g3dlf_data.scan.imaging import decode_depth, decode_png_u16
-from pipelines.ingest_driver import ingest
 from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.scan.imaging import decode_depth, decode_png_u16
 from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.synth.hm3d import write_hm3d
 from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.synth.structured3d import write_structured3d
+from pipelines.ingest_driver import ingest
 from pipelines.sources.hm3d import Options as HM3DOptions
 
 
@@ -57,7 +57,9 @@ def test_correct_scenes_agree_on_instances(datasets, name):
 def test_structured3d_panoramas_are_scored_with_the_equirectangular_mapping(datasets):
     reader = DatasetReader(datasets["s3d"])
     frames = reader.frames("scene_00000")
-    panoramas = frames.frame_index[frames.table["camera_model"].to_numpy(zero_copy_only=False) == "equirectangular"].tolist()
+    panoramas = frames.frame_index[
+        frames.table["camera_model"].to_numpy(zero_copy_only=False) == "equirectangular"
+    ].tolist()
     result = rp.reprojection_agreement(reader, "scene_00000", sample_frames=8)
     assert len(panoramas) == 2 and all(result["frames"][i] > 0.8 for i in panoramas)
 
@@ -81,8 +83,17 @@ def _scored_frames(reader: DatasetReader, scene_id: str, pose_error, with_instan
         intrinsics = frames.intrinsics(row)
         depth = decode_depth(payload[index]["depth"], "png_u16", intrinsics.width, intrinsics.height) / 1000.0
         instance = decode_png_u16(payload[index]["instance"]) if with_instance else None
-        score = rp.frame_agreement(xyz, points["instance_id"], pose_error(frames.camera_to_world[row]), intrinsics, depth, "z",
-                                   instance, spacing, index)
+        score = rp.frame_agreement(
+            xyz,
+            points["instance_id"],
+            pose_error(frames.camera_to_world[row]),
+            intrinsics,
+            depth,
+            "z",
+            instance,
+            spacing,
+            index,
+        )
         scores.append(score.agreement)
     return scores
 
@@ -111,7 +122,9 @@ def _with_poses_changed(dataset, target, pose_error):
         poses = column.flatten().to_numpy().reshape(-1, 4, 4)
         changed = np.stack([pose_error(p) for p in poses]).reshape(-1)
         index = table.schema.get_field_index("camera_to_world")
-        table = table.set_column(index, table.schema.field(index), pa.FixedSizeListArray.from_arrays(pa.array(changed), 16))
+        table = table.set_column(
+            index, table.schema.field(index), pa.FixedSizeListArray.from_arrays(pa.array(changed), 16)
+        )
         pq.write_table(table, path, row_group_size=4)
     return target
 
@@ -140,18 +153,24 @@ def test_hand_built_scene_agrees_by_depth(tiny_dataset):
 
 def test_scene_without_posed_frames_is_a_warning(tmp_path):
     from g3dlf_data.dataset.catalog import build_catalog
-    from g3dlf_data.scan.scene import Frame, PointCloud, Scene
     from g3dlf_data.dataset.shards import write_scene
+    from g3dlf_data.scan.scene import Frame, PointCloud, Scene
 
     intrinsics = Intrinsics(8, 6, 5.0, 5.0, 3.5, 2.5)
-    lost = Frame(0, np.full((4, 4), np.nan), False, b"\xff\xd8\xff\xd9", "jpeg", intrinsics, b"", "png_u16", intrinsics, 1000.0)
-    points = PointCloud(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.full(3, -1, np.int32), np.zeros(3, np.int16))
+    lost = Frame(
+        0, np.full((4, 4), np.nan), False, b"\xff\xd8\xff\xd9", "jpeg", intrinsics, b"", "png_u16", intrinsics, 1000.0
+    )
+    points = PointCloud(
+        np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.full(3, -1, np.int32), np.zeros(3, np.int16)
+    )
     write_scene(tmp_path / "ds", Scene("scene0005_00", "scannet", "train", lambda: iter([lost]), points, []), [])
     build_catalog(tmp_path / "ds")
     problems, warnings = [], []
     rows = rp.validate_reprojection(tmp_path / "ds", problems, warnings)
     assert rows[0]["measure"] == "none" and np.isnan(rows[0]["agreement"])
-    assert problems == [] and warnings == ["scene0005_00: re-projection not checked (no posed frame, no point, or no point lands in a sampled frame)"]
+    assert problems == [] and warnings == [
+        "scene0005_00: re-projection not checked (no posed frame, no point, or no point lands in a sampled frame)"
+    ]
 
 
 def test_projection_conventions():

@@ -27,7 +27,7 @@ def test_scene_tables_round_trip_with_checksums(tmp_path):
     assert frames["color"][0].as_py().startswith(b"\xff\xd8")  # bytes kept verbatim
     inst = pq.read_table(tmp_path / by_table["instances"]["path"]).to_pylist()
     chair = next(i for i in inst if i["instance_id"] == 3)
-    assert chair["point_count"] == 21 ** 3
+    assert chair["point_count"] == 21**3
     assert (chair["xmin"], chair["xmax"], chair["cz"]) == pytest.approx((0.0, 1.0, 0.5), abs=1e-5)
     scene = pq.read_table(tmp_path / by_table["scenes"]["path"]).to_pylist()[0]
     assert scene["num_frames"] == 3 and scene["num_valid_frames"] == 2
@@ -83,8 +83,12 @@ def test_failed_write_leaves_no_scene_behind(tmp_path):
 def test_schema_mismatch_is_rejected(tmp_path):
     with pytest.raises(schemas.SchemaError, match="frames.*missing columns"):
         schemas.check_table("frames", pa.table({"scene_id": ["x"]}))
-    wrong = schemas.table_schema("points").empty_table().cast(schemas.table_schema("points")).set_column(
-        2, "x", pa.array([], pa.float64()))
+    wrong = (
+        schemas.table_schema("points")
+        .empty_table()
+        .cast(schemas.table_schema("points"))
+        .set_column(2, "x", pa.array([], pa.float64()))
+    )
     with pytest.raises(schemas.SchemaError, match="column x is double"):
         schemas.check_table("points", wrong)
 

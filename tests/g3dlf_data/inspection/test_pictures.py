@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from PIL import Image
 
+from g3dlf_data.inspection.pictures import (
+    EMPTY_COLOR,
+    PALETTE,
+    UNANNOTATED_COLOR,
+    draw_scene_bev,
+    instance_colors,
+    label_grid,
+    label_image,
+    render_episode,
+    side_by_side,
+    stacked,
+    text_panel,
+)
 from g3dlf_data.training.episodes import EpisodePlan, EpisodeSampler
-from g3dlf_data.inspection.pictures import (EMPTY_COLOR, PALETTE, UNANNOTATED_COLOR, draw_scene_bev, instance_colors, label_grid, label_image,
-                                 render_episode, side_by_side, stacked, text_panel)
 from tests.g3dlf_data.training.test_episodes import write_room_dataset
 
 
@@ -67,7 +77,9 @@ def test_episode_picture_uses_one_colour_per_instance_in_every_panel(room_episod
     # 10 chair rays (32 px grid cells) + dots on the view + BEV cells (3x3 px each) + legend swatch
     assert count_color(image, chair) > 10 * 20 * 20 + chair_cells * 4
     assert count_color(image, wall) > 89 * 20 * 20
-    assert count_color(image, plant) >= int((room_episode.bev.instance == 7).sum()) * 9  # BEV only: not seen in the view
+    assert (
+        count_color(image, plant) >= int((room_episode.bev.instance == 7).sum()) * 9
+    )  # BEV only: not seen in the view
 
 
 def test_scene_bev_highlights_matches(tmp_path):
@@ -81,8 +93,10 @@ def test_scene_bev_highlights_matches(tmp_path):
     image = np.asarray(Image.open(path).convert("RGB"))
     # extent after the z cut: x 0..4, y 0..1 at 0.05 m -> 81 x 21 cells, enlarged 4x; y grows upwards
     factor = 400 // 81
+
     def pixel(x, y):
         return image[int((20 - y / 0.05) * factor) + 1, int(x / 0.05 * factor) + 1]
+
     assert pixel(0.2, 0.2).tolist() == PALETTE[1].tolist()  # highlighted: full colour
     # others faded towards white; the ceiling above z_max would otherwise be the highest point everywhere
     assert pixel(3.2, 0.2).tolist() == (PALETTE[2] * np.float32(0.3) + np.float32(255 * 0.7)).astype(np.uint8).tolist()
@@ -96,8 +110,8 @@ def test_scene_bev_of_an_empty_scene_still_draws(tmp_path):
 def test_episode_picture_frames_the_region_crop(tmp_path):
     from dataclasses import replace
 
-    from g3dlf_data.training.episodes import EpisodeConfig
     from g3dlf_data.inspection.pictures import _region_line
+    from g3dlf_data.training.episodes import EpisodeConfig
 
     dataset = write_room_dataset(tmp_path / "dataset")
     plan = EpisodePlan(0, "room0", 0, (40, 50), 30)

@@ -3,7 +3,13 @@ import pytest
 from scipy.spatial import cKDTree
 
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.regions.queries import DEPTH_FRAMES_CACHED, NEAR_GRID_BREAK_EVEN, NEAR_GRID_MIN_QUERIES, RegionQueries, ScenePoints
+from g3dlf_data.regions.queries import (
+    DEPTH_FRAMES_CACHED,
+    NEAR_GRID_BREAK_EVEN,
+    NEAR_GRID_MIN_QUERIES,
+    RegionQueries,
+    ScenePoints,
+)
 
 
 @pytest.fixture()
@@ -21,7 +27,7 @@ def test_sphere_is_exact_at_point_level(q):
     r = q.near_point("scene0000_00", (0.5, 0.5, 0.5), 0.3)
     assert ids(r) == [3]
     hit = r.instances[0]
-    assert hit.category == "chair" and hit.point_count == 21 ** 3
+    assert hit.category == "chair" and hit.point_count == 21**3
     # Points within 0.3 m of the centre on the 5 cm grid (as stored, float32), counted independently.
     g = np.arange(0, 1 + 1e-9, 0.05).astype(np.float32).astype(np.float64)
     xx, yy, zz = np.meshgrid(g, g, g, indexing="ij")
@@ -75,7 +81,7 @@ def test_bev_window_with_yaw(q):
     assert ids(r) == [3]
     # Rotated by 45 degrees the 1.2 m window reaches 0.85 m along the axes: still only the chair.
     r = q.in_bev("scene0000_00", 0.5, 0.5, size=1.2, yaw=np.pi / 4)
-    assert ids(r) == [3] and r.instances[0].points_in_region < 21 ** 3
+    assert ids(r) == [3] and r.instances[0].points_in_region < 21**3
     big = q.in_bev("scene0000_00", 0.0, 0.0, size=16.8)
     assert sorted(ids(big)) == [3, 5, 7]
     low = q.in_bev("scene0000_00", 0.0, 0.0, size=16.8, z_range=(0.85, 2.0))
@@ -108,9 +114,13 @@ def test_nearest_instance_builds_its_grid_once_the_queries_would_pay_for_it():
     cells = points._layout(0.2).size
     query = rng.uniform(-0.5, 2.5, (int(NEAR_GRID_BREAK_EVEN * cells * 0.6), 3)).astype(np.float32)
     expected = _tree_answer(points, query, 0.2)
-    assert np.array_equal(points.nearest_instance(query[:NEAR_GRID_MIN_QUERIES - 1], 0.2), expected[:NEAR_GRID_MIN_QUERIES - 1])
+    assert np.array_equal(
+        points.nearest_instance(query[: NEAR_GRID_MIN_QUERIES - 1], 0.2), expected[: NEAR_GRID_MIN_QUERIES - 1]
+    )
     assert np.array_equal(points.nearest_instance(query, 0.2), expected)
-    assert 0.2 not in points._grids  # 60 % of the break-even asked: the KD-tree alone (calls under the minimum do not count)
+    assert (
+        0.2 not in points._grids
+    )  # 60 % of the break-even asked: the KD-tree alone (calls under the minimum do not count)
     assert np.array_equal(points.nearest_instance(query, 0.2), expected)
     assert 0.2 in points._grids and 0.3 not in points._grids  # 120 %: built, for that radius only
 
@@ -141,13 +151,23 @@ def test_nearest_instance_grid_is_exact_among_many_instances(offset):
     rng = np.random.default_rng(1)
     centres, sizes = rng.uniform([0.5, 0.5, 0.3], [5.5, 4.5, 2.0], (40, 3)), rng.uniform(0.1, 1.0, (40, 3))
     owner = rng.integers(-1, 40, 60000)
-    xyz = (np.where(owner[:, None] >= 0, centres[owner] + (rng.random((60000, 3)) - 0.5) * sizes[owner],
-                    rng.uniform(0, [6, 5, 3], (60000, 3))) + offset).astype(np.float32)
+    xyz = (
+        np.where(
+            owner[:, None] >= 0,
+            centres[owner] + (rng.random((60000, 3)) - 0.5) * sizes[owner],
+            rng.uniform(0, [6, 5, 3], (60000, 3)),
+        )
+        + offset
+    ).astype(np.float32)
     points = ScenePoints(xyz, owner.astype(np.int32))
     # uniform in and around the room, and near the borders between instances (midpoints of two points)
     pairs = rng.integers(0, len(points.xyz), (2, 30000))
-    query = np.concatenate([rng.uniform(-1, [7, 6, 4], (30000, 3)) + offset,
-                            (points.xyz[pairs[0]] + points.xyz[pairs[1]]) / 2 + rng.normal(0, 0.02, (30000, 3))]).astype(np.float32)
+    query = np.concatenate(
+        [
+            rng.uniform(-1, [7, 6, 4], (30000, 3)) + offset,
+            (points.xyz[pairs[0]] + points.xyz[pairs[1]]) / 2 + rng.normal(0, 0.02, (30000, 3)),
+        ]
+    ).astype(np.float32)
     query[:10] = [[1e6, 0, 0], [-1e6, 1e6, -1e6], [np.nan, 0, 0], [0, np.inf, 0], *xyz[:6]]
     finite = np.isfinite(query).all(1)
     for radius in (0.1, 0.5):

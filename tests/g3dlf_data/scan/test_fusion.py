@@ -18,10 +18,16 @@ def _cloud_rows(cloud):
 def test_majority_labels_mean_colour_and_position_per_voxel():
     # Voxel A (cell 0,0,0 of 0.1 m): instance 5 x3 vs 7 x1; semantic 4 x2 vs 9 x2 (tie -> larger, 9).
     # Voxel B (cell -1,0,0): an unannotated point and an annotated one tie -> the annotated id wins.
-    xyz = np.array([
-        [0.01, 0.02, 0.03], [0.05, 0.05, 0.05], [0.09, 0.01, 0.02], [0.02, 0.08, 0.06],
-        [-0.05, 0.01, 0.01], [-0.03, 0.03, 0.03],
-    ])
+    xyz = np.array(
+        [
+            [0.01, 0.02, 0.03],
+            [0.05, 0.05, 0.05],
+            [0.09, 0.01, 0.02],
+            [0.02, 0.08, 0.06],
+            [-0.05, 0.01, 0.01],
+            [-0.03, 0.03, 0.03],
+        ]
+    )
     rgb = np.array([[10, 0, 0], [20, 0, 0], [30, 0, 0], [41, 255, 0], [0, 0, 100], [0, 0, 201]], np.uint8)
     instance = np.array([5, 5, 7, 5, UNANNOTATED, 3])
     semantic = np.array([4, 9, 4, 9, 0, 0])
@@ -74,7 +80,12 @@ def test_a_batch_without_a_label_casts_no_vote():
 
 def test_negative_coordinates_fall_in_floor_cells():
     cloud = fuse_labelled_points(
-        np.array([[-0.001, 0, 0], [0.001, 0, 0]]), np.zeros((2, 3)), np.array([1, 2]), np.array([1, 2]), np.array([0, 0]), 0.05
+        np.array([[-0.001, 0, 0], [0.001, 0, 0]]),
+        np.zeros((2, 3)),
+        np.array([1, 2]),
+        np.array([1, 2]),
+        np.array([0, 0]),
+        0.05,
     )
     assert len(cloud) == 2  # -0.001 is in cell -1, +0.001 in cell 0
 

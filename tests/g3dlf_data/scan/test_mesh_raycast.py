@@ -42,8 +42,18 @@ def write_glb(path: Path, primitives: list[dict], translation=(0.0, 0.0, 0.0), e
     an image (PNG bytes), optional color_factor (RGBA floats).
     """
     blob = bytearray()
-    gltf: dict = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "translation": list(translation)}],
-                  "meshes": [{"primitives": []}], "accessors": [], "bufferViews": [], "materials": [], "textures": [], "images": []}
+    gltf: dict = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "translation": list(translation)}],
+        "meshes": [{"primitives": []}],
+        "accessors": [],
+        "bufferViews": [],
+        "materials": [],
+        "textures": [],
+        "images": [],
+    }
 
     def view(data: bytes) -> int:
         blob.extend(b"\0" * (-len(blob) % 4))
@@ -60,15 +70,21 @@ def write_glb(path: Path, primitives: list[dict], translation=(0.0, 0.0, 0.0), e
 
     for primitive in primitives:
         attributes = {"POSITION": accessor(np.asarray(primitive["positions"], np.float32), "VEC3", 5126)}
-        material: dict = {"pbrMetallicRoughness": {"baseColorFactor": primitive.get("color_factor", [1.0, 1.0, 1.0, 1.0])}}
+        material: dict = {
+            "pbrMetallicRoughness": {"baseColorFactor": primitive.get("color_factor", [1.0, 1.0, 1.0, 1.0])}
+        }
         if "uvs" in primitive:
             attributes["TEXCOORD_0"] = accessor(np.asarray(primitive["uvs"], np.float32), "VEC2", 5126)
-            gltf["images"].append({"bufferView": view(primitive["image"]), "mimeType": primitive.get("mime", "image/png")})
+            gltf["images"].append(
+                {"bufferView": view(primitive["image"]), "mimeType": primitive.get("mime", "image/png")}
+            )
             gltf["textures"].append({"source": len(gltf["images"]) - 1})
             material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": len(gltf["textures"]) - 1}
         gltf["materials"].append(material)
         indices = accessor(np.asarray(primitive["indices"], np.uint32).reshape(-1), "SCALAR", 5125)
-        gltf["meshes"][0]["primitives"].append({"attributes": attributes, "indices": indices, "material": len(gltf["materials"]) - 1, "mode": 4})
+        gltf["meshes"][0]["primitives"].append(
+            {"attributes": attributes, "indices": indices, "material": len(gltf["materials"]) - 1, "mode": 4}
+        )
     gltf["buffers"] = [{"byteLength": len(blob)}]
     gltf.update(extra or {})
     text = json.dumps(gltf).encode()
@@ -93,7 +109,11 @@ def down_colors(mesh: TexturedMesh, xy: np.ndarray) -> np.ndarray:
 
 
 def test_nearest_texel_with_v_flip_and_baked_node_transform(tmp_path):
-    path = write_glb(tmp_path / "quad.glb", [{"positions": QUAD, "indices": QUAD_FACES, "uvs": QUAD_UVS_GLTF, "image": png_bytes(TEXTURE)}], translation=(10.0, 0.0, 0.0))
+    path = write_glb(
+        tmp_path / "quad.glb",
+        [{"positions": QUAD, "indices": QUAD_FACES, "uvs": QUAD_UVS_GLTF, "image": png_bytes(TEXTURE)}],
+        translation=(10.0, 0.0, 0.0),
+    )
     mesh = load_glb(path)
     assert mesh.vertices[:, 0].min() == pytest.approx(10.0)  # node translation baked in
     rows, cols = np.meshgrid(np.arange(2), np.arange(4), indexing="ij")
@@ -104,17 +124,28 @@ def test_nearest_texel_with_v_flip_and_baked_node_transform(tmp_path):
 
 
 def test_texel_lookup_wraps_outside_unit_square():
-    mesh = TexturedMesh(QUAD.astype(np.float32), QUAD_FACES.astype(np.int32), np.zeros((4, 2), np.float32), np.zeros(2, np.int32), [TEXTURE])
+    mesh = TexturedMesh(
+        QUAD.astype(np.float32),
+        QUAD_FACES.astype(np.int32),
+        np.zeros((4, 2), np.float32),
+        np.zeros(2, np.int32),
+        [TEXTURE],
+    )
     uv = np.array([[0.1, 0.9], [1.1, 0.9], [-0.9, -0.6], [0.6, 0.0], [1.0, 1.0]])  # trimesh convention: v up
-    np.testing.assert_array_equal(mesh.texel_lookup(np.zeros(5, np.int64), uv), TEXTURE[[0, 0, 1, 1, 0], [0, 0, 0, 2, 3]])
+    np.testing.assert_array_equal(
+        mesh.texel_lookup(np.zeros(5, np.int64), uv), TEXTURE[[0, 0, 1, 1, 0], [0, 0, 0, 2, 3]]
+    )
 
 
 def test_untextured_primitive_is_painted_with_its_material_colour(tmp_path):
     second = QUAD + [0, 0, 1]
-    path = write_glb(tmp_path / "mixed.glb", [
-        {"positions": QUAD, "indices": QUAD_FACES, "uvs": QUAD_UVS_GLTF, "image": png_bytes(TEXTURE)},
-        {"positions": second, "indices": QUAD_FACES, "color_factor": [0.2, 0.4, 0.6, 1.0]},
-    ])
+    path = write_glb(
+        tmp_path / "mixed.glb",
+        [
+            {"positions": QUAD, "indices": QUAD_FACES, "uvs": QUAD_UVS_GLTF, "image": png_bytes(TEXTURE)},
+            {"positions": second, "indices": QUAD_FACES, "color_factor": [0.2, 0.4, 0.6, 1.0]},
+        ],
+    )
     mesh = load_glb(path)
     assert mesh.untextured_faces == 2 and len(mesh.faces) == 4
     np.testing.assert_allclose(down_colors(mesh, np.array([[0.5, 0.5]])), [[51, 102, 153]], atol=1)
@@ -128,8 +159,19 @@ def test_glb_without_texture_is_rejected(tmp_path):
 
 
 def test_basis_textures_are_rejected(tmp_path):
-    path = write_glb(tmp_path / "scene.basis.glb", [{"positions": QUAD, "indices": QUAD_FACES, "uvs": QUAD_UVS_GLTF, "image": b"\xabKTX 20\xbb", "mime": "image/ktx2"}],
-                     extra={"extensionsUsed": ["KHR_texture_basisu"], "extensionsRequired": ["KHR_texture_basisu"]})
+    path = write_glb(
+        tmp_path / "scene.basis.glb",
+        [
+            {
+                "positions": QUAD,
+                "indices": QUAD_FACES,
+                "uvs": QUAD_UVS_GLTF,
+                "image": b"\xabKTX 20\xbb",
+                "mime": "image/ktx2",
+            }
+        ],
+        extra={"extensionsUsed": ["KHR_texture_basisu"], "extensionsRequired": ["KHR_texture_basisu"]},
+    )
     with pytest.raises(InputError, match="Basis") as err:
         load_glb(path)
     assert str(path) in str(err.value) and "glb-v0.2" in str(err.value)
@@ -144,8 +186,13 @@ def test_non_glb_is_rejected(tmp_path):
 
 
 def flat_mesh(vertices, faces, color=(200, 100, 50)) -> TexturedMesh:
-    return TexturedMesh(np.asarray(vertices, np.float32), np.asarray(faces, np.int32), np.full((len(vertices), 2), 0.5, np.float32),
-                        np.zeros(len(faces), np.int32), [np.array([[color]], np.uint8)])
+    return TexturedMesh(
+        np.asarray(vertices, np.float32),
+        np.asarray(faces, np.int32),
+        np.full((len(vertices), 2), 0.5, np.float32),
+        np.zeros(len(faces), np.int32),
+        [np.array([[color]], np.uint8)],
+    )
 
 
 WALL = flat_mesh([[-10, -10, 2], [10, -10, 2], [10, 10, 2], [-10, 10, 2]], [[0, 2, 1], [0, 3, 2]])
@@ -178,8 +225,13 @@ def test_batched_views_equal_single_views():
 
 
 def test_label_mesh_ids_from_flat_colours():
-    label = TexturedMesh(WALL.vertices, WALL.faces, np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32), np.zeros(2, np.int32),
-                         [np.array([[[9, 9, 9], [0, 0, 0]]], np.uint8)])  # left half id colour, right half black
+    label = TexturedMesh(
+        WALL.vertices,
+        WALL.faces,
+        np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32),
+        np.zeros(2, np.int32),
+        [np.array([[[9, 9, 9], [0, 0, 0]]], np.uint8)],
+    )  # left half id colour, right half black
     table = ColorIdTable.from_colors(np.array([[9, 9, 9]], np.uint8), np.array([7]))
     view = RaycastRenderer(WALL, label, table).render(SMALL, np.eye(4))
     # wall x = -10 is u = 0 (left texel); camera x grows to the right
@@ -193,7 +245,9 @@ def test_color_table_maps_black_and_unknown_to_unannotated():
 
 
 def test_surface_sampling_is_area_weighted_and_seeded():
-    mesh = flat_mesh([[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 0, 0], [8, 0, 0], [5, 2, 0]], [[0, 1, 2], [3, 4, 5]])  # areas 1 and 3
+    mesh = flat_mesh(
+        [[0, 0, 0], [1, 0, 0], [0, 2, 0], [5, 0, 0], [8, 0, 0], [5, 2, 0]], [[0, 1, 2], [3, 4, 5]]
+    )  # areas 1 and 3
     points, faces, barycentric = sample_surface(mesh, 20000, np.random.default_rng(3))
     assert abs((faces == 1).mean() - 0.75) < 0.02
     assert (barycentric >= 0).all() and (barycentric.sum(1) <= 1 + 1e-12).all()

@@ -15,7 +15,9 @@ RGBA = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 255], [9, 8, 7,
 FACES = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
 
 
-def write_mesh(path: Path, order: str = "<", labels: np.ndarray | None = None, newline: bytes = b"\n", faces: np.ndarray = FACES) -> bytes:
+def write_mesh(
+    path: Path, order: str = "<", labels: np.ndarray | None = None, newline: bytes = b"\n", faces: np.ndarray = FACES
+) -> bytes:
     """A _vh_clean_2.ply (or, with labels, a _vh_clean_2.labels.ply) in the release's binary layout."""
     fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
     lines = ["ply", f"format {fmt} 1.0", "comment VCGLIB generated", f"element vertex {len(XYZ)}"]
@@ -45,7 +47,9 @@ def write_mesh(path: Path, order: str = "<", labels: np.ndarray | None = None, n
 def test_reads_vertices_and_faces_of_a_scannet_mesh(tmp_path: Path) -> None:
     path = tmp_path / "scene_vh_clean_2.ply"
     write_mesh(path)
-    assert len(XYZ) * 16 + len(FACES) * 13 + read_ply_header(path).data_offset == path.stat().st_size  # 16-byte vertices, 13-byte faces
+    assert (
+        len(XYZ) * 16 + len(FACES) * 13 + read_ply_header(path).data_offset == path.stat().st_size
+    )  # 16-byte vertices, 13-byte faces
     mesh = read_ply(path)
     vertices = mesh["vertex"]
     assert vertices.dtype.names == ("x", "y", "z", "red", "green", "blue", "alpha")
@@ -91,7 +95,12 @@ def test_truncated_vertices(tmp_path: Path) -> None:
     with pytest.raises(InputError) as err:
         read_ply(path, ["vertex"])
     message = str(err.value)
-    assert message.startswith(str(path)) and "truncated" in message and "needs 64 bytes" in message and "only 20" in message
+    assert (
+        message.startswith(str(path))
+        and "truncated" in message
+        and "needs 64 bytes" in message
+        and "only 20" in message
+    )
 
 
 def test_mixed_polygon_sizes_are_refused(tmp_path: Path) -> None:
@@ -109,7 +118,10 @@ def test_mixed_polygon_sizes_are_refused(tmp_path: Path) -> None:
     [
         (b"PK\x03\x04 not a mesh", "not a PLY file"),
         (b"ply\nformat ascii 1.0\nelement vertex 0\nend_header\n", "ASCII PLY is not supported"),
-        (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty half x\nend_header\n", "unknown PLY property type 'half'"),
+        (
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty half x\nend_header\n",
+            "unknown PLY property type 'half'",
+        ),
         (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n", "no 'end_header'"),
     ],
 )

@@ -35,7 +35,11 @@ def test_flat_layout_names_and_splits(synth):
 def test_release_layout_splits_rgb_and_semantic_folders(tmp_path):
     scene = write_hm3d(tmp_path, layout="release", first_number=905).scenes[0]
     assert scene.glb.parent == tmp_path / "hm3d-test-glb-v0.2" / scene.scene_id
-    assert scene.semantic_glb.parent == scene.semantic_txt.parent == tmp_path / "hm3d-test-semantic-annots-v0.2" / scene.scene_id
+    assert (
+        scene.semantic_glb.parent
+        == scene.semantic_txt.parent
+        == tmp_path / "hm3d-test-semantic-annots-v0.2" / scene.scene_id
+    )
 
 
 def test_semantic_txt_has_header_comma_name_short_hex_and_empty_line(synth):
@@ -107,4 +111,8 @@ def test_same_seed_same_bytes_other_seed_other_scene(tmp_path):
 
 def test_dataset_config_declares_z_up(synth):
     attributes = json.loads(synth.dataset_config.read_text())["stages"]["default_attributes"]
-    assert attributes["up"] == [0, 0, 1] and attributes["front"] == [0, 1, 0] and attributes["has_semantic_textures"] is True
+    assert (
+        attributes["up"] == [0, 0, 1]
+        and attributes["front"] == [0, 1, 0]
+        and attributes["has_semantic_textures"] is True
+    )

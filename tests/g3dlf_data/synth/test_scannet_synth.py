@@ -14,25 +14,48 @@ import pytest
 import torch
 
 from g3dlf_data.scan.geometry import backproject_depth, transform_points
+from g3dlf_data.scan.labels import NYU40_PALETTE
 from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.synth.room import CATALOGUE, NO_OBJECT, SCENE_TYPES, RoomRenderer, generate_room, scan_trajectory
-from g3dlf_data.scan.labels import NYU40_PALETTE
 from g3dlf_data.synth.scannet import write_scannet_release
 
 FRAMES = 6
 INVALID = (0, 3)
 COLOR_SIZE, DEPTH_SIZE = (80, 60), (64, 48)
 TXT_KEYS = {
-    "axisAlignment", "colorHeight", "colorWidth", "depthHeight", "depthWidth", "fx_color", "fx_depth", "fy_color", "fy_depth",
-    "mx_color", "mx_depth", "my_color", "my_depth", "numColorFrames", "numDepthFrames", "numIMUmeasurements", "sceneType",
+    "axisAlignment",
+    "colorHeight",
+    "colorWidth",
+    "depthHeight",
+    "depthWidth",
+    "fx_color",
+    "fx_depth",
+    "fy_color",
+    "fy_depth",
+    "mx_color",
+    "mx_depth",
+    "my_color",
+    "my_depth",
+    "numColorFrames",
+    "numDepthFrames",
+    "numIMUmeasurements",
+    "sceneType",
 }
 
 
 @pytest.fixture(scope="module")
 def release(tmp_path_factory):
     return write_scannet_release(
-        tmp_path_factory.mktemp("scannet"), scenes=3, val_scenes=1, test_scenes=1, frames=FRAMES,
-        color_size=COLOR_SIZE, depth_size=DEPTH_SIZE, seed=7, invalid_pose_frames=INVALID, imu_records=3,
+        tmp_path_factory.mktemp("scannet"),
+        scenes=3,
+        val_scenes=1,
+        test_scenes=1,
+        frames=FRAMES,
+        color_size=COLOR_SIZE,
+        depth_size=DEPTH_SIZE,
+        seed=7,
+        invalid_pose_frames=INVALID,
+        imu_records=3,
     )
 
 
@@ -55,15 +78,22 @@ def read_sens(path: Path) -> dict:
         pose = np.frombuffer(data, "<f4", 16, offset).reshape(4, 4)
         t_color, t_depth, color_bytes, depth_bytes = struct.unpack_from("<QQQQ", data, offset + 64)
         offset += 96
-        color = data[offset:offset + color_bytes]
-        depth = data[offset + color_bytes:offset + color_bytes + depth_bytes]
+        color = data[offset : offset + color_bytes]
+        depth = data[offset + color_bytes : offset + color_bytes + depth_bytes]
         offset += color_bytes + depth_bytes
         frames.append({"pose": pose, "t_color": t_color, "t_depth": t_depth, "color": color, "depth": depth})
     (num_imu,) = struct.unpack_from("<Q", data, offset)
-    imu = data[offset + 8:]
+    imu = data[offset + 8 :]
     return {
-        "version": version, "name": data[12:12 + name_length], "matrices": matrices, "compression": (color_comp, depth_comp),
-        "sizes": (cw, ch, dw, dh), "depth_shift": shift, "frames": frames, "num_imu": num_imu, "imu": imu,
+        "version": version,
+        "name": data[12 : 12 + name_length],
+        "matrices": matrices,
+        "compression": (color_comp, depth_comp),
+        "sizes": (cw, ch, dw, dh),
+        "depth_shift": shift,
+        "frames": frames,
+        "num_imu": num_imu,
+        "imu": imu,
     }
 
 
@@ -88,7 +118,11 @@ def test_sens_header_frames_and_imu(release):
     for scene in release.scenes:
         sens = read_sens(scene_file(scene, ".sens"))
         assert sens["version"] == 4 and sens["name"] == b"StructureSensor"
-        assert sens["compression"] == (2, 1) and sens["sizes"] == (*COLOR_SIZE, *DEPTH_SIZE) and sens["depth_shift"] == 1000.0
+        assert (
+            sens["compression"] == (2, 1)
+            and sens["sizes"] == (*COLOR_SIZE, *DEPTH_SIZE)
+            and sens["depth_shift"] == 1000.0
+        )
         color_k, color_ext, depth_k, depth_ext = sens["matrices"]
         np.testing.assert_array_equal(color_ext, np.eye(4))
         np.testing.assert_array_equal(depth_ext, np.eye(4))
@@ -123,7 +157,9 @@ def test_sens_poses_are_raw_frame_and_depth_lands_on_the_labelled_object(release
     land on the object the id image (rendered from that same aligned pose) names."""
     for scene in release.scenes[:2]:
         sens = read_sens(scene_file(scene, ".sens"))
-        alignment = np.array(dict(read_txt(scene_file(scene, ".txt")))["axisAlignment"].split(), dtype=np.float64).reshape(4, 4)
+        alignment = np.array(
+            dict(read_txt(scene_file(scene, ".txt")))["axisAlignment"].split(), dtype=np.float64
+        ).reshape(4, 4)
         depth_k = intrinsics_of(sens["matrices"][2], *DEPTH_SIZE)
         renderer = RoomRenderer(scene.room)
         checked = 0
@@ -156,7 +192,16 @@ def test_colour_frames_are_the_rendered_views(release):
 
 
 def test_distinct_views_cycle_payloads_and_imu_count_may_be_zero(tmp_path):
-    small = write_scannet_release(tmp_path, scenes=1, frames=5, color_size=(32, 24), depth_size=(16, 12), distinct_views=2, imu_records=0, invalid_pose_frames=(4,))
+    small = write_scannet_release(
+        tmp_path,
+        scenes=1,
+        frames=5,
+        color_size=(32, 24),
+        depth_size=(16, 12),
+        distinct_views=2,
+        imu_records=0,
+        invalid_pose_frames=(4,),
+    )
     scene = small.scenes[0]
     assert scene.split == "train" and small.scans_test_dir is None
     sens = read_sens(scene_file(scene, ".sens"))
@@ -195,7 +240,11 @@ def test_real_size_scene_weighs_what_scannet_does(tmp_path):
 def test_bad_options_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"invalid_pose_frames within \[0, 4\).*invalid_pose_frames=\(9,\)"):
         write_scannet_release(tmp_path, scenes=1, frames=4, invalid_pose_frames=(9,))
-    for bad, named in (({"scenes": 0}, "scenes=0"), ({"scenes": 2, "val_scenes": 3}, "val_scenes=3"), ({"distinct_views": 0}, "distinct_views=0")):
+    for bad, named in (
+        ({"scenes": 0}, "scenes=0"),
+        ({"scenes": 2, "val_scenes": 3}, "val_scenes=3"),
+        ({"distinct_views": 0}, "distinct_views=0"),
+    ):
         with pytest.raises(ValueError, match=f"need scenes >= 1.*{named}"):
             write_scannet_release(tmp_path, frames=4, **bad)
     assert not any(tmp_path.iterdir())  # nothing written before the options were checked
@@ -210,10 +259,17 @@ def test_scene_txt(release):
         keys = [key for key, _ in lines]
         assert keys == sorted(keys)
         info = dict(lines)
-        expected = (TXT_KEYS - {"axisAlignment"} if scene.split == "test" else TXT_KEYS) | ({"colorToDepthExtrinsics"} if index % 2 == 0 else set())
+        expected = (TXT_KEYS - {"axisAlignment"} if scene.split == "test" else TXT_KEYS) | (
+            {"colorToDepthExtrinsics"} if index % 2 == 0 else set()
+        )
         assert set(info) == expected
         assert info["numColorFrames"] == info["numDepthFrames"] == str(FRAMES) and info["numIMUmeasurements"] == "3"
-        assert (info["colorWidth"], info["colorHeight"], info["depthWidth"], info["depthHeight"]) == ("80", "60", "64", "48")
+        assert (info["colorWidth"], info["colorHeight"], info["depthWidth"], info["depthHeight"]) == (
+            "80",
+            "60",
+            "64",
+            "48",
+        )
         assert info["sceneType"] == scene.room.scene_type and info["sceneType"] in SCENE_TYPES
         sens = read_sens(scene_file(scene, ".sens"))
         assert float(info["fx_depth"]) == pytest.approx(float(sens["matrices"][2][0, 0]), abs=1e-5)
@@ -228,19 +284,40 @@ def test_scene_txt(release):
 def test_test_scenes_hold_only_sens_txt_and_mesh(release):
     test = [s for s in release.scenes if s.split == "test"]
     assert len(test) == 1 and test[0].scene_dir.parent == release.scans_test_dir
-    assert sorted(p.name.removeprefix(test[0].scene_id) for p in test[0].scene_dir.iterdir()) == [".sens", ".txt", "_vh_clean_2.ply"]
+    assert sorted(p.name.removeprefix(test[0].scene_id) for p in test[0].scene_dir.iterdir()) == [
+        ".sens",
+        ".txt",
+        "_vh_clean_2.ply",
+    ]
 
 
 def vertex_header(extra: list[str]) -> list[str]:
-    return ["property float x", "property float y", "property float z", "property uchar red", "property uchar green", "property uchar blue", "property uchar alpha", *extra]
+    return [
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "property uchar alpha",
+        *extra,
+    ]
 
 
 def test_ply_headers_layout_and_raw_frame(release):
     scene = release.scenes[0]
     n, f = len(scene.room.vertices), len(scene.room.triangles)
     header, body = read_ply(scene_file(scene, "_vh_clean_2.ply"))
-    assert header == ["ply", "format binary_little_endian 1.0", "comment VCGLIB generated", f"element vertex {n}", *vertex_header([]),
-                      f"element face {f}", "property list uchar int vertex_indices", "end_header"]
+    assert header == [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment VCGLIB generated",
+        f"element vertex {n}",
+        *vertex_header([]),
+        f"element face {f}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     assert len(body) == n * 16 + f * 13
     vertices = np.frombuffer(body, [("xyz", "<f4", 3), ("rgba", "u1", 4)], n)
     faces = np.frombuffer(body, [("count", "u1"), ("index", "<i4", 3)], f, n * 16)
@@ -255,14 +332,26 @@ def test_ply_headers_layout_and_raw_frame(release):
     np.testing.assert_allclose(aligned[floor, 2], 0.0, atol=2e-5)
 
     header, body = read_ply(scene_file(scene, "_vh_clean_2.labels.ply"))
-    assert header == ["ply", "format binary_little_endian 1.0", "comment MLIB generated", f"element vertex {n}", *vertex_header(["property ushort label"]),
-                      f"element face {f}", "property list uchar int vertex_indices", "end_header"]
+    assert header == [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment MLIB generated",
+        f"element vertex {n}",
+        *vertex_header(["property ushort label"]),
+        f"element face {f}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     assert len(body) == n * 18 + f * 13
     labelled = np.frombuffer(body, [("xyz", "<f4", 3), ("rgba", "u1", 4), ("label", "<u2")], n)
     np.testing.assert_array_equal(labelled["xyz"], vertices["xyz"])
     np.testing.assert_array_equal(labelled["rgba"][:, :3], NYU40_PALETTE[labelled["label"]])
     assert set(np.unique(labelled["label"])) >= {0, 1, 2}  # unlabelled, wall, floor
-    assert NYU40_PALETTE.shape == (41, 3) and tuple(NYU40_PALETTE[5]) == (188, 189, 34) and tuple(NYU40_PALETTE[40]) == (100, 85, 144)
+    assert (
+        NYU40_PALETTE.shape == (41, 3)
+        and tuple(NYU40_PALETTE[5]) == (188, 189, 34)
+        and tuple(NYU40_PALETTE[40]) == (100, 85, 144)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ segs, aggregation, tsv, splits
@@ -272,7 +361,11 @@ def test_segs_are_root_vertex_ids(release):
     scene = release.scenes[1]
     segs = json.loads(scene_file(scene, "_vh_clean_2.0.010000.segs.json").read_text())
     assert segs["sceneId"] == f"{scene.scene_id}_vh_clean_2"
-    assert segs["params"] and all(isinstance(v, str) for v in segs["params"].values()) and segs["params"]["kThresh"] == "0.01"
+    assert (
+        segs["params"]
+        and all(isinstance(v, str) for v in segs["params"].values())
+        and segs["params"]["kThresh"] == "0.01"
+    )
     seg = np.array(segs["segIndices"])
     assert len(seg) == len(scene.room.vertices)
     roots = np.unique(seg)
@@ -306,8 +399,25 @@ def test_label_tsv(release):
     data = release.label_tsv.read_bytes()
     assert data.endswith(b"\r\n") and data.count(b"\n") == data.count(b"\r\n")
     rows = [line.split("\t") for line in data.decode().split("\r\n")[:-1]]
-    assert rows[0] == ["id", "raw_category", "category", "count", "nyu40id", "eigen13id", "nyuClass", "nyu40class", "eigen13class", "ModelNet40",
-                       "ModelNet10", "ShapeNetCore55", "synsetoffset", "wnsynsetid", "wnsynsetkey", "mpcat40", "mpcat40index"]
+    assert rows[0] == [
+        "id",
+        "raw_category",
+        "category",
+        "count",
+        "nyu40id",
+        "eigen13id",
+        "nyuClass",
+        "nyu40class",
+        "eigen13class",
+        "ModelNet40",
+        "ModelNet10",
+        "ShapeNetCore55",
+        "synsetoffset",
+        "wnsynsetid",
+        "wnsynsetkey",
+        "mpcat40",
+        "mpcat40index",
+    ]
     assert all(len(row) == 17 for row in rows)
     assert any("" in row for row in rows[1:])
     assert all(1 <= int(row[4]) <= 40 for row in rows[1:]) and len({row[0] for row in rows[1:]}) == len(rows) - 1
@@ -346,18 +456,52 @@ def test_scanrefer(release):
             anchor = record["description"].split(" on top of the ")[1].rstrip(".")
             assert any(o.label == anchor and abs(o.aabb[1, 2] - obj.aabb[0, 2]) < 0.03 for o in scene.objects)
     assert all(ann == ["0", "1"] for ann in per_object.values())
-    assert any("_" in r["object_name"] for r in records) or not any(" " in o.label for s in release.scenes for o in s.objects)
+    assert any("_" in r["object_name"] for r in records) or not any(
+        " " in o.label for s in release.scenes for o in s.objects
+    )
     for split in ("train", "val"):
         part = json.loads((release.scanrefer_file.parent / f"ScanRefer_filtered_{split}.json").read_text())
         assert part and {r["scene_id"] for r in part} == {s.scene_id for s in release.scenes if s.split == split}
-    assert len(records) == sum(len(json.loads((release.scanrefer_file.parent / f"ScanRefer_filtered_{s}.json").read_text())) for s in ("train", "val"))
+    assert len(records) == sum(
+        len(json.loads((release.scanrefer_file.parent / f"ScanRefer_filtered_{s}.json").read_text()))
+        for s in ("train", "val")
+    )
 
 
-NR3D_COLUMNS = ["assignmentid", "stimulus_id", "utterance", "correct_guess", "speaker_id", "listener_id", "scan_id", "instance_type",
-                "target_id", "tokens", "dataset", "mentions_target_class", "uses_object_lang", "uses_spatial_lang", "uses_color_lang",
-                "uses_shape_lang"]
-SR3D_COLUMNS = ["scan_id", "target_id", "distractor_ids", "utterance", "stimulus_id", "coarse_reference_type", "reference_type",
-                "instance_type", "anchors_types", "anchor_ids", "tokens", "dataset", "mentions_target_class", "correct_guess"]
+NR3D_COLUMNS = [
+    "assignmentid",
+    "stimulus_id",
+    "utterance",
+    "correct_guess",
+    "speaker_id",
+    "listener_id",
+    "scan_id",
+    "instance_type",
+    "target_id",
+    "tokens",
+    "dataset",
+    "mentions_target_class",
+    "uses_object_lang",
+    "uses_spatial_lang",
+    "uses_color_lang",
+    "uses_shape_lang",
+]
+SR3D_COLUMNS = [
+    "scan_id",
+    "target_id",
+    "distractor_ids",
+    "utterance",
+    "stimulus_id",
+    "coarse_reference_type",
+    "reference_type",
+    "instance_type",
+    "anchors_types",
+    "anchor_ids",
+    "tokens",
+    "dataset",
+    "mentions_target_class",
+    "correct_guess",
+]
 
 
 def test_referit3d_csvs_have_the_released_columns_and_literal_lists(release):
@@ -372,7 +516,12 @@ def test_referit3d_csvs_have_the_released_columns_and_literal_lists(release):
     with open(sr3d_path, newline="") as f:
         assert next(csv.reader(f)) == SR3D_COLUMNS
     nr3d, sr3d = (list(csv.DictReader(open(p, newline=""))) for p in release.referit3d_files)
-    assert nr3d and len(nr3d) == len(sr3d) and {r["dataset"] for r in nr3d} == {"nr3d"} and {r["dataset"] for r in sr3d} == {"sr3d"}
+    assert (
+        nr3d
+        and len(nr3d) == len(sr3d)
+        and {r["dataset"] for r in nr3d} == {"nr3d"}
+        and {r["dataset"] for r in sr3d} == {"sr3d"}
+    )
     for row in nr3d + sr3d:
         scene = truth[row["scan_id"]]
         target = scene.objects[int(row["target_id"])]
@@ -405,7 +554,9 @@ def test_sceneverse_scannet(release):
     np.testing.assert_allclose(xyz, scene.room.vertices, atol=2e-5)  # axis-aligned
     np.testing.assert_array_equal(rgb, scene.room.colors)
     labels_body = read_ply(scene_file(scene, "_vh_clean_2.labels.ply"))[1]
-    np.testing.assert_array_equal(sem, np.frombuffer(labels_body, [("xyz", "<f4", 3), ("rgba", "u1", 4), ("label", "<u2")], len(xyz))["label"])
+    np.testing.assert_array_equal(
+        sem, np.frombuffer(labels_body, [("xyz", "<f4", 3), ("rgba", "u1", 4), ("label", "<u2")], len(xyz))["label"]
+    )
     expected = scene.room.vertex_instance()
     np.testing.assert_array_equal(instance, np.where(expected < 0, -100, expected))
     assert (instance == -100).any()
@@ -428,7 +579,9 @@ def test_sceneverse_scannet(release):
     assert [c["scene_id"] for c in caps] == [s.scene_id for s in release.scenes if s.split != "test"]
     assert all(c["answers"] and all(isinstance(a, str) for a in c["answers"]) for c in caps)
     train_split = (root / "annotations" / "splits" / "scannetv2_train.txt").read_text()
-    assert not train_split.endswith("\n") and sorted(train_split.split("\n")) == sorted(s.scene_id for s in release.scenes if s.split == "train")
+    assert not train_split.endswith("\n") and sorted(train_split.split("\n")) == sorted(
+        s.scene_id for s in release.scenes if s.split == "train"
+    )
 
 
 # ------------------------------------------------------------------------------------------------ room, renderer, trajectory
@@ -448,7 +601,11 @@ def test_rooms_are_deterministic_dense_and_hold_stacked_and_unannotated_geometry
         assert min(np.bincount(room.vertex_object)) >= 40  # every object is finely tessellated
         stacked = [o for o in room.objects if o.rests_on is not None]
         assert stacked and all(abs(o.center[2] - o.size[2] / 2 - room.objects[o.rests_on].top) < 1e-9 for o in stacked)
-        assert {o.yaw % (np.pi / 2) for o in room.objects if o.label in ("chair", "table", "office chair", "trash can", "clutter")} - {0.0}
+        assert {
+            o.yaw % (np.pi / 2)
+            for o in room.objects
+            if o.label in ("chair", "table", "office chair", "trash can", "clutter")
+        } - {0.0}
         assert len(np.unique(room.colors, axis=0)) > 500  # per-vertex texture, not flat colour
 
 
@@ -467,7 +624,11 @@ def test_renderer_depth_colour_and_ids():
         assert room.objects[index].distance(points[ids == index]).max() < 1e-4
     # the centre pixel's colour is a blend of its object's vertex colours
     obj = view.object_id[24, 32]
-    near = room.colors[room.vertex_object == obj][np.argsort(np.linalg.norm(room.vertices[room.vertex_object == obj] - points[pixels == 24 * 64 + 32][0], axis=1))[:3]]
+    near = room.colors[room.vertex_object == obj][
+        np.argsort(
+            np.linalg.norm(room.vertices[room.vertex_object == obj] - points[pixels == 24 * 64 + 32][0], axis=1)
+        )[:3]
+    ]
     assert np.all(view.rgb[24, 32] >= near.min(0) - 1) and np.all(view.rgb[24, 32] <= near.max(0) + 1)
 
 
@@ -475,14 +636,18 @@ def test_trajectory_is_smooth_and_stays_in_free_space():
     room = generate_room(np.random.default_rng(2))
     poses = scan_trajectory(room, 40, np.random.default_rng(2))
     rotations, positions = poses[:, :3, :3], poses[:, :3, 3]
-    np.testing.assert_allclose(rotations @ rotations.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-9)
+    np.testing.assert_allclose(
+        rotations @ rotations.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-9
+    )
     np.testing.assert_allclose(np.linalg.det(rotations), 1.0)
     assert (positions[:, 2] > 1.1).all() and (positions[:, 2] < 1.7).all()
     assert (np.abs(positions[:, :2]) <= np.array([room.width, room.depth]) / 2 - 0.3 + 1e-9).all()
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     assert steps.max() < 0.6 and steps.mean() > 0.02
     forward = rotations[:, :, 2]
-    assert (np.abs(forward[:, 2]) < 0.85).all() and np.degrees(np.arccos(np.clip((forward[1:] * forward[:-1]).sum(1), -1, 1))).max() < 45
+    assert (np.abs(forward[:, 2]) < 0.85).all() and np.degrees(
+        np.arccos(np.clip((forward[1:] * forward[:-1]).sum(1), -1, 1))
+    ).max() < 45
     assert np.ptp(np.arctan2(forward[:, 1], forward[:, 0])) > 1.0  # looks around, not at one spot
     assert (rotations[:, 2, 1] < 0).all()  # image y (down) points down in the world: upright camera
     for obj in room.objects[5:]:

@@ -35,7 +35,9 @@ def test_layout_is_the_release_layout(release):
     assert gt.root.name == "Structured3D" and gt.metadata == gt.root.parent / "metadata"
     for scene in gt.scenes:
         assert (scene.folder / "bbox_3d.json").is_file() and (scene.folder / "annotation_3d.json").is_file()
-        semantics_ids = {item["ID"] for item in json.loads((scene.folder / "annotation_3d.json").read_text())["semantics"]}
+        semantics_ids = {
+            item["ID"] for item in json.loads((scene.folder / "annotation_3d.json").read_text())["semantics"]
+        }
         room_folders = sorted(p.name for p in (scene.folder / "2D_rendering").iterdir())
         assert all(name.isdigit() for name in room_folders)
         assert {int(name) for name in room_folders} == semantics_ids == {room.room_id for room in scene.rooms}
@@ -45,10 +47,21 @@ def test_layout_is_the_release_layout(release):
         assert {"camera_xyz.txt", "layout.txt", "full", "empty"} <= {p.name for p in (room_dir / "panorama").iterdir()}
         for view in sorted((room_dir / "perspective" / "full").iterdir()):
             assert sorted(p.name for p in view.iterdir()) == sorted(
-                ["rgb_rawlight.png", "semantic.png", "instance.png", "albedo.png", "depth.png", "normal.png", "layout.json", "camera_pose.txt"]
+                [
+                    "rgb_rawlight.png",
+                    "semantic.png",
+                    "instance.png",
+                    "albedo.png",
+                    "depth.png",
+                    "normal.png",
+                    "layout.json",
+                    "camera_pose.txt",
+                ]
             )
             assert not (room_dir / "perspective" / "empty" / view.name / "instance.png").exists()  # full only
-        assert {"rgb_coldlight.png", "rgb_rawlight.png", "rgb_warmlight.png", "instance.png"} <= {p.name for p in (room_dir / "panorama" / "full").iterdir()}
+        assert {"rgb_coldlight.png", "rgb_rawlight.png", "rgb_warmlight.png", "instance.png"} <= {
+            p.name for p in (room_dir / "panorama" / "full").iterdir()
+        }
         assert not (room_dir / "panorama" / "empty" / "instance.png").exists()
 
 
@@ -57,10 +70,14 @@ def test_metadata_files(release):
     raw = (gt.metadata / "labelids.txt").read_bytes()
     assert not raw.endswith(b"\n")
     lines = raw.decode().split("\n")
-    assert len(lines) == 40 and lines[0] == "1\twall" and lines[23] == "24\trefrigerator" and lines[39] == "40\totherprop"
+    assert (
+        len(lines) == 40 and lines[0] == "1\twall" and lines[23] == "24\trefrigerator" and lines[39] == "40\totherprop"
+    )
     errata = (gt.metadata / "errata.txt").read_text().splitlines()
     assert gt.errata_scenes == [gt.scenes[-1].scene_id]
-    assert f"{gt.scenes[0].scene_id}_room_{gt.scenes[0].rooms[-1].room_id}" in errata and gt.scenes[-1].scene_id in errata
+    assert (
+        f"{gt.scenes[0].scene_id}_room_{gt.scenes[0].rooms[-1].room_id}" in errata and gt.scenes[-1].scene_id in errata
+    )
 
 
 def test_encodings(release):
@@ -123,7 +140,9 @@ def test_images_agree_with_poses_and_boxes(release):
         objects = {o.instance_id: o for o in scene.objects if o.room_id == room.room_id}
         camera = np.array((room_dir / "panorama" / "camera_xyz.txt").read_text().split(), float)
         folders = [(room_dir / "panorama" / "full", _panorama_points(room_dir / "panorama" / "full", camera))]
-        folders += [(view.folder, _perspective_points(view.folder)) for view in room.views if view.kind == "perspective"]
+        folders += [
+            (view.folder, _perspective_points(view.folder)) for view in room.views if view.kind == "perspective"
+        ]
         for folder, (points, depth) in folders:
             hit = depth > 0
             assert hit.mean() > 0.99
@@ -137,7 +156,9 @@ def test_images_agree_with_poses_and_boxes(release):
                 mask = hit & (instance == instance_id)
                 if mask.any():
                     assert (semantic[mask] == obj.nyu40_id).all()
-                    assert (points[mask] >= obj.aabb_min * 1000 - 3).all() and (points[mask] <= obj.aabb_max * 1000 + 3).all()
+                    assert (points[mask] >= obj.aabb_min * 1000 - 3).all() and (
+                        points[mask] <= obj.aabb_max * 1000 + 3
+                    ).all()
             assert np.isin(semantic[hit & (instance == 65535)], [1, 2, 22]).all()  # background = wall/floor/ceiling
 
 

@@ -21,12 +21,22 @@ import numpy as np
 import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
-from g3dlf_data.training.episodes import (EpisodeConfig, EpisodePlan, EpisodeSampler, SourceSettings, bev_window, camera_yaw,
-                                 highest_per_cell, localise_in_bev, pooled_instance_cells, region_crop)
+from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
-from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.training.episodes import (
+    EpisodeConfig,
+    EpisodePlan,
+    EpisodeSampler,
+    SourceSettings,
+    bev_window,
+    camera_yaw,
+    highest_per_cell,
+    localise_in_bev,
+    pooled_instance_cells,
+    region_crop,
+)
 from g3dlf_data.training.vocab import build_vocab, save_vocab
 
 K = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
@@ -63,7 +73,7 @@ def colour_image(seed: int) -> np.ndarray:
     """RGB with a left red half and a right blue half, plus a seed-dependent green level."""
     image = np.zeros((K.height, K.width, 3), np.uint8)
     image[:, : K.width // 2] = (200, seed, 0)
-    image[:, K.width // 2:] = (0, seed, 200)
+    image[:, K.width // 2 :] = (0, seed, 200)
     return image
 
 
@@ -85,10 +95,20 @@ FRAME_SPECS = [  # frame index, pose, depth (mm)
 ]
 
 
-def room_scene(scene_id: str, *, source: str = "scannet", split: str = "train", with_plant: bool = True,
-               annotated: bool = True, frame_specs=FRAME_SPECS) -> Scene:
-    parts = [(grid_box((-3, WALL_Y, 0), (3, WALL_Y, 2.5)), 5), (grid_box((0.5, 1.0, 0), (1.0, 1.5, 0.5)), 3),
-             (grid_box((-2, 0.5, 0), (-1.5, 1.0, 0.3)), -1)]
+def room_scene(
+    scene_id: str,
+    *,
+    source: str = "scannet",
+    split: str = "train",
+    with_plant: bool = True,
+    annotated: bool = True,
+    frame_specs=FRAME_SPECS,
+) -> Scene:
+    parts = [
+        (grid_box((-3, WALL_Y, 0), (3, WALL_Y, 2.5)), 5),
+        (grid_box((0.5, 1.0, 0), (1.0, 1.5, 0.5)), 3),
+        (grid_box((-2, 0.5, 0), (-1.5, 1.0, 0.3)), -1),
+    ]
     if with_plant:
         parts.append((grid_box((-1.0, 1.4, 0), (-0.6, 1.6, 0.4)), 7))
     xyz = np.concatenate([p for p, _ in parts]).astype(np.float32)
@@ -97,14 +117,32 @@ def room_scene(scene_id: str, *, source: str = "scannet", split: str = "train", 
     instances = [Instance(5, "wall", "wall"), Instance(3, "office_chair", "Office_Chair")] if annotated else []
     if with_plant and annotated:
         instances.append(Instance(7, "plant", "plant"))
-    descriptions = [Description(f"scanrefer:c{k:02d}", f"chair text {k}", ("object_caption", "referral")[k % 2], "scanrefer", 3)
-                    for k in range(12)] if annotated else []
-    descriptions.append(Description("sceneverse/scene_cap:s", "a small test room", "scene_caption", "sceneverse/scene_cap"))
+    descriptions = (
+        [
+            Description(f"scanrefer:c{k:02d}", f"chair text {k}", ("object_caption", "referral")[k % 2], "scanrefer", 3)
+            for k in range(12)
+        ]
+        if annotated
+        else []
+    )
+    descriptions.append(
+        Description("sceneverse/scene_cap:s", "a small test room", "scene_caption", "sceneverse/scene_cap")
+    )
 
     def frames():
         for index, pose, depth in frame_specs:
-            yield Frame(index, pose, bool(np.isfinite(pose).all()), png(colour_image(index)), "png", K, zlib_depth(depth),
-                        "zlib_u16le", K, 1000.0)
+            yield Frame(
+                index,
+                pose,
+                bool(np.isfinite(pose).all()),
+                png(colour_image(index)),
+                "png",
+                K,
+                zlib_depth(depth),
+                "zlib_u16le",
+                K,
+                1000.0,
+            )
 
     return Scene(scene_id, source, split, frames, points, instances, descriptions, {"raw_to_world": np.eye(4)})
 
@@ -152,12 +190,17 @@ def test_ray_grid_surface_points_and_instances_match_the_geometry(rooms):
     uu, vv = np.meshgrid(u, v)
     depth_m = depth_looking_plus_y()[np.floor(vv + 0.5).astype(int), np.floor(uu + 0.5).astype(int)] / 1000.0
     # camera looks +y: image x = world +x, image y = world -z
-    expected = np.stack([CAMERA[0] + (uu - K.cx) / K.fx * depth_m, CAMERA[1] + depth_m, CAMERA[2] - (vv - K.cy) / K.fy * depth_m], -1)
+    expected = np.stack(
+        [CAMERA[0] + (uu - K.cx) / K.fx * depth_m, CAMERA[1] + depth_m, CAMERA[2] - (vv - K.cy) / K.fy * depth_m], -1
+    )
     hit = depth_m > 0
     assert np.allclose(rays.pixels[..., 0], uu) and np.allclose(rays.pixels[..., 1], vv)
     assert np.allclose(rays.depth, depth_m)
     assert np.allclose(rays.surface[hit], expected[hit], atol=1e-5) and np.isnan(rays.surface[~hit]).all()
-    assert np.array_equal(rays.instance[hit], brute_force_instance(expected[hit], 0.5)) and (rays.instance[~hit] == -1).all()
+    assert (
+        np.array_equal(rays.instance[hit], brute_force_instance(expected[hit], 0.5))
+        and (rays.instance[~hit] == -1).all()
+    )
     assert (rays.instance[:, :3] == -1).all()  # u < 16 has no depth
     assert rays.instance[7, 10] == 3 and rays.depth[7, 10] == pytest.approx(1.0)  # the box front face
     assert rays.instance[0, 6] == 5 and rays.depth[0, 6] == pytest.approx(WALL_Y)  # the wall
@@ -167,7 +210,11 @@ def test_ray_grid_surface_points_and_instances_match_the_geometry(rooms):
     assert rays.label[7, 10] == vocab.index("office chair") and rays.label[0, 6] == vocab.index("wall")
     assert (rays.label[rays.instance < 0] == -1).all()
     c = ep.counters
-    assert c["rays"] == 144 and c["rays_with_surface"] == int(hit.sum()) and c["rays_annotated"] == int((rays.instance >= 0).sum())
+    assert (
+        c["rays"] == 144
+        and c["rays_with_surface"] == int(hit.sum())
+        and c["rays_annotated"] == int((rays.instance >= 0).sum())
+    )
 
 
 def test_target_and_context_views_are_decoded_as_stored_depth_and_rgb(rooms):
@@ -204,7 +251,9 @@ def test_only_the_episode_frames_are_read(rooms, monkeypatch):
         return table
 
     monkeypatch.setattr(FramePart, "read_row_groups", recording)
-    monkeypatch.setattr(sampler.reader, "frames", lambda scene: pytest.fail("an episode read the metadata of every frame"))
+    monkeypatch.setattr(
+        sampler.reader, "frames", lambda scene: pytest.fail("an episode read the metadata of every frame")
+    )
     ep = sampler.episode(0)
     assert sorted(set(rows_read)) == sorted([ep.target.frame_index, *[v.frame_index for v in ep.context]])
     assert len(rows_read) == len(set(rows_read))  # each frame once: metadata and images in one read
@@ -235,7 +284,9 @@ def test_region_crop_needs_a_visible_point(rooms):
 def test_bev_localisation_picks_the_block_nearest_to_the_points(rooms):
     ep = EpisodeSampler(rooms).build(plan(0))
     assert localise_in_bev(CHAIR, ep.bev) in CHAIR_BLOCKS
-    plant = grid_box((-1.0, 1.4, 0), (-0.6, 1.6, 0.4))  # forward 1.4..1.6 -> rows 68..70; left 0.6..1.0 -> columns 74..78
+    plant = grid_box(
+        (-1.0, 1.4, 0), (-0.6, 1.6, 0.4)
+    )  # forward 1.4..1.6 -> rows 68..70; left 0.6..1.0 -> columns 74..78
     assert localise_in_bev(plant, ep.bev) in {(9, 10), (9, 11), (10, 10), (10, 11)}
     assert localise_in_bev(np.empty((0, 3)), ep.bev) == (-1, -1)
 
@@ -282,9 +333,13 @@ def test_bev_turns_with_the_camera_yaw(rooms):
 
 
 def test_bev_first_point_from_above_and_span():
-    xyz = np.array([[1.0, 0.02, 0.0], [1.0, 0.02, 0.9], [1.0, 0.02, 2.0], [1.0, 0.02, -1.5], [0.0, 3.0, -1.0]], np.float32)
+    xyz = np.array(
+        [[1.0, 0.02, 0.0], [1.0, 0.02, 0.9], [1.0, 0.02, 2.0], [1.0, 0.02, -1.5], [0.0, 3.0, -1.0]], np.float32
+    )
     ids = np.array([1, 2, 3, 4, 5], np.int32)
-    bev = bev_window(xyz, ScenePoints(xyz, ids), np.array([0.0, 0.0, 1.0]), 0.0, cells=8, cell_m=0.5, span_m=1.6, radius=0.4)
+    bev = bev_window(
+        xyz, ScenePoints(xyz, ids), np.array([0.0, 0.0, 1.0]), 0.0, cells=8, cell_m=0.5, span_m=1.6, radius=0.4
+    )
     # (1, 0.02): forward 1 -> row floor(4 - 2) = 2, left 0.02 -> column 3; z 2.0 is above the camera, -1.5 below the span
     assert bev.instance[2, 3] == 2 and bev.surface[2, 3].tolist() == pytest.approx([1.0, 0.02, 0.9])
     assert bev.instance[4, 0] == -1 and np.isnan(bev.surface[4, 0]).all()  # (0, 3) is 3 m left: outside the 4 m window
@@ -326,14 +381,18 @@ def test_language_of_seen_instances(rooms):
     assert len(chair.view_texts) == 10 and len(chair.bev_texts) == 1 and chair.bev_texts[0] == chair.view_texts[0]
     assert {t["text"] for t in chair.view_texts} <= {f"chair text {k}" for k in range(12)}
     assert len({t["description_id"] for t in chair.view_texts}) == 10
-    assert all(t["granularity"] in ("object_caption", "referral") and t["source"] == "scanrefer" for t in chair.view_texts)
+    assert all(
+        t["granularity"] in ("object_caption", "referral") and t["source"] == "scanrefer" for t in chair.view_texts
+    )
     mask = (ep.bev.instance == 3).reshape(24, 7, 24, 7).sum((1, 3))
     assert chair.bev_cell == tuple(int(x) for x in np.unravel_index(mask.argmax(), mask.shape))
     assert by_id[5].view_texts == [] and ep.counters["instances_without_text"] == 2  # wall and plant have no text
     plant = by_id[7]
     assert not plant.in_view and plant.in_bev and plant.label == -1 and plant.view_texts == []
     other = EpisodeSampler(rooms, seed=4).build(plan(0))
-    assert [t["text"] for t in next(i for i in other.instances if i.instance_id == 3).view_texts] != [t["text"] for t in chair.view_texts]
+    assert [t["text"] for t in next(i for i in other.instances if i.instance_id == 3).view_texts] != [
+        t["text"] for t in chair.view_texts
+    ]
 
 
 def test_category_missing_from_vocabulary_is_counted_not_fatal(rooms):
@@ -350,9 +409,13 @@ def test_episodes_are_deterministic_per_seed_and_index(rooms):
     again = EpisodeSampler(rooms, config, seed=7, cache_scenes=1).episode(1)
     assert (first.scene_id, first.target.frame_index) == (again.scene_id, again.target.frame_index)
     assert [v.frame_index for v in first.context] == [v.frame_index for v in again.context]
-    assert np.array_equal(first.rays.instance, again.rays.instance) and np.array_equal(first.bev.instance, again.bev.instance)
+    assert np.array_equal(first.rays.instance, again.rays.instance) and np.array_equal(
+        first.bev.instance, again.bev.instance
+    )
     assert [i.view_texts for i in first.instances] == [i.view_texts for i in again.instances]
-    plans = {(p.target_frame, p.context_frames) for p in (EpisodeSampler(rooms, config, seed=s).plan(1) for s in range(8))}
+    plans = {
+        (p.target_frame, p.context_frames) for p in (EpisodeSampler(rooms, config, seed=s).plan(1) for s in range(8))
+    }
     assert len(plans) > 1
     for p in (EpisodeSampler(rooms, config, seed=s).plan(1) for s in range(8)):
         assert p.target_frame not in p.context_frames and len(p.context_frames) == 2
@@ -365,7 +428,9 @@ def test_scenes_splits_and_per_source_settings(rooms):
     assert "lonely" in sampler.skipped_scenes and "1 usable view" in sampler.skipped_scenes["lonely"]
     assert [s[0] for s in EpisodeSampler(rooms, split="val").scenes] == ["room1"]
     hm3d = EpisodeSampler(rooms, scene_ids=["hm3d_empty"]).episode(0)
-    assert hm3d.counters["context_used"] == 4 and hm3d.counters["context_shortfall"] == 0  # K = None: all other usable views
+    assert (
+        hm3d.counters["context_used"] == 4 and hm3d.counters["context_shortfall"] == 0
+    )  # K = None: all other usable views
     assert len(EpisodeSampler(rooms, replace(EpisodeConfig(), episodes_per_scene=3))) == 9
 
 
@@ -395,7 +460,9 @@ def test_scene_without_annotation_is_flagged(rooms):
 
 
 def test_camera_yaw():
-    assert camera_yaw(pose_looking("+y")) == pytest.approx(np.pi / 2) and camera_yaw(pose_looking("+x")) == pytest.approx(0.0)
+    assert camera_yaw(pose_looking("+y")) == pytest.approx(np.pi / 2) and camera_yaw(
+        pose_looking("+x")
+    ) == pytest.approx(0.0)
 
 
 # ---- errors and read-only ------------------------------------------------------------------------
@@ -405,20 +472,26 @@ def test_a_corrupt_depth_stream_names_the_scene_and_leaves_the_dataset_alone(tmp
 
     def frames():
         for frame in intact():
-            yield replace(frame, depth=b"\x78\x5e" + bytes(40)) if frame.frame_index == 40 else frame  # a zlib header, then junk
+            yield (
+                replace(frame, depth=b"\x78\x5e" + bytes(40)) if frame.frame_index == 40 else frame
+            )  # a zlib header, then junk
 
     out = tmp_path / "dataset"
     write_scene(out, replace(scene, frames=frames), [])
     build_catalog(out)
     save_vocab(out, build_vocab(out))
     before = {f: f.read_bytes() for f in out.rglob("*") if f.is_file()}
-    with pytest.raises(DatasetError, match=r"scene broken: depth payload is not a valid zlib stream .*; re-ingest the scene"):
+    with pytest.raises(
+        DatasetError, match=r"scene broken: depth payload is not a valid zlib stream .*; re-ingest the scene"
+    ):
         EpisodeSampler(out).build(plan(0, scene="broken"))
     assert {f: f.read_bytes() for f in out.rglob("*") if f.is_file()} == before
 
 
 def test_unknown_split_lists_the_splits_present(rooms):
-    with pytest.raises(DatasetError, match=r"no scenes in split 'trian'; splits present: train, val \(did you mean 'train'\?\)") as err:
+    with pytest.raises(
+        DatasetError, match=r"no scenes in split 'trian'; splits present: train, val \(did you mean 'train'\?\)"
+    ) as err:
         EpisodeSampler(rooms, split="trian")
     assert str(rooms) in str(err.value)
 
@@ -442,7 +515,9 @@ def test_bad_arguments_are_clear(rooms):
         EpisodeConfig(bev_cells=100)
     with pytest.raises(IndexError):
         EpisodeSampler(rooms).plan(3)
-    with pytest.raises(DatasetError, match=r"needs context frames other than its target \(target 40, context \[40, 50\]\)"):
+    with pytest.raises(
+        DatasetError, match=r"needs context frames other than its target \(target 40, context \[40, 50\]\)"
+    ):
         EpisodeSampler(rooms).build(plan(40))
     with pytest.raises(DatasetError, match="needs context frames other than its target"):
         EpisodeSampler(rooms).build(plan(0, context=()))
@@ -450,8 +525,11 @@ def test_bad_arguments_are_clear(rooms):
 
 def test_reading_never_modifies_the_dataset(rooms):
     def snapshot() -> dict[str, tuple[str, int]]:
-        return {str(p.relative_to(rooms)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
-                for p in sorted(rooms.rglob("*")) if p.is_file()}
+        return {
+            str(p.relative_to(rooms)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
+            for p in sorted(rooms.rglob("*"))
+            if p.is_file()
+        }
 
     before = snapshot()
     sampler = EpisodeSampler(rooms)

@@ -17,7 +17,9 @@ from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler, SourceSe
 from g3dlf_data.training.loader import EpisodeDataset, SceneGroupedOrder, _reuse_freed_memory, collate, make_loader
 from tests.g3dlf_data.training.test_episodes import write_room_dataset
 
-CONFIG = EpisodeConfig(sources={"scannet": SourceSettings(2), "hm3d": SourceSettings(3)}, episodes_per_scene=2, color_min_side=None)
+CONFIG = EpisodeConfig(
+    sources={"scannet": SourceSettings(2), "hm3d": SourceSettings(3)}, episodes_per_scene=2, color_min_side=None
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +35,10 @@ def test_item_holds_the_episode_as_tensors(rooms):
     assert item["context_color"].shape == (2, 48, 64, 3) and item["context_color"].dtype == torch.uint8
     assert item["context_depth_units"].dtype == torch.uint16 and item["context_depth_K"].shape == (2, 3, 3)
     assert item["context_depth_scale"].tolist() == [1000.0, 1000.0] and item["target_depth_scale"] == 1000.0
-    assert torch.equal(item["ray_instance"], torch.from_numpy(episode.rays.instance)) and item["ray_instance"].dtype == torch.int32
+    assert (
+        torch.equal(item["ray_instance"], torch.from_numpy(episode.rays.instance))
+        and item["ray_instance"].dtype == torch.int32
+    )
     assert item["ray_surface"].shape == (12, 12, 3) and item["bev_instance"].shape == (168, 168)
     assert torch.equal(item["bev_label"], torch.from_numpy(episode.bev.label))
     assert item["target_color_K"][0, 0].item() == 40.0 and item["target_color_K"][0, 2].item() == 31.5
@@ -54,18 +59,30 @@ def test_collate_stacks_fixed_shapes_and_lists_the_rest(rooms):
     item = dataset[1]
     single = collate([item])
     assert single["context_color"].shape == (1, 2, 48, 64, 3)
-    assert single["context_color"].data_ptr() == item["context_color"].data_ptr()  # a batch of one is a view, not a copy
+    assert (
+        single["context_color"].data_ptr() == item["context_color"].data_ptr()
+    )  # a batch of one is a view, not a copy
 
 
 def test_spawn_workers_yield_the_same_episodes_as_the_main_process(rooms):
     def episodes(workers: int) -> list[dict]:  # by index: the delivery order depends on the worker count
-        return sorted(make_loader(rooms, CONFIG, seed=11, num_workers=workers), key=lambda batch: int(batch["index"][0]))
+        return sorted(
+            make_loader(rooms, CONFIG, seed=11, num_workers=workers), key=lambda batch: int(batch["index"][0])
+        )
 
     serial, parallel = episodes(0), episodes(2)
     assert len(serial) == len(parallel) == 6
     for a, b in zip(serial, parallel):
         assert a["scene_id"] == b["scene_id"] and a["target_frame_index"] == b["target_frame_index"]
-        for key in ("context_frame_index", "ray_instance", "ray_label", "bev_instance", "bev_label", "target_color", "context_depth_units"):
+        for key in (
+            "context_frame_index",
+            "ray_instance",
+            "ray_label",
+            "bev_instance",
+            "bev_label",
+            "target_color",
+            "context_depth_units",
+        ):
             assert torch.equal(a[key], b[key]), key
         for key in ("ray_surface", "bev_surface"):
             assert np.allclose(a[key].numpy(), b[key].numpy(), equal_nan=True), key
@@ -105,7 +122,9 @@ def test_a_worker_keeps_freed_memory_for_its_next_temporaries():
     # glibc maps each temporary above its (dynamic) threshold afresh: every page faults again
     faults = {}
     for tune in (False, True):
-        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:  # a fresh process, as a worker is
+        with ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("spawn")
+        ) as pool:  # a fresh process, as a worker is
             faults[tune] = pool.submit(_page_faults_of_growing_temporaries, tune).result()
     assert faults[False] > 20 * 256  # ~1.5 MB of fresh pages each
     assert faults[True] < faults[False] / 4  # one heap, grown once, reused
@@ -128,7 +147,10 @@ def test_scene_grouped_order_gives_each_worker_runs_of_one_scene():
         assert len(runs) == len(set(runs)) == scenes // workers  # each scene in one run, on one worker
     batched = list(SceneGroupedOrder(scenes, per_scene, workers=workers, batch_size=2))
     assert sorted(batched) == list(range(scenes * per_scene)) and batched[:2] == [0, 4] and batched[2:4] == [2, 6]
-    shuffled = [list(SceneGroupedOrder(scenes, per_scene, workers=workers, generator=torch.Generator().manual_seed(s))) for s in (1, 1, 2)]
+    shuffled = [
+        list(SceneGroupedOrder(scenes, per_scene, workers=workers, generator=torch.Generator().manual_seed(s)))
+        for s in (1, 1, 2)
+    ]
     assert shuffled[0] == shuffled[1] != shuffled[2] and sorted(shuffled[0]) == sorted(order)
 
 

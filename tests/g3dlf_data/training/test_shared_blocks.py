@@ -10,8 +10,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from g3dlf_data.training import shared_blocks
-from g3dlf_data.training.shared_blocks import BlockPool
 from g3dlf_data.training.loader import _new_shared, for_transfer
+from g3dlf_data.training.shared_blocks import BlockPool
 
 pytestmark = pytest.mark.skipif(not shared_blocks.available(), reason="memfd_create and /proc (Linux)")
 
@@ -35,7 +35,9 @@ def test_an_array_crosses_as_a_descriptor_and_frees_its_block_when_dropped():
         del view
         assert block.free()
         again = pool.array((2, 4), np.uint16)
-        assert len(pool.blocks) == 1 and again.__array_interface__["data"][0] == block.address + shared_blocks.HEADER_BYTES
+        assert (
+            len(pool.blocks) == 1 and again.__array_interface__["data"][0] == block.address + shared_blocks.HEADER_BYTES
+        )
     finally:
         pool.close()
 
@@ -83,7 +85,9 @@ def _blocks_mapped_here() -> set[tuple[int, int]]:
 
 
 def test_blocks_are_reused_once_dropped_and_kept_batches_are_never_overwritten():
-    loader = DataLoader(_Numbered(), batch_size=None, num_workers=1, multiprocessing_context="spawn", persistent_workers=True)
+    loader = DataLoader(
+        _Numbered(), batch_size=None, num_workers=1, multiprocessing_context="spawn", persistent_workers=True
+    )
     seen: set[tuple[int, int]] = set()
     for item in loader:  # each batch dropped before the next: the worker reuses its blocks
         assert bool((item["image"] == item["index"]).all())

@@ -13,14 +13,20 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
-from g3dlf_data.scan.imaging import decode_color, decode_depth
-from pipelines.ingest_driver import ingest
 from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.scan.imaging import decode_color, decode_depth
 from g3dlf_data.storage import as_path
-from g3dlf_data.training.training_frames import (DIRECTORY, TrainingFrames, build_scene, build_training_frames, scene_paths,
-                                        source_digest)
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
+from g3dlf_data.training.training_frames import (
+    DIRECTORY,
+    TrainingFrames,
+    build_scene,
+    build_training_frames,
+    scene_paths,
+    source_digest,
+)
 from g3dlf_data.training.vocab import build_vocab, save_vocab
+from pipelines.ingest_driver import ingest
 from tests.s3_fixtures import upload_tree
 from tests.synthetic import ingested_scannet
 
@@ -30,8 +36,16 @@ CONFIG = EpisodeConfig(color_min_side=MIN_SIDE, episodes_per_scene=3)
 
 @pytest.fixture(scope="module")
 def ingested(tmp_path_factory) -> Path:
-    return ingested_scannet(tmp_path_factory.mktemp("training-frames"), out="dataset", vocab=True, scenes=2, frames=16,
-                            color_size=(320, 240), depth_size=(160, 120), val_scenes=0)[1]
+    return ingested_scannet(
+        tmp_path_factory.mktemp("training-frames"),
+        out="dataset",
+        vocab=True,
+        scenes=2,
+        frames=16,
+        color_size=(320, 240),
+        depth_size=(160, 120),
+        val_scenes=0,
+    )[1]
 
 
 @pytest.fixture()
@@ -48,7 +62,10 @@ def test_rows_hold_each_frame_at_the_episode_size(dataset):
     scene_id = reader.scene_ids()[0]
     data_path, marker_path = scene_paths(dataset, scene_id)
     marker = json.loads(marker_path.read_text())
-    assert marker["sha256"] == hashlib.sha256(data_path.read_bytes()).hexdigest() and marker["bytes"] == data_path.stat().st_size
+    assert (
+        marker["sha256"] == hashlib.sha256(data_path.read_bytes()).hexdigest()
+        and marker["bytes"] == data_path.stat().st_size
+    )
     assert marker["source_frames_sha256"] == source_digest(reader, scene_id) and marker["color_min_side"] == MIN_SIDE
     parquet = pq.ParquetFile(data_path)
     assert parquet.metadata.num_row_groups == 16  # one frame per row group: a random draw reads only its frames
@@ -82,7 +99,10 @@ def test_episodes_read_them_and_keep_everything_else_identical(dataset):
         assert (k_small.fx, k_small.cx, k_small.cy) == (k_full.fx / 2, k_full.cx / 2, k_full.cy / 2)
         assert np.array_equal(a.target.depth_units, b.target.depth_units)  # the ray labels read full-resolution depth
         assert np.array_equal(a.rays.instance, b.rays.instance) and np.array_equal(a.bev.instance, b.bev.instance)
-        assert a.target.color.shape == b.target.color.shape and a.context.frame_index.tolist() == b.context.frame_index.tolist()
+        assert (
+            a.target.color.shape == b.target.color.shape
+            and a.context.frame_index.tolist() == b.context.frame_index.tolist()
+        )
 
 
 def test_a_rerun_keeps_what_matches_and_rebuilds_the_rest(dataset):
@@ -111,7 +131,10 @@ def test_a_scene_without_a_matching_marker_decodes_the_source(dataset):
         episode = sampler.episode(index)
         assert sampler.training_frames.part(episode.scene_id) is None
         assert episode.context.depth_units.shape[1:] == (120, 160)  # the source's own depth
-    assert [r.status for r in build_training_frames(dataset, color_min_side=MIN_SIDE, progress=False)] == ["built", "built"]
+    assert [r.status for r in build_training_frames(dataset, color_min_side=MIN_SIDE, progress=False)] == [
+        "built",
+        "built",
+    ]
 
 
 def test_a_damaged_file_is_an_error_that_says_what_to_run(dataset):
@@ -119,10 +142,13 @@ def test_a_damaged_file_is_an_error_that_says_what_to_run(dataset):
     scene_id = DatasetReader(dataset).scene_ids()[0]
     data_path, _ = scene_paths(dataset, scene_id)
     table = pq.read_table(data_path)
-    damaged = table.set_column(table.schema.get_field_index("color"), "color",
-                               [[b"\xff\xd8 not a jpeg" for _ in range(table.num_rows)]])
+    damaged = table.set_column(
+        table.schema.get_field_index("color"), "color", [[b"\xff\xd8 not a jpeg" for _ in range(table.num_rows)]]
+    )
     pq.write_table(damaged, data_path, row_group_size=1)
-    with pytest.raises(Exception, match=rf"scene {scene_id}: frame \d+: colour payload does not decode as JPEG.*training-frames"):
+    with pytest.raises(
+        Exception, match=rf"scene {scene_id}: frame \d+: colour payload does not decode as JPEG.*training-frames"
+    ):
         EpisodeSampler(dataset, CONFIG).episode(0)
 
 
@@ -134,7 +160,10 @@ def test_bucket_dataset_gets_the_same_training_frames(dataset, s3_server, s3_buc
     results = build_training_frames(uri, color_min_side=MIN_SIDE, progress=False)
     assert [r.status for r in results] == ["built", "built"]
     assert {name: (as_path(uri) / DIRECTORY / name).read_bytes() for name in local_files} == local_files
-    a, b = EpisodeSampler(uri, CONFIG).episode(1), EpisodeSampler(dataset, replace(CONFIG, training_frames=False)).episode(1)
+    a, b = (
+        EpisodeSampler(uri, CONFIG).episode(1),
+        EpisodeSampler(dataset, replace(CONFIG, training_frames=False)).episode(1),
+    )
     assert np.array_equal(a.context.depth_units, b.context.depth_units[:, ::2, ::2])
 
 
@@ -144,7 +173,13 @@ def test_png_depth_kept_at_full_size_is_read_back_as_stored(tmp_path):
     from pipelines.sources.hm3d import Options as HM3DOptions
 
     dataset = tmp_path / "hm3d"
-    ingest("hm3d", write_hm3d(tmp_path / "raw").root, dataset, HM3DOptions(views_per_scene=2, width=64, height=48), progress=False)
+    ingest(
+        "hm3d",
+        write_hm3d(tmp_path / "raw").root,
+        dataset,
+        HM3DOptions(views_per_scene=2, width=64, height=48),
+        progress=False,
+    )
     save_vocab(dataset, build_vocab(dataset))
     config = EpisodeConfig(color_min_side=32, episodes_per_scene=2)  # 64x48 colour -> 1/1 (24 < 32), depth 1/1
     build_training_frames(dataset, color_min_side=32, progress=False)

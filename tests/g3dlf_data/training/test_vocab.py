@@ -9,17 +9,21 @@ import numpy as np
 import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.scene import Instance, PointCloud, Scene
-from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.training.vocab import VOCAB_FILE, build_vocab, load_vocab, normalise_category, save_vocab
 
 
 def scene_with(scene_id: str, source: str, categories: list[str]) -> Scene:
     """One point per instance; the instance ids are 0..n-1 and ``categories`` their names."""
     n = len(categories)
-    points = PointCloud(np.arange(3 * n, dtype=np.float32).reshape(n, 3), np.zeros((n, 3), np.uint8),
-                        np.arange(n, dtype=np.int32), np.zeros(n, np.int16))
+    points = PointCloud(
+        np.arange(3 * n, dtype=np.float32).reshape(n, 3),
+        np.zeros((n, 3), np.uint8),
+        np.arange(n, dtype=np.int32),
+        np.zeros(n, np.int16),
+    )
     instances = [Instance(i, name, name) for i, name in enumerate(categories)]
     return Scene(scene_id, source, "train", lambda: iter(()), points, instances, [], {"raw_to_world": np.eye(4)})
 
@@ -27,9 +31,13 @@ def scene_with(scene_id: str, source: str, categories: list[str]) -> Scene:
 @pytest.fixture(scope="module")
 def mixed(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("vocab") / "dataset"
-    write_scene(out, scene_with("scene0000_00", "scannet", ["Office_Chair", "office chair ", "table", "lamp", "table"]), [])
+    write_scene(
+        out, scene_with("scene0000_00", "scannet", ["Office_Chair", "office chair ", "table", "lamp", "table"]), []
+    )
     write_scene(out, scene_with("scene_00000", "structured3d", ["table", "unknown", "window"]), [])
-    write_scene(out, scene_with("00800-abcdefghijk", "hm3d", ["office  chair", "Table", "potted\tplant", "Unknown", "  "]), [])
+    write_scene(
+        out, scene_with("00800-abcdefghijk", "hm3d", ["office  chair", "Table", "potted\tplant", "Unknown", "  "]), []
+    )
     build_catalog(out)
     return out
 
@@ -69,8 +77,13 @@ def test_saved_file_and_rebuild_gives_the_same_ids(mixed):
     data = json.loads(path.read_text())
     assert data["format"] == "g3dlf-vocab" and data["min_count"] == 1 and data["num_categories"] == 5
     assert data["name_column"] == "instances.category" and "sorted" in data["id_rule"]
-    assert data["categories"][3] == {"id": 3, "name": "table", "count": 4, "sources": {"hm3d": 1, "scannet": 2, "structured3d": 1},
-                                     "spellings": ["Table", "table"]}
+    assert data["categories"][3] == {
+        "id": 3,
+        "name": "table",
+        "count": 4,
+        "sources": {"hm3d": 1, "scannet": 2, "structured3d": 1},
+        "spellings": ["Table", "table"],
+    }
     assert len(data["dataset_manifest_sha256"]) == 64
     first = path.read_bytes()
     save_vocab(mixed, build_vocab(mixed, min_count=1))
@@ -89,12 +102,16 @@ def test_missing_vocabulary(tmp_path):
 def test_unreadable_vocabulary_names_the_file(tmp_path):
     path = tmp_path / VOCAB_FILE
     path.write_text("{not json")
-    with pytest.raises(DatasetError, match=r"vocab\.json: vocabulary is not valid JSON .*run `g3dlf-data vocab .*` to rewrite it"):
+    with pytest.raises(
+        DatasetError, match=r"vocab\.json: vocabulary is not valid JSON .*run `g3dlf-data vocab .*` to rewrite it"
+    ):
         load_vocab(tmp_path)
     path.write_text(json.dumps({"format": "something-else", "version": 1}))
     with pytest.raises(DatasetError, match=r"vocab\.json: not a g3dlf-vocab v1 file \(found \('something-else', 1\)\)"):
         load_vocab(tmp_path)
-    path.write_text(json.dumps({"format": "g3dlf-vocab", "version": 1, "min_count": 1, "categories": [{"id": 0}], "excluded": []}))
+    path.write_text(
+        json.dumps({"format": "g3dlf-vocab", "version": 1, "min_count": 1, "categories": [{"id": 0}], "excluded": []})
+    )
     with pytest.raises(DatasetError, match=r"vocab\.json: vocabulary entry is malformed"):
         load_vocab(tmp_path)
 

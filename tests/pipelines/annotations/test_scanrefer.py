@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from g3dlf_data.errors import InputError
 from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import InputError
 from pipelines.annotations.scanrefer import read_referit3d_csv, read_scanrefer, referit3d_family
 
 
@@ -114,20 +114,86 @@ def write_csv(path, header, rows):
 
 def test_reads_sr3d_csv_with_literal_list_cells(tmp_path):
     header = [
-        "scan_id", "target_id", "distractor_ids", "utterance", "stimulus_id", "coarse_reference_type",
-        "reference_type", "instance_type", "anchors_types", "anchor_ids", "tokens", "dataset",
-        "mentions_target_class", "correct_guess",
+        "scan_id",
+        "target_id",
+        "distractor_ids",
+        "utterance",
+        "stimulus_id",
+        "coarse_reference_type",
+        "reference_type",
+        "instance_type",
+        "anchors_types",
+        "anchor_ids",
+        "tokens",
+        "dataset",
+        "mentions_target_class",
+        "correct_guess",
     ]
     rows = [
-        ["scene0010_00", "36", "[35, 37]", "the chair that is closest to the desk", "scene0010_00-chair-3-36-35-37",
-         "horizontal", "closest", "chair", "['desk']", "[12]", "['the', 'chair']", "sr3d", "True", "True"],
-        ["scene0010_00", "5", "[]", "the lamp between the bed and the table", "scene0010_00-lamp-1-5",
-         "between", "between", "table_lamp", "['bed', 'table']", "['8', '9']", "['the', 'lamp']", "sr3d", "True",
-         "True"],
-        ["scene0010_00", "x", "[]", "a broken row", "scene0010_00-lamp-1-x",
-         "between", "between", "lamp", "[]", "[]", "[]", "sr3d", "True", "True"],
-        ["scene0020_00", "4", "[]", "the box on the shelf", "scene0020_00-box-1-4",
-         "support", "on", "box", "['shelf']", "[1, 'a']", "[]", "sr3d", "True", "True"],
+        [
+            "scene0010_00",
+            "36",
+            "[35, 37]",
+            "the chair that is closest to the desk",
+            "scene0010_00-chair-3-36-35-37",
+            "horizontal",
+            "closest",
+            "chair",
+            "['desk']",
+            "[12]",
+            "['the', 'chair']",
+            "sr3d",
+            "True",
+            "True",
+        ],
+        [
+            "scene0010_00",
+            "5",
+            "[]",
+            "the lamp between the bed and the table",
+            "scene0010_00-lamp-1-5",
+            "between",
+            "between",
+            "table_lamp",
+            "['bed', 'table']",
+            "['8', '9']",
+            "['the', 'lamp']",
+            "sr3d",
+            "True",
+            "True",
+        ],
+        [
+            "scene0010_00",
+            "x",
+            "[]",
+            "a broken row",
+            "scene0010_00-lamp-1-x",
+            "between",
+            "between",
+            "lamp",
+            "[]",
+            "[]",
+            "[]",
+            "sr3d",
+            "True",
+            "True",
+        ],
+        [
+            "scene0020_00",
+            "4",
+            "[]",
+            "the box on the shelf",
+            "scene0020_00-box-1-4",
+            "support",
+            "on",
+            "box",
+            "['shelf']",
+            "[1, 'a']",
+            "[]",
+            "sr3d",
+            "True",
+            "True",
+        ],
     ]
     path = tmp_path / "sr3d+.csv"
     write_csv(path, header, rows)
@@ -147,11 +213,44 @@ def test_reads_sr3d_csv_with_literal_list_cells(tmp_path):
 
 
 def test_reads_nr3d_csv_without_anchors(tmp_path):
-    header = ["assignmentid", "stimulus_id", "utterance", "correct_guess", "speaker_id", "listener_id",
-              "scan_id", "instance_type", "target_id", "tokens", "dataset", "mentions_target_class",
-              "uses_object_lang", "uses_spatial_lang", "uses_color_lang", "uses_shape_lang"]
-    rows = [["a1", "scene0525_00-plant-2-8-9", "the plant by the window, not the one by the door", "True", "s",
-             "l", "scene0525_00", "plant", "8", "['the', 'plant']", "nr3d", "True", "True", "True", "False", "False"]]
+    header = [
+        "assignmentid",
+        "stimulus_id",
+        "utterance",
+        "correct_guess",
+        "speaker_id",
+        "listener_id",
+        "scan_id",
+        "instance_type",
+        "target_id",
+        "tokens",
+        "dataset",
+        "mentions_target_class",
+        "uses_object_lang",
+        "uses_spatial_lang",
+        "uses_color_lang",
+        "uses_shape_lang",
+    ]
+    rows = [
+        [
+            "a1",
+            "scene0525_00-plant-2-8-9",
+            "the plant by the window, not the one by the door",
+            "True",
+            "s",
+            "l",
+            "scene0525_00",
+            "plant",
+            "8",
+            "['the', 'plant']",
+            "nr3d",
+            "True",
+            "True",
+            "True",
+            "False",
+            "False",
+        ]
+    ]
     path = tmp_path / "nr3d.csv"
     write_csv(path, header, rows)
 
@@ -168,8 +267,17 @@ def test_csv_without_required_columns(tmp_path):
     assert caught.value.path == str(path)
 
 
-@pytest.mark.parametrize("name, family", [("nr3d.csv", "nr3d"), ("sr3d.csv", "sr3d"), ("sr3d_train.csv", "sr3d"),
-                                          ("sr3d+.csv", "sr3d+"), ("SR3D+_test.csv", "sr3d+"), ("nr3d-v2.csv", "nr3d")])
+@pytest.mark.parametrize(
+    "name, family",
+    [
+        ("nr3d.csv", "nr3d"),
+        ("sr3d.csv", "sr3d"),
+        ("sr3d_train.csv", "sr3d"),
+        ("sr3d+.csv", "sr3d+"),
+        ("SR3D+_test.csv", "sr3d+"),
+        ("nr3d-v2.csv", "nr3d"),
+    ],
+)
 def test_referit3d_family_comes_from_the_file_name(tmp_path, name, family):
     assert referit3d_family(tmp_path / name) == family
 

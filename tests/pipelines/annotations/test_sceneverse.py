@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from g3dlf_data.errors import InputError
 from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import InputError
 from g3dlf_data.scan.scene import Instance
 from pipelines.annotations.sceneverse import check_scannet_crosswalk, read_sceneverse_language, read_sceneverse_scan
 
@@ -31,37 +31,82 @@ def scannet_root(tmp_path):
     write_jsonl(
         refer / "scanrefer.jsonl",
         [
-            {"item_id": "scanrefer_val_000000", "scan_id": "scene0011_00", "target_id": 12,
-             "instance_type": "coffee table", "utterance": "the table in front of the couch.",
-             "tokens": ["the", "table"], "enc_tokens": [101, 1996, 102], "ann_id": "0"},
-            {"item_id": "scanrefer_val_000001", "scan_id": "scene0011_00", "target_id": 3,
-             "instance_type": "chair", "utterance": "a chair by the window.", "ann_id": "0"},
+            {
+                "item_id": "scanrefer_val_000000",
+                "scan_id": "scene0011_00",
+                "target_id": 12,
+                "instance_type": "coffee table",
+                "utterance": "the table in front of the couch.",
+                "tokens": ["the", "table"],
+                "enc_tokens": [101, 1996, 102],
+                "ann_id": "0",
+            },
+            {
+                "item_id": "scanrefer_val_000001",
+                "scan_id": "scene0011_00",
+                "target_id": 3,
+                "instance_type": "chair",
+                "utterance": "a chair by the window.",
+                "ann_id": "0",
+            },
         ],
         line_end="\r\n",
     )
     write_jsonl(
         refer / "sr3d.jsonl",
-        [{"item_id": "sr3d_000004", "stimulus_id": "scene0011_00-chair-2-3-4", "scan_id": "scene0011_00",
-          "instance_type": "chair", "target_id": 3, "utterance": "the chair closest to the desk",
-          "coarse_reference_type": "horizontal", "reference_type": "closest", "anchors_types": ["desk"],
-          "anchor_ids": ["7"], "correct_guess": True}],
+        [
+            {
+                "item_id": "sr3d_000004",
+                "stimulus_id": "scene0011_00-chair-2-3-4",
+                "scan_id": "scene0011_00",
+                "instance_type": "chair",
+                "target_id": 3,
+                "utterance": "the chair closest to the desk",
+                "coarse_reference_type": "horizontal",
+                "reference_type": "closest",
+                "anchors_types": ["desk"],
+                "anchor_ids": ["7"],
+                "correct_guess": True,
+            }
+        ],
     )
     write_json(
         refer / "ssg_ref_rel2_template.json",
-        [{"item_id": "rel2_0", "scan_id": "scene0011_00", "target_id": 3, "instance_type": "chair",
-          "utterance": "the chair that is near the desk", "anchor_ids": [7, 9]},
-         {"scan_id": "ScanNet_scene0022_00", "target_id": 1, "instance_type": "bed",
-          "utterance": "the bed under the lamp"}],
+        [
+            {
+                "item_id": "rel2_0",
+                "scan_id": "scene0011_00",
+                "target_id": 3,
+                "instance_type": "chair",
+                "utterance": "the chair that is near the desk",
+                "anchor_ids": [7, 9],
+            },
+            {
+                "scan_id": "ScanNet_scene0022_00",
+                "target_id": 1,
+                "instance_type": "bed",
+                "utterance": "the bed under the lamp",
+            },
+        ],
     )
     write_json(
         refer / "ssg_obj_caption_gpt.json",
-        [{"item_id": "cap_0", "scan_id": "scene0011_00", "target_id": "12", "instance_type": "coffee table",
-          "utterance": "A low wooden coffee table."}],
+        [
+            {
+                "item_id": "cap_0",
+                "scan_id": "scene0011_00",
+                "target_id": "12",
+                "instance_type": "coffee table",
+                "utterance": "A low wooden coffee table.",
+            }
+        ],
     )
     write_json(
         refer / "scene_cap.json",
-        [{"scene_id": "scene0011_00", "answers": ["A living room with a couch.", "A cosy lounge."]},
-         {"scene_id": "scene0022_00", "answers": ["A bedroom."]}],
+        [
+            {"scene_id": "scene0011_00", "answers": ["A living room with a couch.", "A cosy lounge."]},
+            {"scene_id": "scene0022_00", "answers": ["A bedroom."]},
+        ],
     )
     write_json(refer / "multi3drefer.json", [])
     write_json(tmp_path / "SceneVerse" / "ScanNet" / "annotations" / "qa" / "ScanQA_v1.0_val.json", [])
@@ -110,8 +155,15 @@ def test_reads_other_dataset_layout(tmp_path):
     write_json(annotations / "scene_cap.json", {f"3RScan_{scan_id}": {"captions": ["A small kitchen."]}})
     write_json(
         annotations / "ssg_ref_chain_gpt.json",
-        [{"item_id": "chain_5", "scan_id": f"3RScan_{scan_id}", "target_id": "21", "instance_type": "sink",
-          "utterance": "the sink beside the stove"}],
+        [
+            {
+                "item_id": "chain_5",
+                "scan_id": f"3RScan_{scan_id}",
+                "target_id": "21",
+                "instance_type": "sink",
+                "utterance": "the sink beside the stove",
+            }
+        ],
     )
     write_json(
         annotations / "anno.json",
@@ -136,11 +188,13 @@ def test_skips_and_reports_unusable_records(tmp_path):
     refer = tmp_path / "ScanNet" / "annotations" / "refer"
     write_json(
         refer / "ssg_ref_star_gpt.json",
-        [{"item_id": "ok", "scan_id": "scene0000_00", "target_id": 1, "utterance": "the sofa"},
-         {"item_id": "no_text", "scan_id": "scene0000_00", "target_id": 1},
-         {"item_id": "bad_target", "scan_id": "scene0000_00", "target_id": "sofa", "utterance": "a sofa"},
-         {"item_id": "no_target", "scan_id": "scene0000_00", "utterance": "a sofa"},
-         {"item_id": "ok", "scan_id": "scene0000_00", "target_id": 2, "utterance": "again"}],
+        [
+            {"item_id": "ok", "scan_id": "scene0000_00", "target_id": 1, "utterance": "the sofa"},
+            {"item_id": "no_text", "scan_id": "scene0000_00", "target_id": 1},
+            {"item_id": "bad_target", "scan_id": "scene0000_00", "target_id": "sofa", "utterance": "a sofa"},
+            {"item_id": "no_target", "scan_id": "scene0000_00", "utterance": "a sofa"},
+            {"item_id": "ok", "scan_id": "scene0000_00", "target_id": 2, "utterance": "again"},
+        ],
     )
     write_json(refer / "scene_cap.json", [{"scene_id": "scene0000_00", "answers": ["A room.", 5]}, "junk"])
     report = SceneReport("")
@@ -164,8 +218,10 @@ def test_skips_and_reports_unusable_records(tmp_path):
 def test_malformed_jsonl_names_file_and_line(tmp_path):
     path = tmp_path / "ScanNet" / "annotations" / "refer" / "nr3d.jsonl"
     path.parent.mkdir(parents=True)
-    path.write_bytes(b'{"item_id": "nr3d_000000", "scan_id": "scene0000_00", "target_id": 1, "utterance": "a"}\r\n'
-                     b'\r\n{"item_id": "nr3d_000001", "scan_id": "scene0000_00", "target_id": 1,\r\n')
+    path.write_bytes(
+        b'{"item_id": "nr3d_000000", "scan_id": "scene0000_00", "target_id": 1, "utterance": "a"}\r\n'
+        b'\r\n{"item_id": "nr3d_000001", "scan_id": "scene0000_00", "target_id": 1,\r\n'
+    )
     with pytest.raises(InputError) as caught:
         read_sceneverse_language(tmp_path, "ScanNet", SceneReport(""))
     assert caught.value.path == str(path)
@@ -258,12 +314,19 @@ def test_scan_naming_other_globals_is_refused(tmp_path, monkeypatch):
 
 def test_scannet_crosswalk(tmp_path):
     write_scan(
-        tmp_path, "ScanNet", "scene0011_00", (XYZ, RGB, np.zeros(4, dtype=np.int64), np.array([0, 1, 2, 5])),
+        tmp_path,
+        "ScanNet",
+        "scene0011_00",
+        (XYZ, RGB, np.zeros(4, dtype=np.int64), np.array([0, 1, 2, 5])),
         {0: "chair", 1: "Coffee  Table", 2: "door", 5: "lamp", 6: "rug"},
     )
     scan = read_sceneverse_scan(tmp_path, "ScanNet", "scene0011_00")
-    instances = [Instance(0, "chair", "chair"), Instance(1, "coffee table", "table"), Instance(2, "window", "window"),
-                 Instance(3, "bed", "bed")]
+    instances = [
+        Instance(0, "chair", "chair"),
+        Instance(1, "coffee table", "table"),
+        Instance(2, "window", "window"),
+        Instance(3, "bed", "bed"),
+    ]
     report = SceneReport("scene0011_00")
 
     labels_file = "ScanNet/scan_data/instance_id_to_label/scene0011_00.pth"

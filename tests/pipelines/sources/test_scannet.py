@@ -19,12 +19,20 @@ import cv2
 import numpy as np
 import pytest
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.imaging import decode_color, decode_depth
-from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.scan.scene import UNANNOTATED
 from pipelines.sources import scannet
-from pipelines.sources.scannet import Options, SensFile, discover_scenes, load_label_map, load_splits, read_scene, required_files
+from pipelines.sources.scannet import (
+    Options,
+    SensFile,
+    discover_scenes,
+    load_label_map,
+    load_splits,
+    read_scene,
+    required_files,
+)
 
 SCENE = "scene0001_00"
 TEST_SCENE = "scene0707_00"
@@ -93,7 +101,9 @@ class SensFrame:
 
 @dataclass
 class SensSpec:
-    frames: list[SensFrame] = field(default_factory=lambda: [SensFrame(raw_pose(i), jpeg_bytes(i), depth_stream(i), 1000 * i + 7) for i in range(6)])
+    frames: list[SensFrame] = field(
+        default_factory=lambda: [SensFrame(raw_pose(i), jpeg_bytes(i), depth_stream(i), 1000 * i + 7) for i in range(6)]
+    )
     version: int = 4
     color_compression: int = 2
     depth_compression: int = 1
@@ -106,7 +116,19 @@ def sens_bytes(spec: SensSpec) -> bytes:
     out = [struct.pack("<IQ", spec.version, len(spec.sensor)), spec.sensor]
     for matrix in (COLOR_K, np.eye(4), DEPTH_K, np.eye(4)):
         out.append(struct.pack("<16f", *np.asarray(matrix, np.float32).ravel()))
-    out.append(struct.pack("<2i4IfQ", spec.color_compression, spec.depth_compression, COLOR_W, COLOR_H, DEPTH_W, DEPTH_H, 1000.0, len(spec.frames)))
+    out.append(
+        struct.pack(
+            "<2i4IfQ",
+            spec.color_compression,
+            spec.depth_compression,
+            COLOR_W,
+            COLOR_H,
+            DEPTH_W,
+            DEPTH_H,
+            1000.0,
+            len(spec.frames),
+        )
+    )
     for frame in spec.frames:
         out.append(struct.pack("<16f", *frame.pose.ravel()))
         out.append(struct.pack("<4Q", frame.timestamp, frame.timestamp + 3, len(frame.color), len(frame.depth)))
@@ -118,7 +140,12 @@ def sens_bytes(spec: SensSpec) -> bytes:
 
 def ply_bytes(labels: list[int] | None = None, vertices: np.ndarray = VERTICES) -> bytes:
     """_vh_clean_2.ply (16-byte vertices) or, with labels, _vh_clean_2.labels.ply (18-byte vertices)."""
-    lines = ["ply", "format binary_little_endian 1.0", "comment VCGLIB generated" if labels is None else "comment MLIB generated", f"element vertex {len(vertices)}"]
+    lines = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment VCGLIB generated" if labels is None else "comment MLIB generated",
+        f"element vertex {len(vertices)}",
+    ]
     lines += [f"property float {a}" for a in "xyz"] + [f"property uchar {c}" for c in ("red", "green", "blue", "alpha")]
     fields = [(a, "<f4") for a in "xyz"] + [(c, "u1") for c in ("red", "green", "blue", "alpha")]
     if labels is not None:
@@ -149,7 +176,13 @@ def info_text(axis: np.ndarray | None, num_frames: int = 6) -> bytes:
     return ("\r\n".join(f"{k} = {items[k]}" for k in sorted(items)) + "\r\n\r\n").encode()
 
 
-def write_scene(root: Path, scene_id: str = SCENE, sens: SensSpec | None = None, groups: list[dict] | None = None, labels_ply: bool = True) -> Path:
+def write_scene(
+    root: Path,
+    scene_id: str = SCENE,
+    sens: SensSpec | None = None,
+    groups: list[dict] | None = None,
+    labels_ply: bool = True,
+) -> Path:
     scene_dir = root / "scans" / scene_id
     scene_dir.mkdir(parents=True)
     stem = scene_dir / scene_id
@@ -158,7 +191,11 @@ def write_scene(root: Path, scene_id: str = SCENE, sens: SensSpec | None = None,
     Path(f"{stem}_vh_clean_2.ply").write_bytes(ply_bytes())
     if labels_ply:
         Path(f"{stem}_vh_clean_2.labels.ply").write_bytes(ply_bytes(LABELS_PLY_NYU40))
-    segs = {"params": {"kThresh": "0.01", "segMinVerts": "20"}, "sceneId": f"{scene_id}_vh_clean_2", "segIndices": SEG_INDICES}
+    segs = {
+        "params": {"kThresh": "0.01", "segMinVerts": "20"},
+        "sceneId": f"{scene_id}_vh_clean_2",
+        "segIndices": SEG_INDICES,
+    }
     Path(f"{stem}_vh_clean_2.0.010000.segs.json").write_text(json.dumps(segs))
     aggregation = {
         "sceneId": f"scannet.{scene_id}",
@@ -214,9 +251,19 @@ def test_frames_intrinsics_poses_and_payloads(tmp_path: Path) -> None:
     assert [f.frame_index for f in frames] == [0, 1, 2, 3, 4, 5]
     first = frames[0]
     assert (first.color_intrinsics.width, first.color_intrinsics.height) == (COLOR_W, COLOR_H)
-    assert (first.color_intrinsics.fx, first.color_intrinsics.fy, first.color_intrinsics.cx, first.color_intrinsics.cy) == (30.5, 31.25, 15.5, 11.75)
+    assert (
+        first.color_intrinsics.fx,
+        first.color_intrinsics.fy,
+        first.color_intrinsics.cx,
+        first.color_intrinsics.cy,
+    ) == (30.5, 31.25, 15.5, 11.75)
     assert (first.depth_intrinsics.width, first.depth_intrinsics.height) == (DEPTH_W, DEPTH_H)
-    assert (first.depth_intrinsics.fx, first.depth_intrinsics.fy, first.depth_intrinsics.cx, first.depth_intrinsics.cy) == (14.0, 14.5, 7.5, 5.25)
+    assert (
+        first.depth_intrinsics.fx,
+        first.depth_intrinsics.fy,
+        first.depth_intrinsics.cx,
+        first.depth_intrinsics.cy,
+    ) == (14.0, 14.5, 7.5, 5.25)
     for frame in frames:
         i = frame.frame_index
         assert frame.pose_valid
@@ -273,7 +320,14 @@ def test_points_instances_and_labels(tmp_path: Path) -> None:
     assert points.nyu40_id.tolist() == LABELS_PLY_NYU40  # from labels.ply, not the TSV
     assert points.nyu40_id.dtype == np.int16 and points.instance_id.dtype == np.int32
     chair, table = scene.instances
-    assert (chair.instance_id, chair.raw_category, chair.category, chair.nyu40_id, chair.nyu40_class, chair.scannet_label_id) == (0, "chair", "chair", 5, "chair", 2)
+    assert (
+        chair.instance_id,
+        chair.raw_category,
+        chair.category,
+        chair.nyu40_id,
+        chair.nyu40_class,
+        chair.scannet_label_id,
+    ) == (0, "chair", "chair", 5, "chair", 2)
     assert (table.instance_id, table.nyu40_id, table.scannet_label_id, table.source_instance_id) == (1, 7, 7, "1")
     assert report.entries == []
 
@@ -286,7 +340,10 @@ def test_nyu40_falls_back_to_tsv_without_labels_ply(tmp_path: Path) -> None:
 
 
 def test_ids_stored_as_strings_are_accepted(tmp_path: Path) -> None:
-    groups = [{"id": "0", "objectId": "0", "segments": ["3"], "label": "chair"}, {"id": "1", "objectId": "1", "segments": ["6", "0"], "label": "table"}]
+    groups = [
+        {"id": "0", "objectId": "0", "segments": ["3"], "label": "chair"},
+        {"id": "1", "objectId": "1", "segments": ["6", "0"], "label": "table"},
+    ]
     write_scene(tmp_path, groups=groups)
     segs_path = stem_path(tmp_path, "_vh_clean_2.0.010000.segs.json")
     segs = json.loads(segs_path.read_text())
@@ -333,12 +390,18 @@ def test_test_scene_has_points_but_no_instances(tmp_path: Path) -> None:
     scene, report = read(tmp_path / "scans", TEST_SCENE)
     assert scene.split == "test" and scene.instances == []
     assert [scannet.scene_split(tmp_path, s, Options()) for s in (SCENE, TEST_SCENE)] == ["val", "test"]
-    assert len(scene.points) == 8 and (scene.points.instance_id == UNANNOTATED).all() and (scene.points.nyu40_id == 0).all()
+    assert (
+        len(scene.points) == 8
+        and (scene.points.instance_id == UNANNOTATED).all()
+        and (scene.points.nyu40_id == 0).all()
+    )
     np.testing.assert_allclose(scene.points.xyz, VERTICES, atol=0)  # no axisAlignment: identity
     np.testing.assert_array_equal(scene.transforms["raw_to_world"], np.eye(4))
     assert scene.metadata["axis_alignment"] == "missing (identity)"
     assert reasons(report) == {"no_axis_alignment": ("flagged", 1)}
-    assert scene.raw_files == [f"../scans_test/{TEST_SCENE}/{TEST_SCENE}{s}" for s in (".sens", ".txt", "_vh_clean_2.ply")]
+    assert scene.raw_files == [
+        f"../scans_test/{TEST_SCENE}/{TEST_SCENE}{s}" for s in (".sens", ".txt", "_vh_clean_2.ply")
+    ]
 
 
 def test_load_label_map_and_splits(tmp_path: Path) -> None:
@@ -381,7 +444,13 @@ def test_corrupt_jpeg_frame_is_skipped_and_reported(tmp_path: Path) -> None:
     assert [f.frame_index for f in frames] == [0, 2, 3, 5]
     assert [f.color for f in frames] == [jpeg_bytes(i) for i in (0, 2, 3, 5)]
     (entry,) = report.entries
-    assert (entry.action, entry.item, entry.reason, entry.count, entry.detail) == ("skipped", "frame", "corrupt_color", 2, "frames 1,4")
+    assert (entry.action, entry.item, entry.reason, entry.count, entry.detail) == (
+        "skipped",
+        "frame",
+        "corrupt_color",
+        2,
+        "frames 1,4",
+    )
     assert entry.file == f"scans/{SCENE}/{SCENE}.sens"
 
 
@@ -430,10 +499,19 @@ def test_sens_version_3_is_refused(tmp_path: Path) -> None:
     write_scene(tmp_path, sens=SensSpec(version=3))
     with pytest.raises(InputError) as err:
         read(tmp_path)
-    assert str(err.value).startswith(str(stem_path(tmp_path, ".sens"))) and "unsupported .sens version 3 (expected 4)" in str(err.value)
+    assert str(err.value).startswith(
+        str(stem_path(tmp_path, ".sens"))
+    ) and "unsupported .sens version 3 (expected 4)" in str(err.value)
 
 
-@pytest.mark.parametrize("colour, depth, problem", [(-1, 1, "unsupported colour compression type -1 (unknown)"), (2, 2, "unsupported depth compression type 2 (occi_ushort)"), (7, 1, "colour compression type 7")])
+@pytest.mark.parametrize(
+    "colour, depth, problem",
+    [
+        (-1, 1, "unsupported colour compression type -1 (unknown)"),
+        (2, 2, "unsupported depth compression type 2 (occi_ushort)"),
+        (7, 1, "colour compression type 7"),
+    ],
+)
 def test_unknown_compression_is_refused(tmp_path: Path, colour: int, depth: int, problem: str) -> None:
     write_scene(tmp_path, sens=SensSpec(color_compression=colour, depth_compression=depth))
     with pytest.raises(InputError) as err:
@@ -487,18 +565,29 @@ def test_duplicate_and_overlapping_groups(tmp_path: Path) -> None:
 def test_malformed_json_names_line_and_column(tmp_path: Path) -> None:
     write_scene(tmp_path)
     path = stem_path(tmp_path, ".aggregation.json")
-    path.write_text('{\n  "sceneId": "scannet.scene0001_00",\n  "segGroups": [\n    {"id": 0,, "objectId": 0}\n  ]\n}\n')
+    path.write_text(
+        '{\n  "sceneId": "scannet.scene0001_00",\n  "segGroups": [\n    {"id": 0,, "objectId": 0}\n  ]\n}\n'
+    )
     with pytest.raises(InputError) as err:
         read(tmp_path)
     assert str(err.value).startswith(str(path)) and "malformed JSON at line 4 column 14" in str(err.value)
 
 
 def test_label_missing_from_tsv_is_kept_and_reported(tmp_path: Path) -> None:
-    groups = [{"id": 0, "objectId": 0, "segments": [3], "label": "chair"}, {"id": 1, "objectId": 1, "segments": [6, 0], "label": "zebra lamp"}]
+    groups = [
+        {"id": 0, "objectId": 0, "segments": [3], "label": "chair"},
+        {"id": 1, "objectId": 1, "segments": [6, 0], "label": "zebra lamp"},
+    ]
     write_scene(tmp_path, groups=groups, labels_ply=False)
     scene, report = read(tmp_path)
     lamp = scene.instances[1]
-    assert (lamp.raw_category, lamp.category, lamp.nyu40_id, lamp.nyu40_class, lamp.scannet_label_id) == ("zebra lamp", "zebra lamp", 0, "", -1)
+    assert (lamp.raw_category, lamp.category, lamp.nyu40_id, lamp.nyu40_class, lamp.scannet_label_id) == (
+        "zebra lamp",
+        "zebra lamp",
+        0,
+        "",
+        -1,
+    )
     assert scene.points.nyu40_id.tolist() == [0, 0, 0, 5, 5, 0, 0, 0]
     (entry,) = report.entries
     assert (entry.action, entry.item, entry.reason, entry.count) == ("flagged", "instance", "unknown_category", 1)
@@ -513,7 +602,14 @@ def test_missing_required_file_names_it_and_the_needed_types(tmp_path: Path) -> 
         read(tmp_path)
     message = str(err.value)
     assert message.startswith(str(path)) and "required file is missing" in message
-    for suffix in (".sens", ".txt", "_vh_clean_2.ply", ".aggregation.json", "_vh_clean_2.labels.ply", scannet.LABEL_TSV_NAME):
+    for suffix in (
+        ".sens",
+        ".txt",
+        "_vh_clean_2.ply",
+        ".aggregation.json",
+        "_vh_clean_2.labels.ply",
+        scannet.LABEL_TSV_NAME,
+    ):
         assert suffix in message
 
 
@@ -522,7 +618,9 @@ def test_missing_label_tsv(tmp_path: Path) -> None:
     (tmp_path / scannet.LABEL_TSV_NAME).unlink()
     with pytest.raises(InputError) as err:
         read(tmp_path)
-    assert scannet.LABEL_TSV_NAME in str(err.value).split(":")[0] and "required file is missing (looked in" in str(err.value)
+    assert scannet.LABEL_TSV_NAME in str(err.value).split(":")[0] and "required file is missing (looked in" in str(
+        err.value
+    )
 
 
 def test_labels_ply_with_other_vertex_count_is_flagged(tmp_path: Path) -> None:
@@ -549,12 +647,29 @@ BAD_TSV_ID = ("\r\n".join([TSV_HEADER, TSV_ROWS[0], "x" + TSV_ROWS[1][1:]]) + "\
     "suffix, content, problem",
     [
         ("_vh_clean_2.0.010000.segs.json", b'{"params": {}}', "has no 'segIndices' list"),
-        ("_vh_clean_2.0.010000.segs.json", b'{"segIndices": [0, 0, 0, 3, "three", 6, 6, 7]}', "segIndices must be a list of integer ids"),
+        (
+            "_vh_clean_2.0.010000.segs.json",
+            b'{"segIndices": [0, 0, 0, 3, "three", 6, 6, 7]}',
+            "segIndices must be a list of integer ids",
+        ),
         (".aggregation.json", b'{"segGroups": {}}', "has no 'segGroups' list"),
-        (".aggregation.json", b'{"segGroups": [{"objectId": "chair-1", "segments": [3], "label": "chair"}]}', "segGroups[0] has no integer objectId (found 'chair-1')"),
-        (".aggregation.json", b'{"segGroups": [{"objectId": -2, "segments": [3], "label": "chair"}]}', "segGroups[0] has negative objectId -2"),
+        (
+            ".aggregation.json",
+            b'{"segGroups": [{"objectId": "chair-1", "segments": [3], "label": "chair"}]}',
+            "segGroups[0] has no integer objectId (found 'chair-1')",
+        ),
+        (
+            ".aggregation.json",
+            b'{"segGroups": [{"objectId": -2, "segments": [3], "label": "chair"}]}',
+            "segGroups[0] has negative objectId -2",
+        ),
         (".txt", b"sceneType\tBedroom\r\n", "line 1 is not 'key = value'"),
-        ("_vh_clean_2.ply", b"ply\r\nformat binary_little_endian 1.0\r\nelement vertex 2\r\nproperty float x\r\nend_header\r\n" + bytes(8), "vertices lack properties y, z, red, green, blue"),
+        (
+            "_vh_clean_2.ply",
+            b"ply\r\nformat binary_little_endian 1.0\r\nelement vertex 2\r\nproperty float x\r\nend_header\r\n"
+            + bytes(8),
+            "vertices lack properties y, z, red, green, blue",
+        ),
     ],
 )
 def test_bad_scene_files_name_file_and_problem(tmp_path: Path, suffix: str, content: bytes, problem: str) -> None:

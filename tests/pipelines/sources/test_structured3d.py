@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError, SceneSkipped
 from g3dlf_data.scan.geometry import project_points
-from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.scan.scene import UNANNOTATED, Description
 from g3dlf_data.synth.structured3d import write_structured3d
 from pipelines.sources import structured3d as s3d
@@ -40,13 +40,26 @@ def _hand_scene(root: Path) -> Path:
     view.mkdir(parents=True)
     (pano / "full").mkdir(parents=True)
     boxes = [
-        {"ID": "7", "basis": np.eye(3).tolist(), "coeffs": [100, 100, 100], "centroid": [0, 4000, 2500]},  # ID as a string
+        {
+            "ID": "7",
+            "basis": np.eye(3).tolist(),
+            "coeffs": [100, 100, 100],
+            "centroid": [0, 4000, 2500],
+        },  # ID as a string
         {"ID": 8, "basis": np.eye(3).tolist(), "coeffs": [50, 50, 50], "centroid": [0, 4000, 2000]},
         {"ID": 12, "basis": np.eye(3).tolist(), "coeffs": [50, 50, 50], "centroid": [9000, 9000, 0]},  # never seen
     ]
     (scene / "bbox_3d.json").write_text(json.dumps(boxes))
-    annotation = {"junctions": [], "lines": [], "planes": [], "semantics": [{"ID": ROOM, "type": "bedroom", "planeID": []}],
-                  "planeLineMatrix": [], "lineJunctionMatrix": [], "cuboids": [], "manhattan": []}
+    annotation = {
+        "junctions": [],
+        "lines": [],
+        "planes": [],
+        "semantics": [{"ID": ROOM, "type": "bedroom", "planeID": []}],
+        "planeLineMatrix": [],
+        "lineJunctionMatrix": [],
+        "cuboids": [],
+        "manhattan": [],
+    }
     (scene / "annotation_3d.json").write_text(json.dumps(annotation))
     # eye (1000, 2000, 1500) mm looking along +y (length 2), up +z (length 3), xfov 0.6, yfov 0.5, CRLF.
     (view / "camera_pose.txt").write_bytes(b"1000 2000 1500 0 2 0 0 0 3 0.6 0.5 1\r\n")
@@ -54,7 +67,9 @@ def _hand_scene(root: Path) -> Path:
     depth[5, 7] = 0  # no reading
     _png(view / "depth.png", depth)
     flat = np.arange(48)
-    rgb = np.stack([np.full(48, 200), np.full(48, 100), flat * 5, np.full(48, 255)], 1).reshape(6, 8, 4)  # BGRA, alpha present
+    rgb = np.stack([np.full(48, 200), np.full(48, 100), flat * 5, np.full(48, 255)], 1).reshape(
+        6, 8, 4
+    )  # BGRA, alpha present
     _png(view / "rgb_rawlight.png", rgb.astype(np.uint8))
     _palette_png(view / "semantic.png", (flat % 41).reshape(6, 8))  # every NYU40 id 0..40 occurs
     instance = np.full(48, 65535, np.uint16)
@@ -135,8 +150,11 @@ def test_hand_view_points_labels_and_instances(hand):
     assert (cloud.room_id == ROOM).all()
     assert (cloud.instance_id == 7).sum() == 3 and (cloud.instance_id == 8).sum() == 1
     assert (cloud.instance_id == UNANNOTATED).sum() == 55 - 4  # the two pixels of id 99 included
-    assert [(i.instance_id, i.category, i.nyu40_id, i.nyu40_class, i.room_id, i.source_instance_id) for i in scene.instances] == [
-        (7, "chair", 5, "chair", ROOM, "7"), (8, "bookshelf", 10, "bookshelf", ROOM, "8"),
+    assert [
+        (i.instance_id, i.category, i.nyu40_id, i.nyu40_class, i.room_id, i.source_instance_id) for i in scene.instances
+    ] == [
+        (7, "chair", 5, "chair", ROOM, "7"),
+        (8, "bookshelf", 10, "bookshelf", ROOM, "8"),
     ]
     unknown = [e for e in report.entries if e.reason == "unknown_instance"]
     assert len(unknown) == 1 and unknown[0].count == 2 and "99" in unknown[0].detail
@@ -173,8 +191,13 @@ def test_hand_scene_metadata(hand):
     np.testing.assert_array_equal(scene.transforms["raw_to_world"], np.diag([0.001, 0.001, 0.001, 1.0]))
     assert json.loads(scene.metadata["room_types"]) == {str(ROOM): "bedroom"}
     assert all((root / path).is_file() for path in scene.raw_files)
-    assert "scene_03100/bbox_3d.json" in scene.raw_files and f"scene_03100/2D_rendering/{ROOM}/panorama/camera_xyz.txt" in scene.raw_files
-    assert sorted(str(p.relative_to(root)) for p in s3d.required_files(root, "scene_03100", s3d.Options())) == sorted(scene.raw_files)
+    assert (
+        "scene_03100/bbox_3d.json" in scene.raw_files
+        and f"scene_03100/2D_rendering/{ROOM}/panorama/camera_xyz.txt" in scene.raw_files
+    )
+    assert sorted(str(p.relative_to(root)) for p in s3d.required_files(root, "scene_03100", s3d.Options())) == sorted(
+        scene.raw_files
+    )
 
 
 def test_semantic_read_as_rgb_is_refused(tmp_path):
@@ -206,7 +229,15 @@ def test_semantic_ids_above_40_read_as_void(tmp_path):
 
 
 def test_split_from_scene_number(tmp_path):
-    assert [s3d.split_of(f"scene_{n:05d}") for n in (0, 2999, 3000, 3249, 3250, 3499, 3500)] == ["train", "train", "val", "val", "test", "test", ""]
+    assert [s3d.split_of(f"scene_{n:05d}") for n in (0, 2999, 3000, 3249, 3250, 3499, 3500)] == [
+        "train",
+        "train",
+        "val",
+        "val",
+        "test",
+        "test",
+        "",
+    ]
     assert s3d.scene_split(tmp_path, "scene_03250", s3d.Options()) == "test"  # no file is read
 
 
@@ -222,14 +253,22 @@ def release(tmp_path_factory):
 def test_reads_the_synthetic_release(release):
     out, gt = release
     expected = gt.scenes[0]
-    assert s3d.discover_scenes(out, s3d.Options()) == s3d.discover_scenes(out / "Structured3D", s3d.Options()) == ["scene_00000"]
+    assert (
+        s3d.discover_scenes(out, s3d.Options())
+        == s3d.discover_scenes(out / "Structured3D", s3d.Options())
+        == ["scene_00000"]
+    )
     report = SceneReport("scene_00000")
     scene = s3d.read_scene(out, "scene_00000", s3d.Options(voxel_size=0.02), report)
     assert report.entries == []
     frames = list(scene.frames())
     assert len(frames) == 2 * (1 + 2)  # 'empty' renderings are not read
     assert [f.frame_index for f in frames] == list(range(6))
-    truth = {(v.room_id, v.folder.name if v.kind == "perspective" else "panorama"): v for room in expected.rooms for v in room.views}
+    truth = {
+        (v.room_id, v.folder.name if v.kind == "perspective" else "panorama"): v
+        for room in expected.rooms
+        for v in room.views
+    }
     for frame in frames:
         room_id, *rest = frame.view_name.split("/")
         view = truth[(int(room_id), rest[-1])]
@@ -250,7 +289,9 @@ def test_reads_the_synthetic_release(release):
     rooms = {room.room_id: room for room in expected.rooms}
     for room_id in np.unique(scene.points.room_id):
         inside = scene.points.xyz[scene.points.room_id == room_id]
-        assert (inside >= rooms[room_id].bounds_min - 0.011).all() and (inside <= rooms[room_id].bounds_max + 0.011).all()
+        assert (inside >= rooms[room_id].bounds_min - 0.011).all() and (
+            inside <= rooms[room_id].bounds_max + 0.011
+        ).all()
     floor = scene.points.xyz[scene.points.nyu40_id == 2]
     assert np.abs(floor[:, 2]).max() < 0.011
 
@@ -289,13 +330,43 @@ def _set_depth_size(view):
     ("damage", "reason", "file", "detail"),
     [
         (lambda view: (view / "camera_pose.txt").unlink(), "missing_camera_pose", "camera_pose.txt", "file not found"),
-        (lambda view: (view / "camera_pose.txt").write_text("1000 2000 1500"), "bad_camera_pose", "camera_pose.txt", "found 3"),
-        (lambda view: (view / "camera_pose.txt").write_text("0 0 0 0 0 1 0 0 1 0.7 0.4 1"), "bad_camera_pose", "camera_pose.txt", "parallel"),
+        (
+            lambda view: (view / "camera_pose.txt").write_text("1000 2000 1500"),
+            "bad_camera_pose",
+            "camera_pose.txt",
+            "found 3",
+        ),
+        (
+            lambda view: (view / "camera_pose.txt").write_text("0 0 0 0 0 1 0 0 1 0.7 0.4 1"),
+            "bad_camera_pose",
+            "camera_pose.txt",
+            "parallel",
+        ),
         (_set_depth_size, "image_size_mismatch", "depth.png", "16x9 but rgb_rawlight.png is 32x18"),
-        (lambda view: _png(view / "depth.png", np.zeros((18, 32), np.uint16)), "empty_depth", "depth.png", "every depth pixel is 0"),
-        (lambda view: _png(view / "depth.png", np.full((18, 32), 9, np.uint8)), "bad_image_format", "depth.png", "16-bit"),
-        (lambda view: (view / "rgb_rawlight.png").write_bytes(b"\x89PNG\r\n\x1a\n broken"), "undecodable_image", "rgb_rawlight.png", "not a readable PNG"),
-        (lambda view: (view / "semantic.png").write_bytes(b"garbage"), "undecodable_image", "semantic.png", "not a readable PNG"),
+        (
+            lambda view: _png(view / "depth.png", np.zeros((18, 32), np.uint16)),
+            "empty_depth",
+            "depth.png",
+            "every depth pixel is 0",
+        ),
+        (
+            lambda view: _png(view / "depth.png", np.full((18, 32), 9, np.uint8)),
+            "bad_image_format",
+            "depth.png",
+            "16-bit",
+        ),
+        (
+            lambda view: (view / "rgb_rawlight.png").write_bytes(b"\x89PNG\r\n\x1a\n broken"),
+            "undecodable_image",
+            "rgb_rawlight.png",
+            "not a readable PNG",
+        ),
+        (
+            lambda view: (view / "semantic.png").write_bytes(b"garbage"),
+            "undecodable_image",
+            "semantic.png",
+            "not a readable PNG",
+        ),
         (lambda view: (view / "instance.png").unlink(), "missing_image", "instance.png", "file not found"),
     ],
 )
@@ -316,7 +387,9 @@ def test_panorama_without_instance_image_is_kept_without_instance_votes(small):
     with_instances, _ = _read(root)
     (panorama / "instance.png").unlink()
     scene, report = _read(root)
-    flagged = [(e.action, e.reason, e.file) for e in report.entries if e.reason != "no_points"]  # objects only the panorama saw
+    flagged = [
+        (e.action, e.reason, e.file) for e in report.entries if e.reason != "no_points"
+    ]  # objects only the panorama saw
     assert flagged == [("flagged", "no_instance_image", str((panorama / "instance.png").relative_to(root)))]
     frames = list(scene.frames())
     assert len(frames) == 3 and frames[0].instance is None and frames[1].instance is not None
@@ -367,13 +440,17 @@ def test_missing_annotation_and_unknown_room_are_flagged(small):
     assert [(e.action, e.reason, e.count) for e in report.entries] == [("flagged", "unknown_room", 3)]
     (scene_dir / "annotation_3d.json").unlink()
     scene, report = _read(root)
-    assert [(e.reason, e.file) for e in report.entries] == [("missing_annotation_3d", "Structured3D/scene_00000/annotation_3d.json")]
+    assert [(e.reason, e.file) for e in report.entries] == [
+        ("missing_annotation_3d", "Structured3D/scene_00000/annotation_3d.json")
+    ]
     assert "room_types" not in scene.metadata and len(list(scene.frames())) == 3
 
 
 def test_errata_rooms_and_scenes_are_honoured(tmp_path):
-    gt = write_structured3d(tmp_path, scenes=2, rooms=2, views_per_room=1, size=(32, 18), panorama_size=(32, 16), errata=True)
-    (scene_id, room_id), = gt.errata_rooms
+    gt = write_structured3d(
+        tmp_path, scenes=2, rooms=2, views_per_room=1, size=(32, 18), panorama_size=(32, 16), errata=True
+    )
+    ((scene_id, room_id),) = gt.errata_rooms
     scene, report = _read(tmp_path / "Structured3D")  # metadata/ is found next to the Structured3D folder
     errata = [e for e in report.entries if e.reason == "errata"]
     assert [(e.action, e.count, e.file) for e in errata] == [("skipped", 2, f"scene_00000/2D_rendering/{room_id}")]
@@ -390,7 +467,9 @@ def test_errata_parsing_is_tolerant_and_can_be_given_explicitly(small, tmp_path_
     root, view = small
     room_id = int(view.parent.parent.parent.name)
     errata = tmp_path_factory.mktemp("meta") / "my_errata.txt"
-    errata.write_bytes(f"# invalid scene\r\nscene_01155\r\n\r\nscene_00000/{room_id}  # trailing comment\r\nnot an entry\r\nscene_00043_room_1518".encode())
+    errata.write_bytes(
+        f"# invalid scene\r\nscene_01155\r\n\r\nscene_00000/{room_id}  # trailing comment\r\nnot an entry\r\nscene_00043_room_1518".encode()
+    )
     parsed = s3d.read_errata(errata)
     assert parsed.scenes == {"scene_01155"} and parsed.rooms == {("scene_00000", room_id), ("scene_00043", 1518)}
     assert parsed.unparsed_lines == ("not an entry",)
@@ -434,7 +513,10 @@ def test_sceneverse_join_regroups_rooms_and_flags_unverified_box_indices(two_roo
     )
     assert list(joined) == ["scene_00000"]
     assert sorted((d.description_id, d.instance_id, d.anchor_instance_ids) for d in joined["scene_00000"]) == [
-        ("a", 3, [1]), ("b", 3, []), ("c", 0, []), ("s", None, []),
+        ("a", 3, [1]),
+        ("b", 3, []),
+        ("c", 0, []),
+        ("s", None, []),
     ]
     reasons = [(e.action, e.reason, e.count) for e in report.entries]
     assert ("skipped", "unknown_scan_id", 1) in reasons and ("skipped", "unknown_scene", 1) in reasons
@@ -455,7 +537,10 @@ def test_sceneverse_join_translates_box_indices_with_a_box_map(two_rooms, tmp_pa
         s3d.Options(sceneverse_box_map=str(box_map)),
         report,
     )
-    assert [(d.description_id, d.instance_id, d.anchor_instance_ids) for d in joined["scene_00000"]] == [("a", 40, [41]), ("s", None, [])]
+    assert [(d.description_id, d.instance_id, d.anchor_instance_ids) for d in joined["scene_00000"]] == [
+        ("a", 40, [41]),
+        ("s", None, []),
+    ]
     assert [(e.action, e.reason) for e in report.entries] == [("skipped", "unplaced_instance")]
     assert "[2]" in report.entries[0].detail
     box_map.write_text("[1, 2]")
