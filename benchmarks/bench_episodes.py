@@ -35,7 +35,8 @@ Every run draws the same episodes (``EpisodeSampler.plan``): K = 30 context view
 - CPU seconds per episode (all processes: workers + main; /proc stat) next to episodes/s: on a machine
   shared with other jobs, wall-clock parallel speed-ups are unreliable, CPU cost per episode is not.
 
-    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--repeats 3] [--keep DIR]
+    python benchmarks/bench_episodes.py [--scenes 4] [--frames 100] [--episodes 16] [--cases light,real] [--repeats 3] \
+        [--keep DIR]
 """
 
 from __future__ import annotations
@@ -108,7 +109,8 @@ def build_source(dataset: Path, root: Path, scenes: int, frames: int, real_size:
 
 
 def export_frame_files(dataset: Path, out: Path) -> None:
-    """The reference trainer's layout per scene: color/<i>.jpg, depth/<i>.png (mm), pose/<i>.txt, intrinsic_depth.txt, points.npy."""
+    """The reference trainer's layout per scene: color/<i>.jpg, depth/<i>.png (mm), pose/<i>.txt, intrinsic_depth.txt,
+    points.npy."""
     import cv2
 
     from g3dlf_data.scan.imaging import decode_depth
@@ -138,7 +140,8 @@ def export_frame_files(dataset: Path, out: Path) -> None:
 
 
 def baseline_episode(files: Path, plan, config: EpisodeConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Read one episode from per-frame files, decode at full size, label with a fresh KD-tree; returns (ray ids, BEV ids)."""
+    """Read one episode from per-frame files, decode at full size, label with a fresh KD-tree; returns (ray ids, BEV
+    ids)."""
     import cv2
 
     folder = files / plan.scene_id
@@ -191,7 +194,8 @@ def child_pids() -> set[int]:
 
 
 def worker_stats(pids: set[int]) -> tuple[list[float], float, int]:
-    """(peak resident set (VmHWM) of each of these processes in MB, their total CPU seconds and minor page faults so far)."""
+    """(peak resident set (VmHWM) of each of these processes in MB, their total CPU seconds and minor page faults so
+    far)."""
     peaks, cpu, faults = [], 0.0, 0
     for pid in pids:
         try:
@@ -216,7 +220,8 @@ WARM_EPOCHS = 2  # over its first episodes a worker's block pool and heap grow t
 
 class WarmLoader:
     """A `make_loader` loader with persistent workers, run `WARM_EPOCHS` epochs (to the end: torch can abort the workers
-    of a loader abandoned mid-epoch, see `g3dlf_data.training.loader.collate`), then timed an epoch at a time. Its workers
+    of a loader abandoned mid-epoch, see `g3dlf_data.training.loader.collate`), then timed an epoch at a time. Its
+    workers
     sleep while other loaders run, so several can be kept and timed in turn."""
 
     def __init__(self, dataset: Path, config: EpisodeConfig, workers: int, scene_ids=None):
@@ -245,7 +250,8 @@ class WarmLoader:
         faults per episode (workers + main)."""
         start_cpu, start_faults = self.usage(walk_first=True)
         start = time.perf_counter()
-        # copies: a view would keep its batch's shared block from being reused, as a trainer that drops its batches does not
+        # copies: a view would keep its batch's shared block from being reused, as a trainer that drops its batches does
+        # not
         labels = {
             int(batch["index"][0]): (batch["ray_instance"][0].numpy().copy(), batch["bev_instance"][0].numpy().copy())
             for batch in self.loader
@@ -288,7 +294,8 @@ def scene_load_seconds(dataset: Path, config: EpisodeConfig) -> float:
 
 
 def decode_floor(payloads: dict, reduction: int, width: int, height: int) -> float:
-    """CPU seconds to decode one episode's payloads and nothing else: colour at 1/``reduction`` (ours), depth inflated."""
+    """CPU seconds to decode one episode's payloads and nothing else: colour at 1/``reduction`` (ours), depth
+    inflated."""
     from g3dlf_data.scan.imaging import decode_color, decode_depth
 
     start = time.process_time()
@@ -429,9 +436,12 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     vertices = len(reader.points(first.scene_id)["x"])
     instances = len(reader.instances(first.scene_id))
     print(
-        f"\n=== case {name}: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480; {vertices} mesh vertices, "
-        f"{instances} instances ({first.scene_id}); {frame_kb:.0f} KB a frame (JPEG {np.mean([len(j) for j in jpegs]) / 1000:.0f} KB); "
-        f"{len(plans)} episodes of 30 context views + 1 target ({time.perf_counter() - t:.0f} s to build/export, not timed)"
+        f"\n=== case {name}: {args.scenes} ScanNet scenes x {args.frames} frames at 1296x968 / 640x480; {vertices} "
+        "mesh vertices, "
+        f"{instances} instances ({first.scene_id}); {frame_kb:.0f} KB a frame (JPEG "
+        f"{np.mean([len(j) for j in jpegs]) / 1000:.0f} KB); "
+        f"{len(plans)} episodes of 30 context views + 1 target ({time.perf_counter() - t:.0f} s to build/export, not "
+        "timed)"
     )
 
     reduction = 4  # the default: 1296x968 -> 324x242
@@ -502,11 +512,13 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
         f"{'peak RSS/worker':>15}"
     )
     print(
-        f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} {baseline_cpu:8.3f} {'x1.0':>9}"
+        f"{'baseline: per-frame files, fresh cKDTree, 1 process':<62} {baseline_rate:10.2f} {'x1.0':>8} "
+        f"{baseline_cpu:8.3f} {'x1.0':>9}"
     )
     for label, rate, cpu, tax, peak, agree, faults in rows:
         print(
-            f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} {f'x{baseline_cpu / cpu:.1f}':>9} "
+            f"{label:<62} {rate:10.2f} {f'x{rate / baseline_rate:.1f}':>8} {cpu:8.3f} "
+            f"{f'x{baseline_cpu / cpu:.1f}':>9} "
             f"{'' if tax is None else f'x{tax:.2f}':>5} {faults:9.0f} {'' if peak is None else f'{peak:12.0f} MB':>15}"
             + ("" if agree is None else f"  labels = baseline: {agree}")
         )
@@ -522,7 +534,8 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     met[f"{name}: labels = baseline"] = all(v[4] for v in loader_rows)
     saved = (two_source[1] - two_default[1]) / len(payloads)
     print(
-        f"training frames: built once at {prepare_cpu * 1e3:.1f} CPU ms a frame (`g3dlf-data training-frames`); an episode's "
+        f"training frames: built once at {prepare_cpu * 1e3:.1f} CPU ms a frame (`g3dlf-data training-frames`); an "
+        "episode's "
         f"frame use costs {saved * 1e3:.1f} CPU ms less with them, so each frame's build is paid back after "
         f"{prepare_cpu / saved if saved > 0 else float('inf'):.1f} uses of that frame in episodes"
     )
@@ -533,8 +546,10 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
         dataset, first, payloads[first.target_frame]["depth"], depth_k.width, depth_k.height
     )
     print(
-        f"decoding alone, per episode: from the source frames (31 JPEGs at 1/4 + 31 depth streams) {floor:.3f} CPU s, a cap of "
-        f"x{baseline_cpu / floor:.1f} over the baseline; from the training frames (31 small JPEGs, 30 half-size depth streams "
+        f"decoding alone, per episode: from the source frames (31 JPEGs at 1/4 + 31 depth streams) {floor:.3f} CPU s, "
+        "a cap of "
+        f"x{baseline_cpu / floor:.1f} over the baseline; from the training frames (31 small JPEGs, 30 half-size depth "
+        "streams "
         f"+ the target's full one) {small_floor:.3f} CPU s, a cap of x{baseline_cpu / small_floor:.1f}"
     )
     frames_in_episode = len(payloads)
@@ -549,13 +564,16 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
         ]
         megabytes, fresh_s, block_s, heap_s = image_memory_seconds(shapes)
         print(
-            f"images of a {config_name} episode: {megabytes:.0f} MB; a worker writing them into fresh torch shared memory (so the "
-            f"main process gets them without a copy) pays {fresh_s:.3f} CPU s, into its reused shared blocks (ours) {block_s:.3f} s, "
+            f"images of a {config_name} episode: {megabytes:.0f} MB; a worker writing them into fresh torch shared "
+            "memory (so the "
+            f"main process gets them without a copy) pays {fresh_s:.3f} CPU s, into its reused shared blocks (ours) "
+            f"{block_s:.3f} s, "
             f"in-process into reused heap memory {heap_s:.3f} s"
         )
     load = scene_load_seconds(dataset, default)
     print(
-        f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a default episode; "
+        f"scene loading (points, instances, texts, KD-tree): {load:.3f} CPU s, {load / two_default[1]:.0%} of a "
+        "default episode; "
         f"make_loader's SceneGroupedOrder loads each scene once per worker instead of once per episode"
     )
     memory_episodes = 2 * args.scenes
@@ -570,7 +588,8 @@ def run_case(name: str, root: Path, args, real_size: bool) -> dict[str, bool]:
     one_scene_peak, all_scene_peak = memory_peaks
     peak = max([one_scene_peak, all_scene_peak] + [v[3] for v in loader_rows])
     print(
-        f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run above {peak:.0f} MB "
+        f"peak RSS per worker: 1 scene {one_scene_peak:.0f} MB, {args.scenes} scenes {all_scene_peak:.0f} MB, any run "
+        f"above {peak:.0f} MB "
         f"(scene cache of 2: independent of dataset size; target < 1024 MB)"
     )
     met[f"{name}: peak RSS per worker < 1 GB"] = peak < 1024
@@ -609,7 +628,8 @@ def main() -> None:
         "--repeats",
         type=int,
         default=3,
-        help="runs of each full-resolution loader row (twice that for the other configs), in turn with an in-process build (one more at the end); the best of each counts",
+        help="runs of each full-resolution loader row (twice that for the other configs), in turn with an in-process "
+        "build (one more at the end); the best of each counts",
     )
     parser.add_argument(
         "--keep",
@@ -632,8 +652,10 @@ def main() -> None:
             met.update(run_case(case, root / case, args, real_size=case == "real"))
     print("\ntargets: " + "; ".join(f"{target}: {'met' if ok else 'MISSED'}" for target, ok in met.items()))
     print(
-        f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the cores, workers "
-        f"cannot run in parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent figure"
+        f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; when other jobs hold the "
+        "cores, workers "
+        f"cannot run in parallel and the CPU ratio (CPU seconds per episode, all processes) is the load-independent "
+        "figure"
     )
 
 

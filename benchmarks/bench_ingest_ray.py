@@ -117,7 +117,8 @@ def main() -> None:
             n = local["scenes"]
             overhead_ms = (ray["seconds"] - (local["seconds"] - local["pool_start_s"])) / n * 1000
             print(
-                f"{cpus:>4} {n / local['seconds']:>15.2f} {n / ray['seconds']:>13.2f} {ray['seconds'] / local['seconds']:>16.2f}x "
+                f"{cpus:>4} {n / local['seconds']:>15.2f} {n / ray['seconds']:>13.2f} "
+                f"{ray['seconds'] / local['seconds']:>16.2f}x "
                 f"{overhead_ms:>16.0f} ms {ray['empty_task_ms']:>12.1f} ms"
                 + (
                     f"   (local includes {local['pool_start_s']:.1f} s of pool start-up)"

@@ -178,7 +178,8 @@ def print_rows(name: str, r: dict) -> None:
     ours_wall, ours_cpu = r["ours"]
     print(f"  copy + fsync / ours:      {r['copy'][0] / ours_wall:.2f}x wall (target <= 1.3x)")
     print(
-        f"  ours / SensReader-style:  {ours_wall / r['sensreader'][0]:.1f}x wall, {ours_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x)"
+        f"  ours / SensReader-style:  {ours_wall / r['sensreader'][0]:.1f}x wall, "
+        f"{ours_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x)"
     )
     print(f"  plain read / ours:        {r['plain'][0] / ours_wall:.2f}x wall")
 
@@ -208,7 +209,8 @@ def main() -> None:
             )
             mb = sens_of(made).stat().st_size / 1e6
             print(
-                f"wrote {name}: {scenes} scene(s) x {frames} frames ({mb:.0f} MB .sens each) in {time.perf_counter() - t:.1f} s"
+                f"wrote {name}: {scenes} scene(s) x {frames} frames ({mb:.0f} MB .sens each) in "
+                f"{time.perf_counter() - t:.1f} s"
             )
             return made
 
@@ -230,7 +232,8 @@ def main() -> None:
             r = ours(two.root, work / f"two-{workers}", workers)
             warm = r["seconds"] - r["pool_start_s"]
             print(
-                f"  --workers {workers}: {2 / r['seconds']:.3f} scenes/s, {frames_two / r['seconds']:.0f} frames/s wall, "
+                f"  --workers {workers}: {2 / r['seconds']:.3f} scenes/s, {frames_two / r['seconds']:.0f} frames/s "
+                "wall, "
                 f"{frames_two / r['cpu_seconds']:.0f} frames per CPU-s"
                 + (
                     f" (includes {r['pool_start_s']:.1f} s of pool start-up; {frames_two / warm:.0f} frames/s without)"

@@ -157,7 +157,8 @@ def main() -> None:
         views = perspective_views(release.scenes[0].folder)
         size_mb = warm_cache(views) / 1e6
         print(
-            f"wrote {len(views)} perspective views at {width}x{height} ({size_mb:.0f} MB) in {time.perf_counter() - start:.1f} s"
+            f"wrote {len(views)} perspective views at {width}x{height} ({size_mb:.0f} MB) in "
+            f"{time.perf_counter() - start:.1f} s"
         )
         warmup = write_structured3d(
             work / "warmup_raw", rooms=1, views_per_room=2, size=(width, height), panorama=False, seed=2

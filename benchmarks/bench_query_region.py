@@ -142,7 +142,8 @@ def main() -> None:
                 "frame, recent frames": lambda: q.in_view(sid, int(rng.integers(0, 8))),
             }
             print(
-                f"scene: {args.points} points, {args.instances} instances, {FRAMES} frames; first load of the scene's points: {load_ms:.1f} ms"
+                f"scene: {args.points} points, {args.instances} instances, {FRAMES} frames; first load of the scene's "
+                f"points: {load_ms:.1f} ms"
             )
             print(f"{'query':<22} {'p50 ms':>8} {'p95 ms':>8} {'p50 CPU ms':>11}   (target p50 < 5 ms)")
             figures = {}
@@ -153,7 +154,8 @@ def main() -> None:
                     run, FRAMES - 1 if name == "frame, new frames" else args.queries
                 )
                 print(
-                    f"{name:<22} {p50:8.2f} {p95:8.2f} {cpu50:11.2f}   {'OK' if p50 < 5 else 'MISSED'}{'' if cpu50 < 5 else ' (CPU too)'}"
+                    f"{name:<22} {p50:8.2f} {p95:8.2f} {cpu50:11.2f}   "
+                    f"{'OK' if p50 < 5 else 'MISSED'}{'' if cpu50 < 5 else ' (CPU too)'}"
                 )
 
             pts = q.points(sid)
@@ -182,19 +184,24 @@ def main() -> None:
             print(
                 f"instance_at: {rate / 1e6:.2f} M points/s wall-clock, {cpu_rate / 1e6:.2f} M points per CPU-second "
                 f"(all threads; target >= 1 M/s), {max(one_core) / 1e6:.2f} M points/s with one KD-tree thread; "
-                f"vs brute-force numpy {brute_rate / 1e3:.1f} k points/s -> {rate / brute_rate:.0f}x; agreement {agree:.4f}"
+                f"vs brute-force numpy {brute_rate / 1e3:.1f} k points/s -> {rate / brute_rate:.0f}x; agreement "
+                f"{agree:.4f}"
             )
             print(
                 f"instance_at: the grid answers {by_grid:.1%} of these points, the KD-tree searches the rest; it took "
-                f"{build_s:.2f} CPU s to build, once per scene and radius, after calls of {NEAR_GRID_BREAK_EVEN:g} points a "
+                f"{build_s:.2f} CPU s to build, once per scene and radius, after calls of {NEAR_GRID_BREAK_EVEN:g} "
+                "points a "
                 f"cell (here {NEAR_GRID_BREAK_EVEN * pts._layout(0.5).size / 1e6:.1f} M) went to the KD-tree alone: "
                 f"{tree_rate / 1e6:.2f} M points/s on the first call (building the KD-tree too)"
             )
             new_p50, _, new_cpu = figures["frame, new frames"]
             print(
-                f"margin: instance_at x{rate / 1e6:.1f} the 1 M/s target wall-clock, x{cpu_rate / 1e6:.1f} per CPU-second (so it "
-                f"holds with one free core); frame, new frames p50 x{5 / new_p50:.1f} under 5 ms wall-clock, x{5 / new_cpu:.1f} in CPU "
-                f"(a busy machine inflates wall-clock, not CPU ms; the CPU ms hold on any 2-core machine as fast per core as this one)"
+                f"margin: instance_at x{rate / 1e6:.1f} the 1 M/s target wall-clock, x{cpu_rate / 1e6:.1f} per "
+                "CPU-second (so it "
+                f"holds with one free core); frame, new frames p50 x{5 / new_p50:.1f} under 5 ms wall-clock, "
+                f"x{5 / new_cpu:.1f} in CPU "
+                f"(a busy machine inflates wall-clock, not CPU ms; the CPU ms hold on any 2-core machine as fast per "
+                "core as this one)"
             )
             if agree < 1:
                 raise SystemExit("instance_at disagrees with the brute-force nearest point")

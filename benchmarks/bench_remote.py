@@ -28,7 +28,8 @@ machine shared with other jobs the CPU figures are the steadier ones. Both serve
 per request and per byte than our client does (moto, Python, copies the whole object for every ranged
 GET); the remote figures are a pessimistic bound for a store on other machines.
 
-    python benchmarks/bench_remote.py [--server all|seaweedfs|moto] [--scenes 2] [--frames 120] [--episodes 12] [--queries 200]
+    python benchmarks/bench_remote.py [--server all|seaweedfs|moto] [--scenes 2] [--frames 120] [--episodes 12] \
+        [--queries 200]
 """
 
 from __future__ import annotations
@@ -205,7 +206,8 @@ class Clock:
 
 def ratio_line(name: str, remote: float, local: float, unit: str, target: str) -> None:
     print(
-        f"  {name:<34} remote {remote:10.3f}   local {local:10.3f} {unit:<10} ratio {remote / local:6.2f}x   (target {target})"
+        f"  {name:<34} remote {remote:10.3f}   local {local:10.3f} {unit:<10} ratio {remote / local:6.2f}x   (target "
+        f"{target})"
     )
 
 
@@ -328,7 +330,8 @@ def run(tmp: Path, server: Server, args) -> None:
     ratio_line("frames/s", total_frames / ingest_remote.wall, total_frames / ingest_local.wall, "frames/s", ">= 0.7x")
     ratio_line("CPU s (this process)", ingest_remote.cpu, ingest_local.cpu, "s", "-")
     print(
-        f"  server CPU during the bucket ingest: {ingest_remote.server_cpu:.2f} s; manifests byte-identical: {default.same_manifest}"
+        f"  server CPU during the bucket ingest: {ingest_remote.server_cpu:.2f} s; manifests byte-identical: "
+        f"{default.same_manifest}"
     )
     frames_mb = reader.manifest["tables"]["frames"]["bytes"] / 1e6
     print(
@@ -350,7 +353,8 @@ def run(tmp: Path, server: Server, args) -> None:
         f"{default.requests / args.episodes:.1f}"
     )
     print(
-        f"  frames fetched per frame used: {default.frames_bytes / frame_bytes / default.frames_used:.2f} (target <= 1.5; "
+        f"  frames fetched per frame used: {default.frames_bytes / frame_bytes / default.frames_used:.2f} (target <= "
+        "1.5; "
         f"{default.frames_bytes / 1e6:.1f} MB for {default.frames_used} frames used)"
     )
 
@@ -359,8 +363,10 @@ def run(tmp: Path, server: Server, args) -> None:
         f"the last column models {REAL_SCENE_FRAMES}-frame scenes):"
     )
     print(
-        f"  {'frames/rg':>9} | {'ingest f/s local':>16} {'remote':>7} {'ratio':>6} {'CPU s local':>11} {'remote':>6} {'server':>6} | "
-        f"{'ep/s local':>10} {'remote':>6} {'ratio':>6} {'CPU s/ep local':>14} {'remote':>6} {'server':>6} {'req/ep':>6} "
+        f"  {'frames/rg':>9} | {'ingest f/s local':>16} {'remote':>7} {'ratio':>6} {'CPU s local':>11} {'remote':>6} "
+        f"{'server':>6} | "
+        f"{'ep/s local':>10} {'remote':>6} {'ratio':>6} {'CPU s/ep local':>14} {'remote':>6} {'server':>6} "
+        f"{'req/ep':>6} "
         f"{'fetched/used':>12} {'@' + str(REAL_SCENE_FRAMES):>6} | {'footer B/frame':>14}"
     )
     for rg, layout in layouts.items():
@@ -373,7 +379,8 @@ def run(tmp: Path, server: Server, args) -> None:
             f"{episode_rates[0]:>10.2f} {episode_rates[1]:>6.2f} {episode_rates[1] / episode_rates[0]:>5.2f}x "
             f"{eps['local'].cpu / args.episodes:>14.3f} {eps['remote'].cpu / args.episodes:>6.3f} "
             f"{eps['remote'].server_cpu / args.episodes:>6.3f} {layout.requests / args.episodes:>6.1f} "
-            f"{layout.frames_bytes / frame_bytes / layout.frames_used:>12.2f} {modelled_fetched_per_used(rg, REAL_SCENE_FRAMES):>6.2f} | "
+            f"{layout.frames_bytes / frame_bytes / layout.frames_used:>12.2f} "
+            f"{modelled_fetched_per_used(rg, REAL_SCENE_FRAMES):>6.2f} | "
             f"{footer_bytes_per_frame(DatasetReader(layout.local)):>14.0f}"
             + ("" if layout.same_manifest else "  MANIFESTS DIFFER")
         )

@@ -66,7 +66,8 @@ def box_depth(pose: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
 def synthetic_context(
     config: G3DLFConfig, device: torch.device, seed: int = 0
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """Context frames on a 1 m circle around the room centre, looking outwards; plus a target pose and its intrinsics."""
+    """Context frames on a 1 m circle around the room centre, looking outwards; plus a target pose and its
+    intrinsics."""
     generator = torch.Generator().manual_seed(seed)
     height, width = DEPTH_SIZE
     intrinsics = torch.tensor([288.0, 288.0, (width - 1) / 2, (height - 1) / 2, width, height])
@@ -132,8 +133,10 @@ def bench_config(name: str, device: torch.device, repeats: int) -> list[tuple[st
         kept = sparse_model.render_view_rays(field, view).evaluated.sum().item()
         sparse_model.forward_bev(field, bev)
         print(
-            f"[{name}] field: {len(field)} feature points; view: {config.view.grid**2} rays x {config.view.num_samples} samples, "
-            f"{kept} samples through MLP_view when sparse; parameters: {sum(p.numel() for p in sparse_model.parameters()) / 1e6:.1f} M",
+            f"[{name}] field: {len(field)} feature points; view: {config.view.grid**2} rays x "
+            f"{config.view.num_samples} samples, "
+            f"{kept} samples through MLP_view when sparse; parameters: "
+            f"{sum(p.numel() for p in sparse_model.parameters()) / 1e6:.1f} M",
             flush=True,
         )
         for path, sampling, run, count in paths:
@@ -152,9 +155,8 @@ def main() -> None:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device visible to torch")
-    print(
-        f"device: {torch.cuda.get_device_name(device) if device.type == 'cuda' else f'cpu ({torch.get_num_threads()} threads)'}"
-    )
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
+    print(f"device: {name}")
     configs = args.configs or ("paper" if device.type == "cuda" else "tiny,paper")
     rows = [row for name in configs.split(",") for row in bench_config(name.strip(), device, args.repeats)]
 

@@ -89,7 +89,8 @@ def main() -> None:
         np.array([o.color for o in objects], dtype=np.uint8), np.array([o.instance_id for o in objects])
     )
     print(
-        f"mesh: {len(color_mesh.faces):,} RGB triangles, {len(label_mesh.faces):,} semantic triangles; views {intrinsics.width}x{intrinsics.height}"
+        f"mesh: {len(color_mesh.faces):,} RGB triangles, {len(label_mesh.faces):,} semantic triangles; views "
+        f"{intrinsics.width}x{intrinsics.height}"
     )
 
     start = time.perf_counter()

@@ -93,10 +93,12 @@ def main() -> None:
         summary = embed_dataset(dataset, clip, progress=False)
         print(
             f"dataset: {args.scenes} synthetic ScanNet scene(s), 320x240 colour, ingested and embedded "
-            f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {record['kind']} ({record['directory']})"
+            f"({summary.frames_written} frames) in {time.perf_counter() - started:.1f} s; CLIP: {record['kind']} "
+            f"({record['directory']})"
         )
         print(
-            f"config {config_name}, CPU ({torch.get_num_threads()} threads), batch {args.batch_size}, {args.steps} steps, "
+            f"config {config_name}, CPU ({torch.get_num_threads()} threads), batch {args.batch_size}, {args.steps} "
+            "steps, "
             f"{args.workers} DataLoader worker(s)"
         )
         uncached, _ = episodes_per_second(dataset, root / "run-encoder", args, config_name, use_cache=False)

@@ -71,7 +71,8 @@ def synth_scannet(
         False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."
     ),
 ) -> None:
-    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse files."""
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse
+    files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     release = write_scannet_release(
@@ -170,7 +171,8 @@ def validate(
     for row in result.reprojection:
         if row["pixels_compared"]:
             typer.echo(
-                f"re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frame(s)"
+                f"re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over "
+                f"{row['frames_checked']} frame(s)"
             )
     for w in result.warnings:
         typer.echo(f"warning: {w}")
@@ -204,7 +206,8 @@ def query_region(
         None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."
     ),
 ) -> None:
-    """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about them."""
+    """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about
+    them."""
     chosen = region_options_given(point, box, frame, bev)
     if len(chosen) != 1:
         raise typer.BadParameter(

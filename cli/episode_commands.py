@@ -60,8 +60,10 @@ def training_frames(
     )
     built = [r for r in results if r.status == "built"]
     typer.echo(
-        f"{dataset.rstrip('/')}/{DIRECTORY}: {len(built)} scene(s) built, {len(results) - len(built)} already up to date; "
-        f"{sum(r.frames for r in results)} frames, {sum(r.bytes for r in results) / 1e6:.1f} MB (colour >= {min_side} px)"
+        f"{dataset.rstrip('/')}/{DIRECTORY}: {len(built)} scene(s) built, {len(results) - len(built)} already up to "
+        "date; "
+        f"{sum(r.frames for r in results)} frames, {sum(r.bytes for r in results) / 1e6:.1f} MB (colour >= {min_side} "
+        "px)"
     )
 
 

@@ -32,7 +32,8 @@ def export_reference_command(
 ) -> None:
     """Export frames_square, SceneVerse-style point clouds and labels, the align matrices and 3dff_*_annotations.json.
 
-    Poses are written in the raw ScanNet frame, as the reference expects. More scenes exported into the same OUT with the same settings are merged in.
+    Poses are written in the raw ScanNet frame, as the reference expects. More scenes exported into the same OUT with
+    the same settings are merged in.
 
     See pipelines/reference_export.py for every file and the frame each one is in.
     """

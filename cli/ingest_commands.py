@@ -35,7 +35,8 @@ ROW_GROUP_HELP = (
     "itself; N > 1 makes footers N times smaller but reads up to N frames per random frame."
 )
 OPTION_HELP = (
-    "Set a field of the source's reader options, KEY=VALUE (repeatable; YAML values such as null, true, 2e-4 or a list in square brackets); "
+    "Set a field of the source's reader options, KEY=VALUE (repeatable; YAML values such as null, true, 2e-4 or a "
+    "list in square brackets); "
     "applied after the flags above. A typo is named with its near matches."
 )
 

@@ -70,7 +70,8 @@ def export_reference_command(
         help="dtype of the flat tiny-cuda-nn vectors (float16 halves their size; float32 round-trips exactly).",
     ),
 ) -> None:
-    """Write the reference g3D-LF 3dff.pth (Feature_Fields keys, flat tiny-cuda-nn vectors) for the downstream VLN / ObjectNav code."""
+    """Write the reference g3D-LF 3dff.pth (Feature_Fields keys, flat tiny-cuda-nn vectors) for the downstream VLN /
+    ObjectNav code."""
     import torch
 
     from model.reference import export_reference

@@ -48,7 +48,8 @@ def view(
     spawn: bool = typer.Option(False, "--spawn", help="Open the recording in the Rerun viewer (needs a display)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
-    """Write a Rerun recording of a scene: instance-coloured points and labelled boxes, camera frustums with their images,
+    """Write a Rerun recording of a scene: instance-coloured points and labelled boxes, camera frustums with their
+    images,
     depth in the world frame, and optionally a region query's matches and an episode's BEV window."""
     chosen = region_options_given(point, box, frame, bev)
     if len(chosen) > 1:

@@ -98,7 +98,8 @@ def _per_frame(value: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
 
 
 def _cameras(k: torch.Tensor, sizes: torch.Tensor) -> torch.Tensor:
-    """(N, 6) camera vectors (fx, fy, cx, cy, width, height) from (N, 3, 3) pinhole matrices and (N, 2) image sizes (width, height)."""
+    """(N, 6) camera vectors (fx, fy, cx, cy, width, height) from (N, 3, 3) pinhole matrices and (N, 2) image sizes
+    (width, height)."""
     return torch.cat([k[:, [0, 1], [0, 1]], k[:, [0, 1], [2, 2]], sizes], 1).float()
 
 

@@ -156,7 +156,8 @@ class ClipEncoder:
 
     @torch.no_grad()
     def encode_text(self, texts: list[str]) -> TextFeatures:
-        """End-of-text and per-token features; long texts are cut at the context length like ``clip.tokenize(truncate=True)``."""
+        """End-of-text and per-token features; long texts are cut at the context length like
+        ``clip.tokenize(truncate=True)``."""
         batch = self.tokenize(texts)
         mask = batch["attention_mask"].bool()
         hidden = self.model.text_model(**batch).last_hidden_state  # after the final LayerNorm

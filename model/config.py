@@ -264,7 +264,8 @@ def paper() -> G3DLFConfig:
 
 
 def tiny() -> G3DLFConfig:
-    """Same structure at toy sizes: 32-d random CLIP (4 x 4 patches), 4 x 4 x 101 view rays, 42 x 42 BEV (6 x 6 tokens)."""
+    """Same structure at toy sizes: 32-d random CLIP (4 x 4 patches), 4 x 4 x 101 view rays, 42 x 42 BEV (6 x 6
+    tokens)."""
     return G3DLFConfig(
         "tiny",
         ClipConfig(

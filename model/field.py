@@ -77,7 +77,8 @@ def lift_patches(
     batch_size, frames, grid, grid_w, dim = patch_features.shape
     if grid != grid_w or depth.shape[:2] != (batch_size, frames):
         raise ValueError(
-            f"patch_features (B, F, G, G, D) {tuple(patch_features.shape)} and depth (B, F, H, W) {tuple(depth.shape)} disagree"
+            f"patch_features (B, F, G, G, D) {tuple(patch_features.shape)} and depth (B, F, H, W) "
+            f"{tuple(depth.shape)} disagree"
         )
     device = patch_features.device
     depth = depth.to(device, torch.float32)

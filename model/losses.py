@@ -45,7 +45,8 @@ def contrastive_loss(a: torch.Tensor, b: torch.Tensor, logit_scale: float) -> to
 def distillation_loss(
     predicted: torch.Tensor, target: torch.Tensor, logit_scale: float = 10.0, cosine_weight: float = 1.0
 ) -> torch.Tensor:
-    """CLIP knowledge distillation: InfoNCE of predicted (N, D) against ground-truth CLIP features plus mean(1 - cos)."""
+    """CLIP knowledge distillation: InfoNCE of predicted (N, D) against ground-truth CLIP features plus mean(1 -
+    cos)."""
     if len(predicted) == 0:
         return _empty_loss(predicted)
     cosine = (_normalise(predicted) * _normalise(target)).sum(-1)

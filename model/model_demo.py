@@ -33,7 +33,8 @@ def run_demo(
     text: str = "bed",
     echo: Callable[[str], None] = print,
 ) -> Path:
-    """vocab and training frames -> `g3dlf train` -> `g3dlf export` -> `g3dlf query` (whole scene); returns the heat-map PNG."""
+    """vocab and training frames -> `g3dlf train` -> `g3dlf export` -> `g3dlf query` (whole scene); returns the heat-map
+    PNG."""
     import shutil
 
     from g3dlf_data.dataset.reader import DatasetReader
@@ -57,7 +58,8 @@ def run_demo(
         f"{len(prepared)} scenes -> {dataset / DIRECTORY}"
     )
     echo(
-        f"2/4 training the tiny config for {steps} steps, seed {seed} (its seeded random tiny CLIP is saved in {out / 'run' / 'clip'})"
+        f"2/4 training the tiny config for {steps} steps, seed {seed} (its seeded random tiny CLIP is saved in "
+        f"{out / 'run' / 'clip'})"
     )
     result = train(
         dataset, out / "run", train_config("tiny"), steps=steps, seed=seed, checkpoint_every=steps, echo=echo

@@ -244,7 +244,8 @@ class G3DLF(nn.Module):
         bev: dict[str, torch.Tensor] | None = None,
         supervision: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """Build the field once and run the tasks given; returns {"field", "view", "panorama", "bev", "losses", "loss"}."""
+        """Build the field once and run the tasks given; returns {"field", "view", "panorama", "bev", "losses",
+        "loss"}."""
         field = self.build_field(context)
         out: dict[str, Any] = {"field": field, "losses": {}}
         for name, inputs, run in (
@@ -300,7 +301,8 @@ class G3DLF(nn.Module):
         name: str,
         losses: dict[str, torch.Tensor],
     ) -> torch.Tensor | None:
-        """The rays' labels (`_ray_labels`); adds their object loss to ``losses`` as ``name`` when there is a vocabulary."""
+        """The rays' labels (`_ray_labels`); adds their object loss to ``losses`` as ``name`` when there is a
+        vocabulary."""
         labels = self._ray_labels(rendered, given, supervision, radius)
         if labels is not None and "vocab_embeddings" in supervision:
             loss = self.config.loss

@@ -171,14 +171,16 @@ def _check_tcnn_compatible(config: G3DLFConfig) -> None:
     slopes = {config.view.mlp.negative_slope, config.bev.mlp.negative_slope}
     if slopes != {TCNN_LEAKY_SLOPE}:
         raise ValueError(
-            f"config {config.name!r}: MLP LeakyReLU slopes {sorted(slopes)}; tiny-cuda-nn's LeakyReLU has slope {TCNN_LEAKY_SLOPE}"
+            f"config {config.name!r}: MLP LeakyReLU slopes {sorted(slopes)}; tiny-cuda-nn's LeakyReLU has slope "
+            f"{TCNN_LEAKY_SLOPE}"
         )
 
 
 def to_reference(
     state_dict: Mapping[str, torch.Tensor], config: G3DLFConfig, tcnn_dtype: torch.dtype = torch.float32
 ) -> dict[str, torch.Tensor]:
-    """Our state dict (checked against ``config``) -> the reference ``3dff.pth`` dict, in ``Feature_Fields`` key order."""
+    """Our state dict (checked against ``config``) -> the reference ``3dff.pth`` dict, in ``Feature_Fields`` key
+    order."""
     _check_tcnn_compatible(config)
     ours = expected_shapes(config)
     problems = shape_problems({name: tuple(t.shape) for name, t in state_dict.items()}, ours)

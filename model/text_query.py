@@ -210,7 +210,8 @@ def _scores(features: torch.Tensor, has_features: torch.Tensor, text: torch.Tens
 
 def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.Tensor) -> HeatMap:
     """Score the rays of the BEV map of ``window``: BEV maps of the model's size tile it around its centre and
-    the window's cells are cut from their middle; a cell's world point is its centre at the rendered depth below ``top``."""
+    the window's cells are cut from their middle; a cell's world point is its centre at the rendered depth below
+    ``top``."""
     bev = model.config.bev
     side = bev.grid
     rows, cols = window.cells(bev)
@@ -296,7 +297,8 @@ class ScenePoints:
         )
 
     def name_instances(self, cells: list[dict[str, Any]], radius: float = INSTANCE_RADIUS_M) -> None:
-        """Add ``instance`` ({instance_id, category}, or None) to each cell: the nearest annotated point within ``radius``."""
+        """Add ``instance`` ({instance_id, category}, or None) to each cell: the nearest annotated point within
+        ``radius``."""
         from scipy.spatial import cKDTree
 
         annotated = self.instance_id >= 0
@@ -415,7 +417,8 @@ def heat_picture(
 def instance_labels(
     points: ScenePoints, cells: list[dict[str, Any]], window: BEVWindow, bev: BEVConfig, factor: int
 ) -> list[tuple[float, float, str]]:
-    """(x, y pixel, "id category") at the top-view centre (mean of the points below the rays' top) of each instance the top
+    """(x, y pixel, "id category") at the top-view centre (mean of the points below the rays' top) of each instance the
+    top
     cells name, for a BEV map of ``factor`` pixels per cell."""
     out = []
     for entry in instances_under(cells):
@@ -524,7 +527,8 @@ def run_query(
     indices = context_frame_indices(frames, frame, context_limit)
     if not len(indices):
         raise DatasetError(
-            f"{dataset_dir}: scene {scene_id} has no usable context frames (valid pose, pinhole) to build the field from"
+            f"{dataset_dir}: scene {scene_id} has no usable context frames (valid pose, pinhole) to build the field "
+            "from"
         )
     points = ScenePoints.read(reader, scene_id)
     field = build_scene_field(
@@ -542,7 +546,8 @@ def run_query(
         whole = bev.center is None
         if whole and not len(points.xyz):
             raise DatasetError(
-                f"{dataset_dir}: scene {scene_id} has no points to frame a whole-scene query; pass --bev X Y or --frame N"
+                f"{dataset_dir}: scene {scene_id} has no points to frame a whole-scene query; pass --bev X Y or "
+                "--frame N"
             )
         bev = (
             whole_scene_window(points.xyz, config, bev.yaw, top)
@@ -566,7 +571,8 @@ def run_query(
             "orientation": "row 0 ahead of yaw, column 0 on its left",
         }
         title = (
-            f'"{text}"  |  {scene_id}  |  {where}: centre ({bev.center[0]:.2f}, {bev.center[1]:.2f}), {extent[0]:.1f} x {extent[1]:.1f} m, '
+            f'"{text}"  |  {scene_id}  |  {where}: centre ({bev.center[0]:.2f}, {bev.center[1]:.2f}), {extent[0]:.1f} '
+            f"x {extent[1]:.1f} m, "
             f"yaw {math.degrees(bev.yaw):.1f} deg, rays down from z {top:.2f} m, cells {config.cell:g} m"
         )
     else:

@@ -360,7 +360,8 @@ def _check_run_dir(run_dir: Path, identity: dict, resume: bool) -> dict | None:
         raise InputError(
             path,
             "belongs to a different run (" + "; ".join(differ[:6]) + (" ..." if len(differ) > 6 else "") + ")",
-            "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another --out",
+            "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another "
+            "--out",
         )
     return stored
 
@@ -564,7 +565,8 @@ def _episode_sources(
         scene_ids = reader.scene_ids(source=source, split=config.split)
         if not scene_ids or weight <= 0:
             say(
-                f"source {source}: {'weight 0' if scene_ids else 'no scenes in split ' + repr(config.split)}; not trained on"
+                f"source {source}: {'weight 0' if scene_ids else 'no scenes in split ' + repr(config.split)}; not "
+                "trained on"
             )
             continue
         sampler = EpisodeSampler(
@@ -574,7 +576,8 @@ def _episode_sources(
         reasons = "; ".join(f"{s}: {r}" for s, r in list(sampler.skipped_scenes.items())[:3])
         skipped = f", {len(sampler.skipped_scenes)} left out ({reasons})" if sampler.skipped_scenes else ""
         say(
-            f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch {config.batch_size[source]}{skipped}"
+            f"source {source}: {len(sampler.scenes)} scene(s), weight {weight:g}, batch "
+            f"{config.batch_size[source]}{skipped}"
         )
     if not samplers:
         raise DatasetError(
@@ -584,7 +587,8 @@ def _episode_sources(
     missing = len(set(scenes) - scenes_with_markers(data))
     if missing:
         say(
-            f"training frames: {missing} of {len(scenes)} scene(s) have none, so their episodes decode full-size frames (about 3x "
+            f"training frames: {missing} of {len(scenes)} scene(s) have none, so their episodes decode full-size "
+            "frames (about 3x "
             f"the CPU): run `g3dlf-data training-frames {data} --min-side {episodes_config.color_min_side}` once"
         )
     names = sorted(samplers)

@@ -34,7 +34,8 @@ def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[s
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
     echo(
-        f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), Structured3D, "
+        f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), "
+        "Structured3D, "
         "HM3D-Semantics"
     )
     release = write_scannet_release(raw / "scannet", scenes=2, frames=frames)
@@ -57,7 +58,8 @@ def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[s
         echo(f"  PROBLEM: {problem}")
     for row in result.reprojection:
         echo(
-            f"   re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over {row['frames_checked']} frames"
+            f"   re-projection {row['scene_id']}: {row['measure']} agreement {row['agreement']:.3f} over "
+            f"{row['frames_checked']} frames"
         )
     info = dataset_info(dataset)
     echo(f"   {info['bytes'] / 1e6:.1f} MB in {sum(t['files'] for t in info['tables'].values())} shard files")

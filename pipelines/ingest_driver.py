@@ -232,7 +232,8 @@ def ingest(
 def _run_tasks(
     tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local", ray_address: str | None = None
 ) -> Iterator[SceneOutcome]:
-    """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures, frames/s)."""
+    """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures,
+    frames/s)."""
     from tqdm import tqdm
 
     if engine == "ray" and tasks:

@@ -128,7 +128,9 @@ def _outcome(ray, ref, task: SceneTask, memory: int) -> SceneOutcome:
             task.scene_id,
             "failed",
             message=(
-                f"{task.scene_id}: the Ray worker died on all {WORKER_DEATH_RETRIES + 1} attempts ({type(err).__name__}: "
-                f"{first_line}); the task asked for {memory / 2**30:.1f} GiB: check the nodes' memory, then rerun to retry it"
+                f"{task.scene_id}: the Ray worker died on all {WORKER_DEATH_RETRIES + 1} attempts "
+                f"({type(err).__name__}: "
+                f"{first_line}); the task asked for {memory / 2**30:.1f} GiB: check the nodes' memory, then rerun to "
+                "retry it"
             ),
         )

@@ -300,7 +300,8 @@ def _planned_frames(frames: FrameTable, every: int, report: SceneReport, scene_i
             "not_ingested",
             scene_id,
             len(absent),
-            f"frames {absent[:20].tolist()} are not in the dataset (ingested with a frame_skip that does not divide {every}?)",
+            f"frames {absent[:20].tolist()} are not in the dataset (ingested with a frame_skip that does not divide "
+            f"{every}?)",
         )
     read = reference_frames(chosen, every)
     if len(read) < len(chosen):
@@ -418,7 +419,8 @@ def _export_scene(
             "not_in_reference_layout",
             scene_id,
             int(info["num_frames"]),
-            "the reference reads Structured3D views from the release and renders HM3D live; frames_square is ScanNet-only",
+            "the reference reads Structured3D views from the release and renders HM3D live; frames_square is "
+            "ScanNet-only",
         )
         report.skip(
             "point",

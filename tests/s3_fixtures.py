@@ -156,7 +156,8 @@ def s3_bucket(s3_server: S3Server, monkeypatch, tmp_path) -> str:
 
 
 def upload_tree(server: S3Server, folder, uri: str) -> str:
-    """Copy a local folder to ``s3://bucket/prefix`` with boto3 (the test's own client, not our code); returns the URI."""
+    """Copy a local folder to ``s3://bucket/prefix`` with boto3 (the test's own client, not our code); returns the
+    URI."""
     from pathlib import Path
 
     bucket, _, prefix = uri.removeprefix("s3://").partition("/")

@@ -30,9 +30,23 @@ DOCS = "docs"
 OUTSIDE_DOCS = (".." + "/shared", "shared" + "/docs")  # spelled apart so this file does not match itself
 SKIPPED_DIRS = {".git", ".venv", "venv", "__pycache__", "demo_out", "build", "dist", ".pytest_cache"}
 MAX_TEXT_BYTES = 4 << 20
-DOCS_PAGES = ("README.md", "architecture.md", "commands.md", "ingest.md", "dataset-formats.md", "dataset-layout.md",
-              "other-tools.md", "region-queries.md", "object-storage.md", "ray.md", "training-data.md", "viewer.md",
-              "g3dlf-model.md", "benchmarks.md", "scaling-plan.md")
+DOCS_PAGES = (
+    "README.md",
+    "architecture.md",
+    "commands.md",
+    "ingest.md",
+    "dataset-formats.md",
+    "dataset-layout.md",
+    "other-tools.md",
+    "region-queries.md",
+    "object-storage.md",
+    "ray.md",
+    "training-data.md",
+    "viewer.md",
+    "g3dlf-model.md",
+    "benchmarks.md",
+    "scaling-plan.md",
+)
 
 DOC_REFERENCE = re.compile(
     r"(?<![\w.+/-])(?:\.\./)*(" + DOCS + r"/[\w.+-]+(?:/[\w.+-]+)*\.md)"  # the path
@@ -58,8 +72,12 @@ ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
 def repository_files(root: Path) -> list[Path]:
     """Tracked and untracked-but-not-ignored files (git), else every file outside build/venv folders."""
     try:
-        listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=root,
-                                capture_output=True, check=True).stdout.decode()
+        listed = subprocess.run(
+            ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+            cwd=root,
+            capture_output=True,
+            check=True,
+        ).stdout.decode()
         return sorted({root / name for name in listed.split("\0") if name and (root / name).is_file()})
     except (OSError, subprocess.CalledProcessError):
         return sorted(p for p in root.rglob("*") if p.is_file() and not SKIPPED_DIRS & set(p.relative_to(root).parts))
@@ -79,7 +97,9 @@ def read_text(path: Path) -> str | None:
 
 
 def heading_slugs(markdown: str) -> set[str]:
-    """GitHub's anchors of a Markdown text's headings (lowercase, punctuation dropped, spaces -> '-', -1.. for repeats)."""
+    """GitHub's anchors of a Markdown text's headings.
+
+    Lowercase, punctuation dropped, spaces -> '-', and -1, -2, ... for repeats."""
     seen: Counter[str] = Counter()
     slugs = set()
     for title in HEADING.findall(FENCE.sub("", markdown)):
@@ -96,7 +116,9 @@ def section_numbers(markdown: str) -> set[str]:
 
 def reference_problems(text: str, where: str, root: Path) -> list[str]:
     """Problems with the docs references in one file's text (empty: all resolve)."""
-    problems = [f"{where}: points at {bad!r}, which users of the repository do not have" for bad in OUTSIDE_DOCS if bad in text]
+    problems = [
+        f"{where}: points at {bad!r}, which users of the repository do not have" for bad in OUTSIDE_DOCS if bad in text
+    ]
     if UNNAMED_SECTION.search(text):
         problems.append(f"{where}: a '{DOCS} §N' reference that names no file")
     for match in DOC_REFERENCE.finditer(text):
@@ -172,8 +194,12 @@ def _is_group(command) -> bool:
 
 
 def _option_names(command) -> set[str]:
-    return {name for param in command.params for name in (*getattr(param, "opts", ()), *getattr(param, "secondary_opts", ()))
-            if name.startswith("-")} | {"--help"}
+    return {
+        name
+        for param in command.params
+        for name in (*getattr(param, "opts", ()), *getattr(param, "secondary_opts", ()))
+        if name.startswith("-")
+    } | {"--help"}
 
 
 def _takes_value(command, flag: str) -> bool:
@@ -211,9 +237,16 @@ def command_line_problems(program: str, args: list[str], root) -> list[str]:
         path.append(name)
         known |= _option_names(command)
     if _is_group(command):
-        return [] if {"--help"} & {_flag(w) for w in args} or len(path) == 1 else [f"{' '.join(path)}: names a group, not a command"]
-    problems = [f"{' '.join(path)}: {flag} is not an option of {' '.join(path)}"
-                for flag in dict.fromkeys(_flag(w) for w in words) if flag is not None and flag not in known]
+        return (
+            []
+            if {"--help"} & {_flag(w) for w in args} or len(path) == 1
+            else [f"{' '.join(path)}: names a group, not a command"]
+        )
+    problems = [
+        f"{' '.join(path)}: {flag} is not an option of {' '.join(path)}"
+        for flag in dict.fromkeys(_flag(w) for w in words)
+        if flag is not None and flag not in known
+    ]
     if path[1:2] == ["ingest"] and len(path) == 3:
         problems += _reader_option_problems(path, words)
     return problems
@@ -230,7 +263,10 @@ def _reader_option_problems(path: list[str], words: list[str]) -> list[str]:
         if flag.strip("[") == "--option" and "=" in value:
             key = value.strip("[]").split("=", 1)[0]
             if key not in fields and key != "KEY":
-                problems.append(f"{' '.join(path)}: --option {key}=...: {key!r} is not a field of its Options ({', '.join(sorted(fields))})")
+                known = ", ".join(sorted(fields))
+                problems.append(
+                    f"{' '.join(path)}: --option {key}=...: {key!r} is not a field of its Options ({known})"
+                )
     return problems
 
 
@@ -240,12 +276,19 @@ def cli_commands():
 
     import typer
 
-    return {program: typer.main.get_command(importlib.import_module(f"cli.{module}").app) for program, module in PROGRAMS.items()}
+    return {
+        program: typer.main.get_command(importlib.import_module(f"cli.{module}").app)
+        for program, module in PROGRAMS.items()
+    }
 
 
 def documented_command_problems(markdown: str, where: str, commands) -> list[str]:
-    return [f"{where}: {line.strip()!r}: {problem}" for line in fenced_command_lines(markdown)
-            for program, args in program_invocations(line) for problem in command_line_problems(program, args, commands[program])]
+    return [
+        f"{where}: {line.strip()!r}: {problem}"
+        for line in fenced_command_lines(markdown)
+        for program, args in program_invocations(line)
+        for problem in command_line_problems(program, args, commands[program])
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- the checkers themselves
@@ -254,13 +297,20 @@ def documented_command_problems(markdown: str, where: str, commands) -> list[str
 @pytest.fixture()
 def fake_repo(tmp_path: Path) -> Path:
     (tmp_path / DOCS).mkdir()
-    (tmp_path / DOCS / "guide.md").write_text("# Guide\n\n## 1. First part\n\n### 1.2 Detail, with `code`\n\n## Notes\n## Notes\n")
-    (tmp_path / "README.md").write_text(f"See [the guide]({DOCS}/guide.md#1-first-part) and [notes]({DOCS}/guide.md#notes-1).\n")
+    (tmp_path / DOCS / "guide.md").write_text(
+        "# Guide\n\n## 1. First part\n\n### 1.2 Detail, with `code`\n\n## Notes\n## Notes\n"
+    )
+    (tmp_path / "README.md").write_text(
+        f"See [the guide]({DOCS}/guide.md#1-first-part) and [notes]({DOCS}/guide.md#notes-1).\n"
+    )
     return tmp_path
 
 
 def test_heading_anchors_and_numbers_follow_github() -> None:
-    markdown = "# Top\n## 2. Frames and conventions\n### 2.1 `.sens` (version 4)\n## Notes\n## Notes\n```\n# not a heading\n```\n"
+    markdown = (
+        "# Top\n## 2. Frames and conventions\n### 2.1 `.sens` (version 4)\n## Notes\n## Notes\n"
+        "```\n# not a heading\n```\n"
+    )
     assert heading_slugs(markdown) == {"top", "2-frames-and-conventions", "21-sens-version-4", "notes", "notes-1"}
     assert section_numbers(markdown) == {"2", "2.1"}
 
@@ -268,18 +318,29 @@ def test_heading_anchors_and_numbers_follow_github() -> None:
 def test_reference_checker_accepts_good_and_names_each_bad_reference(fake_repo: Path) -> None:
     good = f"see {DOCS}/guide.md §1, §1.2 and {DOCS}/guide.md#notes; also {DOCS}/guide.md §1 and §1.2"
     assert reference_problems(good, "a.py", fake_repo) == []
-    bad = (f"{DOCS}/missing.md; {DOCS}/guide.md §3; {DOCS}/guide.md §1, §1.7; {DOCS}/guide.md#nowhere; "
-           f"{DOCS} §1.2; see {OUTSIDE_DOCS[0]}/x.md")
+    bad = (
+        f"{DOCS}/missing.md; {DOCS}/guide.md §3; {DOCS}/guide.md §1, §1.7; {DOCS}/guide.md#nowhere; "
+        f"{DOCS} §1.2; see {OUTSIDE_DOCS[0]}/x.md"
+    )
     problems = reference_problems(bad, "a.py", fake_repo)
     assert len(problems) == 6, problems
-    for expected in ("missing.md does not exist", "§3: no heading", "§1.7: no heading", "#nowhere", "names no file", "do not have"):
+    for expected in (
+        "missing.md does not exist",
+        "§3: no heading",
+        "§1.7: no heading",
+        "#nowhere",
+        "names no file",
+        "do not have",
+    ):
         assert any(expected in p for p in problems), (expected, problems)
 
 
 def test_link_checker_resolves_files_and_anchors(fake_repo: Path) -> None:
     assert link_problems(fake_repo / "README.md", fake_repo) == []
-    (fake_repo / "README.md").write_text(f"[a]({DOCS}/guide.md#2-second) [b](nowhere.md) [c](https://example.org/x) `[d](code.md)`\n"
-                                         "[`e`](gone.txt)\n```\n[f](fenced.md)\n```\n")
+    (fake_repo / "README.md").write_text(
+        f"[a]({DOCS}/guide.md#2-second) [b](nowhere.md) [c](https://example.org/x) `[d](code.md)`\n"
+        "[`e`](gone.txt)\n```\n[f](fenced.md)\n```\n"
+    )
     problems = link_problems(fake_repo / "README.md", fake_repo)
     assert [p.split(": ", 1)[1] for p in problems] == [
         f"link '{DOCS}/guide.md#2-second': no heading with anchor #2-second",
@@ -303,31 +364,52 @@ def _toy_app():
     def info(dataset: str, as_json: bool = typer.Option(False, "--json")) -> None: ...
 
     @sub.command("scannet")
-    def scannet(root: str, out: str = typer.Option(None, "--out"), progress: bool = typer.Option(True, "--progress/--no-progress")) -> None: ...
+    def scannet(
+        root: str,
+        out: str = typer.Option(None, "--out"),
+        progress: bool = typer.Option(True, "--progress/--no-progress"),
+    ) -> None: ...
 
     return typer.main.get_command(app)
 
 
 def test_command_line_finder_reads_fenced_shell_lines() -> None:
-    text = ("prose g3dlf-data bogus\n```bash\n$ g3dlf-data info DS --json   # a comment --nowhere\n"
-            "bash scripts/setup.sh && .venv/bin/g3dlf demo && .venv/bin/g3dlf-data demo\n"
-            "X=1 .venv/bin/g3dlf-data ingest scannet RAW \\\n    --out DS\n.venv/bin/duckdb -c 'g3dlf-data'\n```\n")
+    text = (
+        "prose g3dlf-data bogus\n```bash\n$ g3dlf-data info DS --json   # a comment --nowhere\n"
+        "bash scripts/setup.sh && .venv/bin/g3dlf demo && .venv/bin/g3dlf-data demo\n"
+        "X=1 .venv/bin/g3dlf-data ingest scannet RAW \\\n    --out DS\n.venv/bin/duckdb -c 'g3dlf-data'\n```\n"
+    )
     calls = [call for line in fenced_command_lines(text) for call in program_invocations(line)]
-    assert calls == [("g3dlf-data", ["info", "DS", "--json"]), ("g3dlf", ["demo"]), ("g3dlf-data", ["demo"]),
-                     ("g3dlf-data", ["ingest", "scannet", "RAW", "--out", "DS"])]
+    assert calls == [
+        ("g3dlf-data", ["info", "DS", "--json"]),
+        ("g3dlf", ["demo"]),
+        ("g3dlf-data", ["demo"]),
+        ("g3dlf-data", ["ingest", "scannet", "RAW", "--out", "DS"]),
+    ]
 
 
 def test_command_checker_accepts_good_and_names_each_bad_line() -> None:
     commands = {"g3dlf-data": _toy_app(), "g3dlf": _toy_app()}
-    good = ("```bash\ng3dlf-data --cache DIR info DS [--json]\n.venv/bin/g3dlf-data ingest scannet RAW --out DS [--no-progress]\n"
-            "g3dlf-data ingest --help\n```\n")
+    good = (
+        "```bash\ng3dlf-data --cache DIR info DS [--json]\n"
+        ".venv/bin/g3dlf-data ingest scannet RAW --out DS [--no-progress]\n"
+        "g3dlf-data ingest --help\n```\n"
+    )
     assert documented_command_problems(good, "a.md", commands) == []
-    bad = ("```bash\ng3dlf-data infos DS\ng3dlf-data info DS --jsn\n$ g3dlf-data ingest scannet RAW [--out DS --workers 2]\n"
-           "g3dlf-data ingest\ng3dlf-data --cash DIR info DS\n```\n")
+    bad = (
+        "```bash\ng3dlf-data infos DS\ng3dlf-data info DS --jsn\n"
+        "$ g3dlf-data ingest scannet RAW [--out DS --workers 2]\n"
+        "g3dlf-data ingest\ng3dlf-data --cash DIR info DS\n```\n"
+    )
     problems = documented_command_problems(bad, "a.md", commands)
     assert len(problems) == 5, problems
-    for expected in ("no subcommand 'infos'", "--jsn is not an option of g3dlf-data info", "--workers is not an option of g3dlf-data ingest scannet",
-                     "names a group", "--cash is not an option of g3dlf-data"):
+    for expected in (
+        "no subcommand 'infos'",
+        "--jsn is not an option of g3dlf-data info",
+        "--workers is not an option of g3dlf-data ingest scannet",
+        "names a group",
+        "--cash is not an option of g3dlf-data",
+    ):
         assert any(expected in p for p in problems), (expected, problems)
 
 
@@ -372,7 +454,9 @@ def test_readme_points_to_the_docs() -> None:
 def test_readme_is_short_and_links_every_docs_page() -> None:
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     lines = len(readme.splitlines())
-    assert lines <= README_MAX_LINES, f"README.md has {lines} lines; keep it to {README_MAX_LINES} and move the rest to {DOCS}/"
+    assert lines <= README_MAX_LINES, (
+        f"README.md has {lines} lines; keep it to {README_MAX_LINES} and move the rest to {DOCS}/"
+    )
     linked = {target.partition("#")[0] for target in LINK.findall(CODE_SPAN.sub("", FENCE.sub("", readme)))}
     missing = [p.name for p in sorted((REPO / DOCS).glob("*.md")) if f"{DOCS}/{p.name}" not in linked]
     assert not missing, f"README.md does not link: {', '.join(missing)}"
@@ -400,8 +484,12 @@ def test_documented_commands_are_real_commands_and_options() -> None:
 def test_layout_doc_names_every_schema_column() -> None:
     schema = json.loads((REPO / "schemas" / "tables-v1.json").read_text(encoding="utf-8"))
     layout = (REPO / DOCS / "dataset-layout.md").read_text(encoding="utf-8")
-    missing = [f"{table}.{column['name']}" for table, spec in schema["tables"].items() for column in spec["columns"]
-               if f"`{column['name']}`" not in layout]
+    missing = [
+        f"{table}.{column['name']}"
+        for table, spec in schema["tables"].items()
+        for column in spec["columns"]
+        if f"`{column['name']}`" not in layout
+    ]
     missing += [f"table {table}" for table in schema["tables"] if f"`{table}`" not in layout]
     assert not missing, f"{DOCS}/dataset-layout.md does not describe: {', '.join(missing)}"
 
@@ -416,8 +504,11 @@ def test_model_doc_names_every_reference_behaviour_flag() -> None:
     from model import config
 
     text = (REPO / DOCS / "g3dlf-model.md").read_text(encoding="utf-8")
-    flags = {"field.radius_mode": config.RADIUS_MODES, "loss.fine_grained_loss": config.FINE_GRAINED_LOSSES,
-             "loss.ray_label_rule": config.RAY_LABEL_RULES}
+    flags = {
+        "field.radius_mode": config.RADIUS_MODES,
+        "loss.fine_grained_loss": config.FINE_GRAINED_LOSSES,
+        "loss.ray_label_rule": config.RAY_LABEL_RULES,
+    }
     missing = [name for name in flags if f"`{name}`" not in text]
     missing += [f'{name} = "{value}"' for name, values in flags.items() for value in values if f'"{value}"' not in text]
     assert not missing, f"{DOCS}/g3dlf-model.md does not document: {', '.join(missing)}"

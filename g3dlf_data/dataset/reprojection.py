@@ -179,7 +179,8 @@ def _sample(frame_indices: np.ndarray, count: int, seed: int) -> list[int]:
 def reprojection_agreement(
     dataset_dir: str | Path | DatasetReader, scene_id: str, sample_frames: int = 8, seed: int = 0
 ) -> dict:
-    """Agreement of one scene: ``{scene_id, source, measure, frames_checked, pixels_compared, agreement, worst_frame, frames}``.
+    """Agreement of one scene: ``{scene_id, source, measure, frames_checked, pixels_compared, agreement, worst_frame,
+    frames}``.
 
     ``measure`` is "instance" when a sampled frame has an instance image (then only those frames are
     scored), "depth" otherwise, or "none" (agreement NaN) when the scene has no posed frame or no point.
@@ -265,13 +266,17 @@ def validate_reprojection(
     for r in rows:
         if r["measure"] == "none" or not r["pixels_compared"]:
             warnings.append(
-                f"{r['scene_id']}: re-projection not checked (no posed frame, no point, or no point lands in a sampled frame)"
+                f"{r['scene_id']}: re-projection not checked (no posed frame, no point, or no point lands in a "
+                "sampled frame)"
             )
         elif r["agreement"] < min_agreement:
             problems.append(
-                f"{r['scene_id']}: points and frames disagree on re-projection ({r['measure']} agreement {r['agreement']:.2f} "
-                f"over {r['frames_checked']} frame(s), worst frame {r['worst_frame']} at {r['frames'][r['worst_frame']]:.2f}; "
-                f"expected >= {min_agreement}): a camera pose, axis convention or unit is likely wrong; re-ingest the scene "
+                f"{r['scene_id']}: points and frames disagree on re-projection ({r['measure']} agreement "
+                f"{r['agreement']:.2f} "
+                f"over {r['frames_checked']} frame(s), worst frame {r['worst_frame']} at "
+                f"{r['frames'][r['worst_frame']]:.2f}; "
+                f"expected >= {min_agreement}): a camera pose, axis convention or unit is likely wrong; re-ingest the "
+                "scene "
                 "after checking its pipeline's pose conversion"
             )
     return rows

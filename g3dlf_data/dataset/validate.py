@@ -36,10 +36,12 @@ class ValidationResult:
 _INTEGRITY_CHECKS = {
     "descriptions naming an unknown instance": (
         "SELECT d.scene_id, d.description_id, d.instance_id FROM descriptions d LEFT JOIN instances i "
-        "ON d.scene_id = i.scene_id AND d.instance_id = i.instance_id WHERE d.instance_id IS NOT NULL AND i.instance_id IS NULL"
+        "ON d.scene_id = i.scene_id AND d.instance_id = i.instance_id WHERE d.instance_id IS NOT NULL AND "
+        "i.instance_id IS NULL"
     ),
     "descriptions naming an unknown anchor": (
-        "SELECT d.scene_id, d.description_id, a.anchor FROM (SELECT scene_id, description_id, unnest(anchor_instance_ids) AS anchor "
+        "SELECT d.scene_id, d.description_id, a.anchor FROM (SELECT scene_id, description_id, "
+        "unnest(anchor_instance_ids) AS anchor "
         "FROM descriptions) a JOIN descriptions d USING (scene_id, description_id) LEFT JOIN instances i "
         "ON a.scene_id = i.scene_id AND a.anchor = i.instance_id WHERE i.instance_id IS NULL"
     ),

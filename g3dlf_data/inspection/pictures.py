@@ -231,7 +231,8 @@ def sample_top_view(
     cell_m: float = 0.05,
     fill_m: float = 0.15,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The scene seen from above at world positions ``world_xy`` (..., 2): (colour (..., 3) uint8, instance id (...)) of the
+    """The scene seen from above at world positions ``world_xy`` (..., 2): (colour (..., 3) uint8, instance id (...)) of
+    the
     highest point in the ``cell_m`` cell under each position (white / -2 where no point is; gaps up to ``fill_m``
     between sparse points are filled from the nearest cell), so maps of any heading and scale can be drawn over it."""
     from g3dlf_data.training.episodes import highest_per_cell
@@ -386,7 +387,8 @@ def render_episode(episode: Episode, out_png: str | Path, *, view_width: int = 4
         panels.append(
             titled(
                 _bev_picture(episode, zoom, window),
-                f"BEV zoom: rows {window[0]}-{window[1] - 1}, cols {window[2]}-{window[3] - 1}; boxes = {pooled}x{pooled} cell",
+                f"BEV zoom: rows {window[0]}-{window[1] - 1}, cols {window[2]}-{window[3] - 1}; boxes = "
+                f"{pooled}x{pooled} cell",
             )
         )
     top = side_by_side(panels)
@@ -404,7 +406,8 @@ def render_episode(episode: Episode, out_png: str | Path, *, view_width: int = 4
             color = color_of(inst.instance_id)
             texts.append(
                 (
-                    f"{inst.instance_id} {inst.category}: {len(inst.view_texts)} view text(s), {len(inst.bev_texts)} BEV text(s)",
+                    f"{inst.instance_id} {inst.category}: {len(inst.view_texts)} view text(s), {len(inst.bev_texts)} "
+                    "BEV text(s)",
                     color,
                 )
             )
@@ -416,7 +419,8 @@ def render_episode(episode: Episode, out_png: str | Path, *, view_width: int = 4
         f"{episode.scene_id}  ({episode.source}, {episode.split})   episode {episode.index}, seed {episode.seed}",
         f"context: {counters['context_used']} view(s) (asked {counters['context_requested']}): "
         + ", ".join(str(i) for i in episode.context.frame_index.tolist()),
-        f"rays: {counters['rays_with_surface']}/{counters['rays']} with surface, {counters['rays_annotated']} annotated, "
+        f"rays: {counters['rays_with_surface']}/{counters['rays']} with surface, {counters['rays_annotated']} "
+        "annotated, "
         f"{counters['rays_unknown_category']} unknown category;  BEV: {counters['bev_cells_occupied']} cells occupied, "
         f"{counters['bev_cells_annotated']} annotated, {counters['bev_unknown_category']} unknown category",
         "flags: " + (", ".join(episode.flags) or "none"),

@@ -88,11 +88,13 @@ class RecordingSummary:
         left = ", ".join(f"{n} {why}" for why, n in self.frames_left_out.items() if n) or "none"
         lines = [
             f"wrote {self.path}: scene {self.scene_id}, {self.points} points, {self.instances} instance boxes, "
-            f"{len(self.frames_logged)} camera frame(s) with images and {self.depth_points} depth points (frames left out: {left})"
+            f"{len(self.frames_logged)} camera frame(s) with images and {self.depth_points} depth points (frames left "
+            f"out: {left})"
         ]
         if self.query_instances is not None:
             lines.append(
-                f"  query: {len(self.query_instances)} instance(s) highlighted: {', '.join(map(str, self.query_instances)) or 'none'}"
+                f"  query: {len(self.query_instances)} instance(s) highlighted: "
+                f"{', '.join(map(str, self.query_instances)) or 'none'}"
             )
         if self.episode_target is not None:
             lines.append(f"  episode: BEV window around target frame {self.episode_target}")
@@ -330,12 +332,15 @@ def depth_cloud(frames: FrameTable, row: int, color: bytes, depth: bytes, step: 
 def _scene_text(scene: dict, summary: RecordingSummary, every: int) -> str:
     left = "".join(f"\n- {n} {why}" for why, n in summary.frames_left_out.items() if n)
     return (
-        f"# {scene['scene_id']}\n\nsource **{scene['source']}**, split **{scene['split']}**: {scene['num_frames']} frames "
-        f"({scene['num_valid_frames']} with a valid pose), {scene['num_points']} points, {scene['num_instances']} instances, "
+        f"# {scene['scene_id']}\n\nsource **{scene['source']}**, split **{scene['split']}**: {scene['num_frames']} "
+        "frames "
+        f"({scene['num_valid_frames']} with a valid pose), {scene['num_points']} points, {scene['num_instances']} "
+        "instances, "
         f"{scene['num_descriptions']} descriptions.\n\n"
         f"Camera frames shown (every {every}-th usable frame, timeline `frame`): {len(summary.frames_logged)}; "
         f"left out:{left or ' none'}\n\n"
-        "World frame: z-up metres. Cameras: OpenCV (x right, y down, z forward), `camera_to_world` of the frames table. "
+        "World frame: z-up metres. Cameras: OpenCV (x right, y down, z forward), `camera_to_world` of the frames "
+        "table. "
         "Class id = instance id; boxes are the instances table's AABBs.\n"
     )
 
@@ -415,7 +420,8 @@ def _log_region(rec, rr, reader: DatasetReader, data: _SceneData, result: Region
 
 
 def region_text(result: RegionResult) -> str:
-    """Markdown of a region result: the region, each instance with its points in the region and its texts, the scene's captions."""
+    """Markdown of a region result: the region, each instance with its points in the region and its texts, the scene's
+    captions."""
     lines = [
         f"# Query on {result.scene_id}",
         "",

@@ -66,7 +66,8 @@ NEAR_GRID_MAX_CELLS = 1 << 23  # `ScenePoints.nearest_instance`'s grid coarsens 
 NEAR_GRID_CELLS_PER_POINT = 64  # ... and below this many per scene point (a small scene gets a small grid)
 NEAR_GRID_MIN_QUERIES = 4096  # calls with fewer query points go straight to the KD-tree, unsorted
 NEAR_GRID_BREAK_EVEN = 0.2  # build a radius's grid once larger calls have asked this many points per cell it will have:
-# its build costs about 0.2 us a cell, what the KD-tree spends on that many points over the grid's answers (~1 us a point)
+# its build costs about 0.2 us a cell, what the KD-tree spends on that many points over the grid's answers (~1 us a
+# point)
 NEAR_GRID_SEARCH_BOUNDS = 8  # a `_SEARCH` cell's KD-tree searches stop at one of radius * (1..8) / 8
 _SEARCH = -2  # grid answers <= this: the KD-tree answers, searching up to radius * (_SEARCH + 1 - answer) / 8
 _FLOAT32_EPS = float(np.finfo(np.float32).eps)
@@ -272,7 +273,8 @@ class ScenePoints:
         return out
 
     def _search(self, query: np.ndarray, rows: np.ndarray, radius: float, workers: int, out: np.ndarray) -> None:
-        """``out[rows]`` = instance of the nearest point closer than ``radius`` to ``query[rows]`` (KD-tree), where there is one."""
+        """``out[rows]`` = instance of the nearest point closer than ``radius`` to ``query[rows]`` (KD-tree), where
+        there is one."""
         if len(rows):
             dist, idx = self.tree.query(np.take(query, rows, axis=0), k=1, distance_upper_bound=radius, workers=workers)
             found = np.isfinite(dist)
@@ -621,7 +623,8 @@ class RegionQueries:
         )
 
     def _depth_m(self, scene_id: str, cache: _SceneCache, row: int, frame_index: int, intr: Intrinsics) -> np.ndarray:
-        """A frame's depth in float32 metres, read and decoded once for the last `DEPTH_FRAMES_CACHED` frames queried."""
+        """A frame's depth in float32 metres, read and decoded once for the last `DEPTH_FRAMES_CACHED` frames
+        queried."""
         if frame_index in cache.depth_m:
             cache.depth_m.move_to_end(frame_index)
             return cache.depth_m[frame_index]

@@ -67,7 +67,8 @@ def _as_table(result: RegionResult, max_texts: int) -> str:
         lines.append(f"  {'id':>5}  {'category':<20} {'nyu40':>5}  {'points in region':>16}  texts")
     for h in result.instances:
         lines.append(
-            f"  {h.instance_id:>5}  {h.category[:20]:<20} {h.nyu40_id:>5}  {h.points_in_region:>7}/{h.point_count:<8}  {len(h.descriptions)}"
+            f"  {h.instance_id:>5}  {h.category[:20]:<20} {h.nyu40_id:>5}  {h.points_in_region:>7}/{h.point_count:<8} "
+            f" {len(h.descriptions)}"
         )
         for d in h.descriptions[:max_texts]:
             lines.append(f"         [{d['granularity']}, {d['source']}] {d['text']}")

@@ -30,7 +30,8 @@ def pose_is_valid(matrix: np.ndarray) -> bool:
 
 
 def camera_rays(u: np.ndarray, v: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """(..., 3) camera-frame ray directions with z = 1 through pixel coordinates ``u``, ``v`` (pixel centres at integers)."""
+    """(..., 3) camera-frame ray directions with z = 1 through pixel coordinates ``u``, ``v`` (pixel centres at
+    integers)."""
     return np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1)
 
 

@@ -201,7 +201,8 @@ def _read_element(f: BinaryIO, path: Path, element: PlyElement, order: str) -> n
     if got < len(buffer):
         raise InputError(
             path,
-            f"truncated: element {element.name!r} needs {len(buffer)} bytes from byte offset {offset}, only {got} present",
+            f"truncated: element {element.name!r} needs {len(buffer)} bytes from byte offset {offset}, only {got} "
+            "present",
             REDOWNLOAD_HINT,
         )
     records = np.frombuffer(buffer, dtype)

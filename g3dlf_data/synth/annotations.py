@@ -1,4 +1,5 @@
-"""ScanRefer, Nr3D / Sr3D (ReferIt3D) and SceneVerse (ScanNet part) files for synthetic ScanNet scenes, templated from their geometry.
+"""ScanRefer, Nr3D / Sr3D (ReferIt3D) and SceneVerse (ScanNet part) files for synthetic ScanNet scenes, templated from
+their geometry.
 
 In: the `SynthScene` ground truth of the train/val scenes (`g3dlf_data.synth.scannet_truth`).
 Out (docs/dataset-formats.md §4, §5.1, §5.2):
@@ -339,7 +340,8 @@ def write_sceneverse_scannet(root: Path, scenes: Sequence[SynthScene]) -> Path:
                     "scan_id": scene.scene_id,
                     "target_id": str(ref.target.object_id),
                     "instance_type": ref.target.label,
-                    "utterance": f"{_with_article(ref.color).capitalize()} {ref.target.label} {ref.placement}, about {height:.1f} meters tall, {ref.relation} {_with_article(ref.anchor.label)}.",
+                    "utterance": f"{_with_article(ref.color).capitalize()} {ref.target.label} {ref.placement}, "
+                    f"about {height:.1f} meters tall, {ref.relation} {_with_article(ref.anchor.label)}.",
                 }
             )
         scene_caps.append({"scene_id": scene.scene_id, "answers": _scene_caption(scene, refs)})

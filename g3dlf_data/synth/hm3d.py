@@ -243,7 +243,8 @@ def _box_sides(lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
 
 
 def _semantic_atlas(objects: list[SynthObject], rug_cell: int) -> tuple[np.ndarray, np.ndarray]:
-    """One CELL x CELL block per object in its flat colour (black where unpainted); the rug sits inside the floor cell."""
+    """One CELL x CELL block per object in its flat colour (black where unpainted); the rug sits inside the floor
+    cell."""
     rows = -(-len(objects) // ATLAS_COLUMNS)
     atlas = np.zeros((rows * CELL, ATLAS_COLUMNS * CELL, 3), dtype=np.uint8)
     cell_origin = np.zeros((len(objects), 2), dtype=np.int64)  # (row, col) of each cell's top-left texel

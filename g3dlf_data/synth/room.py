@@ -571,7 +571,8 @@ class RoomRenderer:
 
 
 def look_at(positions: np.ndarray, targets: np.ndarray, roll: np.ndarray) -> np.ndarray:
-    """(F, 4, 4) OpenCV camera_to_world poses looking from ``positions`` at ``targets`` with z up, rolled by ``roll``."""
+    """(F, 4, 4) OpenCV camera_to_world poses looking from ``positions`` at ``targets`` with z up, rolled by
+    ``roll``."""
     forward = targets - positions
     forward /= np.linalg.norm(forward, axis=1, keepdims=True)
     right = np.cross(forward, [0.0, 0.0, 1.0])
@@ -646,5 +647,6 @@ def scan_trajectory(
         if not steep.any() and not blocked and np.linalg.norm(forward, axis=1).min() > 0.5:
             return look_at(path, looked_at, rolled)
     raise RuntimeError(
-        f"no collision-free camera path found in a {room.width:.1f} x {room.depth:.1f} m {room.scene_type} after {attempts} tries"
+        f"no collision-free camera path found in a {room.width:.1f} x {room.depth:.1f} m {room.scene_type} after "
+        f"{attempts} tries"
     )

@@ -193,7 +193,8 @@ def _intrinsic_matrix(intrinsics: Intrinsics) -> np.ndarray:
 
 
 def _imu_records(count: int, duration_us: int, rng: np.random.Generator) -> bytes:
-    """``count`` 128-byte IMU records: rotationRate, acceleration, magneticField, attitude, gravity (3 x f64 each), uint64 µs."""
+    """``count`` 128-byte IMU records: rotationRate, acceleration, magneticField, attitude, gravity (3 x f64 each),
+    uint64 µs."""
     gravity = np.array([0.0, -0.99, -0.12]) + rng.normal(0, 0.01, (count, 3))
     values = np.concatenate(
         [

@@ -61,7 +61,8 @@ pixel, with its camera; the target view keeps its full-resolution depth, so labe
 
 Determinism: episode ``i`` depends only on (seed, i): scene ``i mod n_scenes``, frames from
 ``default_rng([seed, i, 0])``, text shuffles from ``default_rng([seed, i, 1])``, the region crop's
-instance from ``default_rng([seed, i, 2])``; worker count and order do not matter. Degenerate data never raises: counters and flags say what happened
+instance from ``default_rng([seed, i, 2])``; worker count and order do not matter. Degenerate data never raises:
+counters and flags say what happened
 (``no_annotated_instances``, ``target_depth_empty``, ``too_few_context_frames``, ``unknown_category``).
 Reading never writes to the dataset.
 """
@@ -324,7 +325,8 @@ def _z_depth_at(
     v: np.ndarray,
     rays: np.ndarray,
 ) -> np.ndarray:
-    """float64 z-depth in metres (0 = no reading) of the depth pixels holding (u, v), whose camera rays (z = 1) are ``rays``."""
+    """float64 z-depth in metres (0 = no reading) of the depth pixels holding (u, v), whose camera rays (z = 1) are
+    ``rays``."""
     col = np.clip(np.floor(u + 0.5).astype(np.int64), 0, intrinsics.width - 1)
     row = np.clip(np.floor(v + 0.5).astype(np.int64), 0, intrinsics.height - 1)
     reading = (depth[row, col] / np.float32(depth_scale)).astype(
@@ -735,7 +737,10 @@ class EpisodeSampler:
             return f"no SourceSettings for source {source!r} in EpisodeConfig.sources"
         usable = len(self._usable[scene_id])
         if usable < 2:
-            return f"{usable} usable view(s) (pinhole, valid pose, common size); an episode needs a target and a context view"
+            return (
+                f"{usable} usable view(s) (pinhole, valid pose, common size); "
+                "an episode needs a target and a context view"
+            )
         if settings.too_few == "skip" and settings.context_frames is not None and usable - 1 < settings.context_frames:
             return f"{usable - 1} context view(s) < K={settings.context_frames} (too_few='skip')"
         return ""
@@ -890,7 +895,8 @@ class EpisodeSampler:
     def _region(
         self, plan: EpisodePlan, source: str, state: _SceneState, target: View, rays: RayGrid, bev: BevWindow
     ) -> RegionCrop | None:
-        """The region crop of a source that has one: an instance of the ray grid drawn from ``default_rng([seed, i, 2])``."""
+        """The region crop of a source that has one: an instance of the ray grid drawn from ``default_rng([seed, i,
+        2])``."""
         seen = np.unique(rays.instance[rays.instance >= 0])
         if source not in self.config.region_crop_sources or not len(seen):
             return None

@@ -14,7 +14,8 @@ Keys (K context views, R x C rays, B x B BEV cells, M instances):
 ``context_frame_index (K,) context_camera_to_world (K,4,4) context_color (K,H,W,3) uint8
 context_color_K (K,3,3) context_depth_units (K,h,w) uint16 context_depth_scale (K,) float32 (units per
 metre) context_depth_K (K,3,3)``; ``target_frame_index target_camera_to_world (4,4) target_color (H,W,3)
-target_color_K target_depth_units (h,w) target_depth_scale target_depth_K``; ``ray_origin (3,) ray_pixels (R,C,2) ray_directions (R,C,3) ray_depth (R,C)
+target_color_K target_depth_units (h,w) target_depth_scale target_depth_K``; ``ray_origin (3,) ray_pixels (R,C,2)
+ray_directions (R,C,3) ray_depth (R,C)
 ray_surface (R,C,3) ray_instance (R,C) ray_label (R,C)``; ``bev_center (3,) bev_yaw bev_surface
 (B,B,3) bev_instance (B,B) bev_label (B,B)``; ``instance_id instance_label (M,) instance_in_view
 instance_in_bev (M,) bool instance_bev_cell (M,2)``, ``view_texts bev_texts`` (M lists of str) and

@@ -37,7 +37,9 @@ import numpy as np
 HEADER_BYTES = 64  # u64 generation last sent (written by the worker), u64 generation released (by the main process)
 POOL_BYTES = (
     416 << 20
-)  # most a worker maps in blocks (in use or free): 3 full-resolution ScanNet episodes, a worker's in flight at prefetch_factor 2
+    # most a worker maps in blocks (in use or free): 3 full-resolution ScanNet episodes, a worker's in flight at
+    # prefetch_factor 2
+)
 _serials = itertools.count(1)
 
 
@@ -47,7 +49,8 @@ def available() -> bool:
 
 
 class _Block:
-    """One anonymous shared-memory file (no name: nothing is left behind if a process dies) and its worker-side state."""
+    """One anonymous shared-memory file (no name: nothing is left behind if a process dies) and its worker-side
+    state."""
 
     def __init__(self, data_bytes: int):
         self.fd = os.memfd_create("g3dlf-block", os.MFD_CLOEXEC)
@@ -96,7 +99,8 @@ class BlockPool:
         return array
 
     def _new_block(self, nbytes: int) -> _Block | None:
-        """A new block, after closing free ones (smallest first) as far as `POOL_BYTES` needs; None if it still would not fit."""
+        """A new block, after closing free ones (smallest first) as far as `POOL_BYTES` needs; None if it still would
+        not fit."""
         free = sorted((b for b in self.blocks if b.free()), key=lambda b: b.capacity)
         while free and sum(b.capacity for b in self.blocks) + nbytes > POOL_BYTES:
             extra = free.pop(0)

@@ -155,7 +155,8 @@ def build_scene(
     schema = schemas.table_schema(DIRECTORY)
     where = f"{dataset_dir}: scene {scene_id}"
     with atomic_path(data_path) as tmp:
-        # images are already compressed: no Parquet codec, no dictionary; statistics for frame_index only (row-group ranges)
+        # images are already compressed: no Parquet codec, no dictionary; statistics for frame_index only (row-group
+        # ranges)
         with pq.ParquetWriter(
             tmp, schema, compression="none", use_dictionary=False, write_statistics=["frame_index"]
         ) as writer:

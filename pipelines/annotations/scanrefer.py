@@ -205,7 +205,8 @@ def _referit3d_problem(row: dict) -> str:
 
 
 def referit3d_family(path: Path) -> str:
-    """``nr3d``, ``sr3d`` or ``sr3d+``: the family a ReferIt3D file name starts with (``sr3d+_train.csv`` -> ``sr3d+``)."""
+    """``nr3d``, ``sr3d`` or ``sr3d+``: the family a ReferIt3D file name starts with (``sr3d+_train.csv`` ->
+    ``sr3d+``)."""
     match = REFERIT3D_FAMILY.match(as_path(path).name.lower())
     if match is None:
         raise InputError(

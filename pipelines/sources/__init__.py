@@ -67,7 +67,8 @@ SOURCES: dict[str, RegisteredSource] = {
         RegisteredSource(
             "hm3d",
             "pipelines.sources.hm3d",
-            "Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim needed).",
+            "Ingest HM3D-Semantics scenes: sampled instance points and ray-cast RGB-D panoramas (no habitat-sim "
+            "needed).",
             "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).",
             "HM3D",
         ),

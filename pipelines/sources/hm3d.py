@@ -150,7 +150,8 @@ def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
             raise InputError(
                 basis,
                 "only the Basis-compressed .basis.glb is present and trimesh cannot decode its textures",
-                f"download the JPG-textured hm3d-{split_of(scene_id) or '<split>'}-glb-v0.2 release and put {hm3d_id}.glb next to it",
+                f"download the JPG-textured hm3d-{split_of(scene_id) or '<split>'}-glb-v0.2 release "
+                f"and put {hm3d_id}.glb next to it",
             )
     files = {name: find(name) for name in (f"{hm3d_id}.semantic.glb", f"{hm3d_id}.semantic.txt")}
     for name, path in [(f"{hm3d_id}.glb", glb), *files.items()]:
@@ -159,7 +160,8 @@ def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
             raise InputError(
                 root / scene_id / name,
                 "missing",
-                f"searched {searched}; the RGB glb comes from hm3d-<split>-glb-v0.2, the semantic files from hm3d-<split>-semantic-annots-v0.2",
+                f"searched {searched}; the RGB glb comes from hm3d-<split>-glb-v0.2, "
+                "the semantic files from hm3d-<split>-semantic-annots-v0.2",
             )
     return SceneFiles(glb, *files.values())
 
@@ -173,7 +175,8 @@ def parse_semantic_txt(path: Path, report: SceneReport) -> list[SemanticObject]:
     """Parse ``id,HEX,"name",region`` lines after the header line, as habitat does.
 
     Lines are split on '"' first (names may hold commas; a name holding quotes keeps them, where
-    habitat would cut it), hex is left-padded to 6 digits, empty lines and CRLF endings are fine. Bad, duplicate, black or unstorable (>= 65535) entries are skipped and
+    habitat would cut it), hex is left-padded to 6 digits, empty lines and CRLF endings are fine. Bad, duplicate, black
+    or unstorable (>= 65535) entries are skipped and
     reported; a missing header is an error.
     """
     try:
@@ -305,7 +308,8 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             "rgb_glb": relative[0],
             "rgb_faces": str(len(color_mesh.faces)),
             "semantic_faces": str(len(semantic_mesh.faces)),
-            "frames": f"{len(panoramas)} ray-cast panoramas x {VIEWS_PER_PANORAMA} pinhole views, hfov {options.hfov_deg:g} deg, camera {options.camera_height:g} m above the floor",
+            "frames": f"{len(panoramas)} ray-cast panoramas x {VIEWS_PER_PANORAMA} pinhole views, "
+            f"hfov {options.hfov_deg:g} deg, camera {options.camera_height:g} m above the floor",
         },
         raw_files=relative,
     )

@@ -358,7 +358,8 @@ class SensFile:
                 raise InputError(
                     self.path,
                     f"unsupported {kind} compression type {value} ({name})",
-                    f"supported: {', '.join(f'{k} {v}' for k, v in supported.items())}; ScanNet v2 uses jpeg colour and zlib_ushort depth, re-download the scene",
+                    f"supported: {', '.join(f'{k} {v}' for k, v in supported.items())}; ScanNet v2 uses jpeg colour "
+                    "and zlib_ushort depth, re-download the scene",
                 )
         if (
             min(self.color_width, self.color_height, self.depth_width, self.depth_height) <= 0
@@ -409,7 +410,8 @@ class SensFile:
     def _truncated(self, what: str, offset: int, expected: int, actual: int) -> InputError:
         return InputError(
             self.path,
-            f"truncated: {what} at byte offset {offset} needs {expected} bytes, only {max(actual, 0)} remain (file has {self.file_size} bytes)",
+            f"truncated: {what} at byte offset {offset} needs {expected} bytes, only {max(actual, 0)} remain (file "
+            f"has {self.file_size} bytes)",
             REDOWNLOAD_HINT,
         )
 

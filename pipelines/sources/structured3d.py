@@ -307,7 +307,8 @@ def panorama_camera(position_mm: np.ndarray, width: int, height: int) -> Camera:
 
 
 def backproject_view(depth_mm: np.ndarray, camera: Camera, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """World points (metres) of every ``stride``-th pixel (rows and columns) with a depth reading, and their flat pixel indices."""
+    """World points (metres) of every ``stride``-th pixel (rows and columns) with a depth reading, and their flat pixel
+    indices."""
     height, width = depth_mm.shape
     sampled = np.zeros((height, width), dtype=bool)
     sampled[::stride, ::stride] = True
@@ -659,7 +660,8 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     if scene_id in errata.scenes:
         report.skip("scene", "errata", raw_files[0], detail="scene listed as invalid in errata.txt")
         raise SceneSkipped(
-            f"{errata.path}: {scene_id} is listed as an invalid scene; remove the line from errata.txt (or point Options.errata elsewhere) to ingest it anyway"
+            f"{errata.path}: {scene_id} is listed as an invalid scene; remove the line from errata.txt (or point "
+            "Options.errata elsewhere) to ingest it anyway"
         )
 
     bbox_file = scene_dir / "bbox_3d.json"

@@ -122,6 +122,9 @@ def test_render_episode_errors_name_the_problem(scannet, tmp_path):
 
 
 def test_importing_the_commands_stays_light():
-    code = "import sys, cli.episode_commands; print(sorted(m for m in ('numpy', 'torch', 'cv2', 'pyarrow') if m in sys.modules))"
+    code = (
+        "import sys, cli.episode_commands; "
+        "print(sorted(m for m in ('numpy', 'torch', 'cv2', 'pyarrow') if m in sys.modules))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == "[]"

@@ -1,4 +1,5 @@
-"""`g3dlf export`, `export-reference`, `import-reference` and `query` on a tiny random model and an ingested synthetic scene."""
+"""`g3dlf export`, `export-reference`, `import-reference` and `query` on a tiny random model and an ingested synthetic
+scene."""
 
 from __future__ import annotations
 

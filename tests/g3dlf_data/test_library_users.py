@@ -161,7 +161,7 @@ def test_readme_duckdb_cli_line(workdir, reader):
     if not (BIN / "duckdb").exists():
         pytest.skip(f"the DuckDB CLI is not installed in {BIN} (pip install duckdb-cli, part of the dev extra)")
     lang, code = readme_blocks()[-1]
-    lines = [l for l in code.splitlines() if l.strip() and not l.startswith("#")]
+    lines = [line for line in code.splitlines() if line.strip() and not line.startswith("#")]
     assert len(lines) == 2 and all(
         line.startswith(".venv/bin/duckdb ") for line in lines
     )  # the shards, then the catalog

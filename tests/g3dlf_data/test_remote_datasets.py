@@ -242,7 +242,8 @@ def test_cli_errors_on_bucket_are_one_line(s3_bucket):
         [sys.executable, "-m", "cli.data", "validate", f"{s3_bucket}/empty"], cwd=REPO, capture_output=True, text=True
     )
     assert run.returncode == 2 and run.stderr.strip().splitlines() == [
-        f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest ...`"
+        f"error: {s3_bucket}/empty: not a g3dlf-data dataset (no manifest.json); create one with `g3dlf-data ingest "
+        "...`"
     ]
     assert as_path(s3_bucket).exists()
 

@@ -1,4 +1,5 @@
-"""Training checkpoints: exact round trip, latest + previous kept, a failed save leaves the latest intact, config checks."""
+"""Training checkpoints: exact round trip, latest + previous kept, a failed save leaves the latest intact, config
+checks."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""CLIP wrapper: patch tokens without post-LN, global and text embeddings, preprocessing, offline loading, weight hash."""
+"""CLIP wrapper: patch tokens without post-LN, global and text embeddings, preprocessing, offline loading, weight
+hash."""
 
 from __future__ import annotations
 

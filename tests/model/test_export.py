@@ -1,4 +1,5 @@
-"""Model directories: safetensors + JSON config round trip, identical outputs, and clear refusals of mismatched files."""
+"""Model directories: safetensors + JSON config round trip, identical outputs, and clear refusals of mismatched
+files."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def camera_pose(position, yaw: float) -> torch.Tensor:
 
 
 def fixed_inputs(config, seed: int = 0) -> dict:
-    """A small fixed scene: two frames of random patch features in front of a wall 2 m ahead, a novel view and a BEV map."""
+    """A small fixed scene: two frames of random patch features in front of a wall 2 m ahead, a novel view and a BEV
+    map."""
     generator = torch.Generator().manual_seed(seed)
     grid, dim = config.clip.patch_grid, config.feature_dim
     poses = torch.stack([camera_pose([0.0, 0.0, 1.2], 0.0), camera_pose([0.0, 0.3, 1.2], 0.2)])
@@ -144,7 +146,8 @@ def test_weights_that_do_not_fit_config_json_are_refused(model_dir, tmp_path):
     (other / CONFIG_FILE).write_text(json.dumps(data))
     with pytest.raises(
         InputError,
-        match=r"other/model.safetensors: weights do not fit config 'tiny'; they fit the built-in config 'tiny' instead: "
+        match=r"other/model.safetensors: weights do not fit config 'tiny'; "
+        r"they fit the built-in config 'tiny' instead: "
         r"wrong sizes: view_encoder.positional_embedding \(17, 32\) \(expected \(10, 32\)\)",
     ):
         load_model(other)

@@ -1,4 +1,5 @@
-"""Text queries with a (random, tiny) trained model on an ingested synthetic ScanNet scene: mechanics and geometry of the
+"""Text queries with a (random, tiny) trained model on an ingested synthetic ScanNet scene: mechanics and geometry of
+the
 BEV and novel-view heat maps, the PNG and the JSON of top cells."""
 
 from __future__ import annotations
@@ -104,8 +105,8 @@ def test_bev_heat_map_cells_lie_in_the_window_where_the_scene_is(scene):
     assert (
         pixels.shape[0] > top_px + height and pixels.shape[1] > left + width
     )  # title above, colour bar and legend beside
-    best = cells[0]
-    # a scored cell is the inferno colour of its score blended over the top view; an unscored one shows the top view faded
+    # a scored cell is the inferno colour of its score blended over the top view; an unscored one shows the top view
+    # faded
     row, col = np.argwhere(~heat.has_features & (np.arange(42)[:, None] > 0))[0]
     faded = pixels[top_px + row * 12 + 6, left + col * 12 + 6]
     assert faded.min() >= round(255 * 0.55) - 1  # towards white
@@ -222,7 +223,8 @@ def test_whole_scene_query_covers_the_extent_of_the_points(scene):
 
 
 def test_larger_windows_are_tiled_from_maps_of_the_model_size(scene):
-    """A 42 x 62 cell window is cut from the middle of two maps side by side: its middle 42 columns are the plain map's."""
+    """A 42 x 62 cell window is cut from the middle of two maps side by side: its middle 42 columns are the plain
+    map's."""
     model, args = scene["model"], (scene["dataset"], scene["scene_id"])
     plain = run_query(*args, model, "table lamp", scene["tmp"] / "plain.png", bev=BEVWindow((0.3, -0.2), top=1.2)).heat
     wide = run_query(

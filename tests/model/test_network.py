@@ -246,7 +246,8 @@ def test_paper_model_has_the_reference_parameter_count():
     with torch.device("meta"):
         model = G3DLF(paper())
     # doc: tcnn 9,461,760 (incl. 15 x 768 padding rows in each of the two encoders, 769 -> 784 outputs), 3 transformers
-    # x 28,353,024, conv 28,901,376, aggregations 4,723,200, position embeddings 2 x 6,912, embeddings (1 + 145 + 12 + 576) x 768
+    # x 28,353,024, conv 28,901,376, aggregations 4,723,200, position embeddings 2 x 6,912, embeddings (1 + 145 + 12 +
+    # 576) x 768
     expected = (
         9_461_760 - 2 * 15 * 768 + 3 * 28_353_024 + 28_901_376 + 4_723_200 + 2 * 6_912 + (1 + 145 + 12 + 576) * 768
     )

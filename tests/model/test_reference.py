@@ -124,7 +124,8 @@ def test_paper_sizes_and_keys_match_the_documented_reference_layout():
         reference = ReferenceFeatureFields(paper())
     assert {name: tuple(t.shape) for name, t in reference.state_dict().items()} == shapes
     assert list(reference.state_dict()) == list(shapes)  # Feature_Fields.state_dict() order
-    # 128.7 M trainable parameters as docs/g3dlf-model.md §2.3 counts them, plus the 2 x 15 padded output rows of the tcnn encoders
+    # 128.7 M trainable parameters as docs/g3dlf-model.md §2.3 counts them, plus the 2 x 15 padded output rows of the
+    # tcnn encoders
     assert sum(math.prod(s) for s in shapes.values()) == 128_699_904 + 2 * 15 * 768
 
 

@@ -1,4 +1,5 @@
-"""Rendering: ray layouts, neighbour descriptors, MLP shapes, sparse sampling and both compositing rules vs hand computations."""
+"""Rendering: ray layouts, neighbour descriptors, MLP shapes, sparse sampling and both compositing rules vs hand
+computations."""
 
 from __future__ import annotations
 
@@ -166,7 +167,8 @@ def test_field_mlp_is_bias_free_leaky_relu_with_the_reference_shapes():
     assert all(m.negative_slope == 0.01 for m in mlp.encoder if isinstance(m, torch.nn.LeakyReLU))
     feature, density = mlp(torch.randn(5, 4, 32), torch.randn(5, 4, 6))
     assert feature.shape == (5, 32) and density.shape == (5,)
-    # tiny-cuda-nn stores the 769 output rows padded to 784: our weights + 15 x 768 padding = the flat sizes of docs/g3dlf-model.md §5.3
+    # tiny-cuda-nn stores the 769 output rows padded to 784: our weights + 15 x 768 padding = the flat sizes of
+    # docs/g3dlf-model.md §5.3
     with torch.device("meta"):
         view_mlp = FieldMLP(768, 4, paper().view.mlp)
         bev_mlp = FieldMLP(768, 4, paper().bev.mlp)

@@ -1,4 +1,5 @@
-"""`g3dlf_data.inspection.viewer`: a Rerun recording of an ingested synthetic ScanNet scene, read back with Rerun's own reader."""
+"""`g3dlf_data.inspection.viewer`: a Rerun recording of an ingested synthetic ScanNet scene, read back with Rerun's own
+reader."""
 
 from __future__ import annotations
 

@@ -64,7 +64,8 @@ def test_filters_by_granularity_and_source(q):
 
 def test_view_query_uses_depth_for_occlusion(q):
     r = q.in_view("scene0000_00", 0)
-    # The box behind the chair projects into the image but disagrees with the depth; the table is behind the camera side.
+    # The box behind the chair projects into the image but disagrees with the depth; the table is behind the camera
+    # side.
     assert ids(r) == [3]
     assert r.instances[0].points_in_region >= 21 * 21 - 2 * 21  # the front face, minus image-border effects
 
@@ -95,7 +96,8 @@ def test_instance_at_nearest_within_distance(q):
 
 
 def test_instance_at_many_points_is_the_kd_tree_answer(q):
-    # enough query points for the sorted search, then for the grid: empty and single-instance cells answered without the tree
+    # enough query points for the sorted search, then for the grid: empty and single-instance cells answered without the
+    # tree
     rng = np.random.default_rng(4)
     pts = rng.uniform(-3.0, 3.0, (3 * NEAR_GRID_MIN_QUERIES, 3)).astype(np.float32)
     scene = q.points("scene0000_00")

@@ -1,4 +1,5 @@
-"""g3dlf_data.scan.ply against PLY files written byte for byte as ScanNet's meshes are (docs/dataset-formats.md §1.4)."""
+"""g3dlf_data.scan.ply against PLY files written byte for byte as ScanNet's meshes are (docs/dataset-formats.md
+§1.4)."""
 
 from __future__ import annotations
 

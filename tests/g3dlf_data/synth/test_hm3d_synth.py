@@ -1,4 +1,5 @@
-"""Synthetic HM3D writer: release layouts, semantic.txt quirks, glb contents (unlit, NEAREST, JPEG, Y-up nodes), truth, determinism."""
+"""Synthetic HM3D writer: release layouts, semantic.txt quirks, glb contents (unlit, NEAREST, JPEG, Y-up nodes), truth,
+determinism."""
 
 from __future__ import annotations
 

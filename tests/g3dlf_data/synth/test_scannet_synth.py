@@ -354,7 +354,8 @@ def test_ply_headers_layout_and_raw_frame(release):
     )
 
 
-# ------------------------------------------------------------------------------------------------ segs, aggregation, tsv, splits
+# ------------------------------------------------------------------------------------------------ segs, aggregation,
+# tsv, splits
 
 
 def test_segs_are_root_vertex_ids(release):
@@ -584,7 +585,8 @@ def test_sceneverse_scannet(release):
     )
 
 
-# ------------------------------------------------------------------------------------------------ room, renderer, trajectory
+# ------------------------------------------------------------------------------------------------ room, renderer,
+# trajectory
 
 
 def test_rooms_are_deterministic_dense_and_hold_stacked_and_unannotated_geometry():

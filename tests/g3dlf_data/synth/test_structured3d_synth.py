@@ -172,7 +172,7 @@ def test_empty_configuration_has_no_furniture_and_same_camera(release):
 
 def test_seed_makes_it_reproducible(tmp_path):
     first = write_structured3d(tmp_path / "a", rooms=1, views_per_room=1, panorama=False, seed=7)
-    second = write_structured3d(tmp_path / "b", rooms=1, views_per_room=1, panorama=False, seed=7)
+    write_structured3d(tmp_path / "b", rooms=1, views_per_room=1, panorama=False, seed=7)
     view = first.scenes[0].rooms[0].views[0].folder.relative_to(tmp_path / "a")
     for name in ("depth.png", "instance.png", "semantic.png", "camera_pose.txt"):
         assert (tmp_path / "a" / view / name).read_bytes() == (tmp_path / "b" / view / name).read_bytes()

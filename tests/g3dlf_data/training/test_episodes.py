@@ -3,7 +3,8 @@
 Room (world z-up, metres), cameras at (0, 0, 0.52):
 - wall, instance 5: the plane y = 2.02, x in [-3, 3], z in [0, 2.5]
 - office chair, instance 3: the box x in [0.5, 1], y in [1, 1.5], z in [0, 0.5]
-- plant, instance 7 (only in room0: below --min-count 2, so not in the vocabulary): x in [-1, -0.6], y in [1.4, 1.6], z in [0, 0.4]
+- plant, instance 7 (only in room0: below --min-count 2, so not in the vocabulary): x in [-1, -0.6], y in [1.4, 1.6],
+  z in [0, 0.4]
 - unannotated clutter: x in [-2, -1.5], y in [0.5, 1], z in [0, 0.3]
 Frames: 0 looks +y (depth: the box front face y = 1 and the wall; columns < 16 read 0), 10 looks +x
 (constant depth 1.5), 20 has no pose, 30 looks +y with an all-zero depth, 40 and 50 look +y.
@@ -340,7 +341,8 @@ def test_bev_first_point_from_above_and_span():
     bev = bev_window(
         xyz, ScenePoints(xyz, ids), np.array([0.0, 0.0, 1.0]), 0.0, cells=8, cell_m=0.5, span_m=1.6, radius=0.4
     )
-    # (1, 0.02): forward 1 -> row floor(4 - 2) = 2, left 0.02 -> column 3; z 2.0 is above the camera, -1.5 below the span
+    # (1, 0.02): forward 1 -> row floor(4 - 2) = 2, left 0.02 -> column 3; z 2.0 is above the camera, -1.5 below the
+    # span
     assert bev.instance[2, 3] == 2 and bev.surface[2, 3].tolist() == pytest.approx([1.0, 0.02, 0.9])
     assert bev.instance[4, 0] == -1 and np.isnan(bev.surface[4, 0]).all()  # (0, 3) is 3 m left: outside the 4 m window
     assert np.isfinite(bev.surface[..., 0]).sum() == 1

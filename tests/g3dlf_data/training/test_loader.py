@@ -108,7 +108,8 @@ def test_a_workers_bev_arrays_arrive_together_on_one_shared_block(rooms):
 
 
 def _page_faults_of_growing_temporaries(tune: bool) -> int:
-    """Minor page faults of writing 20 temporaries of growing size (1-2 MB, each freed before the next), in this process."""
+    """Minor page faults of writing 20 temporaries of growing size (1-2 MB, each freed before the next), in this
+    process."""
     if tune:
         _reuse_freed_memory()
     start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt

@@ -68,7 +68,8 @@ def test_the_pool_stays_within_its_bytes(monkeypatch):
 
 
 class _Numbered(Dataset):
-    """Item i: a (1024, 1536) uint8 image (1.5 MB: above the by-value size) of value i on a worker block, sent the way episodes are."""
+    """Item i: a (1024, 1536) uint8 image (1.5 MB: above the by-value size) of value i on a worker block, sent the way
+    episodes are."""
 
     def __len__(self) -> int:
         return 24

@@ -1,4 +1,5 @@
-"""HM3D-Semantics reader on synthetic release-format scenes: layouts, frame, per-texel ids, frames, errors, SceneVerse join."""
+"""HM3D-Semantics reader on synthetic release-format scenes: layouts, frame, per-texel ids, frames, errors, SceneVerse
+join."""
 
 from __future__ import annotations
 
@@ -256,7 +257,8 @@ def write_txt(path, text: str, newline: str = "\n"):
 def test_semantic_txt_quirks(tmp_path):
     path = write_txt(
         tmp_path / "x.semantic.txt",
-        'HM3D Semantic Annotations\n1,C9C373,"door",0\n\n2,a0b0c,"table, dining",3\n3,87E719,"say ""hi"" sign",1\n4,C9C373,"copy",0\nnot a line\n5,000000,"black",0\n1,ABCDEF,"again",2\n',
+        'HM3D Semantic Annotations\n1,C9C373,"door",0\n\n2,a0b0c,"table, dining",3\n3,87E719,"say ""hi"" '
+        'sign",1\n4,C9C373,"copy",0\nnot a line\n5,000000,"black",0\n1,ABCDEF,"again",2\n',
         "\r\n",
     )
     report = SceneReport("s")

@@ -1,4 +1,5 @@
-"""pipelines.sources.scannet against a tiny scene written in ScanNet's own on-disk formats (docs/dataset-formats.md §1, §6).
+"""pipelines.sources.scannet against a tiny scene written in ScanNet's own on-disk formats (docs/dataset-formats.md §1,
+§6).
 
 The fixture is built here with struct/zlib/cv2/json, byte for byte as the release stores it: a
 6-frame version-4 .sens (32x24 JPEG colour, 16x12 zlib depth, IMU count), binary PLY meshes,

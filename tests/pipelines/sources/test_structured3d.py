@@ -1,4 +1,5 @@
-"""Structured3D reader: a hand-written view with known numbers, the synthetic release, bad input and the SceneVerse join."""
+"""Structured3D reader: a hand-written view with known numbers, the synthetic release, bad input and the SceneVerse
+join."""
 
 from __future__ import annotations
 
@@ -468,7 +469,8 @@ def test_errata_parsing_is_tolerant_and_can_be_given_explicitly(small, tmp_path_
     room_id = int(view.parent.parent.parent.name)
     errata = tmp_path_factory.mktemp("meta") / "my_errata.txt"
     errata.write_bytes(
-        f"# invalid scene\r\nscene_01155\r\n\r\nscene_00000/{room_id}  # trailing comment\r\nnot an entry\r\nscene_00043_room_1518".encode()
+        f"# invalid scene\r\nscene_01155\r\n\r\nscene_00000/{room_id}  # trailing comment\r\n"
+        "not an entry\r\nscene_00043_room_1518".encode()
     )
     parsed = s3d.read_errata(errata)
     assert parsed.scenes == {"scene_01155"} and parsed.rooms == {("scene_00000", room_id), ("scene_00043", 1518)}
