@@ -30,7 +30,10 @@ def export_reference_command(
     ),
     progress: bool = typer.Option(True, help="Show a progress bar over frames."),
 ) -> None:
-    """Export frames_square, SceneVerse-style point clouds and labels, the align matrices and 3dff_*_annotations.json.
+    """Write a DATASET as the reference trainer's data/ folder (not a model: see `g3dlf export-reference`).
+
+    The folder holds frames_square, SceneVerse-style point clouds and labels, the align matrices and
+    3dff_*_annotations.json.
 
     Poses are written in the raw ScanNet frame, as the reference expects. More scenes exported into the same OUT with
     the same settings are merged in.

@@ -70,7 +70,9 @@ def export_reference_command(
         help="dtype of the flat tiny-cuda-nn vectors (float16 halves their size; float32 round-trips exactly).",
     ),
 ) -> None:
-    """Write the reference g3D-LF 3dff.pth (Feature_Fields keys, flat tiny-cuda-nn vectors) for the downstream VLN /
+    """Write a trained MODEL as the reference 3dff.pth checkpoint (not data: see `g3dlf-data export-reference`).
+
+    The checkpoint has the reference's Feature_Fields keys and flat tiny-cuda-nn vectors, for the downstream VLN /
     ObjectNav code."""
     import torch
 

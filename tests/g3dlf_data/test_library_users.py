@@ -1,7 +1,7 @@
-"""The README's "Using the shards from other tools" snippets, run as written on an ingested dataset.
+"""The "Using the shards from other tools" snippets of docs/other-tools.md, run as written on an ingested dataset.
 
 Each Python block runs in its own interpreter (Hugging Face `datasets` offline, its cache in a temporary
-folder), from a folder holding the dataset at ``demo_out/dataset`` as the README assumes; the values it
+folder), from a folder holding the dataset at ``demo_out/dataset`` as the page assumes; the values it
 leaves behind must equal what `DatasetReader` reads. The bash block runs the DuckDB CLI.
 """
 
@@ -21,9 +21,10 @@ import pytest
 from g3dlf_data.dataset.reader import DatasetReader
 
 REPO = Path(__file__).resolve().parents[2]
+PAGE = REPO / "docs" / "other-tools.md"
 SECTION = "## Using the shards from other tools"
 BIN = Path(sys.executable).parent
-# what each Python block leaves behind, in README order: pyarrow, duckdb, pandas, datasets
+# what each Python block leaves behind, in page order: pyarrow, duckdb, pandas, datasets
 BLOCK_RESULTS = [
     ("instances", "points"),
     ("descriptions", "frames_per_scene"),
@@ -49,8 +50,8 @@ with open(_os.environ["SNIPPET_OUT"], "w") as _f:
 """
 
 
-def readme_blocks() -> list[tuple[str, str]]:
-    text = (REPO / "README.md").read_text()
+def page_blocks() -> list[tuple[str, str]]:
+    text = PAGE.read_text()
     section = text[text.index(SECTION) :]
     section = section[: section.index("\n## ", len(SECTION))]
     return re.findall(r"```(\w+)\n(.*?)```", section, flags=re.S)
@@ -58,7 +59,7 @@ def readme_blocks() -> list[tuple[str, str]]:
 
 @pytest.fixture()
 def workdir(tiny_dataset, tmp_path) -> Path:
-    """A folder with the shared two-scene test dataset at demo_out/dataset, where the README expects it."""
+    """A folder with the shared two-scene test dataset at demo_out/dataset, where the page expects it."""
     work = tmp_path / "work"
     (work / "demo_out").mkdir(parents=True)
     (work / "demo_out" / "dataset").symlink_to(tiny_dataset, target_is_directory=True)
@@ -105,7 +106,7 @@ def run_block(code: str, names: tuple[str, ...], workdir: Path, tmp_path: Path) 
 
 
 def test_the_section_has_the_blocks_this_test_runs():
-    assert [lang for lang, _ in readme_blocks()] == ["python"] * len(BLOCK_RESULTS) + ["bash"]
+    assert [lang for lang, _ in page_blocks()] == ["python"] * len(BLOCK_RESULTS) + ["bash"]
 
 
 def expected_instances(reader: DatasetReader) -> list[dict]:
@@ -115,7 +116,7 @@ def expected_instances(reader: DatasetReader) -> list[dict]:
 @pytest.mark.parametrize("block", range(len(BLOCK_RESULTS)), ids=["pyarrow", "duckdb", "pandas", "datasets"])
 def test_readme_snippet_reads_what_our_reader_reads(block, workdir, reader, tmp_path):
     names = BLOCK_RESULTS[block]
-    _, code = readme_blocks()[block]
+    _, code = page_blocks()[block]
     got = run_block(code, names, workdir, tmp_path)
     scenes = reader.scene_ids()
     assert len(scenes) == 2
@@ -160,7 +161,7 @@ def test_readme_snippet_reads_what_our_reader_reads(block, workdir, reader, tmp_
 def test_readme_duckdb_cli_line(workdir, reader):
     if not (BIN / "duckdb").exists():
         pytest.skip(f"the DuckDB CLI is not installed in {BIN} (pip install duckdb-cli, part of the dev extra)")
-    lang, code = readme_blocks()[-1]
+    lang, code = page_blocks()[-1]
     lines = [line for line in code.splitlines() if line.strip() and not line.startswith("#")]
     assert len(lines) == 2 and all(
         line.startswith(".venv/bin/duckdb ") for line in lines
