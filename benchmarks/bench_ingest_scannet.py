@@ -10,7 +10,8 @@ Four ways through one scene are timed (warm page cache for all):
 - SensReader-style: what the official SensorData.py export does per frame (decode the JPEG and
   write it again as JPEG, decompress depth and write a 16-bit PNG, write the pose as text);
 - ours: `pipelines.ingest_driver.ingest` of the scene (frames, points, instances, manifest, catalog), in a
-  warm process (libraries imported, as in a worker after its first scene).
+  warm process (libraries imported, as in a worker after its first scene), and as the `g3dlf-data ingest`
+  command in a fresh process (every import counted, as a user running it on one scene sees it).
 Each is given in wall-clock seconds and process CPU seconds (which other jobs on the machine do
 not inflate). Then ours on two real-size scenes with 1 and 2 local workers, and our peak memory at
 two frame counts (it must not grow with the number of frames).
@@ -91,13 +92,11 @@ def sensreader_export(path: Path, out: Path, limit: int) -> tuple[float, float, 
 
 
 # A warm worker process, as a Ray worker or pool process is after its first scene: the libraries
-# ingest uses are imported before the clock starts (pyarrow's first conversion imports pandas when
-# it is installed, ~1 s once per process).
+# ingest uses are imported before the clock starts.
 _CHILD = """
 import json, sys, time
 import duckdb, pyarrow as pa, pyarrow.parquet, pipelines.sources.scannet
 from pipelines.ingest_driver import ingest
-pa.array([b""])
 root, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
 pool_start = 0.0
 if workers > 1:  # what ingest's spawn pool pays before its first scene, timed apart
@@ -136,6 +135,21 @@ def ours(root: Path, out: Path, workers: int = 1) -> dict:
     return result
 
 
+def ours_cold(root: Path, out: Path) -> tuple[float, float]:
+    """`g3dlf-data ingest` as a user types it: a fresh process, every import and the catalog included; wall
+    and CPU seconds from the outside."""
+    shutil.rmtree(out, ignore_errors=True)
+    command = [sys.executable, "-m", "cli.data", "ingest", "scannet", str(root), "--out", str(out), "--no-progress"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    wall = time.perf_counter() - start
+    if proc.returncode:
+        raise SystemExit(proc.stderr)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+
+
 def sens_of(release) -> Path:
     scene = release.scenes[0]
     return release.scans_dir / scene.scene_id / f"{scene.scene_id}.sens"
@@ -152,6 +166,7 @@ def one_scene_rows(name: str, release, work: Path, baseline_frames: int) -> dict
     shutil.rmtree(work / f"sensreader-{name}")
     runs = [ours(release.root, work / f"ours-{name}") for _ in range(2)]
     best = min(runs, key=lambda r: r["seconds"])
+    cold = [ours_cold(release.root, work / f"cold-{name}") for _ in range(2)]
     return {
         "frames": n,
         "mb_per_frame": sens.stat().st_size / n / 1e6,
@@ -159,27 +174,34 @@ def one_scene_rows(name: str, release, work: Path, baseline_frames: int) -> dict
         "copy": (n / copy[0], n / max(copy[1], 1e-9)),
         "sensreader": (base_n / base_wall, base_n / base_cpu),
         "ours": (n / best["seconds"], n / min(r["cpu_seconds"] for r in runs)),
+        "cold": (n / min(wall for wall, _ in cold), n / min(cpu for _, cpu in cold)),
         "peak_rss_mb": best["peak_rss_mb"],
     }
 
 
 def print_rows(name: str, r: dict) -> None:
     print(f"\n{name}: {r['frames']} frames, {r['mb_per_frame'] * 1000:.0f} KB a frame")
-    print(f"  {'method':<28} {'frames/s (wall)':>16} {'frames per CPU-s':>17}")
+    print(f"  {'method':<30} {'frames/s (wall)':>16} {'frames per CPU-s':>17}")
     labels = {
         "plain": "plain sequential read",
         "copy": "copy + fsync of the .sens",
         "sensreader": "SensReader-style export",
-        "ours": "g3dlf-data ingest",
+        "ours": "g3dlf-data ingest (warm)",
+        "cold": "g3dlf-data ingest (cold CLI)",
     }
     for key, label in labels.items():
         wall, cpu = r[key]
-        print(f"  {label:<28} {wall:>16.1f} {cpu:>17.1f}")
+        print(f"  {label:<30} {wall:>16.1f} {cpu:>17.1f}")
     ours_wall, ours_cpu = r["ours"]
     print(f"  copy + fsync / ours:      {r['copy'][0] / ours_wall:.2f}x wall (target <= 1.3x)")
     print(
         f"  ours / SensReader-style:  {ours_wall / r['sensreader'][0]:.1f}x wall, "
         f"{ours_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x)"
+    )
+    cold_wall, cold_cpu = r["cold"]
+    print(
+        f"  cold CLI / SensReader:    {cold_wall / r['sensreader'][0]:.1f}x wall, "
+        f"{cold_cpu / r['sensreader'][1]:.1f}x CPU (target >= 10x; {r['frames'] / cold_wall:.2f} s a scene)"
     )
     print(f"  plain read / ours:        {r['plain'][0] / ours_wall:.2f}x wall")
 

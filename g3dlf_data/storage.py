@@ -695,24 +695,32 @@ def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> pq.ParquetFi
         return pq.ParquetFile(s3_filesystem().open_input_file(path.fs_path), **kwargs)
 
 
-def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> pa.Table:
-    """`pyarrow.parquet.read_table` on a local file or object.
+def read_parquet(
+    location: str | os.PathLike | S3Path, *, columns: list[str] | None = None, schema: pa.Schema | None = None
+) -> pa.Table:
+    """A Parquet file's table (``columns`` only, when given) from a local file or object.
 
     On object storage an object of at most `WHOLE_READ_BYTES` is fetched in one GET and parsed in memory
     (a footer read and a data read would be two requests for fewer bytes than a request's latency
-    carries); a larger one is read in place, fetching only the asked columns.
+    carries); a larger one is read in place, fetching only the asked columns. The file is read with
+    `ParquetFile`: `pq.read_table` goes through `pyarrow.dataset`, whose first import also imports pandas
+    (0.2 s or more of a one-scene command). Only a file whose schema differs from ``schema`` is read
+    by `pq.read_table`, as that schema (missing columns as nulls, types cast).
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     path = as_path(location)
-    if isinstance(path, Path):
-        return pq.read_table(path, **kwargs)
     with translate_errors(path):
-        source = s3_filesystem().open_input_file(path.fs_path)
-        if source.size() <= WHOLE_READ_BYTES:
-            source = pa.BufferReader(source.read())
-        return pq.read_table(source, **kwargs)
+        source = path
+        if isinstance(path, S3Path):
+            source = s3_filesystem().open_input_file(path.fs_path)
+            if source.size() <= WHOLE_READ_BYTES:
+                source = pa.BufferReader(source.read())
+        table = pq.ParquetFile(source).read(columns=columns)
+        if schema is not None and not table.schema.equals(schema):
+            table = pq.read_table(source, columns=columns, schema=schema)
+        return table
 
 
 def parquet_dataset(locations: list[StoragePath], schema: pa.Schema) -> pyarrow.dataset.Dataset:

@@ -24,6 +24,7 @@ import duckdb
 import pyarrow as pa
 
 import schemas
+from g3dlf_data.dataset import arrow_columns
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest_and_digest, write_manifest
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import (
@@ -44,6 +45,16 @@ CATALOG_STORAGE_VERSION = "v1.1.0"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
 READ_THREADS = 8
+_FILES = pa.schema(
+    [
+        ("path", pa.string()),
+        ("table", pa.string()),
+        ("scene_id", pa.string()),
+        ("rows", pa.int64()),
+        ("bytes", pa.int64()),
+        ("sha256", pa.string()),
+    ]
+)  # the manifest's file entries, as the catalog's `files` table holds them
 
 
 def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
@@ -70,9 +81,9 @@ def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
             rows["num_rows"].append(group.num_rows)
             rows["frame_min"].append(stats.min if stats is not None and stats.has_min_max else None)
             rows["frame_max"].append(stats.max if stats is not None and stats.has_min_max else None)
-    return pa.table(
+    return arrow_columns.table(
         rows,
-        schema=pa.schema(
+        pa.schema(
             [
                 ("scene_id", pa.string()),
                 ("file", pa.string()),
@@ -111,24 +122,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             con.register("_incoming", _frame_row_groups(dataset_dir, files))
             con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
             con.unregister("_incoming")
-            con.register(
-                "_incoming",
-                pa.Table.from_pylist(files)
-                if files
-                else pa.table(
-                    {
-                        k: pa.array([], t)
-                        for k, t in (
-                            ("path", pa.string()),
-                            ("table", pa.string()),
-                            ("scene_id", pa.string()),
-                            ("rows", pa.int64()),
-                            ("bytes", pa.int64()),
-                            ("sha256", pa.string()),
-                        )
-                    }
-                ),
-            )
+            con.register("_incoming", arrow_columns.table({k: [f[k] for f in files] for k in _FILES.names}, _FILES))
             con.execute('CREATE TABLE files AS SELECT path, "table", scene_id, "rows", bytes, sha256 FROM _incoming')
             con.unregister("_incoming")
             for view in _VIEWS:

@@ -32,6 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
+from g3dlf_data.dataset import arrow_columns
 from g3dlf_data.dataset.report import ReportEntry
 from g3dlf_data.scan.scene import UNANNOTATED, Frame, Scene
 from g3dlf_data.storage import (
@@ -71,8 +72,9 @@ class _HashingSink:
     Arrow reaches it through a native buffer (`open_stream`) that gathers its many small writes (page
     headers, small columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are
     few; hashing and the write calls release the GIL, so they overlap with Arrow encoding the next
-    row group. Every `SYNC_EVERY_BYTES` the thread also has the disk write what it has (fdatasync),
-    so the fsync at commit finds little left to do. The digest costs no second read of the file.
+    row group. Locally, every `SYNC_EVERY_BYTES` a third thread has the disk write what the file holds
+    (fdatasync) while hashing and writing go on, so the disk works alongside both threads and the fsync
+    at commit finds little left to do. The digest costs no second read of the file.
     """
 
     CHUNK_BYTES = 4 << 20
@@ -85,10 +87,17 @@ class _HashingSink:
         self._hash = hashlib.sha256()
         self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._drain, daemon=True)
-        self._thread.start()
         self._closing = False
         self.size = 0
+        self._sync_wanted = threading.Event()
+        self._syncer: threading.Thread | None = None
+        if self._local:  # an upload has no page cache to drain
+            self._syncer = threading.Thread(
+                target=self._sync_when_asked, args=(self._file.fileno(),), name="shard-sync", daemon=True
+            )
+            self._syncer.start()
+        self._thread = threading.Thread(target=self._drain, name="shard-write", daemon=True)
+        self._thread.start()
 
     def _drain(self) -> None:
         unsynced = 0
@@ -99,12 +108,24 @@ class _HashingSink:
                 self._hash.update(chunk)
                 self._file.write(chunk)
                 unsynced += len(chunk)
-                if self._local and unsynced >= self.SYNC_EVERY_BYTES:  # an upload has no page cache to drain
+                if self._syncer is not None and unsynced >= self.SYNC_EVERY_BYTES:
                     self._file.flush()
-                    os.fdatasync(self._file.fileno())
+                    self._sync_wanted.set()
                     unsynced = 0
             except BaseException as err:  # e.g. the disk is full: reported by the next write() or close()
                 self._error = err
+
+    def _sync_when_asked(self, fd: int) -> None:
+        """fdatasync ``fd`` each time `_drain` asks, until `close` asks with the file complete."""
+        while True:
+            self._sync_wanted.wait()
+            self._sync_wanted.clear()
+            if self._closing:
+                return  # commit_parts fsyncs the whole file
+            try:
+                os.fdatasync(fd)
+            except OSError as err:
+                self._error = self._error or err
 
     def _raise_error(self) -> None:
         if self._error is not None:
@@ -138,6 +159,9 @@ class _HashingSink:
             self._closing = True
             self._chunks.put(None)
             self._thread.join()
+            if self._syncer is not None:
+                self._sync_wanted.set()
+                self._syncer.join()
             try:
                 self._file.close()
             except BaseException as err:
@@ -240,17 +264,21 @@ class TableShardWriter:
         schemas.check_table(self.table, batch, where=f"scene {self.scene_id}")
         self._pending.append(batch)
         self._pending_rows += batch.num_rows
-        while self._pending_rows >= self.row_group_rows:
-            self._flush_row_group(self.row_group_rows)
-
-    def _flush_row_group(self, rows: int) -> None:
-        combined = pa.concat_tables(self._pending)
-        group, rest = combined.slice(0, rows), combined.slice(rows)
+        if self._pending_rows < self.row_group_rows:
+            return
+        queued = pa.concat_tables(self._pending) if len(self._pending) > 1 else batch
+        start = 0
+        while queued.num_rows - start >= self.row_group_rows:
+            self._write_row_group(queued.slice(start, self.row_group_rows))
+            start += self.row_group_rows
+        rest = queued.slice(start)
         self._pending = [rest] if rest.num_rows else []
         self._pending_rows = rest.num_rows
+
+    def _write_row_group(self, group: pa.Table) -> None:
         if self._writer is None:
             self._open_part()
-        self._writer.write_table(group, row_group_size=rows)
+        self._writer.write_table(group, row_group_size=group.num_rows)
         self._rows_in_part += group.num_rows
         if self._stream.tell() >= self.max_file_bytes:
             self._close_part()
@@ -258,7 +286,7 @@ class TableShardWriter:
     def close(self) -> list[_Part]:
         """Write what is left; a table with no rows still gets one (empty) part so readers find it."""
         if self._pending_rows:
-            self._flush_row_group(self._pending_rows)
+            self._write_row_group(pa.concat_tables(self._pending))
         if self._writer is None and not self.parts:
             self._open_part()
         if self._writer is not None:
@@ -302,19 +330,6 @@ def _matrix_list(matrix: np.ndarray) -> list[float]:
     return np.asarray(matrix, dtype=np.float64).reshape(16).tolist()
 
 
-def _blob_array(values: list[bytes | None]) -> pa.Array:
-    """A binary array of image payloads in one copy (one join), not grown value by value as
-    `pa.array` does; ``None`` entries are nulls."""
-    sizes = np.fromiter((0 if v is None else len(v) for v in values), np.int64, len(values))
-    offsets = np.zeros(len(values) + 1, np.int32)
-    np.cumsum(sizes, out=offsets[1:])
-    validity = None
-    if any(v is None for v in values):
-        validity = pa.array([v is not None for v in values]).buffers()[1]
-    data = b"".join(v for v in values if v is not None)
-    return pa.Array.from_buffers(pa.binary(), len(values), [validity, pa.py_buffer(offsets), pa.py_buffer(data)])
-
-
 def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
     """One Arrow table for a batch of frames (column by column; image bytes are copied once)."""
     ci = [f.color_intrinsics for f in frames]
@@ -326,7 +341,7 @@ def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
         "view_name": [f.view_name for f in frames],
         "timestamp_us": [f.timestamp_us for f in frames],
         "pose_valid": [f.pose_valid for f in frames],
-        "camera_to_world": pa.FixedSizeListArray.from_arrays(pa.array(poses.reshape(-1)), 16),
+        "camera_to_world": poses,
         "camera_model": [k.model for k in ci],
         **{f"color_{a}": [getattr(k, a) for k in ci] for a in ("width", "height", "fx", "fy", "cx", "cy")},
         **{f"depth_{a}": [getattr(k, a) for k in di] for a in ("width", "height", "fx", "fy", "cx", "cy")},
@@ -334,20 +349,20 @@ def frames_to_table(scene_id: str, frames: list[Frame]) -> pa.Table:
         "depth_encoding": [f.depth_encoding for f in frames],
         "depth_scale": [f.depth_scale for f in frames],
         "depth_kind": [f.depth_kind for f in frames],
-        "color": _blob_array([f.color for f in frames]),
-        "depth": _blob_array([f.depth for f in frames]),
-        "instance": _blob_array([f.instance for f in frames]),
+        "color": [f.color for f in frames],
+        "depth": [f.depth for f in frames],
+        "instance": [f.instance for f in frames],
     }
-    return pa.table(cols, schema=schemas.table_schema("frames"))
+    return arrow_columns.table(cols, schemas.table_schema("frames"))
 
 
 def points_to_table(scene: Scene) -> pa.Table:
     p = scene.points
     n = len(p)
     minus_one = np.full(n, -1, dtype=np.int32)
-    return pa.table(
+    return arrow_columns.table(
         {
-            "scene_id": pa.array(np.full(n, scene.scene_id, dtype=object), pa.string()),
+            "scene_id": [scene.scene_id] * n,
             "point_index": np.arange(n, dtype=np.int32),
             "x": p.xyz[:, 0].astype(np.float32),
             "y": p.xyz[:, 1].astype(np.float32),
@@ -360,7 +375,7 @@ def points_to_table(scene: Scene) -> pa.Table:
             "segment_id": minus_one if p.segment_id is None else p.segment_id.astype(np.int32),
             "room_id": minus_one if p.room_id is None else p.room_id.astype(np.int32),
         },
-        schema=schemas.table_schema("points"),
+        schemas.table_schema("points"),
     )
 
 
@@ -406,30 +421,30 @@ def instances_to_table(scene: Scene) -> pa.Table:
     }
     for name in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "cx", "cy", "cz"):
         cols[name] = geometry[name].astype(np.float32)
-    return pa.table(cols, schema=schemas.table_schema("instances"))
+    return arrow_columns.table(cols, schemas.table_schema("instances"))
 
 
 def descriptions_to_table(scene: Scene) -> pa.Table:
     d = scene.descriptions
-    return pa.table(
+    return arrow_columns.table(
         {
             "scene_id": [scene.scene_id] * len(d),
             "description_id": [x.description_id for x in d],
-            "instance_id": pa.array([x.instance_id for x in d], pa.int32()),
-            "anchor_instance_ids": pa.array([list(x.anchor_instance_ids) for x in d], pa.list_(pa.int32())),
+            "instance_id": [x.instance_id for x in d],
+            "anchor_instance_ids": [list(x.anchor_instance_ids) for x in d],
             "granularity": [x.granularity for x in d],
             "source": [x.source for x in d],
             "target_category": [x.target_category for x in d],
             "text": [x.text for x in d],
         },
-        schema=schemas.table_schema("descriptions"),
+        schemas.table_schema("descriptions"),
     )
 
 
 def scene_row(scene: Scene, num_frames: int, num_valid: int) -> pa.Table:
     transforms = {name: _matrix_list(m) for name, m in sorted(scene.transforms.items())}
     raw_to_world = scene.transforms.get("raw_to_world", np.eye(4))
-    return pa.table(
+    return arrow_columns.table(
         {
             "scene_id": [scene.scene_id],
             "source": [scene.source],
@@ -444,7 +459,7 @@ def scene_row(scene: Scene, num_frames: int, num_valid: int) -> pa.Table:
             "num_descriptions": [len(scene.descriptions)],
             "raw_files": [sorted(scene.raw_files)],
         },
-        schema=schemas.table_schema("scenes"),
+        schemas.table_schema("scenes"),
     )
 
 

@@ -1,5 +1,7 @@
 import hashlib
 import json
+import os
+import threading
 
 import numpy as np
 import pyarrow as pa
@@ -55,11 +57,21 @@ def test_frames_are_grouped_and_capped(tmp_path):
 
 
 def test_periodic_data_sync_writes_the_same_bytes(tmp_path, monkeypatch):
-    """Parts larger than the sink's sync interval are synced as they are written (real parts are ~256 MB)."""
+    """Parts larger than the sink's sync interval are synced as they are written (real parts are ~256 MB), on
+    their own thread, so the thread that hashes and writes never waits for the disk."""
     plain = write_scene(tmp_path / "plain", make_scene(), [])
     monkeypatch.setattr(_HashingSink, "SYNC_EVERY_BYTES", 1)
     monkeypatch.setattr(_HashingSink, "CHUNK_BYTES", 64)
+    synced_by: list[str] = []
+    fdatasync = os.fdatasync
+
+    def recorded_fdatasync(fd: int) -> None:
+        synced_by.append(threading.current_thread().name)
+        fdatasync(fd)
+
+    monkeypatch.setattr(os, "fdatasync", recorded_fdatasync)
     synced = write_scene(tmp_path / "synced", make_scene(), [])
+    assert synced_by and set(synced_by) == {"shard-sync"}, synced_by
     assert [f["sha256"] for f in synced["files"]] == [f["sha256"] for f in plain["files"]]
     for f in synced["files"]:
         assert hashlib.sha256((tmp_path / "synced" / f["path"]).read_bytes()).hexdigest() == f["sha256"]

@@ -1,0 +1,106 @@
+"""Arrow arrays and tables built straight from their buffers, for the rows the shard writer makes.
+
+In: a column's values (a Python list, or a numpy array for numbers) and the Arrow type the table schema gives
+the column. Out: the `pa.Array` (`column`) or the `pa.Table` (`table`) that `pa.array` / `pa.table` would build
+from them, value for value, nulls (``None``) included.
+
+Why not `pa.array`: its first call in a process imports pandas (to ask whether the values are a DataFrame or a
+Series), 0.2-0.4 s of a cold `g3dlf-data ingest` of a scene, which never uses pandas. An array built from its
+buffers asks nothing. Binary and string values are joined in one copy, not grown value by value. The types are
+the ones the table schemas use; any other is a `TypeError`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import pyarrow as pa
+
+_NUMPY_DTYPE = {
+    pa.uint8(): np.uint8,
+    pa.int16(): np.int16,
+    pa.int32(): np.int32,
+    pa.int64(): np.int64,
+    pa.float32(): np.float32,
+    pa.float64(): np.float64,
+}
+_MAX_OFFSET = np.iinfo(np.int32).max
+
+
+def _validity(values: Sequence[Any]) -> pa.Buffer | None:
+    """The validity bitmap of ``values`` (bit set = not None), or None when nothing is null."""
+    present = np.fromiter((v is not None for v in values), dtype=bool, count=len(values))
+    return None if present.all() else pa.py_buffer(np.packbits(present, bitorder="little"))
+
+
+def _offsets(sizes: np.ndarray) -> pa.Buffer:
+    """int32 offsets of consecutive values of ``sizes``; more than 2 GiB in one array is refused."""
+    total = int(sizes.sum())
+    if total > _MAX_OFFSET:
+        raise ValueError(f"{total} bytes or items do not fit one Arrow array with 32-bit offsets")
+    offsets = np.zeros(len(sizes) + 1, dtype=np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    return pa.py_buffer(offsets)
+
+
+def _numbers(values: Sequence[Any] | np.ndarray, arrow_type: pa.DataType) -> pa.Array:
+    dtype = _NUMPY_DTYPE[arrow_type]
+    if isinstance(values, np.ndarray):
+        return pa.Array.from_buffers(arrow_type, len(values), [None, pa.py_buffer(np.ascontiguousarray(values, dtype))])
+    data = np.array([0 if v is None else v for v in values], dtype=dtype)
+    return pa.Array.from_buffers(arrow_type, len(values), [_validity(values), pa.py_buffer(data)])
+
+
+def _booleans(values: Sequence[Any]) -> pa.Array:
+    bits = np.packbits(np.array([bool(v) for v in values], dtype=bool), bitorder="little")
+    return pa.Array.from_buffers(pa.bool_(), len(values), [_validity(values), pa.py_buffer(bits)])
+
+
+def _bytes_like(values: Sequence[Any], arrow_type: pa.DataType) -> pa.Array:
+    encoded = [v.encode("utf-8") if isinstance(v, str) else v for v in values]
+    if arrow_type == pa.string() and any(isinstance(v, bytes) for v in values):
+        raise TypeError("bytes given for a string column")
+    sizes = np.fromiter((0 if v is None else len(v) for v in encoded), dtype=np.int64, count=len(encoded))
+    data = b"".join(v for v in encoded if v is not None)
+    return pa.Array.from_buffers(arrow_type, len(values), [_validity(values), _offsets(sizes), pa.py_buffer(data)])
+
+
+def _lists(values: Sequence[Any], arrow_type: pa.ListType) -> pa.Array:
+    sizes = np.fromiter((0 if v is None else len(v) for v in values), dtype=np.int64, count=len(values))
+    items = column([item for v in values if v is not None for item in v], arrow_type.value_type)
+    return pa.Array.from_buffers(arrow_type, len(values), [_validity(values), _offsets(sizes)], children=[items])
+
+
+def _fixed_size_lists(values: Sequence[Any] | np.ndarray, arrow_type: pa.FixedSizeListType) -> pa.Array:
+    n = len(values)
+    flat = np.asarray(values, dtype=_NUMPY_DTYPE[arrow_type.value_type]).reshape(n * arrow_type.list_size)
+    return pa.Array.from_buffers(arrow_type, n, [None], children=[_numbers(flat, arrow_type.value_type)])
+
+
+def column(values: Sequence[Any] | np.ndarray | pa.Array, arrow_type: pa.DataType) -> pa.Array:
+    """``values`` as an Arrow array of ``arrow_type`` (an array of that type is returned as it is)."""
+    if isinstance(values, pa.Array):
+        if values.type != arrow_type:
+            raise TypeError(f"an array of {values.type} given for a {arrow_type} column")
+        return values
+    if arrow_type in _NUMPY_DTYPE:
+        return _numbers(values, arrow_type)
+    if arrow_type == pa.bool_():
+        return _booleans(values)
+    if arrow_type in (pa.string(), pa.binary()):
+        return _bytes_like(values, arrow_type)
+    if pa.types.is_list(arrow_type):
+        return _lists(values, arrow_type)
+    if pa.types.is_fixed_size_list(arrow_type):
+        return _fixed_size_lists(values, arrow_type)
+    raise TypeError(f"no buffer builder for Arrow type {arrow_type}")
+
+
+def table(columns: dict[str, Any], schema: pa.Schema) -> pa.Table:
+    """A table of ``schema`` whose columns are ``columns[name]`` (each as `column` builds it)."""
+    missing = [name for name in schema.names if name not in columns]
+    extra = [name for name in columns if name not in schema.names]
+    if missing or extra:
+        raise ValueError(f"columns do not match the schema: missing {missing}, not in it {extra}")
+    return pa.Table.from_arrays([column(columns[f.name], f.type) for f in schema], schema=schema)
