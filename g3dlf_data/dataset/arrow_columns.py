@@ -28,10 +28,15 @@ _NUMPY_DTYPE = {
 _MAX_OFFSET = np.iinfo(np.int32).max
 
 
-def _validity(values: Sequence[Any]) -> pa.Buffer | None:
+def _validity(values: Sequence[Any] | np.ndarray) -> pa.Buffer | None:
     """The validity bitmap of ``values`` (bit set = not None), or None when nothing is null."""
+    if isinstance(values, np.ndarray) and values.dtype != object:
+        return None
+    values = values if isinstance(values, list) else list(values)
+    if values.count(None) == 0:  # a C loop: the common case costs no Python per value
+        return None
     present = np.fromiter((v is not None for v in values), dtype=bool, count=len(values))
-    return None if present.all() else pa.py_buffer(np.packbits(present, bitorder="little"))
+    return pa.py_buffer(np.packbits(present, bitorder="little"))
 
 
 def _offsets(sizes: np.ndarray) -> pa.Buffer:
@@ -58,12 +63,26 @@ def _booleans(values: Sequence[Any]) -> pa.Array:
 
 
 def _bytes_like(values: Sequence[Any], arrow_type: pa.DataType) -> pa.Array:
-    encoded = [v.encode("utf-8") if isinstance(v, str) else v for v in values]
-    if arrow_type == pa.string() and any(isinstance(v, bytes) for v in values):
-        raise TypeError("bytes given for a string column")
-    sizes = np.fromiter((0 if v is None else len(v) for v in encoded), dtype=np.int64, count=len(encoded))
-    data = b"".join(v for v in encoded if v is not None)
-    return pa.Array.from_buffers(arrow_type, len(values), [_validity(values), _offsets(sizes), pa.py_buffer(data)])
+    validity = _validity(values)
+    present = [v for v in values if v is not None] if validity is not None else values
+    if arrow_type == pa.string():
+        try:
+            text = "".join(present)
+        except TypeError:
+            raise TypeError("bytes given for a string column") from None
+        data = text.encode("utf-8")
+        if len(data) != len(text):  # not all ASCII: characters are not bytes
+            present = [v.encode("utf-8") for v in present]
+            data = b"".join(present)
+    else:
+        data = b"".join(present)
+    sizes = np.zeros(len(values), dtype=np.int64)
+    lengths = np.fromiter(map(len, present), dtype=np.int64, count=len(present))
+    if validity is None:
+        sizes[:] = lengths
+    else:
+        sizes[[i for i, v in enumerate(values) if v is not None]] = lengths
+    return pa.Array.from_buffers(arrow_type, len(values), [validity, _offsets(sizes), pa.py_buffer(data)])
 
 
 def _lists(values: Sequence[Any], arrow_type: pa.ListType) -> pa.Array:
