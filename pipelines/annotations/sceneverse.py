@@ -18,6 +18,7 @@ unknown scenes or objects.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -34,7 +35,6 @@ from pipelines.annotations.scanrefer import (
     DescriptionCollector,
     SkippedRecords,
     parse_id_list,
-    parse_json,
     parse_object_id,
     read_json,
     read_json_array,
@@ -94,13 +94,25 @@ def scene_id_of(scan_id: str, dataset: str) -> str:
     return scan_id.removeprefix(f"{dataset}_")
 
 
-def _jsonl_records(path: Path) -> Iterator[object]:
-    """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated)."""
+@dataclass(frozen=True)
+class MalformedLine:
+    """A line of a JSON-lines file that is not valid JSON: a bad record, skipped and reported like any other."""
+
+    problem: str  # "line N, column C: malformed JSON (...)"
+
+
+def jsonl_records(path: Path) -> Iterator[object]:
+    """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated); a line that is not
+    JSON comes out as a `MalformedLine` naming its line number, so the caller skips that one record."""
     try:
         with as_path(path).open("r", encoding="utf-8-sig") as f:
             for line_number, line in enumerate(f, start=1):
-                if line.strip():
-                    yield parse_json(path, line.rstrip("\r\n"), line_offset=line_number - 1)
+                if not line.strip():
+                    continue
+                try:
+                    yield json.loads(line)
+                except json.JSONDecodeError as err:
+                    yield MalformedLine(f"line {line_number}, column {err.colno}: malformed JSON ({err.msg})")
     except OSError as err:
         raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
     except UnicodeDecodeError as err:
@@ -110,13 +122,15 @@ def _jsonl_records(path: Path) -> Iterator[object]:
 def _records(path: Path) -> Iterator[object]:
     """The records of a referral/caption file: a JSON list, or one object per line for ``.jsonl``."""
     if path.suffix == ".jsonl":
-        yield from _jsonl_records(path)
+        yield from jsonl_records(path)
         return
     yield from read_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
 
 
 def _object_record_problem(record: object) -> str:
     """Why a referral/object-caption record is unusable, or "" when it is fine."""
+    if isinstance(record, MalformedLine):
+        return record.problem
     if not isinstance(record, dict):
         return f"expected an object, found {type(record).__name__}"
     utterance, scan_id = record.get("utterance"), record.get("scan_id")

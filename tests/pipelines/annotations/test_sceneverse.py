@@ -215,17 +215,32 @@ def test_skips_and_reports_unusable_records(tmp_path):
     assert counts[("scene_cap.json", "malformed_record")].count == 2
 
 
-def test_malformed_jsonl_names_file_and_line(tmp_path):
+def test_malformed_jsonl_line_is_skipped_and_reported_with_its_line(tmp_path):
     path = tmp_path / "ScanNet" / "annotations" / "refer" / "nr3d.jsonl"
     path.parent.mkdir(parents=True)
     path.write_bytes(
         b'{"item_id": "nr3d_000000", "scan_id": "scene0000_00", "target_id": 1, "utterance": "a"}\r\n'
         b'\r\n{"item_id": "nr3d_000001", "scan_id": "scene0000_00", "target_id": 1,\r\n'
+        b'{"item_id": "nr3d_000002", "scan_id": "scene0000_00", "target_id": 2, "utterance": "b"}\n'
     )
-    with pytest.raises(InputError) as caught:
-        read_sceneverse_language(tmp_path, "ScanNet", SceneReport(""))
-    assert caught.value.path == str(path)
-    assert "malformed JSON at line 3" in caught.value.problem
+    report = SceneReport("")
+
+    by_scene = read_sceneverse_language(tmp_path, "ScanNet", report)
+
+    assert [(d.description_id, d.instance_id, d.text) for d in by_scene["scene0000_00"]] == [
+        ("sceneverse/nr3d:nr3d_000000", 1, "a"),
+        ("sceneverse/nr3d:nr3d_000002", 2, "b"),
+    ]
+    [entry] = report.entries
+    assert (entry.action, entry.item, entry.reason, entry.file, entry.count) == (
+        "skipped",
+        "annotation",
+        "malformed_record",
+        str(path),
+        1,
+    )
+    assert entry.detail.startswith("record 1: line 3, column ")
+    assert "malformed JSON" in entry.detail
 
 
 def test_missing_dataset_folder(tmp_path):
