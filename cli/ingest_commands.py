@@ -112,10 +112,23 @@ def hm3d_flags(
     }
 
 
+def reference_flags(
+    labels: Optional[str] = typer.Option(
+        None,
+        "--labels",
+        callback=existing_file,
+        help="scannetv2-labels.combined.tsv for the categories (default: found in DATA_DIR/ScanNet or DATA_DIR; "
+        "without one, instances keep their raw category).",
+    ),
+) -> dict[str, Any]:
+    return {"labels_tsv": labels}
+
+
 SOURCE_FLAGS: dict[str, Callable[..., dict[str, Any]]] = {
     "scannet": scannet_flags,
     "structured3d": structured3d_flags,
     "hm3d": hm3d_flags,
+    "reference": reference_flags,
 }
 
 

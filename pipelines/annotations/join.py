@@ -85,8 +85,28 @@ def load_language(
     return by_scene
 
 
+def _same_description(d: Description) -> tuple[int | None, str]:
+    """What makes two descriptions the same one: their target and their text (whitespace runs aside)."""
+    return d.instance_id, " ".join(d.text.split())
+
+
 def join_descriptions(scene: Scene, descriptions: list[Description], report: SceneReport) -> list[Description]:
-    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest."""
+    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest.
+
+    The scene's own descriptions (``scene.descriptions``, read by its source, e.g. the reference layout's 3dff
+    files) join after ``descriptions``, less those one of ``descriptions`` already holds (same target and
+    text): a description in both is kept once, the annotation file's record (ids, anchors) winning."""
+    given = {_same_description(d) for d in descriptions}
+    own = [d for d in scene.descriptions if _same_description(d) not in given]
+    if len(own) < len(scene.descriptions):
+        report.skip(
+            "annotation",
+            "joined_once",
+            scene.source,
+            len(scene.descriptions) - len(own),
+            "descriptions of the scan source that the annotation files also hold: kept once, from the files",
+        )
+    descriptions = [*descriptions, *own]
     known = {i.instance_id for i in scene.instances}
     kept: list[Description] = []
     seen: set[str] = set()

@@ -273,8 +273,9 @@ def _integral_instance_ids(path: Path, instance: np.ndarray) -> np.ndarray:
     return instance.astype(np.int64)
 
 
-def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """xyz, rgb and instance ids from a ``(xyz, rgb, [semantic,] instance)`` tuple."""
+def read_point_tuple(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """xyz, rgb, the per-point semantic label (None for 3-tuples) and instance ids from a
+    ``(xyz, rgb, [semantic,] instance)`` tuple; arrays of different lengths are an `InputError`."""
     content = load_pth(path)
     if not isinstance(content, (tuple, list)) or len(content) not in (3, 4):
         shape = (
@@ -289,17 +290,22 @@ def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         )
     xyz = _as_point_array(path, content[0], 0, 3)
     rgb = _as_point_array(path, content[1], 1, 3)
+    semantic = _as_point_array(path, content[2], 2, None) if len(content) == 4 else None
     instance = _as_point_array(path, content[-1], len(content) - 1, None)
-    if not len(xyz) == len(rgb) == len(instance):
+    lengths = {"xyz": len(xyz), "rgb": len(rgb), "instance": len(instance)}
+    if semantic is not None:
+        lengths["semantic"] = len(semantic)
+    if len(set(lengths.values())) > 1:
         raise InputError(
             path,
-            f"point arrays disagree in length: xyz {len(xyz)}, rgb {len(rgb)}, instance {len(instance)}",
-            "the file may be damaged; re-download it",
+            "point arrays disagree in length: " + ", ".join(f"{name} {n}" for name, n in lengths.items()),
+            "the file may be damaged, or its arrays come from different scans; re-download it",
         )
-    return xyz.astype(np.float64), rgb.astype(np.float64), _integral_instance_ids(path, instance)
+    semantic = None if semantic is None else _integral_instance_ids(path, semantic)
+    return xyz.astype(np.float64), rgb.astype(np.float64), semantic, _integral_instance_ids(path, instance)
 
 
-def _read_labels(path: Path) -> dict[int, str]:
+def read_label_map(path: Path) -> dict[int, str]:
     """The ``{instance id: category}`` map (keys may be numpy ints or decimal strings)."""
     content = load_pth(path)
     if not isinstance(content, dict):
@@ -328,8 +334,8 @@ def read_sceneverse_scan(root: Path, dataset: str, scan_id: str) -> SceneVerseSc
     for path in paths:
         if not path.is_file():
             raise MissingInput(path, "file not found", f"is {scan_id!r} a {dataset} scan of this SceneVerse download?")
-    xyz, rgb, instance = _read_points(paths[0])
-    return SceneVerseScan(xyz, rgb, instance, _read_labels(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
+    xyz, rgb, _, instance = read_point_tuple(paths[0])
+    return SceneVerseScan(xyz, rgb, instance, read_label_map(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
 
 
 def _listing(items: list[str]) -> str:

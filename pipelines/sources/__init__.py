@@ -72,6 +72,15 @@ SOURCES: dict[str, RegisteredSource] = {
             "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).",
             "HM3D",
         ),
+        RegisteredSource(
+            "reference",
+            "pipelines.sources.reference",
+            "Ingest the g3D-LF reference trainer's prepared data/ folder (ScanNet frames_square, SceneVerse point "
+            "clouds, 3dff language; what export-reference writes).",
+            "The reference data/ folder (holding ScanNet/ and SceneVerse/; or s3://...).",
+            "ScanNet",
+            language_inputs=LANGUAGE_INPUTS,
+        ),
     )
 }
 SOURCE_NAMES = tuple(SOURCES)
