@@ -11,13 +11,15 @@ names in `pipelines.reference_export`), per scene (see `required_files`):
   ``{instance id: raw category}`` map, both loaded through the allow-listed `load_pth`;
 - optional: ``SceneVerse/ScanNet/annotations/3dff_scannet_annotations.json`` (instance descriptions) and
   ``scannetv2-labels.combined.tsv`` (``Options.labels_tsv``, else found in ``DATA_DIR/ScanNet`` or ``DATA_DIR``).
-Out: a `Scene` in our world frame (= the axis-aligned frame): frames with the colour JPEG and depth PNG bytes
-kept verbatim (``png_u16``, ``depth_scale`` 1000), ``camera_to_world = align @ pose``, intrinsics the file's
-halved (the reference's convention), ``frame_index = k``; points in file (vertex) order; instances with
-categories through the TSV when there is one, else the raw category (flagged); ``raw_to_world`` = the align
-matrix; the 3dff descriptions on ``Scene.descriptions`` (the join keeps each one once, see
-`pipelines.annotations.join.join_descriptions`). Missing, unreadable and out-of-sequence frame files are
-reported (frames skipped), a missing or wrong scene file fails the scene with a one-line error naming it.
+Out: a `Scene` of source ``scannet`` (they are ScanNet scenes, so episodes, training and queries treat them as
+the ones `ingest scannet` writes; ``metadata.ingested_from = "reference"``) in our world frame (= the
+axis-aligned frame): frames with the colour JPEG and depth PNG bytes kept verbatim (``png_u16``,
+``depth_scale`` 1000), ``camera_to_world = align @ pose``, intrinsics the file's halved (the reference's
+convention), ``frame_index = k``; points in file (vertex) order; instances with categories through the TSV
+when there is one, else the raw category (flagged); ``raw_to_world`` = the align matrix; the 3dff descriptions
+on ``Scene.descriptions`` (the join keeps each one once, see `pipelines.annotations.join.join_descriptions`).
+Missing, unreadable and out-of-sequence frame files are reported (frames skipped); a missing or wrong scene
+file fails the scene with a one-line error naming it.
 """
 
 from __future__ import annotations
@@ -63,8 +65,9 @@ from pipelines.sources.scannet import (
     load_label_map,
     load_splits,
 )
+from pipelines.sources.scannet import SOURCE_NAME as SCANNET_SOURCE
 
-SOURCE_NAME = "reference"
+LAYOUT_NAME = "reference"  # the registry name: ``ingest reference``, reports/ingest-reference.json
 INTRINSICS_FILE = "intrinsic_depth.txt"
 FRAME_FOLDERS = {"color": ".jpg", "depth": ".png", "pose": ".txt"}
 ANNOTATION_FILE = ANNOTATION_FILES["scannet"]
@@ -458,8 +461,8 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
     if tsv is not None and not tsv.is_file():
         raise InputError(tsv, "label TSV not found", f"pass the {LABEL_TSV_NAME} of the ScanNet download")
 
-    def name(path: StoragePath) -> str:
-        return relative_name(path, root)
+    def name(path: StoragePath) -> str:  # a local TSV beside an s3:// root is named in full
+        return relative_name(path, root) if isinstance(path, type(root)) else str(path)
 
     align = read_align_matrix(align_file, scene_id)
     frames, frame_files = _frame_stream(root, scene_id, align, report)
@@ -481,7 +484,7 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
     raw_files += [p for p in (annotation_file, tsv) if p is not None and p.is_file()]
     return Scene(
         scene_id=scene_id,
-        source=SOURCE_NAME,
+        source=SCANNET_SOURCE,
         split=scene_split(root, scene_id, options),
         frames=frames,
         points=points,
@@ -489,7 +492,7 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
         descriptions=descriptions,
         transforms={"raw_to_world": align.copy(), "raw_to_aligned": align.copy(), "aligned_to_world": np.eye(4)},
         metadata={
-            "layout": "g3D-LF reference data/ folder",
+            "ingested_from": LAYOUT_NAME,
             "reference_frames": str(len(frames.frames)),
             "labels_tsv": "given" if tsv is not None else "none (raw categories)",
         },

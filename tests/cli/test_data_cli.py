@@ -300,3 +300,51 @@ def test_language_flags_are_offered_only_where_they_annotate():
     assert "--sceneverse" in names["hm3d"] and not {"--scanrefer", "--referit3d"} & (
         names["hm3d"] | names["structured3d"]
     )
+
+
+def test_ingest_reference_from_an_export_then_query_and_dry_run(tmp_path):
+    import numpy as np
+
+    from g3dlf_data.dataset.reader import DatasetReader
+    from pipelines.reference_export import FRAMES_DIR, POINTS_DIR, export_reference
+    from tests.synthetic import ingested_scannet
+
+    release, dataset = ingested_scannet(tmp_path, scenes=2, val_scenes=0)
+    data = tmp_path / "data"
+    export_reference(dataset, data, every=2, size=(32, 24), progress=False)
+    out = tmp_path / "ref"
+    args = ["ingest", "reference", str(data), "--out", str(out), "--labels", str(release.label_tsv), "--no-progress"]
+    result = runner.invoke(app, [*args, "--scanrefer", str(release.scanrefer_file)])
+    assert result.exit_code == 0, result.output
+    assert (
+        "ingest reference: 2 scene(s) written" in result.output
+        and f"{out}/reports/ingest-reference.json" in result.output
+    )
+    assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
+    scene_id = release.scenes[0].scene_id
+    points = DatasetReader(dataset).points(scene_id)  # a point of an instance, from the scannet ingest
+    index = int(np.flatnonzero(points["instance_id"] >= 0)[0])
+    at = [f"{points[axis][index]:.4f}" for axis in "xyz"]
+    query = ["query-region", str(out), "--scene", scene_id, "--point", *at, "--radius", "0.01", "--format", "json"]
+    result = runner.invoke(app, query)
+    assert result.exit_code == 0, result.output
+    hits = json.loads(result.output)["instances"]
+    assert int(points["instance_id"][index]) in [h["instance_id"] for h in hits]
+
+    (data / FRAMES_DIR / scene_id / "pose" / "6.txt").unlink()
+    result = runner.invoke(app, ["ingest", "reference", str(data), "--scene", scene_id, "--dry-run"])
+    assert result.exit_code == 0, result.output
+    listed = {line.split()[-1]: line for line in result.output.splitlines() if line.startswith("  ")}
+    assert listed[f"{FRAMES_DIR}/{scene_id}/pose/6.txt"].split()[0] == "MISSING"
+    assert listed[f"{FRAMES_DIR}/{scene_id}/pose/0.txt"].split()[1] == "MB"
+
+    (data / POINTS_DIR / f"{scene_id}.pth").write_bytes(b"PK\x03\x04 cut short")
+    proc = subprocess.run(
+        [sys.executable, "-m", "cli.data", *args[:4], str(tmp_path / "ref2"), "--no-progress"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 1 and "Traceback" not in proc.stdout + proc.stderr
+    [failed] = [line for line in proc.stdout.splitlines() if "FAILED" in line]
+    assert f"FAILED {scene_id}: {data / POINTS_DIR / scene_id}.pth: truncated torch.save zip container" in failed
