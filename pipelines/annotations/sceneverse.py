@@ -373,3 +373,30 @@ def check_scannet_crosswalk(
     if mismatched:
         report.flag("instance", "sceneverse_label_mismatch", file, count=len(mismatched), detail=_listing(mismatched))
     return crosswalk
+
+
+def read_hm3d_semantic_crosswalk(path: Path) -> dict[int, tuple[int, str]]:
+    """The reference trainer's HM3D ``<id>.semantic.pth`` as a crosswalk: SceneVerse object id -> (HM3D instance
+    id, category), the map SceneVerse's ``HM3D_tgtID2objID/<scene>.json`` holds.
+
+    The file is a tuple ``(xyz, instance_id_to_object_type, ..., per-point instance id)`` whose element [1] maps each
+    HM3D instance id (list index or dict key) to ``[sceneverse_obj_id, category]``; HM3D id 0 (unannotated) and
+    entries without a non-negative SceneVerse id are left out. Anything else is an `InputError` naming the file.
+    """
+    content = load_pth(path)
+    hint = "expected the reference's (xyz, instance_id_to_object_type, ..., instance) tuple"
+    if not isinstance(content, (tuple, list)) or len(content) < 3:
+        raise InputError(path, f"not a tuple of at least 3 elements but a {type(content).__name__}", hint)
+    table = content[1]
+    items = table.items() if isinstance(table, dict) else enumerate(table) if isinstance(table, (list, tuple)) else None
+    if items is None:
+        raise InputError(path, f"element [1] is a {type(table).__name__}, not a list or dict of objects", hint)
+    crosswalk: dict[int, tuple[int, str]] = {}
+    for key, entry in items:
+        hm3d_id = parse_object_id(int(key) if isinstance(key, np.integer) else key)
+        if not isinstance(entry, (list, tuple)) or len(entry) < 2 or hm3d_id is None:
+            raise InputError(path, f"element [1][{key!r}] is {entry!r}, not [sceneverse_obj_id, category]", hint)
+        sceneverse_id = parse_object_id(int(entry[0]) if isinstance(entry[0], np.integer) else entry[0])
+        if hm3d_id and sceneverse_id is not None:
+            crosswalk.setdefault(sceneverse_id, (hm3d_id, str(entry[1])))
+    return crosswalk

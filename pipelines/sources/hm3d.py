@@ -46,6 +46,7 @@ from g3dlf_data.scan.scene import (
     Scene,
 )
 from g3dlf_data.storage import as_path, local_copy
+from pipelines.annotations.sceneverse import read_hm3d_semantic_crosswalk
 from pipelines.sources.base import ScanSource
 
 SOURCE_NAME = "hm3d"
@@ -79,7 +80,7 @@ class Options:
     points_per_m2: float = 400.0
     num_points: int | None = None
     seed: int = 0
-    crosswalk_dir: str | None = None  # SceneVerse HM3D_tgtID2objID/ folder of <dir>.json
+    crosswalk_dir: str | None = None  # SceneVerse HM3D_tgtID2objID/ folder of <dir>.json (else <id>.semantic.pth)
 
 
 class SceneFiles(NamedTuple):
@@ -532,7 +533,8 @@ def sceneverse_join(
 
     Scan ids are ``%05d-<id>`` house names (an ``HM3D_`` prefix or a room suffix is tolerated, the
     bare Matterport id too). Target and anchor ids go through ``<crosswalk_dir>/<scan or dir>.json``
-    (``{"<sceneverse id>": [hm3d_instance_id, "label"]}``). Scene-level texts pass unchanged;
+    (``{"<sceneverse id>": [hm3d_instance_id, "label"]}``), else the reference trainer's ``<id>.semantic.pth``
+    beside the semantic.txt, which holds the same map reversed. Scene-level texts pass unchanged;
     descriptions of unknown scenes, without a crosswalk entry, or naming an id the .txt lacks are
     skipped, unmapped anchors dropped, each reported with a count.
     """
@@ -552,11 +554,9 @@ def sceneverse_join(
                 detail=f"SceneVerse scan {scan_id!r} matches no scene under the root",
             )
             continue
-        crosswalk, crosswalk_file = _load_crosswalk(options.crosswalk_dir, scan_id, scene_id)
-        known_ids = {
-            o.instance_id
-            for o in parse_semantic_txt(locate_scene_files(root, scene_id).semantic_txt, SceneReport(scene_id))
-        }
+        semantic_txt = locate_scene_files(root, scene_id).semantic_txt
+        crosswalk, crosswalk_file = _load_crosswalk(options.crosswalk_dir, scan_id, scene_id, semantic_txt)
+        known_ids = {o.instance_id for o in parse_semantic_txt(semantic_txt, SceneReport(scene_id))}
         skipped = {"no_crosswalk": 0, "unknown_instance": 0}
         dropped_anchors = 0
         for description in descriptions:
@@ -591,14 +591,19 @@ def sceneverse_join(
     return joined
 
 
-def _load_crosswalk(crosswalk_dir: str | None, scan_id: str, scene_id: str) -> tuple[dict[int, tuple[int, str]], str]:
-    """SceneVerse target id -> (HM3D instance id, label) of one scan; empty when there is none."""
-    if crosswalk_dir is None:
-        return {}, "(no crosswalk_dir given)"
-    folder = as_path(crosswalk_dir)
-    path = next((folder / f"{name}.json" for name in (scan_id, scene_id) if (folder / f"{name}.json").is_file()), None)
+def _load_crosswalk(
+    crosswalk_dir: str | None, scan_id: str, scene_id: str, semantic_txt: Path
+) -> tuple[dict[int, tuple[int, str]], str]:
+    """SceneVerse target id -> (HM3D instance id, label) of one scan: ``<crosswalk_dir>/<scan or dir>.json``, else
+    the reference trainer's ``<id>.semantic.pth`` beside the semantic.txt; empty when there is neither."""
+    folder = as_path(crosswalk_dir) if crosswalk_dir is not None else None
+    names = (scan_id, scene_id) if folder is not None else ()
+    path = next((folder / f"{name}.json" for name in names if (folder / f"{name}.json").is_file()), None)
     if path is None:
-        return {}, str(folder / f"{scene_id}.json")
+        semantic_pth = semantic_txt.with_name(semantic_txt.name.replace(".semantic.txt", ".semantic.pth"))
+        if semantic_pth.is_file():
+            return read_hm3d_semantic_crosswalk(semantic_pth), str(semantic_pth)
+        return {}, "(no crosswalk_dir given)" if folder is None else str(folder / f"{scene_id}.json")
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
         return {int(key): _crosswalk_entry(value) for key, value in raw.items()}, str(path)

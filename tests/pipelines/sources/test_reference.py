@@ -279,3 +279,36 @@ def test_ingest_from_object_storage_matches_the_local_ingest(round_trip, s3_serv
     np.testing.assert_array_equal(
         remote.frames("scene0000_00").camera_to_world, local.frames("scene0000_00").camera_to_world
     )
+
+
+def test_hm3d_semantic_pth_maps_sceneverse_ids_as_the_crosswalk_does(tmp_path):
+    from g3dlf_data.scan.scene import Description
+    from g3dlf_data.synth.hm3d import write_hm3d
+    from pipelines.sources import hm3d
+
+    synth = write_hm3d(tmp_path / "hm3d", scenes=1, seed=1)
+    truth = synth.scenes[0]
+    chair, bed = truth.object("chair, office"), truth.object("bed")
+    # the reference's file: (xyz, instance_id_to_object_type indexed by HM3D id -> [sceneverse id, category], ...)
+    table = [[-1, "unannotated"]] * (1 + max(chair.instance_id, bed.instance_id))  # -1: no SceneVerse object
+    table[chair.instance_id], table[bed.instance_id] = [5, "chair"], [6, "bed"]
+    semantic_pth = truth.semantic_txt.with_name(truth.semantic_txt.name.replace(".txt", ".pth"))
+    torch.save((np.zeros((3, 3)), table, np.zeros(3, np.int64)), semantic_pth)
+    texts = [
+        Description("d5", "the office chair", "referral", "sceneverse/anno", 5, [6]),
+        Description("d9", "a ghost", "referral", "sceneverse/anno", 9),
+    ]
+    report = SceneReport("sceneverse-hm3d")
+    joined = hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), report)
+    [d5] = joined[truth.scene_id]
+    assert (d5.instance_id, d5.anchor_instance_ids, d5.target_category) == (
+        chair.instance_id,
+        [bed.instance_id],
+        "chair",
+    )
+    [skip] = report.entries
+    assert (skip.reason, skip.count, skip.file) == ("no_crosswalk", 1, str(semantic_pth))
+    torch.save((np.zeros((3, 3)), {1: "chair"}, np.zeros(3)), semantic_pth)
+    with pytest.raises(InputError, match=r"element \[1\]\[1\] is 'chair'") as caught:
+        hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), SceneReport(""))
+    assert caught.value.path == str(semantic_pth)
