@@ -38,6 +38,7 @@ from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.scene import UNANNOTATED, Frame, Instance, Intrinsics, PointCloud, Scene
 from g3dlf_data.storage import StoragePath, as_path, relative_name
+from pipelines.annotations.scanrefer import read_json
 from pipelines.annotations.sceneverse import read_label_map, read_point_tuple
 from pipelines.annotations.three_dff import read_3dff_scene
 from pipelines.reference_export import (
@@ -69,6 +70,7 @@ from pipelines.sources.scannet import SOURCE_NAME as SCANNET_SOURCE
 
 LAYOUT_NAME = "reference"  # the registry name: ``ingest reference``, reports/ingest-reference.json
 INTRINSICS_FILE = "intrinsic_depth.txt"
+TRAIN_LIST = "ScanNet/scannetv2_train_sort.json"  # the reference's training scenes
 FRAME_FOLDERS = {"color": ".jpg", "depth": ".png", "pose": ".txt"}
 ANNOTATION_FILE = ANNOTATION_FILES["scannet"]
 MAX_NYU40 = 40
@@ -124,14 +126,25 @@ def discover_scenes(root: StoragePath, options: Options) -> list[str]:
 
 
 def scene_split(root: StoragePath, scene_id: str, options: Options) -> str:
-    """The split of ScanNet's ``scannetv2_<split>.txt`` lists ("" when no list names the scene)."""
+    """The split of ScanNet's ``scannetv2_<split>.txt`` lists, else "train" for the scenes of the reference's
+    ``ScanNet/scannetv2_train_sort.json`` (its list of training scenes); "" when nothing names the scene."""
     root = as_path(root)
     folders = [as_path(options.split_dir)] if options.split_dir else [root / "ScanNet", root]
     for folder in folders:
         splits = load_splits(folder)
         if splits:
             return splits.get(scene_id, "")
+    train_list = root / TRAIN_LIST
+    if options.split_dir is None and train_list.is_file():
+        return "train" if scene_id in _train_scenes(train_list) else ""
     return ""
+
+
+def _train_scenes(path: StoragePath) -> set[str]:
+    scenes = read_json(path)
+    if not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes):
+        raise InputError(path, "expected a JSON list of scene ids", "pass the reference's scannetv2_train_sort.json")
+    return set(scenes)
 
 
 @dataclass(frozen=True)
@@ -219,14 +232,14 @@ def read_align_matrix(path: StoragePath, scene_id: str) -> np.ndarray:
     return matrix
 
 
-def read_reference_intrinsics(path: StoragePath, width: int, height: int) -> Intrinsics:
-    """``intrinsic_depth.txt`` (K at twice the frame size) -> the ``width`` x ``height`` frames' own intrinsics."""
-    k = _numbers(path, as_path(path).read_text(encoding="utf-8-sig"), "intrinsic_depth.txt") / (
-        REFERENCE_INTRINSICS_FACTOR
-    )
+def read_reference_intrinsics(path: StoragePath) -> tuple[float, float, float, float]:
+    """``intrinsic_depth.txt`` (K at twice the frame size) -> the frames' own ``(fx, fy, cx, cy)``: its values halved,
+    as the reference trainer halves them."""
+    k = _numbers(path, as_path(path).read_text(encoding="utf-8-sig"), "intrinsic_depth.txt")
+    k = k / REFERENCE_INTRINSICS_FACTOR
     if not (np.isfinite(k[:2, :3]).all() and k[0, 0] > 0 and k[1, 1] > 0):
         raise InputError(path, "focal lengths must be positive finite numbers", LAYOUT_HINT)
-    return Intrinsics(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
 
 
 def png_u16_size(data: bytes) -> tuple[int, int] | str:
@@ -295,11 +308,11 @@ class _FrameStream:
 
     frames: list[_ReadFrame]
     align: np.ndarray
-    intrinsics_file: StoragePath
+    pinhole: tuple[float, float, float, float]  # fx, fy, cx, cy of the depth frames
 
     def __call__(self) -> Iterator[Frame]:
         for frame in self.frames:
-            depth = read_reference_intrinsics(self.intrinsics_file, *frame.depth_size)
+            depth = Intrinsics(*frame.depth_size, *self.pinhole)
             color = depth if frame.color_size == frame.depth_size else export_intrinsics(depth, *frame.color_size)
             valid = bool(np.isfinite(frame.pose).all())
             yield Frame(
@@ -324,9 +337,10 @@ def _frame_stream(
     intrinsics_file = folder / INTRINSICS_FILE
     if not folder.is_dir():
         report.flag("frame", "no_frames", relative_name(folder, root), detail="no frames_square folder: points only")
-        return _FrameStream([], align, intrinsics_file), []
+        return _FrameStream([], align, (np.nan,) * 4), []
     if not intrinsics_file.is_file():
         raise InputError(intrinsics_file, "required file is missing", LAYOUT_HINT)
+    pinhole = read_reference_intrinsics(intrinsics_file)
     files = _FrameFiles.list(folder)
     name = relative_name(folder, root)
     for path in files.unread:
@@ -356,10 +370,8 @@ def _frame_stream(
     invalid = [f.k for f in frames if not np.isfinite(f.pose).all()]
     if invalid:
         report.flag("frame", "invalid_pose", name, len(invalid), f"k = {_format_indices(invalid)} (non-finite pose)")
-    for frame in frames[:1]:  # a bad intrinsics file fails the scene now, not half-way through writing it
-        read_reference_intrinsics(intrinsics_file, *frame.depth_size)
     used = [intrinsics_file] + [files.path(kind, f.k) for f in frames for kind in FRAME_FOLDERS]
-    return _FrameStream(frames, align, intrinsics_file), used
+    return _FrameStream(frames, align, pinhole), used
 
 
 # ----------------------------------------------------------------------------------------------

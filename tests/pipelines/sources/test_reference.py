@@ -139,6 +139,14 @@ def test_round_trip_with_the_annotation_files_joins_each_description_once(round_
         assert once.count == sum(d["instance_id"] is not None for d in before)  # every 3dff entry had its record
 
 
+def test_a_rerun_resumes_every_complete_scene(round_trip):
+    release, tmp, _, bare, _ = round_trip
+    options = reference.Options(labels_tsv=str(release.label_tsv), split_dir=str(release.split_dir))
+    again = ingest("reference", tmp / "data", tmp / "ref", options, progress=False)
+    assert sorted(again.scenes_resumed) == sorted(bare.scenes_written) and not again.scenes_written
+    assert again.totals() == bare.totals()
+
+
 @pytest.fixture(scope="module")
 def authors_folder(tmp_path_factory):
     """An export at every 20th frame, rewritten as the authors' scripts leave it, with real-world defects."""
@@ -252,6 +260,21 @@ def test_bad_scene_files_are_one_line_errors_naming_them(round_trip, tmp_path, p
     with pytest.raises(InputError) as caught:
         reference.read_scene(data, "scene0000_00", reference.Options(), SceneReport("scene0000_00"))
     assert caught.value.path == str(data / path) and problem in caught.value.problem
+
+
+def test_split_from_the_lists_else_the_reference_train_list(round_trip, tmp_path):
+    release, tmp, _, _, _ = round_trip
+    data = tmp / "data"
+    assert reference.scene_split(data, "scene0001_00", reference.Options(split_dir=str(release.split_dir))) == "val"
+    assert reference.scene_split(data, "scene0000_00", reference.Options()) == ""  # nothing names it
+    folder = tmp_path / "data"
+    (folder / "ScanNet").mkdir(parents=True)
+    (folder / reference.TRAIN_LIST).write_text('["scene0000_00", "scene0002_00"]')
+    assert reference.scene_split(folder, "scene0000_00", reference.Options()) == "train"
+    assert reference.scene_split(folder, "scene0001_00", reference.Options()) == ""
+    (folder / reference.TRAIN_LIST).write_text('{"scene0000_00": 1}')
+    with pytest.raises(InputError, match="expected a JSON list of scene ids"):
+        reference.scene_split(folder, "scene0000_00", reference.Options())
 
 
 def test_a_folder_without_the_layout_is_refused(tmp_path):
