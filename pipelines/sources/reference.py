@@ -157,7 +157,7 @@ class _FrameFiles:
     step: int  # the frames' k spacing (gcd of the ks; 0 with fewer than two frames)
 
     @classmethod
-    def list(cls, folder: StoragePath) -> _FrameFiles:
+    def of(cls, folder: StoragePath) -> _FrameFiles:
         present: dict[str, dict[int, StoragePath]] = {}
         unread: list[StoragePath] = []
         for kind, suffix in FRAME_FOLDERS.items():
@@ -181,24 +181,31 @@ class _FrameFiles:
         return self.present[kind].get(k, self.folder / kind / f"{k}{FRAME_FOLDERS[kind]}")
 
 
+def _scene_files(root: StoragePath, scene_id: str, options: Options) -> list[StoragePath]:
+    """The scene's own files (align matrices, point cloud, label map), then the shared optional ones present (the
+    3dff file, the label TSV)."""
+    own = [root / ALIGN_FILE, _scan_file(root, POINTS_DIR, scene_id), _scan_file(root, LABELS_DIR, scene_id)]
+    return own + [p for p in (root / ANNOTATION_FILE, _label_tsv(root, options)) if p is not None and p.is_file()]
+
+
 def required_files(root: StoragePath, scene_id: str, options: Options) -> list[StoragePath]:
-    """The scene's files: align matrices, point cloud, label map, the optional 3dff file and TSV, and, when it has
-    frames, intrinsic_depth.txt and every frame file of its k sequence (the absent ones too, to show as missing)."""
+    """`_scene_files`, and, when the scene has frames, intrinsic_depth.txt and every frame file of its k sequence
+    (the absent ones too, to show as missing)."""
     root = as_path(root)
-    needed = [root / ALIGN_FILE, _scan_file(root, POINTS_DIR, scene_id), _scan_file(root, LABELS_DIR, scene_id)]
-    needed += [p for p in (root / ANNOTATION_FILE, _label_tsv(root, options)) if p is not None and p.is_file()]
+    needed = _scene_files(root, scene_id, options)
     frames_dir = root / FRAMES_DIR / scene_id
     if frames_dir.is_dir():
-        files = _FrameFiles.list(frames_dir)
+        files = _FrameFiles.of(frames_dir)
         needed.append(frames_dir / INTRINSICS_FILE)
         needed += [files.path(kind, k) for k in files.expected() for kind in FRAME_FOLDERS]
     return needed
 
 
 def estimate_output_bytes(root: StoragePath, scene_id: str, options: Options, file_sizes: list[int]) -> int:
-    """Frames keep their bytes; points take about a third of the float64 .pth (float32 xyz, uint8 rgb)."""
-    points = max(file_sizes[1], 0) // 3
-    return points + sum(max(size, 0) for size in file_sizes[3:])
+    """Frames keep their bytes; points take about a third of the float64 .pth (float32 xyz, uint8 rgb); the shared
+    3dff file and TSV do not count."""
+    frames = file_sizes[len(_scene_files(as_path(root), scene_id, options)) :]
+    return max(file_sizes[1], 0) // 3 + sum(max(size, 0) for size in frames)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -331,8 +338,9 @@ class _FrameStream:
 
 def _frame_stream(
     root: StoragePath, scene_id: str, align: np.ndarray, report: SceneReport
-) -> tuple[_FrameStream, list[StoragePath]]:
-    """Read and check the scene's frame files; every gap, missing or unreadable file is reported."""
+) -> tuple[_FrameStream, list[str]]:
+    """Read and check the scene's frame files (every gap, missing or unreadable file is reported); the stream and
+    what was read, as `Scene.raw_files` entries."""
     folder = root / FRAMES_DIR / scene_id
     intrinsics_file = folder / INTRINSICS_FILE
     if not folder.is_dir():
@@ -341,7 +349,7 @@ def _frame_stream(
     if not intrinsics_file.is_file():
         raise InputError(intrinsics_file, "required file is missing", LAYOUT_HINT)
     pinhole = read_reference_intrinsics(intrinsics_file)
-    files = _FrameFiles.list(folder)
+    files = _FrameFiles.of(folder)
     name = relative_name(folder, root)
     for path in files.unread:
         report.flag("file", "unread_file", relative_name(path, root), detail="not <k>.jpg / <k>.png / <k>.txt")
@@ -370,8 +378,8 @@ def _frame_stream(
     invalid = [f.k for f in frames if not np.isfinite(f.pose).all()]
     if invalid:
         report.flag("frame", "invalid_pose", name, len(invalid), f"k = {_format_indices(invalid)} (non-finite pose)")
-    used = [intrinsics_file] + [files.path(kind, f.k) for f in frames for kind in FRAME_FOLDERS]
-    return _FrameStream(frames, align, pinhole), used
+    used = [intrinsics_file.name] + [f"{kind}/*{suffix} ({len(frames)} read)" for kind, suffix in FRAME_FOLDERS.items()]
+    return _FrameStream(frames, align, pinhole), [f"{name}/{entry}" for entry in used]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -465,7 +473,8 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
     """Read one scene: every file is read and checked here (frames are held, then streamed to the writer)."""
     root = as_path(root)
     _check_layout(root)
-    align_file, points_file, labels_file = required_files(root, scene_id, options)[:3]
+    read = _scene_files(root, scene_id, options)
+    align_file, points_file, labels_file = read[:3]
     for path in (align_file, points_file, labels_file):
         if not path.is_file():
             raise InputError(path, "required file is missing", LAYOUT_HINT)
@@ -492,8 +501,6 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
             "3dff entries hold target, text, granularity and source only (no anchors, target categories or scene "
             "captions); records of --scanrefer / --referit3d / --sceneverse replace the ones they match",
         )
-    raw_files = [align_file, points_file, labels_file, *frame_files]
-    raw_files += [p for p in (annotation_file, tsv) if p is not None and p.is_file()]
     return Scene(
         scene_id=scene_id,
         source=SCANNET_SOURCE,
@@ -505,10 +512,9 @@ def read_scene(root: StoragePath, scene_id: str, options: Options, report: Scene
         transforms={"raw_to_world": align.copy(), "raw_to_aligned": align.copy(), "aligned_to_world": np.eye(4)},
         metadata={
             "ingested_from": LAYOUT_NAME,
-            "reference_frames": str(len(frames.frames)),
             "labels_tsv": "given" if tsv is not None else "none (raw categories)",
         },
-        raw_files=[name(p) for p in raw_files],
+        raw_files=[name(p) for p in read] + frame_files,
     )
 
 

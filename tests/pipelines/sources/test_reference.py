@@ -68,6 +68,11 @@ def test_round_trip_points_and_instances_are_exact(round_trip):
         scene_before, scene_after = ours.scene(scene_id), back.scene(scene_id)
         assert scene_after["source"] == "scannet" and scene_after["metadata"]["ingested_from"] == "reference"
         assert scene_after["split"] == scene_before["split"] != ""
+        assert {
+            er.ALIGN_FILE,
+            f"{er.POINTS_DIR}/{scene_id}.pth",
+            f"{er.FRAMES_DIR}/{scene_id}/color/*.jpg (5 read)",
+        } <= set(scene_after["raw_files"])
         np.testing.assert_array_equal(scene_after["raw_to_world"], scene_before["raw_to_world"])
         assert not np.allclose(scene_after["raw_to_world"], np.eye(4))  # the align matrix is really applied
 
