@@ -69,7 +69,9 @@ def load_language(
     """All descriptions of the given annotation files, keyed by our scene id."""
     for name in language.given():
         if name not in source.language_inputs:
-            takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            takers = " / ".join(
+                dict.fromkeys(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            )
             raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
     by_scene: dict[str, list[Description]] = {}
     if language.scanrefer is not None:
