@@ -69,7 +69,9 @@ def load_language(
     """All descriptions of the given annotation files, keyed by our scene id."""
     for name in language.given():
         if name not in source.language_inputs:
-            takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            takers = " / ".join(
+                dict.fromkeys(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            )
             raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
     by_scene: dict[str, list[Description]] = {}
     if language.scanrefer is not None:
@@ -85,8 +87,28 @@ def load_language(
     return by_scene
 
 
+def _same_description(d: Description) -> tuple[int | None, str]:
+    """What makes two descriptions the same one: their target and their text (whitespace runs aside)."""
+    return d.instance_id, " ".join(d.text.split())
+
+
 def join_descriptions(scene: Scene, descriptions: list[Description], report: SceneReport) -> list[Description]:
-    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest."""
+    """Keep descriptions whose target (and anchors) are instances of the scene; report the rest.
+
+    The scene's own descriptions (``scene.descriptions``, read by its source, e.g. the reference layout's 3dff
+    files) join after ``descriptions``, less those one of ``descriptions`` already holds (same target and
+    text): a description in both is kept once, the annotation file's record (ids, anchors) winning."""
+    given = {_same_description(d) for d in descriptions}
+    own = [d for d in scene.descriptions if _same_description(d) not in given]
+    if len(own) < len(scene.descriptions):
+        report.skip(
+            "annotation",
+            "joined_once",
+            scene.source,
+            len(scene.descriptions) - len(own),
+            "descriptions of the scan source that the annotation files also hold: kept once, from the files",
+        )
+    descriptions = [*descriptions, *own]
     known = {i.instance_id for i in scene.instances}
     kept: list[Description] = []
     seen: set[str] = set()

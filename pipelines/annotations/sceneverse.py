@@ -18,6 +18,7 @@ unknown scenes or objects.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -34,7 +35,6 @@ from pipelines.annotations.scanrefer import (
     DescriptionCollector,
     SkippedRecords,
     parse_id_list,
-    parse_json,
     parse_object_id,
     read_json,
     read_json_array,
@@ -94,13 +94,25 @@ def scene_id_of(scan_id: str, dataset: str) -> str:
     return scan_id.removeprefix(f"{dataset}_")
 
 
-def _jsonl_records(path: Path) -> Iterator[object]:
-    """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated)."""
+@dataclass(frozen=True)
+class MalformedLine:
+    """A line of a JSON-lines file that is not valid JSON: a bad record, skipped and reported like any other."""
+
+    problem: str  # "line N, column C: malformed JSON (...)"
+
+
+def jsonl_records(path: Path) -> Iterator[object]:
+    """Stream the objects of a JSON-lines file (blank lines and CRLF endings tolerated); a line that is not
+    JSON comes out as a `MalformedLine` naming its line number, so the caller skips that one record."""
     try:
         with as_path(path).open("r", encoding="utf-8-sig") as f:
             for line_number, line in enumerate(f, start=1):
-                if line.strip():
-                    yield parse_json(path, line.rstrip("\r\n"), line_offset=line_number - 1)
+                if not line.strip():
+                    continue
+                try:
+                    yield json.loads(line)
+                except json.JSONDecodeError as err:
+                    yield MalformedLine(f"line {line_number}, column {err.colno}: malformed JSON ({err.msg})")
     except OSError as err:
         raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
     except UnicodeDecodeError as err:
@@ -110,13 +122,15 @@ def _jsonl_records(path: Path) -> Iterator[object]:
 def _records(path: Path) -> Iterator[object]:
     """The records of a referral/caption file: a JSON list, or one object per line for ``.jsonl``."""
     if path.suffix == ".jsonl":
-        yield from _jsonl_records(path)
+        yield from jsonl_records(path)
         return
     yield from read_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
 
 
 def _object_record_problem(record: object) -> str:
     """Why a referral/object-caption record is unusable, or "" when it is fine."""
+    if isinstance(record, MalformedLine):
+        return record.problem
     if not isinstance(record, dict):
         return f"expected an object, found {type(record).__name__}"
     utterance, scan_id = record.get("utterance"), record.get("scan_id")
@@ -259,8 +273,9 @@ def _integral_instance_ids(path: Path, instance: np.ndarray) -> np.ndarray:
     return instance.astype(np.int64)
 
 
-def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """xyz, rgb and instance ids from a ``(xyz, rgb, [semantic,] instance)`` tuple."""
+def read_point_tuple(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """xyz, rgb, the per-point semantic label (None for 3-tuples) and instance ids from a
+    ``(xyz, rgb, [semantic,] instance)`` tuple; arrays of different lengths are an `InputError`."""
     content = load_pth(path)
     if not isinstance(content, (tuple, list)) or len(content) not in (3, 4):
         shape = (
@@ -275,17 +290,22 @@ def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         )
     xyz = _as_point_array(path, content[0], 0, 3)
     rgb = _as_point_array(path, content[1], 1, 3)
+    semantic = _as_point_array(path, content[2], 2, None) if len(content) == 4 else None
     instance = _as_point_array(path, content[-1], len(content) - 1, None)
-    if not len(xyz) == len(rgb) == len(instance):
+    lengths = {"xyz": len(xyz), "rgb": len(rgb), "instance": len(instance)}
+    if semantic is not None:
+        lengths["semantic"] = len(semantic)
+    if len(set(lengths.values())) > 1:
         raise InputError(
             path,
-            f"point arrays disagree in length: xyz {len(xyz)}, rgb {len(rgb)}, instance {len(instance)}",
-            "the file may be damaged; re-download it",
+            "point arrays disagree in length: " + ", ".join(f"{name} {n}" for name, n in lengths.items()),
+            "the file may be damaged, or its arrays come from different scans; re-download it",
         )
-    return xyz.astype(np.float64), rgb.astype(np.float64), _integral_instance_ids(path, instance)
+    semantic = None if semantic is None else _integral_instance_ids(path, semantic)
+    return xyz.astype(np.float64), rgb.astype(np.float64), semantic, _integral_instance_ids(path, instance)
 
 
-def _read_labels(path: Path) -> dict[int, str]:
+def read_label_map(path: Path) -> dict[int, str]:
     """The ``{instance id: category}`` map (keys may be numpy ints or decimal strings)."""
     content = load_pth(path)
     if not isinstance(content, dict):
@@ -314,8 +334,8 @@ def read_sceneverse_scan(root: Path, dataset: str, scan_id: str) -> SceneVerseSc
     for path in paths:
         if not path.is_file():
             raise MissingInput(path, "file not found", f"is {scan_id!r} a {dataset} scan of this SceneVerse download?")
-    xyz, rgb, instance = _read_points(paths[0])
-    return SceneVerseScan(xyz, rgb, instance, _read_labels(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
+    xyz, rgb, _, instance = read_point_tuple(paths[0])
+    return SceneVerseScan(xyz, rgb, instance, read_label_map(paths[1]), UNLABELED_VALUE_BY_DATASET.get(dataset))
 
 
 def _listing(items: list[str]) -> str:
@@ -352,4 +372,31 @@ def check_scannet_crosswalk(
         report.flag("instance", "sceneverse_unknown_instance", file, count=len(unknown), detail=_listing(unknown))
     if mismatched:
         report.flag("instance", "sceneverse_label_mismatch", file, count=len(mismatched), detail=_listing(mismatched))
+    return crosswalk
+
+
+def read_hm3d_semantic_crosswalk(path: Path) -> dict[int, tuple[int, str]]:
+    """The reference trainer's HM3D ``<id>.semantic.pth`` as a crosswalk: SceneVerse object id -> (HM3D instance
+    id, category), the map SceneVerse's ``HM3D_tgtID2objID/<scene>.json`` holds.
+
+    The file is a tuple ``(xyz, instance_id_to_object_type, ..., per-point instance id)`` whose element [1] maps each
+    HM3D instance id (list index or dict key) to ``[sceneverse_obj_id, category]``; HM3D id 0 (unannotated) and
+    entries without a non-negative SceneVerse id are left out. Anything else is an `InputError` naming the file.
+    """
+    content = load_pth(path)
+    hint = "expected the reference's (xyz, instance_id_to_object_type, ..., instance) tuple"
+    if not isinstance(content, (tuple, list)) or len(content) < 3:
+        raise InputError(path, f"not a tuple of at least 3 elements but a {type(content).__name__}", hint)
+    table = content[1]
+    items = table.items() if isinstance(table, dict) else enumerate(table) if isinstance(table, (list, tuple)) else None
+    if items is None:
+        raise InputError(path, f"element [1] is a {type(table).__name__}, not a list or dict of objects", hint)
+    crosswalk: dict[int, tuple[int, str]] = {}
+    for key, entry in items:
+        hm3d_id = parse_object_id(int(key) if isinstance(key, np.integer) else key)
+        if not isinstance(entry, (list, tuple)) or len(entry) < 2 or hm3d_id is None:
+            raise InputError(path, f"element [1][{key!r}] is {entry!r}, not [sceneverse_obj_id, category]", hint)
+        sceneverse_id = parse_object_id(int(entry[0]) if isinstance(entry[0], np.integer) else entry[0])
+        if hm3d_id and sceneverse_id is not None:
+            crosswalk.setdefault(sceneverse_id, (hm3d_id, str(entry[1])))
     return crosswalk
