@@ -25,7 +25,9 @@ LANGUAGE_INPUTS = ("scanrefer", "referit3d", "sceneverse")  # the annotation fil
 
 @dataclass(frozen=True)
 class RegisteredSource:
-    """A scan source: ``name`` (`scenes.source`, ``ingest <name>``), the ``module`` that defines its ``SOURCE``,
+    """A scan source: ``name`` (``ingest <name>``, and `scenes.source` of what it writes, except for ``reference``,
+    which re-packages ScanNet scans: its scenes are ``scannet`` scenes with ``metadata.ingested_from = reference``,
+    so episodes and training treat them as ScanNet), the ``module`` that defines its ``SOURCE``,
     a one-line ``summary`` and ``root_help`` for the CLI, SceneVerse's folder name for the release, the
     `LANGUAGE_INPUTS` that annotate it and the split names its reader's ``scene_split`` returns."""
 
