@@ -32,7 +32,8 @@ from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
 from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab  # noqa: E402
 from model.config import get_config  # noqa: E402
 from model.feature_cache import embed_dataset  # noqa: E402
-from model.train import load_training_clip, train, train_config  # noqa: E402
+from model.settings import resolve_config  # noqa: E402
+from model.train import load_training_clip, train  # noqa: E402
 from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
 
 
@@ -59,7 +60,7 @@ def episodes_per_second(
     result = train(
         dataset,
         out,
-        train_config(config_name, args.batch_size),
+        resolve_config(config_name, batch_size=args.batch_size),
         steps=args.steps,
         clip_dir=args.clip,
         workers=args.workers,

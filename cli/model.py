@@ -1,8 +1,9 @@
-"""`g3dlf`: the model side: pretrain g3D-LF from g3dlf-data shards (`train`), cache CLIP features (`embed`).
+"""`g3dlf`: the model side: pretrain g3D-LF from g3dlf-data shards (`train`), cache CLIP features (`embed`), evaluate
+on held-out scenes (`eval`), print a resolved config (`config show`).
 
 Thin on purpose: each command parses its arguments and calls one library function (`model.train`,
-`model.feature_cache`). Heavy libraries (torch, transformers) are imported inside the commands so
-that `g3dlf --help` starts fast. The export / reference-checkpoint commands live in
+`model.feature_cache`, `model.evaluate`, `model.settings`). Heavy libraries (torch, transformers) are imported
+inside the commands so that `g3dlf --help` starts fast. The export / reference-checkpoint commands live in
 `cli.model_export_commands` and are added through its ``register(app)`` when that module exists.
 """
 
@@ -12,7 +13,7 @@ import importlib
 import importlib.util
 from enum import Enum
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -27,9 +28,13 @@ def _options(data_cache: Optional[str] = typer.Option(None, "--data-cache", meta
     use_cache_dir(data_cache)
 
 
-class ModelSize(str, Enum):
-    tiny = "tiny"
-    paper = "paper"
+CONFIG_HELP = "A preset (tiny: random tiny CLIP allowed; paper) or a YAML / JSON file of settings."
+SET_HELP = (
+    "KEY=VALUE for any training or model setting, repeatable, applied last: lr=2e-4, loss_weights.bev_object=0.5, "
+    "source_weights.hm3d=0, context_frames.scannet=20, model.view.sparse=false (`g3dlf config show` lists them)."
+)
+config_app = typer.Typer(no_args_is_help=True, help="Training configs: presets, files and --set.")
+app.add_typer(config_app, name="config")
 
 
 class Device(str, Enum):
@@ -53,13 +58,17 @@ def train(
         callback=existing_folder,
         help="Ingested dataset (shards + vocab.json): a folder or s3://bucket/prefix.",
     ),
-    config: ModelSize = typer.Option(..., "--config", help="Model size: tiny (random tiny CLIP allowed) or paper."),
-    out: Path = typer.Option(..., "--out", help="Run directory: run.json, checkpoints/, metrics.jsonl, metrics.csv."),
+    config: str = typer.Option(..., "--config", metavar="PRESET|FILE", help=CONFIG_HELP),
+    out: Path = typer.Option(..., "--out", help="Run directory: run.json, checkpoints/, metrics, tensorboard/."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=SET_HELP),
     steps: int = typer.Option(
         1000, "--steps", min=1, help="Train until this many optimizer steps (counting a resumed run's)."
     ),
     resume: bool = typer.Option(
-        False, "--resume", help="Continue the run in --out from its latest checkpoint (a new run if it has none)."
+        False,
+        "--resume",
+        help="Continue the run in --out from its latest checkpoint (a new run if it has none); only --steps and the "
+        "eval / log settings may change.",
     ),
     clip: Optional[Path] = typer.Option(
         None, "--clip", help="Local Hugging Face CLIP directory (never downloaded). Required for paper."
@@ -69,8 +78,24 @@ def train(
         None,
         "--batch-size",
         min=1,
-        help="Episodes per step and process, every source "
-        "(default: the reference's 8 ScanNet / 4 Structured3D / 2 HM3D; tiny: 2).",
+        help="Episodes per step and process, every source (batch_size.SOURCE=N; default: the reference's 8 ScanNet "
+        "/ 4 Structured3D / 2 HM3D; tiny: 2).",
+    ),
+    eval_every: Optional[int] = typer.Option(
+        None, "--eval-every", min=0, help="Validate every N steps and at the end (eval.every; 0 = never)."
+    ),
+    eval_split: Optional[str] = typer.Option(None, "--eval-split", help="Held-out split to validate on (eval.split)."),
+    eval_episodes: Optional[int] = typer.Option(
+        None, "--eval-episodes", min=1, help="Fixed held-out episodes per validation (eval.episodes)."
+    ),
+    best_metric: Optional[str] = typer.Option(
+        None, "--best-metric", help="Figure that picks checkpoints/best (eval.best_metric; default view.miou)."
+    ),
+    tensorboard: Optional[bool] = typer.Option(
+        None, "--tensorboard/--no-tensorboard", help="TensorBoard events in RUN/tensorboard (log.tensorboard; on)."
+    ),
+    wandb: Optional[bool] = typer.Option(
+        None, "--wandb/--no-wandb", help="Also log to Weights & Biases (log.wandb), offline unless WANDB_MODE is set."
     ),
     workers: int = typer.Option(
         0, "--workers", min=0, help="DataLoader processes building episodes (0 = in the training process)."
@@ -83,18 +108,26 @@ def train(
     no_cache: bool = typer.Option(False, "--no-cache", help="Always run the frozen CLIP encoder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with losses and episodes/s."),
 ) -> None:
-    """Pretrain g3D-LF on the dataset's training episodes.
+    """Pretrain g3D-LF on the dataset's training episodes, optionally validating on held-out scenes.
 
     Multi-GPU / multi-node: launch with torchrun, e.g. `torchrun --nproc_per_node 2 -m cli.model train ...`
-    (every process trains on its own episodes; rank 0 writes the run directory).
+    (every process trains on its own episodes; rank 0 writes the run directory and validates).
     """
+    from model.settings import resolve_config
     from model.train import train as run_training
-    from model.train import train_config
 
+    options = {
+        "eval.every": eval_every,
+        "eval.split": eval_split,
+        "eval.episodes": eval_episodes,
+        "eval.best_metric": best_metric,
+        "log.tensorboard": tensorboard,
+        "log.wandb": wandb,
+    }
     run_training(
         data,
         out,
-        train_config(config.value, batch_size),
+        resolve_config(config, sets or [], options=options, batch_size=batch_size),
         steps=steps,
         seed=seed,
         resume=resume,
@@ -107,6 +140,49 @@ def train(
         progress=progress,
         echo=typer.echo,
     )
+
+
+@config_app.command("show")
+def config_show(
+    config: str = typer.Argument(..., metavar="PRESET|FILE", help=CONFIG_HELP),
+    sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=SET_HELP),
+) -> None:
+    """Print the resolved config as YAML (what `g3dlf train --config` reads back, and what run.json records)."""
+    from model.settings import config_yaml, resolve_config
+
+    typer.echo(config_yaml(resolve_config(config, sets or [])), nl=False)
+
+
+@app.command("eval")
+def evaluate(
+    model_dir: Optional[Path] = typer.Argument(
+        None, metavar="[MODEL_DIR]", help="Model directory written by `g3dlf export` (or give --run)."
+    ),
+    data: str = typer.Option(..., "--data", callback=existing_folder, help="Ingested dataset with vocab.json."),
+    run: Optional[Path] = typer.Option(None, "--run", help="Evaluate a run's checkpoint instead of MODEL_DIR."),
+    checkpoint: str = typer.Option("latest", "--checkpoint", help="With --run: latest, best or step-N."),
+    split: str = typer.Option("val", "--split", help="Held-out split to evaluate on."),
+    episodes: int = typer.Option(64, "--episodes", min=1, help="Held-out episodes (episode i: scene i mod scenes)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Episode draws and random frames."),
+    out: Path = typer.Option(Path("eval.json"), "--out", help="Report JSON; OUT.md and OUT.png are written beside it."),
+    examples: int = typer.Option(3, "--examples", min=0, help="Held-out descriptions drawn in OUT.png."),
+    device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
+) -> None:
+    """Evaluate a model on held-out scenes: segmentation of novel views and BEV maps (top-1, balanced accuracy, mIoU,
+    mAcc; ScanNet-20), text localisation (Acc@1 / Acc@5, unique / multiple) and novel-view feature agreement, each
+    with its baseline."""
+    import torch
+
+    from model.eval_report import text_table, write_report
+    from model.evaluate import evaluate as run_evaluation
+    from model.evaluate import load_evaluated_model
+
+    kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")
+    loaded = load_evaluated_model(model_dir, run=run, checkpoint=checkpoint, device=kind)
+    report, evaluator = run_evaluation(data, loaded, split=split, episodes=episodes, seed=seed, examples=examples)
+    written = write_report(report, evaluator.last_examples, loaded.model.config.bev, out)
+    typer.echo(text_table(report))
+    typer.echo(f"wrote {', '.join(str(p) for p in written)}")
 
 
 @app.command()

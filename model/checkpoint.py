@@ -5,7 +5,9 @@ In: the trainer's state at the end of a step. Out: ``RUN/checkpoints/step-<N>/``
 - ``config.json``: the model config and the run identity (readable without torch),
 - ``training.pt``: optimizer and grad-scaler states, the RNG states of every rank, the step and
   the sampler position (plain tensors and containers: loaded with ``weights_only=True``),
-and ``RUN/checkpoints/latest.json`` naming the newest complete checkpoint and the one before.
+and ``RUN/checkpoints/latest.json`` naming the newest complete checkpoint and the one before; validation during
+training also keeps ``RUN/checkpoints/best/`` (`BEST_NAME`), a checkpoint of the same form whose ``config.json``
+says under ``best`` by which metric, with what value, at which step it was the best.
 
 A checkpoint is written into a hidden ``.step-<N>.partial`` folder, every file fsynced, then the
 folder is renamed and only then ``latest.json`` is replaced (temp + rename). Folders other than
@@ -37,6 +39,7 @@ CONFIG_FILE = "config.json"
 STATE_FILE = "training.pt"
 FORMAT_NAME = "g3dlf-train-checkpoint"
 FORMAT_VERSION = 1
+BEST_NAME = "best"
 PARTIAL_PREFIX = "."
 PARTIAL_SUFFIX = ".partial"
 
@@ -89,11 +92,13 @@ def save_checkpoint(
     position: dict[str, Any],
     config: G3DLFConfig,
     identity: dict[str, Any],
+    best: dict[str, Any] | None = None,
 ) -> Path:
-    """Write the checkpoint of ``step`` atomically, point ``latest.json`` at it, keep it and the previous one."""
+    """Write the checkpoint of ``step`` atomically, point ``latest.json`` at it, keep it and the previous one (and
+    ``best/``). With ``best`` ({metric, value, step}): write ``best/`` instead, recording it; ``latest.json`` stays."""
     folder = Path(run_dir) / CHECKPOINTS_DIR
     folder.mkdir(parents=True, exist_ok=True)
-    final = folder / step_name(step)
+    final = folder / (BEST_NAME if best is not None else step_name(step))
     partial = folder / f"{PARTIAL_PREFIX}{final.name}.{os.getpid()}{PARTIAL_SUFFIX}"
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir()
@@ -107,6 +112,7 @@ def save_checkpoint(
                     "step": step,
                     "model_config": config.to_dict(),
                     "identity": identity,
+                    **({"best": best} if best is not None else {}),
                 },
                 indent=1,
             )
@@ -131,9 +137,11 @@ def save_checkpoint(
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+    if best is not None:
+        return final
     previous = _read_latest(folder).get("latest")
     atomic_write_text(folder / LATEST_FILE, json.dumps({"latest": final.name, "previous": previous}) + "\n")
-    keep = {final.name, previous}
+    keep = {final.name, previous, BEST_NAME}
     for entry in folder.iterdir():
         if entry.is_dir() and entry.name not in keep:
             shutil.rmtree(entry, ignore_errors=True)
@@ -165,6 +173,17 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
             folder / LATEST_FILE, f"names {name}, which does not exist", "restore the folder or start a new run"
         )
     return path
+
+
+def best_record(run_dir: str | Path) -> dict[str, Any] | None:
+    """{metric, value, step} of a run's ``checkpoints/best``, or None when it has none."""
+    path = Path(run_dir) / CHECKPOINTS_DIR / BEST_NAME / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))["best"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+        raise InputError(path, f"not a readable best-checkpoint config ({err})", "delete checkpoints/best") from None
 
 
 def load_checkpoint(

@@ -1,16 +1,18 @@
 """Typed configuration of the g3D-LF network: one frozen dataclass tree per model size.
 
-In: nothing (``paper()`` / ``tiny()``), or a dict written by ``G3DLFConfig.to_dict`` (checkpoints).
+In: a preset name (``get_config``: the ``model`` part of `model.presets.PRESETS`), or a dict written by
+``G3DLFConfig.to_dict`` (checkpoints; a partial dict keeps the defaults for what it leaves out).
 Out: `G3DLFConfig` with the CLIP encoder, feature field, novel-view, BEV, transformer and loss
-settings. ``paper`` holds the numbers of the paper and of the reference code where the paper is
-silent (docs/g3dlf-model.md); ``tiny`` keeps the same structure with small sizes for tests and
-demos. Flags reproduce reference behaviour where the doc asks for it (``radius_mode``,
+settings. The defaults are the numbers of the paper and of the reference code where the paper is
+silent (docs/g3dlf-model.md), the ``paper`` preset; ``tiny`` keeps the same structure with small sizes
+for tests and demos. Flags reproduce reference behaviour where the doc asks for it (``radius_mode``,
 ``fine_grained_loss``, ``ray_label_rule``); the defaults are the intended behaviour. Nothing here
 reads ``sys.argv``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Callable
 
@@ -201,13 +203,13 @@ class LossConfig:
 class G3DLFConfig:
     """The whole network; ``feature_dim`` is CLIP's embedding size and the width of every module."""
 
-    name: str
-    clip: ClipConfig
-    field: FieldConfig
-    view: ViewConfig
-    bev: BEVConfig
-    transformer: TransformerConfig
-    loss: LossConfig
+    name: str = "paper"  # the preset it started from (settings may differ from it: `--set model.KEY=VALUE`)
+    clip: ClipConfig = dataclasses.field(default_factory=ClipConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    view: ViewConfig = dataclasses.field(default_factory=ViewConfig)
+    bev: BEVConfig = dataclasses.field(default_factory=BEVConfig)
+    transformer: TransformerConfig = dataclasses.field(default_factory=TransformerConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
         _require(
@@ -256,44 +258,23 @@ _SECTION_TYPES: dict[tuple[type, str], type] = {
 }
 
 
+def get_config(name: str) -> G3DLFConfig:
+    """The model config of a preset ("paper" | "tiny")."""
+    from model.presets import PRESETS
+
+    if name not in PRESETS:
+        raise ValueError(f"unknown model config {name!r}; choose one of {sorted(PRESETS)}")
+    return G3DLFConfig.from_dict(PRESETS[name].get("model", {}))
+
+
 def paper() -> G3DLFConfig:
     """The paper's model: 768-d, ViT-L/14@336 CLIP (24 x 24 patches), 12 x 12 x 501 view rays, 168 x 168 x 17 BEV."""
-    return G3DLFConfig(
-        "paper", ClipConfig(), FieldConfig(), ViewConfig(), BEVConfig(), TransformerConfig(), LossConfig()
-    )
+    return get_config("paper")
 
 
 def tiny() -> G3DLFConfig:
-    """Same structure at toy sizes: 32-d random CLIP (4 x 4 patches), 4 x 4 x 101 view rays, 42 x 42 BEV (6 x 6
-    tokens)."""
-    return G3DLFConfig(
-        "tiny",
-        ClipConfig(
-            image_size=32,
-            patch_size=8,
-            embed_dim=32,
-            vision_width=32,
-            vision_layers=2,
-            vision_heads=2,
-            text_width=32,
-            text_layers=2,
-            text_heads=2,
-            vocab_size=1024,
-            context_length=16,
-        ),
-        FieldConfig(),
-        ViewConfig(grid=4, num_samples=101, kept_samples=8, mlp=MLPConfig(2, 2)),
-        BEVConfig(grid=42, cell=0.2, mlp=MLPConfig(1, 1)),
-        TransformerConfig(layers=2, heads=2, ffn=64),
-        LossConfig(bev_window=3),
-    )
+    """Same structure at toy sizes: 32-d random CLIP (4 x 4 patches), 4 x 4 x 101 view rays, 42 x 42 BEV."""
+    return get_config("tiny")
 
 
 CONFIGS: dict[str, Callable[[], G3DLFConfig]] = {"paper": paper, "tiny": tiny}
-
-
-def get_config(name: str) -> G3DLFConfig:
-    """Config by name ("paper" | "tiny")."""
-    if name not in CONFIGS:
-        raise ValueError(f"unknown model config {name!r}; choose one of {sorted(CONFIGS)}")
-    return CONFIGS[name]()

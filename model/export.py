@@ -328,7 +328,13 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
             meta_path, f"not a readable training checkpoint config ({err})", "export another checkpoint of the run"
         ) from None
     loaded = training.load_checkpoint(folder, stored)
-    provenance = {"kind": "training checkpoint", "checkpoint": str(folder.resolve()), "step": loaded.step}
+    provenance = {
+        "kind": "training checkpoint",
+        "checkpoint": str(folder.resolve()),
+        "step": loaded.step,
+        "vocabulary": loaded.identity.get("vocabulary"),  # what `g3dlf eval` checks the dataset's against
+        "context_frames": loaded.identity.get("train_config", {}).get("context_frames"),
+    }
     clip_dir, own = (
         _run_clip(folder.resolve().parent.parent)
         if folder.resolve().parent.name == training.CHECKPOINTS_DIR

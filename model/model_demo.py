@@ -43,8 +43,10 @@ def run_demo(
     from g3dlf_data.training.vocab import build_vocab, save_vocab
     from model.config import get_config
     from model.export import load_model, load_model_clip, read_export_source, write_export
+    from model.run_log import METRICS_JSONL
+    from model.settings import preset
     from model.text_query import run_query
-    from model.train import METRICS_JSONL, train, train_config
+    from model.train import train
 
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
@@ -61,9 +63,7 @@ def run_demo(
         f"2/4 training the tiny config for {steps} steps, seed {seed} (its seeded random tiny CLIP is saved in "
         f"{out / 'run' / 'clip'})"
     )
-    result = train(
-        dataset, out / "run", train_config("tiny"), steps=steps, seed=seed, checkpoint_every=steps, echo=echo
-    )
+    result = train(dataset, out / "run", preset("tiny"), steps=steps, seed=seed, checkpoint_every=steps, echo=echo)
     rows = [json.loads(line) for line in (result.run_dir / METRICS_JSONL).read_text(encoding="utf-8").splitlines()]
     echo(
         "   steps per source: "

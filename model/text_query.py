@@ -172,6 +172,11 @@ def context_frame_indices(
     return usable
 
 
+def context_height(frames: FrameTable, indices: np.ndarray) -> float:
+    """The median camera height of the context frames: where BEV rays start by default."""
+    return float(np.median(frames.camera_to_world[np.isin(frames.frame_index, indices), 2, 3]))
+
+
 def _camera_vector(k: Intrinsics) -> list[float]:
     return [k.fx, k.fy, k.cx, k.cy, k.width, k.height]
 
@@ -208,8 +213,24 @@ def _scores(features: torch.Tensor, has_features: torch.Tensor, text: torch.Tens
     return np.where(has_features.cpu().numpy(), scores, np.nan)
 
 
-def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.Tensor) -> HeatMap:
-    """Score the rays of the BEV map of ``window``: BEV maps of the model's size tile it around its centre and
+@dataclass
+class BEVMap:
+    """The rendered rays of a BEV window: per cell its feature, the world point it rendered and whether it met any
+    feature point."""
+
+    features: torch.Tensor  # (H, W, D) float32 L2-normalised ray features (zero where none)
+    world: np.ndarray  # (H, W, 3) float64 (NaN where none)
+    has_features: np.ndarray  # (H, W) bool
+
+    def heat(self, text: torch.Tensor) -> HeatMap:
+        """The map scored against a (D,) normalised text feature."""
+        return HeatMap(
+            "bev", _scores(self.features, torch.from_numpy(self.has_features), text), self.world, self.has_features
+        )
+
+
+def render_bev_map(model: G3DLF, field: FeatureField, window: BEVWindow) -> BEVMap:
+    """Render the rays of the BEV map of ``window``: BEV maps of the model's size tile it around its centre and
     the window's cells are cut from their middle; a cell's world point is its centre at the rendered depth below
     ``top``."""
     bev = model.config.bev
@@ -217,7 +238,7 @@ def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.T
     rows, cols = window.cells(bev)
     tiles = (math.ceil(rows / side), math.ceil(cols / side))
     tiled = BEVWindow(window.center, window.yaw, window.top, (tiles[0] * side, tiles[1] * side))
-    scores = np.full(tiled.size, np.nan, np.float32)
+    features = torch.zeros(*tiled.size, model.config.feature_dim)
     world = np.full((*tiled.size, 3), np.nan)
     has_features = np.zeros(tiled.size, bool)
     yaw = torch.tensor([window.yaw], dtype=torch.float32)
@@ -233,12 +254,17 @@ def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.T
             xy = bev_rays(center, yaw, top, bev)[0, :, 0, :2].double().numpy()
             z = window.top - rendered.depth[0].double().cpu().numpy()
             block = np.s_[tile_row * side : (tile_row + 1) * side, tile_col * side : (tile_col + 1) * side]
-            scores[block] = _scores(rendered.features[0], rendered.has_features[0], text).reshape(side, side)
+            features[block] = rendered.features[0].float().cpu().reshape(side, side, -1)
             world[block] = np.where(has[:, None], np.column_stack([xy, z]), np.nan).reshape(side, side, 3)
             has_features[block] = has.reshape(side, side)
     first_row, first_col = (tiled.size[0] - rows) // 2, (tiled.size[1] - cols) // 2
     crop = np.s_[first_row : first_row + rows, first_col : first_col + cols]
-    return HeatMap("bev", scores[crop], world[crop], has_features[crop])
+    return BEVMap(features[crop], world[crop], has_features[crop])
+
+
+def bev_heat(model: G3DLF, field: FeatureField, window: BEVWindow, text: torch.Tensor) -> HeatMap:
+    """The rays of the BEV map of ``window`` (`render_bev_map`) scored against ``text``."""
+    return render_bev_map(model, field, window).heat(text)
 
 
 def view_heat(
@@ -296,24 +322,33 @@ class ScenePoints:
             xyz, points["instance_id"], {int(i["instance_id"]): i["category"] for i in reader.instances(scene_id)}
         )
 
+    def instances_at(self, world: np.ndarray, radius: float = INSTANCE_RADIUS_M) -> np.ndarray:
+        """(N,) int64 instance of each world point (N, 3): that of the nearest annotated point within ``radius``,
+        -1 where there is none (or the point is NaN)."""
+        from scipy.spatial import cKDTree
+
+        world = np.asarray(world, dtype=np.float64).reshape(-1, 3)
+        out = np.full(len(world), -1, dtype=np.int64)
+        annotated = self.instance_id >= 0
+        finite = np.isfinite(world).all(1)
+        if not annotated.any() or not finite.any():
+            return out
+        distance, index = cKDTree(self.xyz[annotated]).query(world[finite], distance_upper_bound=radius)
+        found = np.isfinite(distance)
+        ids = np.full(len(distance), -1, dtype=np.int64)
+        ids[found] = self.instance_id[annotated][index[found]]
+        out[finite] = ids
+        return out
+
     def name_instances(self, cells: list[dict[str, Any]], radius: float = INSTANCE_RADIUS_M) -> None:
         """Add ``instance`` ({instance_id, category}, or None) to each cell: the nearest annotated point within
         ``radius``."""
-        from scipy.spatial import cKDTree
-
-        annotated = self.instance_id >= 0
-        if not cells or not annotated.any():
-            for cell in cells:
-                cell["instance"] = None
-            return
-        distance, index = cKDTree(self.xyz[annotated]).query(
-            np.array([c["world"] for c in cells]), distance_upper_bound=radius
-        )
-        ids = self.instance_id[annotated]
-        for cell, d, i in zip(cells, distance, index):
-            found = int(ids[i]) if np.isfinite(d) else None
+        found = self.instances_at(np.array([c["world"] for c in cells]), radius) if cells else []
+        for cell, instance in zip(cells, found):
             cell["instance"] = (
-                None if found is None else {"instance_id": found, "category": self.categories.get(found, "?")}
+                None
+                if instance < 0
+                else {"instance_id": int(instance), "category": self.categories.get(int(instance), "?")}
             )
 
 
@@ -538,11 +573,7 @@ def run_query(
     config = model.config.bev
     if frame is None:
         bev = bev or BEVWindow()
-        top = (
-            float(np.median(frames.camera_to_world[np.isin(frames.frame_index, indices), 2, 3]))
-            if bev.top is None
-            else bev.top
-        )
+        top = context_height(frames, indices) if bev.top is None else bev.top
         whole = bev.center is None
         if whole and not len(points.xyz):
             raise DatasetError(

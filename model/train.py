@@ -4,12 +4,18 @@ In: a dataset directory (shards + manifest + ``vocab.json``; no raw file is read
 (model size, per-source mixing weights, batch sizes and context counts, optimiser), a seed, a
 frozen CLIP (a local Hugging Face directory, or for the ``tiny`` model the random tiny CLIP of
 `model.clip`) and optionally its feature cache (`model.feature_cache`).
-Out, under the run directory: ``run.json`` (the run identity: train and model configs, dataset
-manifest sha256, seed, CLIP hash, world size; and ``clip``, the CLIP it trains with: a directory's
-absolute path and weights hash, or ``clip/``, the run's own tiny CLIP written there in the Hugging Face
-layout, so exports and queries of the run find it), ``checkpoints/`` (`model.checkpoint`),
-``metrics.jsonl`` + ``metrics.csv`` (per step: source, every loss term, total, lr, episodes/s,
-skipped steps) and a progress bar on the terminal.
+Out, under the run directory: ``run.json`` (the resolved config, ``config``; the run identity: the settings a
+resume may not change, the model config, dataset manifest sha256, vocabulary, seed, CLIP hash, world size; and
+``clip``, the CLIP it trains with: a directory's absolute path and weights hash, or ``clip/``, the run's own tiny
+CLIP written there in the Hugging Face layout, so exports and queries of the run find it), ``checkpoints/``
+(`model.checkpoint`; ``checkpoints/best`` with validation), the metrics files and TensorBoard events
+(`model.run_log`: per step every loss term, total, lr, gradient norm, episodes/s, skipped steps; per validation
+the `model.evaluate` headline figures) and a progress bar on the terminal.
+
+Validation (``eval.every`` > 0): every ``eval.every`` steps rank 0 evaluates the model (`model.evaluate`) on
+``eval.episodes`` fixed episodes of the ``eval.split`` scenes and the descriptions of those scenes, logs the figures
+and keeps ``checkpoints/best`` by ``eval.best_metric`` (a resumed run keeps its best so far); the torch RNG is
+restored afterwards, so validation does not change the loss curve. A split without scenes fails at start-up.
 
 The loop is the reference's (docs/g3dlf-model.md §2.1): each step trains on one source, drawn
 by the configured weights (the reference: uniformly among ScanNet, Structured3D and HM3D), with
@@ -31,14 +37,13 @@ episodes, skips a step when any rank's loss is not finite, and logs the mean ove
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
 import time
 import warnings
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -54,18 +59,26 @@ from g3dlf_data.training.loader import episode_to_dict, for_transfer, load_episo
 from g3dlf_data.training.training_frames import scenes_with_markers
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
-from model.checkpoint import differences, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from model.checkpoint import (
+    best_record,
+    differences,
+    latest_checkpoint,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from model.clip import ClipEncoder, load_clip, save_clip, tiny_vocabulary_clip
-from model.config import G3DLFConfig, get_config
+from model.config import G3DLFConfig
+from model.evaluate import Evaluator, vocabulary_record
 from model.feature_cache import dataset_fingerprint, open_cache
 from model.network import G3DLF
+from model.run_log import METRICS_CSV, METRICS_JSONL, TENSORBOARD_DIR, RunLog, check_log_settings
+from model.settings import TrainConfig, fixed_part
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "g3dlf-run"
-RUN_VERSION = 1
-METRICS_JSONL = "metrics.jsonl"
-METRICS_CSV = "metrics.csv"
-METRIC_COLUMNS = ("step", "source", "episodes", *LOSS_TERMS, "total", "lr", "episodes_per_s", "skipped_steps")
+RUN_VERSION = 2  # 2: the resolved config in run.json, the model config inside it
 RUN_CLIP_DIR = "clip"  # the run's own CLIP (tiny runs), Hugging Face layout, relative to the run directory
 TINY_CLIP_SEED = 0  # the tiny CLIP is one fixed random network, so `g3dlf embed --tiny` caches match every run
 PASSES_PER_SCENE = 1 << 20  # episode draws per scene before frames repeat
@@ -74,74 +87,6 @@ SCHEDULE_BLOCK = 1024  # steps whose sources are drawn together
 
 class TrainingError(G3dlfError):
     """Training cannot start as asked (missing CLIP for the paper model, no CUDA, nothing to train on)."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything that shapes the loss curve besides the data, the seed and the CLIP (all in ``run.json``)."""
-
-    model: str = "paper"
-    source_weights: dict[str, float] = field(default_factory=lambda: {"scannet": 1.0, "structured3d": 1.0, "hm3d": 1.0})
-    batch_size: dict[str, int] = field(
-        default_factory=lambda: {"scannet": 8, "structured3d": 4, "hm3d": 2}
-    )  # reference, per GPU
-    context_frames: dict[str, int | None] = field(
-        default_factory=lambda: {"scannet": 30, "structured3d": None, "hm3d": None}
-    )
-    split: str | None = "train"
-    lr: float = 1e-4
-    eps: float = 1e-5
-    weight_decay: float = 0.01  # AdamW's default, as the reference
-    betas: tuple[float, float] = (0.9, 0.999)
-    grad_clip: float = 5.0
-    loss_weights: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LOSS_TERMS, 1.0))
-    amp: bool = True  # autocast + GradScaler, CUDA only
-
-    def __post_init__(self) -> None:
-        problems = [
-            f"unknown loss term {k!r} (choose from {', '.join(LOSS_TERMS)})"
-            for k in self.loss_weights
-            if k not in LOSS_TERMS
-        ]
-        problems += [
-            f"source {s!r} has a weight but no batch size" for s in self.source_weights if s not in self.batch_size
-        ]
-        problems += [f"batch size of {s!r} must be >= 1" for s, b in self.batch_size.items() if b < 1]
-        problems += [f"weight of {s!r} must be >= 0" for s, w in self.source_weights.items() if w < 0]
-        if problems:
-            raise ValueError("invalid TrainConfig: " + "; ".join(problems))
-        self.tasks()
-
-    def tasks(self) -> list[str]:
-        """The tasks (view, panorama, BEV) with a loss term of positive weight; the others are not run."""
-        tasks = [task for task, terms in TASK_TERMS.items() if any(self.loss_weights.get(t, 1.0) > 0 for t in terms)]
-        if not tasks:
-            raise ValueError("invalid TrainConfig: every loss weight is 0")
-        return tasks
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON form (tuples as lists), as stored in ``run.json``."""
-        return json.loads(json.dumps(asdict(self)))
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        return cls(**{**data, "betas": tuple(data["betas"])})
-
-
-def train_config(model: str, batch_size: int | None = None) -> TrainConfig:
-    """The preset of a model size: ``paper`` = the reference's numbers; ``tiny`` = 2 episodes of 8 context
-    views per step (tests, demos). ``batch_size`` sets every source's batch size."""
-    get_config(model)  # unknown names fail here
-    config = TrainConfig(model=model)
-    if model == "tiny":
-        config = replace(
-            config,
-            batch_size=dict.fromkeys(config.batch_size, 2),
-            context_frames=dict.fromkeys(config.context_frames, 8),
-        )
-    if batch_size is not None:
-        config = replace(config, batch_size=dict.fromkeys(config.batch_size, batch_size))
-    return config
 
 
 # ---- what each step trains on -------------------------------------------------------------------
@@ -282,6 +227,14 @@ class Distributed:
         torch.distributed.all_gather_object(out, obj)
         return out
 
+    def broadcast(self, obj: Any) -> Any:
+        """Rank 0's ``obj`` on every rank."""
+        if self.world_size == 1:
+            return obj
+        box = [obj]
+        torch.distributed.broadcast_object_list(box, src=0)
+        return box[0]
+
     def barrier(self) -> None:
         if self.world_size > 1:
             torch.distributed.barrier()
@@ -327,13 +280,15 @@ def save_run_clip(run_dir: Path, clip: ClipEncoder, record: dict[str, Any]) -> N
 
 
 def run_identity(
-    config: TrainConfig, model_config: G3DLFConfig, data_sha256: str, seed: int, clip_hash: str, world_size: int
+    config: TrainConfig, data_sha256: str, vocab: Vocabulary, seed: int, clip_hash: str, world_size: int
 ) -> dict:
-    """What a resumed run must share with the run it continues."""
+    """What a resumed run must share with the run it continues: every setting but the eval and log sections."""
+    train_config = fixed_part(config)
     return {
-        "train_config": config.to_dict(),
-        "model_config": model_config.to_dict(),
+        "train_config": {k: v for k, v in train_config.items() if k != "model"},
+        "model_config": train_config["model"],
         "data_manifest_sha256": data_sha256,
+        "vocabulary": vocabulary_record(vocab),
         "seed": seed,
         "clip_hash": clip_hash,
         "world_size": world_size,
@@ -355,50 +310,22 @@ def _check_run_dir(run_dir: Path, identity: dict, resume: bool) -> dict | None:
         )
     if stored.get("format") != RUN_FORMAT or not isinstance(stored.get("identity"), dict):
         raise InputError(path, f"not a {RUN_FORMAT} file", "choose another --out")
+    if stored.get("version") != RUN_VERSION:
+        raise InputError(
+            path, f"run format version {stored.get('version')!r}; this version resumes {RUN_VERSION}", "start a new run"
+        )
     differ = differences(stored["identity"], identity)
     if differ:
         raise InputError(
             path,
-            "belongs to a different run (" + "; ".join(differ[:6]) + (" ..." if len(differ) > 6 else "") + ")",
-            "resume with the original --config/--data/--seed/--batch-size/--clip and process count, or choose another "
-            "--out",
+            "belongs to a different run or changes its config ("
+            + "; ".join(differ[:6])
+            + (" ..." if len(differ) > 6 else "")
+            + ")",
+            "resume with the original --config/--set/--data/--seed/--batch-size/--clip and process count (only --steps "
+            "and the eval.* / log.* settings may change), or choose another --out",
         )
     return stored
-
-
-# ---- metrics ------------------------------------------------------------------------------------
-class MetricsLog:
-    """``metrics.jsonl`` + ``metrics.csv``, one row per step; on resume, rows after the checkpoint are dropped
-    (they are trained again)."""
-
-    def __init__(self, run_dir: Path, keep_until: int) -> None:
-        self.jsonl_path, self.csv_path = run_dir / METRICS_JSONL, run_dir / METRICS_CSV
-        rows = []
-        if keep_until > 0 and self.jsonl_path.is_file():
-            rows = [
-                row
-                for row in map(json.loads, self.jsonl_path.read_text(encoding="utf-8").splitlines())
-                if row["step"] <= keep_until
-            ]
-        atomic_write_text(self.jsonl_path, "".join(json.dumps(row) + "\n" for row in rows))
-        with open(self.csv_path.with_suffix(".csv.tmp"), "w", newline="", encoding="utf-8") as f:
-            writer = csv.DictWriter(f, METRIC_COLUMNS, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(self.csv_path.with_suffix(".csv.tmp"), self.csv_path)
-        self.jsonl = open(self.jsonl_path, "a", encoding="utf-8")
-        self.csv_file = open(self.csv_path, "a", newline="", encoding="utf-8")
-        self.csv = csv.DictWriter(self.csv_file, METRIC_COLUMNS, extrasaction="ignore")
-
-    def write(self, row: dict) -> None:
-        self.jsonl.write(json.dumps(row) + "\n")
-        self.csv.writerow(row)
-        self.jsonl.flush()
-        self.csv_file.flush()
-
-    def close(self) -> None:
-        self.jsonl.close()
-        self.csv_file.close()
 
 
 # ---- the trainer --------------------------------------------------------------------------------
@@ -442,26 +369,39 @@ def train(
     dist = Distributed.setup(device)
     say = echo if dist.main else (lambda message: None)
     try:
+        check_log_settings(config.log)
         vocab = load_vocab(data)
-        model_config = get_config(config.model)
+        model_config = config.model
         clip, clip_record = load_training_clip(model_config, vocab, clip_dir)
         clip.to(dist.device)
-        identity = run_identity(
-            config, model_config, dataset_fingerprint(data), seed, clip.weights_hash, dist.world_size
-        )
+        identity = run_identity(config, dataset_fingerprint(data), vocab, seed, clip.weights_hash, dist.world_size)
         stored = _check_run_dir(run_dir, identity, resume)
         checkpoint_path = latest_checkpoint(run_dir) if stored is not None else None
+        torch.manual_seed(seed)  # the same initial weights on every rank
+        model = G3DLF(model_config, clip=clip).to(dist.device)
+        evaluator = (
+            Evaluator(
+                data,
+                model,
+                config.context_frames,
+                split=config.eval.split,
+                episodes=config.eval.episodes,
+                seed=config.eval.seed,
+            )
+            if config.eval.every > 0
+            else None
+        )  # built on every rank: a split without scenes fails here, before any step
         dist.barrier()  # every rank has read the run directory before rank 0 writes to it
         if dist.main:
             run_dir.mkdir(parents=True, exist_ok=True)
             save_run_clip(run_dir, clip, clip_record)  # before run.json: a run that looks started has its CLIP
-        if dist.main and stored is None:
-            atomic_write_text(
+            atomic_write_text(  # a resume rewrites it: its eval / log settings may have changed
                 run_dir / RUN_FILE,
                 json.dumps(
                     {
                         "format": RUN_FORMAT,
                         "version": RUN_VERSION,
+                        "config": config.to_dict(),
                         "identity": identity,
                         "data": str(data.resolve()),
                         "clip": clip_record,
@@ -485,8 +425,6 @@ def train(
             data, config, model_config, seed, dist.world_size, scene_cache, say
         )
 
-        torch.manual_seed(seed)  # the same initial weights on every rank
-        model = G3DLF(model_config).to(dist.device)
         optimizer = torch.optim.AdamW(
             model.parameters(), lr=config.lr, eps=config.eps, betas=config.betas, weight_decay=config.weight_decay
         )
@@ -515,7 +453,20 @@ def train(
             else model
         )
         loop = _Loop(
-            config, model_config, model, net, optimizer, scaler, builder, schedule, dist, amp, run_dir, identity
+            config,
+            model_config,
+            model,
+            net,
+            optimizer,
+            scaler,
+            builder,
+            schedule,
+            dist,
+            amp,
+            run_dir,
+            identity,
+            evaluator,
+            best_record(run_dir) if checkpoint_path is not None else None,
         )
 
         loader = DataLoader(
@@ -540,6 +491,12 @@ def train(
             f"done: step {max(start, steps)} in {run_dir} ({loop.skipped} skipped step(s); CLIP features of rank 0: "
             f"{builder.features.cached_frames} frame(s) from the cache, {builder.features.encoded_frames} encoded); "
             f"metrics in {run_dir / METRICS_JSONL} and {run_dir / METRICS_CSV}"
+            + (f", TensorBoard events in {run_dir / TENSORBOARD_DIR}" if config.log.tensorboard else "")
+            + (
+                f"; best {loop.best['metric']} {loop.best['value']:.4f} at step {loop.best['step']}"
+                if loop.best
+                else ""
+            )
         )
         return TrainResult(
             run_dir, model, builder, episodes_config, start, max(start, steps), loop.skipped, cache is not None
@@ -619,6 +576,8 @@ class _Loop:
     amp: bool
     run_dir: Path
     identity: dict
+    evaluator: Evaluator | None = None  # validation on held-out episodes (rank 0 runs it)
+    best: dict | None = None  # {metric, value, step} of checkpoints/best
     skipped: int = 0
 
     def __post_init__(self) -> None:
@@ -629,8 +588,9 @@ class _Loop:
         )
         self.parameters = [p for p in self.model.parameters() if p.requires_grad]
 
-    def step(self, step: int, episodes: list[dict]) -> list[float]:
-        """One optimizer step on this rank's episodes; returns the loss terms and total, averaged over ranks."""
+    def step(self, step: int, episodes: list[dict]) -> tuple[list[float], float | None]:
+        """One optimizer step on this rank's episodes; returns the loss terms and total, averaged over ranks, and
+        the gradient norm before clipping (None for a skipped step)."""
         forward = self.schedule.forward_views(
             step, self.dist.rank, len(episodes), self.model_config.view.panorama_views
         )
@@ -649,10 +609,11 @@ class _Loop:
             for p in self.parameters:
                 if p.grad is not None:
                     torch.nan_to_num_(p.grad, nan=0.0, posinf=math.inf, neginf=-math.inf)
-            torch.nn.utils.clip_grad_norm_(self.parameters, self.config.grad_clip)
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.parameters, self.config.grad_clip))
             self.scaler.step(self.optimizer)
             self.scaler.update()
         else:
+            grad_norm = None
             self.skipped += 1
             bad = (
                 ", ".join(t for t, v in zip(self.trained, terms.tolist()) if not math.isfinite(v)) or "on another rank"
@@ -663,10 +624,29 @@ class _Loop:
                 stacklevel=3,
             )
         self.optimizer.zero_grad(set_to_none=True)
-        return self.dist.mean(torch.cat([terms.detach(), total.detach().view(1)])).tolist()
+        return self.dist.mean(torch.cat([terms.detach(), total.detach().view(1)])).tolist(), grad_norm
 
-    def save(self, step: int) -> Path | None:
-        """Checkpoint after ``step`` steps (rank 0 writes; every rank's RNG state goes in)."""
+    def validate(self, step: int, log: RunLog | None) -> str:
+        """Rank 0 evaluates the model on the held-out episodes (the torch RNG left as it was), logs the figures and,
+        on a new best, every rank joins in writing ``checkpoints/best``; returns a line to show."""
+        metric = self.config.eval.best_metric
+        value = None
+        if self.dist.main:
+            with torch.random.fork_rng(devices=[self.dist.device] if self.dist.device.type == "cuda" else []):
+                figures = self.evaluator.run(self.model)["headline"]
+            log.write("eval", {"step": step, **figures})
+            value = figures[metric]
+        value = self.dist.broadcast(value)
+        better = value is not None and (self.best is None or value > self.best["value"])
+        if better:
+            self.best = {"metric": metric, "value": value, "step": step}
+            self.save(step, best=self.best)
+        shown = "-" if value is None else f"{value:.4f}"
+        return f"eval at step {step}: {metric} {shown}" + (" (best so far: checkpoints/best)" if better else "")
+
+    def save(self, step: int, best: dict | None = None) -> Path | None:
+        """Checkpoint after ``step`` steps (rank 0 writes; every rank's RNG state goes in); with ``best``:
+        ``checkpoints/best``."""
         rng = self.dist.gather(rng_state())
         saved = None
         if self.dist.main:
@@ -685,6 +665,7 @@ class _Loop:
                 position,
                 self.model_config,
                 self.identity,
+                best,
             )
         self.dist.barrier()
         return saved
@@ -694,7 +675,7 @@ class _Loop:
     ) -> None:
         from tqdm import tqdm
 
-        metrics = MetricsLog(self.run_dir, start) if self.dist.main else None
+        metrics = RunLog(self.run_dir, start, self.config.log, self.config.to_dict()) if self.dist.main else None
         bar = tqdm(
             total=steps,
             initial=min(start, steps),
@@ -707,7 +688,7 @@ class _Loop:
         try:
             for step in range(start, steps):
                 item = next(batches)
-                values = self.step(step, item["episodes"])
+                values, grad_norm = self.step(step, item["episodes"])
                 now = time.perf_counter()
                 episodes = len(item["episodes"]) * self.dist.world_size
                 episodes_per_s, last = episodes / max(now - last, 1e-9), now
@@ -720,10 +701,11 @@ class _Loop:
                         **dict(zip(self.trained, values)),
                         "total": values[-1],
                         "lr": self.optimizer.param_groups[0]["lr"],
+                        "grad_norm": grad_norm,
                         "episodes_per_s": episodes_per_s,
                         "skipped_steps": self.skipped,
                     }
-                    metrics.write(row)
+                    metrics.write("train", row)
                     shown = {
                         t.replace("_object", ""): f"{row[t]:.3f}"
                         for t in ("view_object", "bev_object")
@@ -737,6 +719,9 @@ class _Loop:
                         refresh=False,
                     )
                 bar.update(1)
+                every = self.config.eval.every
+                if self.evaluator is not None and ((step + 1) % every == 0 or step + 1 == steps):
+                    (say if bar.disable else bar.write)(self.validate(step + 1, metrics))
                 if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
                     saved = self.save(step + 1)
                     if saved is not None:

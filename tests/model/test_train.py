@@ -18,8 +18,10 @@ from g3dlf_data.errors import DatasetError, InputError
 from model.batch import LOSS_TERMS, TASK_TERMS
 from model.checkpoint import CHECKPOINTS_DIR, LATEST_FILE
 from model.clip import load_clip, tiny_clip, write_tiny_tokenizer
-from model.config import tiny
-from model.train import METRIC_COLUMNS, Schedule, TrainConfig, TrainingError, train, train_config
+from model.config import paper, tiny
+from model.run_log import METRIC_COLUMNS
+from model.settings import TrainConfig, preset, resolve_config
+from model.train import Schedule, TrainingError, train
 from tests.synthetic import ingested_scannet
 
 STEPS = 4
@@ -32,7 +34,7 @@ def write_dataset(root: Path, scenes: int = 2, seed: int = 0) -> Path:
 
 def small_config(**changes) -> TrainConfig:
     """The tiny preset with 1 episode of 3 context views per step and every split (both scenes train)."""
-    base = train_config("tiny", batch_size=1)
+    base = resolve_config("tiny", batch_size=1)
     return replace(base, split=None, context_frames=dict.fromkeys(base.context_frames, 3), **changes)
 
 
@@ -186,7 +188,7 @@ def test_clip_directory_missing_or_mismatched(dataset, tmp_path):
         err.value
     )
     with pytest.raises(TrainingError, match="--config paper needs --clip DIR"):
-        run(dataset, tmp_path / "run", replace(small_config(), model="paper"))
+        run(dataset, tmp_path / "run", replace(small_config(), model=paper()))
     assert not (tmp_path / "run").exists()
 
 
@@ -219,14 +221,14 @@ def test_schedule_is_deterministic_disjoint_and_follows_the_weights():
 
 
 def test_presets():
-    paper = train_config("paper")
+    paper = preset("paper")
     assert paper.batch_size == {"scannet": 8, "structured3d": 4, "hm3d": 2} and paper.lr == 1e-4 and paper.eps == 1e-5
     assert paper.weight_decay == 0.01 and paper.grad_clip == 5.0 and paper.split == "train"
     assert paper.source_weights == {"scannet": 1.0, "structured3d": 1.0, "hm3d": 1.0}
-    assert train_config("tiny", 5).batch_size == {"scannet": 5, "structured3d": 5, "hm3d": 5}
+    assert resolve_config("tiny", batch_size=5).batch_size == {"scannet": 5, "structured3d": 5, "hm3d": 5}
     assert TrainConfig.from_dict(paper.to_dict()) == paper
-    with pytest.raises(ValueError, match="unknown model config 'huge'"):
-        train_config("huge")
+    with pytest.raises(DatasetError, match="'huge': not a preset"):
+        preset("huge")
 
 
 def test_train_says_how_to_build_missing_training_frames(dataset, tmp_path):
