@@ -30,10 +30,13 @@ import torch
 import torch.nn.functional as F
 from tokenizers import pre_tokenizers
 from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
+from transformers.utils import logging as transformers_logging
 
 from g3dlf_data.errors import InputError
 from g3dlf_data.storage import atomic_directory
 from model.config import ClipConfig
+
+transformers_logging.disable_progress_bar()  # loading and saving small local files: no bars among our own lines
 
 # OpenAI CLIP's normalisation (the same for every released CLIP checkpoint).
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)

@@ -24,7 +24,7 @@ from model.text_query import bev_background, cell_pixels, heat_picture, top_cell
 
 Table = tuple[str, list[str], list[list[str]]]
 TARGET_RGB = (220, 30, 30)
-CAPTION_PX = 60
+TARGET_DILATE_PX = 5  # the target's points are drawn this thick, so thin objects (doors on a wall) show
 
 
 def _f(value: float | None) -> str:
@@ -144,6 +144,8 @@ def markdown(report: dict[str, Any], picture: str | None) -> str:
 def examples_picture(examples: Sequence[Example], bev: BEVConfig) -> Image.Image:
     """One row per example: the top view with the target in red | the heat map of the text, the best cells
     numbered; a caption with the text and whether the peak cell hit."""
+    import cv2
+
     rows = []
     for example in examples:
         heat = example.heat
@@ -151,11 +153,12 @@ def examples_picture(examples: Sequence[Example], bev: BEVConfig) -> Image.Image
         shape = (heat.grid[0] * factor, heat.grid[1] * factor)
         background = bev_background(example.points, example.window, bev, shape, factor)
         truth = background.copy()
-        mine = (example.points.instance_id == example.target) & (example.points.xyz[:, 2] <= example.window.top)
-        if mine.any():
-            row, col = np.floor(example.window.grid_position(example.points.xyz[mine, :2], bev) * factor).astype(int).T
-            inside = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
-            truth[row[inside], col[inside]] = TARGET_RGB
+        mine = example.points.instance_id == example.target
+        row, col = np.floor(example.window.grid_position(example.points.xyz[mine, :2], bev) * factor).astype(int).T
+        inside = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
+        mask = np.zeros(shape, np.uint8)
+        mask[row[inside], col[inside]] = 1
+        truth[cv2.dilate(mask, np.ones((TARGET_DILATE_PX, TARGET_DILATE_PX), np.uint8)) > 0] = TARGET_RGB
         maps = side_by_side([Image.fromarray(truth), heat_picture(heat, top_cells(heat, TOP_K), background)])
         caption = text_panel(
             [

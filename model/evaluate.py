@@ -50,7 +50,7 @@ from g3dlf_data.storage import StoragePath, as_path
 from g3dlf_data.training.episodes import EpisodeSampler, color_min_side_for
 from g3dlf_data.training.loader import episode_to_dict
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
-from model.batch import BatchBuilder, category_embeddings, episode_config
+from model.batch import CLIP_CHUNK, BatchBuilder, category_embeddings, episode_config
 from model.network import G3DLF
 from model.settings import EVAL_METRICS
 from model.text_query import (
@@ -62,7 +62,6 @@ from model.text_query import (
     context_height,
     decode_scene_views,
     render_bev_map,
-    text_feature,
     whole_scene_window,
 )
 
@@ -252,8 +251,8 @@ class Evaluator:
         was_training = model.training
         model.eval()
         try:
-            segmentation, scannet20, agreement = self._episodes(model, progress)
-            localisation, examples = self._localisation(model, progress)
+            segmentation, scannet20, agreement = self.evaluate_episodes(model, progress)
+            localisation, examples = self.evaluate_texts(model, progress)
         finally:
             model.train(was_training)
         report = {
@@ -286,7 +285,9 @@ class Evaluator:
             }
         return self._nyu40[scene_id]
 
-    def _episodes(self, model: G3DLF, progress) -> tuple[dict, dict, dict]:
+    @torch.no_grad()
+    def evaluate_episodes(self, model: G3DLF, progress=None) -> tuple[dict, dict, dict]:
+        """(segmentation, ScanNet-20, agreement) sections over the episodes."""
         names = self.vocab.names
         seg = {kind: {OVERALL: Confusion(names)} for kind in ("view", "bev")}
         s20 = {kind: Confusion([n for _, n in SCANNET20]) for kind in ("view", "bev")}
@@ -367,7 +368,17 @@ class Evaluator:
         window = whole_scene_window(points.xyz, model.config.bev, top=context_height(frames, indices))
         return render_bev_map(model, field, window), window, points
 
-    def _localisation(self, model: G3DLF, progress) -> tuple[dict, list[Example]]:
+    @staticmethod
+    def _texts(model: G3DLF, texts: list[str]) -> torch.Tensor:
+        """(N, D) L2-normalised CLIP end-of-text embeddings, `CLIP_CHUNK` texts per forward."""
+        if not texts:
+            return torch.zeros(0, model.config.feature_dim)
+        eot = torch.cat([model.encode_text(texts[i : i + CLIP_CHUNK]).eot for i in range(0, len(texts), CLIP_CHUNK)])
+        return torch.nn.functional.normalize(eot.float().cpu(), dim=-1)
+
+    @torch.no_grad()
+    def evaluate_texts(self, model: G3DLF, progress=None) -> tuple[dict, list[Example]]:
+        """The localisation section over the descriptions of the scenes, and the examples for the picture."""
         reader = self.sampler.reader
         scores: dict[str, Localisation] = {OVERALL: Localisation()}
         examples: list[Example] = []
@@ -384,11 +395,10 @@ class Evaluator:
             cells = bev_map.features.reshape(-1, bev_map.features.shape[-1])[torch.from_numpy(has)]
             under = points.instances_at(bev_map.world.reshape(-1, 3)[has])
             categories = list(points.categories.values())
-            for description in described:
+            described = [d for d in described if int(d["instance_id"]) in points.categories]
+            texts = self._texts(model, [d["text"] for d in described])
+            for description, text in zip(described, texts):
                 target = int(description["instance_id"])
-                if target not in points.categories:
-                    continue
-                text = text_feature(model, description["text"]).to(cells.device)
                 order = torch.argsort(cells @ text, descending=True, stable=True)[:TOP_K].numpy()
                 on_target = int((under == target).sum())
                 unique = categories.count(points.categories[target]) == 1
