@@ -40,6 +40,7 @@ STATE_FILE = "training.pt"
 FORMAT_NAME = "g3dlf-train-checkpoint"
 FORMAT_VERSION = 1
 BEST_NAME = "best"
+RUN_FILE = "run.json"  # beside checkpoints/: the run's config and identity (written by `model.train`)
 PARTIAL_PREFIX = "."
 PARTIAL_SUFFIX = ".partial"
 

@@ -346,7 +346,7 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
 def _run_clip(run_dir: Path) -> tuple[Path | None, bool]:
     """(the CLIP directory ``run.json`` records, whether it is the run's own ``RUN/clip/``); (None, False) when
     unknown."""
-    from model.train import RUN_FILE
+    from model.checkpoint import RUN_FILE
 
     try:
         record = json.loads((run_dir / RUN_FILE).read_text(encoding="utf-8")).get("clip")

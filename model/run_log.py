@@ -78,11 +78,11 @@ class RunLog:
             check_log_settings(settings)
             import wandb
 
-            os.environ.setdefault("WANDB_MODE", "offline")
-            os.environ.setdefault("WANDB_SILENT", "true")
             (run_dir / WANDB_DIR).mkdir(exist_ok=True)
             self.wandb = wandb.init(
                 project=settings.wandb_project,
+                mode=os.environ.get("WANDB_MODE", "offline"),
+                settings=wandb.Settings(silent=True),
                 dir=str(run_dir),
                 id=hashlib.sha256(str(run_dir.resolve()).encode()).hexdigest()[:16],
                 name=run_dir.name,

@@ -55,11 +55,12 @@ from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.errors import DatasetError, G3dlfError, InputError
 from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
 from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
-from g3dlf_data.training.loader import episode_to_dict, for_transfer, load_episode
+from g3dlf_data.training.loader import for_transfer, load_episode
 from g3dlf_data.training.training_frames import scenes_with_markers
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
 from model.batch import LOSS_TERMS, TASK_TERMS, BatchBuilder, category_embeddings, episode_config
 from model.checkpoint import (
+    RUN_FILE,
     best_record,
     differences,
     latest_checkpoint,
@@ -76,7 +77,6 @@ from model.network import G3DLF
 from model.run_log import METRICS_CSV, METRICS_JSONL, TENSORBOARD_DIR, RunLog, check_log_settings
 from model.settings import TrainConfig, fixed_part
 
-RUN_FILE = "run.json"
 RUN_FORMAT = "g3dlf-run"
 RUN_VERSION = 2  # 2: the resolved config in run.json, the model config inside it
 RUN_CLIP_DIR = "clip"  # the run's own CLIP (tiny runs), Hugging Face layout, relative to the run directory
@@ -730,66 +730,3 @@ class _Loop:
             bar.close()
             if metrics is not None:
                 metrics.close()
-
-
-# ---- evaluation ---------------------------------------------------------------------------------
-@dataclass
-class RayAccuracy:
-    """Vocabulary top-1 of rendered ray features (pre-encoder, as the object loss sees them), over the
-    labelled rays with some feature point within the radius (the others render nothing: the reference
-    labels them -100, ignored)."""
-
-    rays: int  # labelled rays evaluated
-    top1: float
-    balanced_top1: float  # mean top-1 recall over ``classes``; any input-blind predictor scores <= 1 / len(classes)
-    majority_rate: float  # top-1 of always answering the most frequent category
-    classes: list[int]  # vocabulary ids with at least ``min_rays`` labelled rays
-
-
-@torch.no_grad()
-def evaluate_rays(
-    model: G3DLF,
-    builder: BatchBuilder,
-    sampler: EpisodeSampler,
-    episodes: Sequence[int],
-    kind: str = "view",
-    batch_size: int = 4,
-    min_rays: int = 1,
-) -> RayAccuracy:
-    """Ray-category accuracy of ``model`` on the given episodes (``kind`` "view": target-view rays, "bev": BEV rays).
-
-    Categories with fewer than ``min_rays`` labelled rays count in ``top1`` but not in ``balanced_top1``
-    (a recall over a handful of rays is a coin flip)."""
-    was_training = model.training
-    model.eval()
-    predicted, labels = [], []
-    try:
-        for start in range(0, len(episodes), batch_size):
-            items = [episode_to_dict(sampler.episode(i)) for i in episodes[start : start + batch_size]]
-            batch = builder(items, torch.zeros(len(items), dtype=torch.long)).to(model.device)
-            field_ = model.build_field(batch.context)
-            if kind == "view":
-                rendered, target = model.render_view_rays(field_, batch.view), batch.supervision["view_ray_vocab"]
-            else:
-                rendered, target = model.render_bev_rays(field_, batch.bev), batch.supervision["bev_ray_vocab"]
-            keep = (target >= 0) & rendered.has_features
-            scores = torch.nn.functional.normalize(rendered.features[keep], dim=-1) @ builder.vocab_embeddings.T
-            predicted.append(scores.argmax(-1).cpu())
-            labels.append(target[keep].cpu())
-    finally:
-        model.train(was_training)
-    guess, truth = torch.cat(predicted).numpy(), torch.cat(labels).numpy()
-    if not len(truth):
-        raise DatasetError(
-            f"no labelled {kind} ray with a feature point in {len(episodes)} episode(s): nothing to evaluate"
-        )
-    classes, counts = np.unique(truth, return_counts=True)
-    counted = classes[counts >= min_rays]
-    recall = [float((guess[truth == c] == c).mean()) for c in counted]
-    return RayAccuracy(
-        len(truth),
-        float((guess == truth).mean()),
-        float(np.mean(recall)) if recall else 0.0,
-        float(counts.max() / counts.sum()),
-        counted.tolist(),
-    )

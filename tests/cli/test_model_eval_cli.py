@@ -234,3 +234,19 @@ def test_eval_failures_are_one_line(exported, dataset, tmp_path, monkeypatch, ca
     assert str(exported) in err and "different vocabulary" in err and str(other / "vocab.json") in err
     err = failure(monkeypatch, capsys, [*base, exported, "--run", tmp_path])
     assert "exactly one of MODEL_DIR or --run RUN" in err
+
+
+def test_wandb_logs_offline_without_a_network(dataset, tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    out = tmp_path / "run"
+    result = runner.invoke(cli.model.app, train_args(dataset, out, 1, "--wandb", "--no-tensorboard"))
+    assert result.exit_code == 0, result.output
+    runs = list((out / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb")), list((out / "wandb").iterdir())
+    assert not (out / "tensorboard").exists()
+    assert json.loads((out / "run.json").read_text())["config"]["log"] == {
+        "tensorboard": False,
+        "wandb": True,
+        "wandb_project": "g3dlf",
+    }

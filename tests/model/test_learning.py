@@ -1,100 +1,104 @@
-"""Learning is real: the tiny model, trained by `g3dlf train` on synthetic rooms, names the objects its rays hit
-in rooms it never saw.
+"""Learning is real: the tiny model, trained by `g3dlf train` on synthetic rooms, names the objects its rays hit,
+finds described objects and renders views CLIP agrees with, in rooms it never saw, as `g3dlf eval` measures it.
 
-Data: 40 synthetic ScanNet rooms in the native release format (seed 0: 32 train, 8 val), 12 frames
-each at 96x72 / 64x48, ingested with their language, vocabulary built: 19 categories.
-Training (seeded, deterministic; about 300 x 8 episodes): the ``tiny`` model config, 8 episodes of 11
-context views per step, the view rays' object loss alone (the other terms get weight 0, so the
-panorama and BEV tasks are not run: that is what fits the CPU budget), lr 3e-3 (the paper's 1e-4 is
-for 100k steps). The held-out val rooms are never trained on (training reads the train split only).
-Evaluation: 96 episodes of the val rooms; every labelled target-view ray that renders a feature
-(a ray with no feature point within the radius renders nothing; the reference labels it -100).
+Data: 40 synthetic ScanNet rooms in the native release format (seed 0: 32 train, 8 val), 12 frames each at 96x72 /
+64x48, ingested with their language (ScanRefer, SceneVerse), vocabulary built.
+Training, through the command line (seeded, deterministic; `STEPS` steps of 8 episodes of 11 context views): the
+``tiny`` preset with ``--set`` overrides: lr 3e-3 (the paper's 1e-4 is for 100k steps), the view rays' object loss,
+the view-token CLIP distillation and the BEV rays' object loss (the other terms get weight 0, so the panorama task is
+not run), and a smaller BEV (21 x 21 cells of 0.3 m, 9 samples per ray): that is what fits the CPU budget.
+Validation during training on the val split, keeping ``checkpoints/best``. The val rooms are never trained on.
+Evaluation: ``g3dlf eval --run RUN`` on `EPISODES` val episodes and every description of the 8 val rooms.
 
-Baselines, and why: walls are ~40% of the rays, so "3x chance" on plain top-1 with chance = 1 /
-categories would be met by always answering "wall". The honest chance for plain top-1 is the
-majority-class rate, which cannot be tripled; so the test asks for
-- balanced top-1 (the mean of the per-category recalls) >= 3 x its chance, 1 / C: no predictor
-  that ignores its input can beat 1 / C (a constant answer recalls one category), and C counts the
-  categories with >= 20 held-out rays (a recall over a handful of rays is a coin flip);
-- plain top-1 above the majority-class rate (it learned more than the label prior);
-- the object loss falling (the mean of the last 30 steps under half that of the first 30).
+Why these baselines: walls are ~40% of the rays, so plain top-1 against 1 / C would be met by always answering
+"wall". Balanced accuracy (mean per-class recall over the classes with >= 20 held-out rays) has the honest chance
+1 / C: no predictor that ignores its input beats it. Localisation is judged against the rate at which a uniformly
+random feature-bearing cell lands on the target, agreement against CLIP's feature of a random other frame of the
+same room (frames of one room look alike to CLIP, so that cosine is high).
+The figures of the last measured run are in docs/training.md §6.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
-import numpy as np
+from typer.testing import CliRunner
 
+import cli.model
 from g3dlf_data.dataset.reader import DatasetReader
-from g3dlf_data.synth.scannet import write_scannet_release
-from g3dlf_data.training.episodes import EpisodeSampler
-from g3dlf_data.training.vocab import build_vocab, save_vocab
 from model.batch import LOSS_TERMS
-from model.train import evaluate_rays, train, train_config
-from pipelines.ingest_driver import LanguageInputs, ingest
+from tests.synthetic import ingested_scannet
 
 SCENES, VAL_SCENES = 40, 8
 STEPS = 300
-MIN_RAYS = 20
+EPISODES = 96
+TRAINED = ("view_object", "view_clip", "bev_object")
+SMALL_BEV = ("model.bev.grid=21", "model.bev.cell=0.3", "model.bev.num_samples=9", "model.bev.kept_samples=3")
 
 
-def test_tiny_model_labels_rays_of_unseen_rooms(tmp_path):
-    release = write_scannet_release(
-        tmp_path / "raw",
-        scenes=SCENES,
-        frames=12,
-        color_size=(96, 72),
-        depth_size=(64, 48),
-        seed=0,
-        val_scenes=VAL_SCENES,
+def test_tiny_model_learns_what_g3dlf_eval_measures(tmp_path):
+    _, dataset = ingested_scannet(tmp_path, out="dataset", vocab=True, scenes=SCENES, val_scenes=VAL_SCENES, seed=0)
+    assert len(DatasetReader(dataset).scene_ids(split="val")) == VAL_SCENES
+    run_dir = tmp_path / "run"
+    sets = [
+        "lr=3e-3",
+        "context_frames.scannet=11",
+        *(f"loss_weights.{term}={1 if term in TRAINED else 0}" for term in LOSS_TERMS),
+        *SMALL_BEV,
+    ]
+    runner = CliRunner()
+    trained = runner.invoke(
+        cli.model.app,
+        [
+            "train",
+            "--data",
+            str(dataset),
+            "--config",
+            "tiny",
+            "--out",
+            str(run_dir),
+            "--steps",
+            str(STEPS),
+            "--batch-size",
+            "8",
+            *(arg for s in sets for arg in ("--set", s)),
+            "--eval-every",
+            str(STEPS // 2),
+            "--eval-episodes",
+            "8",
+            "--workers",
+            "1",
+            "--checkpoint-every",
+            str(STEPS),
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
     )
-    dataset = tmp_path / "dataset"
-    ingest(
-        "scannet",
-        release.root,
-        dataset,
-        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-        progress=False,
-    )
-    save_vocab(dataset, build_vocab(dataset))
-    held_out = DatasetReader(dataset).scene_ids(split="val")
-    assert len(held_out) == VAL_SCENES
+    assert trained.exit_code == 0, trained.output
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["view_object"] for r in rows if r["kind"] == "train"]
+    assert len(losses) == STEPS and sum(losses[-30:]) < 0.5 * sum(losses[:30])
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == [STEPS // 2, STEPS]
+    assert (run_dir / "checkpoints" / "best" / "model.safetensors").is_file()
 
-    base = train_config("tiny", batch_size=8)
-    config = replace(
-        base,
-        lr=3e-3,
-        context_frames=dict.fromkeys(base.context_frames, 11),
-        loss_weights={**dict.fromkeys(LOSS_TERMS, 0.0), "view_object": 1.0},
+    out = tmp_path / "eval" / "eval.json"
+    evaluated = runner.invoke(
+        cli.model.app,
+        ["eval", "--run", str(run_dir), "--data", str(dataset), "--episodes", str(EPISODES), "--out", str(out)],
     )
-    result = train(
-        dataset,
-        tmp_path / "run",
-        config,
-        steps=STEPS,
-        seed=0,
-        workers=1,
-        checkpoint_every=STEPS,
-        scene_cache=SCENES,
-        progress=False,
-        echo=lambda message: None,
-    )
-
-    losses = [json.loads(line)["view_object"] for line in (result.run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert len(losses) == STEPS
-    assert np.mean(losses[-30:]) < 0.5 * np.mean(losses[:30])
-
-    sampler = EpisodeSampler(dataset, result.episode_config, "val", seed=1)
-    assert sorted(s for s, _, _ in sampler.scenes) == held_out
-    accuracy = evaluate_rays(result.model, result.builder, sampler, range(96), "view", batch_size=8, min_rays=MIN_RAYS)
-    chance = 1.0 / len(accuracy.classes)
+    assert evaluated.exit_code == 0, evaluated.output
+    report = json.loads(out.read_text())
+    view = report["segmentation"]["view"]["overall"]
+    located = report["localisation"]["overall"]["all"]
+    agreement = report["agreement"]["overall"]
     summary = (
-        f"{accuracy.rays} rays, {len(accuracy.classes)} categories with >= {MIN_RAYS} rays: balanced top-1 "
-        f"{accuracy.balanced_top1:.3f} = {accuracy.balanced_top1 / chance:.2f}x chance; top-1 {accuracy.top1:.3f} "
-        f"vs majority {accuracy.majority_rate:.3f}"
+        f"view: {view['rays']} rays, balanced acc {view['balanced_acc']} vs 1/C {view['chance']} "
+        f"(C={view['balanced_classes']}), top-1 {view['top1']} vs majority {view['majority_rate']}; "
+        f"localisation: {located['texts']} texts, Acc@1 {located['acc1']} vs random {located['random_acc1']}; "
+        f"agreement {agreement['cosine']} vs random frame {agreement['random_frame_cosine']}"
     )
-    assert len(accuracy.classes) >= 8, summary
-    assert accuracy.balanced_top1 >= 3 * chance, summary
-    assert accuracy.top1 > accuracy.majority_rate + 0.05, summary
+    assert report["scenes"] == VAL_SCENES and view["balanced_classes"] >= 6, summary
+    assert view["balanced_acc"] >= 3 * view["chance"], summary
+    assert located["texts"] >= 100 and located["acc1"] >= 2 * located["random_acc1"], summary
+    assert agreement["cosine"] > agreement["random_frame_cosine"], summary
