@@ -328,13 +328,12 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
             meta_path, f"not a readable training checkpoint config ({err})", "export another checkpoint of the run"
         ) from None
     loaded = training.load_checkpoint(folder, stored)
-    provenance = {
-        "kind": "training checkpoint",
-        "checkpoint": str(folder.resolve()),
-        "step": loaded.step,
-        "vocabulary": loaded.identity.get("vocabulary"),  # what `g3dlf eval` checks the dataset's against
+    provenance = {"kind": "training checkpoint", "checkpoint": str(folder.resolve()), "step": loaded.step}
+    trained = {  # what `g3dlf eval` checks the dataset's vocabulary against and builds its episodes with
+        "vocabulary": loaded.identity.get("vocabulary"),
         "context_frames": loaded.identity.get("train_config", {}).get("context_frames"),
     }
+    provenance.update({key: value for key, value in trained.items() if value is not None})
     clip_dir, own = (
         _run_clip(folder.resolve().parent.parent)
         if folder.resolve().parent.name == training.CHECKPOINTS_DIR

@@ -232,11 +232,18 @@ def test_training_checkpoints_export_without_optimizer_state(model, tmp_path):
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     scaler = torch.amp.GradScaler("cpu", enabled=False)
-    identity = {"clip_hash": model.clip.weights_hash}
+    trained = {"vocabulary": {"categories": 2, "sha256": "ab"}, "context_frames": {"scannet": 3}}
+    identity = {"clip_hash": model.clip.weights_hash, "vocabulary": trained["vocabulary"]}
+    identity["train_config"] = {"context_frames": trained["context_frames"]}
     step_dir = save_checkpoint(tmp_path / "run", 7, model, optimizer, scaler, [rng_state()], {}, tiny(), identity)
     for source_path in (tmp_path / "run", step_dir):  # a run directory means its latest checkpoint
         source = read_export_source(source_path, expected=tiny())
-        assert source.provenance == {"kind": "training checkpoint", "checkpoint": str(step_dir.resolve()), "step": 7}
+        assert source.provenance == {
+            "kind": "training checkpoint",
+            "checkpoint": str(step_dir.resolve()),
+            "step": 7,
+            **trained,
+        }
         assert source.clip_hash == model.clip.weights_hash
     out = write_export(source, tmp_path / "model")
     assert sorted(p.name for p in out.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
