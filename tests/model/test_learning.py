@@ -5,7 +5,8 @@ Data: 40 synthetic ScanNet rooms in the native release format (seed 0: 32 train,
 64x48, ingested with their language (ScanRefer, SceneVerse), vocabulary built.
 Training, through the command line (seeded, deterministic; `STEPS` steps of 8 episodes of 11 context views): the
 ``tiny`` preset with ``--set`` overrides: lr 3e-3 (the paper's 1e-4 is for 100k steps), the view rays' object loss,
-the view-token CLIP distillation and the BEV rays' object loss (the other terms get weight 0, so the panorama task is
+the view-token CLIP distillation at weight 0.2 (more pulls the view rays away from the vocabulary) and the BEV
+rays' object loss (the other terms get weight 0, so the panorama task is
 not run), and a smaller BEV (21 x 21 cells of 0.3 m, 9 samples per ray): that is what fits the CPU budget.
 Validation during training on the val split, keeping ``checkpoints/best``. The val rooms are never trained on.
 Evaluation: ``g3dlf eval --run RUN`` on `EPISODES` val episodes and every description of the 8 val rooms.
@@ -15,13 +16,18 @@ Why these baselines: walls are ~40% of the rays, so plain top-1 against 1 / C wo
 1 / C: no predictor that ignores its input beats it. Localisation is judged against the rate at which a uniformly
 random feature-bearing cell lands on the target, agreement against CLIP's feature of a random other frame of the
 same room (frames of one room look alike to CLIP, so that cosine is high).
-The figures of the last measured run are in docs/training.md §6.
+Measured (1 torch thread on a shared 2-core AMD EPYC; the run is seeded, so it repeats): novel views balanced acc
+0.306 = 3.4x its 1 / C = 0.091 (C = 11), top-1 0.470 vs majority 0.359; localisation Acc@1 0.079 = 2.1x its
+random-cell 0.037 (328 texts; unique 0.105, multiple 0.0); agreement cosine 0.833 vs 0.767 for a random other frame.
+About 150 s. docs/training.md §6 has the table.
 """
 
 from __future__ import annotations
 
 import json
 
+import pytest
+import torch
 from typer.testing import CliRunner
 
 import cli.model
@@ -32,18 +38,28 @@ from tests.synthetic import ingested_scannet
 SCENES, VAL_SCENES = 40, 8
 STEPS = 300
 EPISODES = 96
-TRAINED = ("view_object", "view_clip", "bev_object")
+WEIGHTS = {"view_object": 1.0, "view_clip": 0.2, "bev_object": 1.0}  # the other loss terms get 0
 SMALL_BEV = ("model.bev.grid=21", "model.bev.cell=0.3", "model.bev.num_samples=9", "model.bev.kept_samples=3")
 
 
-def test_tiny_model_learns_what_g3dlf_eval_measures(tmp_path):
+@pytest.fixture
+def one_thread():
+    """One torch thread while the test runs: the tiny model's ops are too small to gain from two, and on a shared
+    2-core machine two threads wait on each other (measured: ~1.5x faster with one)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_tiny_model_learns_what_g3dlf_eval_measures(tmp_path, one_thread):
     _, dataset = ingested_scannet(tmp_path, out="dataset", vocab=True, scenes=SCENES, val_scenes=VAL_SCENES, seed=0)
     assert len(DatasetReader(dataset).scene_ids(split="val")) == VAL_SCENES
     run_dir = tmp_path / "run"
     sets = [
         "lr=3e-3",
         "context_frames.scannet=11",
-        *(f"loss_weights.{term}={1 if term in TRAINED else 0}" for term in LOSS_TERMS),
+        *(f"loss_weights.{term}={WEIGHTS.get(term, 0)}" for term in LOSS_TERMS),
         *SMALL_BEV,
     ]
     runner = CliRunner()
