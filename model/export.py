@@ -329,6 +329,11 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
         ) from None
     loaded = training.load_checkpoint(folder, stored)
     provenance = {"kind": "training checkpoint", "checkpoint": str(folder.resolve()), "step": loaded.step}
+    trained = {  # what `g3dlf eval` checks the dataset's vocabulary against and builds its episodes with
+        "vocabulary": loaded.identity.get("vocabulary"),
+        "context_frames": loaded.identity.get("train_config", {}).get("context_frames"),
+    }
+    provenance.update({key: value for key, value in trained.items() if value is not None})
     clip_dir, own = (
         _run_clip(folder.resolve().parent.parent)
         if folder.resolve().parent.name == training.CHECKPOINTS_DIR
@@ -340,7 +345,7 @@ def _read_training_checkpoint(folder: Path, training) -> ExportSource:
 def _run_clip(run_dir: Path) -> tuple[Path | None, bool]:
     """(the CLIP directory ``run.json`` records, whether it is the run's own ``RUN/clip/``); (None, False) when
     unknown."""
-    from model.train import RUN_FILE
+    from model.checkpoint import RUN_FILE
 
     try:
         record = json.loads((run_dir / RUN_FILE).read_text(encoding="utf-8")).get("clip")

@@ -44,6 +44,7 @@ DOCS_PAGES = (
     "training-data.md",
     "viewer.md",
     "g3dlf-model.md",
+    "training.md",
     "benchmarks.md",
     "scaling-plan.md",
 )
