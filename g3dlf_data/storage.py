@@ -31,6 +31,7 @@ import posixpath
 import shutil
 import tempfile
 import threading
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import total_ordering
@@ -684,11 +685,15 @@ def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
 
 
 # ---- Parquet --------------------------------------------------------------------------------------
+PARQUET_OPENS: Counter[str] = Counter()  # Parquet files opened through this layer, by kind (work counted by tests)
+
+
 def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> pq.ParquetFile:
     """A `pyarrow.parquet.ParquetFile` on a local file or object (footer read now, data on demand)."""
     import pyarrow.parquet as pq
 
     path = as_path(location)
+    PARQUET_OPENS["file"] += 1
     if isinstance(path, Path):
         return pq.ParquetFile(path, **kwargs)
     with translate_errors(path):
@@ -706,6 +711,7 @@ def read_parquet(location: str | os.PathLike | S3Path, **kwargs) -> pa.Table:
     import pyarrow.parquet as pq
 
     path = as_path(location)
+    PARQUET_OPENS["read"] += 1
     if isinstance(path, Path):
         return pq.read_table(path, **kwargs)
     with translate_errors(path):
@@ -719,6 +725,7 @@ def parquet_dataset(locations: list[StoragePath], schema: pa.Schema) -> pyarrow.
     """One `pyarrow.dataset` over many Parquet files of one store (scanned in parallel, lazily)."""
     import pyarrow.dataset as ds
 
+    PARQUET_OPENS["scanned"] += len(locations)
     if locations and isinstance(locations[0], S3Path):
         return ds.dataset([p.fs_path for p in locations], schema=schema, format="parquet", filesystem=s3_filesystem())
     return ds.dataset([str(p) for p in locations], schema=schema, format="parquet")

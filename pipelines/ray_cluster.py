@@ -1,4 +1,5 @@
-"""Ingest's scene tasks on a Ray cluster: `SceneTask`s in, their `SceneOutcome`s out as they finish.
+"""Scene tasks on a Ray cluster: ingest's `SceneTask`s in, their `SceneOutcome`s out as they finish; and
+`ray_mapper`, which runs the per-scene units of ``training-frames`` and ``validate`` as one task each.
 
 One Ray task per scene (`ingest_scene`, the same work unit as the local engine), declaring one CPU
 and a memory estimate from the scene's raw size, so Ray packs scenes onto nodes without
@@ -19,8 +20,10 @@ Failures:
 from __future__ import annotations
 
 import socket
-from typing import Iterator
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
+from g3dlf_data.dataset.reader import Mapper
 from g3dlf_data.errors import G3dlfError
 from pipelines.scene_tasks import SceneOutcome, SceneTask, ingest_scene, plan_scene
 
@@ -86,30 +89,64 @@ def run_on_ray(tasks: list[SceneTask], *, address: str | None = None, num_cpus: 
     CPUs for the run. Closing the generator (Ctrl-C, an error) cancels the tasks still pending.
     """
     ray = ray_module()
+    with _connected(ray, address, num_cpus):
+        pending: dict = {}
+        try:
+            largest = _largest_node_memory(ray)
+            remote = ray.remote(num_cpus=1, max_retries=WORKER_DEATH_RETRIES, retry_exceptions=False)(ingest_scene)
+            for task in tasks:
+                memory = min(task_memory_bytes(task), largest)  # an over-estimate must not make a task unschedulable
+                ref = remote.options(name=f"ingest {task.scene_id}", memory=memory).remote(task)
+                pending[ref] = (task, memory)
+            while pending:
+                finished, _ = ray.wait(list(pending), num_returns=1)
+                for ref in finished:
+                    task, memory = pending.pop(ref)
+                    yield _outcome(ray, ref, task, memory)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+
+
+@contextmanager
+def _connected(ray, address: str | None, num_cpus: int) -> Iterator[None]:
+    """Ray connected to ``address`` (or a local cluster of ``num_cpus`` CPUs) for the block, unless this process
+    is already connected; a cluster started here is shut down after."""
     started_here = not ray.is_initialized()
     if started_here:
         try:
             ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False)
         except ConnectionError as err:
             raise G3dlfError(f"could not reach the Ray cluster at {address}: {err}; {START_HINT}") from None
-    pending: dict = {}
     try:
-        largest = _largest_node_memory(ray)
-        remote = ray.remote(num_cpus=1, max_retries=WORKER_DEATH_RETRIES, retry_exceptions=False)(ingest_scene)
-        for task in tasks:
-            memory = min(task_memory_bytes(task), largest)  # an over-estimate must not make a task unschedulable
-            ref = remote.options(name=f"ingest {task.scene_id}", memory=memory).remote(task)
-            pending[ref] = (task, memory)
-        while pending:
-            finished, _ = ray.wait(list(pending), num_returns=1)
-            for ref in finished:
-                task, memory = pending.pop(ref)
-                yield _outcome(ray, ref, task, memory)
+        yield
     finally:
-        for ref in pending:
-            ray.cancel(ref, force=True)
         if started_here:
             ray.shutdown()
+
+
+def ray_mapper(address: str | None = None, num_cpus: int = 1) -> Mapper:
+    """A `Mapper` for the whole-corpus jobs of `g3dlf_data` (``training-frames``, ``validate``): each call one Ray
+    task (one CPU, retried like an ingest task when its worker dies), results yielded in call order, so the
+    driver merges them exactly as the local engine does and alone writes the summary. Calls carry the dataset's
+    path or URI as given: every node must reach it."""
+    preflight(address)
+
+    def mapper(function: Callable[..., Any], calls: Sequence[tuple]) -> Iterator[Any]:
+        ray = ray_module()
+        with _connected(ray, address, num_cpus):
+            remote = ray.remote(num_cpus=1, max_retries=WORKER_DEATH_RETRIES, retry_exceptions=False)(function)
+            refs = [remote.options(name=f"{function.__name__} {i}").remote(*call) for i, call in enumerate(calls)]
+            try:
+                for i, ref in enumerate(refs):
+                    yield ray.get(ref)
+                    refs[i] = None
+            finally:
+                for ref in refs:
+                    if ref is not None:
+                        ray.cancel(ref, force=True)
+
+    return mapper
 
 
 def _outcome(ray, ref, task: SceneTask, memory: int) -> SceneOutcome:

@@ -19,7 +19,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -36,6 +36,7 @@ from g3dlf_data.storage import (
     find_cached,
     open_input,
     parquet_dataset,
+    parquet_file,
     read_parquet,
     store_cached,
     translate_errors,
@@ -68,8 +69,19 @@ FRAME_METADATA = (
 _CACHED_FRAME_COLUMNS = ("scene_id", *FRAME_METADATA)  # what `DatasetReader` keeps of a remote frames part
 
 
+# How a whole-corpus job runs its per-scene units: ``mapper(function, calls)`` yields ``function(*call)`` for each
+# call, in order. `run_here` runs them in this process; `pipelines.ray_cluster.ray_mapper` as one Ray task each.
+Mapper = Callable[[Callable[..., Any], Sequence[tuple]], Iterator[Any]]
+
+
+def run_here(function: Callable[..., Any], calls: Sequence[tuple]) -> Iterator[Any]:
+    """The default `Mapper`: each call in this process, one after another."""
+    return (function(*call) for call in calls)
+
+
 FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
 REMOTE_READ_THREADS = 8  # concurrent ranged GETs of one frame read on object storage
+LOCAL_SCAN_THREADS = 4  # files a local scan reads at a time (each read single-threaded)
 MAX_GAP_FRAMES = 1  # wanted row groups at most this many frames apart are fetched as one byte range
 
 
@@ -94,7 +106,7 @@ class FramePart:
             remote = open_input(path)
             metadata = _cached_footer(remote, path, sha256)
         else:
-            metadata = pq.ParquetFile(path).metadata
+            metadata = parquet_file(path).metadata
         column = metadata.schema.to_arrow_schema().get_field_index("frame_index")
         ranges, spans, rows = [], [], [0]
         for rg in range(metadata.num_row_groups):
@@ -240,10 +252,28 @@ class FrameTable:
 class DatasetReader:
     """Lazy, read-only access to one dataset directory."""
 
-    def __init__(self, dataset_dir: str | os.PathLike | S3Path):
+    def __init__(self, dataset_dir: str | os.PathLike | S3Path, *, manifest: dict | None = None):
         self.dataset_dir = as_path(dataset_dir)
-        self.manifest = load_manifest(self.dataset_dir)  # read once; fails early with a clear message
+        # read once; fails early with a clear message (``manifest``: one already read, e.g. `for_scenes`'s subset)
+        self.manifest = manifest if manifest is not None else load_manifest(self.dataset_dir)
         self._frame_part_cache: dict[str, list[FramePart]] = {}
+        self._scene_row_cache: dict[str, dict] = {}
+
+    def for_scenes(self, scene_ids: Sequence[str]) -> DatasetReader:
+        """A reader of the same dataset that knows only ``scene_ids`` (their manifest entries, no file read):
+        what a worker or a Ray task of one scene gets, so its start costs nothing per scene of the corpus."""
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        files = sorted((f for s in set(scene_ids) for f in self._entries[s]), key=lambda f: f["path"])
+        return DatasetReader(self.dataset_dir, manifest={**self.manifest, "files": files})
+
+    @cached_property
+    def _entries(self) -> dict[str, list[dict]]:
+        """scene_id -> its manifest entries (one pass over the manifest, so `for_scenes` costs per scene asked)."""
+        out: dict[str, list[dict]] = {}
+        for f in self.manifest["files"]:
+            out.setdefault(f["scene_id"], []).append(f)
+        return out
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -275,16 +305,26 @@ class DatasetReader:
         if not paths:
             return schema.empty_table()
         paths = sorted(paths)
-        with translate_errors(paths[0].parent.parent):
-            return parquet_dataset(paths, schema).to_table(columns=schema.names)
+        if isinstance(paths[0], S3Path):  # the dataset scanner overlaps the requests' latency
+            with translate_errors(paths[0].parent.parent):
+                return parquet_dataset(paths, schema).to_table(columns=schema.names)
+
+        def read(path: StoragePath) -> pa.Table:  # locally a file at a time is ~7x faster than the dataset scanner
+            return parquet_file(path).read(columns=schema.names, use_threads=False).cast(schema)
+
+        with ThreadPoolExecutor(max_workers=LOCAL_SCAN_THREADS) as pool:
+            return pa.concat_tables(pool.map(read, paths))
 
     @cached_property
-    def _scene_rows(self) -> dict[str, dict]:
-        """scene_id -> its scenes-table row, converted once (every read checks the scene id against it)."""
-        return {r["scene_id"]: r for r in self.scenes_table.to_pylist()}
+    def _known_scenes(self) -> frozenset[str]:
+        """The scene ids of the manifest (every per-scene read checks against it: no file is read)."""
+        return frozenset(scene_id for table, scene_id in self._files if table == "scenes")
 
     def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
-        rows = self._scene_rows.values()
+        """Every scene id (from the manifest), or those of ``source`` / ``split`` (one scan of the scenes table)."""
+        if source is None and split is None:
+            return sorted(self._known_scenes)
+        rows = self.scenes_table.select(["scene_id", "source", "split"]).to_pylist()
         return sorted(
             r["scene_id"]
             for r in rows
@@ -292,7 +332,7 @@ class DatasetReader:
         )
 
     def check_scene(self, scene_id: str) -> None:
-        if scene_id not in self._scene_rows:
+        if scene_id not in self._known_scenes:
             known = self.scene_ids()
             near = difflib.get_close_matches(scene_id, known, n=5, cutoff=0.5)
             raise DatasetError(
@@ -302,11 +342,24 @@ class DatasetReader:
 
     def scene(self, scene_id: str) -> dict:
         """The scene's row with ``transforms`` and ``metadata`` decoded and 4x4 arrays for matrices."""
-        self.check_scene(scene_id)
-        row = dict(self._scene_rows[scene_id])
+        row = dict(self.scene_row(scene_id))
         row["raw_to_world"] = np.asarray(row["raw_to_world"]).reshape(4, 4)
         row["transforms"] = {k: np.asarray(v).reshape(4, 4) for k, v in json.loads(row.pop("transforms_json")).items()}
         row["metadata"] = json.loads(row.pop("metadata_json"))
+        return row
+
+    def scene_rows(self, scene_ids: Sequence[str], columns: Sequence[str] | None = None) -> dict[str, dict]:
+        """scene_id -> its scenes-table row (``columns`` of it) for many scenes, from one scan of their parts only."""
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        paths = [p for s in scene_ids for p in self._files.get(("scenes", s), [])]
+        return {r["scene_id"]: r for r in self._scan("scenes", paths, columns).to_pylist()}
+
+    def scene_row(self, scene_id: str) -> dict:
+        """The scene's scenes-table row as stored, read from its own part only (kept: rows are small)."""
+        row = self._scene_row_cache.get(scene_id)
+        if row is None:
+            row = self._scene_row_cache[scene_id] = self._read("scenes", scene_id).to_pylist()[0]
         return row
 
     def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:

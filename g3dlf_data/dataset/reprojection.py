@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -263,6 +263,15 @@ def validate_reprojection(
     """For ``validate``: append a problem per scene scoring below ``min_agreement`` and a warning per
     scene that could not be scored; returns the per-scene rows of `scene_agreements`."""
     rows = scene_agreements(dataset_dir, sample_frames, seed)
+    report_reprojection(rows, problems, warnings, min_agreement)
+    return rows
+
+
+def report_reprojection(
+    rows: Iterable[dict], problems: list[str], warnings: list[str], min_agreement: float = MIN_AGREEMENT
+) -> None:
+    """A problem per scene of ``rows`` (`reprojection_agreement`'s) scoring below ``min_agreement``, a warning
+    per scene that could not be scored."""
     for r in rows:
         if r["measure"] == "none" or not r["pixels_compared"]:
             warnings.append(
@@ -279,4 +288,3 @@ def validate_reprojection(
                 "scene "
                 "after checking its pipeline's pose conversion"
             )
-    return rows

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import schemas
 from g3dlf_data.dataset.catalog import open_catalog
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest
+from g3dlf_data.dataset.reader import DatasetReader, Mapper, run_here
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.storage import S3Path, as_path, list_files, parquet_file, sha256_of
+from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files, parquet_file, sha256_of
 
 
 @dataclass
@@ -60,37 +61,66 @@ _INTEGRITY_CHECKS = {
 }
 
 
+def file_problem(path: StoragePath, entry: dict, schema_version: int, checksums: bool) -> str | None:
+    """What is wrong with one manifest file (missing, size, sha256, schema, rows), or None when it is intact."""
+    if not path.exists():
+        return f"{path}: listed in {MANIFEST} but missing; re-run ingest for scene {entry['scene_id']}"
+    size = path.stat().st_size
+    if size != entry["bytes"]:
+        return f"{path}: {size} bytes, manifest says {entry['bytes']} (truncated or replaced)"
+    if checksums and sha256_of(path) != entry["sha256"]:
+        return f"{path}: sha256 differs from {MANIFEST} (file corrupted or modified)"
+    try:
+        part = parquet_file(path)
+        schemas.check_table(entry["table"], part.schema_arrow, where=str(path), version=schema_version)
+        if part.metadata.num_rows != entry["rows"]:
+            return f"{path}: row count differs from {MANIFEST}"
+    except schemas.SchemaError as err:
+        return str(err)
+    return None
+
+
+def check_scene_files(dataset_dir: str, entries: list[dict], schema_version: int, checksums: bool) -> list[str | None]:
+    """`file_problem` of each of one scene's manifest entries (the per-scene unit of `validate_dataset`)."""
+    root = as_path(dataset_dir)
+    return [file_problem(root / e["path"], e, schema_version, checksums) for e in entries]
+
+
+def scene_reprojection(reader: DatasetReader, scene_id: str, sample_frames: int) -> dict:
+    """`reprojection_agreement` of one scene (the per-scene unit of the re-projection check)."""
+    from g3dlf_data.dataset.reprojection import reprojection_agreement
+
+    return reprojection_agreement(reader, scene_id, sample_frames)
+
+
 def validate_dataset(
     dataset_dir: str | os.PathLike | S3Path,
     *,
     checksums: bool = True,
     reprojection: bool = True,
     sample_frames: int = 8,
+    mapper: Mapper = run_here,
 ) -> ValidationResult:
+    """Validate a dataset; the per-scene work (file checks, then re-projection) goes through ``mapper``, one call
+    per scene with only that scene's manifest entries, and this process merges the results in manifest order,
+    so any engine gives the same report."""
     dataset_dir = as_path(dataset_dir)
     result = ValidationResult(str(dataset_dir))
     manifest = load_manifest(dataset_dir)
-    listed = set()
-    for f in manifest["files"]:
-        path = dataset_dir / f["path"]
-        listed.add(f["path"])
-        if not path.exists():
-            result.problems.append(f"{path}: listed in {MANIFEST} but missing; re-run ingest for scene {f['scene_id']}")
-            continue
-        size = path.stat().st_size
-        if size != f["bytes"]:
-            result.problems.append(f"{path}: {size} bytes, manifest says {f['bytes']} (truncated or replaced)")
-            continue
-        if checksums and sha256_of(path) != f["sha256"]:
-            result.problems.append(f"{path}: sha256 differs from {MANIFEST} (file corrupted or modified)")
-            continue
-        try:
-            part = parquet_file(path)
-            schemas.check_table(f["table"], part.schema_arrow, where=str(path), version=manifest["schema_version"])
-            if part.metadata.num_rows != f["rows"]:
-                result.problems.append(f"{path}: row count differs from {MANIFEST}")
-        except schemas.SchemaError as err:
-            result.problems.append(str(err))
+    by_scene: dict[str, list[int]] = {}
+    for position, f in enumerate(manifest["files"]):
+        by_scene.setdefault(f["scene_id"], []).append(position)
+    scenes = sorted(by_scene)
+    calls = [
+        (str(dataset_dir), [manifest["files"][i] for i in by_scene[s]], manifest["schema_version"], checksums)
+        for s in scenes
+    ]
+    problems: list[str | None] = [None] * len(manifest["files"])
+    for scene_id, found in zip(scenes, mapper(check_scene_files, calls)):
+        for position, problem in zip(by_scene[scene_id], found):
+            problems[position] = problem
+    result.problems.extend(p for p in problems if p is not None)
+    listed = {f["path"] for f in manifest["files"]}
     result.checked["files"] = len(manifest["files"])
     for table in schemas.TABLES:
         for path in list_files(dataset_dir / table):
@@ -115,9 +145,12 @@ def validate_dataset(
     finally:
         con.close()
     if reprojection and not result.problems:
-        from g3dlf_data.dataset.reprojection import validate_reprojection
+        from g3dlf_data.dataset.reprojection import report_reprojection
 
-        rows = validate_reprojection(dataset_dir, result.problems, result.warnings, sample_frames=sample_frames)
+        reader = DatasetReader(dataset_dir, manifest=manifest)
+        calls = [(reader.for_scenes([s]), s, sample_frames) for s in reader.scene_ids()]
+        rows = list(mapper(scene_reprojection, calls))
+        report_reprojection(rows, result.problems, result.warnings)
         result.checked["reprojected scenes"] = len(rows)
         result.reprojection = rows
     return result

@@ -70,6 +70,8 @@ Reading never writes to the dataset.
 from __future__ import annotations
 
 import difflib
+import hashlib
+import json
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -79,6 +81,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from g3dlf_data.dataset.reader import FRAME_METADATA, DatasetReader, FrameTable, binary_values, read_frame_rows
 from g3dlf_data.dataset.reprojection import depth_agrees, project
@@ -87,7 +90,7 @@ from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.geometry import camera_rays, cell_centres, invert_rigid, transform_points
 from g3dlf_data.scan.imaging import REFERENCE_FRAME_MIN_SIDE, decode_color, decode_depth, reduction_for
 from g3dlf_data.scan.scene import GRANULARITIES, UNANNOTATED, Intrinsics
-from g3dlf_data.storage import as_path
+from g3dlf_data.storage import as_path, find_cached, store_cached
 from g3dlf_data.training.training_frames import TrainingFrames
 from g3dlf_data.training.vocab import Vocabulary, load_vocab
 
@@ -668,6 +671,52 @@ def usable_frames(table: pa.Table) -> np.ndarray:
     return index[candidate & (sizes == kinds[counts.argmax()]).all(1)]
 
 
+START_INDEX_VERSION = 1  # of `start_index`'s cache entries: bump when `usable_frames` changes
+
+
+def start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> dict[str, tuple[str, str, np.ndarray]]:
+    """scene_id -> (source, split, usable frame indices) of ``scene_ids``: what a sampler needs at start-up.
+
+    Made from one scan of their scenes rows and frames metadata columns, then kept in the local cache under
+    the sha256s of those parts (never stale: a re-ingested scene has new digests), so every later start-up
+    on the same scenes (another run, each DDP rank, the benchmark's second sampler) reads one file instead
+    of one per scene.
+    """
+    key = json.dumps(
+        [
+            START_INDEX_VERSION,
+            USABILITY_COLUMNS,
+            [[s, reader.part_digests("scenes", s), reader.part_digests("frames", s)] for s in scene_ids],
+        ]
+    )
+    cached, hit = find_cached("sampler-index", hashlib.sha256(key.encode()).hexdigest(), ".parquet")
+    if hit:
+        table = pq.read_table(cached)
+    else:
+        rows = reader.scene_rows(scene_ids, ("scene_id", "source", "split"))
+        frames = reader.frame_columns(scene_ids, USABILITY_COLUMNS)
+        table = pa.table(
+            {
+                "scene_id": list(scene_ids),
+                "source": [rows[s]["source"] for s in scene_ids],
+                "split": [rows[s]["split"] for s in scene_ids],
+                "usable": pa.array([usable_frames(frames[s]) for s in scene_ids], pa.list_(pa.int64())),
+            }
+        )
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        store_cached(cached, sink.getvalue().to_pybytes())
+    usable = table["usable"].combine_chunks()
+    offsets = usable.offsets.to_numpy()
+    values = usable.values.to_numpy()
+    return {
+        s: (source, split, values[offsets[i] : offsets[i + 1]].copy())
+        for i, (s, source, split) in enumerate(
+            zip(table["scene_id"].to_pylist(), table["source"].to_pylist(), table["split"].to_pylist())
+        )
+    }
+
+
 class EpisodeSampler:
     """Deterministic episodes over the scenes of a dataset (optionally one split, or chosen scenes).
 
@@ -693,23 +742,20 @@ class EpisodeSampler:
         self.cache_scenes = max(1, cache_scenes)
         reader = DatasetReader(self.dataset_dir)
         self.vocab: Vocabulary = load_vocab(self.dataset_dir)
-        rows = {r["scene_id"]: r for r in reader.scenes_table.select(["scene_id", "source", "split"]).to_pylist()}
-        splits = sorted({r["split"] for r in rows.values()})
+        for scene_id in scene_ids or ():
+            reader.check_scene(scene_id)
+        candidates = sorted(set(scene_ids)) if scene_ids is not None else reader.scene_ids()
+        index = start_index(reader, candidates)  # a one-scene sampler reads nothing of the other scenes
+        splits = sorted({split_name for _, split_name, _ in index.values()})
         if split is not None and split not in splits:
             near = difflib.get_close_matches(split, splits, n=1)
             raise DatasetError(
                 f"{self.dataset_dir}: no scenes in split {split!r}; splits present: {', '.join(splits) or 'none'}"
                 + (f" (did you mean {near[0]!r}?)" if near else "")
             )
-        for scene_id in scene_ids or ():
-            reader.check_scene(scene_id)
-        chosen = [
-            s
-            for s in (sorted(scene_ids) if scene_ids is not None else sorted(rows))
-            if split is None or rows[s]["split"] == split
-        ]
-        # usable frames of every scene from one scan of the small metadata columns; pickled to the workers
-        self._usable = {s: usable_frames(t) for s, t in reader.frame_columns(chosen, USABILITY_COLUMNS).items()}
+        chosen = [s for s in candidates if split is None or index[s][1] == split]
+        rows = {s: {"source": index[s][0], "split": index[s][1]} for s in chosen}
+        self._usable = {s: index[s][2] for s in chosen}  # pickled to the loader workers: none scans again
         self.skipped_scenes: dict[str, str] = {}
         self.scenes: list[tuple[str, str, str]] = []  # (scene_id, source, split)
         for scene_id in chosen:

@@ -37,7 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-from g3dlf_data.dataset.reader import DatasetReader, FramePart
+from g3dlf_data.dataset.reader import DatasetReader, FramePart, Mapper
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.imaging import (
     REFERENCE_FRAME_MIN_SIDE,
@@ -191,9 +191,10 @@ def build_scene(
     return SceneResult(scene_id, "built", len(pinhole), size)
 
 
-def _build_in_worker(dataset_dir: str, scene_ids: Sequence[str], color_min_side: int) -> list[SceneResult]:
-    reader = DatasetReader(dataset_dir)
-    return [build_scene(dataset_dir, scene_id, color_min_side, reader) for scene_id in scene_ids]
+def build_scenes(reader: DatasetReader, scene_ids: Sequence[str], color_min_side: int) -> list[SceneResult]:
+    """`build_scene` of each scene with ``reader`` (a worker's or a Ray task's: `DatasetReader.for_scenes` of
+    its scenes, so no task reads the manifest or any other scene's files)."""
+    return [build_scene(reader.dataset_dir, scene_id, color_min_side, reader) for scene_id in scene_ids]
 
 
 def build_training_frames(
@@ -203,9 +204,12 @@ def build_training_frames(
     scene_ids: Sequence[str] | None = None,
     workers: int = 1,
     progress: bool = True,
+    mapper: Mapper | None = None,
 ) -> list[SceneResult]:
-    """Training frames for every scene (or ``scene_ids``), ``workers`` processes; scenes whose training
-    frames already match are kept, so a rerun after an interruption only does what is left."""
+    """Training frames for every scene (or ``scene_ids``), ``workers`` processes, or one ``mapper`` call per
+    scene (`pipelines.ray_cluster.ray_mapper`: a Ray task each); scenes whose training frames already match are
+    kept, so a rerun after an interruption only does what is left. Each worker or task gets a reader of its own
+    scene only (`DatasetReader.for_scenes`): nothing per scene reads the whole manifest or any other scene."""
     from tqdm import tqdm
 
     if color_min_side < 1:
@@ -217,14 +221,20 @@ def build_training_frames(
         reader.check_scene(scene_id)
     results = []
     with tqdm(total=len(wanted), unit="scene", desc="training-frames", disable=not progress or not wanted) as bar:
-        if workers <= 1 or len(wanted) <= 1:
+        if mapper is not None:
+            calls = [(reader.for_scenes([scene_id]), [scene_id], color_min_side) for scene_id in wanted]
+            for built in mapper(build_scenes, calls):
+                results.extend(built)
+                bar.update()
+        elif workers <= 1 or len(wanted) <= 1:
             for scene_id in wanted:
                 results.append(build_scene(dataset_dir, scene_id, color_min_side, reader))
                 bar.update()
         else:
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
                 futures = [
-                    pool.submit(_build_in_worker, str(dataset_dir), [scene_id], color_min_side) for scene_id in wanted
+                    pool.submit(build_scenes, reader.for_scenes([scene_id]), [scene_id], color_min_side)
+                    for scene_id in wanted
                 ]
                 for future in futures:
                     results.extend(future.result())

@@ -10,7 +10,7 @@ from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.imaging import decode_depth
-from g3dlf_data.storage import as_path
+from g3dlf_data.storage import PARQUET_OPENS, as_path
 from tests.conftest import camera_looking_plus_y, chair_front_depth, make_scene
 
 
@@ -114,3 +114,38 @@ def test_scattered_frames_from_a_bucket_equal_the_local_read_in_one_ranged_get_p
     first_last = [(0, 0), (3, 6), (15, 15), (20, 20)]  # row groups (= frames) of each range
     asked = sorted(tuple(int(b) for b in r.headers["range"].removeprefix("bytes=").split("-")) for r in requests)
     assert asked == [(int(part.byte_start[a]), int(part.byte_end[b]) - 1) for a, b in first_last]
+
+
+def five_scene_dataset(out) -> str:
+    for n in range(5):
+        write_scene(out, make_scene(f"scene{n:04d}_00"), [])
+    build_catalog(out)
+    return "scene0003_00"
+
+
+def test_a_one_scene_read_opens_only_that_scenes_parts(tmp_path):
+    """Every per-scene read checks the scene id against the manifest, not a scan of every scene's scenes part
+    (which made every per-scene command, and every scene of a whole-corpus job, cost the whole corpus)."""
+    scene_id = five_scene_dataset(tmp_path)
+    reader = DatasetReader(tmp_path)
+    PARQUET_OPENS.clear()
+    assert reader.scene(scene_id)["scene_id"] == scene_id
+    reader.points(scene_id), reader.instances(scene_id), reader.descriptions(scene_id), reader.frames(scene_id)
+    reader.scene(scene_id)  # kept: no second read
+    assert dict(PARQUET_OPENS) == {"read": 5}  # its scenes, points, instances, descriptions and frames part
+    with pytest.raises(DatasetError, match="near matches: scene0003_00"):
+        reader.points("scene0003_0")
+    assert reader.scene_ids() == [f"scene{n:04d}_00" for n in range(5)]
+    assert dict(PARQUET_OPENS) == {"read": 5}  # neither the error nor the scene list opened a file
+
+
+def test_a_reader_for_some_scenes_carries_only_their_manifest_entries(tmp_path):
+    scene_id = five_scene_dataset(tmp_path)
+    full = DatasetReader(tmp_path)
+    part = full.for_scenes([scene_id])
+    assert {f["scene_id"] for f in part.manifest["files"]} == {scene_id}
+    assert len(part.manifest["files"]) == len(full.manifest["files"]) // 5
+    assert part.scene_ids() == [scene_id] and part.scene_row(scene_id) == full.scene_row(scene_id)
+    assert part.points(scene_id)["x"].tolist() == full.points(scene_id)["x"].tolist()
+    with pytest.raises(DatasetError, match="unknown scene 'scene0000_00'"):
+        part.points("scene0000_00")

@@ -13,12 +13,14 @@ Frames: 0 looks +y (depth: the box front face y = 1 and the wall; columns < 16 r
 from __future__ import annotations
 
 import hashlib
+import pickle
 import zlib
 from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
@@ -26,6 +28,7 @@ from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
+from g3dlf_data.storage import PARQUET_OPENS
 from g3dlf_data.training.episodes import (
     EpisodeConfig,
     EpisodePlan,
@@ -538,3 +541,40 @@ def test_reading_never_modifies_the_dataset(rooms):
     for i in range(len(sampler)):
         sampler.episode(i)
     assert snapshot() == before
+
+
+def scene_part_paths(dataset: Path, scene_id: str) -> set[str]:
+    return {p.as_posix() for p in dataset.glob(f"*/{scene_id}/*.parquet")}
+
+
+def test_sampler_start_reads_only_its_scenes_and_later_starts_and_workers_scan_nothing(rooms, tmp_path, monkeypatch):
+    """A one-scene sampler reads its own scenes and frames parts only (it used to scan every scene's scenes part);
+    a second start-up on the same scenes reads the cached start index, and a pickled sampler (a loader worker)
+    builds an episode from that scene's own parts, with no scan of the corpus."""
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "cache"))
+    opened: list[str] = []
+    original = pq.ParquetFile.__init__
+
+    def counting_init(self, source, *args, **kwargs):
+        opened.append(Path(str(source)).as_posix())
+        original(self, source, *args, **kwargs)
+
+    monkeypatch.setattr(pq.ParquetFile, "__init__", counting_init)
+    PARQUET_OPENS.clear()
+    EpisodeSampler(rooms, scene_ids=["room0"])
+    assert set(opened) == {p for p in scene_part_paths(rooms, "room0") if "/scenes/" in p or "/frames/" in p}
+    assert sum(PARQUET_OPENS.values()) == 2
+    opened.clear(), PARQUET_OPENS.clear()
+    sampler = EpisodeSampler(rooms, scene_ids=["room0"])
+    assert opened == [] and not PARQUET_OPENS  # the cached start index: no dataset file
+    everything = EpisodeSampler(rooms)  # the whole corpus: one scan of every scene's scenes and frames part
+    assert sum(PARQUET_OPENS.values()) == 2 * len(everything.reader.scene_ids())
+    PARQUET_OPENS.clear()
+    again = EpisodeSampler(rooms)
+    assert not PARQUET_OPENS and again._usable.keys() == everything._usable.keys()
+    assert all(np.array_equal(again._usable[s], everything._usable[s]) for s in everything._usable)
+    worker = pickle.loads(pickle.dumps(sampler))
+    opened.clear(), PARQUET_OPENS.clear()
+    worker.episode(0)
+    own = scene_part_paths(rooms, "room0")
+    assert set(opened) <= own and sum(PARQUET_OPENS.values()) <= len(own)  # its points, instances, ... parts

@@ -13,9 +13,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader, run_here
 from g3dlf_data.scan.imaging import decode_color, decode_depth
-from g3dlf_data.storage import as_path
+from g3dlf_data.storage import PARQUET_OPENS, as_path
 from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
 from g3dlf_data.training.training_frames import (
     DIRECTORY,
@@ -190,3 +190,27 @@ def test_png_depth_kept_at_full_size_is_read_back_as_stored(tmp_path):
         assert np.array_equal(a.context.depth_units, b.context.depth_units)  # r = 1: every pixel, as stored
         assert a.context.depth_intrinsics == b.context.depth_intrinsics
         assert np.array_equal(a.rays.instance, b.rays.instance)
+
+
+def test_each_scene_task_reads_its_own_scene_only_and_writes_the_same_bytes(dataset, tmp_path):
+    """A per-scene unit (a worker's or a Ray task's) gets a reader of its scene alone: the manifest entries all
+    tasks carry add up to the manifest once (a fresh `DatasetReader` per scene read the whole manifest and
+    scanned every scene's scenes part per scene: quadratic), and no task opens another scene's file."""
+    calls: list[tuple] = []
+
+    def recording(function, scene_calls):
+        calls.extend(scene_calls)
+        return run_here(function, scene_calls)
+
+    reference = tmp_path / "reference"
+    shutil.copytree(dataset, reference)
+    build_training_frames(reference, color_min_side=MIN_SIDE, progress=False)
+    PARQUET_OPENS.clear()
+    results = build_training_frames(dataset, color_min_side=MIN_SIDE, progress=False, mapper=recording)
+    reader = DatasetReader(dataset)
+    assert [call[1] for call in calls] == [[s] for s in reader.scene_ids()] and len(results) == len(calls)
+    assert sum(len(call[0].manifest["files"]) for call in calls) == len(reader.manifest["files"])
+    assert all({f["scene_id"] for f in call[0].manifest["files"]} == set(call[1]) for call in calls)
+    assert dict(PARQUET_OPENS) == {"read": len(calls), "file": len(calls)}  # a scene: its frames metadata, its footer
+    for path in sorted((reference / DIRECTORY).iterdir()):
+        assert (dataset / DIRECTORY / path.name).read_bytes() == path.read_bytes()
