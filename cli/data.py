@@ -13,6 +13,7 @@ from typing import List, Optional
 
 import typer
 
+from cli.ingest_commands import Engine
 from cli.options import (
     CACHE_HELP,
     RegionBev,
@@ -163,11 +164,25 @@ def validate(
     checksums: bool = typer.Option(True, help="Verify every file's sha256 (reads all bytes)."),
     reprojection: bool = typer.Option(True, help="Re-project instance points into sampled frames and check agreement."),
     sample_frames: int = typer.Option(8, min=1, help="Frames per scene for the re-projection check."),
+    engine: Engine = typer.Option(
+        Engine.local, help="Where the per-scene checks run: here, or one Ray task per scene (same report)."
+    ),
+    ray_address: Optional[str] = typer.Option(
+        None, help="Ray cluster for --engine ray: 'auto' or HOST:PORT; default: a new local one of all CPUs."
+    ),
 ) -> None:
     """Check checksums, schemas, referential integrity and frame/point agreement; exit 1 on any problem."""
+    from g3dlf_data.dataset.reader import run_here
     from g3dlf_data.dataset.validate import validate_dataset
 
-    result = validate_dataset(dataset, checksums=checksums, reprojection=reprojection, sample_frames=sample_frames)
+    mapper = run_here
+    if engine == Engine.ray:
+        from pipelines.ray_cluster import ray_mapper
+
+        mapper = ray_mapper(ray_address)
+    result = validate_dataset(
+        dataset, checksums=checksums, reprojection=reprojection, sample_frames=sample_frames, mapper=mapper
+    )
     for row in result.reprojection:
         if row["pixels_compared"]:
             typer.echo(

@@ -12,6 +12,7 @@ from typing import Optional
 
 import typer
 
+from cli.ingest_commands import RAY_ADDRESS_HELP, Engine
 from cli.options import existing_folder
 
 
@@ -48,15 +49,26 @@ def training_frames(
     scene: Optional[list[str]] = typer.Option(
         None, "--scene", help="Only these scene ids (repeatable); default: every scene."
     ),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes, one scene each at a time."),
+    workers: int = typer.Option(
+        1, "--workers", min=1, help="Processes, one scene each at a time (--engine ray: a new local cluster's CPUs)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    engine: Engine = typer.Option(
+        Engine.local, help="Where scenes run: local worker processes, or one Ray task per scene (same bytes)."
+    ),
+    ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
 ) -> None:
     """Write DATASET/training_frames/: every frame at the size episodes decode it (colour JPEG, depth 1/r), so episodes
     cost a third of the CPU. Scenes already done for the current frames are kept; rerun after an interruption."""
     from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 
+    mapper = None
+    if engine == Engine.ray:
+        from pipelines.ray_cluster import ray_mapper
+
+        mapper = ray_mapper(ray_address, num_cpus=workers)
     results = build_training_frames(
-        dataset, color_min_side=min_side, scene_ids=scene, workers=workers, progress=progress
+        dataset, color_min_side=min_side, scene_ids=scene, workers=workers, progress=progress, mapper=mapper
     )
     built = [r for r in results if r.status == "built"]
     typer.echo(

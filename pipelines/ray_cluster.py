@@ -109,9 +109,9 @@ def run_on_ray(tasks: list[SceneTask], *, address: str | None = None, num_cpus: 
 
 
 @contextmanager
-def _connected(ray, address: str | None, num_cpus: int) -> Iterator[None]:
-    """Ray connected to ``address`` (or a local cluster of ``num_cpus`` CPUs) for the block, unless this process
-    is already connected; a cluster started here is shut down after."""
+def _connected(ray, address: str | None, num_cpus: int | None) -> Iterator[None]:
+    """Ray connected to ``address`` (or a local cluster of ``num_cpus`` CPUs, all when None) for the block, unless
+    this process is already connected; a cluster started here is shut down after."""
     started_here = not ray.is_initialized()
     if started_here:
         try:
@@ -125,7 +125,7 @@ def _connected(ray, address: str | None, num_cpus: int) -> Iterator[None]:
             ray.shutdown()
 
 
-def ray_mapper(address: str | None = None, num_cpus: int = 1) -> Mapper:
+def ray_mapper(address: str | None = None, num_cpus: int | None = None) -> Mapper:
     """A `Mapper` for the whole-corpus jobs of `g3dlf_data` (``training-frames``, ``validate``): each call one Ray
     task (one CPU, retried like an ingest task when its worker dies), results yielded in call order, so the
     driver merges them exactly as the local engine does and alone writes the summary. Calls carry the dataset's

@@ -1,4 +1,5 @@
-"""Ingest on a real local Ray cluster (a head node and a worker node, 1 CPU each, on this machine).
+"""Ingest, training-frames and validate on a real local Ray cluster (a head node and a worker node, 1 CPU each,
+on this machine).
 
 The cluster is started once for the module by Ray's own multi-node test harness and stopped after;
 every ingest connects to it by address, as a user's driver would.
@@ -21,7 +22,9 @@ from g3dlf_data.dataset.manifest import MANIFEST
 from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.errors import G3dlfError
 from g3dlf_data.synth.scannet import write_scannet_release
+from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 from pipelines.ingest_driver import ingest
+from pipelines.ray_cluster import ray_mapper
 
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
@@ -166,3 +169,34 @@ def test_missing_ray_names_the_extra_and_writes_nothing(release, tmp_path, monke
     with pytest.raises(G3dlfError, match=r"pip install 'g3dlf-data\[ray\]'"):
         ingest("scannet", release.root, tmp_path / "ds", engine="ray", progress=False)
     assert not (tmp_path / "ds").exists()
+
+
+def cli_output(*args: str) -> str:
+    done = subprocess.run([sys.executable, "-m", "cli.data", *args], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode in (0, 1), done.stderr
+    return done.stdout
+
+
+def test_training_frames_and_validate_on_ray_match_the_local_engine(ray_address, release, tmp_path):
+    """One Ray task per scene for `training-frames` and `validate`, the driver writing only the summary: the
+    training frames are byte-identical to the local engine's and the validation report is the same."""
+    local = tmp_path / "local"
+    ingest("scannet", release.root, local, progress=False)
+    on_ray = tmp_path / "ray"
+    shutil.copytree(local, on_ray)
+    built = build_training_frames(local, color_min_side=60, progress=False)
+    frames = cli_output(
+        "training-frames", str(on_ray), "--min-side", "60", "--engine", "ray", "--ray-address", ray_address
+    )
+    assert f"{len(built)} scene(s) built" in frames
+    written = sorted(p.relative_to(local).as_posix() for p in (local / DIRECTORY).iterdir())
+    assert written == sorted(p.relative_to(on_ray).as_posix() for p in (on_ray / DIRECTORY).iterdir())
+    assert all((local / name).read_bytes() == (on_ray / name).read_bytes() for name in written)
+    report = cli_output("validate", str(local), "--sample-frames", "2")
+    assert "scene0000_00" in report  # the re-projection lines (and problems: views are cycled) of every scene
+    assert (
+        cli_output("validate", str(local), "--sample-frames", "2", "--engine", "ray", "--ray-address", ray_address)
+        == report
+    )
+    same = validate_dataset(local, sample_frames=2, mapper=ray_mapper(ray_address))
+    assert same.checked == validate_dataset(local, sample_frames=2).checked and same.checked["reprojected scenes"] == 3
