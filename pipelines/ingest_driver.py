@@ -27,10 +27,11 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, is_dataclass
+from itertools import islice
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
-from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.dataset.catalog import build_catalog, catalog_is_current
 from g3dlf_data.dataset.manifest import read_markers, write_manifest
 from g3dlf_data.dataset.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP, SceneWrite
@@ -49,6 +50,7 @@ from pipelines.scene_tasks import (
 from pipelines.sources import scan_source
 
 ENGINES = ("local", "ray")
+IN_FLIGHT_PER_WORKER = 2  # local engine: tasks handed to the pool per worker process at a time
 
 
 LEGACY_FRAMES_PER_ROW_GROUP = 8  # the default before 1 (fingerprints of that time do not record it)
@@ -167,9 +169,10 @@ def ingest(
     file_report = SceneReport("")
     by_scene = load_language(registered, language, root, options, file_report)
     all_found = set(registered.reader.discover_scenes(root, options))
-    for scene_id, items in sorted(by_scene.items()):
+    for scene_id in by_scene.scene_ids():
         if scene_id not in all_found:
             near = difflib.get_close_matches(scene_id, sorted(all_found), n=1)
+            items = by_scene.get(scene_id)
             sources = sorted({d.source for d in items})
             file_report.entries.append(
                 ReportEntry(
@@ -188,7 +191,7 @@ def ingest(
     with dataset_lock(out):
         done = read_markers(out)
         present = {p.relative_to(out).as_posix() for p in list_files(out)} if done else set()
-        tasks = []
+        todo = []
         for scene_id in selected:
             marker = done.get(scene_id)
             if (
@@ -199,21 +202,24 @@ def ingest(
                 report.scenes_resumed.append(scene_id)
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue
-            tasks.append(
-                SceneTask(
-                    source,
-                    str(root),
-                    scene_id,
-                    options,
-                    by_scene.get(scene_id, []),
-                    str(out),
-                    fingerprint,
-                    str(language.sceneverse) if language.sceneverse else None,
-                    frames_per_row_group,
-                )
+            todo.append(scene_id)
+        # each task made when it is handed out, with its scene's descriptions from the spill file
+        tasks = (
+            SceneTask(
+                source,
+                str(root),
+                scene_id,
+                options,
+                by_scene.get(scene_id),
+                str(out),
+                fingerprint,
+                str(language.sceneverse) if language.sceneverse else None,
+                frames_per_row_group,
             )
+            for scene_id in todo
+        )
         try:
-            for outcome in _run_tasks(tasks, workers, progress, engine, ray_address):
+            for outcome in _run_tasks(tasks, len(todo), workers, progress, engine, ray_address):
                 report.entries.extend(outcome.entries)
                 if outcome.status == "written":
                     report.scenes_written.append(outcome.scene_id)
@@ -221,28 +227,33 @@ def ingest(
                     report.scenes_skipped[outcome.scene_id] = outcome.message
                 else:
                     report.scenes_failed[outcome.scene_id] = outcome.message
-        finally:
-            write_manifest(out)
-            build_catalog(out, refresh_manifest=False)
+        finally:  # a rerun that wrote nothing rewrites neither (the markers are those read above)
+            if write_manifest(out, None if todo else done) or not catalog_is_current(out):
+                build_catalog(out, refresh_manifest=False)
             report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
             report.write(out)
     return report
 
 
 def _run_tasks(
-    tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local", ray_address: str | None = None
+    tasks: Iterable[SceneTask],
+    count: int,
+    workers: int,
+    progress: bool,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> Iterator[SceneOutcome]:
-    """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures,
-    frames/s)."""
+    """Outcomes of the ``count`` ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes,
+    failures, frames/s)."""
     from tqdm import tqdm
 
-    if engine == "ray" and tasks:
+    if engine == "ray" and count:
         from pipelines.ray_cluster import run_on_ray
 
-        outcomes = run_on_ray(tasks, address=ray_address, num_cpus=workers)
+        outcomes = run_on_ray(list(tasks), address=ray_address, num_cpus=workers)
     else:
         outcomes = _run_local(tasks, workers)
-    bar = tqdm(total=len(tasks), unit="scene", desc=f"ingest ({engine})", disable=not progress or not tasks)
+    bar = tqdm(total=count, unit="scene", desc=f"ingest ({engine})", disable=not progress or not count)
     frames = failed = 0
     start = time.perf_counter()
     try:
@@ -257,15 +268,19 @@ def _run_tasks(
         bar.close()
 
 
-def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
+def _run_local(tasks: Iterable[SceneTask], workers: int) -> Iterator[SceneOutcome]:
+    """Outcomes as they finish; with workers, at most `IN_FLIGHT_PER_WORKER` tasks a worker are handed out at
+    a time (a task carries its scene's descriptions: the driver never holds every scene's)."""
     if workers <= 1:
         yield from _run_sequential(tasks)
         return
+    waiting = iter(tasks)
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        pending = {pool.submit(ingest_scene, t) for t in tasks}
+        pending = {pool.submit(ingest_scene, t) for t in islice(waiting, IN_FLIGHT_PER_WORKER * workers)}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                pending |= {pool.submit(ingest_scene, t) for t in islice(waiting, len(finished))}
                 for fut in finished:
                     yield fut.result()
         except BaseException:
@@ -274,7 +289,7 @@ def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
             raise
 
 
-def _run_sequential(tasks: list[SceneTask]) -> Iterator[SceneOutcome]:
+def _run_sequential(tasks: Iterable[SceneTask]) -> Iterator[SceneOutcome]:
     """The scenes one after another in this process, each one's `finish_scene` (its parts' last uploads or
     fsyncs, then its marker) on a thread while the next one is read and written: at most two scenes in flight."""
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish-scene") as finisher:

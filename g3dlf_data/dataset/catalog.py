@@ -183,6 +183,15 @@ def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConn
     return con
 
 
+def catalog_is_current(dataset_dir: str | os.PathLike | S3Path) -> bool:
+    """Whether the dataset has a catalog built from its current manifest (then a rebuild would change nothing)."""
+    try:
+        open_catalog(dataset_dir).close()
+    except DatasetError:
+        return False
+    return True
+
+
 def _register_remote_views(con: duckdb.DuckDBPyConnection, dataset_dir: S3Path, files: list[dict]) -> None:
     """``frames`` and ``points`` over the manifest's remote parts (complete scenes only), read by pyarrow."""
     for view in _VIEWS:

@@ -35,8 +35,9 @@ def read_markers(dataset_dir: str | os.PathLike | S3Path) -> dict[str, dict]:
     return markers
 
 
-def build_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
-    markers = read_markers(dataset_dir)
+def build_manifest(dataset_dir: str | os.PathLike | S3Path, markers: dict[str, dict] | None = None) -> dict:
+    """The manifest of the scenes' completion ``markers`` (default: read them from the dataset)."""
+    markers = read_markers(dataset_dir) if markers is None else markers
     sources: dict[str, list[str]] = {}
     tables: dict[str, dict] = {t: {"rows": 0, "bytes": 0, "files": 0} for t in schemas.TABLES}
     files = []
@@ -59,10 +60,22 @@ def build_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
     }
 
 
-def write_manifest(dataset_dir: str | os.PathLike | S3Path) -> dict:
-    manifest = build_manifest(dataset_dir)
-    atomic_write_text(as_path(dataset_dir) / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    return manifest
+def manifest_text(manifest: dict) -> str:
+    return json.dumps(manifest, indent=1, sort_keys=True) + "\n"
+
+
+def write_manifest(dataset_dir: str | os.PathLike | S3Path, markers: dict[str, dict] | None = None) -> bool:
+    """Write the manifest of the completion markers (`build_manifest`) unless the stored one already says the
+    same (a rerun that changed nothing writes nothing); returns whether it was written."""
+    text = manifest_text(build_manifest(dataset_dir, markers))
+    path = as_path(dataset_dir) / MANIFEST
+    try:
+        if path.read_bytes() == text.encode("utf-8"):
+            return False
+    except (FileNotFoundError, NotADirectoryError):
+        pass
+    atomic_write_text(path, text)
+    return True
 
 
 def manifest_bytes(dataset_dir: StoragePath) -> bytes:

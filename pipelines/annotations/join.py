@@ -14,7 +14,7 @@ from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import DatasetError, MissingInput
 from g3dlf_data.scan.scene import Description, Scene
 from g3dlf_data.storage import StoragePath, as_path, list_files
-from pipelines.annotations.scanrefer import read_referit3d_csv, read_scanrefer
+from pipelines.annotations.scanrefer import SpilledDescriptions, read_referit3d_csv, read_scanrefer
 from pipelines.annotations.sceneverse import check_scannet_crosswalk, read_sceneverse_language, read_sceneverse_scan
 from pipelines.sources import SOURCES, RegisteredSource
 
@@ -65,23 +65,23 @@ LANGUAGE_FLAGS = {"scanrefer": "--scanrefer", "referit3d": "--referit3d (Nr3D / 
 
 def load_language(
     source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport
-) -> dict[str, list[Description]]:
-    """All descriptions of the given annotation files, keyed by our scene id."""
+) -> SpilledDescriptions:
+    """All descriptions of the given annotation files by our scene id, in a `SpilledDescriptions` (a temporary
+    file): ScanRefer and ReferIt3D records go there one at a time, so memory does not grow with them."""
     for name in language.given():
         if name not in source.language_inputs:
             takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
             raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
-    by_scene: dict[str, list[Description]] = {}
+    by_scene = SpilledDescriptions()
     if language.scanrefer is not None:
-        for scene_id, items in read_scanrefer(language.scanrefer, report).items():
-            by_scene.setdefault(scene_id, []).extend(items)
+        read_scanrefer(language.scanrefer, report, by_scene)
     for path in language.referit3d:
-        for scene_id, items in read_referit3d_csv(path, report).items():
-            by_scene.setdefault(scene_id, []).extend(items)
+        read_referit3d_csv(path, report, by_scene)
     if language.sceneverse is not None:
         by_scan = read_sceneverse_language(language.sceneverse, source.sceneverse_dataset, report)
         for scene_id, items in source.reader.sceneverse_join(by_scan, root, options, report).items():
-            by_scene.setdefault(scene_id, []).extend(items)
+            for item in items:
+                by_scene.add(scene_id, item)
     return by_scene
 
 

@@ -23,9 +23,14 @@ from __future__ import annotations
 import ast
 import csv
 import json
+import os
+import pickle
 import re
+import tempfile
+from array import array
 from collections import defaultdict
 from pathlib import Path
+from typing import Iterator
 
 from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import G3dlfError, InputError
@@ -36,6 +41,7 @@ SCANREFER_FIELDS = ("scene_id", "object_id", "object_name", "ann_id", "descripti
 REFERIT3D_COLUMNS = ("scan_id", "target_id", "instance_type", "utterance")
 REFERIT3D_FAMILY = re.compile(r"(nr3d|sr3d\+?)(?![a-z0-9+])")  # the family a ReferIt3D file name starts with
 DETAIL_EXAMPLES = 10  # record problems spelled out per report entry; the count covers the rest
+JSON_CHUNK_CHARS = 1 << 20  # characters of a JSON array file decoded at a time (`iter_json_array`)
 
 
 def parse_json(path: Path, text: str, line_offset: int = 0) -> object:
@@ -67,6 +73,73 @@ def read_json_array(path: Path, what: str, hint: str) -> list:
     if not isinstance(records, list):
         raise InputError(path, f"expected a JSON array of {what}, found a JSON {type(records).__name__}", hint)
     return records
+
+
+def iter_json_array(path: Path, what: str, hint: str) -> Iterator[object]:
+    """The elements of a JSON file that must hold an array, one at a time from `JSON_CHUNK_CHARS`-character
+    pieces of the file: memory holds one piece and one element, never the whole parsed file. A file that is not
+    valid JSON, or not an array, fails with `read_json_array`'s error (the file is then parsed whole for it)."""
+    decoder = json.JSONDecoder()
+    try:
+        handle = as_path(path).open("r", encoding="utf-8-sig")
+    except OSError as err:
+        raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
+    with handle:
+        buffer, position, at_end = "", 0, False
+
+        def more() -> bool:
+            nonlocal buffer, position, at_end
+            try:
+                piece = handle.read(JSON_CHUNK_CHARS)
+            except UnicodeDecodeError:
+                piece, at_end = "", True
+                return False
+            buffer, position = buffer[position:] + piece, 0
+            at_end = not piece
+            return bool(piece)
+
+        def skip_space() -> str:
+            nonlocal position
+            while True:
+                while position < len(buffer) and buffer[position] in " \t\r\n":
+                    position += 1
+                if position < len(buffer) or not more():
+                    return buffer[position] if position < len(buffer) else ""
+
+        def whole_file_error() -> InputError:
+            records = read_json_array(path, what, hint)  # raises the exact error of the whole file
+            return InputError(path, f"JSON array of {len(records)} {what} not decodable piece by piece", hint)
+
+        if skip_space() != "[":
+            raise whole_file_error()
+        position += 1
+        if skip_space() == "]":
+            position += 1
+        else:
+            while True:
+                skip_space()
+                while True:
+                    try:
+                        element, end = decoder.raw_decode(buffer, position)
+                    except json.JSONDecodeError:
+                        end = None
+                    # complete when what follows can follow an element (a number may go on in the next piece)
+                    if end is not None and (at_end or (end < len(buffer) and buffer[end] in " \t\r\n,]")):
+                        break
+                    if not more():
+                        if end is None:
+                            raise whole_file_error()
+                        break
+                yield element
+                position = end
+                separator = skip_space()
+                position += 1
+                if separator == "]":
+                    break
+                if separator != ",":
+                    raise whole_file_error()
+        if skip_space() != "":
+            raise whole_file_error()
 
 
 def parse_object_id(value: object) -> int | None:
@@ -111,19 +184,55 @@ class SkippedRecords:
             report.skip("annotation", reason, self.file, count=len(problems), detail=detail)
 
 
-class DescriptionCollector:
-    """Groups descriptions by scene and refuses a description id seen before (skipped, reported)."""
+class SpilledDescriptions:
+    """Descriptions by scene kept in a temporary file as they are added (a pickle each, appended), with only where
+    each scene's records lie in memory (two integers a record): the ingest driver's memory stays flat in the
+    number of descriptions, and a scene's task gets its own records back (`get`) in the order they were added."""
 
     def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile()
+        self._size = 0
+        self._where: dict[str, array] = {}  # scene_id -> offset, length, offset, length, ...
+
+    def add(self, scene_id: str, description: Description) -> None:
+        data = pickle.dumps(description, protocol=pickle.HIGHEST_PROTOCOL)
+        self._file.write(data)
+        self._where.setdefault(scene_id, array("q")).extend((self._size, len(data)))
+        self._size += len(data)
+
+    def scene_ids(self) -> list[str]:
+        return sorted(self._where)
+
+    def count(self, scene_id: str) -> int:
+        return len(self._where.get(scene_id, ())) // 2
+
+    def get(self, scene_id: str) -> list[Description]:
+        where = self._where.get(scene_id)
+        if where is None:
+            return []
+        self._file.flush()
+        fd = self._file.fileno()
+        return [pickle.loads(os.pread(fd, where[i + 1], where[i])) for i in range(0, len(where), 2)]
+
+
+class DescriptionCollector:
+    """Groups descriptions by scene and refuses a description id seen before (skipped, reported); with a
+    ``store``, the descriptions go there (`SpilledDescriptions`) and `result` is empty."""
+
+    def __init__(self, store: SpilledDescriptions | None = None) -> None:
         self.by_scene: dict[str, list[Description]] = defaultdict(list)
         self.seen_ids: set[str] = set()
+        self.store = store
 
     def add(self, scene_id: str, description: Description, skipped: SkippedRecords, record_index: int) -> None:
         if description.description_id in self.seen_ids:
             skipped.add("duplicate_record", record_index, f"description id {description.description_id!r} seen before")
             return
         self.seen_ids.add(description.description_id)
-        self.by_scene[scene_id].append(description)
+        if self.store is not None:
+            self.store.add(scene_id, description)
+        else:
+            self.by_scene[scene_id].append(description)
 
     def result(self) -> dict[str, list[Description]]:
         return dict(self.by_scene)
@@ -159,17 +268,20 @@ def _is_referit3d_csv(path: Path) -> bool:
     return set(REFERIT3D_COLUMNS) <= {cell.strip() for cell in header.split(",")}
 
 
-def read_scanrefer(path: Path, report: SceneReport) -> dict[str, list[Description]]:
-    """Read one ScanRefer JSON file; unusable records go to ``report`` (a file-level report)."""
+def read_scanrefer(
+    path: Path, report: SceneReport, store: SpilledDescriptions | None = None
+) -> dict[str, list[Description]]:
+    """Read one ScanRefer JSON file (record by record, `iter_json_array`); unusable records go to ``report`` (a
+    file-level report). The descriptions by scene, or, with a ``store``, added to it (then {})."""
     if _is_referit3d_csv(path):
         raise InputError(
             path,
             "a ReferIt3D (Nr3D / Sr3D) CSV, not a ScanRefer JSON array",
             "pass nr3d.csv / sr3d*.csv with --referit3d FILE, and ScanRefer_filtered*.json with --scanrefer",
         )
-    records = read_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
+    records = iter_json_array(path, "ScanRefer records", "pass a ScanRefer_filtered*.json file")
     skipped = SkippedRecords(path)
-    collector = DescriptionCollector()
+    collector = DescriptionCollector(store)
     for index, record in enumerate(records):
         problem = _scanrefer_problem(record)
         if problem:
@@ -217,16 +329,19 @@ def referit3d_family(path: Path) -> str:
     return match.group(1)
 
 
-def read_referit3d_csv(path: Path, report: SceneReport) -> dict[str, list[Description]]:
+def read_referit3d_csv(
+    path: Path, report: SceneReport, store: SpilledDescriptions | None = None
+) -> dict[str, list[Description]]:
     """Read ``nr3d.csv`` or ``sr3d*.csv``; ``source`` is the file family (`referit3d_family`), description ids
-    are ``<file stem>:<data row index>`` (so sr3d_train.csv and sr3d_test.csv rows stay apart).
+    are ``<file stem>:<data row index>`` (so sr3d_train.csv and sr3d_test.csv rows stay apart). With a ``store``
+    the descriptions go there (then {}).
 
     The row index matches SceneVerse's ``item_id = "<dataset>_%06d"`` numbering. All rows are kept
     (no ``mentions_target_class`` filter): which subset to train or evaluate on is the user's call.
     """
     source, stem = referit3d_family(path), as_path(path).stem.lower()
     skipped = SkippedRecords(path)
-    collector = DescriptionCollector()
+    collector = DescriptionCollector(store)
     try:
         with as_path(path).open("r", encoding="utf-8-sig", newline="") as f:
             reader = csv.DictReader(f)

@@ -9,6 +9,7 @@ import pytest
 
 from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
+from pipelines.annotations import scanrefer
 from pipelines.annotations.scanrefer import read_referit3d_csv, read_scanrefer, referit3d_family
 
 
@@ -302,3 +303,69 @@ def test_scanrefer_given_a_referit3d_csv_points_to_referit3d(tmp_path, name):
     with pytest.raises(InputError, match="a ReferIt3D \\(Nr3D / Sr3D\\) CSV, not a ScanRefer JSON array") as caught:
         read_scanrefer(path, SceneReport(""))
     assert "--referit3d FILE" in str(caught.value) and caught.value.path == str(path)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 7, 64, 1 << 20])
+def test_json_array_is_decoded_piece_by_piece_to_the_same_elements(tmp_path, monkeypatch, chunk):
+    """ScanRefer files are read `JSON_CHUNK_CHARS` characters at a time (the ingest driver never holds the whole
+    parsed file); every piece size, splitting numbers, strings and escapes anywhere, gives json.loads' elements."""
+    elements = [
+        scanrefer_record("scene0000_00", "34", "coffee_table", "0", 'a "quoted" table \\ with é and \u2603.'),
+        12345,
+        -0.5e-3,
+        "text, with ] and [",
+        [1, [2, {"a": None}]],
+        True,
+        None,
+        {},
+    ]
+    path = tmp_path / "records.json"
+    path.write_text("\ufeff [\r\n" + ",\r\n ".join(json.dumps(e) for e in elements) + "\n] \n", encoding="utf-8")
+    monkeypatch.setattr(scanrefer, "JSON_CHUNK_CHARS", chunk)
+    assert list(scanrefer.iter_json_array(path, "records", "hint")) == elements
+    path.write_text("[]", encoding="utf-8")
+    assert list(scanrefer.iter_json_array(path, "records", "hint")) == []
+    for broken, message in (
+        ("[1, 2", "malformed JSON"),
+        ("[1 2]", "malformed JSON"),
+        ('{"a": 1}', "found a JSON dict"),
+    ):
+        path.write_text(broken, encoding="utf-8")
+        with pytest.raises(InputError, match=message):
+            list(scanrefer.iter_json_array(path, "records", "hint"))
+
+
+def test_spilled_descriptions_give_each_scene_its_records_back_in_order(tmp_path):
+    path = tmp_path / "ScanRefer_filtered.json"
+    records = [scanrefer_record(f"scene000{i % 3}_00", str(i), "chair", "0", f"chair number {i}.") for i in range(30)]
+    path.write_text(json.dumps(records), encoding="utf-8")
+    expected = read_scanrefer(path, SceneReport(""))
+    store = scanrefer.SpilledDescriptions()
+    assert read_scanrefer(path, SceneReport(""), store) == {}
+    assert store.scene_ids() == sorted(expected) and [store.count(s) for s in sorted(expected)] == [10, 10, 10]
+    assert all(store.get(s) == expected[s] for s in expected) and store.get("scene0009_00") == []
+
+
+def test_reading_into_a_store_never_holds_the_parsed_file(tmp_path, monkeypatch):
+    """What the ingest driver keeps of 20,000 ScanRefer records is a small part of holding them: records are
+    decoded one piece of the file at a time and spilled, leaving their ids (duplicates) and offsets in memory."""
+    import tracemalloc
+
+    records = [
+        scanrefer_record(f"scene{i % 100:04d}_00", str(i % 40), "chair", str(i), f"the chair number {i} by the door.")
+        for i in range(20000)
+    ]
+    path = tmp_path / "ScanRefer_filtered.json"
+    path.write_text(json.dumps(records), encoding="utf-8")
+    monkeypatch.setattr(scanrefer, "JSON_CHUNK_CHARS", 1 << 16)
+    tracemalloc.start()
+    store = scanrefer.SpilledDescriptions()
+    read_scanrefer(path, SceneReport(""), store)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    tracemalloc.start()
+    held = read_scanrefer(path, SceneReport(""))  # every record held, as the driver did
+    _, peak_held = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert sum(store.count(s) for s in store.scene_ids()) == sum(map(len, held.values())) == 20000
+    assert peak < peak_held / 2, (peak, peak_held)  # what is left: the ids a file has shown (duplicates)
