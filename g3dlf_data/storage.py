@@ -467,7 +467,22 @@ def list_files(folder: str | os.PathLike | S3Path, suffix: str = "") -> list[Sto
         return sorted(_from_fs_path(i.path) for i in infos if i.type == pafs.FileType.File and i.path.endswith(suffix))
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.rglob(f"*{suffix}") if p.is_file())
+    return sorted(
+        Path(top, name) for top, _, names in os.walk(folder) for name in names if name.endswith(suffix)
+    )  # os.walk: a third of rglob's cost on a dataset's tens of thousands of files
+
+
+def relative_files(folder: str | os.PathLike | S3Path) -> set[str]:
+    """Every file below ``folder`` as its path relative to it (``table/scene/part-000.parquet``); empty when absent.
+    What an existence check of many files needs: one walk or listing, no path object per file."""
+    folder = as_path(folder)
+    if isinstance(folder, S3Path):
+        return {path.relative_to(folder).as_posix() for path in list_files(folder)}
+    out: set[str] = set()
+    for top, _, names in os.walk(folder):
+        prefix = os.path.relpath(top, folder).replace(os.sep, "/")
+        out.update(names if prefix == "." else (f"{prefix}/{name}" for name in names))
+    return out
 
 
 # ---- writes ---------------------------------------------------------------------------------------

@@ -36,8 +36,9 @@ from g3dlf_data.dataset.manifest import read_markers, write_manifest
 from g3dlf_data.dataset.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP, SceneWrite
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files
-from pipelines.annotations.join import LanguageInputs, load_language
+from g3dlf_data.storage import S3Path, StoragePath, as_path, find_cached, list_files, relative_files, store_cached
+from pipelines.annotations.join import LanguageInputs, check_language_inputs, load_language
+from pipelines.annotations.scanrefer import SpilledDescriptions
 from pipelines.scene_tasks import (
     DryRunScene,
     SceneOutcome,
@@ -47,7 +48,7 @@ from pipelines.scene_tasks import (
     plan_scene,
     start_scene,
 )
-from pipelines.sources import scan_source
+from pipelines.sources import RegisteredSource, scan_source
 
 ENGINES = ("local", "ray")
 IN_FLIGHT_PER_WORKER = 2  # local engine: tasks handed to the pool per worker process at a time
@@ -166,31 +167,13 @@ def ingest(
     language = language or LanguageInputs()
     selected = select_scenes(source, root, options, scenes, split)
     report = IngestReport(source)
-    file_report = SceneReport("")
-    by_scene = load_language(registered, language, root, options, file_report)
-    all_found = set(registered.reader.discover_scenes(root, options))
-    for scene_id in by_scene.scene_ids():
-        if scene_id not in all_found:
-            near = difflib.get_close_matches(scene_id, sorted(all_found), n=1)
-            items = by_scene.get(scene_id)
-            sources = sorted({d.source for d in items})
-            file_report.entries.append(
-                ReportEntry(
-                    scene_id,
-                    "annotation",
-                    "skipped",
-                    "unknown_scene",
-                    ",".join(sources),
-                    len(items),
-                    f"no such scan under the ingest root (near: {near[0] if near else 'none'})",
-                )
-            )
-    report.add(file_report)
+    check_language_inputs(registered, language)
     fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
+    all_found = registered.reader.discover_scenes(root, options)
 
     with dataset_lock(out):
         done = read_markers(out)
-        present = {p.relative_to(out).as_posix() for p in list_files(out)} if done else set()
+        present = relative_files(out) if done else set()
         todo = []
         for scene_id in selected:
             marker = done.get(scene_id)
@@ -203,6 +186,7 @@ def ingest(
                 report.entries.extend(ReportEntry(**e) for e in marker["report"])
                 continue
             todo.append(scene_id)
+        by_scene = _language(registered, language, root, options, all_found, fingerprint, report, parse=bool(todo))
         # each task made when it is handed out, with its scene's descriptions from the spill file
         tasks = (
             SceneTask(
@@ -233,6 +217,62 @@ def ingest(
             report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
             report.write(out)
     return report
+
+
+def _language(
+    registered: RegisteredSource,
+    language: LanguageInputs,
+    root: StoragePath,
+    options: Any,
+    all_found: list[str],
+    fingerprint: str,
+    report: IngestReport,
+    *,
+    parse: bool,
+) -> SpilledDescriptions:
+    """The descriptions by scene (`load_language`), with the file-level report entries (unusable records,
+    annotations of scenes not under ``root``) added to ``report``. When no scene is left to ingest (``parse``
+    False) only those entries are needed: they come from the local cache of the last parse of the same files
+    (names, sizes and times) against the same scenes, so a rerun that has nothing to do reads no annotation."""
+    key = json.dumps(
+        [fingerprint, _language_files(language), hashlib.sha256("\n".join(sorted(all_found)).encode()).hexdigest()]
+    )
+    cached, hit = find_cached("ingest-language-report", key, ".json")
+    if hit and not parse:
+        report.entries.extend(ReportEntry(**e) for e in json.loads(cached.read_text(encoding="utf-8")))
+        return SpilledDescriptions()
+    file_report = SceneReport("")
+    by_scene = load_language(registered, language, root, options, file_report)
+    found = set(all_found)
+    for scene_id in by_scene.scene_ids():
+        if scene_id not in found:
+            near = difflib.get_close_matches(scene_id, sorted(found), n=1)
+            items = by_scene.get(scene_id)
+            sources = sorted({d.source for d in items})
+            file_report.entries.append(
+                ReportEntry(
+                    scene_id,
+                    "annotation",
+                    "skipped",
+                    "unknown_scene",
+                    ",".join(sources),
+                    len(items),
+                    f"no such scan under the ingest root (near: {near[0] if near else 'none'})",
+                )
+            )
+    report.add(file_report)
+    store_cached(cached, json.dumps([asdict(e) for e in file_report.entries]).encode("utf-8"))
+    return by_scene
+
+
+def _language_files(language: LanguageInputs) -> list[list]:
+    """Name, size and modification time of every annotation file the inputs name (what the cache key trusts)."""
+    out = []
+    for path in [p for p in (language.scanrefer, language.sceneverse) if p is not None] + list(language.referit3d):
+        for file in [path] if path.is_file() else list_files(path):
+            stat = file.stat()
+            out.append([str(file), stat.st_size, stat.st_mtime])
+    return out
 
 
 def _run_tasks(

@@ -67,14 +67,14 @@ def manifest_text(manifest: dict) -> str:
 def write_manifest(dataset_dir: str | os.PathLike | S3Path, markers: dict[str, dict] | None = None) -> bool:
     """Write the manifest of the completion markers (`build_manifest`) unless the stored one already says the
     same (a rerun that changed nothing writes nothing); returns whether it was written."""
-    text = manifest_text(build_manifest(dataset_dir, markers))
+    manifest = build_manifest(dataset_dir, markers)
     path = as_path(dataset_dir) / MANIFEST
     try:
-        if path.read_bytes() == text.encode("utf-8"):
+        if json.loads(path.read_bytes()) == manifest:  # the same content is the same text (`manifest_text`)
             return False
-    except (FileNotFoundError, NotADirectoryError):
+    except (FileNotFoundError, NotADirectoryError, json.JSONDecodeError):
         pass
-    atomic_write_text(path, text)
+    atomic_write_text(path, manifest_text(manifest))
     return True
 
 

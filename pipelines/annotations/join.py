@@ -63,15 +63,20 @@ class LanguageInputs:
 LANGUAGE_FLAGS = {"scanrefer": "--scanrefer", "referit3d": "--referit3d (Nr3D / Sr3D)", "sceneverse": "--sceneverse"}
 
 
+def check_language_inputs(source: RegisteredSource, language: LanguageInputs) -> None:
+    """Fail with one line when an annotation input does not annotate ``source``'s scenes."""
+    for name in language.given():
+        if name not in source.language_inputs:
+            takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
+            raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
+
+
 def load_language(
     source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport
 ) -> SpilledDescriptions:
     """All descriptions of the given annotation files by our scene id, in a `SpilledDescriptions` (a temporary
     file): ScanRefer and ReferIt3D records go there one at a time, so memory does not grow with them."""
-    for name in language.given():
-        if name not in source.language_inputs:
-            takers = " / ".join(s.sceneverse_dataset for s in SOURCES.values() if name in s.language_inputs)
-            raise DatasetError(f"{LANGUAGE_FLAGS[name]} annotates {takers} scenes only; drop it for this source")
+    check_language_inputs(source, language)
     by_scene = SpilledDescriptions()
     if language.scanrefer is not None:
         read_scanrefer(language.scanrefer, report, by_scene)

@@ -19,6 +19,7 @@ from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.storage import PARQUET_OPENS
 from g3dlf_data.synth.scannet import write_scannet_release
 from pipelines.annotations.join import LanguageInputs, load_language
 from pipelines.ingest_driver import dry_run, ingest, options_fingerprint
@@ -231,3 +232,39 @@ def test_a_dataset_of_the_old_8_frame_layout_is_rewritten_not_mixed(release):
         options_fingerprint("scannet", Options(), plain, frames_per_row_group=8) == legacy
     )  # old datasets still resume at 8
     assert options_fingerprint("scannet", Options(), plain) != legacy  # the 1-frame default rewrites their scenes
+
+
+_OPENED: list[str] | None = None  # files Python opened while a test records them (audit hook below)
+
+
+def _record_opens(event: str, args: tuple) -> None:
+    if event == "open" and _OPENED is not None and isinstance(args[0], (str, os.PathLike)):
+        _OPENED.append(os.fspath(args[0]))
+
+
+sys.addaudithook(_record_opens)
+
+
+def test_noop_rerun_reads_no_annotation_and_no_shard_and_rewrites_nothing(release, tmp_path, monkeypatch):
+    """A rerun with nothing left to do opens no annotation file (the file-level report entries come from the
+    local cache of the last parse), no Parquet shard (the catalog is not rebuilt) and rewrites neither the
+    manifest nor the catalog; its report has the first run's entries."""
+    global _OPENED
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "ds"
+    ingest("scannet", release.root, out, language=language(release), progress=False)
+    report = json.loads((out / "reports" / "ingest-scannet.json").read_text())
+    written = {name: (out / name).stat().st_mtime_ns for name in (MANIFEST, "catalog.duckdb")}
+    PARQUET_OPENS.clear()
+    _OPENED = []
+    try:
+        again = ingest("scannet", release.root, out, language=language(release), progress=False)
+        opened = _OPENED
+    finally:
+        _OPENED = None
+    assert again.scenes_written == [] and len(again.scenes_resumed) == 3
+    annotations = [str(p) for p in Path(release.root).rglob("*") if "ScanRefer" in str(p) or "SceneVerse" in str(p)]
+    assert not set(opened) & set(annotations) and not PARQUET_OPENS
+    assert {name: (out / name).stat().st_mtime_ns for name in written} == written
+    rerun = json.loads((out / "reports" / "ingest-scannet.json").read_text())
+    assert rerun["entries"] == report["entries"] and rerun["scenes_resumed"] == report["scenes_written"]
