@@ -303,3 +303,23 @@ def test_raw_scans_read_from_a_bucket_give_the_same_dataset(source, s3_bucket, s
     local, remote = load_manifest(tmp_path / "local"), load_manifest(tmp_path / "from-bucket")
     # every part the same bytes (sha256), the scenes table's raw-file list included
     assert remote["files"] == local["files"] and remote["num_scenes"] == local["num_scenes"] >= 1
+
+
+def test_one_scene_on_a_bucket_requests_nothing_of_the_other_scenes(local_dataset, s3_bucket, s3_server):
+    """A region query and a one-scene sampler on a bucket dataset: no request names another scene's object and
+    nothing is listed (they used to scan every scene's scenes part); a second sampler start-up on the same scene
+    requests no scenes or frames object at all (its start index is in the local cache)."""
+    uri = upload_tree(s3_server, local_dataset, f"{s3_bucket}/ds")
+    scenes = DatasetReader(local_dataset).scene_ids()
+    scene, others = scenes[0], scenes[1:]
+    start = len(s3_server.requests)
+    with RegionQueries(uri) as q:
+        q.near_point(scene, (0.0, 0.0, 0.5), 1.0)
+        q.in_view(scene, int(DatasetReader(local_dataset).frames(scene).frame_index[0]))
+    EpisodeSampler(uri, scene_ids=[scene]).episode(0)
+    asked = s3_server.requests_since(start)
+    assert asked and not [r.path for r in asked if any(f"/{other}/" in r.path for other in others)]
+    assert not [r for r in asked if "list-type" in r.query or r.query.startswith("prefix")]
+    start = len(s3_server.requests)
+    EpisodeSampler(uri, scene_ids=[scene])
+    assert not [r.path for r in s3_server.requests_since(start) if "/scenes/" in r.path or "/frames/" in r.path]
