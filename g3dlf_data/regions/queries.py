@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from g3dlf_data.dataset.catalog import open_catalog
-from g3dlf_data.dataset.reader import DatasetReader, FrameTable
+from g3dlf_data.dataset.reader import FRAME_METADATA, DatasetReader, FrameTable, read_frame_rows
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.geometry import camera_rays, invert_rigid, transform_points
 from g3dlf_data.scan.imaging import decode_depth
@@ -313,8 +313,7 @@ class _SceneCache:
     points: ScenePoints
     instances: _Instances
     descriptions: dict  # instance_id (None = scene level) -> list of description dicts
-    frames: FrameTable | None = None  # frame metadata, loaded on the first view query
-    depth_views: dict = field(default_factory=dict)  # frame row -> (depth intrinsics, depth kind), parsed once
+    views: OrderedDict = field(default_factory=OrderedDict)  # frame index -> its metadata row, recent view queries
     depth_m: OrderedDict = field(
         default_factory=OrderedDict
     )  # frame index -> (h, w) float32 metres, recent view queries
@@ -560,26 +559,19 @@ class RegionQueries:
         """Instances visible in a frame: points that project into its depth image in front of the camera
         and agree with the measured depth (within ``depth_tolerance`` metres, or 5 % of the depth)."""
         cache = self._scene(scene_id)
-        if cache.frames is None:
-            cache.frames = self.reader.frames(scene_id)
-        frames = cache.frames
-        try:
-            row = frames.row(frame_index)
-        except DatasetError as err:
-            raise DatasetError(f"scene {scene_id}: {err}; ingest may have kept only every k-th frame") from None
+        frames = self._view(scene_id, cache, frame_index)
+        row = 0
         if not frames.pose_valid[row]:
             raise DatasetError(
                 f"scene {scene_id} frame {frame_index} has no valid pose (tracking lost); pick another frame"
             )
-        if row not in cache.depth_views:
-            cache.depth_views[row] = frames.intrinsics(row, "depth"), frames.table["depth_kind"][row].as_py()
-        intr, kind = cache.depth_views[row]
+        intr, kind = frames.intrinsics(row, "depth"), frames.table["depth_kind"][row].as_py()
         if intr.model != "pinhole" or kind != "z":
             raise DatasetError(
                 f"scene {scene_id} frame {frame_index} is a {intr.model} view; --frame needs a pinhole z-depth view"
             )
         pose = frames.camera_to_world[row]
-        depth = self._depth_m(scene_id, cache, row, frame_index, intr)
+        depth = self._depth_m(scene_id, cache, frames, frame_index, intr)
         far = float(depth.max()) if depth.size else 0.0
         if far > 0:
             corners = np.array([[0, 0], [intr.width, 0], [0, intr.height], [intr.width, intr.height]], dtype=np.float64)
@@ -622,16 +614,40 @@ class RegionQueries:
             convex=False,
         )
 
-    def _depth_m(self, scene_id: str, cache: _SceneCache, row: int, frame_index: int, intr: Intrinsics) -> np.ndarray:
+    def _view(self, scene_id: str, cache: _SceneCache, frame_index: int) -> FrameTable:
+        """One frame's metadata (a one-row `FrameTable`), read from the row group holding it alone (a scene of
+        5,500 frames costs its footer, not a read of every frame's metadata); kept for the last
+        `DEPTH_FRAMES_CACHED` frames queried."""
+        if frame_index in cache.views:
+            cache.views.move_to_end(frame_index)
+            return cache.views[frame_index]
+        parts = self.reader.frame_parts(scene_id)
+        try:
+            table = read_frame_rows(parts, [frame_index], FRAME_METADATA, f"scene {scene_id}")
+        except DatasetError:
+            lo = min((int(p.frame_min.min()) for p in parts if len(p.frame_min)), default=0)
+            hi = max((int(p.frame_max.max()) for p in parts if len(p.frame_max)), default=0)
+            raise DatasetError(
+                f"scene {scene_id}: no frame {frame_index} (frames {lo}..{hi}); ingest may have kept only every "
+                "k-th frame"
+            ) from None
+        view = cache.views[frame_index] = FrameTable(table)
+        while len(cache.views) > DEPTH_FRAMES_CACHED:
+            cache.views.popitem(last=False)
+        return view
+
+    def _depth_m(
+        self, scene_id: str, cache: _SceneCache, view: FrameTable, frame_index: int, intr: Intrinsics
+    ) -> np.ndarray:
         """A frame's depth in float32 metres, read and decoded once for the last `DEPTH_FRAMES_CACHED` frames
         queried."""
         if frame_index in cache.depth_m:
             cache.depth_m.move_to_end(frame_index)
             return cache.depth_m[frame_index]
-        table = cache.frames.table
+        table = view.table
         payload = self.reader.read_frame_table(scene_id, [frame_index], ("depth",))["depth"][0].as_py()
-        units = decode_depth(payload, table["depth_encoding"][row].as_py(), intr.width, intr.height)
-        depth = units / np.float32(table["depth_scale"][row].as_py())
+        units = decode_depth(payload, table["depth_encoding"][0].as_py(), intr.width, intr.height)
+        depth = units / np.float32(table["depth_scale"][0].as_py())
         cache.depth_m[frame_index] = depth
         while len(cache.depth_m) > DEPTH_FRAMES_CACHED:
             cache.depth_m.popitem(last=False)

@@ -200,3 +200,30 @@ def test_points_of_copies_the_rows_of_indices_of(q):
     wanted = np.array([7, 3, 99])  # instance 99 has no points
     assert np.array_equal(points.points_of(wanted), points.xyz[points.indices_of(wanted)])
     assert points.points_of(np.array([99])).shape == (0, 3)
+
+
+def test_a_view_query_reads_only_the_row_group_of_its_frame(tmp_path, monkeypatch):
+    """`--frame` reads that frame's metadata and depth from its own row group: a 5,500-frame scene costs its
+    footer, not a read of every frame's metadata (the whole frames part, as it did)."""
+    import pyarrow.parquet as pq
+
+    from g3dlf_data.dataset.catalog import build_catalog
+    from g3dlf_data.dataset.shards import write_scene
+    from tests.conftest import make_scene
+
+    write_scene(tmp_path, make_scene("scene0000_00"), [], frames_per_row_group=1)  # frames 0, 10, 20
+    build_catalog(tmp_path)
+    groups, whole = [], []
+    read_row_groups, read_table = pq.ParquetFile.read_row_groups, pq.read_table
+    monkeypatch.setattr(
+        pq.ParquetFile,
+        "read_row_groups",
+        lambda self, g, **kw: groups.append(list(g)) or read_row_groups(self, g, **kw),
+    )
+    monkeypatch.setattr(pq, "read_table", lambda source, **kw: whole.append(str(source)) or read_table(source, **kw))
+    with RegionQueries(tmp_path) as q:
+        seen = q.in_view("scene0000_00", 20)
+        with pytest.raises(DatasetError, match=r"no frame 11 \(frames 0\.\.20\); ingest may have kept only every k-th"):
+            q.in_view("scene0000_00", 11)
+    assert seen.instances and groups == [[2], [2]]  # its metadata, then its depth
+    assert not [path for path in whole if "/frames/" in path]
