@@ -58,18 +58,29 @@ def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
     rows: dict[str, list] = {k: [] for k in ("scene_id", "file", "row_group", "num_rows", "frame_min", "frame_max")}
     frame_col = schemas.table_schema("frames").get_field_index("frame_index")
     frames = [f for f in files if f["table"] == "frames"]
-    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
-        footers = list(pool.map(lambda f: parquet_file(dataset_dir / f["path"]).metadata, frames))
-    for f, meta in zip(frames, footers):
+
+    def row_groups(f: dict) -> list[tuple]:
+        """(rows, frame min, frame max) of each row group of one part: its footer is dropped right after (a
+        parsed footer of a one-frame-per-row-group part weighs ~1 MB: all of them at once grew with the corpus)."""
+        meta = parquet_file(dataset_dir / f["path"]).metadata
+        out = []
         for rg in range(meta.num_row_groups):
             group = meta.row_group(rg)
             stats = group.column(frame_col).statistics
+            known = stats is not None and stats.has_min_max
+            out.append((group.num_rows, stats.min if known else None, stats.max if known else None))
+        return out
+
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
+        per_part = list(pool.map(row_groups, frames))
+    for f, groups in zip(frames, per_part):
+        for rg, (num_rows, frame_min, frame_max) in enumerate(groups):
             rows["scene_id"].append(f["scene_id"])
             rows["file"].append(f["path"])
             rows["row_group"].append(rg)
-            rows["num_rows"].append(group.num_rows)
-            rows["frame_min"].append(stats.min if stats is not None and stats.has_min_max else None)
-            rows["frame_max"].append(stats.max if stats is not None and stats.has_min_max else None)
+            rows["num_rows"].append(num_rows)
+            rows["frame_min"].append(frame_min)
+            rows["frame_max"].append(frame_max)
     return pa.table(
         rows,
         schema=pa.schema(

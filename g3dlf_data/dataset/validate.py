@@ -87,10 +87,11 @@ def check_scene_files(dataset_dir: str, entries: list[dict], schema_version: int
 
 
 def scene_reprojection(reader: DatasetReader, scene_id: str, sample_frames: int) -> dict:
-    """`reprojection_agreement` of one scene (the per-scene unit of the re-projection check)."""
+    """`reprojection_agreement` of one scene (the per-scene unit of the re-projection check), through a reader of
+    its own (the footers it keeps go when the call returns: 1,000 scenes' of them grew validate's memory)."""
     from g3dlf_data.dataset.reprojection import reprojection_agreement
 
-    return reprojection_agreement(reader, scene_id, sample_frames)
+    return reprojection_agreement(reader.for_scenes([scene_id]), scene_id, sample_frames)
 
 
 def validate_dataset(

@@ -193,7 +193,9 @@ def build_scene(
 
 def build_scenes(reader: DatasetReader, scene_ids: Sequence[str], color_min_side: int) -> list[SceneResult]:
     """`build_scene` of each scene with ``reader`` (a worker's or a Ray task's: `DatasetReader.for_scenes` of
-    its scenes, so no task reads the manifest or any other scene's files)."""
+    its scenes, so no task reads the manifest or any other scene's files). The work goes through a reader of
+    its own (`for_scenes` again: the footers it keeps go when the call returns, also when calls run here)."""
+    reader = reader.for_scenes(scene_ids)
     return [build_scene(reader.dataset_dir, scene_id, color_min_side, reader) for scene_id in scene_ids]
 
 

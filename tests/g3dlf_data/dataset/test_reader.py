@@ -1,4 +1,5 @@
 import dataclasses
+import gc
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -6,8 +7,9 @@ import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
 from g3dlf_data.dataset.manifest import write_manifest
-from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader, FramePart, run_here
 from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.imaging import decode_depth
 from g3dlf_data.storage import PARQUET_OPENS, as_path
@@ -149,3 +151,21 @@ def test_a_reader_for_some_scenes_carries_only_their_manifest_entries(tmp_path):
     assert part.points(scene_id)["x"].tolist() == full.points(scene_id)["x"].tolist()
     with pytest.raises(DatasetError, match="unknown scene 'scene0000_00'"):
         part.points("scene0000_00")
+
+
+def test_per_scene_units_keep_nothing_once_they_return(tmp_path):
+    """`validate`'s per-scene units run here through the mapper: once a unit returns, no frames footer of its
+    scene is left alive (every unit's reader kept its scene's footers while the call list lived: memory grew
+    by a footer a scene, 1.5 GB at 1,000 scenes)."""
+    five_scene_dataset(tmp_path)
+    alive: list[int] = []
+
+    def counting(function, calls):
+        for result in run_here(function, calls):
+            gc.collect()
+            alive.append(sum(isinstance(o, FramePart) for o in gc.get_objects()))
+            yield result
+
+    result = validate_dataset(tmp_path, sample_frames=2, mapper=counting)
+    assert result.checked["reprojected scenes"] == 5 and len(alive) == 5 + 5  # file checks, then re-projection
+    assert alive == [0] * 10
