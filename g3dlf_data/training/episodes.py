@@ -672,6 +672,7 @@ def usable_frames(table: pa.Table) -> np.ndarray:
 
 
 START_INDEX_VERSION = 1  # of `start_index`'s cache entries: bump when `usable_frames` changes
+# usable frame indices keep the frames table's frame_index type (int32), as `usable_frames` returns them
 
 
 def start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> dict[str, tuple[str, str, np.ndarray]]:
@@ -700,7 +701,7 @@ def start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> dict[str, tu
                 "scene_id": list(scene_ids),
                 "source": [rows[s]["source"] for s in scene_ids],
                 "split": [rows[s]["split"] for s in scene_ids],
-                "usable": pa.array([usable_frames(frames[s]) for s in scene_ids], pa.list_(pa.int64())),
+                "usable": pa.array([usable_frames(frames[s]) for s in scene_ids], pa.list_(pa.int32())),
             }
         )
         sink = pa.BufferOutputStream()
@@ -744,8 +745,8 @@ class EpisodeSampler:
         self.vocab: Vocabulary = load_vocab(self.dataset_dir)
         for scene_id in scene_ids or ():
             reader.check_scene(scene_id)
-        candidates = sorted(set(scene_ids)) if scene_ids is not None else reader.scene_ids()
-        index = start_index(reader, candidates)  # a one-scene sampler reads nothing of the other scenes
+        candidates = sorted(scene_ids) if scene_ids is not None else reader.scene_ids()
+        index = start_index(reader, list(dict.fromkeys(candidates)))  # one scene: nothing of the others is read
         splits = sorted({split_name for _, split_name, _ in index.values()})
         if split is not None and split not in splits:
             near = difflib.get_close_matches(split, splits, n=1)
