@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Iterator
 
 import duckdb
 import pyarrow as pa
@@ -44,14 +45,20 @@ CATALOG_STORAGE_VERSION = "v1.1.0"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
 READ_THREADS = 8
+BATCH_FILES = 256  # parts read and inserted into a catalog table at a time
 
 
-def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
+def _table_batches(dataset_dir: StoragePath, files: list[dict], table: str) -> Iterator[pa.Table]:
+    """The rows of every part of ``table``, in manifest order, `BATCH_FILES` parts at a time (the catalog is
+    filled batch by batch: holding every scene's descriptions at once grew the build's memory with the corpus)."""
     paths = [dataset_dir / f["path"] for f in files if f["table"] == table]
     if not paths:
-        return schemas.table_schema(table).empty_table()
+        yield schemas.table_schema(table).empty_table()
+        return
     with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:  # per-file latency overlaps (object storage)
-        return pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), paths))
+        for start in range(0, len(paths), BATCH_FILES):
+            batch = paths[start : start + BATCH_FILES]
+            yield pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), batch))
 
 
 def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
@@ -115,10 +122,14 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             if not remote:
                 con.execute(_search_path_sql(dataset_dir))
             for table in _MATERIALISED:
-                data = _read_table(dataset_dir, files, table)
-                con.register("_incoming", data)
-                con.execute(f"CREATE TABLE {table} AS SELECT * FROM _incoming")
-                con.unregister("_incoming")
+                for n, data in enumerate(_table_batches(dataset_dir, files, table)):
+                    con.register("_incoming", data)
+                    con.execute(
+                        f"CREATE TABLE {table} AS SELECT * FROM _incoming"
+                        if n == 0
+                        else f"INSERT INTO {table} SELECT * FROM _incoming"
+                    )
+                    con.unregister("_incoming")
             con.register("_incoming", _frame_row_groups(dataset_dir, files))
             con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
             con.unregister("_incoming")
