@@ -249,6 +249,10 @@ class FrameTable:
         )
 
 
+def _entry_path(entry: dict) -> str:
+    return entry["path"]
+
+
 class DatasetReader:
     """Lazy, read-only access to one dataset directory."""
 
@@ -258,6 +262,8 @@ class DatasetReader:
         self.manifest = manifest if manifest is not None else load_manifest(self.dataset_dir)
         self._frame_part_cache: dict[str, list[FramePart]] = {}
         self._scene_row_cache: dict[str, dict] = {}
+        self._path_cache: dict[tuple[str, str], list[StoragePath]] = {}
+        self._digests: dict[StoragePath, str] = {}
 
     def for_scenes(self, scene_ids: Sequence[str]) -> DatasetReader:
         """A reader of the same dataset that knows only ``scene_ids`` (their manifest entries, no file read):
@@ -280,21 +286,25 @@ class DatasetReader:
         state["_frame_part_cache"] = {}  # footers stay in the process that parsed them
         return state
 
-    @cached_property
-    def _files(self) -> dict[tuple[str, str], list[StoragePath]]:
-        out: dict[tuple[str, str], list[StoragePath]] = {}
-        for f in self.manifest["files"]:
-            out.setdefault((f["table"], f["scene_id"]), []).append(self.dataset_dir / f["path"])
-        return {k: sorted(v) for k, v in out.items()}
+    def _paths(self, table: str, scene_id: str) -> list[StoragePath]:
+        """The scene's part files of ``table`` (path order), made on first use for that scene only: a path
+        object for every file of the corpus cost every one-scene command the whole manifest."""
+        key = (table, scene_id)
+        paths = self._path_cache.get(key)
+        if paths is None:
+            entries = sorted((f for f in self._entries.get(scene_id, ()) if f["table"] == table), key=_entry_path)
+            paths = self._path_cache[key] = [self.dataset_dir / f["path"] for f in entries]
+            self._digests.update(zip(paths, (f["sha256"] for f in entries)))
+        return paths
 
-    @cached_property
-    def _sha256(self) -> dict[StoragePath, str]:
-        return {self.dataset_dir / f["path"]: f["sha256"] for f in self.manifest["files"]}
+    def _digest(self, path: StoragePath) -> str:
+        """The manifest's sha256 of a part `_paths` gave."""
+        return self._digests[path]
 
     @cached_property
     def scenes_table(self) -> pa.Table:
         """Every scene's row, from one parallel scan of the per-scene files (twice a file-by-file read)."""
-        return self._scan("scenes", [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps])
+        return self._scan("scenes", [p for s in sorted(self._known_scenes) for p in self._paths("scenes", s)])
 
     @staticmethod
     def _scan(table: str, paths: Sequence[StoragePath], columns: Sequence[str] | None = None) -> pa.Table:
@@ -318,7 +328,7 @@ class DatasetReader:
     @cached_property
     def _known_scenes(self) -> frozenset[str]:
         """The scene ids of the manifest (every per-scene read checks against it: no file is read)."""
-        return frozenset(scene_id for table, scene_id in self._files if table == "scenes")
+        return frozenset(s for s, entries in self._entries.items() if any(f["table"] == "scenes" for f in entries))
 
     def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
         """Every scene id (from the manifest), or those of ``source`` / ``split`` (one scan of the scenes table)."""
@@ -352,7 +362,7 @@ class DatasetReader:
         """scene_id -> its scenes-table row (``columns`` of it) for many scenes, from one scan of their parts only."""
         for scene_id in scene_ids:
             self.check_scene(scene_id)
-        paths = [p for s in scene_ids for p in self._files.get(("scenes", s), [])]
+        paths = [p for s in scene_ids for p in self._paths("scenes", s)]
         return {r["scene_id"]: r for r in self._scan("scenes", paths, columns).to_pylist()}
 
     def scene_row(self, scene_id: str) -> dict:
@@ -364,13 +374,13 @@ class DatasetReader:
 
     def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:
         self.check_scene(scene_id)
-        paths = self._files.get((table, scene_id), [])
+        paths = self._paths(table, scene_id)
         return pa.concat_tables(read_parquet(p, columns=list(columns) if columns else None) for p in paths)
 
     def frames(self, scene_id: str) -> FrameTable:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
         self.check_scene(scene_id)
-        paths = self._files.get(("frames", scene_id), [])
+        paths = self._paths("frames", scene_id)
         if not paths or not isinstance(paths[0], S3Path):
             return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
         return FrameTable(pa.concat_tables(self._remote_frame_metadata(p).select(FRAME_METADATA) for p in paths))
@@ -381,7 +391,7 @@ class DatasetReader:
         part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
         every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
         cached, hit = find_cached(
-            "frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet"
+            "frame-metadata", f"{self._digest(path)}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet"
         )
         if hit:
             return pq.read_table(cached)
@@ -399,7 +409,7 @@ class DatasetReader:
         for scene_id in scene_ids:
             self.check_scene(scene_id)
         names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
-        paths = [p for s in scene_ids for p in self._files.get(("frames", s), [])]
+        paths = [p for s in scene_ids for p in self._paths("frames", s)]
         if paths and isinstance(paths[0], S3Path) and set(names) <= set(_CACHED_FRAME_COLUMNS):
             with ThreadPoolExecutor(max_workers=REMOTE_READ_THREADS) as pool:
                 table = pa.concat_tables(t.select(names) for t in pool.map(self._remote_frame_metadata, paths))
@@ -435,14 +445,14 @@ class DatasetReader:
 
     def part_digests(self, table: str, scene_id: str) -> list[str]:
         """The sha256 (from the manifest) of each part file of ``table`` for the scene, in path order."""
-        return [self._sha256[path] for path in self._files.get((table, scene_id), [])]
+        return [self._digest(path) for path in self._paths(table, scene_id)]
 
     def frame_parts(self, scene_id: str) -> list[FramePart]:
         """The scene's frames part files with their parsed footers and per-row-group frame ranges (kept
         for the last `FRAME_PART_CACHE` scenes: memory stays bounded on any number of scenes)."""
         cached = self._frame_part_cache.pop(scene_id, None)
         if cached is None:
-            cached = [FramePart.open(path, self._sha256[path]) for path in self._files.get(("frames", scene_id), [])]
+            cached = [FramePart.open(path, self._digest(path)) for path in self._paths("frames", scene_id)]
         self._frame_part_cache[scene_id] = cached  # most recent last
         while len(self._frame_part_cache) > FRAME_PART_CACHE:
             self._frame_part_cache.pop(next(iter(self._frame_part_cache)))

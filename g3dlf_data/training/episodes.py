@@ -773,7 +773,7 @@ class EpisodeSampler:
                 + (f" ({why})" if why else "")
             )
         self._scene_info = {scene_id: (source, split_name) for scene_id, source, split_name in self.scenes}
-        self._reader: DatasetReader | None = None
+        self._reader: DatasetReader | None = reader  # this process's; a pickled copy (a worker) opens its own
         self._training: TrainingFrames | None = None
         self._cache: OrderedDict[str, _SceneState] = OrderedDict()
 

@@ -139,6 +139,7 @@ def test_a_one_scene_read_opens_only_that_scenes_parts(tmp_path):
         reader.points("scene0003_0")
     assert reader.scene_ids() == [f"scene{n:04d}_00" for n in range(5)]
     assert dict(PARQUET_OPENS) == {"read": 5}  # neither the error nor the scene list opened a file
+    assert {path.parent.name for path in reader._digests} == {scene_id}  # paths made for this scene only
 
 
 def test_a_reader_for_some_scenes_carries_only_their_manifest_entries(tmp_path):
