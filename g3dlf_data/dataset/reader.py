@@ -249,6 +249,15 @@ class FrameTable:
         )
 
 
+def _read_part(path: StoragePath, columns: list[str] | None) -> pa.Table:
+    """One part file's ``columns``. Locally one thread reads it: `pyarrow.parquet.read_table` peaks at ~650 MB
+    on a 5,500-row-group frames part whose 22 metadata columns hold 1 MB (its threads buffer every row group),
+    and on small parts it is ~4x slower."""
+    if isinstance(path, S3Path):
+        return read_parquet(path, columns=columns)
+    return parquet_file(path).read(columns=columns, use_threads=False)
+
+
 def _entry_path(entry: dict) -> str:
     return entry["path"]
 
@@ -374,8 +383,8 @@ class DatasetReader:
 
     def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:
         self.check_scene(scene_id)
-        paths = self._paths(table, scene_id)
-        return pa.concat_tables(read_parquet(p, columns=list(columns) if columns else None) for p in paths)
+        names = list(columns) if columns else None
+        return pa.concat_tables(_read_part(p, names) for p in self._paths(table, scene_id))
 
     def frames(self, scene_id: str) -> FrameTable:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""

@@ -134,11 +134,11 @@ def test_a_one_scene_read_opens_only_that_scenes_parts(tmp_path):
     assert reader.scene(scene_id)["scene_id"] == scene_id
     reader.points(scene_id), reader.instances(scene_id), reader.descriptions(scene_id), reader.frames(scene_id)
     reader.scene(scene_id)  # kept: no second read
-    assert dict(PARQUET_OPENS) == {"read": 5}  # its scenes, points, instances, descriptions and frames part
+    assert dict(PARQUET_OPENS) == {"file": 5}  # its scenes, points, instances, descriptions and frames part
     with pytest.raises(DatasetError, match="near matches: scene0003_00"):
         reader.points("scene0003_0")
     assert reader.scene_ids() == [f"scene{n:04d}_00" for n in range(5)]
-    assert dict(PARQUET_OPENS) == {"read": 5}  # neither the error nor the scene list opened a file
+    assert dict(PARQUET_OPENS) == {"file": 5}  # neither the error nor the scene list opened a file
     assert {path.parent.name for path in reader._digests} == {scene_id}  # paths made for this scene only
 
 

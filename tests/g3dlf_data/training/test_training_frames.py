@@ -211,6 +211,6 @@ def test_each_scene_task_reads_its_own_scene_only_and_writes_the_same_bytes(data
     assert [call[1] for call in calls] == [[s] for s in reader.scene_ids()] and len(results) == len(calls)
     assert sum(len(call[0].manifest["files"]) for call in calls) == len(reader.manifest["files"])
     assert all({f["scene_id"] for f in call[0].manifest["files"]} == set(call[1]) for call in calls)
-    assert dict(PARQUET_OPENS) == {"read": len(calls), "file": len(calls)}  # a scene: its frames metadata, its footer
+    assert dict(PARQUET_OPENS) == {"file": 2 * len(calls)}  # a scene: its frames metadata, its footer
     for path in sorted((reference / DIRECTORY).iterdir()):
         assert (dataset / DIRECTORY / path.name).read_bytes() == path.read_bytes()
