@@ -1,0 +1,416 @@
+"""Cost per scene of every command from 100 to 5,000 scenes: does anything grow faster than the corpus?
+
+In: ``--scenes`` (the corpus sizes, e.g. ``100,1000,5000``). Out: a table per size (seconds, peak RSS, cost
+per scene for whole-corpus commands or per call for one-scene commands), the growth exponent between the two
+largest sizes (log(t2/t1) / log(n2/n1): 1 = linear; one-scene commands: their cost ratio to the smallest size),
+and the verdict on each target of issue 21.
+
+The corpus is built cheaply: ``--templates`` (4) synthetic ScanNet scenes are generated once at the
+``--frames`` / image size below, and each corpus scene is a hard link of one template's raw files under a new
+scene id (``scene{n:04d}_00``: the raw bytes are the template's, so the ingested shards are real-size, but
+nothing is rendered again). Its ScanRefer file replicates the template's records to ``--descriptions``
+(200) a scene, the paper's density. One extra 5,500-frame scene (ScanNet's longest sequence, at a small image
+size) measures the frame-count dimension: its frames footer, sampler start-up and ``query-region --frame``.
+
+Every command runs as its own process (the CLI exactly as documented, or ``python -c`` for the library calls),
+timed wall-clock, with the peak RSS of the process it runs in (``getrusage`` at exit; the ingest driver, not
+its workers); ``--repeat`` runs of a one-scene command keep the best.
+The baseline is the smallest size of the same run: ratios, not absolute seconds, are the result. On a shared
+machine timings are noisy; work counts (files opened, in the tests) are the exact measure.
+
+    python benchmarks/bench_scale.py --scenes 100,1000 [--work /tmp/bench-scale] [--keep] [--skip-model]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+LONG_FRAMES = 5500  # ScanNet's longest sequence (scene0000_00 has 5,578)
+ONE_SCENE = "one scene"
+WHOLE = "whole corpus"
+
+
+@dataclass
+class Run:
+    name: str
+    kind: str  # WHOLE | ONE_SCENE
+    seconds: float
+    rss_mb: float
+
+
+# ---- corpus ---------------------------------------------------------------------------------------
+def make_templates(work: Path, templates: int, frames: int) -> Path:
+    """``templates`` generated ScanNet scenes (once per ``work``), the source every corpus scene links to."""
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    raw, done = work / "templates", work / "templates.done"
+    wanted = f"{templates} {frames}"
+    if not (done.exists() and done.read_text() == wanted):
+        shutil.rmtree(raw, ignore_errors=True)
+        write_scannet_release(
+            raw, scenes=templates, frames=frames, color_size=(160, 120), depth_size=(80, 60), val_scenes=0
+        )
+        done.write_text(wanted)
+    return raw
+
+
+def make_long_template(work: Path) -> Path:
+    """One `LONG_FRAMES`-frame scene (tiny images: the frame count is what it measures)."""
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    raw, done = work / "long-template", work / "long-template.done"
+    if not done.exists():
+        shutil.rmtree(raw, ignore_errors=True)
+        write_scannet_release(raw, scenes=1, frames=LONG_FRAMES, color_size=(32, 24), depth_size=(16, 12), val_scenes=0)
+        done.write_text("ok")
+    return raw
+
+
+def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, descriptions: int) -> None:
+    """``scenes`` scenes hard-linked from the templates (plus the long one as ``scene9999_00``), with a ScanRefer
+    file of ``descriptions`` records a scene and the split list naming them all."""
+    shutil.rmtree(out, ignore_errors=True)
+    sources = sorted(p for p in (templates / "scans").iterdir() if p.is_dir())
+    records = json.loads((templates / "ScanRefer" / "ScanRefer_filtered.json").read_text())
+    by_template: dict[str, list[dict]] = {}
+    for r in records:
+        by_template.setdefault(r["scene_id"], []).append(r)
+    ids = [f"scene{n:04d}_00" for n in range(scenes)] + ["scene9999_00"]
+    scans = out / "scans"
+    annotations = []
+    for n, scene_id in enumerate(ids):
+        source = (long_template / "scans" / "scene0000_00") if n == scenes else sources[n % len(sources)]
+        folder = scans / scene_id
+        folder.mkdir(parents=True)
+        for file in source.iterdir():
+            os.link(file, folder / file.name.replace(source.name, scene_id))
+        template = by_template.get(source.name, []) if n < scenes else []
+        for i in range(descriptions if template else 0):
+            r = template[i % len(template)]
+            annotations.append({**r, "scene_id": scene_id, "ann_id": str(i)})
+    for name in ("scannetv2-labels.combined.tsv",):
+        os.link(templates / name, out / name)
+    split_dir = out / "Tasks" / "Benchmark"
+    split_dir.mkdir(parents=True)
+    (split_dir / "scannetv2_train.txt").write_text("\n".join(ids) + "\n")
+    for split in ("val", "test"):
+        (split_dir / f"scannetv2_{split}.txt").write_text("")
+    (out / "ScanRefer").mkdir()
+    (out / "ScanRefer" / "ScanRefer_filtered.json").write_text(json.dumps(annotations))
+
+
+# ---- running --------------------------------------------------------------------------------------
+TIME = "/usr/bin/time"  # GNU time: the small parent each command is started from
+RSS_PRELUDE = (  # first lines of every command's code: its own peak RSS (children not counted) into a file
+    "import atexit, os, resource\n"
+    "atexit.register(lambda: open(os.environ['BENCH_RSS_FILE'], 'w')"
+    ".write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)))\n"
+)
+
+
+def run(name: str, kind: str, argv: list[str], cwd: Path, repeat: int = 1) -> Run:
+    """``argv`` (``python -c CODE ...``) as a child process, best of ``repeat``: wall seconds and the peak RSS
+    of the process the command runs in (the ingest driver, not its workers). The command is started by GNU
+    time, not forked from this process: Linux carries a process's peak RSS over ``exec``, so a child of this
+    (large) process would report at least this process's peak."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "G3DLF_DATA_CACHE": str(cwd / "cache")}
+    argv = [*argv[:2], RSS_PRELUDE + argv[2], *argv[3:]]
+    best: Run | None = None
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
+            rss_file, err_file = Path(tmp) / "rss", Path(tmp) / "stderr"
+            start = time.perf_counter()
+            with open(err_file, "wb") as err:
+                done = subprocess.run(
+                    [TIME, "-f", "%M", "-o", str(Path(tmp) / "tree"), *argv],
+                    cwd=cwd,
+                    env={**env, "BENCH_RSS_FILE": str(rss_file)},
+                    stdout=subprocess.DEVNULL,
+                    stderr=err,
+                )
+            seconds = time.perf_counter() - start
+            if done.returncode != 0:
+                raise SystemExit(f"{name} failed ({' '.join(argv)}):\n{err_file.read_text(errors='replace')[-3000:]}")
+            result = Run(name, kind, seconds, int(rss_file.read_text()) / 1024)
+        best = result if best is None or result.seconds < best.seconds else best
+    assert best is not None
+    return best
+
+
+def python(code: str) -> list[str]:
+    return [sys.executable, "-c", code]
+
+
+def cli(tool: str, *args: str) -> list[str]:
+    module = {"g3dlf-data": "cli.data", "g3dlf": "cli.model"}[tool]
+    return [
+        sys.executable,
+        "-c",
+        f"import sys; from {module} import main; sys.argv = ['{tool}', *sys.argv[1:]]; main()",
+        *args,
+    ]
+
+
+SAMPLER_START = """
+import time
+from g3dlf_data.training.episodes import EpisodeConfig, EpisodeSampler
+s = EpisodeSampler({dataset!r}, EpisodeConfig(episodes_per_scene=1){scenes})
+s.episode(0)
+"""
+LOADER_START = """
+from g3dlf_data.training.episodes import EpisodeConfig
+from g3dlf_data.training.loader import make_loader
+loader = make_loader({dataset!r}, EpisodeConfig(episodes_per_scene=1), num_workers=2)
+next(iter(loader))
+"""
+REGION_FIRST = """
+from g3dlf_data.regions.queries import RegionQueries
+with RegionQueries({dataset!r}) as q:
+    q.near_point({scene!r}, (0.0, 0.0, 0.5), 1.0)
+"""
+FOOTER = """
+from g3dlf_data.dataset.reader import DatasetReader
+DatasetReader({dataset!r}).frame_parts({scene!r})
+"""
+
+
+def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -> list[Run]:
+    """Every command on the corpus of ``scenes`` scenes at ``raw``; the dataset goes to ``work/dataset``."""
+    ds = work / "dataset"
+    shutil.rmtree(ds, ignore_errors=True)
+    shutil.rmtree(work / "cache", ignore_errors=True)
+    scene, long_scene = "scene0001_00", "scene9999_00"
+    d = str(ds)
+    sr = str(raw / "ScanRefer" / "ScanRefer_filtered.json")
+    runs = [
+        run(
+            "ingest (2 workers)",
+            WHOLE,
+            cli(
+                "g3dlf-data",
+                "ingest",
+                "scannet",
+                str(raw),
+                "--out",
+                d,
+                "--scanrefer",
+                sr,
+                "--workers",
+                "2",
+                "--no-progress",
+            ),
+            work,
+        ),
+        run(
+            "ingest no-op rerun",
+            WHOLE,
+            cli(
+                "g3dlf-data",
+                "ingest",
+                "scannet",
+                str(raw),
+                "--out",
+                d,
+                "--scanrefer",
+                sr,
+                "--workers",
+                "2",
+                "--no-progress",
+            ),
+            work,
+        ),
+        run("info", WHOLE, cli("g3dlf-data", "info", d), work),
+        run("catalog rebuild", WHOLE, cli("g3dlf-data", "catalog", "rebuild", d), work),
+        run("validate", WHOLE, cli("g3dlf-data", "validate", d), work),
+        run("vocab", WHOLE, cli("g3dlf-data", "vocab", d), work),
+        run(
+            "training-frames (2 workers)",
+            WHOLE,
+            cli("g3dlf-data", "training-frames", d, "--workers", "2", "--no-progress"),
+            work,
+        ),
+        *(
+            run(
+                f"sampler start + 1st episode, {c} cache",
+                WHOLE,
+                python(SAMPLER_START.format(dataset=d, scenes="")),
+                work,
+            )
+            for c in ("cold", "warm")
+        ),
+        run("make_loader start + 1st batch, 2 workers", WHOLE, python(LOADER_START.format(dataset=d)), work),
+    ]
+    one = [
+        ("query-region --point", cli("g3dlf-data", "query-region", d, "--scene", scene, "--point", "0", "0", "0.5")),
+        (
+            "query-region --box",
+            cli("g3dlf-data", "query-region", d, "--scene", scene, "--box", "-1", "-1", "0", "1", "1", "2"),
+        ),
+        ("query-region --frame", cli("g3dlf-data", "query-region", d, "--scene", scene, "--frame", "3")),
+        ("query-region --bev", cli("g3dlf-data", "query-region", d, "--scene", scene, "--bev", "0", "0")),
+        ("RegionQueries open + 1st query", python(REGION_FIRST.format(dataset=d, scene=scene))),
+        (
+            "sampler start + 1st episode (1 scene)",
+            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{scene!r}]")),
+        ),
+        (
+            "render-episode",
+            cli("g3dlf-data", "render-episode", d, "--scene", scene, "--out", str(work / "episode.png")),
+        ),
+        ("view", cli("g3dlf-data", "view", d, "--scene", scene, "--out", str(work / "scene.rrd"), "--no-progress")),
+        (f"{LONG_FRAMES}-frame scene: footer", python(FOOTER.format(dataset=d, scene=long_scene))),
+        (
+            f"{LONG_FRAMES}-frame scene: sampler start",
+            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{long_scene!r}]")),
+        ),
+        (
+            f"{LONG_FRAMES}-frame scene: query-region --frame",
+            cli("g3dlf-data", "query-region", d, "--scene", long_scene, "--frame", "5000"),
+        ),
+    ]
+    runs += [run(name, ONE_SCENE, argv, work, repeat) for name, argv in one]
+    if not skip_model:
+        train_dir = work / "train"
+        shutil.rmtree(train_dir, ignore_errors=True)
+        runs.append(
+            run(
+                "g3dlf train --steps 2 (tiny)",
+                WHOLE,
+                cli(
+                    "g3dlf",
+                    "train",
+                    "--data",
+                    d,
+                    "--config",
+                    "tiny",
+                    "--out",
+                    str(train_dir),
+                    "--steps",
+                    "2",
+                    "--no-progress",
+                ),
+                work,
+            )
+        )
+    return runs
+
+
+# ---- report ---------------------------------------------------------------------------------------
+def cpu_name() -> str:
+    info = Path("/proc/cpuinfo")
+    for line in info.read_text().splitlines() if info.exists() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def per_unit(r: Run, scenes: int) -> float:
+    """ms per scene (whole-corpus commands) or ms per call (one-scene commands)."""
+    return 1000 * r.seconds / (scenes if r.kind == WHOLE else 1)
+
+
+def report(results: dict[int, list[Run]]) -> list[str]:
+    sizes = sorted(results)
+    small, big = sizes[0], sizes[-1]
+    prev = sizes[-2] if len(sizes) > 1 else sizes[0]
+    lines = [
+        f"cpu: {cpu_name()} ({os.cpu_count()} cores, shared); python {platform.python_version()}",
+        "per unit: ms a scene (whole corpus) or ms a call (one scene); growth: exponent between the two largest sizes "
+        "(whole corpus), cost ratio largest/smallest (one scene)",
+        "",
+        f"{'command':<44}" + "".join(f"{f'{n} s':>10}{'per unit':>10}{'RSS MB':>8}" for n in sizes) + f"{'growth':>9}",
+    ]
+    verdicts = []
+    for i, first in enumerate(results[small]):
+        row = [results[n][i] for n in sizes]
+        cells = "".join(f"{r.seconds:>10.2f}{per_unit(r, n):>10.1f}{r.rss_mb:>8.0f}" for r, n in zip(row, sizes))
+        a, b = results[prev][i], results[big][i]
+        if first.kind == WHOLE and big != prev:
+            growth = math.log(b.seconds / a.seconds) / math.log(big / prev)
+            text = f"{growth:>8.2f}x"[:-1] + " "
+            ok = growth <= 1.1
+            verdicts.append(f"  {'ok ' if ok else 'NO '} {first.name}: exponent {growth:.2f} (target <= 1.1)")
+        elif first.kind == ONE_SCENE and big != small:
+            growth = b.seconds / results[small][i].seconds
+            text = f"{growth:>8.2f}x"
+            ok = growth <= 1.3
+            verdicts.append(
+                f"  {'ok ' if ok else 'NO '} {first.name}: {growth:.2f}x the {small}-scene cost (target <= 1.3x)"
+            )
+        else:
+            text = f"{'-':>9}"
+        lines.append(f"{first.name:<44}{cells}{text}")
+    by_name = {r.name: r for r in results[big]}
+    small_names = {r.name: r for r in results[small]}
+    if big != small:
+        ing_big, ing_small = by_name["ingest (2 workers)"].rss_mb, small_names["ingest (2 workers)"].rss_mb
+        verdicts.append(
+            f"  {'ok ' if ing_big <= 1.5 * ing_small else 'NO '} ingest peak RSS: {ing_big:.0f} MB at {big} vs "
+            f"{ing_small:.0f} MB at {small} = {ing_big / ing_small:.2f}x (target <= 1.5x)"
+        )
+    noop = per_unit(by_name["ingest no-op rerun"], big)
+    verdicts.append(f"  {'ok ' if noop <= 2 else 'NO '} no-op rerun: {noop:.2f} ms a scene at {big} (target <= 2)")
+    for cache in ("cold", "warm"):
+        start = by_name[f"sampler start + 1st episode, {cache} cache"].seconds
+        verdicts.append(
+            f"  {'ok ' if start <= 5 else 'NO '} sampler start + 1st episode at {big} scenes, {cache} cache: "
+            f"{start:.2f} s (target <= 5 s)"
+        )
+    tf_big, tf_small = (
+        per_unit(r["training-frames (2 workers)"], n) for r, n in ((by_name, big), (small_names, small))
+    )
+    verdicts.append(
+        f"  {'ok ' if tf_big <= 1.1 * tf_small else 'NO '} training-frames per scene: {tf_small:.1f} ms at {small}, "
+        f"{tf_big:.1f} ms at {big} ({tf_big / tf_small:.2f}x; target: the same, <= 1.1x)"
+    )
+    return lines + ["", "targets:"] + verdicts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", default="100,1000,5000", help="Corpus sizes, comma-separated.")
+    parser.add_argument("--templates", type=int, default=4, help="Generated scenes the corpus scenes link to.")
+    parser.add_argument("--frames", type=int, default=30, help="Frames of each template scene.")
+    parser.add_argument("--descriptions", type=int, default=200, help="ScanRefer descriptions a scene.")
+    parser.add_argument("--repeat", type=int, default=2, help="Runs of each one-scene command (the best counts).")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/bench-scale"), help="Working folder (deleted after).")
+    parser.add_argument("--keep", action="store_true", help="Keep the working folder.")
+    parser.add_argument("--skip-model", action="store_true", help="Leave out `g3dlf train` (issue 20's model side).")
+    args = parser.parse_args()
+    sizes = sorted(int(n) for n in args.scenes.split(","))
+    args.work.mkdir(parents=True, exist_ok=True)
+    try:
+        templates = make_templates(args.work, args.templates, args.frames)
+        long_template = make_long_template(args.work)
+        results = {}
+        for n in sizes:
+            start = time.perf_counter()
+            raw = args.work / "raw"
+            link_corpus(templates, long_template, raw, n, args.descriptions)
+            print(f"[{n} scenes] corpus linked in {time.perf_counter() - start:.1f} s", flush=True)
+            results[n] = measure(args.work, raw, n, args.repeat, args.skip_model)
+            print(f"[{n} scenes] measured in {time.perf_counter() - start:.0f} s", flush=True)
+            for r in results[n]:
+                print(f"    {r.name:<44}{r.seconds:>9.2f} s {r.rss_mb:>7.0f} MB", flush=True)
+        print("\n".join(report(results)))
+    finally:
+        if not args.keep:
+            shutil.rmtree(args.work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
