@@ -31,6 +31,7 @@ import posixpath
 import shutil
 import tempfile
 import threading
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import total_ordering
@@ -466,7 +467,22 @@ def list_files(folder: str | os.PathLike | S3Path, suffix: str = "") -> list[Sto
         return sorted(_from_fs_path(i.path) for i in infos if i.type == pafs.FileType.File and i.path.endswith(suffix))
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.rglob(f"*{suffix}") if p.is_file())
+    return sorted(
+        Path(top, name) for top, _, names in os.walk(folder) for name in names if name.endswith(suffix)
+    )  # os.walk: a third of rglob's cost on a dataset's tens of thousands of files
+
+
+def relative_files(folder: str | os.PathLike | S3Path) -> set[str]:
+    """Every file below ``folder`` as its path relative to it (``table/scene/part-000.parquet``); empty when absent.
+    What an existence check of many files needs: one walk or listing, no path object per file."""
+    folder = as_path(folder)
+    if isinstance(folder, S3Path):
+        return {path.relative_to(folder).as_posix() for path in list_files(folder)}
+    out: set[str] = set()
+    for top, _, names in os.walk(folder):
+        prefix = os.path.relpath(top, folder).replace(os.sep, "/")
+        out.update(names if prefix == "." else (f"{prefix}/{name}" for name in names))
+    return out
 
 
 # ---- writes ---------------------------------------------------------------------------------------
@@ -684,11 +700,15 @@ def local_copy(location: str | os.PathLike | S3Path, key: str) -> Path:
 
 
 # ---- Parquet --------------------------------------------------------------------------------------
+PARQUET_OPENS: Counter[str] = Counter()  # Parquet files opened through this layer, by kind (work counted by tests)
+
+
 def parquet_file(location: str | os.PathLike | S3Path, **kwargs) -> pq.ParquetFile:
     """A `pyarrow.parquet.ParquetFile` on a local file or object (footer read now, data on demand)."""
     import pyarrow.parquet as pq
 
     path = as_path(location)
+    PARQUET_OPENS["file"] += 1
     if isinstance(path, Path):
         return pq.ParquetFile(path, **kwargs)
     with translate_errors(path):
@@ -711,6 +731,7 @@ def read_parquet(
     import pyarrow.parquet as pq
 
     path = as_path(location)
+    PARQUET_OPENS["read"] += 1
     with translate_errors(path):
         source = path
         if isinstance(path, S3Path):
@@ -727,6 +748,7 @@ def parquet_dataset(locations: list[StoragePath], schema: pa.Schema) -> pyarrow.
     """One `pyarrow.dataset` over many Parquet files of one store (scanned in parallel, lazily)."""
     import pyarrow.dataset as ds
 
+    PARQUET_OPENS["scanned"] += len(locations)
     if locations and isinstance(locations[0], S3Path):
         return ds.dataset([p.fs_path for p in locations], schema=schema, format="parquet", filesystem=s3_filesystem())
     return ds.dataset([str(p) for p in locations], schema=schema, format="parquet")

@@ -27,16 +27,18 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, is_dataclass
+from itertools import islice
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
-from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.dataset.catalog import build_catalog, catalog_is_current
 from g3dlf_data.dataset.manifest import read_markers, write_manifest
 from g3dlf_data.dataset.report import IngestReport, ReportEntry, SceneReport
 from g3dlf_data.dataset.shards import FRAMES_PER_ROW_GROUP, SceneWrite
 from g3dlf_data.errors import DatasetError
-from g3dlf_data.storage import S3Path, StoragePath, as_path, list_files
-from pipelines.annotations.join import LanguageInputs, load_language
+from g3dlf_data.storage import S3Path, StoragePath, as_path, find_cached, list_files, relative_files, store_cached
+from pipelines.annotations.join import LanguageInputs, check_language_inputs, load_language
+from pipelines.annotations.scanrefer import SpilledDescriptions
 from pipelines.scene_tasks import (
     DryRunScene,
     SceneOutcome,
@@ -46,9 +48,10 @@ from pipelines.scene_tasks import (
     plan_scene,
     start_scene,
 )
-from pipelines.sources import scan_source
+from pipelines.sources import RegisteredSource, scan_source
 
 ENGINES = ("local", "ray")
+IN_FLIGHT_PER_WORKER = 2  # local engine: tasks handed to the pool per worker process at a time
 
 
 LEGACY_FRAMES_PER_ROW_GROUP = 8  # the default before 1 (fingerprints of that time do not record it)
@@ -164,12 +167,87 @@ def ingest(
     language = language or LanguageInputs()
     selected = select_scenes(source, root, options, scenes, split)
     report = IngestReport(source)
+    check_language_inputs(registered, language)
+    fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
+    all_found = registered.reader.discover_scenes(root, options)
+
+    with dataset_lock(out):
+        done = read_markers(out)
+        present = relative_files(out) if done else set()
+        todo = []
+        for scene_id in selected:
+            marker = done.get(scene_id)
+            if (
+                marker is not None
+                and marker.get("fingerprint") == fingerprint
+                and all(f["path"] in present for f in marker["files"])
+            ):
+                report.scenes_resumed.append(scene_id)
+                report.entries.extend(ReportEntry(**e) for e in marker["report"])
+                continue
+            todo.append(scene_id)
+        by_scene = _language(registered, language, root, options, all_found, fingerprint, report, parse=bool(todo))
+        # each task made when it is handed out, with its scene's descriptions from the spill file
+        tasks = (
+            SceneTask(
+                source,
+                str(root),
+                scene_id,
+                options,
+                by_scene.get(scene_id),
+                str(out),
+                fingerprint,
+                str(language.sceneverse) if language.sceneverse else None,
+                frames_per_row_group,
+            )
+            for scene_id in todo
+        )
+        try:
+            for outcome in _run_tasks(tasks, len(todo), workers, progress, engine, ray_address):
+                report.entries.extend(outcome.entries)
+                if outcome.status == "written":
+                    report.scenes_written.append(outcome.scene_id)
+                elif outcome.status == "skipped":
+                    report.scenes_skipped[outcome.scene_id] = outcome.message
+                else:
+                    report.scenes_failed[outcome.scene_id] = outcome.message
+        finally:  # a rerun that wrote nothing rewrites neither (the markers are those read above)
+            if write_manifest(out, None if todo else done) or not catalog_is_current(out):
+                build_catalog(out, refresh_manifest=False)
+            report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
+            report.write(out)
+    return report
+
+
+def _language(
+    registered: RegisteredSource,
+    language: LanguageInputs,
+    root: StoragePath,
+    options: Any,
+    all_found: list[str],
+    fingerprint: str,
+    report: IngestReport,
+    *,
+    parse: bool,
+) -> SpilledDescriptions:
+    """The descriptions by scene (`load_language`), with the file-level report entries (unusable records,
+    annotations of scenes not under ``root``) added to ``report``. When no scene is left to ingest (``parse``
+    False) only those entries are needed: they come from the local cache of the last parse of the same files
+    (names, sizes and times) against the same scenes, so a rerun that has nothing to do reads no annotation."""
+    key = json.dumps(
+        [fingerprint, _language_files(language), hashlib.sha256("\n".join(sorted(all_found)).encode()).hexdigest()]
+    )
+    cached, hit = find_cached("ingest-language-report", key, ".json")
+    if hit and not parse:
+        report.entries.extend(ReportEntry(**e) for e in json.loads(cached.read_text(encoding="utf-8")))
+        return SpilledDescriptions()
     file_report = SceneReport("")
     by_scene = load_language(registered, language, root, options, file_report)
-    all_found = set(registered.reader.discover_scenes(root, options))
-    for scene_id, items in sorted(by_scene.items()):
-        if scene_id not in all_found:
-            near = difflib.get_close_matches(scene_id, sorted(all_found), n=1)
+    found = set(all_found)
+    for scene_id in by_scene.scene_ids():
+        if scene_id not in found:
+            near = difflib.get_close_matches(scene_id, sorted(found), n=1)
+            items = by_scene.get(scene_id)
             sources = sorted({d.source for d in items})
             file_report.entries.append(
                 ReportEntry(
@@ -183,66 +261,39 @@ def ingest(
                 )
             )
     report.add(file_report)
-    fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
+    store_cached(cached, json.dumps([asdict(e) for e in file_report.entries]).encode("utf-8"))
+    return by_scene
 
-    with dataset_lock(out):
-        done = read_markers(out)
-        present = {p.relative_to(out).as_posix() for p in list_files(out)} if done else set()
-        tasks = []
-        for scene_id in selected:
-            marker = done.get(scene_id)
-            if (
-                marker is not None
-                and marker.get("fingerprint") == fingerprint
-                and all(f["path"] in present for f in marker["files"])
-            ):
-                report.scenes_resumed.append(scene_id)
-                report.entries.extend(ReportEntry(**e) for e in marker["report"])
-                continue
-            tasks.append(
-                SceneTask(
-                    source,
-                    str(root),
-                    scene_id,
-                    options,
-                    by_scene.get(scene_id, []),
-                    str(out),
-                    fingerprint,
-                    str(language.sceneverse) if language.sceneverse else None,
-                    frames_per_row_group,
-                )
-            )
-        try:
-            for outcome in _run_tasks(tasks, workers, progress, engine, ray_address):
-                report.entries.extend(outcome.entries)
-                if outcome.status == "written":
-                    report.scenes_written.append(outcome.scene_id)
-                elif outcome.status == "skipped":
-                    report.scenes_skipped[outcome.scene_id] = outcome.message
-                else:
-                    report.scenes_failed[outcome.scene_id] = outcome.message
-        finally:
-            write_manifest(out)
-            build_catalog(out, refresh_manifest=False)
-            report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
-            report.write(out)
-    return report
+
+def _language_files(language: LanguageInputs) -> list[list]:
+    """Name, size and modification time of every annotation file the inputs name (what the cache key trusts)."""
+    out = []
+    for path in [p for p in (language.scanrefer, language.sceneverse) if p is not None] + list(language.referit3d):
+        for file in [path] if path.is_file() else list_files(path):
+            stat = file.stat()
+            out.append([str(file), stat.st_size, stat.st_mtime])
+    return out
 
 
 def _run_tasks(
-    tasks: list[SceneTask], workers: int, progress: bool, engine: str = "local", ray_address: str | None = None
+    tasks: Iterable[SceneTask],
+    count: int,
+    workers: int,
+    progress: bool,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> Iterator[SceneOutcome]:
-    """Outcomes of ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes, failures,
-    frames/s)."""
+    """Outcomes of the ``count`` ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes,
+    failures, frames/s)."""
     from tqdm import tqdm
 
-    if engine == "ray" and tasks:
+    if engine == "ray" and count:
         from pipelines.ray_cluster import run_on_ray
 
-        outcomes = run_on_ray(tasks, address=ray_address, num_cpus=workers)
+        outcomes = run_on_ray(list(tasks), address=ray_address, num_cpus=workers)
     else:
         outcomes = _run_local(tasks, workers)
-    bar = tqdm(total=len(tasks), unit="scene", desc=f"ingest ({engine})", disable=not progress or not tasks)
+    bar = tqdm(total=count, unit="scene", desc=f"ingest ({engine})", disable=not progress or not count)
     frames = failed = 0
     start = time.perf_counter()
     try:
@@ -257,15 +308,19 @@ def _run_tasks(
         bar.close()
 
 
-def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
+def _run_local(tasks: Iterable[SceneTask], workers: int) -> Iterator[SceneOutcome]:
+    """Outcomes as they finish; with workers, at most `IN_FLIGHT_PER_WORKER` tasks a worker are handed out at
+    a time (a task carries its scene's descriptions: the driver never holds every scene's)."""
     if workers <= 1:
         yield from _run_sequential(tasks)
         return
+    waiting = iter(tasks)
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        pending = {pool.submit(ingest_scene, t) for t in tasks}
+        pending = {pool.submit(ingest_scene, t) for t in islice(waiting, IN_FLIGHT_PER_WORKER * workers)}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                pending |= {pool.submit(ingest_scene, t) for t in islice(waiting, len(finished))}
                 for fut in finished:
                     yield fut.result()
         except BaseException:
@@ -274,7 +329,7 @@ def _run_local(tasks: list[SceneTask], workers: int) -> Iterator[SceneOutcome]:
             raise
 
 
-def _run_sequential(tasks: list[SceneTask]) -> Iterator[SceneOutcome]:
+def _run_sequential(tasks: Iterable[SceneTask]) -> Iterator[SceneOutcome]:
     """The scenes one after another in this process, each one's `finish_scene` (its parts' last uploads or
     fsyncs, then its marker) on a thread while the next one is read and written: at most two scenes in flight."""
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish-scene") as finisher:

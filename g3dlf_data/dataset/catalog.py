@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Iterator
 
 import duckdb
 import pyarrow as pa
@@ -45,6 +46,7 @@ CATALOG_STORAGE_VERSION = "v1.1.0"
 _MATERIALISED = ("scenes", "instances", "descriptions")
 _VIEWS = ("frames", "points")
 READ_THREADS = 8
+BATCH_FILES = 256  # parts read and inserted into a catalog table at a time
 _FILES = pa.schema(
     [
         ("path", pa.string()),
@@ -57,30 +59,46 @@ _FILES = pa.schema(
 )  # the manifest's file entries, as the catalog's `files` table holds them
 
 
-def _read_table(dataset_dir: StoragePath, files: list[dict], table: str) -> pa.Table:
+def _table_batches(dataset_dir: StoragePath, files: list[dict], table: str) -> Iterator[pa.Table]:
+    """The rows of every part of ``table``, in manifest order, `BATCH_FILES` parts at a time (the catalog is
+    filled batch by batch: holding every scene's descriptions at once grew the build's memory with the corpus)."""
     paths = [dataset_dir / f["path"] for f in files if f["table"] == table]
     if not paths:
-        return schemas.table_schema(table).empty_table()
+        yield schemas.table_schema(table).empty_table()
+        return
     with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:  # per-file latency overlaps (object storage)
-        return pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), paths))
+        for start in range(0, len(paths), BATCH_FILES):
+            batch = paths[start : start + BATCH_FILES]
+            yield pa.concat_tables(pool.map(lambda p: read_parquet(p, schema=schemas.table_schema(table)), batch))
 
 
 def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
     rows: dict[str, list] = {k: [] for k in ("scene_id", "file", "row_group", "num_rows", "frame_min", "frame_max")}
     frame_col = schemas.table_schema("frames").get_field_index("frame_index")
     frames = [f for f in files if f["table"] == "frames"]
-    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
-        footers = list(pool.map(lambda f: parquet_file(dataset_dir / f["path"]).metadata, frames))
-    for f, meta in zip(frames, footers):
+
+    def row_groups(f: dict) -> list[tuple]:
+        """(rows, frame min, frame max) of each row group of one part: its footer is dropped right after (a
+        parsed footer of a one-frame-per-row-group part weighs ~1 MB: all of them at once grew with the corpus)."""
+        meta = parquet_file(dataset_dir / f["path"]).metadata
+        out = []
         for rg in range(meta.num_row_groups):
             group = meta.row_group(rg)
             stats = group.column(frame_col).statistics
+            known = stats is not None and stats.has_min_max
+            out.append((group.num_rows, stats.min if known else None, stats.max if known else None))
+        return out
+
+    with ThreadPoolExecutor(max_workers=READ_THREADS) as pool:
+        per_part = list(pool.map(row_groups, frames))
+    for f, groups in zip(frames, per_part):
+        for rg, (num_rows, frame_min, frame_max) in enumerate(groups):
             rows["scene_id"].append(f["scene_id"])
             rows["file"].append(f["path"])
             rows["row_group"].append(rg)
-            rows["num_rows"].append(group.num_rows)
-            rows["frame_min"].append(stats.min if stats is not None and stats.has_min_max else None)
-            rows["frame_max"].append(stats.max if stats is not None and stats.has_min_max else None)
+            rows["num_rows"].append(num_rows)
+            rows["frame_min"].append(frame_min)
+            rows["frame_max"].append(frame_max)
     return arrow_columns.table(
         rows,
         pa.schema(
@@ -115,10 +133,14 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             if not remote:
                 con.execute(_search_path_sql(dataset_dir))
             for table in _MATERIALISED:
-                data = _read_table(dataset_dir, files, table)
-                con.register("_incoming", data)
-                con.execute(f"CREATE TABLE {table} AS SELECT * FROM _incoming")
-                con.unregister("_incoming")
+                for n, data in enumerate(_table_batches(dataset_dir, files, table)):
+                    con.register("_incoming", data)
+                    con.execute(
+                        f"CREATE TABLE {table} AS SELECT * FROM _incoming"
+                        if n == 0
+                        else f"INSERT INTO {table} SELECT * FROM _incoming"
+                    )
+                    con.unregister("_incoming")
             con.register("_incoming", _frame_row_groups(dataset_dir, files))
             con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
             con.unregister("_incoming")
@@ -175,6 +197,15 @@ def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConn
             f"run `g3dlf-data catalog rebuild {dataset_dir}`"
         )
     return con
+
+
+def catalog_is_current(dataset_dir: str | os.PathLike | S3Path) -> bool:
+    """Whether the dataset has a catalog built from its current manifest (then a rebuild would change nothing)."""
+    try:
+        open_catalog(dataset_dir).close()
+    except DatasetError:
+        return False
+    return True
 
 
 def _register_remote_views(con: duckdb.DuckDBPyConnection, dataset_dir: S3Path, files: list[dict]) -> None:

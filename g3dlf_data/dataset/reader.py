@@ -19,7 +19,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -36,6 +36,7 @@ from g3dlf_data.storage import (
     find_cached,
     open_input,
     parquet_dataset,
+    parquet_file,
     read_parquet,
     store_cached,
     translate_errors,
@@ -68,8 +69,19 @@ FRAME_METADATA = (
 _CACHED_FRAME_COLUMNS = ("scene_id", *FRAME_METADATA)  # what `DatasetReader` keeps of a remote frames part
 
 
+# How a whole-corpus job runs its per-scene units: ``mapper(function, calls)`` yields ``function(*call)`` for each
+# call, in order. `run_here` runs them in this process; `pipelines.ray_cluster.ray_mapper` as one Ray task each.
+Mapper = Callable[[Callable[..., Any], Sequence[tuple]], Iterator[Any]]
+
+
+def run_here(function: Callable[..., Any], calls: Sequence[tuple]) -> Iterator[Any]:
+    """The default `Mapper`: each call in this process, one after another."""
+    return (function(*call) for call in calls)
+
+
 FRAME_PART_CACHE = 8  # scenes whose frames footers a reader keeps
 REMOTE_READ_THREADS = 8  # concurrent ranged GETs of one frame read on object storage
+LOCAL_SCAN_THREADS = 4  # files a local scan reads at a time (each read single-threaded)
 MAX_GAP_FRAMES = 1  # wanted row groups at most this many frames apart are fetched as one byte range
 
 
@@ -94,7 +106,7 @@ class FramePart:
             remote = open_input(path)
             metadata = _cached_footer(remote, path, sha256)
         else:
-            metadata = pq.ParquetFile(path).metadata
+            metadata = parquet_file(path).metadata
         column = metadata.schema.to_arrow_schema().get_field_index("frame_index")
         ranges, spans, rows = [], [], [0]
         for rg in range(metadata.num_row_groups):
@@ -237,34 +249,71 @@ class FrameTable:
         )
 
 
+def _read_part(path: StoragePath, columns: list[str] | None) -> pa.Table:
+    """One part file's ``columns``. Locally one thread reads it: `pyarrow.parquet.read_table` peaks at ~650 MB
+    on a 5,500-row-group frames part whose 22 metadata columns hold 1 MB (its threads buffer every row group),
+    and on small parts it is ~4x slower."""
+    if isinstance(path, S3Path):
+        return read_parquet(path, columns=columns)
+    return parquet_file(path).read(columns=columns, use_threads=False)
+
+
+def _entry_path(entry: dict) -> str:
+    return entry["path"]
+
+
 class DatasetReader:
     """Lazy, read-only access to one dataset directory."""
 
-    def __init__(self, dataset_dir: str | os.PathLike | S3Path):
+    def __init__(self, dataset_dir: str | os.PathLike | S3Path, *, manifest: dict | None = None):
         self.dataset_dir = as_path(dataset_dir)
-        self.manifest = load_manifest(self.dataset_dir)  # read once; fails early with a clear message
+        # read once; fails early with a clear message (``manifest``: one already read, e.g. `for_scenes`'s subset)
+        self.manifest = manifest if manifest is not None else load_manifest(self.dataset_dir)
         self._frame_part_cache: dict[str, list[FramePart]] = {}
+        self._scene_row_cache: dict[str, dict] = {}
+        self._path_cache: dict[tuple[str, str], list[StoragePath]] = {}
+        self._digests: dict[StoragePath, str] = {}
+
+    def for_scenes(self, scene_ids: Sequence[str]) -> DatasetReader:
+        """A reader of the same dataset that knows only ``scene_ids`` (their manifest entries, no file read):
+        what a worker or a Ray task of one scene gets, so its start costs nothing per scene of the corpus."""
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        files = sorted((f for s in set(scene_ids) for f in self._entries[s]), key=lambda f: f["path"])
+        return DatasetReader(self.dataset_dir, manifest={**self.manifest, "files": files})
+
+    @cached_property
+    def _entries(self) -> dict[str, list[dict]]:
+        """scene_id -> its manifest entries (one pass over the manifest, so `for_scenes` costs per scene asked)."""
+        out: dict[str, list[dict]] = {}
+        for f in self.manifest["files"]:
+            out.setdefault(f["scene_id"], []).append(f)
+        return out
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_frame_part_cache"] = {}  # footers stay in the process that parsed them
         return state
 
-    @cached_property
-    def _files(self) -> dict[tuple[str, str], list[StoragePath]]:
-        out: dict[tuple[str, str], list[StoragePath]] = {}
-        for f in self.manifest["files"]:
-            out.setdefault((f["table"], f["scene_id"]), []).append(self.dataset_dir / f["path"])
-        return {k: sorted(v) for k, v in out.items()}
+    def _paths(self, table: str, scene_id: str) -> list[StoragePath]:
+        """The scene's part files of ``table`` (path order), made on first use for that scene only: a path
+        object for every file of the corpus cost every one-scene command the whole manifest."""
+        key = (table, scene_id)
+        paths = self._path_cache.get(key)
+        if paths is None:
+            entries = sorted((f for f in self._entries.get(scene_id, ()) if f["table"] == table), key=_entry_path)
+            paths = self._path_cache[key] = [self.dataset_dir / f["path"] for f in entries]
+            self._digests.update(zip(paths, (f["sha256"] for f in entries)))
+        return paths
 
-    @cached_property
-    def _sha256(self) -> dict[StoragePath, str]:
-        return {self.dataset_dir / f["path"]: f["sha256"] for f in self.manifest["files"]}
+    def _digest(self, path: StoragePath) -> str:
+        """The manifest's sha256 of a part `_paths` gave."""
+        return self._digests[path]
 
     @cached_property
     def scenes_table(self) -> pa.Table:
         """Every scene's row, from one parallel scan of the per-scene files (twice a file-by-file read)."""
-        return self._scan("scenes", [p for (table, _), ps in self._files.items() if table == "scenes" for p in ps])
+        return self._scan("scenes", [p for s in sorted(self._known_scenes) for p in self._paths("scenes", s)])
 
     @staticmethod
     def _scan(table: str, paths: Sequence[StoragePath], columns: Sequence[str] | None = None) -> pa.Table:
@@ -275,16 +324,26 @@ class DatasetReader:
         if not paths:
             return schema.empty_table()
         paths = sorted(paths)
-        with translate_errors(paths[0].parent.parent):
-            return parquet_dataset(paths, schema).to_table(columns=schema.names)
+        if isinstance(paths[0], S3Path):  # the dataset scanner overlaps the requests' latency
+            with translate_errors(paths[0].parent.parent):
+                return parquet_dataset(paths, schema).to_table(columns=schema.names)
+
+        def read(path: StoragePath) -> pa.Table:  # locally a file at a time is ~7x faster than the dataset scanner
+            return parquet_file(path).read(columns=schema.names, use_threads=False).cast(schema)
+
+        with ThreadPoolExecutor(max_workers=LOCAL_SCAN_THREADS) as pool:
+            return pa.concat_tables(pool.map(read, paths))
 
     @cached_property
-    def _scene_rows(self) -> dict[str, dict]:
-        """scene_id -> its scenes-table row, converted once (every read checks the scene id against it)."""
-        return {r["scene_id"]: r for r in self.scenes_table.to_pylist()}
+    def _known_scenes(self) -> frozenset[str]:
+        """The scene ids of the manifest (every per-scene read checks against it: no file is read)."""
+        return frozenset(s for s, entries in self._entries.items() if any(f["table"] == "scenes" for f in entries))
 
     def scene_ids(self, *, source: str | None = None, split: str | None = None) -> list[str]:
-        rows = self._scene_rows.values()
+        """Every scene id (from the manifest), or those of ``source`` / ``split`` (one scan of the scenes table)."""
+        if source is None and split is None:
+            return sorted(self._known_scenes)
+        rows = self.scenes_table.select(["scene_id", "source", "split"]).to_pylist()
         return sorted(
             r["scene_id"]
             for r in rows
@@ -292,7 +351,7 @@ class DatasetReader:
         )
 
     def check_scene(self, scene_id: str) -> None:
-        if scene_id not in self._scene_rows:
+        if scene_id not in self._known_scenes:
             known = self.scene_ids()
             near = difflib.get_close_matches(scene_id, known, n=5, cutoff=0.5)
             raise DatasetError(
@@ -302,22 +361,35 @@ class DatasetReader:
 
     def scene(self, scene_id: str) -> dict:
         """The scene's row with ``transforms`` and ``metadata`` decoded and 4x4 arrays for matrices."""
-        self.check_scene(scene_id)
-        row = dict(self._scene_rows[scene_id])
+        row = dict(self.scene_row(scene_id))
         row["raw_to_world"] = np.asarray(row["raw_to_world"]).reshape(4, 4)
         row["transforms"] = {k: np.asarray(v).reshape(4, 4) for k, v in json.loads(row.pop("transforms_json")).items()}
         row["metadata"] = json.loads(row.pop("metadata_json"))
         return row
 
+    def scene_rows(self, scene_ids: Sequence[str], columns: Sequence[str] | None = None) -> dict[str, dict]:
+        """scene_id -> its scenes-table row (``columns`` of it) for many scenes, from one scan of their parts only."""
+        for scene_id in scene_ids:
+            self.check_scene(scene_id)
+        paths = [p for s in scene_ids for p in self._paths("scenes", s)]
+        return {r["scene_id"]: r for r in self._scan("scenes", paths, columns).to_pylist()}
+
+    def scene_row(self, scene_id: str) -> dict:
+        """The scene's scenes-table row as stored, read from its own part only (kept: rows are small)."""
+        row = self._scene_row_cache.get(scene_id)
+        if row is None:
+            row = self._scene_row_cache[scene_id] = self._read("scenes", scene_id).to_pylist()[0]
+        return row
+
     def _read(self, table: str, scene_id: str, columns: Sequence[str] | None = None) -> pa.Table:
         self.check_scene(scene_id)
-        paths = self._files.get((table, scene_id), [])
-        return pa.concat_tables(read_parquet(p, columns=list(columns) if columns else None) for p in paths)
+        names = list(columns) if columns else None
+        return pa.concat_tables(_read_part(p, names) for p in self._paths(table, scene_id))
 
     def frames(self, scene_id: str) -> FrameTable:
         """Metadata of every frame of the scene (poses, intrinsics, encodings; no image bytes)."""
         self.check_scene(scene_id)
-        paths = self._files.get(("frames", scene_id), [])
+        paths = self._paths("frames", scene_id)
         if not paths or not isinstance(paths[0], S3Path):
             return FrameTable(self._read("frames", scene_id, FRAME_METADATA))
         return FrameTable(pa.concat_tables(self._remote_frame_metadata(p).select(FRAME_METADATA) for p in paths))
@@ -328,7 +400,7 @@ class DatasetReader:
         part's metadata lies in as many column-chunk runs as it has frames, each its own ranged GET, so
         every later reader (another training run, a loader worker, a scene loaded again) is spared them."""
         cached, hit = find_cached(
-            "frame-metadata", f"{self._sha256[path]}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet"
+            "frame-metadata", f"{self._digest(path)}:{','.join(_CACHED_FRAME_COLUMNS)}", ".parquet"
         )
         if hit:
             return pq.read_table(cached)
@@ -346,7 +418,7 @@ class DatasetReader:
         for scene_id in scene_ids:
             self.check_scene(scene_id)
         names = list(dict.fromkeys(["scene_id", "frame_index", *columns]))
-        paths = [p for s in scene_ids for p in self._files.get(("frames", s), [])]
+        paths = [p for s in scene_ids for p in self._paths("frames", s)]
         if paths and isinstance(paths[0], S3Path) and set(names) <= set(_CACHED_FRAME_COLUMNS):
             with ThreadPoolExecutor(max_workers=REMOTE_READ_THREADS) as pool:
                 table = pa.concat_tables(t.select(names) for t in pool.map(self._remote_frame_metadata, paths))
@@ -382,14 +454,14 @@ class DatasetReader:
 
     def part_digests(self, table: str, scene_id: str) -> list[str]:
         """The sha256 (from the manifest) of each part file of ``table`` for the scene, in path order."""
-        return [self._sha256[path] for path in self._files.get((table, scene_id), [])]
+        return [self._digest(path) for path in self._paths(table, scene_id)]
 
     def frame_parts(self, scene_id: str) -> list[FramePart]:
         """The scene's frames part files with their parsed footers and per-row-group frame ranges (kept
         for the last `FRAME_PART_CACHE` scenes: memory stays bounded on any number of scenes)."""
         cached = self._frame_part_cache.pop(scene_id, None)
         if cached is None:
-            cached = [FramePart.open(path, self._sha256[path]) for path in self._files.get(("frames", scene_id), [])]
+            cached = [FramePart.open(path, self._digest(path)) for path in self._paths("frames", scene_id)]
         self._frame_part_cache[scene_id] = cached  # most recent last
         while len(self._frame_part_cache) > FRAME_PART_CACHE:
             self._frame_part_cache.pop(next(iter(self._frame_part_cache)))

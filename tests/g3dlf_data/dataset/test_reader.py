@@ -1,4 +1,5 @@
 import dataclasses
+import gc
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -6,11 +7,12 @@ import pytest
 
 from g3dlf_data.dataset.catalog import build_catalog
 from g3dlf_data.dataset.manifest import write_manifest
-from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.reader import DatasetReader, FramePart, run_here
 from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.dataset.validate import validate_dataset
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.imaging import decode_depth
-from g3dlf_data.storage import as_path
+from g3dlf_data.storage import PARQUET_OPENS, as_path
 from tests.conftest import camera_looking_plus_y, chair_front_depth, make_scene
 
 
@@ -114,3 +116,57 @@ def test_scattered_frames_from_a_bucket_equal_the_local_read_in_one_ranged_get_p
     first_last = [(0, 0), (3, 6), (15, 15), (20, 20)]  # row groups (= frames) of each range
     asked = sorted(tuple(int(b) for b in r.headers["range"].removeprefix("bytes=").split("-")) for r in requests)
     assert asked == [(int(part.byte_start[a]), int(part.byte_end[b]) - 1) for a, b in first_last]
+
+
+def five_scene_dataset(out) -> str:
+    for n in range(5):
+        write_scene(out, make_scene(f"scene{n:04d}_00"), [])
+    build_catalog(out)
+    return "scene0003_00"
+
+
+def test_a_one_scene_read_opens_only_that_scenes_parts(tmp_path):
+    """Every per-scene read checks the scene id against the manifest, not a scan of every scene's scenes part
+    (which made every per-scene command, and every scene of a whole-corpus job, cost the whole corpus)."""
+    scene_id = five_scene_dataset(tmp_path)
+    reader = DatasetReader(tmp_path)
+    PARQUET_OPENS.clear()
+    assert reader.scene(scene_id)["scene_id"] == scene_id
+    reader.points(scene_id), reader.instances(scene_id), reader.descriptions(scene_id), reader.frames(scene_id)
+    reader.scene(scene_id)  # kept: no second read
+    assert dict(PARQUET_OPENS) == {"file": 5}  # its scenes, points, instances, descriptions and frames part
+    with pytest.raises(DatasetError, match="near matches: scene0003_00"):
+        reader.points("scene0003_0")
+    assert reader.scene_ids() == [f"scene{n:04d}_00" for n in range(5)]
+    assert dict(PARQUET_OPENS) == {"file": 5}  # neither the error nor the scene list opened a file
+    assert {path.parent.name for path in reader._digests} == {scene_id}  # paths made for this scene only
+
+
+def test_a_reader_for_some_scenes_carries_only_their_manifest_entries(tmp_path):
+    scene_id = five_scene_dataset(tmp_path)
+    full = DatasetReader(tmp_path)
+    part = full.for_scenes([scene_id])
+    assert {f["scene_id"] for f in part.manifest["files"]} == {scene_id}
+    assert len(part.manifest["files"]) == len(full.manifest["files"]) // 5
+    assert part.scene_ids() == [scene_id] and part.scene_row(scene_id) == full.scene_row(scene_id)
+    assert part.points(scene_id)["x"].tolist() == full.points(scene_id)["x"].tolist()
+    with pytest.raises(DatasetError, match="unknown scene 'scene0000_00'"):
+        part.points("scene0000_00")
+
+
+def test_per_scene_units_keep_nothing_once_they_return(tmp_path):
+    """`validate`'s per-scene units run here through the mapper: once a unit returns, no frames footer of its
+    scene is left alive (every unit's reader kept its scene's footers while the call list lived: memory grew
+    by a footer a scene, 1.5 GB at 1,000 scenes)."""
+    five_scene_dataset(tmp_path)
+    alive: list[int] = []
+
+    def counting(function, calls):
+        for result in run_here(function, calls):
+            gc.collect()
+            alive.append(sum(type(o) is FramePart for o in gc.get_objects()))
+            yield result
+
+    result = validate_dataset(tmp_path, sample_frames=2, mapper=counting)
+    assert result.checked["reprojected scenes"] == 5 and len(alive) == 5 + 5  # file checks, then re-projection
+    assert alive == [0] * 10
