@@ -24,9 +24,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_train import build_dataset  # noqa: E402  (this folder is on the path of a script run from it)
+
 from g3dlf_data.dataset.reader import DatasetReader  # noqa: E402
-from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
-from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab  # noqa: E402
+from g3dlf_data.training.vocab import load_vocab  # noqa: E402
 from model.clip import tiny_vocabulary_clip  # noqa: E402
 from model.config import get_config  # noqa: E402
 from model.evaluate import LOCALISED_GRANULARITIES, Evaluator  # noqa: E402
@@ -34,23 +35,6 @@ from model.network import G3DLF  # noqa: E402
 from model.settings import preset  # noqa: E402
 from model.text_query import text_feature  # noqa: E402
 from model.train import TINY_CLIP_SEED  # noqa: E402
-from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
-
-
-def build_dataset(root: Path, scenes: int) -> Path:
-    release = write_scannet_release(
-        root / "raw", scenes=scenes, frames=24, color_size=(96, 72), depth_size=(64, 48), seed=0, val_scenes=scenes
-    )
-    dataset = root / "dataset"
-    ingest(
-        "scannet",
-        release.root,
-        dataset,
-        language=LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent),
-        progress=False,
-    )
-    save_vocab(dataset, build_vocab(dataset))
-    return dataset
 
 
 def per_text_baseline(evaluator: Evaluator, model: G3DLF, count: int) -> tuple[int, float]:
@@ -80,7 +64,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     config = get_config("tiny")
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = build_dataset(Path(tmp), args.scenes)
+        dataset = build_dataset(
+            Path(tmp), args.scenes, frames=24, color_size=(96, 72), depth_size=(64, 48), val_scenes=args.scenes
+        )
         names = load_vocab(dataset).names
         clip = tiny_vocabulary_clip(config.clip, [f"The {n}" for n in names], seed=TINY_CLIP_SEED)
         torch.manual_seed(0)

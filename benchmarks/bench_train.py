@@ -37,9 +37,25 @@ from model.train import load_training_clip, train  # noqa: E402
 from pipelines.ingest_driver import LanguageInputs, ingest  # noqa: E402
 
 
-def build_dataset(root: Path, scenes: int) -> Path:
+def build_dataset(
+    root: Path,
+    scenes: int,
+    *,
+    frames: int = 40,
+    color_size: tuple[int, int] = (320, 240),
+    depth_size: tuple[int, int] = (160, 120),
+    val_scenes: int | None = None,
+) -> Path:
+    """A synthetic ScanNet release of ``scenes`` (the last ``val_scenes`` in the val split; default a fifth)
+    ingested with its language, and its vocabulary."""
     release = write_scannet_release(
-        root / "raw", scenes=scenes, frames=40, color_size=(320, 240), depth_size=(160, 120), seed=0
+        root / "raw",
+        scenes=scenes,
+        frames=frames,
+        color_size=color_size,
+        depth_size=depth_size,
+        seed=0,
+        val_scenes=val_scenes,
     )
     dataset = root / "dataset"
     ingest(

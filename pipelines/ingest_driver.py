@@ -284,28 +284,33 @@ def _run_tasks(
     ray_address: str | None = None,
 ) -> Iterator[SceneOutcome]:
     """Outcomes of the ``count`` ``tasks`` as they finish, on the chosen engine, with one progress bar (scenes,
-    failures, frames/s)."""
-    from tqdm import tqdm
-
+    failures, frames/s) unless ``progress`` is off."""
     if engine == "ray" and count:
         from pipelines.ray_cluster import run_on_ray
 
         outcomes = run_on_ray(list(tasks), address=ray_address, num_cpus=workers)
     else:
         outcomes = _run_local(tasks, workers)
-    bar = tqdm(total=count, unit="scene", desc=f"ingest ({engine})", disable=not progress or not count)
+    bar = None
+    if progress and count:  # imported only for a bar: tqdm's import looks its version up among the installed packages
+        from tqdm import tqdm
+
+        bar = tqdm(total=count, unit="scene", desc=f"ingest ({engine})")
     frames = failed = 0
     start = time.perf_counter()
     try:
         for outcome in outcomes:
             frames += outcome.frames
             failed += outcome.status == "failed"
-            bar.set_postfix(failed=failed, frames=frames, frames_per_s=f"{frames / (time.perf_counter() - start):.0f}")
-            bar.update()
+            if bar is not None:
+                rate = f"{frames / (time.perf_counter() - start):.0f}"
+                bar.set_postfix(failed=failed, frames=frames, frames_per_s=rate)
+                bar.update()
             yield outcome
     finally:
         outcomes.close()
-        bar.close()
+        if bar is not None:
+            bar.close()
 
 
 def _run_local(tasks: Iterable[SceneTask], workers: int) -> Iterator[SceneOutcome]:

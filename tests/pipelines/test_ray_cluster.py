@@ -82,6 +82,21 @@ def test_ray_and_local_engines_write_identical_bytes(ray_address, release, refer
     assert validate_dataset(out, reprojection=False).ok
 
 
+def test_a_reference_folder_on_ray_gives_the_local_engines_bytes(ray_address, release, tmp_path):
+    """`ingest reference` of the reference trainer's data/ folder (here exported from the release) on the cluster
+    writes exactly what the local engine writes."""
+    from pipelines.reference_export import export_reference
+
+    ingest("scannet", release.root, tmp_path / "scannet", progress=False)
+    data = tmp_path / "data"
+    export_reference(tmp_path / "scannet", data, every=10, size=(160, 120), progress=False)
+    local = ingest("reference", data, tmp_path / "local", progress=False)
+    on_ray = ingest("reference", data, tmp_path / "ray", engine="ray", ray_address=ray_address, progress=False)
+    assert sorted(on_ray.scenes_written) == sorted(local.scenes_written) == [s.scene_id for s in release.scenes]
+    assert shard_bytes(tmp_path / "ray") == shard_bytes(tmp_path / "local")
+    assert validate_dataset(tmp_path / "ray", reprojection=False).ok
+
+
 def test_worker_killed_mid_scene_is_retried_to_the_same_bytes(ray_address, release, reference, tmp_path):
     out = tmp_path / "ds"
     killed: list[int] = []
