@@ -28,6 +28,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -122,12 +123,12 @@ RSS_PRELUDE = (  # first lines of every command's code: its own peak RSS (childr
 )
 
 
-def run(name: str, kind: str, argv: list[str], cwd: Path, repeat: int = 1) -> Run:
+def run(name: str, kind: str, argv: list[str], cwd: Path, repeat: int = 1, extra_env: dict | None = None) -> Run:
     """``argv`` (``python -c CODE ...``) as a child process, best of ``repeat``: wall seconds and the peak RSS
     of the process the command runs in (the ingest driver, not its workers). The command is started by GNU
     time, not forked from this process: Linux carries a process's peak RSS over ``exec``, so a child of this
     (large) process would report at least this process's peak."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "G3DLF_DATA_CACHE": str(cwd / "cache")}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "G3DLF_DATA_CACHE": str(cwd / "cache"), **(extra_env or {})}
     argv = [*argv[:2], RSS_PRELUDE + argv[2], *argv[3:]]
     best: Run | None = None
     for _ in range(repeat):
@@ -188,12 +189,52 @@ DatasetReader({dataset!r}).frame_parts({scene!r})
 """
 
 
+SCENE, LONG_SCENE = "scene0001_00", "scene9999_00"  # a template-linked scene; the 5,500-frame one
+
+
+def one_scene_commands(d: str, work: Path) -> list[tuple[str, list[str]]]:
+    """(name, argv) of every command that touches one scene, on the dataset at ``d`` (a folder or s3:// URI)."""
+    scene, long_scene = SCENE, LONG_SCENE
+    commands = [
+        ("query-region --point", cli("g3dlf-data", "query-region", d, "--scene", scene, "--point", "0", "0", "0.5")),
+        (
+            "query-region --box",
+            cli("g3dlf-data", "query-region", d, "--scene", scene, "--box", "-1", "-1", "0", "1", "1", "2"),
+        ),
+        ("query-region --frame", cli("g3dlf-data", "query-region", d, "--scene", scene, "--frame", "3")),
+        ("query-region --bev", cli("g3dlf-data", "query-region", d, "--scene", scene, "--bev", "0", "0")),
+        ("RegionQueries open + 1st query", python(REGION_FIRST.format(dataset=d, scene=scene))),
+        (
+            "sampler start + 1st episode (1 scene)",
+            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{scene!r}]")),
+        ),
+        (
+            "render-episode",
+            cli("g3dlf-data", "render-episode", d, "--scene", scene, "--out", str(work / "episode.png")),
+        ),
+        ("view", cli("g3dlf-data", "view", d, "--scene", scene, "--out", str(work / "scene.rrd"), "--no-progress")),
+        (f"{LONG_FRAMES}-frame scene: footer", python(FOOTER.format(dataset=d, scene=long_scene))),
+        (
+            f"{LONG_FRAMES}-frame scene: sampler start",
+            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{long_scene!r}]")),
+        ),
+        (
+            f"{LONG_FRAMES}-frame scene: query-region --frame",
+            cli("g3dlf-data", "query-region", d, "--scene", long_scene, "--frame", "5000"),
+        ),
+    ]
+    model = work / "model"
+    if model.exists():  # exported by `measure` from its `g3dlf train` run
+        query = ("query", d, "--scene", scene, "--model", str(model), "--text", "chair", "--frame", "3")
+        commands.append(("g3dlf query --frame", cli("g3dlf", *query, "--out", str(work / "heat.png"))))
+    return commands
+
+
 def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -> list[Run]:
     """Every command on the corpus of ``scenes`` scenes at ``raw``; the dataset goes to ``work/dataset``."""
     ds = work / "dataset"
-    shutil.rmtree(ds, ignore_errors=True)
-    shutil.rmtree(work / "cache", ignore_errors=True)
-    scene, long_scene = "scene0001_00", "scene9999_00"
+    for folder in (ds, work / "cache", work / "model"):
+        shutil.rmtree(folder, ignore_errors=True)
     d = str(ds)
     sr = str(raw / "ScanRefer" / "ScanRefer_filtered.json")
     runs = [
@@ -254,59 +295,65 @@ def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -
         ),
         run("make_loader start + 1st batch, 2 workers", WHOLE, python(LOADER_START.format(dataset=d)), work),
     ]
-    one = [
-        ("query-region --point", cli("g3dlf-data", "query-region", d, "--scene", scene, "--point", "0", "0", "0.5")),
-        (
-            "query-region --box",
-            cli("g3dlf-data", "query-region", d, "--scene", scene, "--box", "-1", "-1", "0", "1", "1", "2"),
-        ),
-        ("query-region --frame", cli("g3dlf-data", "query-region", d, "--scene", scene, "--frame", "3")),
-        ("query-region --bev", cli("g3dlf-data", "query-region", d, "--scene", scene, "--bev", "0", "0")),
-        ("RegionQueries open + 1st query", python(REGION_FIRST.format(dataset=d, scene=scene))),
-        (
-            "sampler start + 1st episode (1 scene)",
-            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{scene!r}]")),
-        ),
-        (
-            "render-episode",
-            cli("g3dlf-data", "render-episode", d, "--scene", scene, "--out", str(work / "episode.png")),
-        ),
-        ("view", cli("g3dlf-data", "view", d, "--scene", scene, "--out", str(work / "scene.rrd"), "--no-progress")),
-        (f"{LONG_FRAMES}-frame scene: footer", python(FOOTER.format(dataset=d, scene=long_scene))),
-        (
-            f"{LONG_FRAMES}-frame scene: sampler start",
-            python(SAMPLER_START.format(dataset=d, scenes=f", scene_ids=[{long_scene!r}]")),
-        ),
-        (
-            f"{LONG_FRAMES}-frame scene: query-region --frame",
-            cli("g3dlf-data", "query-region", d, "--scene", long_scene, "--frame", "5000"),
-        ),
-    ]
-    runs += [run(name, ONE_SCENE, argv, work, repeat) for name, argv in one]
     if not skip_model:
-        train_dir = work / "train"
+        train_dir, model = work / "train", work / "model"
         shutil.rmtree(train_dir, ignore_errors=True)
-        runs.append(
-            run(
-                "g3dlf train --steps 2 (tiny)",
-                WHOLE,
-                cli(
-                    "g3dlf",
-                    "train",
-                    "--data",
-                    d,
-                    "--config",
-                    "tiny",
-                    "--out",
-                    str(train_dir),
-                    "--steps",
-                    "2",
-                    "--no-progress",
-                ),
-                work,
-            )
-        )
+        train = ("train", "--data", d, "--config", "tiny", "--out", str(train_dir), "--steps", "2", "--no-progress")
+        runs.append(run("g3dlf train --steps 2 (tiny)", WHOLE, cli("g3dlf", *train), work))
+        run("g3dlf export", WHOLE, cli("g3dlf", "export", str(train_dir), "--out", str(model)), work)  # for `query`
+    runs += [run(name, ONE_SCENE, argv, work, repeat) for name, argv in one_scene_commands(d, work)]
     return runs
+
+
+@dataclass
+class BucketRun:
+    name: str
+    seconds: float
+    requests: int  # every request the S3-API server answered during the command
+    other_scenes: int  # of those, requests naming another scene's object
+    listings: int  # LIST requests
+
+
+SCENE_IN_KEY = re.compile(r"/(scene\d{4}_\d{2})/")
+
+
+def measure_bucket(work: Path) -> list[BucketRun]:
+    """The one-scene commands and the whole-corpus sampler start-up on ``work/dataset`` uploaded to a local
+    S3-API server (moto's, the tests' own, on 127.0.0.1), each from an empty local cache except the last:
+    seconds and the requests the server answered (those naming another scene's object, LISTs)."""
+    from tests.s3_fixtures import RestartableServer, upload_tree
+
+    server = RestartableServer()
+    s3 = server.start()
+    try:
+        s3.client().create_bucket(Bucket="bench")
+        uri = upload_tree(s3, work / "dataset", "s3://bench/dataset")
+        env = {**s3.env(), "AWS_CONFIG_FILE": str(work / "no-aws-config")}
+        commands = [
+            *one_scene_commands(uri, work),
+            *(
+                (
+                    f"sampler start + 1st episode, all scenes, {c} cache",
+                    python(SAMPLER_START.format(dataset=uri, scenes="")),
+                )
+                for c in ("cold", "warm")
+            ),
+        ]
+        results = []
+        for name, argv in commands:
+            if "warm cache" not in name:
+                shutil.rmtree(work / "cache", ignore_errors=True)
+            start = len(s3.requests)
+            seconds = run(name, ONE_SCENE, argv, work, extra_env=env).seconds
+            asked = s3.requests[start:]
+            scene = LONG_SCENE if name.startswith(f"{LONG_FRAMES}-frame") else SCENE
+            named = [m.group(1) for r in asked if (m := SCENE_IN_KEY.search(r.path))]
+            others = 0 if "all scenes" in name else sum(s != scene for s in named)
+            listings = sum("list-type" in r.query or r.query.startswith("prefix") for r in asked)
+            results.append(BucketRun(name, seconds, len(asked), others, listings))
+        return results
+    finally:
+        server.stop()
 
 
 # ---- report ---------------------------------------------------------------------------------------
@@ -380,6 +427,28 @@ def report(results: dict[int, list[Run]]) -> list[str]:
     return lines + ["", "targets:"] + verdicts
 
 
+def bucket_report(runs: list[BucketRun], scenes: int) -> list[str]:
+    lines = [
+        "",
+        f"on a local S3-API server (moto), {scenes} scenes, each command from an empty local cache but the last:",
+        f"{'command':<56}{'s':>8}{'requests':>10}{'other scenes':>14}{'LISTs':>7}",
+    ]
+    lines += [f"{r.name:<56}{r.seconds:>8.2f}{r.requests:>10}{r.other_scenes:>14}{r.listings:>7}" for r in runs]
+    one = [r for r in runs if "all scenes" not in r.name]
+    ok = all(r.other_scenes == 0 and r.listings == 0 for r in one)
+    lines.append(
+        f"  {'ok ' if ok else 'NO '} one-scene commands: no request for another scene's object, no LIST "
+        f"(most requests: {max(r.requests for r in one)})"
+    )
+    starts = [r for r in runs if "all scenes" in r.name]
+    most = max(r.requests for r in starts)
+    lines.append(
+        f"  {'ok ' if most < scenes else 'NO '} sampler start-up over all {scenes} scenes: {most} requests "
+        f"(target: fewer than one a scene)"
+    )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", default="100,1000,5000", help="Corpus sizes, comma-separated.")
@@ -390,13 +459,19 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench-scale"), help="Working folder (deleted after).")
     parser.add_argument("--keep", action="store_true", help="Keep the working folder.")
     parser.add_argument("--skip-model", action="store_true", help="Leave out `g3dlf train` (issue 20's model side).")
+    parser.add_argument(
+        "--bucket-scenes",
+        type=int,
+        default=1000,
+        help="At this corpus size also run the one-scene commands and the sampler on a local S3-API server (0: not).",
+    )
     args = parser.parse_args()
     sizes = sorted(int(n) for n in args.scenes.split(","))
     args.work.mkdir(parents=True, exist_ok=True)
     try:
         templates = make_templates(args.work, args.templates, args.frames)
         long_template = make_long_template(args.work)
-        results = {}
+        results, bucket = {}, []
         for n in sizes:
             start = time.perf_counter()
             raw = args.work / "raw"
@@ -406,7 +481,12 @@ def main() -> None:
             print(f"[{n} scenes] measured in {time.perf_counter() - start:.0f} s", flush=True)
             for r in results[n]:
                 print(f"    {r.name:<44}{r.seconds:>9.2f} s {r.rss_mb:>7.0f} MB", flush=True)
+            if n == args.bucket_scenes:
+                bucket = measure_bucket(args.work)
+                print(f"[{n} scenes] measured on the S3-API server in {time.perf_counter() - start:.0f} s", flush=True)
         print("\n".join(report(results)))
+        if bucket:
+            print("\n".join(bucket_report(bucket, args.bucket_scenes)))
     finally:
         if not args.keep:
             shutil.rmtree(args.work, ignore_errors=True)

@@ -43,6 +43,7 @@ import torch
 from PIL import Image, ImageDraw
 
 from g3dlf_data.dataset.reader import DatasetReader, FrameTable
+from g3dlf_data.dataset.usable_frames import usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.inspection.pictures import (
     INK,
@@ -60,7 +61,7 @@ from g3dlf_data.inspection.pictures import (
 )
 from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
-from g3dlf_data.training.episodes import Views, color_min_side_for, decode_views, usable_frames
+from g3dlf_data.training.episodes import Views, color_min_side_for, decode_views
 from model.config import BEVConfig
 from model.field import FeatureField
 from model.network import view_inputs

@@ -2,12 +2,13 @@
 
 In: a column's values (a Python list, or a numpy array for numbers) and the Arrow type the table schema gives
 the column. Out: the `pa.Array` (`column`) or the `pa.Table` (`table`) that `pa.array` / `pa.table` would build
-from them, value for value, nulls (``None``) included.
+from them, value for value, nulls (``None``) included. Back the other way, `numpy_values` gives a numeric or
+boolean column as numpy.
 
-Why not `pa.array`: its first call in a process imports pandas (to ask whether the values are a DataFrame or a
-Series), 0.2-0.4 s of a cold `g3dlf-data ingest` of a scene, which never uses pandas. An array built from its
-buffers asks nothing. Binary and string values are joined in one copy, not grown value by value. The types are
-the ones the table schemas use; any other is a `TypeError`.
+Why not `pa.array` (nor `to_numpy`, nor `take` with numpy indices): its first call in a process imports pandas
+(to ask whether the values are a DataFrame or a Series), 0.2-0.4 s of a cold `g3dlf-data ingest` of a scene,
+which never uses pandas. An array built from its buffers asks nothing. Binary and string values are joined in
+one copy, not grown value by value. The types are the ones the table schemas use; any other is a `TypeError`.
 """
 
 from __future__ import annotations
@@ -123,3 +124,21 @@ def table(columns: dict[str, Any], schema: pa.Schema) -> pa.Table:
     if missing or extra:
         raise ValueError(f"columns do not match the schema: missing {missing}, not in it {extra}")
     return pa.Table.from_arrays([column(columns[f.name], f.type) for f in schema], schema=schema)
+
+
+def numpy_values(values: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """A numeric or boolean column without nulls as a numpy array, read from its buffers; any other column (with
+    nulls, of another type) goes through `to_numpy`."""
+    if values.null_count or not (values.type in _NUMPY_DTYPE or values.type == pa.bool_()):
+        return values.to_numpy(zero_copy_only=False)
+    dtype = np.dtype(bool if values.type == pa.bool_() else _NUMPY_DTYPE[values.type])
+    parts = [np.empty(0, dtype)]
+    for chunk in values.chunks if isinstance(values, pa.ChunkedArray) else [values]:
+        if not len(chunk):
+            continue
+        data = np.frombuffer(chunk.buffers()[1], np.uint8)
+        if values.type == pa.bool_():
+            parts.append(np.unpackbits(data, bitorder="little")[chunk.offset : chunk.offset + len(chunk)].astype(bool))
+        else:
+            parts.append(data.view(dtype)[chunk.offset : chunk.offset + len(chunk)])
+    return np.concatenate(parts)

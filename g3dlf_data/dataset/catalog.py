@@ -2,10 +2,11 @@
 
 Tables: ``scenes``, ``instances`` (label ids, point count, AABB, centroid), ``descriptions``,
 ``files`` (the manifest), ``frame_row_groups`` (scene -> file and row group, so a reader fetches only
-its own bytes) and ``meta``. Views ``frames`` and ``points`` read the Parquet shards in place; their
-paths are relative to the dataset, resolved through DuckDB's ``file_search_path``, so a dataset
-directory can be moved or copied whole. Open it with `open_catalog` (or, in the duckdb CLI, from
-inside the dataset directory).
+its own bytes), ``usable_frames`` (scene -> the frame indices an episode may use, so a sampler over
+thousands of scenes starts from one table) and ``meta``. Views ``frames`` and ``points`` read the
+Parquet shards in place; their paths are relative to the dataset, resolved through DuckDB's
+``file_search_path``, so a dataset directory can be moved or copied whole. Open it with `open_catalog`
+(or, in the duckdb CLI, from inside the dataset directory).
 
 On object storage DuckDB can neither write the catalog in place nor read the parts (its ``httpfs``
 extension is not installable offline for our DuckDB version): the catalog is built in a local temporary
@@ -27,6 +28,8 @@ import pyarrow as pa
 import schemas
 from g3dlf_data.dataset import arrow_columns
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest_and_digest, write_manifest
+from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.usable_frames import USABILITY_COLUMNS, USABLE_FRAMES_VERSION, usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import (
     S3Path,
@@ -114,6 +117,23 @@ def _frame_row_groups(dataset_dir: StoragePath, files: list[dict]) -> pa.Table:
     )
 
 
+_USABLE_FRAMES = pa.schema([("scene_id", pa.string()), ("frame_indices", pa.list_(pa.int32()))])
+
+
+def _usable_frame_batches(dataset_dir: StoragePath, manifest: dict) -> Iterator[pa.Table]:
+    """Each scene's `usable_frames`, `BATCH_FILES` scenes at a time, from their frames metadata columns (never
+    image bytes; on object storage through the reader's local cache of frame metadata)."""
+    reader = DatasetReader(dataset_dir, manifest=manifest)
+    scene_ids = reader.scene_ids()
+    if not scene_ids:
+        yield _USABLE_FRAMES.empty_table()
+    for start in range(0, len(scene_ids), BATCH_FILES):
+        batch = scene_ids[start : start + BATCH_FILES]
+        columns = reader.frame_columns(batch, USABILITY_COLUMNS)
+        usable = {"scene_id": batch, "frame_indices": [usable_frames(columns[s]).tolist() for s in batch]}
+        yield arrow_columns.table(usable, _USABLE_FRAMES)
+
+
 def _search_path_sql(dataset_dir: Path) -> str:
     return "SET file_search_path = '" + str(dataset_dir.resolve()).replace("'", "''") + "'"
 
@@ -144,6 +164,14 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
             con.register("_incoming", _frame_row_groups(dataset_dir, files))
             con.execute("CREATE TABLE frame_row_groups AS SELECT * FROM _incoming")
             con.unregister("_incoming")
+            for n, data in enumerate(_usable_frame_batches(dataset_dir, manifest)):
+                con.register("_incoming", data)
+                con.execute(
+                    "CREATE TABLE usable_frames AS SELECT * FROM _incoming"
+                    if n == 0
+                    else "INSERT INTO usable_frames SELECT * FROM _incoming"
+                )
+                con.unregister("_incoming")
             con.register("_incoming", arrow_columns.table({k: [f[k] for f in files] for k in _FILES.names}, _FILES))
             con.execute('CREATE TABLE files AS SELECT path, "table", scene_id, "rows", bytes, sha256 FROM _incoming')
             con.unregister("_incoming")
@@ -164,6 +192,7 @@ def build_catalog(dataset_dir: str | os.PathLike | S3Path, *, refresh_manifest: 
                 [
                     ("schema_version", str(schemas.SCHEMA_VERSION)),
                     ("manifest_sha256", digest),
+                    ("usable_frames_version", str(USABLE_FRAMES_VERSION)),
                 ],
             )
         finally:

@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
+from g3dlf_data.dataset import arrow_columns
 from g3dlf_data.dataset.manifest import load_manifest
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.scene import Intrinsics
@@ -424,9 +425,9 @@ class DatasetReader:
                 table = pa.concat_tables(t.select(names) for t in pool.map(self._remote_frame_metadata, paths))
         else:
             table = self._scan("frames", paths, names)
-        scene = table["scene_id"].to_numpy(zero_copy_only=False)
-        order = np.lexsort((table["frame_index"].to_numpy(), scene))
-        table, scene = table.take(order), scene[order]
+        scene = np.asarray(table["scene_id"].to_pylist())  # (no `to_numpy`: its first call imports pandas)
+        order = np.lexsort((arrow_columns.numpy_values(table["frame_index"]), scene))
+        table, scene = table.take(arrow_columns.column(order, pa.int64())), scene[order]
         starts = np.searchsorted(scene, scene_ids, side="left")
         ends = np.searchsorted(scene, scene_ids, side="right")
         return {s: table.slice(a, b - a) for s, a, b in zip(scene_ids, starts, ends)}

@@ -85,6 +85,7 @@ import pyarrow.parquet as pq
 
 from g3dlf_data.dataset.reader import FRAME_METADATA, DatasetReader, FrameTable, binary_values, read_frame_rows
 from g3dlf_data.dataset.reprojection import depth_agrees, project
+from g3dlf_data.dataset.usable_frames import USABILITY_COLUMNS, USABLE_FRAMES_VERSION, usable_frames
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.geometry import camera_rays, cell_centres, invert_rigid, transform_points
@@ -644,69 +645,23 @@ class _SceneState:
     descriptions: dict[int, list[dict]]  # instance id -> descriptions, by description_id
 
 
-USABILITY_COLUMNS = (
-    "frame_index",
-    "pose_valid",
-    "camera_model",
-    "color_width",
-    "color_height",
-    "depth_width",
-    "depth_height",
-)
-
-
-def usable_frames(table: pa.Table) -> np.ndarray:
-    """Frame indices of the pinhole views with valid poses and the scene's most common image sizes,
-    from a frames table with (at least) `USABILITY_COLUMNS`."""
-    index = table["frame_index"].to_numpy()
-    sizes = np.column_stack(
-        [table[c].to_numpy() for c in ("color_width", "color_height", "depth_width", "depth_height")]
-    )
-    candidate = table["pose_valid"].to_numpy(zero_copy_only=False) & (
-        np.asarray(table["camera_model"].to_pylist()) == "pinhole"
-    )
-    if not candidate.any():
-        return index[candidate]
-    kinds, counts = np.unique(sizes[candidate], axis=0, return_counts=True)
-    return index[candidate & (sizes == kinds[counts.argmax()]).all(1)]
-
-
-START_INDEX_VERSION = 1  # of `start_index`'s cache entries: bump when `usable_frames` changes
+START_INDEX_VERSION = 1  # of `start_index`'s cache entries: bump when their layout changes
 # usable frame indices keep the frames table's frame_index type (int32), as `usable_frames` returns them
+CATALOG_INDEX_MIN_SCENES = 100  # from this many scenes on, the start index comes from the catalog: one read
 
 
 def start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> dict[str, tuple[str, str, np.ndarray]]:
     """scene_id -> (source, split, usable frame indices) of ``scene_ids``: what a sampler needs at start-up.
 
-    Made from one scan of their scenes rows and frames metadata columns, then kept in the local cache under
-    the sha256s of those parts (never stale: a re-ingested scene has new digests), so every later start-up
-    on the same scenes (another run, each DDP rank, the benchmark's second sampler) reads one file instead
-    of one per scene.
+    From `CATALOG_INDEX_MIN_SCENES` scenes on, read from the catalog's ``scenes`` and ``usable_frames`` tables
+    when the catalog is current (one file, whatever the number of scenes; on object storage one download,
+    then the local cache). Otherwise made from one scan of those scenes' scenes rows and frames metadata
+    columns, then kept in the local cache under the sha256s of those parts (never stale: a re-ingested scene
+    has new digests), so every later start-up on the same scenes reads one file instead of one per scene.
     """
-    key = json.dumps(
-        [
-            START_INDEX_VERSION,
-            USABILITY_COLUMNS,
-            [[s, reader.part_digests("scenes", s), reader.part_digests("frames", s)] for s in scene_ids],
-        ]
-    )
-    cached, hit = find_cached("sampler-index", hashlib.sha256(key.encode()).hexdigest(), ".parquet")
-    if hit:
-        table = pq.read_table(cached)
-    else:
-        rows = reader.scene_rows(scene_ids, ("scene_id", "source", "split"))
-        frames = reader.frame_columns(scene_ids, USABILITY_COLUMNS)
-        table = pa.table(
-            {
-                "scene_id": list(scene_ids),
-                "source": [rows[s]["source"] for s in scene_ids],
-                "split": [rows[s]["split"] for s in scene_ids],
-                "usable": pa.array([usable_frames(frames[s]) for s in scene_ids], pa.list_(pa.int32())),
-            }
-        )
-        sink = pa.BufferOutputStream()
-        pq.write_table(table, sink, compression="zstd")
-        store_cached(cached, sink.getvalue().to_pybytes())
+    table = _catalog_start_index(reader, scene_ids) if len(scene_ids) >= CATALOG_INDEX_MIN_SCENES else None
+    if table is None:
+        table = _scanned_start_index(reader, scene_ids)
     usable = table["usable"].combine_chunks()
     offsets = usable.offsets.to_numpy()
     values = usable.values.to_numpy()
@@ -716,6 +671,57 @@ def start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> dict[str, tu
             zip(table["scene_id"].to_pylist(), table["source"].to_pylist(), table["split"].to_pylist())
         )
     }
+
+
+def _catalog_start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> pa.Table | None:
+    """The start index from the catalog, or None when it has no current one (missing, older than the shards,
+    or from another `USABLE_FRAMES_VERSION`): then the caller scans."""
+    from g3dlf_data.dataset.catalog import open_catalog
+
+    try:
+        con = open_catalog(reader.dataset_dir)
+    except DatasetError:
+        return None
+    try:
+        version = con.execute("SELECT value FROM meta WHERE key = 'usable_frames_version'").fetchall()
+        if version != [(str(USABLE_FRAMES_VERSION),)]:
+            return None
+        con.register("_wanted", pa.table({"scene_id": pa.array(list(scene_ids), pa.string())}))
+        table = con.sql(
+            "SELECT w.scene_id, s.source, s.split, u.frame_indices AS usable FROM _wanted w "
+            "JOIN scenes s USING (scene_id) JOIN usable_frames u USING (scene_id) ORDER BY w.scene_id"
+        ).to_arrow_table()
+    finally:
+        con.close()
+    return table if table.num_rows == len(scene_ids) else None
+
+
+def _scanned_start_index(reader: DatasetReader, scene_ids: Sequence[str]) -> pa.Table:
+    key = json.dumps(
+        [
+            START_INDEX_VERSION,
+            USABLE_FRAMES_VERSION,
+            USABILITY_COLUMNS,
+            [[s, reader.part_digests("scenes", s), reader.part_digests("frames", s)] for s in scene_ids],
+        ]
+    )
+    cached, hit = find_cached("sampler-index", hashlib.sha256(key.encode()).hexdigest(), ".parquet")
+    if hit:
+        return pq.read_table(cached)
+    rows = reader.scene_rows(scene_ids, ("scene_id", "source", "split"))
+    frames = reader.frame_columns(scene_ids, USABILITY_COLUMNS)
+    table = pa.table(
+        {
+            "scene_id": list(scene_ids),
+            "source": [rows[s]["source"] for s in scene_ids],
+            "split": [rows[s]["split"] for s in scene_ids],
+            "usable": pa.array([usable_frames(frames[s]) for s in scene_ids], pa.list_(pa.int32())),
+        }
+    )
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    store_cached(cached, sink.getvalue().to_pybytes())
+    return table
 
 
 class EpisodeSampler:

@@ -17,11 +17,12 @@ import torch
 
 from g3dlf_data.dataset.manifest import MANIFEST, load_manifest
 from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.usable_frames import USABILITY_COLUMNS
 from g3dlf_data.dataset.validate import dataset_info, validate_dataset
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.storage import as_path
-from g3dlf_data.training.episodes import USABILITY_COLUMNS, EpisodeSampler
+from g3dlf_data.training.episodes import EpisodeSampler
 from g3dlf_data.training.loader import episode_to_dict
 from g3dlf_data.training.vocab import build_vocab, save_vocab
 from pipelines.ingest_driver import LanguageInputs, ingest

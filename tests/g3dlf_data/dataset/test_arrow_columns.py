@@ -82,6 +82,26 @@ def test_wrong_input_is_refused():
         arrow_columns.column([1], pa.date32())
 
 
+@pytest.mark.parametrize(
+    "arrow_type, values",
+    [
+        (pa.int32(), [5, -1, 7, 0, 9, 11, 2]),
+        (pa.float64(), [0.5, -2.0, 3.25, 1e9, 0.0, 7.0, 8.0]),
+        (pa.bool_(), [True, False, True, True, False, False, True]),
+    ],
+)
+def test_numpy_values_equal_to_numpy_on_sliced_and_chunked_columns(arrow_type, values):
+    """Read from the buffers, offsets of sliced arrays (bit offsets of booleans) and chunk seams included."""
+    whole = pa.array(values, arrow_type)
+    chunked = pa.chunked_array([whole.slice(1, 3), whole.slice(4), whole.slice(0, 0)])
+    for column in (whole, whole.slice(3), chunked):
+        got = arrow_columns.numpy_values(column)
+        assert got.dtype == column.to_numpy(zero_copy_only=False).dtype
+        assert np.array_equal(got, column.to_numpy(zero_copy_only=False))
+    with_null = pa.array([1, None], pa.int32())
+    assert np.isnan(arrow_columns.numpy_values(with_null)[1])  # nulls: through `to_numpy`
+
+
 def test_a_cold_ingest_never_imports_pandas(tmp_path):
     """pyarrow imports pandas on its first `pa.array`, `pa.table` or `pq.read_table` (0.2 s or more): the whole
     `g3dlf-data ingest` of a scene, from the CLI, catalog and report included, must never get there."""

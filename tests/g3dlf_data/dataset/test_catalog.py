@@ -6,6 +6,8 @@ import pytest
 
 from g3dlf_data.dataset.catalog import CATALOG, build_catalog, open_catalog
 from g3dlf_data.dataset.manifest import MANIFEST
+from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.dataset.usable_frames import USABLE_FRAMES_VERSION, usable_frames
 from g3dlf_data.dataset.validate import dataset_info, validate_dataset
 from g3dlf_data.errors import DatasetError
 
@@ -26,6 +28,19 @@ def test_catalog_indexes_tables_and_views(tiny_dataset):
         ("frames/scene0000_00/part-000.parquet", i, frame, frame) for i, frame in enumerate((0, 10, 20))
     ]  # 1 a group
     con.close()
+
+
+def test_catalog_keeps_each_scenes_usable_frames(tiny_dataset):
+    """``usable_frames`` holds, for every scene, what `usable_frames` gives on its frames table, and ``meta``
+    says which version of that rule made it."""
+    con = open_catalog(tiny_dataset)
+    stored = dict(con.execute("SELECT scene_id, frame_indices FROM usable_frames").fetchall())
+    version = con.execute("SELECT value FROM meta WHERE key = 'usable_frames_version'").fetchall()[0][0]
+    con.close()
+    reader = DatasetReader(tiny_dataset)
+    assert sorted(stored) == reader.scene_ids() and version == str(USABLE_FRAMES_VERSION)
+    for scene_id, indices in stored.items():
+        assert indices == usable_frames(reader.frames(scene_id).table).tolist() and len(indices) >= 2
 
 
 def test_rebuild_from_shards_alone_and_moved_dataset(tiny_dataset, tmp_path):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import shutil
 import zlib
 from dataclasses import replace
 from pathlib import Path
@@ -23,12 +24,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.dataset.catalog import CATALOG, build_catalog
 from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.regions.queries import ScenePoints
 from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
 from g3dlf_data.storage import PARQUET_OPENS
+from g3dlf_data.training import episodes
 from g3dlf_data.training.episodes import (
     EpisodeConfig,
     EpisodePlan,
@@ -578,3 +580,27 @@ def test_sampler_start_reads_only_its_scenes_and_later_starts_and_workers_scan_n
     worker.episode(0)
     own = scene_part_paths(rooms, "room0")
     assert set(opened) <= own and sum(PARQUET_OPENS.values()) <= len(own)  # its points, instances, ... parts
+
+
+def test_sampler_over_many_scenes_starts_from_the_catalog_and_scans_without_one(rooms, tmp_path, monkeypatch):
+    """From `CATALOG_INDEX_MIN_SCENES` scenes on, the start index is the catalog's ``usable_frames`` (with an
+    empty local cache: no dataset Parquet file is opened, where the scan opened two a scene), frame for frame
+    the scan's; without a current catalog the sampler scans as before."""
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "cache"))
+    scanned = EpisodeSampler(rooms)
+    monkeypatch.setattr(episodes, "CATALOG_INDEX_MIN_SCENES", 2)
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "empty-cache"))
+    PARQUET_OPENS.clear()
+    from_catalog = EpisodeSampler(rooms)
+    assert not PARQUET_OPENS
+    assert from_catalog.scenes == scanned.scenes and from_catalog.skipped_scenes == scanned.skipped_scenes
+    assert from_catalog._usable.keys() == scanned._usable.keys()
+    assert all(np.array_equal(from_catalog._usable[s], scanned._usable[s]) for s in scanned._usable)
+    assert from_catalog.episode(2).target.frame_index == scanned.episode(2).target.frame_index
+    copy = tmp_path / "no-catalog"
+    shutil.copytree(rooms, copy)
+    (copy / CATALOG).unlink()
+    PARQUET_OPENS.clear()
+    without = EpisodeSampler(copy)
+    assert sum(PARQUET_OPENS.values()) == 2 * len(without.reader.scene_ids())
+    assert all(np.array_equal(without._usable[s], scanned._usable[s]) for s in scanned._usable)
