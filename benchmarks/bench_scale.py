@@ -12,13 +12,18 @@ nothing is rendered again). Its ScanRefer file replicates the template's records
 (200) a scene, the paper's density. One extra 5,500-frame scene (ScanNet's longest sequence, at a small image
 size) measures the frame-count dimension: its frames footer, sampler start-up and ``query-region --frame``.
 
+At ``--bucket-scenes`` (1,000) the dataset is also uploaded to a local S3-API server (moto's, as the tests run
+it) and the one-scene commands and the whole-corpus sampler start-up run on its ``s3://`` URI: the requests
+each makes are counted (all, those naming another scene's object, LISTs), not only its seconds.
+
 Every command runs as its own process (the CLI exactly as documented, or ``python -c`` for the library calls),
 timed wall-clock, with the peak RSS of the process it runs in (``getrusage`` at exit; the ingest driver, not
 its workers); ``--repeat`` runs of a one-scene command keep the best.
 The baseline is the smallest size of the same run: ratios, not absolute seconds, are the result. On a shared
 machine timings are noisy; work counts (files opened, in the tests) are the exact measure.
 
-    python benchmarks/bench_scale.py --scenes 100,1000 [--work /tmp/bench-scale] [--keep] [--skip-model]
+    python benchmarks/bench_scale.py --scenes 100,1000,5000 [--bucket-scenes 1000] [--work /tmp/bench-scale] [--keep]
+        [--skip-model]
 """
 
 from __future__ import annotations

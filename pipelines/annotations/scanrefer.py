@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ast
 import csv
+import hashlib
 import json
 import os
 import pickle
@@ -31,6 +32,8 @@ from array import array
 from collections import defaultdict
 from pathlib import Path
 from typing import Iterator
+
+import numpy as np
 
 from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import G3dlfError, InputError
@@ -186,53 +189,100 @@ class SkippedRecords:
 
 class SpilledDescriptions:
     """Descriptions by scene kept in a temporary file as they are added (a pickle each, appended), with only where
-    each scene's records lie in memory (two integers a record): the ingest driver's memory stays flat in the
-    number of descriptions, and a scene's task gets its own records back (`get`) in the order they were added."""
+    each record lies in memory (16 bytes a record): the ingest driver's memory stays flat in the number of
+    descriptions, and a scene's task gets its own records back (`get`) in the order they were added. A record
+    found to be a duplicate after it was added is `drop`-ped: it is never handed back."""
 
     def __init__(self) -> None:
         self._file = tempfile.TemporaryFile()
         self._size = 0
-        self._where: dict[str, array] = {}  # scene_id -> offset, length, offset, length, ...
+        self._offsets, self._lengths = array("q"), array("i")  # by handle (the order records were added)
+        self._where: dict[str, array] = {}  # scene_id -> its records' handles
+        self._dropped: set[int] = set()
 
-    def add(self, scene_id: str, description: Description) -> None:
+    def add(self, scene_id: str, description: Description) -> int:
+        """Append the record; returns its handle (for `read` and `drop`)."""
         data = pickle.dumps(description, protocol=pickle.HIGHEST_PROTOCOL)
         self._file.write(data)
-        self._where.setdefault(scene_id, array("q")).extend((self._size, len(data)))
+        handle = len(self._offsets)
+        self._offsets.append(self._size)
+        self._lengths.append(len(data))
+        self._where.setdefault(scene_id, array("i")).append(handle)
         self._size += len(data)
+        return handle
+
+    def read(self, handle: int) -> Description:
+        self._file.flush()
+        return pickle.loads(os.pread(self._file.fileno(), self._lengths[handle], self._offsets[handle]))
+
+    def drop(self, handle: int) -> None:
+        self._dropped.add(handle)
+
+    def _kept(self, scene_id: str) -> list[int]:
+        return [h for h in self._where.get(scene_id, ()) if h not in self._dropped]
 
     def scene_ids(self) -> list[str]:
-        return sorted(self._where)
+        return sorted(s for s in self._where if self._kept(s))
 
     def count(self, scene_id: str) -> int:
-        return len(self._where.get(scene_id, ())) // 2
+        return len(self._kept(scene_id))
 
     def get(self, scene_id: str) -> list[Description]:
-        where = self._where.get(scene_id)
-        if where is None:
-            return []
-        self._file.flush()
-        fd = self._file.fileno()
-        return [pickle.loads(os.pread(fd, where[i + 1], where[i])) for i in range(0, len(where), 2)]
+        return [self.read(h) for h in self._kept(scene_id)]
+
+
+def _id_hash(description_id: str) -> int:
+    return int.from_bytes(hashlib.blake2b(description_id.encode(), digest_size=8).digest(), "little", signed=True)
 
 
 class DescriptionCollector:
-    """Groups descriptions by scene and refuses a description id seen before (skipped, reported); with a
-    ``store``, the descriptions go there (`SpilledDescriptions`) and `result` is empty."""
+    """Groups descriptions by scene and skips (reports) a description id seen before.
+
+    In memory (no ``store``) the ids seen are a set. With a ``store`` (`SpilledDescriptions`) every record goes
+    there as it comes, with an 8-byte hash of its id; `finish` then finds the ids that occur more than once
+    (hashes first, then the ids themselves), keeps the first record of each and drops the rest: a set of a
+    million ids would have been most of the driver's memory. `result` is then empty."""
 
     def __init__(self, store: SpilledDescriptions | None = None) -> None:
         self.by_scene: dict[str, list[Description]] = defaultdict(list)
         self.seen_ids: set[str] = set()
         self.store = store
+        self._first_handle: int | None = None  # with a store: the handle of the first record; then, by record,
+        self._hashes, self._records = array("q"), array("i")  # its id's hash and its index in the file
 
     def add(self, scene_id: str, description: Description, skipped: SkippedRecords, record_index: int) -> None:
+        if self.store is not None:
+            handle = self.store.add(scene_id, description)
+            if self._first_handle is None:
+                self._first_handle = handle
+            self._hashes.append(_id_hash(description.description_id))
+            self._records.append(record_index)
+            return
         if description.description_id in self.seen_ids:
             skipped.add("duplicate_record", record_index, f"description id {description.description_id!r} seen before")
             return
         self.seen_ids.add(description.description_id)
-        if self.store is not None:
-            self.store.add(scene_id, description)
-        else:
-            self.by_scene[scene_id].append(description)
+        self.by_scene[scene_id].append(description)
+
+    def finish(self, skipped: SkippedRecords) -> None:
+        """With a store: drop and report the later records of every description id added more than once."""
+        if self.store is None or len(self._hashes) < 2:
+            return
+        hashes = np.frombuffer(self._hashes, dtype=np.int64)
+        order = np.argsort(hashes, kind="stable")
+        ordered = hashes[order]
+        shared = np.flatnonzero(ordered[1:] == ordered[:-1])
+        del ordered
+        seen: set[str] = set()
+        for position in np.unique(np.concatenate([order[shared], order[shared + 1]])).tolist():  # record order
+            handle = self._first_handle + position  # a collector's records are consecutive in the store
+            description_id = self.store.read(handle).description_id
+            if description_id in seen:
+                self.store.drop(handle)
+                skipped.add(
+                    "duplicate_record", self._records[position], f"description id {description_id!r} seen before"
+                )
+            seen.add(description_id)
 
     def result(self) -> dict[str, list[Description]]:
         return dict(self.by_scene)
@@ -298,6 +348,7 @@ def read_scanrefer(
             target_category=record["object_name"].replace("_", " "),
         )
         collector.add(scene_id, description, skipped, index)
+    collector.finish(skipped)
     skipped.report_to(report)
     return collector.result()
 
@@ -371,5 +422,6 @@ def read_referit3d_csv(
         raise InputError(path, f"cannot read file ({err.strerror})", "check the path and its permissions") from None
     except (csv.Error, UnicodeDecodeError) as err:
         raise InputError(path, f"malformed CSV ({err})", "re-download or re-extract the file") from None
+    collector.finish(skipped)
     skipped.report_to(report)
     return collector.result()

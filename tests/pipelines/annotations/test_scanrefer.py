@@ -369,3 +369,42 @@ def test_reading_into_a_store_never_holds_the_parsed_file(tmp_path, monkeypatch)
     tracemalloc.stop()
     assert sum(store.count(s) for s in store.scene_ids()) == sum(map(len, held.values())) == 20000
     assert peak < peak_held / 2, (peak, peak_held)  # what is left: the ids a file has shown (duplicates)
+
+
+def test_duplicates_read_into_a_store_are_dropped_and_reported_as_in_memory(tmp_path):
+    """With a store the duplicate ids are found after reading (from hashes of the ids): the same records kept, in
+    the same order, and the same report as reading into memory."""
+    records = [scanrefer_record(f"scene000{i % 3}_00", str(i % 4), "chair", "0", f"chair {i}.") for i in range(30)]
+    path = tmp_path / "ScanRefer_filtered.json"
+    path.write_text(json.dumps(records), encoding="utf-8")  # 12 distinct (scene, object) ids, repeating
+    in_memory, spilled = SceneReport(""), SceneReport("")
+    expected = read_scanrefer(path, in_memory)
+    store = scanrefer.SpilledDescriptions()
+    read_scanrefer(path, spilled, store)
+    assert store.scene_ids() == sorted(expected) and all(store.get(s) == expected[s] for s in expected)
+    assert spilled.entries == in_memory.entries
+    (duplicate,) = entries_by_reason(spilled)["duplicate_record"]
+    kept = sum(map(len, expected.values()))
+    assert kept == 12 and duplicate.count == 18 and duplicate.detail.startswith("record 12:")
+
+
+def test_reading_into_a_store_holds_no_set_of_every_id(tmp_path, monkeypatch):
+    """Finding duplicates must not cost the driver a set of every description id (about 240 bytes a record at
+    its peak, most of the driver's memory at a million descriptions): at most 80 bytes a record at the peak."""
+    import tracemalloc
+
+    records = [
+        scanrefer_record(f"scene{i % 100:04d}_00", str(i % 40), "chair", str(i), f"the chair number {i} by the door.")
+        for i in range(20000)
+    ]
+    path = tmp_path / "ScanRefer_filtered.json"
+    path.write_text(json.dumps(records), encoding="utf-8")
+    monkeypatch.setattr(scanrefer, "JSON_CHUNK_CHARS", 1 << 16)
+    read_scanrefer(path, SceneReport(""), scanrefer.SpilledDescriptions())  # imports and caches out of the count
+    tracemalloc.start()
+    store = scanrefer.SpilledDescriptions()
+    read_scanrefer(path, SceneReport(""), store)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert store.count("scene0007_00") == 200
+    assert peak / len(records) < 80, peak / len(records)
