@@ -101,10 +101,17 @@ def hm3d_flags(
     ),
     size: Optional[str] = typer.Option(None, help="Rendered view resolution WIDTHxHEIGHT (default 640x480)."),
     seed: Optional[int] = typer.Option(None, help="Seed of the panorama positions and point sampling (default 0)."),
+    annotations_3dff: Optional[str] = typer.Option(
+        None,
+        callback=existing_file,
+        help="The reference trainer's 3dff_hm3d_annotations.json (descriptions by SceneVerse object id, mapped "
+        "through the crosswalk).",
+    ),
 ) -> dict[str, Any]:
     width, height = parse_size(size) if size else (None, None)
     return {
         "crosswalk_dir": str(crosswalk) if crosswalk else None,
+        "annotations_3dff": annotations_3dff,
         "views_per_scene": views_per_scene,
         "width": width,
         "height": height,

@@ -47,6 +47,7 @@ from g3dlf_data.scan.scene import (
 )
 from g3dlf_data.storage import as_path, local_copy
 from pipelines.annotations.sceneverse import read_hm3d_semantic_crosswalk
+from pipelines.annotations.three_dff import read_3dff_scene
 from pipelines.sources.base import ScanSource
 
 SOURCE_NAME = "hm3d"
@@ -81,6 +82,7 @@ class Options:
     num_points: int | None = None
     seed: int = 0
     crosswalk_dir: str | None = None  # SceneVerse HM3D_tgtID2objID/ folder of <dir>.json (else <id>.semantic.pth)
+    annotations_3dff: str | None = None  # the reference trainer's 3dff_hm3d_annotations.json (SceneVerse object ids)
 
 
 class SceneFiles(NamedTuple):
@@ -168,8 +170,15 @@ def locate_scene_files(root: Path, scene_id: str) -> SceneFiles:
 
 
 def required_files(root: Path, scene_id: str, options: Options) -> list[Path]:
-    """The RGB glb, semantic glb and semantic.txt read_scene would read (found by stat, not read)."""
-    return list(locate_scene_files(root, scene_id))
+    """The RGB glb, semantic glb and semantic.txt read_scene would read (found by stat, not read), then the shared
+    3dff file when one is given."""
+    shared = [as_path(options.annotations_3dff)] if options.annotations_3dff else []
+    return list(locate_scene_files(root, scene_id)) + shared
+
+
+def estimate_output_bytes(root: Path, scene_id: str, options: Options, file_sizes: list[int]) -> int:
+    """The sum of the scene's own three files (the shared 3dff file does not count)."""
+    return sum(max(size, 0) for size in file_sizes[: len(SceneFiles._fields)])
 
 
 def parse_semantic_txt(path: Path, report: SceneReport) -> list[SemanticObject]:
@@ -294,6 +303,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             detail=f"found free floor for {len(panoramas)} of {options.views_per_scene} panoramas",
         )
 
+    descriptions, three_dff = _three_dff_descriptions(scene_id, files.semantic_txt, objects, options, report)
     relative = [str(p.relative_to(root)) for p in files]
     return Scene(
         scene_id=scene_id,
@@ -302,6 +312,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
         frames=partial(_render_frames, renderer, intrinsics, panoramas, kept_ids),
         points=points,
         instances=instances,
+        descriptions=descriptions,
         transforms={"raw_to_world": np.eye(4), "raw_to_habitat": RAW_TO_HABITAT.copy()},
         metadata={
             "hm3d_id": SCENE_DIR.match(scene_id).group(2),
@@ -312,8 +323,29 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             "frames": f"{len(panoramas)} ray-cast panoramas x {VIEWS_PER_PANORAMA} pinhole views, "
             f"hfov {options.hfov_deg:g} deg, camera {options.camera_height:g} m above the floor",
         },
-        raw_files=relative,
+        raw_files=relative + three_dff,
     )
+
+
+def _three_dff_descriptions(
+    scene_id: str, semantic_txt: Path, objects: list[SemanticObject], options: Options, report: SceneReport
+) -> tuple[list[Description], list[str]]:
+    """The scene's descriptions in the reference's ``3dff_hm3d_annotations.json`` (keyed by the bare HM3D id, as
+    the reference's ``dirname[6:17]``, or by the scene dir name), their SceneVerse object ids mapped to HM3D
+    instance ids as `sceneverse_join` maps them; and the file, as the scene's raw file, when it has an entry."""
+    if not options.annotations_3dff:
+        return [], []
+    path = as_path(options.annotations_3dff)
+    if not path.is_file():
+        raise InputError(path, "3dff annotation file not found", "pass the reference's 3dff_hm3d_annotations.json")
+    house = SCENE_DIR.match(scene_id).group(2)
+    texts = read_3dff_scene(path, house, report) or read_3dff_scene(path, scene_id, report)
+    if not texts:
+        return [], []
+    crosswalk, crosswalk_file = _load_crosswalk(options.crosswalk_dir, house, scene_id, semantic_txt)
+    mapped = _to_hm3d_ids(texts, crosswalk, {o.instance_id for o in objects})
+    _report_unmapped(mapped, report, crosswalk_file, f"3dff scene {house}")
+    return mapped.descriptions, [str(path)]
 
 
 def _load_mesh(path: Path, report: SceneReport) -> TexturedMesh:
@@ -557,38 +589,62 @@ def sceneverse_join(
         semantic_txt = locate_scene_files(root, scene_id).semantic_txt
         crosswalk, crosswalk_file = _load_crosswalk(options.crosswalk_dir, scan_id, scene_id, semantic_txt)
         known_ids = {o.instance_id for o in parse_semantic_txt(semantic_txt, SceneReport(scene_id))}
-        skipped = {"no_crosswalk": 0, "unknown_instance": 0}
-        dropped_anchors = 0
-        for description in descriptions:
-            if description.instance_id is None:
-                joined.setdefault(scene_id, []).append(description)
-                continue
-            target = crosswalk.get(description.instance_id)
-            if target is None or target[0] not in known_ids:
-                skipped["no_crosswalk" if target is None else "unknown_instance"] += 1
-                continue
-            anchors = [crosswalk[a][0] for a in description.anchor_instance_ids if a in crosswalk]
-            dropped_anchors += len(description.anchor_instance_ids) - len(anchors)
-            joined.setdefault(scene_id, []).append(
-                replace(
-                    description,
-                    instance_id=target[0],
-                    anchor_instance_ids=anchors,
-                    target_category=description.target_category or target[1],
-                )
-            )
-        for reason, count in skipped.items():
-            if count:
-                report.skip("annotation", reason, crosswalk_file, count=count, detail=f"SceneVerse scan {scan_id}")
-        if dropped_anchors:
-            report.flag(
-                "annotation",
-                "no_crosswalk",
-                crosswalk_file,
-                count=dropped_anchors,
-                detail=f"anchor ids of scan {scan_id} dropped",
-            )
+        mapped = _to_hm3d_ids(descriptions, crosswalk, known_ids)
+        _report_unmapped(mapped, report, crosswalk_file, f"SceneVerse scan {scan_id}")
+        if mapped.descriptions:
+            joined.setdefault(scene_id, []).extend(mapped.descriptions)
     return joined
+
+
+class MappedDescriptions(NamedTuple):
+    """Descriptions with HM3D instance ids, and what could not be mapped."""
+
+    descriptions: list[Description]
+    skipped: dict[str, int]  # reason -> descriptions left out
+    dropped_anchors: int
+
+
+def _to_hm3d_ids(
+    descriptions: list[Description], crosswalk: dict[int, tuple[int, str]], known_ids: set[int]
+) -> MappedDescriptions:
+    """SceneVerse object ids -> HM3D instance ids through ``crosswalk``. Scene-level texts pass unchanged; a target
+    without a crosswalk entry or naming an id the .txt lacks leaves its description out; unmapped anchors drop."""
+    kept: list[Description] = []
+    skipped = {"no_crosswalk": 0, "unknown_instance": 0}
+    dropped_anchors = 0
+    for description in descriptions:
+        if description.instance_id is None:
+            kept.append(description)
+            continue
+        target = crosswalk.get(description.instance_id)
+        if target is None or target[0] not in known_ids:
+            skipped["no_crosswalk" if target is None else "unknown_instance"] += 1
+            continue
+        anchors = [crosswalk[a][0] for a in description.anchor_instance_ids if a in crosswalk]
+        dropped_anchors += len(description.anchor_instance_ids) - len(anchors)
+        kept.append(
+            replace(
+                description,
+                instance_id=target[0],
+                anchor_instance_ids=anchors,
+                target_category=description.target_category or target[1],
+            )
+        )
+    return MappedDescriptions(kept, skipped, dropped_anchors)
+
+
+def _report_unmapped(mapped: MappedDescriptions, report: SceneReport, crosswalk_file: str, what: str) -> None:
+    for reason, count in mapped.skipped.items():
+        if count:
+            report.skip("annotation", reason, crosswalk_file, count=count, detail=what)
+    if mapped.dropped_anchors:
+        report.flag(
+            "annotation",
+            "no_crosswalk",
+            crosswalk_file,
+            count=mapped.dropped_anchors,
+            detail=f"anchor ids of {what} dropped",
+        )
 
 
 def _load_crosswalk(
@@ -629,6 +685,7 @@ class HM3DSource(ScanSource):
     required_files = staticmethod(required_files)
     scene_split = staticmethod(scene_split)
     read_scene = staticmethod(read_scene)
+    estimate_output_bytes = staticmethod(estimate_output_bytes)
     sceneverse_join = staticmethod(sceneverse_join)
 
 

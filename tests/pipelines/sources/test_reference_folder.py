@@ -340,3 +340,64 @@ def test_hm3d_semantic_pth_maps_sceneverse_ids_as_the_crosswalk_does(tmp_path):
     with pytest.raises(InputError, match=r"element \[1\]\[1\] is 'chair'") as caught:
         hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), SceneReport(""))
     assert caught.value.path == str(semantic_pth)
+
+
+def test_hm3d_3dff_annotations_map_through_the_crosswalk_and_join_sceneverse_once(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+    from g3dlf_data.synth.hm3d import write_hm3d
+
+    synth = write_hm3d(tmp_path / "hm3d", scenes=1, seed=1)
+    truth = synth.scenes[0]
+    house = truth.scene_id.split("-", 1)[1]
+    chair, bed = truth.object("chair, office"), truth.object("bed")
+    table = [[-1, "unannotated"]] * (1 + max(chair.instance_id, bed.instance_id))
+    table[chair.instance_id], table[bed.instance_id] = [5, "chair"], [6, "bed"]
+    semantic_pth = truth.semantic_txt.with_name(truth.semantic_txt.name.replace(".txt", ".pth"))
+    torch.save((np.zeros((3, 3)), table, np.zeros(3, np.int64)), semantic_pth)
+    # the reference's file, keyed by the bare HM3D id (its dirname[6:17]) and SceneVerse object ids
+    three_dff = tmp_path / "SceneVerse" / "HM3D" / "annotations" / "3dff_hm3d_annotations.json"
+    three_dff.parent.mkdir(parents=True)
+    entries = {
+        "5": [["referral/sceneverse", "the office chair by the bed"], ["obj", "a black office chair"]],
+        "6": [["referral/sceneverse", "the bed"], ["broken"]],
+        "9": [["referral/sceneverse", "a ghost"]],
+    }
+    three_dff.write_text(json.dumps({house: entries, "NoSuchHouse": {"5": [["obj", "x"]]}}))
+    refer = tmp_path / "SceneVerse" / "HM3D" / "annotations" / "refer"
+    refer.mkdir()
+    record = {"item_id": "r0", "scan_id": truth.scene_id, "target_id": 5, "utterance": "the office  chair by the bed"}
+    (refer / "ssg_ref_rel2_template.json").write_text(json.dumps([record | {"anchor_ids": [6]}]))
+
+    args = ["ingest", "hm3d", str(synth.root), "--out", str(tmp_path / "ds"), "--no-progress"]
+    result = CliRunner().invoke(
+        app, [*args, "--annotations-3dff", str(three_dff), "--sceneverse", str(tmp_path / "SceneVerse")]
+    )
+    assert result.exit_code == 0, result.output
+    got = {
+        (d["text"], d["instance_id"], tuple(d["anchor_instance_ids"]), d["source"], d["target_category"])
+        for d in DatasetReader(tmp_path / "ds").descriptions(truth.scene_id)
+    }
+    assert got == {
+        (
+            "the office  chair by the bed",
+            chair.instance_id,
+            (bed.instance_id,),
+            "sceneverse/ssg_ref_rel2_template",
+            "chair",
+        ),
+        ("a black office chair", chair.instance_id, (), "3dff/obj", "chair"),
+        ("the bed", bed.instance_id, (), "sceneverse", "bed"),
+    }
+    saved = json.loads((tmp_path / "ds" / "reports" / "ingest-hm3d.json").read_text())
+    language = {
+        (e["action"], e["reason"], e["file"], e["count"]) for e in saved["entries"] if e["item"] == "annotation"
+    }
+    assert {
+        ("skipped", "malformed_record", str(three_dff), 1),  # ["broken"]: no text
+        ("flagged", "opaque_tag", str(three_dff), 1),  # "obj"
+        ("skipped", "no_crosswalk", str(semantic_pth), 1),  # SceneVerse object 9
+        ("skipped", "joined_once", "hm3d", 1),  # the chair referral, in both files
+    } <= language
+    assert saved["scenes_written"] == [truth.scene_id]
