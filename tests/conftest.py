@@ -100,3 +100,11 @@ def tiny_dataset(tmp_path: Path) -> Path:
 
 
 from tests.s3_fixtures import s3_bucket, s3_server, seaweedfs  # noqa: E402,F401  (the S3-API server fixtures)
+
+
+def joined_by_scene(pairs) -> dict:
+    """The ``(scene id, descriptions)`` pairs a source's `sceneverse_join` yields, grouped by scene id."""
+    grouped: dict = {}
+    for scene_id, descriptions in pairs:
+        grouped.setdefault(scene_id, []).extend(descriptions)
+    return grouped

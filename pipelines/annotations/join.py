@@ -77,7 +77,8 @@ def load_language(
     source: RegisteredSource, language: LanguageInputs, root: StoragePath, options: Any, report: SceneReport
 ) -> SpilledDescriptions:
     """All descriptions of the given annotation files by our scene id, in a `SpilledDescriptions` (a temporary
-    file): ScanRefer and ReferIt3D records go there one at a time, so memory does not grow with them."""
+    file): every record goes there as it is decoded (SceneVerse's first into a store of its own by scan id, then
+    through the source's join a scan at a time), so memory does not grow with them."""
     check_language_inputs(source, language)
     by_scene = SpilledDescriptions()
     if language.scanrefer is not None:
@@ -85,10 +86,13 @@ def load_language(
     for path in language.referit3d:
         read_referit3d_csv(path, report, by_scene)
     if language.sceneverse is not None:
-        by_scan = read_sceneverse_language(language.sceneverse, source.sceneverse_dataset, report)
-        for scene_id, items in source.reader.sceneverse_join(by_scan, root, options, report).items():
+        by_scan = read_sceneverse_language(
+            language.sceneverse, source.sceneverse_dataset, report, SpilledDescriptions()
+        )
+        for scene_id, items in source.reader.sceneverse_join(by_scan, root, options, report):
             for item in items:
                 by_scene.add(scene_id, item)
+        by_scan.close()
     return by_scene
 
 

@@ -30,6 +30,7 @@ import re
 import tempfile
 from array import array
 from collections import defaultdict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Iterator
 
@@ -187,11 +188,12 @@ class SkippedRecords:
             report.skip("annotation", reason, self.file, count=len(problems), detail=detail)
 
 
-class SpilledDescriptions:
+class SpilledDescriptions(Mapping):
     """Descriptions by scene kept in a temporary file as they are added (a pickle each, appended), with only where
     each record lies in memory (16 bytes a record): the ingest driver's memory stays flat in the number of
     descriptions, and a scene's task gets its own records back (`get`) in the order they were added. A record
-    found to be a duplicate after it was added is `drop`-ped: it is never handed back."""
+    found to be a duplicate after it was added is `drop`-ped: it is never handed back. As a read-only mapping
+    (scene id -> its descriptions) it reads one scene's records at a time, when that scene is looked up."""
 
     def __init__(self) -> None:
         self._file = tempfile.TemporaryFile()
@@ -211,6 +213,11 @@ class SpilledDescriptions:
         self._size += len(data)
         return handle
 
+    def close(self) -> None:
+        """Delete the temporary file (the store is empty after)."""
+        self._file.close()
+        self._offsets, self._lengths, self._where, self._dropped = array("q"), array("i"), {}, set()
+
     def read(self, handle: int) -> Description:
         self._file.flush()
         return pickle.loads(os.pread(self._file.fileno(), self._lengths[handle], self._offsets[handle]))
@@ -229,6 +236,18 @@ class SpilledDescriptions:
 
     def get(self, scene_id: str) -> list[Description]:
         return [self.read(h) for h in self._kept(scene_id)]
+
+    def __getitem__(self, scene_id: str) -> list[Description]:
+        handles = self._kept(scene_id)
+        if not handles:
+            raise KeyError(scene_id)
+        return [self.read(h) for h in handles]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.scene_ids())
+
+    def __len__(self) -> int:
+        return len(self.scene_ids())
 
 
 def _id_hash(description_id: str) -> int:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Mapping
 
 import numpy as np
 
@@ -34,10 +34,11 @@ from pipelines.annotations.scanrefer import (
     DETAIL_EXAMPLES,
     DescriptionCollector,
     SkippedRecords,
+    SpilledDescriptions,
+    iter_json_array,
     parse_id_list,
     parse_object_id,
     read_json,
-    read_json_array,
 )
 
 REFERRAL_STEMS = ("anno", "scanrefer", "nr3d")
@@ -124,7 +125,7 @@ def _records(path: Path) -> Iterator[object]:
     if path.suffix == ".jsonl":
         yield from jsonl_records(path)
         return
-    yield from read_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
+    yield from iter_json_array(path, "records", "the file may come from a different SceneVerse release; re-download it")
 
 
 def _object_record_problem(record: object) -> str:
@@ -224,21 +225,27 @@ def language_files(ds_dir: Path) -> list[Path]:
     ]
 
 
-def read_sceneverse_language(root: Path, dataset: str, report: SceneReport) -> dict[str, list[Description]]:
-    """All SceneVerse language of one dataset; unknown files are flagged, bad records skipped."""
-    collector = DescriptionCollector()
+def read_sceneverse_language(
+    root: Path, dataset: str, report: SceneReport, store: SpilledDescriptions | None = None
+) -> Mapping[str, list[Description]]:
+    """All SceneVerse language of one dataset by scan id; unknown files are flagged, bad records skipped. With a
+    ``store`` each record goes there as it is decoded (a file's repeated ids are dropped after it is read) and the
+    store is returned: memory does not grow with the records. Without one they are returned in a dict."""
+    in_memory = DescriptionCollector() if store is None else None
     for path in language_files(dataset_dir(root, dataset)):
         granularity = granularity_of(path.stem)
         if granularity is None:
             report.flag("file", "unread_file", path, detail="not a SceneVerse referral or caption file")
             continue
         skipped = SkippedRecords(path)
+        collector = in_memory if in_memory is not None else DescriptionCollector(store)
         if granularity == "scene_caption":
             _read_scene_captions(path, dataset, collector, skipped)
         else:
             _read_object_language(path, dataset, granularity, collector, skipped)
+        collector.finish(skipped)
         skipped.report_to(report)
-    return collector.result()
+    return store if in_memory is None else in_memory.result()
 
 
 def _as_point_array(path: Path, value: object, position: int, columns: int | None) -> np.ndarray:

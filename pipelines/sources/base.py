@@ -9,6 +9,7 @@ registers it with what the CLI shows of it. Every path argument is a `StoragePat
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # this module is imported by `g3dlf-data --help`, which must not load numpy or pyarrow
@@ -45,8 +46,14 @@ class ScanSource(ABC):
         return sum(max(size, 0) for size in file_sizes)
 
     def sceneverse_join(
-        self, descriptions_by_scan: dict[str, list[Description]], root: StoragePath, options: Any, report: SceneReport
-    ) -> dict[str, list[Description]]:
-        """SceneVerse descriptions keyed by SceneVerse scan id -> keyed by our scene id, with our instance ids.
-        By default the two agree (ScanNet)."""
-        return descriptions_by_scan
+        self,
+        descriptions_by_scan: Mapping[str, list[Description]],
+        root: StoragePath,
+        options: Any,
+        report: SceneReport,
+    ) -> Iterator[tuple[str, list[Description]]]:
+        """SceneVerse descriptions keyed by SceneVerse scan id -> ``(our scene id, descriptions with our instance
+        ids)`` pairs, a scan at a time: each scan is looked up in ``descriptions_by_scan`` (which may read it from
+        disk) only when its turn comes, so no more than one scan's records need be in memory. A scene may come in
+        several pairs (one per scan of it). By default scan ids are our scene ids (ScanNet)."""
+        return iter(descriptions_by_scan.items())

@@ -28,7 +28,7 @@ import zlib
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import Iterator, Mapping, NamedTuple
 
 import numpy as np
 
@@ -559,8 +559,8 @@ def _render_frames(
 
 
 def sceneverse_join(
-    descriptions_by_scan: dict[str, list[Description]], root: Path, options: Options, report: SceneReport
-) -> dict[str, list[Description]]:
+    descriptions_by_scan: Mapping[str, list[Description]], root: Path, options: Options, report: SceneReport
+) -> Iterator[tuple[str, list[Description]]]:
     """Map SceneVerse HM3D descriptions onto our scenes and HM3D instance ids.
 
     Scan ids are ``%05d-<id>`` house names (an ``HM3D_`` prefix or a room suffix is tolerated, the
@@ -573,8 +573,8 @@ def sceneverse_join(
     root = as_path(root)
     scenes = discover_scenes(root, options)
     by_hm3d_id = {SCENE_DIR.match(s).group(2): s for s in scenes}
-    joined: dict[str, list[Description]] = {}
-    for scan_id, descriptions in sorted(descriptions_by_scan.items()):
+    for scan_id in sorted(descriptions_by_scan):
+        descriptions = descriptions_by_scan[scan_id]
         match = SCAN_ID.match(scan_id)
         scene_id = by_hm3d_id.get(match.group(2)) if match else None
         if scene_id is None or (match.group(1) and not scene_id.startswith(match.group(1))):
@@ -592,8 +592,7 @@ def sceneverse_join(
         mapped = _to_hm3d_ids(descriptions, crosswalk, known_ids)
         _report_unmapped(mapped, report, crosswalk_file, f"SceneVerse scan {scan_id}")
         if mapped.descriptions:
-            joined.setdefault(scene_id, []).extend(mapped.descriptions)
-    return joined
+            yield scene_id, mapped.descriptions
 
 
 class MappedDescriptions(NamedTuple):

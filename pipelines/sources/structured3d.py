@@ -761,8 +761,9 @@ def read_box_map(path: Path) -> dict[str, dict[int, int]]:
 
 def sceneverse_join(
     descriptions_by_scan: Mapping[str, list[Description]], root: Path, options: Options, report: SceneReport
-) -> dict[str, list[Description]]:
-    """Regroup SceneVerse Structured3D descriptions (scan id ``scene_%05d_<roomID>``) under our ``scene_%05d``.
+) -> Iterator[tuple[str, list[Description]]]:
+    """Regroup SceneVerse Structured3D descriptions (scan id ``scene_%05d_<roomID>``) under our ``scene_%05d``, a
+    room's scan at a time.
 
     SceneVerse's Structured3D target ids are "box indices": positions in the per-room box list of the
     Swin3D/Uni3DScenes preprocessing its point clouds come from (SceneVerse preprocess/structured3d.py
@@ -781,9 +782,9 @@ def sceneverse_join(
     scenes_dir = scenes_folder(root)
     scenes = set(discover_scenes(root, options))
     box_map = read_box_map(as_path(options.sceneverse_box_map)) if options.sceneverse_box_map else {}
-    joined: dict[str, list[Description]] = {}
     unverified_ids: dict[str, dict[int, set[int]]] = {}
-    for scan_id, descriptions in sorted(descriptions_by_scan.items()):
+    for scan_id in sorted(descriptions_by_scan):
+        descriptions = descriptions_by_scan[scan_id]
         match = _SCAN_ID.fullmatch(scan_id)
         source = descriptions[0].source if descriptions else "sceneverse"
         if match is None or match.group(1) not in scenes:
@@ -818,8 +819,9 @@ def sceneverse_join(
                 for i in ([d.instance_id] if d.instance_id is not None else []) + d.anchor_instance_ids
             }
             unverified_ids.setdefault(scene_id, {})[room_id] = used
-            joined.setdefault(scene_id, []).extend(descriptions)
+            yield scene_id, descriptions
             continue
+        translated = []
         for description in descriptions:
             ids = ([] if description.instance_id is None else [description.instance_id]) + list(
                 description.anchor_instance_ids
@@ -834,7 +836,7 @@ def sceneverse_join(
                     f"{scan_id} {description.description_id}: box indices {missing} are not in the box map",
                 )
                 continue
-            joined.setdefault(scene_id, []).append(
+            translated.append(
                 Description(
                     description.description_id,
                     description.text,
@@ -845,6 +847,7 @@ def sceneverse_join(
                     description.target_category,
                 )
             )
+        yield scene_id, translated
     for scene_id, rooms in sorted(unverified_ids.items()):
         rooms_per_id = Counter(i for ids in rooms.values() for i in ids)
         shared = sorted(i for i, count in rooms_per_id.items() if count > 1)
@@ -856,7 +859,6 @@ def sceneverse_join(
                 len(shared),
                 f"rooms {sorted(rooms)} of {scene_id} use the same box indices {shared[:20]}",
             )
-    return joined
 
 
 class Structured3DSource(ScanSource):

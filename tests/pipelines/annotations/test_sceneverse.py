@@ -12,6 +12,7 @@ import torch
 from g3dlf_data.dataset.report import SceneReport
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.scene import Instance
+from pipelines.annotations.scanrefer import SpilledDescriptions
 from pipelines.annotations.sceneverse import check_scannet_crosswalk, read_sceneverse_language, read_sceneverse_scan
 
 
@@ -213,6 +214,47 @@ def test_skips_and_reports_unusable_records(tmp_path):
     assert "record 3: missing target_id" in malformed.detail
     assert counts[("ssg_ref_star_gpt.json", "duplicate_record")].count == 1
     assert counts[("scene_cap.json", "malformed_record")].count == 2
+
+
+def _rel2_record(i: int, ids: int) -> dict:
+    return {"item_id": f"r{i % ids}", "scan_id": f"scene{i % 100:04d}_00", "target_id": i % 40, "utterance": f"a {i}"}
+
+
+def test_reading_into_a_store_gives_the_same_records_and_report(scannet_root, tmp_path):
+    """Spilled as they are decoded (the ingest driver's way), every scan's records and every report entry are what
+    reading into memory gives, repeated ids included."""
+    write_json(
+        tmp_path / "dup" / "ScanNet" / "annotations" / "refer" / "ssg_ref_rel2_template.json",
+        [_rel2_record(i, 7) for i in range(30)],
+    )
+    for root in (scannet_root, tmp_path / "dup"):
+        in_memory, spilled = SceneReport(""), SceneReport("")
+        expected = read_sceneverse_language(root, "ScanNet", in_memory)
+        store = SpilledDescriptions()
+        assert read_sceneverse_language(root, "ScanNet", spilled, store) is store
+        assert dict(store.items()) == expected and spilled.entries == in_memory.entries
+    [duplicate] = [e for e in spilled.entries if e.reason == "duplicate_record"]
+    assert duplicate.count == 23 and sum(map(len, expected.values())) == 7
+
+
+def test_reading_into_a_store_never_holds_the_records(tmp_path, monkeypatch):
+    """SceneVerse is the largest language source (millions of records): read for an ingest, a JSON file is decoded
+    a piece at a time and every record spilled, so the peak is a few dozen bytes a record, not the records."""
+    import tracemalloc
+
+    from pipelines.annotations import scanrefer
+
+    records = [_rel2_record(i, 1 << 30) for i in range(20000)]
+    write_json(tmp_path / "ScanNet" / "annotations" / "refer" / "ssg_ref_rel2_template.json", records)
+    monkeypatch.setattr(scanrefer, "JSON_CHUNK_CHARS", 1 << 16)
+    read_sceneverse_language(tmp_path, "ScanNet", SceneReport(""), SpilledDescriptions())  # imports out of the count
+    tracemalloc.start()
+    store = SpilledDescriptions()
+    read_sceneverse_language(tmp_path, "ScanNet", SceneReport(""), store)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert store.count("scene0007_00") == 200 and len(store) == 100
+    assert peak / len(records) < 80, peak / len(records)
 
 
 def test_malformed_jsonl_line_is_skipped_and_reported_with_its_line(tmp_path):

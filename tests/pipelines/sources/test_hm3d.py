@@ -18,6 +18,7 @@ from g3dlf_data.scan.imaging import decode_color, decode_png_u16
 from g3dlf_data.scan.scene import INSTANCE_IMAGE_BACKGROUND, UNANNOTATED, Description
 from g3dlf_data.synth.hm3d import write_hm3d
 from pipelines.sources import hm3d
+from tests.conftest import joined_by_scene
 
 OPTIONS = hm3d.Options(width=64, height=48, views_per_scene=2, points_per_m2=150.0, seed=3)
 
@@ -340,15 +341,17 @@ def test_sceneverse_join_through_crosswalk(synth, tmp_path):
     options = hm3d.Options(crosswalk_dir=str(crosswalk))
     report = SceneReport("sceneverse-hm3d")
     caption = Description("cap", "a small house", "scene_caption", "sceneverse/scene_cap")
-    joined = hm3d.sceneverse_join(
-        {
-            truth.scene_id: [describe(5, anchors=[6, 42]), describe(7), describe(8), caption],
-            f"{truth.scene_id}_2": [describe(6)],  # room suffix
-            "00123-NoSuchScene": [describe(5)],
-        },
-        synth.root,
-        options,
-        report,
+    joined = joined_by_scene(
+        hm3d.sceneverse_join(
+            {
+                truth.scene_id: [describe(5, anchors=[6, 42]), describe(7), describe(8), caption],
+                f"{truth.scene_id}_2": [describe(6)],  # room suffix
+                "00123-NoSuchScene": [describe(5)],
+            },
+            synth.root,
+            options,
+            report,
+        )
     )
     assert list(joined) == [truth.scene_id]
     got = {
@@ -373,7 +376,9 @@ def test_sceneverse_join_without_crosswalk_keeps_scene_texts_only(synth):
     truth = synth.scenes[0]
     report = SceneReport("sceneverse-hm3d")
     caption = Description("cap", "a small house", "scene_caption", "sceneverse/scene_cap")
-    joined = hm3d.sceneverse_join({truth.scene_id: [describe(5), caption]}, synth.root, hm3d.Options(), report)
+    joined = joined_by_scene(
+        hm3d.sceneverse_join({truth.scene_id: [describe(5), caption]}, synth.root, hm3d.Options(), report)
+    )
     assert joined == {truth.scene_id: [caption]}
     [skip] = report.entries
     assert skip.reason == "no_crosswalk" and skip.count == 1
@@ -383,7 +388,9 @@ def test_broken_crosswalk_names_the_file(synth, tmp_path):
     truth = synth.scenes[0]
     (tmp_path / f"{truth.scene_id}.json").write_text('{"5": "not an id"}')
     with pytest.raises(InputError, match="crosswalk") as err:
-        hm3d.sceneverse_join(
-            {truth.scene_id: [describe(5)]}, synth.root, hm3d.Options(crosswalk_dir=str(tmp_path)), SceneReport("s")
+        joined_by_scene(
+            hm3d.sceneverse_join(
+                {truth.scene_id: [describe(5)]}, synth.root, hm3d.Options(crosswalk_dir=str(tmp_path)), SceneReport("s")
+            )
         )
     assert f"{truth.scene_id}.json" in str(err.value)

@@ -25,6 +25,7 @@ from g3dlf_data.synth.scannet import write_scannet_release
 from pipelines import reference_export as er
 from pipelines.ingest_driver import LanguageInputs, dry_run, ingest
 from pipelines.sources import reference
+from tests.conftest import joined_by_scene
 
 EVERY = 2
 SIZE = (32, 24)
@@ -327,7 +328,7 @@ def test_hm3d_semantic_pth_maps_sceneverse_ids_as_the_crosswalk_does(tmp_path):
         Description("d9", "a ghost", "referral", "sceneverse/anno", 9),
     ]
     report = SceneReport("sceneverse-hm3d")
-    joined = hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), report)
+    joined = joined_by_scene(hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), report))
     [d5] = joined[truth.scene_id]
     assert (d5.instance_id, d5.anchor_instance_ids, d5.target_category) == (
         chair.instance_id,
@@ -338,7 +339,7 @@ def test_hm3d_semantic_pth_maps_sceneverse_ids_as_the_crosswalk_does(tmp_path):
     assert (skip.reason, skip.count, skip.file) == ("no_crosswalk", 1, str(semantic_pth))
     torch.save((np.zeros((3, 3)), {1: "chair"}, np.zeros(3)), semantic_pth)
     with pytest.raises(InputError, match=r"element \[1\]\[1\] is 'chair'") as caught:
-        hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), SceneReport(""))
+        joined_by_scene(hm3d.sceneverse_join({truth.scene_id: texts}, synth.root, hm3d.Options(), SceneReport("")))
     assert caught.value.path == str(semantic_pth)
 
 

@@ -18,6 +18,7 @@ from g3dlf_data.scan.geometry import project_points
 from g3dlf_data.scan.scene import UNANNOTATED, Description
 from g3dlf_data.synth.structured3d import write_structured3d
 from pipelines.sources import structured3d as s3d
+from tests.conftest import joined_by_scene
 
 ROOM = 485142
 EYE_M = np.array([1.0, 2.0, 1.5])
@@ -501,17 +502,19 @@ def two_rooms(tmp_path):
 def test_sceneverse_join_regroups_rooms_and_flags_unverified_box_indices(two_rooms):
     root, (room_a, room_b) = two_rooms
     report = SceneReport("sceneverse")
-    joined = s3d.sceneverse_join(
-        {
-            f"scene_00000_{room_a}": [_description("a", 3, [1])],
-            f"Structured3D_scene_00000_room_{room_b}": [_description("b", 3), _description("s", None)],
-            "scene_00000_4242": [_description("c", 0)],  # no such room folder
-            "scene_00077_1": [_description("d", 0)],  # no such scene
-            "3RScan_abc": [_description("e", 1)],
-        },
-        root,
-        s3d.Options(),
-        report,
+    joined = joined_by_scene(
+        s3d.sceneverse_join(
+            {
+                f"scene_00000_{room_a}": [_description("a", 3, [1])],
+                f"Structured3D_scene_00000_room_{room_b}": [_description("b", 3), _description("s", None)],
+                "scene_00000_4242": [_description("c", 0)],  # no such room folder
+                "scene_00077_1": [_description("d", 0)],  # no such scene
+                "3RScan_abc": [_description("e", 1)],
+            },
+            root,
+            s3d.Options(),
+            report,
+        )
     )
     assert list(joined) == ["scene_00000"]
     assert sorted((d.description_id, d.instance_id, d.anchor_instance_ids) for d in joined["scene_00000"]) == [
@@ -533,11 +536,13 @@ def test_sceneverse_join_translates_box_indices_with_a_box_map(two_rooms, tmp_pa
     box_map = tmp_path_factory.mktemp("map") / "boxes.json"
     box_map.write_text(json.dumps({f"scene_00000_{room_a}": {"0": 40, "1": 41}}))
     report = SceneReport("sceneverse")
-    joined = s3d.sceneverse_join(
-        {f"scene_00000_{room_a}": [_description("a", 0, [1]), _description("b", 2), _description("s", None)]},
-        root,
-        s3d.Options(sceneverse_box_map=str(box_map)),
-        report,
+    joined = joined_by_scene(
+        s3d.sceneverse_join(
+            {f"scene_00000_{room_a}": [_description("a", 0, [1]), _description("b", 2), _description("s", None)]},
+            root,
+            s3d.Options(sceneverse_box_map=str(box_map)),
+            report,
+        )
     )
     assert [(d.description_id, d.instance_id, d.anchor_instance_ids) for d in joined["scene_00000"]] == [
         ("a", 40, [41]),
@@ -547,6 +552,8 @@ def test_sceneverse_join_translates_box_indices_with_a_box_map(two_rooms, tmp_pa
     assert "[2]" in report.entries[0].detail
     box_map.write_text("[1, 2]")
     with pytest.raises(InputError, match="boxes.json: not a {scan_id"):
-        s3d.sceneverse_join({}, root, s3d.Options(sceneverse_box_map=str(box_map)), report)
+        joined_by_scene(s3d.sceneverse_join({}, root, s3d.Options(sceneverse_box_map=str(box_map)), report))
     with pytest.raises(InputError, match="nope.json: file not found"):
-        s3d.sceneverse_join({}, root, s3d.Options(sceneverse_box_map=str(box_map.parent / "nope.json")), report)
+        joined_by_scene(
+            s3d.sceneverse_join({}, root, s3d.Options(sceneverse_box_map=str(box_map.parent / "nope.json")), report)
+        )
