@@ -8,9 +8,11 @@ and the verdict on each target of issue 21.
 The corpus is built cheaply: ``--templates`` (4) synthetic ScanNet scenes are generated once at the
 ``--frames`` / image size below, and each corpus scene is a hard link of one template's raw files under a new
 scene id (``scene{n:04d}_00``: the raw bytes are the template's, so the ingested shards are real-size, but
-nothing is rendered again). Its ScanRefer file replicates the template's records to ``--descriptions``
-(200) a scene, the paper's density. One extra 5,500-frame scene (ScanNet's longest sequence, at a small image
-size) measures the frame-count dimension: its frames footer, sampler start-up and ``query-region --frame``.
+nothing is rendered again). Its language replicates the template's records to ``--descriptions`` (200) a
+scene, the paper's density: half ScanRefer records, half SceneVerse referrals (``ssg_ref_rel2_template.json``,
+with each scene's SceneVerse point cloud and label map linked too, as ``--sceneverse`` reads them). One extra
+5,500-frame scene (ScanNet's longest sequence, at a small image size) measures the frame-count dimension: its
+frames footer, sampler start-up and ``query-region --frame``.
 
 At ``--bucket-scenes`` (1,000) the dataset is also uploaded to a local S3-API server (moto's, as the tests run
 it) and the one-scene commands and the whole-corpus sampler start-up run on its ``s3://`` URI: the requests
@@ -86,28 +88,53 @@ def make_long_template(work: Path) -> Path:
     return raw
 
 
+SCENEVERSE_SCAN_DATA = ("pcd_with_global_alignment", "instance_id_to_label")
+SCENEVERSE_REFERRALS = "ssg_ref_rel2_template.json"
+
+
+def _records_by_scene(path: Path, key: str) -> dict[str, list[dict]]:
+    by_scene: dict[str, list[dict]] = {}
+    for record in json.loads(path.read_text()):
+        by_scene.setdefault(record[key], []).append(record)
+    return by_scene
+
+
 def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, descriptions: int) -> None:
-    """``scenes`` scenes hard-linked from the templates (plus the long one as ``scene9999_00``), with a ScanRefer
-    file of ``descriptions`` records a scene and the split list naming them all."""
+    """``scenes`` scenes hard-linked from the templates (plus the long one as ``scene9999_00``), with
+    ``descriptions`` records a scene (half ScanRefer, half SceneVerse referrals), each scene's SceneVerse scan
+    files and the split list naming them all."""
     shutil.rmtree(out, ignore_errors=True)
     sources = sorted(p for p in (templates / "scans").iterdir() if p.is_dir())
-    records = json.loads((templates / "ScanRefer" / "ScanRefer_filtered.json").read_text())
-    by_template: dict[str, list[dict]] = {}
-    for r in records:
-        by_template.setdefault(r["scene_id"], []).append(r)
+    scanrefer = _records_by_scene(templates / "ScanRefer" / "ScanRefer_filtered.json", "scene_id")
+    sceneverse_in = templates / "SceneVerse" / "ScanNet"
+    referrals = _records_by_scene(sceneverse_in / "annotations" / "refer" / SCENEVERSE_REFERRALS, "scan_id")
+    sceneverse = out / "SceneVerse" / "ScanNet"
+    for folder in SCENEVERSE_SCAN_DATA:
+        (sceneverse / "scan_data" / folder).mkdir(parents=True)
     ids = [f"scene{n:04d}_00" for n in range(scenes)] + ["scene9999_00"]
     scans = out / "scans"
-    annotations = []
+    annotations, sceneverse_records = [], []
     for n, scene_id in enumerate(ids):
         source = (long_template / "scans" / "scene0000_00") if n == scenes else sources[n % len(sources)]
         folder = scans / scene_id
         folder.mkdir(parents=True)
         for file in source.iterdir():
             os.link(file, folder / file.name.replace(source.name, scene_id))
-        template = by_template.get(source.name, []) if n < scenes else []
-        for i in range(descriptions if template else 0):
-            r = template[i % len(template)]
-            annotations.append({**r, "scene_id": scene_id, "ann_id": str(i)})
+        if n == scenes:
+            continue
+        for data in SCENEVERSE_SCAN_DATA:
+            os.link(
+                sceneverse_in / "scan_data" / data / f"{source.name}.pth",
+                sceneverse / "scan_data" / data / f"{scene_id}.pth",
+            )
+        template, template_referrals = scanrefer[source.name], referrals[source.name]
+        for i in range(descriptions // 2):
+            annotations.append({**template[i % len(template)], "scene_id": scene_id, "ann_id": str(i)})
+        for i in range(descriptions - descriptions // 2):
+            r = template_referrals[i % len(template_referrals)]
+            sceneverse_records.append({**r, "scan_id": scene_id, "item_id": f"ssg_ref_rel2_template_{scene_id}_{i}"})
+    (sceneverse / "annotations" / "refer").mkdir(parents=True)
+    (sceneverse / "annotations" / "refer" / SCENEVERSE_REFERRALS).write_text(json.dumps(sceneverse_records))
     for name in ("scannetv2-labels.combined.tsv",):
         os.link(templates / name, out / name)
     split_dir = out / "Tasks" / "Benchmark"
@@ -242,6 +269,7 @@ def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -
         shutil.rmtree(folder, ignore_errors=True)
     d = str(ds)
     sr = str(raw / "ScanRefer" / "ScanRefer_filtered.json")
+    language = ("--scanrefer", sr, "--sceneverse", str(raw / "SceneVerse"))
     runs = [
         run(
             "ingest (2 workers)",
@@ -253,8 +281,7 @@ def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -
                 str(raw),
                 "--out",
                 d,
-                "--scanrefer",
-                sr,
+                *language,
                 "--workers",
                 "2",
                 "--no-progress",
@@ -271,8 +298,7 @@ def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -
                 str(raw),
                 "--out",
                 d,
-                "--scanrefer",
-                sr,
+                *language,
                 "--workers",
                 "2",
                 "--no-progress",
@@ -459,7 +485,9 @@ def main() -> None:
     parser.add_argument("--scenes", default="100,1000,5000", help="Corpus sizes, comma-separated.")
     parser.add_argument("--templates", type=int, default=4, help="Generated scenes the corpus scenes link to.")
     parser.add_argument("--frames", type=int, default=30, help="Frames of each template scene.")
-    parser.add_argument("--descriptions", type=int, default=200, help="ScanRefer descriptions a scene.")
+    parser.add_argument(
+        "--descriptions", type=int, default=200, help="Descriptions a scene (half ScanRefer, half SceneVerse)."
+    )
     parser.add_argument("--repeat", type=int, default=2, help="Runs of each one-scene command (the best counts).")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench-scale"), help="Working folder (deleted after).")
     parser.add_argument("--keep", action="store_true", help="Keep the working folder.")
