@@ -256,6 +256,7 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
     root = as_path(root)
     files = locate_scene_files(root, scene_id)
     objects = parse_semantic_txt(files.semantic_txt, report)
+    descriptions, three_dff = _three_dff_descriptions(scene_id, files.semantic_txt, objects, options, report)
     color_mesh = _load_mesh(files.glb, report)
     semantic_mesh = _load_mesh(files.semantic_glb, report)
     table = ColorIdTable.from_colors(
@@ -303,7 +304,6 @@ def read_scene(root: Path, scene_id: str, options: Options, report: SceneReport)
             detail=f"found free floor for {len(panoramas)} of {options.views_per_scene} panoramas",
         )
 
-    descriptions, three_dff = _three_dff_descriptions(scene_id, files.semantic_txt, objects, options, report)
     relative = [str(p.relative_to(root)) for p in files]
     return Scene(
         scene_id=scene_id,
