@@ -3,7 +3,9 @@
 In (docs/dataset-formats.md §3), per scene dir ``%05d-<11-char id>``: ``<id>.glb`` (JPG-textured RGB
 mesh), ``<id>.semantic.glb`` (flat per-object colour texture) and ``<id>.semantic.txt``, either
 all in ``<root>/<dir>/`` or split as released over ``<root>/hm3d-<split>-glb-v0.2/<dir>/`` and
-``<root>/hm3d-<split>-semantic-annots-v0.2/<dir>/``. Only scenes with a semantic.txt are found.
+``<root>/hm3d-<split>-semantic-annots-v0.2/<dir>/``. Only scenes with a semantic.txt are found. Optionally
+(``annotations_3dff``) the reference trainer's ``3dff_hm3d_annotations.json``, whose SceneVerse object ids
+go through the SceneVerse crosswalk as `sceneverse_join` maps them.
 
 Out: a `Scene` whose
 - points are area-weighted samples of the semantic mesh, each with the instance id of the texel it
@@ -12,7 +14,8 @@ Out: a `Scene` whose
 - instances are the .txt objects that got points (room_id = region);
 - frames are rendered on iteration by ray casting (no habitat-sim): ``views_per_scene`` 12-view
   panoramas (30-degree yaw steps, pinhole, hfov ``hfov_deg``) from camera positions sampled on free
-  floor space, as PNG colour, png_u16 z-depth in mm and png_u16 instance ids (65535 = none).
+  floor space, as PNG colour, png_u16 z-depth in mm and png_u16 instance ids (65535 = none);
+- descriptions are the 3dff file's entries for the scene, when one is given.
 
 Frame: the glb with node transforms baked is the asset frame that habitat's stage config declares
 (up = +Z, front = +Y, metres); it is already our world, so ``raw_to_world`` is the identity.
