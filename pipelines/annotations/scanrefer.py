@@ -214,9 +214,8 @@ class SpilledDescriptions(Mapping):
         return handle
 
     def close(self) -> None:
-        """Delete the temporary file (the store is empty after)."""
+        """Delete the temporary file now rather than when the store is collected (no record can be read after)."""
         self._file.close()
-        self._offsets, self._lengths, self._where, self._dropped = array("q"), array("i"), {}, set()
 
     def read(self, handle: int) -> Description:
         self._file.flush()
@@ -238,10 +237,10 @@ class SpilledDescriptions(Mapping):
         return [self.read(h) for h in self._kept(scene_id)]
 
     def __getitem__(self, scene_id: str) -> list[Description]:
-        handles = self._kept(scene_id)
-        if not handles:
+        records = self.get(scene_id)
+        if not records:
             raise KeyError(scene_id)
-        return [self.read(h) for h in handles]
+        return records
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.scene_ids())
