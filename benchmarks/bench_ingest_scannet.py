@@ -1,9 +1,11 @@
 """Frames/s of ScanNet ingest against copy + fsync, a SensReader-style export and a plain read, in one run.
 
-Two kinds of synthetic scene are written in the native `.sens` format:
+Three kinds of synthetic scene are written in the native `.sens` format:
 - real-size (the default first row): what ScanNet weighs, ~660 KB a frame (1296x968 JPEG of
   textured, grainy content + noisy 640x480 zlib depth) and a ~120k-vertex mesh;
-- light (second row): the same resolutions of clean renderings, ~167 KB a frame.
+- heavy (second row): the same scene with JPEG quality 95, ~800 KB a frame: a heavier scene
+  than the real-size one;
+- light (third row): the same resolutions of clean renderings, ~167 KB a frame.
 Four ways through one scene are timed (warm page cache for all):
 - plain read: sequential 8 MB reads of the `.sens` bytes;
 - copy + fsync: writing the same bytes once, durably (the floor for anything that stores them);
@@ -41,6 +43,7 @@ from g3dlf_data.synth.scannet import write_scannet_release  # noqa: E402
 from pipelines.sources.scannet import SensFile  # noqa: E402
 
 FULL_COLOR, FULL_DEPTH = (1296, 968), (640, 480)
+HEAVY_JPEG_QUALITY = 95  # ~800 KB a frame at real size (quality 92, the real-size default: ~660 KB)
 
 
 def timed(work) -> tuple[float, float]:
@@ -217,7 +220,7 @@ def main() -> None:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
 
-        def release(name: str, frames: int, scenes: int = 1, real_size: bool = True):
+        def release(name: str, frames: int, scenes: int = 1, real_size: bool = True, jpeg_quality: int | None = None):
             t = time.perf_counter()
             sizes = {} if real_size else {"color_size": FULL_COLOR, "depth_size": FULL_DEPTH}
             made = write_scannet_release(
@@ -227,6 +230,7 @@ def main() -> None:
                 distinct_views=args.distinct_views,
                 seed=1,
                 real_size=real_size,
+                jpeg_quality=jpeg_quality,
                 **sizes,
             )
             mb = sens_of(made).stat().st_size / 1e6
@@ -237,12 +241,14 @@ def main() -> None:
             return made
 
         real = release("real", args.frames)
+        heavy = release("heavy", args.frames, jpeg_quality=HEAVY_JPEG_QUALITY)
         light = release("light", args.frames, real_size=False)
         small = release("real-small", max(args.frames // 4, 50))
         two = release("real-two", max(args.frames // 2, 50), scenes=2)
 
         rows = {
             "real-size": one_scene_rows("real", real, work, args.baseline_frames),
+            "heavy": one_scene_rows("heavy", heavy, work, args.baseline_frames),
             "light": one_scene_rows("light", light, work, args.baseline_frames),
         }
         for name, r in rows.items():
