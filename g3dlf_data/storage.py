@@ -491,18 +491,21 @@ def temp_path_for(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
 
 
-def open_output(location: str | os.PathLike | S3Path, *, local_temp: bool = False):
-    """A binary output stream. On object storage the object appears when the stream closes, whole.
+def open_output(location: str | os.PathLike | S3Path, *, local_temp: bool = False) -> pyarrow.NativeFile:
+    """A binary output stream (an Arrow native stream: its writes never enter Python). On object storage the
+    object appears when the stream closes, whole.
 
     Locally the file is created (parents too) under its own name, or under `temp_path_for` its name with
-    ``local_temp`` (the caller renames it).
+    ``local_temp`` (the caller renames it); the stream is unbuffered, so its `tell` counts the bytes the file holds.
     """
+    import pyarrow as pa
+
     path = as_path(location)
     if isinstance(path, S3Path):
         with translate_errors(path):
             return s3_filesystem().open_output_stream(path.fs_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return open(temp_path_for(path) if local_temp else path, "wb")
+    return pa.OSFile(str(temp_path_for(path) if local_temp else path), "wb")
 
 
 def fsync_file(path: Path) -> None:

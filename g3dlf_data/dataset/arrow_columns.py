@@ -3,7 +3,7 @@
 In: a column's values (a Python list, or a numpy array for numbers) and the Arrow type the table schema gives
 the column. Out: the `pa.Array` (`column`) or the `pa.Table` (`table`) that `pa.array` / `pa.table` would build
 from them, value for value, nulls (``None``) included. Back the other way, `numpy_values` gives a numeric or
-boolean column as numpy.
+boolean column as numpy, and `value_bytes` the bytes each value of a column holds.
 
 Why not `pa.array` (nor `to_numpy`, nor `take` with numpy indices): its first call in a process imports pandas
 (to ask whether the values are a DataFrame or a Series), 0.2-0.4 s of a cold `g3dlf-data ingest` of a scene,
@@ -142,3 +142,27 @@ def numpy_values(values: pa.Array | pa.ChunkedArray) -> np.ndarray:
         else:
             parts.append(data.view(dtype)[chunk.offset : chunk.offset + len(chunk)])
     return np.concatenate(parts)
+
+
+def value_bytes(values: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """The bytes each value of a column holds in its buffers (int64): a binary or string value's length (0 for a
+    null), a number's or boolean's width (a boolean counts 1), a fixed-size list's items' widths added; any other
+    type is a `TypeError`."""
+    arrow_type = values.type
+    if arrow_type in (pa.string(), pa.binary()):
+        sizes = [np.zeros(0, np.int64)]
+        for chunk in values.chunks if isinstance(values, pa.ChunkedArray) else [values]:
+            if len(chunk):
+                offsets = np.frombuffer(chunk.buffers()[1], np.int32)[chunk.offset : chunk.offset + len(chunk) + 1]
+                sizes.append(np.diff(offsets).astype(np.int64))
+        return np.concatenate(sizes)
+    count = 1
+    if pa.types.is_fixed_size_list(arrow_type):
+        count, arrow_type = arrow_type.list_size, arrow_type.value_type
+    if arrow_type == pa.bool_():
+        width = 1
+    elif arrow_type in _NUMPY_DTYPE:
+        width = np.dtype(_NUMPY_DTYPE[arrow_type]).itemsize
+    else:
+        raise TypeError(f"no byte size for values of Arrow type {values.type}")
+    return np.full(len(values), count * width, np.int64)

@@ -50,9 +50,14 @@ COMPLETE_DIR = "_complete"
 # A frame read fetches whole row groups, and an episode's frames are drawn at random from the scene: with one
 # frame per row group it fetches only its own frames (benchmarks/bench_remote.py's row-group table).
 FRAMES_PER_ROW_GROUP = 1
-FRAMES_PER_TABLE = 8  # frames converted to Arrow together (the writer cuts them into row groups)
+FRAMES_PER_TABLE = 32  # about: frames converted to Arrow together, a whole number of row groups
 POINTS_PER_ROW_GROUP = 1 << 18
 MAX_FILE_BYTES = 256 * 1024 * 1024
+# Upper bounds on what Parquet adds to the bytes of uncompressed values in a part: per value (a length prefix,
+# definition and repetition levels) and per column chunk (its page header, 24-60 bytes in the frames table; column
+# metadata goes to the footer, which the cap does not count), with a wide margin.
+_VALUE_FRAMING_BYTES = 8
+_COLUMN_CHUNK_FRAMING_BYTES = 256
 _BLOB_COLUMNS = ("color", "depth", "instance")
 
 
@@ -66,74 +71,146 @@ class ShardFile:
     sha256: str
 
 
-class _HashingSink:
-    """A write-only file object whose bytes are hashed (sha256) and written on a background thread.
+class _LocalPartFile:
+    """A local part's temporary file, written by Arrow straight to the disk, hashed (sha256) as it grows.
 
-    Arrow reaches it through a native buffer (`open_stream`) that gathers its many small writes (page
-    headers, small columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are
-    few; hashing and the write calls release the GIL, so they overlap with Arrow encoding the next
-    row group. Locally, every `SYNC_EVERY_BYTES` a third thread has the disk write what the file holds
-    (fdatasync) while hashing and writing go on, so the disk works alongside both threads and the fsync
-    at commit finds little left to do. The digest costs no second read of the file.
+    The Parquet writer writes through `stream`, native all the way (a small buffer gathers page headers and
+    small columns; image pages go to the file as they are), so no byte of the part passes through Python. After
+    each write call `wrote` hands the new file size to a hashing thread, which reads the bytes back from the page
+    cache in chunks that stay in the CPU's cache and hashes them, alongside Arrow encoding the next rows (both
+    release the GIL). Every `SYNC_EVERY_BYTES` a third thread has the disk write what the file holds
+    (fdatasync), so the disk works alongside both and the fsync at commit finds little left to do.
     """
 
-    CHUNK_BYTES = 4 << 20
+    BUFFER_BYTES = 256 << 10  # writes this large or larger bypass the buffer
+    HASH_CHUNK_BYTES = 1 << 20
     SYNC_EVERY_BYTES = 64 << 20
 
-    def __init__(self, final: StoragePath) -> None:
-        self._local = isinstance(final, Path)
-        self.path = temp_path_for(final) if self._local else final  # object storage: no rename
+    def __init__(self, final: Path) -> None:
+        self.path = temp_path_for(final)
         self._file = open_output(final, local_temp=True)
+        self.stream = pa.BufferedOutputStream(self._file, buffer_size=self.BUFFER_BYTES)
+        self._fd = os.open(self.path, os.O_RDONLY)  # read back by the hasher, synced by the syncer
         self._hash = hashlib.sha256()
-        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
+        self._written: queue.SimpleQueue[int | None] = queue.SimpleQueue()
         self._error: BaseException | None = None
         self._closing = False
+        self._synced_to = 0
         self.size = 0
         self._sync_wanted = threading.Event()
-        self._syncer: threading.Thread | None = None
-        if self._local:  # an upload has no page cache to drain
-            self._syncer = threading.Thread(
-                target=self._sync_when_asked, args=(self._file.fileno(),), name="shard-sync", daemon=True
-            )
-            self._syncer.start()
-        self._thread = threading.Thread(target=self._drain, name="shard-write", daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._hash_behind, name="shard-hash", daemon=True),
+            threading.Thread(target=self._sync_when_asked, name="shard-sync", daemon=True),
+        ]
+        for thread in self._threads:
+            thread.start()
 
-    def _drain(self) -> None:
-        unsynced = 0
-        while (chunk := self._chunks.get()) is not None:
-            if self._error is not None:
-                continue  # keep taking chunks so the writer never blocks; the error is raised on its side
+    def _hash_behind(self) -> None:
+        """Hash the file's bytes up to each size `wrote` or `close` hands over, until handed None."""
+        view = memoryview(bytearray(self.HASH_CHUNK_BYTES))
+        done = 0
+        while (size := self._written.get()) is not None:
             try:
-                self._hash.update(chunk)
-                self._file.write(chunk)
-                unsynced += len(chunk)
-                if self._syncer is not None and unsynced >= self.SYNC_EVERY_BYTES:
-                    self._file.flush()
-                    self._sync_wanted.set()
-                    unsynced = 0
-            except BaseException as err:  # e.g. the disk is full: reported by the next write() or close()
-                self._error = err
+                while done < size:
+                    read = os.preadv(self._fd, [view[: min(len(view), size - done)]], done)
+                    if not read:
+                        raise OSError(f"{self.path} is shorter than the {size} bytes written to it")
+                    self._hash.update(view[:read])
+                    done += read
+            except BaseException as err:  # reported by close(); the writer never waits on this thread
+                self._error = self._error or err
 
-    def _sync_when_asked(self, fd: int) -> None:
-        """fdatasync ``fd`` each time `_drain` asks, until `close` asks with the file complete."""
+    def _sync_when_asked(self) -> None:
+        """fdatasync the file each time `wrote` asks, until `close` asks with the file complete."""
         while True:
             self._sync_wanted.wait()
             self._sync_wanted.clear()
             if self._closing:
                 return  # commit_parts fsyncs the whole file
             try:
-                os.fdatasync(fd)
+                os.fdatasync(self._fd)
             except OSError as err:
                 self._error = self._error or err
+
+    def tell(self) -> int:
+        """Bytes written so far, those still in the buffer included."""
+        return self.stream.tell()
+
+    def wrote(self) -> None:
+        """After a write call: hash what reached the file; ask for a sync every `SYNC_EVERY_BYTES`."""
+        in_file = self._file.tell()
+        self._written.put(in_file)
+        if in_file - self._synced_to >= self.SYNC_EVERY_BYTES:
+            self._synced_to = in_file
+            self._sync_wanted.set()
+
+    def close(self) -> None:
+        """Write what is left, close the file and finish its digest, once; raises the first write, read or sync
+        error, if any."""
+        if not self._closing:
+            self._closing = True
+            try:
+                self.size = self.stream.tell()
+                self.stream.close()  # flushes the buffer and closes the file
+            except BaseException as err:
+                self._error = err
+            self._written.put(self.size)
+            self._written.put(None)
+            self._sync_wanted.set()
+            for thread in self._threads:
+                thread.join()
+            os.close(self._fd)
+        if self._error is not None:
+            raise self._error
+
+    def close_quietly(self) -> None:
+        """Close, ignoring errors (the part is being thrown away)."""
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def hexdigest(self) -> str:
+        return self._hash.hexdigest()
+
+
+class _HashingSink:
+    """A write-only file object for an upload to object storage, whose bytes are hashed (sha256) and sent on a
+    background thread.
+
+    Arrow reaches it through a native buffer (`stream`) that gathers its many small writes (page headers, small
+    columns) into chunks of `CHUNK_BYTES`, so Python calls and thread hand-offs are few; hashing and the upload's
+    writes release the GIL, so they overlap with Arrow encoding the next row group. The digest costs no second
+    read of the object.
+    """
+
+    CHUNK_BYTES = 4 << 20
+
+    def __init__(self, final: StoragePath) -> None:
+        self.path = final  # no rename: the object appears under its key when the upload completes
+        self._file = open_output(final)
+        self._hash = hashlib.sha256()
+        self._chunks: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
+        self._error: BaseException | None = None
+        self._closing = self._stream_closing = False
+        self.size = 0
+        self._thread = threading.Thread(target=self._drain, name="shard-upload", daemon=True)
+        self._thread.start()
+        self.stream = pa.BufferedOutputStream(pa.PythonFile(self, mode="w"), buffer_size=self.CHUNK_BYTES)
+
+    def _drain(self) -> None:
+        while (chunk := self._chunks.get()) is not None:
+            if self._error is not None:
+                continue  # keep taking chunks so the writer never blocks; the error is raised on its side
+            try:
+                self._hash.update(chunk)
+                self._file.write(chunk)
+            except BaseException as err:  # e.g. the store went away: reported by the next write() or close()
+                self._error = err
 
     def _raise_error(self) -> None:
         if self._error is not None:
             raise self._error
-
-    def open_stream(self) -> pa.NativeFile:
-        """The buffered Arrow stream to hand to a writer; closing it closes this sink."""
-        return pa.BufferedOutputStream(pa.PythonFile(self, mode="w"), buffer_size=self.CHUNK_BYTES)
 
     def write(self, data) -> int:
         self._raise_error()
@@ -145,23 +222,31 @@ class _HashingSink:
         self._raise_error()
 
     def tell(self) -> int:
-        return self.size
+        return self.stream.tell()
+
+    def wrote(self) -> None:
+        """Nothing to do after a write call: the bytes are hashed as they pass."""
 
     @property
     def closed(self) -> bool:
         return self._closing
 
     def close(self) -> None:
-        """Write what is left and close the file, once (a second call, e.g. from an abort after a failed close,
+        """Write what is left and close the upload, once (a second call, e.g. from an abort after a failed close,
         only re-raises: closing a failed S3 upload stream again waits forever in Arrow); raises the first
         write or close error, if any."""
+        if self._stream_closing:
+            return  # the stream's close, below, closing the file object it writes to: this sink
         if not self._closing:
+            self._stream_closing = True
+            try:
+                self.stream.close()  # its last chunk comes through write()
+            except BaseException as err:
+                self._error = self._error or err
+            self._stream_closing = False
             self._closing = True
             self._chunks.put(None)
             self._thread.join()
-            if self._syncer is not None:
-                self._sync_wanted.set()
-                self._syncer.join()
             try:
                 self._file.close()
             except BaseException as err:
@@ -211,11 +296,13 @@ class TableShardWriter:
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
         self._writer: pq.ParquetWriter | None = None
-        self._sink: _HashingSink | None = None
-        self._stream: pa.NativeFile | None = None
+        self._sink: _LocalPartFile | _HashingSink | None = None
         self._rows_in_part = 0
         plain = [c.name for c in self.schema if c.name not in _BLOB_COLUMNS]
-        if any(c in self.schema.names for c in _BLOB_COLUMNS):
+        # Image rows are stored as they come (no compression, no dictionary), so a row group's bytes in the part
+        # have a bound (`_groups_within_cap`) and many row groups go to the writer in one call.
+        self._bounded = any(c in self.schema.names for c in _BLOB_COLUMNS)
+        if self._bounded:
             # Image rows (the frames table): a row group holds FRAMES_PER_ROW_GROUP frames, so each small
             # column chunk holds a few values, which neither compress nor gain from a dictionary, and
             # only scene_id and frame_index statistics are read (row-group pruning, frame_row_groups):
@@ -237,15 +324,14 @@ class TableShardWriter:
         return self.dataset_dir / self.table / self.scene_id / f"part-{len(self.parts):03d}.parquet"
 
     def _open_part(self) -> None:
-        self._sink = _HashingSink(self._part_path())
-        self._stream = self._sink.open_stream()
-        self._writer = pq.ParquetWriter(self._stream, self.schema, **self._writer_options)
+        final = self._part_path()
+        self._sink = _LocalPartFile(final) if isinstance(final, Path) else _HashingSink(final)
+        self._writer = pq.ParquetWriter(self._sink.stream, self.schema, **self._writer_options)
         self._rows_in_part = 0
 
     def _close_part(self) -> None:
         assert self._writer is not None and self._sink is not None
         self._writer.close()
-        self._stream.close()
         self._sink.close()
         final = self._part_path()
         info = ShardFile(
@@ -257,36 +343,57 @@ class TableShardWriter:
             self._sink.hexdigest(),
         )
         self.parts.append(_Part(self._sink.path, final, info))
-        self._writer = self._stream = self._sink = None
+        self._writer = self._sink = None
 
     def write(self, batch: pa.Table) -> None:
-        """Queue rows; full row groups are written as soon as they are complete."""
+        """Queue rows; whole row groups are written as soon as they are complete."""
         schemas.check_table(self.table, batch, where=f"scene {self.scene_id}")
         self._pending.append(batch)
         self._pending_rows += batch.num_rows
-        if self._pending_rows < self.row_group_rows:
+        whole = self._pending_rows - self._pending_rows % self.row_group_rows
+        if not whole:
             return
         queued = pa.concat_tables(self._pending) if len(self._pending) > 1 else batch
-        start = 0
-        while queued.num_rows - start >= self.row_group_rows:
-            self._write_row_group(queued.slice(start, self.row_group_rows))
-            start += self.row_group_rows
-        rest = queued.slice(start)
+        self._write_groups(queued.slice(0, whole))
+        rest = queued.slice(whole)
         self._pending = [rest] if rest.num_rows else []
         self._pending_rows = rest.num_rows
 
-    def _write_row_group(self, group: pa.Table) -> None:
-        if self._writer is None:
-            self._open_part()
-        self._writer.write_table(group, row_group_size=group.num_rows)
-        self._rows_in_part += group.num_rows
-        if self._stream.tell() >= self.max_file_bytes:
-            self._close_part()
+    def _write_groups(self, rows: pa.Table) -> None:
+        """Write ``rows`` in row groups of `row_group_rows` (the last one may be short), in as few write calls as
+        the part size cap allows: a part closes after the row group that takes it to the cap, as it would with
+        one call per row group."""
+        while rows.num_rows:
+            if self._writer is None:
+                self._open_part()
+            take = min(rows.num_rows, self._groups_within_cap(rows) * self.row_group_rows)
+            self._writer.write_table(rows.slice(0, take), row_group_size=self.row_group_rows)
+            self._sink.wrote()
+            self._rows_in_part += take
+            if self._sink.tell() >= self.max_file_bytes:
+                self._close_part()
+            rows = rows.slice(take)
+
+    def _groups_within_cap(self, rows: pa.Table) -> int:
+        """How many of ``rows``' row groups one write call takes: every one that surely leaves the open part under
+        the cap (by an upper bound of the bytes each adds), and the next. Compressed tables: one."""
+        groups = -(-rows.num_rows // self.row_group_rows)
+        if not self._bounded or groups == 1:
+            return 1
+        row_bytes = np.zeros(rows.num_rows, np.int64)
+        for column in rows.columns:
+            # a string can be stored 4 more times as a row group's min and max statistics (page header, footer)
+            weight = 5 if column.type == pa.string() else 1
+            row_bytes += weight * arrow_columns.value_bytes(column) + _VALUE_FRAMING_BYTES
+        starts = np.arange(0, rows.num_rows, self.row_group_rows)
+        group_bytes = np.add.reduceat(row_bytes, starts) + rows.num_columns * _COLUMN_CHUNK_FRAMING_BYTES
+        room = self.max_file_bytes - self._sink.tell()
+        return min(groups, int(np.searchsorted(np.cumsum(group_bytes), room)) + 1)
 
     def close(self) -> list[_Part]:
         """Write what is left; a table with no rows still gets one (empty) part so readers find it."""
         if self._pending_rows:
-            self._write_row_group(pa.concat_tables(self._pending))
+            self._write_groups(pa.concat_tables(self._pending))
         if self._writer is None and not self.parts:
             self._open_part()
         if self._writer is not None:
@@ -298,14 +405,13 @@ class TableShardWriter:
         one left to the garbage collector would close an S3 upload from a destructor at exit, which can
         wait forever in Arrow when the store has gone away."""
         if self._sink is not None:
-            for stream in (self._writer, self._stream):
-                try:
-                    stream.close()
-                except Exception:
-                    pass
+            try:
+                self._writer.close()
+            except Exception:
+                pass
             self._sink.close_quietly()
             self._abandoned.append(self._sink.path)  # deleted with the finished parts
-            self._writer = self._stream = self._sink = None
+            self._writer = self._sink = None
 
     def delete_parts(self) -> None:
         """Delete every part this writer wrote (nothing was committed: no marker names them); raises the
@@ -555,8 +661,8 @@ def start_scene(
     reading are included. ``fingerprint`` identifies the ingest settings (a rerun with other
     settings rewrites the scene instead of resuming it).
 
-    Frames stream through in batches of `FRAMES_PER_TABLE` (or ``frames_per_row_group`` if larger),
-    written in row groups of ``frames_per_row_group`` (memory does not grow with the number of frames).
+    Frames stream through in batches of about `FRAMES_PER_TABLE`, a whole number of row groups of
+    ``frames_per_row_group`` each (memory does not grow with the number of frames).
     On any error every part of the scene is removed and the error re-raised.
     """
     dataset_dir = as_path(dataset_dir)
@@ -566,7 +672,8 @@ def start_scene(
         frames_writer = TableShardWriter(dataset_dir, "frames", scene.scene_id, frames_per_row_group, max_file_bytes)
         write.writers.append(frames_writer)
         num_frames = num_valid = 0
-        for batch in _batched(scene.frames(), max(frames_per_row_group, FRAMES_PER_TABLE)):
+        frames_per_table = frames_per_row_group * max(1, FRAMES_PER_TABLE // frames_per_row_group)
+        for batch in _batched(scene.frames(), frames_per_table):
             frames_writer.write(frames_to_table(scene.scene_id, batch))
             num_frames += len(batch)
             num_valid += sum(f.pose_valid for f in batch)

@@ -1,3 +1,4 @@
+import dataclasses
 import hashlib
 import json
 import os
@@ -9,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import schemas
-from g3dlf_data.dataset.shards import _HashingSink, instance_geometry, marker_path, write_scene
+from g3dlf_data.dataset.shards import _LocalPartFile, instance_geometry, marker_path, write_scene
 from tests.conftest import make_scene
 
 
@@ -57,11 +58,13 @@ def test_frames_are_grouped_and_capped(tmp_path):
 
 
 def test_periodic_data_sync_writes_the_same_bytes(tmp_path, monkeypatch):
-    """Parts larger than the sink's sync interval are synced as they are written (real parts are ~256 MB), on
-    their own thread, so the thread that hashes and writes never waits for the disk."""
+    """Parts larger than the sync interval are synced as they are written (real parts are ~256 MB), on their own
+    thread, so neither the writer nor the thread that hashes behind it waits for the disk; hashing in small
+    chunks gives the digest of the whole file."""
     plain = write_scene(tmp_path / "plain", make_scene(), [])
-    monkeypatch.setattr(_HashingSink, "SYNC_EVERY_BYTES", 1)
-    monkeypatch.setattr(_HashingSink, "CHUNK_BYTES", 64)
+    monkeypatch.setattr(_LocalPartFile, "SYNC_EVERY_BYTES", 1)
+    monkeypatch.setattr(_LocalPartFile, "HASH_CHUNK_BYTES", 64)
+    monkeypatch.setattr(_LocalPartFile, "BUFFER_BYTES", 64)
     synced_by: list[str] = []
     fdatasync = os.fdatasync
 
@@ -75,6 +78,52 @@ def test_periodic_data_sync_writes_the_same_bytes(tmp_path, monkeypatch):
     assert [f["sha256"] for f in synced["files"]] == [f["sha256"] for f in plain["files"]]
     for f in synced["files"]:
         assert hashlib.sha256((tmp_path / "synced" / f["path"]).read_bytes()).hexdigest() == f["sha256"]
+
+
+def _row_group_ends(path) -> list[int]:
+    """The byte offset where each row group of a Parquet file ends: the next one's first column chunk starts, or
+    the footer does."""
+    meta = pq.ParquetFile(path).metadata
+    starts = [
+        min(meta.row_group(i).column(j).data_page_offset for j in range(meta.num_columns))
+        for i in range(meta.num_row_groups)
+    ]
+    footer = os.path.getsize(path) - 8 - meta.serialized_size
+    return starts[1:] + [footer]
+
+
+@pytest.mark.parametrize("frames_per_row_group", [1, 3])
+def test_parts_close_at_the_row_group_that_reaches_the_cap(tmp_path, monkeypatch, frames_per_row_group):
+    """Row groups go to the writer many per call, yet every part closes right after the row group that takes it to
+    the size cap, as with a call per row group: each part but the last holds a row group ending under the cap,
+    then one ending at or past it."""
+    scene = make_scene()
+    base = list(scene.frames())
+    rng = np.random.default_rng(0)
+
+    def many():  # 300 frames of 1-9 KB of colour each
+        for k in range(100):
+            for f in base:
+                yield dataclasses.replace(
+                    f, frame_index=f.frame_index + 100 * k, color=rng.bytes(int(rng.integers(1000, 9000)))
+                )
+
+    scene.frames = many
+    calls = []
+    write_table = pq.ParquetWriter.write_table
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", lambda w, t, **kw: calls.append(1) or write_table(w, t, **kw))
+    cap = 200_000
+    marker = write_scene(tmp_path, scene, [], frames_per_row_group=frames_per_row_group, max_file_bytes=cap)
+    parts = [f for f in marker["files"] if f["table"] == "frames"]
+    assert len(parts) > 3 and sum(p["rows"] for p in parts) == 300
+    for index, p in enumerate(parts):
+        ends = _row_group_ends(tmp_path / p["path"])
+        assert all(end < cap for end in ends[:-1]), (index, ends)
+        assert ends[-1] >= cap or index == len(parts) - 1, (index, ends)
+    groups = sum(pq.ParquetFile(tmp_path / p["path"]).metadata.num_row_groups for p in parts)
+    assert len(calls) < groups / 2, (len(calls), groups)  # 5 other tables: a call each
+    frames = pq.read_table([tmp_path / p["path"] for p in parts])
+    assert frames["frame_index"].to_pylist() == [f.frame_index + 100 * k for k in range(100) for f in base]
 
 
 def test_failed_write_leaves_no_scene_behind(tmp_path):
