@@ -8,7 +8,8 @@ boolean column as numpy, and `value_bytes` the bytes each value of a column hold
 Why not `pa.array` (nor `to_numpy`, nor `take` with numpy indices): its first call in a process imports pandas
 (to ask whether the values are a DataFrame or a Series), 0.2-0.4 s of a cold `g3dlf-data ingest` of a scene,
 which never uses pandas. An array built from its buffers asks nothing. Binary and string values are joined in
-one copy, not grown value by value. The types are the ones the table schemas use; any other is a `TypeError`.
+one copy, not grown value by value (or none, when they are views lying end to end in one buffer already). The
+types are the ones the table schemas use; any other is a `TypeError`.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def _bytes_like(values: Sequence[Any], arrow_type: pa.DataType) -> pa.Array:
             present = [v.encode("utf-8") for v in present]
             data = b"".join(present)
     else:
-        data = b"".join(present)
+        data = _end_to_end(present)
     sizes = np.zeros(len(values), dtype=np.int64)
     lengths = np.fromiter(map(len, present), dtype=np.int64, count=len(present))
     if validity is None:
@@ -84,6 +85,20 @@ def _bytes_like(values: Sequence[Any], arrow_type: pa.DataType) -> pa.Array:
     else:
         sizes[[i for i, v in enumerate(values) if v is not None]] = lengths
     return pa.Array.from_buffers(arrow_type, len(values), [validity, _offsets(sizes), pa.py_buffer(data)])
+
+
+def _end_to_end(values: Sequence[Any]) -> pa.Buffer | bytes:
+    """Binary values joined end to end: when they are memoryviews that already lie end to end in one buffer (a
+    reader's read buffer), that memory itself, kept alive by the views; else one copy of each."""
+    if not values or any(type(v) is not memoryview for v in values):
+        return b"".join(values)
+    buffers = [pa.py_buffer(v) for v in values]
+    start = end = buffers[0].address
+    for buffer in buffers:
+        if buffer.address != end:
+            return b"".join(values)
+        end += buffer.size
+    return pa.foreign_buffer(start, end - start, base=values)
 
 
 def _lists(values: Sequence[Any], arrow_type: pa.ListType) -> pa.Array:

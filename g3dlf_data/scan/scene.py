@@ -52,10 +52,10 @@ class Frame:
     frame_index: int
     camera_to_world: np.ndarray  # (4, 4) float64, OpenCV camera -> world; all NaN when invalid
     pose_valid: bool
-    color: bytes
+    color: bytes | memoryview  # a reader may hand out views of its read buffers (no copy)
     color_encoding: str  # one of COLOR_ENCODINGS
     color_intrinsics: Intrinsics
-    depth: bytes
+    depth: bytes | memoryview
     depth_encoding: str  # one of DEPTH_ENCODINGS
     depth_intrinsics: Intrinsics
     depth_scale: float  # stored depth units per metre (1000.0: millimetres)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import struct
 import zlib
@@ -70,6 +71,7 @@ JPEG_END_SEARCH = 64  # the end marker must lie within this many trailing bytes 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_END_SEARCH = 16  # the IEND chunk is the last 12 bytes of a PNG
 MAX_LISTED_RANGES = 40  # report details list at most this many index ranges
+READ_FRAMES = 32  # frames whose payloads one read brings in (`SensFile.payloads`); the shard writer's batch size
 
 
 @dataclass
@@ -455,19 +457,54 @@ class SensFile:
                     defects[index] = "corrupt_depth"
         return defects
 
-    def payloads(self, indices: Sequence[int]) -> Iterator[tuple[int, bytes, bytes]]:
-        """(frame index, colour payload, depth payload) of each wanted frame, seeking past the others."""
-        with open_input(self.path) as f:
-            for index in indices:
-                f.seek(int(self.payload_offsets[index]))
-                color = f.read(int(self.color_sizes[index]))
-                depth = f.read(int(self.depth_sizes[index]))
-                expected = int(self.color_sizes[index] + self.depth_sizes[index])
-                if len(color) + len(depth) < expected:  # the file shrank since it was opened
-                    raise self._truncated(
-                        f"frame {index} payloads", int(self.payload_offsets[index]), expected, len(color) + len(depth)
-                    )
-                yield index, color, depth
+    def payloads(self, indices: Sequence[int]) -> Iterator[tuple[int, memoryview, memoryview]]:
+        """(frame index, colour payload, depth payload) of each wanted frame, seeking past the others.
+
+        `READ_FRAMES` frames at a time are read straight into two buffers, their colour payloads end to end in one
+        and their depth payloads in the other (locally one preadv a run of consecutive frames, the records between
+        them read into a scratch buffer; on object storage one ranged GET a run): a payload is a memoryview of its
+        buffer, and a writer given a group's payloads in order takes each buffer as it is, with no copy.
+        """
+        indices = np.asarray(indices, dtype=np.int64)
+        with open_input(self.path, buffering=0) as f:
+            for start in range(0, len(indices), READ_FRAMES):
+                group = indices[start : start + READ_FRAMES]
+                color_at = np.concatenate([[0], np.cumsum(self.color_sizes[group])])
+                depth_at = np.concatenate([[0], np.cumsum(self.depth_sizes[group])])
+                colors = memoryview(np.empty(int(color_at[-1]), np.uint8))
+                depths = memoryview(np.empty(int(depth_at[-1]), np.uint8))
+                record = memoryview(bytearray(_FRAME_RECORD.itemsize))
+                for run in np.split(np.arange(len(group)), np.flatnonzero(np.diff(group) != 1) + 1):
+                    views = [record]  # before each frame but the first: the next frame's record
+                    for k in run:
+                        views += [colors[color_at[k] : color_at[k + 1]], depths[depth_at[k] : depth_at[k + 1]], record]
+                    self._read_into(f, int(self.payload_offsets[group[run[0]]]), views[1:-1], int(group[run[0]]))
+                for k, index in enumerate(group.tolist()):
+                    yield index, colors[color_at[k] : color_at[k + 1]], depths[depth_at[k] : depth_at[k + 1]]
+
+    def _read_into(self, f: BinaryIO, offset: int, views: list[memoryview], first_frame: int) -> None:
+        """Fill ``views`` in turn with the file's bytes from ``offset`` on (the payloads of a run of frames starting
+        at ``first_frame``); a file that ends first (it shrank since it was opened) is an `InputError`."""
+        expected = sum(len(v) for v in views)
+        if isinstance(self.path, S3Path):
+            data = memoryview(f.read_at(expected, offset))
+            got, position = len(data), 0
+            for view in views:
+                view[:] = data[position : position + len(view)]
+                position += len(view)
+        else:
+            got, fd = 0, f.fileno()
+            while views:
+                read = os.preadv(fd, views, offset + got)
+                if not read:
+                    break
+                got += read
+                while views and read >= len(views[0]):
+                    read -= len(views.pop(0))
+                if read:
+                    views[0] = views[0][read:]
+        if got < expected:
+            raise self._truncated(f"frame {first_frame} payloads", offset, expected, got)
 
 
 def _is_zlib_header(head: bytes) -> bool:
@@ -481,7 +518,8 @@ def _intrinsics(matrix: np.ndarray, width: int, height: int) -> Intrinsics:
 
 @dataclass
 class _SensFrameStream:
-    """``Scene.frames``: each call re-opens the .sens and yields the kept frames, payloads read lazily."""
+    """``Scene.frames``: each call re-opens the .sens and yields the kept frames, payloads read as they are reached
+    (`SensFile.payloads`: memoryviews of a buffer per `READ_FRAMES` frames)."""
 
     sens: SensFile
     frame_indices: np.ndarray  # (K,) .sens indices of the frames to yield
