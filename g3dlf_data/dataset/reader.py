@@ -330,7 +330,10 @@ class DatasetReader:
                 return parquet_dataset(paths, schema).to_table(columns=schema.names)
 
         def read(path: StoragePath) -> pa.Table:  # locally a file at a time is ~7x faster than the dataset scanner
-            return parquet_file(path).read(columns=schema.names, use_threads=False).cast(schema)
+            table = parquet_file(path).read(columns=schema.names, use_threads=False)
+            if table.schema.equals(schema):  # no cast: Table.cast imports pyarrow.compute, ~0.1 s of a cold ingest
+                return table.replace_schema_metadata(schema.metadata)
+            return table.cast(schema)
 
         with ThreadPoolExecutor(max_workers=LOCAL_SCAN_THREADS) as pool:
             return pa.concat_tables(pool.map(read, paths))
@@ -427,7 +430,9 @@ class DatasetReader:
             table = self._scan("frames", paths, names)
         scene = np.asarray(table["scene_id"].to_pylist())  # (no `to_numpy`: its first call imports pandas)
         order = np.lexsort((arrow_columns.numpy_values(table["frame_index"]), scene))
-        table, scene = table.take(arrow_columns.column(order, pa.int64())), scene[order]
+        # parts hold their frames in order, so mostly no take (its first call imports pyarrow.compute: ~0.1 s)
+        if np.any(order != np.arange(len(order))):
+            table, scene = table.take(arrow_columns.column(order, pa.int64())), scene[order]
         starts = np.searchsorted(scene, scene_ids, side="left")
         ends = np.searchsorted(scene, scene_ids, side="right")
         return {s: table.slice(a, b - a) for s, a, b in zip(scene_ids, starts, ends)}

@@ -154,6 +154,21 @@ def test_help_starts_fast_without_heavy_imports():
     assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
 
 
+def test_ingest_imports_neither_pandas_nor_pyarrow_compute(tmp_path):
+    """A one-scene ingest as typed (catalog included) never needs pandas or pyarrow.compute, 0.1-0.4 s of its start."""
+    from g3dlf_data.synth.scannet import write_scannet_release
+
+    release = write_scannet_release(tmp_path / "raw", scenes=1, frames=4, color_size=(32, 24), depth_size=(16, 12))
+    code = (
+        "import sys, cli.data as d; from typer.testing import CliRunner; "
+        f"r = CliRunner().invoke(d.app, ['ingest', 'scannet', {str(release.root)!r}, '--out', "
+        f"{str(tmp_path / 'ds')!r}, '--no-progress']); assert r.exit_code == 0, r.output; "
+        "print(sorted(m for m in ('pandas', 'pyarrow.compute', 'pyarrow.parquet') if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert proc.stdout.strip().splitlines()[-1:] == ["['pyarrow.parquet']"], proc.stdout + proc.stderr
+
+
 def test_query_region_png(tiny_dataset, tmp_path):
     import cv2
 
