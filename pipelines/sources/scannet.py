@@ -18,6 +18,7 @@ import os
 import re
 import struct
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator, Sequence
@@ -461,26 +462,38 @@ class SensFile:
         """(frame index, colour payload, depth payload) of each wanted frame, seeking past the others.
 
         `READ_FRAMES` frames at a time are read straight into two buffers, their colour payloads end to end in one
-        and their depth payloads in the other (locally one preadv a run of consecutive frames, the records between
-        them read into a scratch buffer; on object storage one ranged GET a run): a payload is a memoryview of its
-        buffer, and a writer given a group's payloads in order takes each buffer as it is, with no copy.
+        and their depth payloads in the other (`_read_group`), the next group on a thread while this one's frames
+        are used: a payload is a memoryview of its buffer, and a writer given a group's payloads in order takes
+        each buffer as it is, with no copy.
         """
         indices = np.asarray(indices, dtype=np.int64)
-        with open_input(self.path, buffering=0) as f:
-            for start in range(0, len(indices), READ_FRAMES):
-                group = indices[start : start + READ_FRAMES]
+        groups = [indices[start : start + READ_FRAMES] for start in range(0, len(indices), READ_FRAMES)]
+        with open_input(self.path, buffering=0) as f, ThreadPoolExecutor(1, thread_name_prefix="sens-read") as pool:
+            ahead = pool.submit(self._read_group, f, groups[0]) if groups else None
+            for number, group in enumerate(groups):
+                colors, depths = ahead.result()
+                if number + 1 < len(groups):
+                    ahead = pool.submit(self._read_group, f, groups[number + 1])
                 color_at = np.concatenate([[0], np.cumsum(self.color_sizes[group])])
                 depth_at = np.concatenate([[0], np.cumsum(self.depth_sizes[group])])
-                colors = memoryview(np.empty(int(color_at[-1]), np.uint8))
-                depths = memoryview(np.empty(int(depth_at[-1]), np.uint8))
-                record = memoryview(bytearray(_FRAME_RECORD.itemsize))
-                for run in np.split(np.arange(len(group)), np.flatnonzero(np.diff(group) != 1) + 1):
-                    views = [record]  # before each frame but the first: the next frame's record
-                    for k in run:
-                        views += [colors[color_at[k] : color_at[k + 1]], depths[depth_at[k] : depth_at[k + 1]], record]
-                    self._read_into(f, int(self.payload_offsets[group[run[0]]]), views[1:-1], int(group[run[0]]))
                 for k, index in enumerate(group.tolist()):
                     yield index, colors[color_at[k] : color_at[k + 1]], depths[depth_at[k] : depth_at[k + 1]]
+
+    def _read_group(self, f: BinaryIO, group: np.ndarray) -> tuple[memoryview, memoryview]:
+        """The colour payloads of the frames ``group`` (ascending .sens indices) end to end, and their depth
+        payloads: locally one preadv a run of consecutive frames (the records between them go to a scratch buffer),
+        on object storage one ranged GET a run."""
+        color_at = np.concatenate([[0], np.cumsum(self.color_sizes[group])])
+        depth_at = np.concatenate([[0], np.cumsum(self.depth_sizes[group])])
+        colors = memoryview(np.empty(int(color_at[-1]), np.uint8))
+        depths = memoryview(np.empty(int(depth_at[-1]), np.uint8))
+        record = memoryview(bytearray(_FRAME_RECORD.itemsize))
+        for run in np.split(np.arange(len(group)), np.flatnonzero(np.diff(group) != 1) + 1):
+            views = [record]  # before each frame but the first: the next frame's record
+            for k in run:
+                views += [colors[color_at[k] : color_at[k + 1]], depths[depth_at[k] : depth_at[k + 1]], record]
+            self._read_into(f, int(self.payload_offsets[group[run[0]]]), views[1:-1], int(group[run[0]]))
+        return colors, depths
 
     def _read_into(self, f: BinaryIO, offset: int, views: list[memoryview], first_frame: int) -> None:
         """Fill ``views`` in turn with the file's bytes from ``offset`` on (the payloads of a run of frames starting
