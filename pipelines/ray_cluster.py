@@ -15,12 +15,23 @@ Failures:
 - a scene whose data is bad comes back as a 'failed' outcome (`ingest_scene` catches
   `G3dlfError`), so it is reported once and never retried;
 - an unexpected exception in a task (a bug) stops the run, as it does on the local engine.
+
+Authentication (Ray >= 2.61 runs every cluster with token authentication unless ``RAY_AUTH_MODE=disabled``):
+`preflight` checks, before any dataset is touched, that this machine has a token (``RAY_AUTH_TOKEN``, the file
+``RAY_AUTH_TOKEN_PATH`` names, or ``~/.ray/auth_token``, in Ray's order) and that the cluster accepts it, and turns
+each refusal (no token, a wrong one, a cluster in the other mode) into one line naming what to set. A local cluster
+started for a run gets a throwaway token held in this process's environment, so nothing is written to ``~/.ray``.
 """
 
 from __future__ import annotations
 
+import os
+import secrets
 import socket
+import sys
+import tempfile
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 from g3dlf_data.dataset.reader import Mapper
@@ -36,6 +47,16 @@ RAW_BYTES_PER_MEMORY_BYTE = 8
 START_HINT = (
     "start one with `ray start --head` and pass the address it prints (or 'auto' on that machine) to --ray-address"
 )
+AUTH_MODE_VARIABLE = "RAY_AUTH_MODE"
+TOKEN_VARIABLE = "RAY_AUTH_TOKEN"
+TOKEN_PATH_VARIABLE = "RAY_AUTH_TOKEN_PATH"
+TOKEN_HINT = (
+    f"copy the cluster's token (`ray get-auth-token` on its head node) to ~/.ray/auth_token on this machine, "
+    f"or to a file {TOKEN_PATH_VARIABLE} names, or set {TOKEN_VARIABLE} to it (docs/ray.md)"
+)
+# The token of the clusters this process starts for a run (`--engine ray` without --ray-address) when the machine has
+# none: kept in this process's environment, which the cluster's processes inherit, never written to disk.
+_RUN_TOKEN = secrets.token_hex(32)
 
 
 def ray_module():
@@ -64,10 +85,126 @@ def check_reachable(address: str | None, timeout_s: float = 10.0) -> None:
         ) from None
 
 
+def token_mode() -> bool:
+    """Whether this process uses Ray's token authentication: ``RAY_AUTH_MODE`` unset (token, Ray >= 2.61's default)
+    or anything but ``disabled``."""
+    return os.environ.get(AUTH_MODE_VARIABLE, "token").strip().lower() != "disabled"
+
+
+def default_token_path() -> Path:
+    """Where Ray keeps a machine's token when neither variable names one: ``~/.ray/auth_token``."""
+    return Path.home() / ".ray" / "auth_token"
+
+
+def token_source() -> str | None:
+    """Where this machine's Ray token comes from, in Ray's order (``RAY_AUTH_TOKEN``, the file
+    ``RAY_AUTH_TOKEN_PATH`` names, ``~/.ray/auth_token``), or None when there is none. A ``RAY_AUTH_TOKEN_PATH``
+    naming a missing or empty file is an error, as it is to Ray."""
+    if os.environ.get(TOKEN_VARIABLE, "").strip():
+        return TOKEN_VARIABLE
+    named = os.environ.get(TOKEN_PATH_VARIABLE)
+    if named:
+        path = Path(named).expanduser()
+        if not _has_text(path):
+            raise G3dlfError(
+                f"{TOKEN_PATH_VARIABLE} names {path}, which is missing or empty: put the cluster's token there "
+                f"(`ray get-auth-token` on its head node prints it), or unset {TOKEN_PATH_VARIABLE} (docs/ray.md)"
+            )
+        return f"{path} ({TOKEN_PATH_VARIABLE})"
+    default = default_token_path()
+    return str(default) if _has_text(default) else None
+
+
+def _has_text(path: Path) -> bool:
+    try:
+        return bool(path.read_text(encoding="utf-8").strip())
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def check_token_present() -> None:
+    """In token mode, fail unless this machine has a token to send (Ray's own error is a traceback)."""
+    if token_mode() and token_source() is None:
+        raise G3dlfError(
+            f"Ray token authentication is on ({AUTH_MODE_VARIABLE} unset: Ray >= 2.61's default) and this machine "
+            f"has no token: {TOKEN_HINT}"
+        )
+
+
+def refusal_message(err: Exception, where: str) -> str:
+    """One line for the cluster at ``where`` refusing this client's authentication: what is wrong and what to set."""
+    text = " ".join(str(err).split())
+    if not token_mode():
+        return (
+            f"the Ray cluster at {where} requires a token and {AUTH_MODE_VARIABLE}=disabled here: unset "
+            f"{AUTH_MODE_VARIABLE} and {TOKEN_HINT}"
+        )
+    if "authentication disabled" in text:
+        return (
+            f"the Ray cluster at {where} runs without authentication (started with {AUTH_MODE_VARIABLE}=disabled) "
+            f"and this machine sends a token: restart the cluster with one (docs/ray.md), or set "
+            f"{AUTH_MODE_VARIABLE}=disabled here too to use it as it is"
+        )
+    source = token_source()
+    if source is not None and ("InvalidAuthToken" in text or "incorrect" in text):
+        return (
+            f"the Ray cluster at {where} rejected this machine's token (from {source}): it is not that cluster's "
+            f"token; put the output of `ray get-auth-token` on its head node in {source} instead (docs/ray.md)"
+        )
+    return f"the Ray cluster at {where} refused this client ({text}); {TOKEN_HINT}"
+
+
+@contextmanager
+def _stderr_held() -> Iterator[list[bool]]:
+    """File descriptor 2 redirected into a temporary file for the block (Ray's C++ client logs its own rendition
+    of a refused connection there); what it caught is written back to stderr unless the block sets ``drop[0]``."""
+    drop = [False]
+    with tempfile.TemporaryFile() as held:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(held.fileno(), 2)
+        try:
+            yield drop
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            if not drop[0]:
+                held.seek(0)
+                sys.stderr.write(held.read().decode(errors="replace"))
+                sys.stderr.flush()
+
+
+def check_accepted(ray, address: str) -> None:
+    """Ask the cluster's GCS at ``address`` ('auto' or HOST:PORT) whether it accepts this client, one quick request
+    (no driver is started); a refusal or no cluster found is one line."""
+    from ray._private.services import canonicalize_bootstrap_address_or_die
+    from ray._raylet import GcsClient
+
+    problem = None
+    with _stderr_held() as drop:
+        try:
+            gcs = canonicalize_bootstrap_address_or_die(address)
+            where = gcs if gcs == address else f"{gcs} (--ray-address {address})"
+            GcsClient(address=gcs, cluster_id=None)
+        except ray.exceptions.AuthenticationError as err:
+            problem = refusal_message(err, where)
+        except (ConnectionError, ray.exceptions.RpcError) as err:  # nothing found for 'auto', or not a Ray GCS
+            first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            problem = f"no Ray cluster answers at --ray-address {address} ({first_line}); {START_HINT}"
+        drop[0] = problem is not None
+    if problem is not None:
+        raise G3dlfError(problem)
+
+
 def preflight(address: str | None) -> None:
-    """Fail before any dataset is touched when Ray is missing or the cluster address answers nothing."""
-    ray_module()
+    """Fail before any dataset is touched when Ray is missing, the cluster address answers nothing, this machine has
+    no token for a token cluster, or the cluster refuses the one it has."""
+    ray = ray_module()
     check_reachable(address)
+    if address and "://" not in address:
+        check_token_present()
+        check_accepted(ray, address)
 
 
 def task_memory_bytes(task: SceneTask) -> int:
@@ -114,8 +251,12 @@ def _connected(ray, address: str | None, num_cpus: int | None) -> Iterator[None]
     this process is already connected; a cluster started here is shut down after."""
     started_here = not ray.is_initialized()
     if started_here:
+        if not address and token_mode() and token_source() is None:
+            os.environ[TOKEN_VARIABLE] = _RUN_TOKEN  # else ray.init would write one to ~/.ray/auth_token
         try:
             ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False)
+        except ray.exceptions.AuthenticationError as err:
+            raise G3dlfError(refusal_message(err, str(address))) from None
         except ConnectionError as err:
             raise G3dlfError(f"could not reach the Ray cluster at {address}: {err}; {START_HINT}") from None
     try:
