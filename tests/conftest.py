@@ -1,7 +1,10 @@
-"""Shared fixtures: a small hand-built scene with known geometry, written through the shard writer."""
+"""Shared fixtures: a small hand-built scene with known geometry, written through the shard writer; the S3-API
+servers (tests/s3_fixtures.py) and Ray (tests/ray_fixtures.py). At the end of the session, the run fails if anything
+in ``~/.ray`` was created or changed (the tests' Ray token lives in their temporary directory)."""
 
 from __future__ import annotations
 
+import sys
 import zlib
 from pathlib import Path
 
@@ -99,7 +102,44 @@ def tiny_dataset(tmp_path: Path) -> Path:
     return out
 
 
+from tests.ray_fixtures import ray_address, ray_auth_token  # noqa: E402,F401  (Ray's token and two-node cluster)
 from tests.s3_fixtures import s3_bucket, s3_server, seaweedfs  # noqa: E402,F401  (the S3-API server fixtures)
+
+RAY_HOME = Path.home() / ".ray"
+_RAY_HOME_BEFORE = pytest.StashKey[dict]()
+
+
+def folder_state(folder: Path) -> dict[str, int]:
+    """Every entry under ``folder`` (itself as ".") with its modification time; empty when it does not exist."""
+    if not folder.is_dir():
+        return {}
+    return {".": folder.stat().st_mtime_ns} | {
+        p.relative_to(folder).as_posix(): p.lstat().st_mtime_ns for p in folder.rglob("*")
+    }
+
+
+def changed_entries(before: dict[str, int], after: dict[str, int]) -> list[str]:
+    """Entries of ``after`` that are new or modified since ``before``."""
+    return sorted(name for name, mtime in after.items() if before.get(name) != mtime)
+
+
+def pytest_sessionstart(session) -> None:
+    session.config.stash[_RAY_HOME_BEFORE] = folder_state(RAY_HOME)
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    before = session.config.stash.get(_RAY_HOME_BEFORE, None)
+    if before is None:
+        return
+    changed = changed_entries(before, folder_state(RAY_HOME))
+    if changed:
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+        message = f"the tests created or changed {', '.join(changed)} in {RAY_HOME}: Ray must use the session's token"
+        if reporter is not None:
+            reporter.write_line(f"ERROR: {message}", red=True)
+        else:
+            print(f"ERROR: {message}", file=sys.stderr)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def joined_by_scene(pairs) -> dict:

@@ -1,13 +1,14 @@
-"""Ingest, training-frames and validate on a real local Ray cluster (a head node and a worker node, 1 CPU each,
-on this machine).
-
-The cluster is started once for the module by Ray's own multi-node test harness and stopped after;
-every ingest connects to it by address, as a user's driver would.
+"""Ingest, training-frames and validate on a real Ray cluster started as docs/ray.md says (a head node and a worker
+node joined to it, 1 CPU each, on this machine, token authentication on; fixture `ray_address` of
+tests/ray_fixtures.py); every run connects to it by address, as a user's driver would. Also: each way of failing to
+authenticate is one line before the dataset is touched, and a run without --ray-address starts (and stops) a local
+cluster of its own in either authentication mode, leaving nothing in the home folder.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -24,24 +25,11 @@ from g3dlf_data.errors import G3dlfError
 from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 from pipelines.ingest_driver import ingest
-from pipelines.ray_cluster import ray_mapper
+from tests.ray_fixtures import short_temp_dir
 
 ray = pytest.importorskip("ray")
-from ray.cluster_utils import Cluster  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
-NODE = {"num_cpus": 1, "object_store_memory": 80 << 20}
-
-
-@pytest.fixture(scope="module")
-def ray_address():
-    """HOST:PORT of a two-node cluster (head + worker, 1 CPU each) on this machine, for the module."""
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    cluster = Cluster(initialize_head=True, head_node_args={**NODE, "include_dashboard": False})
-    cluster.add_node(**NODE)
-    cluster.wait_for_nodes()
-    yield cluster.address
-    cluster.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -72,14 +60,6 @@ def shard_bytes(dataset: Path) -> dict[str, bytes]:
         p.relative_to(dataset).as_posix(): p.read_bytes()
         for p in sorted(dataset.rglob("*.parquet")) + [dataset / MANIFEST]
     }
-
-
-def test_ray_and_local_engines_write_identical_bytes(ray_address, release, reference, tmp_path):
-    out = tmp_path / "ds"
-    report = ingest("scannet", release.root, out, engine="ray", ray_address=ray_address, progress=False)
-    assert sorted(report.scenes_written) == [s.scene_id for s in release.scenes]
-    assert shard_bytes(out) == reference
-    assert validate_dataset(out, reprojection=False).ok
 
 
 def test_a_reference_folder_on_ray_gives_the_local_engines_bytes(ray_address, release, tmp_path):
@@ -186,19 +166,32 @@ def test_missing_ray_names_the_extra_and_writes_nothing(release, tmp_path, monke
     assert not (tmp_path / "ds").exists()
 
 
+def cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "cli.data", *args], cwd=REPO, capture_output=True, text=True, env=env, timeout=300
+    )
+
+
 def cli_output(*args: str) -> str:
-    done = subprocess.run([sys.executable, "-m", "cli.data", *args], cwd=REPO, capture_output=True, text=True)
+    done = cli(*args)
     assert done.returncode in (0, 1), done.stderr
     return done.stdout
 
 
-def test_training_frames_and_validate_on_ray_match_the_local_engine(ray_address, release, tmp_path):
-    """One Ray task per scene for `training-frames` and `validate`, the driver writing only the summary: the
-    training frames are byte-identical to the local engine's and the validation report is the same."""
-    local = tmp_path / "local"
-    ingest("scannet", release.root, local, progress=False)
+def test_the_documented_cluster_runs_ingest_training_frames_and_validate_like_the_local_engine(
+    ray_address, release, reference, tmp_path
+):
+    """docs/ray.md's commands through --ray-address on the two-node cluster: ingest writes the local engine's shards
+    and manifest byte for byte, training-frames its training frames (one Ray task per scene, the driver writing
+    only the summary), and validate prints the local engine's report."""
     on_ray = tmp_path / "ray"
-    shutil.copytree(local, on_ray)
+    ingested = cli("ingest", "scannet", str(release.root), "--out", str(on_ray), "--engine", "ray",
+                   "--ray-address", ray_address, "--no-progress")  # fmt: skip
+    assert ingested.returncode == 0, ingested.stderr
+    assert f"{len(release.scenes)} scene(s) written" in ingested.stdout
+    assert shard_bytes(on_ray) == reference
+    local = tmp_path / "local"
+    shutil.copytree(on_ray, local)
     built = build_training_frames(local, color_min_side=60, progress=False)
     frames = cli_output(
         "training-frames", str(on_ray), "--min-side", "60", "--engine", "ray", "--ray-address", ray_address
@@ -209,9 +202,56 @@ def test_training_frames_and_validate_on_ray_match_the_local_engine(ray_address,
     assert all((local / name).read_bytes() == (on_ray / name).read_bytes() for name in written)
     report = cli_output("validate", str(local), "--sample-frames", "2")
     assert "scene0000_00" in report  # the re-projection lines (and problems: views are cycled) of every scene
-    assert (
-        cli_output("validate", str(local), "--sample-frames", "2", "--engine", "ray", "--ray-address", ray_address)
-        == report
-    )
-    same = validate_dataset(local, sample_frames=2, mapper=ray_mapper(ray_address))
-    assert same.checked == validate_dataset(local, sample_frames=2).checked and same.checked["reprojected scenes"] == 3
+    assert cli_output(
+        "validate", str(on_ray), "--sample-frames", "2", "--engine", "ray", "--ray-address", ray_address
+    ) == report.replace(str(local), str(on_ray))
+    ray.init(address=ray_address)
+    try:
+        assert sum(node["Alive"] for node in ray.nodes()) == 2, "the worker node did not join the head"
+    finally:
+        ray.shutdown()
+
+
+def client_env(tmp_path: Path, **variables: str) -> dict[str, str]:
+    """This process's environment with an empty home and none of Ray's token variables, plus ``variables``."""
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE")}
+    home = tmp_path / "home"
+    home.mkdir(exist_ok=True)
+    return {**env, "HOME": str(home), **variables}
+
+
+@pytest.mark.parametrize(
+    "variables, expected",
+    [
+        ({"RAY_AUTH_TOKEN": "0" * 64}, r"rejected this machine's token \(from RAY_AUTH_TOKEN\): it is not that"),
+        ({}, r"this machine has no token: copy the cluster's token .* ~/\.ray/auth_token .*RAY_AUTH_TOKEN_PATH"),
+        ({"RAY_AUTH_TOKEN_PATH": "/nonexistent/auth_token"}, r"RAY_AUTH_TOKEN_PATH names /nonexistent/auth_token, wh"),
+        ({"RAY_AUTH_MODE": "disabled"}, r"requires a token and RAY_AUTH_MODE=disabled here: unset RAY_AUTH_MODE"),
+    ],
+    ids=["wrong token", "no token", "token file missing", "auth disabled here"],
+)
+def test_a_client_the_cluster_refuses_gets_one_line_and_nothing_is_written(
+    ray_address, release, tmp_path, variables, expected
+):
+    out = tmp_path / "ds"
+    done = cli("ingest", "scannet", str(release.root), "--out", str(out), "--engine", "ray", "--ray-address",
+               ray_address, "--no-progress", env=client_env(tmp_path, **variables))  # fmt: skip
+    assert done.returncode == 2 and not done.stdout
+    assert len(done.stderr.splitlines()) == 1, done.stderr
+    assert re.match(r"error: .*" + expected, done.stderr), done.stderr
+    assert not out.exists() and not (tmp_path / "home" / ".ray").exists()
+
+
+@pytest.mark.parametrize("mode", ["token", "disabled"])
+def test_without_an_address_a_local_cluster_runs_in_either_mode_and_leaves_no_token(tiny_dataset, tmp_path, mode):
+    """No token anywhere (an empty home): the run's own cluster gets a throwaway token in token mode, none when
+    disabled; either way the report is the local engine's and nothing is written to ~/.ray."""
+    env = client_env(tmp_path, **({"RAY_AUTH_MODE": "disabled"} if mode == "disabled" else {}))
+    env["RAY_TMPDIR"] = str(short_temp_dir())
+    args = ["validate", str(tiny_dataset), "--no-reprojection"]
+    local = cli(*args)
+    on_ray = cli(*args, "--engine", "ray", env=env)
+    assert on_ray.returncode == local.returncode == 0, on_ray.stderr
+    assert on_ray.stdout == local.stdout
+    assert not (tmp_path / "home" / ".ray").exists()
+    shutil.rmtree(env["RAY_TMPDIR"], ignore_errors=True)
