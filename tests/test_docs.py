@@ -10,6 +10,8 @@ Checks, over every file of the repository (git's tracked and not-ignored files):
 - the README stays short (at most 250 lines) and links every docs page, and the docs index lists them all;
 - every command line in a fenced block of the README or a docs page names a real subcommand of `g3dlf-data`
   or `g3dlf`, and every ``--flag`` on it is an option of that command.
+- docs/ray.md's one-machine sequence runs as written on a fresh home folder (marked ``docs_sequence``: it starts
+  a Ray cluster; plain ``pytest``, as CI runs it, includes it).
 The checker functions are tested on small texts first, so a broken checker cannot pass silently.
 """
 
@@ -17,8 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import shlex
+import shutil
+import socket
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -513,3 +518,69 @@ def test_model_doc_names_every_reference_behaviour_flag() -> None:
     missing = [name for name in flags if f"`{name}`" not in text]
     missing += [f'{name} = "{value}"' for name, values in flags.items() for value in values if f'"{value}"' not in text]
     assert not missing, f"{DOCS}/g3dlf-model.md does not document: {', '.join(missing)}"
+
+
+# ---------------------------------------------------------------------------------------------- command sequences
+
+
+def fenced_lines_under(markdown: str, heading: str) -> list[str]:
+    """The command lines of the first fenced block after the heading line ``heading`` (comments and blanks dropped)."""
+    section = markdown.split(f"\n{heading}\n", 1)[1]
+    block = FENCED_BLOCK.search(section)
+    assert block is not None, f"no fenced block under {heading!r}"
+    return [line for line in fenced_command_lines(block.group(0)) if line.strip() and not line.lstrip().startswith("#")]
+
+
+def port_in_use(port: int) -> bool:
+    with socket.socket() as probe:
+        return probe.connect_ex(("127.0.0.1", port)) == 0
+
+
+RAY_DEFAULT_PORTS = (6379, 8265, 10001, 52365)  # GCS, dashboard, Ray Client server, dashboard agent
+RAY_STOP = ".venv/bin/ray stop"
+
+
+@pytest.mark.docs_sequence
+def test_ray_page_one_machine_sequence_runs_as_written_with_an_empty_home(tmp_path: Path) -> None:
+    """Every line of docs/ray.md's "On one machine" block, as written, in a fresh folder with an empty home and none of
+    Ray's variables set (a fresh machine): the token is made, the head starts with it, ingest, training-frames and
+    validate run through --ray-address auto. The one stand-in is for `ray stop`, which stops every Ray process of the
+    machine (a user's own, other test runs'): the node this sequence started is stopped through its process group.
+    Ray's session files go to a folder of the test's (RAY_TMPDIR), so 'auto' finds this cluster."""
+    pytest.importorskip("ray")
+    from tests.ray_fixtures import short_temp_dir, stop_ray_node
+
+    lines = fenced_lines_under((REPO / DOCS / "ray.md").read_text(encoding="utf-8"), "## On one machine")
+    assert any("ray start --head" in line for line in lines) and lines[-1] == RAY_STOP, lines
+    busy = [port for port in RAY_DEFAULT_PORTS if port_in_use(port)]
+    if busy:
+        pytest.skip(f"Ray's default ports {busy} are in use on this machine; the sequence as written needs them")
+    work, home, ray_tmp = tmp_path / "work", tmp_path / "home", short_temp_dir()
+    work.mkdir()
+    home.mkdir()
+    (work / ".venv").symlink_to(REPO / ".venv")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_AUTH_", "RAY_ADDRESS"))}
+    env.update(HOME=str(home), RAY_TMPDIR=str(ray_tmp), PYTHONPATH=str(REPO), RAY_USAGE_STATS_ENABLED="0")
+    nodes, outputs = [], {}
+    try:
+        for line in lines:
+            if line == RAY_STOP:
+                for group in nodes:
+                    stop_ray_node(group)
+                continue
+            proc = subprocess.Popen(
+                ["bash", "-c", line], cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                start_new_session=True,
+            )  # fmt: skip
+            if "ray start" in line:
+                nodes.append(proc.pid)
+            stdout, stderr = proc.communicate(timeout=300)
+            assert proc.returncode == 0, f"{line}\n{stdout}\n{stderr}"
+            outputs[line.split()[1] if "g3dlf-data" in line else line] = stdout
+    finally:
+        for group in nodes:
+            stop_ray_node(group)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert len((home / ".ray" / "auth_token").read_text().strip()) >= 32  # the token the docs' second line made
+    assert "2 scene(s) written" in outputs["ingest"] and "2 scene(s) built" in outputs["training-frames"]
+    assert outputs["validate"].splitlines()[-1].startswith("OK: ")
