@@ -40,6 +40,8 @@ engine, cpus, root, out = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4
 empty_task_ms = None
 if engine == "ray":
     import ray
+    from pipelines.ray_cluster import provide_run_token
+    provide_run_token()  # a throwaway token for this cluster, as ingest's own local clusters get: nothing in ~/.ray
     ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
     @ray.remote(num_cpus=1)
     def warm():

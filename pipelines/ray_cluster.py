@@ -131,6 +131,14 @@ def check_token_present() -> None:
         )
 
 
+def provide_run_token() -> None:
+    """Call before this process starts a local cluster (``ray.init()`` without an address): in token mode, when the
+    machine has no token, the cluster gets a throwaway one through this process's environment (its processes
+    inherit it), so Ray does not create ``~/.ray/auth_token``, which later `ray start` runs would pick up."""
+    if token_mode() and token_source() is None:
+        os.environ[TOKEN_VARIABLE] = _RUN_TOKEN
+
+
 def refusal_message(err: Exception, where: str) -> str:
     """One line for the cluster at ``where`` refusing this client's authentication: what is wrong and what to set."""
     text = " ".join(str(err).split())
@@ -251,8 +259,8 @@ def _connected(ray, address: str | None, num_cpus: int | None) -> Iterator[None]
     this process is already connected; a cluster started here is shut down after."""
     started_here = not ray.is_initialized()
     if started_here:
-        if not address and token_mode() and token_source() is None:
-            os.environ[TOKEN_VARIABLE] = _RUN_TOKEN  # else ray.init would write one to ~/.ray/auth_token
+        if not address:
+            provide_run_token()
         try:
             ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False)
         except ray.exceptions.AuthenticationError as err:
