@@ -71,9 +71,12 @@ def synth_scannet(
     real_size: bool = typer.Option(
         False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."
     ),
+    vla3d_statements: int = typer.Option(
+        200, min=0, help="VLA-3D statements a scene (at least; written under OUT/VLA-3D/Scannet/); 0: no VLA-3D files."
+    ),
 ) -> None:
-    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse
-    files."""
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D, SceneVerse
+    and VLA-3D files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     release = write_scannet_release(
@@ -84,10 +87,13 @@ def synth_scannet(
         depth_size=depth_size and parse_size(depth_size),
         seed=seed,
         real_size=real_size,
+        vla3d_statements=vla3d_statements or None,
     )
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
     typer.echo(f"  ReferIt3D (Nr3D, Sr3D): {', '.join(map(str, release.referit3d_files))}")
+    if release.vla3d_root is not None:
+        typer.echo(f"  VLA-3D: {release.vla3d_root}")
 
 
 @synth_app.command("structured3d")
@@ -113,12 +119,19 @@ def synth_hm3d(
     out: Path = typer.Argument(..., help="Folder to write the HM3D scene folders into."),
     scenes: int = typer.Option(1, min=1),
     seed: int = typer.Option(0),
+    vla3d: Optional[Path] = typer.Option(
+        None, "--vla3d", help="Also write a VLA-3D release for the scenes here (DIR/HM3D/<scene>/)."
+    ),
 ) -> None:
-    """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt."""
+    """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt (and VLA-3D's files of them)."""
     from g3dlf_data.synth.hm3d import write_hm3d
 
     release = write_hm3d(out, scenes=scenes, seed=seed)
     typer.echo(f"wrote {scenes} HM3D scene(s) under {release.root}")
+    if vla3d is not None:
+        from g3dlf_data.synth.vla3d import write_vla3d
+
+        typer.echo(f"  VLA-3D: {write_vla3d(vla3d, hm3d=release.scenes)}")
 
 
 # ---- catalog / info / validate --------------------------------------------------------------------

@@ -3,8 +3,8 @@
 In: the raw root, the options every source shares (declared once, in `shared_options`), the source's own
 convenience flags (`SOURCE_FLAGS`, optional) and ``--option KEY=VALUE`` for any field of its reader's
 ``Options`` dataclass. Out: the ingest summary (or the ``--dry-run`` plan) on stdout; exit 1 when a scene
-failed. A source's language flags (``--scanrefer``, ``--referit3d``, ``--sceneverse``) are offered only when it
-takes them (`ScanSource.language_inputs`), and ``--split`` lists its splits.
+failed. A source's language flags (``--scanrefer``, ``--referit3d``, ``--sceneverse``, ``--vla3d``) are offered
+only when it takes them (`ScanSource.language_inputs`), and ``--split`` lists its splits.
 """
 
 from __future__ import annotations
@@ -53,6 +53,13 @@ def shared_options(
     ),
     sceneverse: Optional[str] = typer.Option(
         None, callback=existing_folder, help="SceneVerse root (holding {dataset}/; or s3://...)."
+    ),
+    vla3d: Optional[str] = typer.Option(
+        None,
+        "--vla3d",
+        callback=existing_folder,
+        help="VLA-3D release root (holding {vla3d}/) or its {vla3d}/ folder (or s3://...): referential statements, "
+        "read a scene file at a time.",
     ),
     option: Optional[List[str]] = typer.Option(None, "--option", metavar="KEY=VALUE", help=OPTION_HELP),
     workers: int = typer.Option(1, min=1, help="Scenes ingested in parallel."),
@@ -159,7 +166,7 @@ def ingest_command(source: RegisteredSource) -> Callable[..., None]:
     own = _parameters(own_flags)
     not_taken = {name for name in LANGUAGE_INPUTS if name not in source.language_inputs}
     shared = [
-        _with_help(p, dataset=source.sceneverse_dataset, splits="|".join(source.splits))
+        _with_help(p, dataset=source.sceneverse_dataset, splits="|".join(source.splits), vla3d=source.vla3d_folder)
         for p in _parameters(shared_options)
         if p.name not in not_taken
     ]
@@ -193,6 +200,7 @@ def run_ingest(
     scanrefer: Optional[str] = None,
     referit3d: Optional[List[str]] = None,
     sceneverse: Optional[str] = None,
+    vla3d: Optional[str] = None,
     scene: Optional[List[str]] = None,
     split: Optional[str] = None,
     workers: int = 1,
@@ -217,7 +225,7 @@ def run_ingest(
         return
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
-    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()))
+    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()), vla3d)
     report = ingest(
         source,
         root,

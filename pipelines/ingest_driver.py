@@ -8,7 +8,7 @@ written atomically with a completion marker; a rerun after a crash or Ctrl-C ski
 already complete (same settings) and redoes the rest, so the final dataset is identical to an
 uninterrupted run. Language annotations (ScanRefer, Nr3D / Sr3D, SceneVerse) are read once here,
 joined to each scene's instances, and every record that names an unknown scene, object or anchor
-is reported.
+is reported; VLA-3D's statements are read a scene file at a time by each scene's task (only listed here).
 
 ``root``, the annotation files and ``out`` may each be a local path or an ``s3://`` URI (see
 `g3dlf_data.storage`). A local dataset is locked against a second concurrent ingest; object storage
@@ -31,6 +31,7 @@ from itertools import islice
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
+import schemas
 from g3dlf_data.dataset.catalog import build_catalog, catalog_is_current
 from g3dlf_data.dataset.manifest import read_markers, write_manifest
 from g3dlf_data.dataset.report import IngestReport, ReportEntry, SceneReport
@@ -39,6 +40,7 @@ from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, StoragePath, as_path, find_cached, list_files, relative_files, store_cached
 from pipelines.annotations.join import LanguageInputs, check_language_inputs, load_language
 from pipelines.annotations.scanrefer import SpilledDescriptions
+from pipelines.annotations.vla3d import release_files, survey_release
 from pipelines.scene_tasks import (
     DryRunScene,
     SceneOutcome,
@@ -168,17 +170,20 @@ def ingest(
     selected = select_scenes(source, root, options, scenes, split)
     report = IngestReport(source)
     check_language_inputs(registered, language)
+    language = language.for_source(registered)
     fingerprint = options_fingerprint(source, options, language, frames_per_row_group)
     all_found = registered.reader.discover_scenes(root, options)
 
     with dataset_lock(out):
         done = read_markers(out)
+        _refuse_older_scenes(out, done, selected)
         present = relative_files(out) if done else set()
         todo = []
         for scene_id in selected:
             marker = done.get(scene_id)
             if (
                 marker is not None
+                and marker.get("schema_version") == schemas.SCHEMA_VERSION
                 and marker.get("fingerprint") == fingerprint
                 and all(f["path"] in present for f in marker["files"])
             ):
@@ -199,6 +204,7 @@ def ingest(
                 fingerprint,
                 str(language.sceneverse) if language.sceneverse else None,
                 frames_per_row_group,
+                str(language.vla3d) if language.vla3d else None,
             )
             for scene_id in todo
         )
@@ -217,6 +223,19 @@ def ingest(
             report.entries.sort(key=lambda e: (e.scene_id, e.item, e.reason, e.file, e.detail))
             report.write(out)
     return report
+
+
+def _refuse_older_scenes(out: StoragePath, done: dict[str, dict], selected: list[str]) -> None:
+    """Scenes of an older schema version are rewritten when this run selects them; one it leaves out would leave a
+    dataset of two versions, so the run stops first (one line, nothing written)."""
+    chosen = set(selected)
+    older = sorted(s for s, m in done.items() if m.get("schema_version") != schemas.SCHEMA_VERSION and s not in chosen)
+    if older:
+        version = done[older[0]].get("schema_version")
+        raise DatasetError(
+            schemas.version_mismatch(f"{out}: {len(older)} scene(s) such as {older[0]}", version)
+            + "; select them in this run too, or write to a new dataset"
+        )
 
 
 def _language(
@@ -260,6 +279,8 @@ def _language(
                     f"no such scan under the ingest root (near: {near[0] if near else 'none'})",
                 )
             )
+    if language.vla3d is not None:
+        survey_release(language.vla3d, all_found, file_report)
     report.add(file_report)
     store_cached(cached, json.dumps([asdict(e) for e in file_report.entries]).encode("utf-8"))
     return by_scene
@@ -267,12 +288,12 @@ def _language(
 
 def _language_files(language: LanguageInputs) -> list[list]:
     """Name, size and modification time of every annotation file the inputs name (what the cache key trusts)."""
-    out = []
+    files = []
     for path in [p for p in (language.scanrefer, language.sceneverse) if p is not None] + list(language.referit3d):
-        for file in [path] if path.is_file() else list_files(path):
-            stat = file.stat()
-            out.append([str(file), stat.st_size, stat.st_mtime])
-    return out
+        files += [path] if path.is_file() else list_files(path)
+    if language.vla3d is not None:
+        files += release_files(language.vla3d)
+    return [[str(file), (stat := file.stat()).st_size, stat.st_mtime] for file in files]
 
 
 def _run_tasks(

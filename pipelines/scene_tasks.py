@@ -1,9 +1,10 @@
 """One scene's ingest, the work unit both engines run: a `SceneTask` in, its `SceneOutcome` out.
 
 In: the task (source name, raw root, scene id, reader options, the scene's descriptions, the dataset path,
-the settings fingerprint). Out: the scene's shards and ``_complete`` marker under the dataset (written by
-`g3dlf_data.dataset.shards`), and an outcome with its report entries. Also `plan_scene`: the raw files one
-scene reads and its estimated output size, for ``--dry-run`` and the Ray engine's memory requests.
+the settings fingerprint, and the VLA-3D folder whose file of the scene is read here). Out: the scene's shards
+and ``_complete`` marker under the dataset (written by `g3dlf_data.dataset.shards`), and an outcome with its
+report entries. Also `plan_scene`: the raw files one scene reads and its estimated output size, for
+``--dry-run`` and the Ray engine's memory requests.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from g3dlf_data.errors import G3dlfError, SceneSkipped
 from g3dlf_data.scan.scene import Description
 from g3dlf_data.storage import MissingObjectError, StorageError, StoragePath, as_path, translate_errors
 from pipelines.annotations.join import check_sceneverse_points, join_descriptions
+from pipelines.annotations.vla3d import scene_descriptions
 from pipelines.sources import scan_source
 
 T = TypeVar("T")
@@ -34,6 +36,7 @@ class SceneTask:
     fingerprint: str
     sceneverse: str | None = None
     frames_per_row_group: int = FRAMES_PER_ROW_GROUP
+    vla3d: str | None = None  # the VLA-3D release's folder of this source: the scene's statements are read from it
 
 
 @dataclass
@@ -57,7 +60,10 @@ def start_scene(task: SceneTask) -> SceneWrite | SceneOutcome:
 
     def write_rows() -> SceneWrite:
         scene = scan_source(task.source).reader.read_scene(as_path(task.root), task.scene_id, task.options, report)
-        scene.descriptions = join_descriptions(scene, task.descriptions, report)
+        given = task.descriptions
+        if task.vla3d:
+            given = [*given, *scene_descriptions(as_path(task.vla3d), scene, report)]
+        scene.descriptions = join_descriptions(scene, given, report)
         if task.sceneverse and task.source == "scannet":
             check_sceneverse_points(as_path(task.sceneverse), scene, report)
         return shards.start_scene(

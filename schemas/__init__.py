@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: descriptions gained relation, relation_type, distractor_instance_ids (VLA-3D)
 TABLES = ("scenes", "frames", "points", "instances", "descriptions")
 _SCHEMA_DIR = Path(__file__).parent
 
@@ -53,6 +53,18 @@ def schema_document(version: int = SCHEMA_VERSION) -> dict:
             f"schema version {version} is not known to this g3dlf-data (no {path.name}); upgrade g3dlf-data"
         )
     return json.loads(path.read_text())
+
+
+def version_mismatch(where: str, found: object) -> str:
+    """The one-line refusal of data written with another schema version: what changed and what to do."""
+    if isinstance(found, int) and found < SCHEMA_VERSION:
+        return f"{where}: schema version {found}, older than this g3dlf-data's {SCHEMA_VERSION}: " + str(
+            schema_document()["changes"]
+        )
+    return (
+        f"{where}: schema version {found} but this g3dlf-data reads version {SCHEMA_VERSION}; "
+        "install the g3dlf-data that wrote it (or a newer one)"
+    )
 
 
 @cache

@@ -483,7 +483,9 @@ def test_documented_commands_are_real_commands_and_options() -> None:
 
 
 def test_layout_doc_names_every_schema_column() -> None:
-    schema = json.loads((REPO / "schemas" / "tables-v1.json").read_text(encoding="utf-8"))
+    from schemas import SCHEMA_VERSION
+
+    schema = json.loads((REPO / "schemas" / f"tables-v{SCHEMA_VERSION}.json").read_text(encoding="utf-8"))
     layout = (REPO / DOCS / "dataset-layout.md").read_text(encoding="utf-8")
     missing = [
         f"{table}.{column['name']}"

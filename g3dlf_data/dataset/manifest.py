@@ -118,8 +118,5 @@ def load_manifest_and_digest(dataset_dir: str | os.PathLike | S3Path) -> tuple[d
     if manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{path}: not a g3dlf-data manifest (format={manifest.get('format')!r})")
     if manifest.get("schema_version") != schemas.SCHEMA_VERSION:
-        raise DatasetError(
-            f"{path}: schema version {manifest.get('schema_version')} but this g3dlf-data reads version "
-            f"{schemas.SCHEMA_VERSION}; install the matching g3dlf-data or re-ingest"
-        )
+        raise DatasetError(schemas.version_mismatch(str(path), manifest.get("schema_version")))
     return manifest, hashlib.sha256(raw).hexdigest()

@@ -436,6 +436,9 @@ def descriptions_to_table(scene: Scene) -> pa.Table:
             "source": [x.source for x in d],
             "target_category": [x.target_category for x in d],
             "text": [x.text for x in d],
+            "relation": [x.relation for x in d],
+            "relation_type": [x.relation_type for x in d],
+            "distractor_instance_ids": [list(x.distractor_instance_ids) for x in d],
         },
         schemas.table_schema("descriptions"),
     )

@@ -46,6 +46,11 @@ _INTEGRITY_CHECKS = {
         "FROM descriptions) a JOIN descriptions d USING (scene_id, description_id) LEFT JOIN instances i "
         "ON a.scene_id = i.scene_id AND a.anchor = i.instance_id WHERE i.instance_id IS NULL"
     ),
+    "descriptions naming an unknown distractor": (
+        "SELECT a.scene_id, a.description_id, a.distractor FROM (SELECT scene_id, description_id, "
+        "unnest(distractor_instance_ids) AS distractor FROM descriptions) a LEFT JOIN instances i "
+        "ON a.scene_id = i.scene_id AND a.distractor = i.instance_id WHERE i.instance_id IS NULL"
+    ),
     "descriptions of an unknown scene": (
         "SELECT d.scene_id, d.description_id, NULL FROM descriptions d ANTI JOIN scenes s USING (scene_id)"
     ),

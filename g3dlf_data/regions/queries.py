@@ -367,8 +367,9 @@ class RegionQueries:
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}
         for r in self.con.execute(
-            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
-            "FROM descriptions WHERE scene_id = ? ORDER BY description_id",
+            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text, "
+            "relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
+            "ORDER BY description_id",
             [scene_id],
         ).fetchall():
             descriptions.setdefault(r[0], []).append(
@@ -379,6 +380,9 @@ class RegionQueries:
                     "target_category": r[4],
                     "anchor_instance_ids": list(r[5]),
                     "text": r[6],
+                    "relation": r[7],
+                    "relation_type": r[8],
+                    "distractor_instance_ids": list(r[9]),
                 }
             )
         rows = self.con.execute(

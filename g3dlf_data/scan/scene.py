@@ -105,6 +105,9 @@ class Description:
     instance_id: int | None = None
     anchor_instance_ids: list[int] = field(default_factory=list)
     target_category: str = ""
+    relation: str | None = None  # e.g. VLA-3D's "near", "between"; None when the source gives none
+    relation_type: str | None = None  # VLA-3D's "binary" | "ordered" | "ternary"
+    distractor_instance_ids: list[int] = field(default_factory=list)  # same-class instances the text rules out
 
 
 @dataclass

@@ -32,6 +32,7 @@ from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.synth import annotations
 from g3dlf_data.synth.room import Room, RoomRenderer, generate_room, scan_trajectory
 from g3dlf_data.synth.scannet_truth import LABEL_ROWS, NYU40_OF_LABEL, TSV_COLUMNS, SynthObject, SynthScene
+from g3dlf_data.synth.vla3d import write_vla3d
 
 
 class Calibration(NamedTuple):
@@ -99,6 +100,7 @@ class SynthRelease:
     sceneverse_root: Path  # <root>/SceneVerse/ScanNet
     referit3d_files: tuple[Path, Path]  # <root>/ReferIt3D/nr3d.csv, sr3d.csv
     scenes: list[SynthScene]
+    vla3d_root: Path | None = None  # <root>/VLA-3D, when written
 
 
 def scannet_intrinsics(size: tuple[int, int], calibration: Calibration, rng: np.random.Generator) -> Intrinsics:
@@ -442,8 +444,11 @@ def write_scannet_release(
     distinct_views: int | None = None,
     imu_records: int = 4,
     real_size: bool = False,
+    vla3d_statements: int | None = None,
 ) -> SynthRelease:
-    """Write a synthetic ScanNet v2 release with ScanRefer, Nr3D / Sr3D and SceneVerse annotations under ``out``.
+    """Write a synthetic ScanNet v2 release with ScanRefer, Nr3D / Sr3D and SceneVerse annotations under ``out``
+    (and, when ``vla3d_statements`` is given, a VLA-3D release with at least that many statements a scene under
+    ``out/VLA-3D``, `g3dlf_data.synth.vla3d`).
 
     ``scenes`` train+val scenes (the last ``val_scenes`` are val; default a fifth, at least one when
     scenes > 1) and ``test_scenes`` more under scans_test/. Sizes are (width, height). Every scene stores
@@ -512,4 +517,7 @@ def write_scannet_release(
         sceneverse_root=annotations.write_sceneverse_scannet(out / "SceneVerse" / "ScanNet", annotated),
         referit3d_files=annotations.write_referit3d(out / "ReferIt3D", annotated),
         scenes=written,
+        vla3d_root=None
+        if vla3d_statements is None
+        else write_vla3d(out / "VLA-3D", scannet=annotated, statements=vla3d_statements),
     )

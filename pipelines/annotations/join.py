@@ -1,13 +1,16 @@
 """Language annotations joined to scans: which files a run reads, and which of their records a scene keeps.
 
-In: a `LanguageInputs` (ScanRefer JSON, ReferIt3D CSVs, a SceneVerse root; any may be absent), the scan
-source and, per scene, its `Scene`. Out: descriptions keyed by our scene id (`load_language`), and per scene
-those whose target and anchors are instances of it (`join_descriptions`); everything dropped is reported.
+In: a `LanguageInputs` (ScanRefer JSON, ReferIt3D CSVs, a SceneVerse root, a VLA-3D release; any may be absent),
+the scan source and, per scene, its `Scene`. Out: descriptions keyed by our scene id (`load_language`), and per
+scene those whose target and anchors are instances of it (`join_descriptions`); everything dropped is reported.
+VLA-3D is the exception to reading everything up front: its statements come one scene file at a time, in the
+scene's own task (`pipelines.annotations.vla3d.scene_descriptions`), so only its folder is settled here
+(`LanguageInputs.for_source`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from g3dlf_data.dataset.report import SceneReport
@@ -16,22 +19,32 @@ from g3dlf_data.scan.scene import Description, Scene
 from g3dlf_data.storage import StoragePath, as_path, list_files
 from pipelines.annotations.scanrefer import SpilledDescriptions, read_referit3d_csv, read_scanrefer
 from pipelines.annotations.sceneverse import check_scannet_crosswalk, read_sceneverse_language, read_sceneverse_scan
+from pipelines.annotations.vla3d import release_files, source_folder
 from pipelines.sources import SOURCES, RegisteredSource
 
 
 @dataclass
 class LanguageInputs:
     """Annotation files to join to the scans (any may be absent): a ScanRefer JSON, ReferIt3D CSVs
-    (``nr3d.csv``, ``sr3d*.csv``, any number) and a SceneVerse root."""
+    (``nr3d.csv``, ``sr3d*.csv``, any number), a SceneVerse root and a VLA-3D release (its root or the scan
+    source's folder of it)."""
 
     scanrefer: StoragePath | None = None
     sceneverse: StoragePath | None = None
     referit3d: tuple[StoragePath, ...] = ()
+    vla3d: StoragePath | None = None
 
     def __post_init__(self) -> None:
         self.scanrefer = None if self.scanrefer is None else as_path(self.scanrefer)
         self.sceneverse = None if self.sceneverse is None else as_path(self.sceneverse)
         self.referit3d = tuple(as_path(p) for p in self.referit3d)
+        self.vla3d = None if self.vla3d is None else as_path(self.vla3d)
+
+    def for_source(self, source: RegisteredSource) -> LanguageInputs:
+        """These inputs with ``vla3d`` settled to ``source``'s folder of the release (`source_folder`)."""
+        if self.vla3d is None:
+            return self
+        return replace(self, vla3d=source_folder(self.vla3d, source.vla3d_folder))
 
     def given(self) -> list[str]:
         """The names (`pipelines.sources.LANGUAGE_INPUTS`) of the inputs that are set."""
@@ -41,6 +54,7 @@ class LanguageInputs:
                 ("scanrefer", self.scanrefer),
                 ("referit3d", self.referit3d),
                 ("sceneverse", self.sceneverse),
+                ("vla3d", self.vla3d),
             )
             if value
         ]
@@ -57,10 +71,17 @@ class LanguageInputs:
                 ]
         if self.referit3d:
             out["referit3d"] = [[p.name, p.stat().st_size] for p in self.referit3d]
+        if self.vla3d is not None:
+            out["vla3d"] = [[p.name, p.stat().st_size] for p in release_files(self.vla3d)]
         return out
 
 
-LANGUAGE_FLAGS = {"scanrefer": "--scanrefer", "referit3d": "--referit3d (Nr3D / Sr3D)", "sceneverse": "--sceneverse"}
+LANGUAGE_FLAGS = {
+    "scanrefer": "--scanrefer",
+    "referit3d": "--referit3d (Nr3D / Sr3D)",
+    "sceneverse": "--sceneverse",
+    "vla3d": "--vla3d",
+}
 
 
 def check_language_inputs(source: RegisteredSource, language: LanguageInputs) -> None:

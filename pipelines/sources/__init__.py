@@ -20,7 +20,7 @@ from g3dlf_data.errors import DatasetError
 if TYPE_CHECKING:
     from pipelines.sources.base import ScanSource
 
-LANGUAGE_INPUTS = ("scanrefer", "referit3d", "sceneverse")  # the annotation files `LanguageInputs` can carry
+LANGUAGE_INPUTS = ("scanrefer", "referit3d", "sceneverse", "vla3d")  # the annotation files `LanguageInputs` can carry
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,8 @@ class RegisteredSource:
     which re-packages ScanNet scans: its scenes are ``scannet`` scenes with ``metadata.ingested_from = reference``,
     so episodes and training treat them as ScanNet), the ``module`` that defines its ``SOURCE``,
     a one-line ``summary`` and ``root_help`` for the CLI, SceneVerse's folder name for the release, the
-    `LANGUAGE_INPUTS` that annotate it and the split names its reader's ``scene_split`` returns."""
+    `LANGUAGE_INPUTS` that annotate it, the split names its reader's ``scene_split`` returns and VLA-3D's folder
+    name for the release (``vla3d_folder``; "" when VLA-3D has none)."""
 
     name: str
     module: str
@@ -38,6 +39,7 @@ class RegisteredSource:
     sceneverse_dataset: str
     language_inputs: tuple[str, ...] = ("sceneverse",)
     splits: tuple[str, ...] = ("train", "val", "test")
+    vla3d_folder: str = ""
 
     @cached_property
     def reader(self) -> ScanSource:
@@ -54,10 +56,11 @@ SOURCES: dict[str, RegisteredSource] = {
         RegisteredSource(
             "scannet",
             "pipelines.sources.scannet",
-            "Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse language).",
+            "Ingest ScanNet v2 scans (+ ScanRefer / Nr3D / Sr3D / SceneVerse / VLA-3D language).",
             "The ScanNet release root (holding scans/) or scans/ itself (or s3://...).",
             "ScanNet",
             language_inputs=LANGUAGE_INPUTS,
+            vla3d_folder="Scannet",
         ),
         RegisteredSource(
             "structured3d",
@@ -73,6 +76,8 @@ SOURCES: dict[str, RegisteredSource] = {
             "needed).",
             "Folder holding NNNNN-<id>/ scene folders (or the release folders; or s3://...).",
             "HM3D",
+            language_inputs=("sceneverse", "vla3d"),
+            vla3d_folder="HM3D",
         ),
         RegisteredSource(
             "reference",
@@ -82,6 +87,7 @@ SOURCES: dict[str, RegisteredSource] = {
             "The reference data/ folder (holding ScanNet/ and SceneVerse/; or s3://...).",
             "ScanNet",
             language_inputs=LANGUAGE_INPUTS,
+            vla3d_folder="Scannet",
         ),
     )
 }

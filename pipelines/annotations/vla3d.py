@@ -1,0 +1,440 @@
+"""VLA-3D referential statements -> `Description`s with our instance ids, read one scene file at a time.
+
+In: the unzipped VLA-3D release (docs/dataset-formats.md, "VLA-3D"): a root holding one folder per scan source
+(``Scannet/``, ``HM3D/``, ``ARKitScenes/``, ``3RScan/``, ``Matterport/``, ``Unity/``), or one of those folders.
+Per scene ``<folder>/<scene>/``:
+- ``<scene>_referential_statements.json``: ``{"scene_name", "regions": {"<region id>": {"<statement>": [entry,
+  ...], "region": "<region name>"}}}``; an entry holds ``target_index`` (a string), ``target_class``,
+  ``target_position``, ``anchors: {anchor_1: {index, class, position, ...}, anchor_2: ...}``, ``distractor_ids``
+  (strings), ``relation``, ``relation_type`` and ``target_color_used`` / ``target_size_used`` (trailing spaces);
+- ``<scene>_object_result.csv``: ``object_id, region_id, raw_label, nyu_id, nyu40_id, nyu_label, nyu40_label,
+  object_bbox_c[xyz], ...`` (``_`` where a value is absent).
+Only the ingested source's folder is read, and in it only the scenes being ingested (`scene_descriptions`, called
+by each scene's task); the other sources' folders are counted by listing (`survey_release`), never parsed.
+
+Ids and frames: ScanNet's ``object_id`` is the aggregation ``objectId``, our ``Instance.instance_id``, and its
+positions are in the axis-aligned frame, our world frame. HM3D's ``object_id`` is a counter over the
+``semantic.txt`` rows in file order that skips the objects VLA-3D's preprocessing dropped (fewer than 10 sampled
+points, a degenerate box, points an earlier object already claimed) and its region ids are renumbered, so the
+join builds a crosswalk (`hm3d_crosswalk`): the longest order-keeping alignment of the object table's rows to our
+instances (by semantic id) whose labels agree and whose box centres lie within `CROSSWALK_CENTRE_M`. Its
+positions are in the glb asset frame with node transforms applied (z up, metres), which is our HM3D world frame.
+
+Out: per scene, one `Description` per statement text of a region: ``source`` ``vla3d``, granularity ``referral``,
+``description_id`` ``vla3d:<scene>/<region id>/<16 hex of sha1(text)>`` (the same on every re-ingest), target and
+anchors (``anchor_1``, ``anchor_2`` order) and distractors in our instance ids, ``relation`` and
+``relation_type``. Every defect is a report entry (reason codes in docs/ingest.md) and costs at most its entry:
+a damaged statements file costs that scene's statements only.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.dataset.shards import instance_geometry
+from g3dlf_data.errors import InputError
+from g3dlf_data.scan.scene import Description, Instance, Scene
+from g3dlf_data.storage import StoragePath, as_path, list_files
+from pipelines.annotations.scanrefer import DETAIL_EXAMPLES, parse_object_id, read_json
+
+SOURCE = "vla3d"
+RELEASE_FOLDERS = ("Scannet", "HM3D", "ARKitScenes", "3RScan", "Matterport", "Unity")
+CROSSWALK_FOLDERS = ("HM3D",)  # object ids are not the scan's own ids: joined through `hm3d_crosswalk`
+STATEMENTS_SUFFIX = "_referential_statements.json"
+OBJECTS_SUFFIX = "_object_result.csv"
+REGION_NAME_KEY = "region"  # the one string-valued key of a region dict: its name, not a statement
+OBJECT_COLUMNS = ("object_id", "region_id", "raw_label", "nyu40_id", "nyu_label", "object_bbox_cx")
+POSITION_TOLERANCE_M = 0.25  # a stated position this far outside our instance's box disagrees
+CROSSWALK_CENTRE_M = 0.5  # an HM3D object table row and one of our instances pair only this close
+
+
+@dataclass(frozen=True)
+class VlaObject:
+    """One row of ``<scene>_object_result.csv``."""
+
+    object_id: int
+    region_id: int
+    raw_label: str
+    nyu40_id: int  # 0 where the table has none
+    nyu_label: str
+    centre: tuple[float, float, float]
+
+
+class Problems:
+    """One file's defects, reported once per (action, reason) with a count and the first few examples."""
+
+    def __init__(self, file: StoragePath | str) -> None:
+        self.file = str(file)
+        self.found: dict[tuple[str, str], list[str]] = defaultdict(list)
+        self.counts: dict[tuple[str, str], int] = defaultdict(int)
+
+    def add(self, action: str, reason: str, detail: str, count: int = 1) -> None:
+        self.found[(action, reason)].append(detail)
+        self.counts[(action, reason)] += count
+
+    def report_to(self, report: SceneReport) -> None:
+        for (action, reason), details in sorted(self.found.items()):
+            text = "; ".join(details[:DETAIL_EXAMPLES])
+            if len(details) > DETAIL_EXAMPLES:
+                text += f"; (+{len(details) - DETAIL_EXAMPLES} more)"
+            add = report.skip if action == "skipped" else report.flag
+            add("annotation", reason, self.file, count=self.counts[(action, reason)], detail=text)
+
+
+def source_folder(path: StoragePath | str, folder: str) -> StoragePath:
+    """The release's ``folder`` (``Scannet``, ``HM3D``): ``path/folder``, or ``path`` when it is that folder; an
+    `InputError` naming ``path`` when it is neither (another source's folder, or no VLA-3D release)."""
+    path = as_path(path)
+    if path.name == folder and path.is_dir():
+        return path
+    if (path / folder).is_dir():
+        return path / folder
+    if path.name in RELEASE_FOLDERS:
+        raise InputError(
+            path, f"holds VLA-3D {path.name} scenes, not {folder}", f"pass the release root or its {folder}/ folder"
+        )
+    present = [name for name in RELEASE_FOLDERS if (path / name).is_dir()]
+    raise InputError(
+        path,
+        f"no VLA-3D {folder}/ folder here" + (f" (found: {', '.join(present)})" if present else ""),
+        f"pass the unzipped VLA-3D release root (holding {folder}/) or {folder}/ itself",
+    )
+
+
+def release_files(folder: StoragePath) -> list[StoragePath]:
+    """The statements and object tables under one source folder (what a rerun's settings depend on)."""
+    return [p for p in list_files(folder) if p.name.endswith((STATEMENTS_SUFFIX, OBJECTS_SUFFIX))]
+
+
+def _scene_dirs(folder: StoragePath) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.is_dir())
+
+
+def survey_release(folder: StoragePath, found_scenes: list[str], report: SceneReport) -> None:
+    """Report, by listing only, the release's scenes ingest will not read: this source's scenes with no scan under
+    the ingest root, and every other source folder beside ``folder`` (counted, never parsed)."""
+    found = set(found_scenes)
+    absent = [name for name in _scene_dirs(folder) if name not in found]
+    if absent:
+        report.skip(
+            "annotation",
+            "unknown_scene",
+            folder,
+            count=len(absent),
+            detail=f"VLA-3D scenes with no scan under the ingest root, not read: {', '.join(absent[:DETAIL_EXAMPLES])}"
+            + (f" (+{len(absent) - DETAIL_EXAMPLES} more)" if len(absent) > DETAIL_EXAMPLES else ""),
+        )
+    for name in RELEASE_FOLDERS:
+        other = folder.parent / name
+        if name != folder.name and other.is_dir():
+            report.flag(
+                "annotation",
+                "other_vla3d_source",
+                other,
+                count=len(_scene_dirs(other)),
+                detail=f"VLA-3D {name} scenes: not a source of this ingest, counted and not read",
+            )
+
+
+def read_object_table(path: StoragePath, problems: Problems) -> dict[int, VlaObject]:
+    """``<scene>_object_result.csv`` by object id; an unusable row is one problem (skipped), a file that cannot be
+    read at all raises `InputError`."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputError(path, "no such file", "the scene folder of the release lacks its object table") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(path, f"cannot read the object table ({err})", "re-download or re-extract it") from None
+    rows = csv.DictReader(io.StringIO(text))
+    missing = [c for c in OBJECT_COLUMNS if c not in (rows.fieldnames or [])]
+    if missing:
+        raise InputError(path, f"not a VLA-3D object table: no column(s) {', '.join(missing)}", "pass the release")
+    objects: dict[int, VlaObject] = {}
+    for line, row in enumerate(rows, start=2):
+        try:
+            object_id = int(row["object_id"])
+            centre = tuple(float(row[f"object_bbox_c{axis}"]) for axis in "xyz")
+            nyu40 = row["nyu40_id"].strip()
+            obj = VlaObject(
+                object_id,
+                int(float(row["region_id"])),
+                row["raw_label"],
+                int(float(nyu40)) if nyu40 not in ("", "_") else 0,
+                row["nyu_label"],
+                centre,
+            )
+        except (TypeError, ValueError):
+            problems.add("skipped", "malformed_object_row", f"{path.name} line {line}")
+            continue
+        if not all(math.isfinite(c) for c in obj.centre) or object_id in objects:
+            problems.add("skipped", "malformed_object_row", f"{path.name} line {line}: repeated id or no centre")
+            continue
+        objects[object_id] = obj
+    return objects
+
+
+def _label(text: str) -> str:
+    return " ".join(text.strip().lower().replace("_", " ").split())
+
+
+def hm3d_crosswalk(
+    objects: dict[int, VlaObject], instances: list[Instance], centres: np.ndarray, problems: Problems
+) -> dict[int, int]:
+    """VLA-3D HM3D object id -> our instance id. VLA-3D numbers the semantic.txt rows it kept in file order, so
+    both lists are in the same order: the crosswalk is the longest order-keeping pairing of object-table rows to
+    our instances (sorted by semantic id) with equal labels and box centres within `CROSSWALK_CENTRE_M`
+    (``centres``: our instances' box centres, in ``instances`` order). Counts of matched and unmatched rows (with
+    why) go to ``problems``."""
+    rows = sorted(objects.values(), key=lambda o: o.object_id)
+    order = sorted(range(len(instances)), key=lambda k: instances[k].instance_id)
+    ours = [instances[k] for k in order]
+    our_centres = centres[order] if len(order) else np.zeros((0, 3))
+    our_labels = np.array([_label(i.raw_category) for i in ours], dtype=object)
+    row_labels = np.array([_label(o.raw_label) for o in rows], dtype=object)
+    row_centres = np.array([o.centre for o in rows], dtype=np.float64).reshape(-1, 3)
+    same_label = row_labels[:, None] == our_labels[None, :]
+    close = np.linalg.norm(row_centres[:, None, :] - our_centres[None, :, :], axis=2) <= CROSSWALK_CENTRE_M
+    match = same_label & close
+    # longest common subsequence over `match`, a row at a time: L[i, j] = max(L[i-1, j], L[i-1, j-1] + match)
+    # then a running maximum along j (L[i, j-1])
+    length = np.zeros((len(rows) + 1, len(ours) + 1), dtype=np.int32)
+    for i in range(1, len(rows) + 1):
+        step = np.maximum(length[i - 1, 1:], length[i - 1, :-1] + match[i - 1])
+        length[i, 1:] = np.maximum.accumulate(step)
+    pairs: dict[int, int] = {}
+    i, j = len(rows), len(ours)
+    while i > 0 and j > 0:
+        if length[i, j] == length[i - 1, j]:
+            i -= 1
+        elif length[i, j] == length[i, j - 1]:
+            j -= 1
+        else:
+            pairs[rows[i - 1].object_id] = ours[j - 1].instance_id
+            i, j = i - 1, j - 1
+    problems.add("flagged", "crosswalk_matched", f"{len(pairs)} of {len(rows)} object-table rows paired", len(pairs))
+    paired = set(pairs.values())
+    left = [i.instance_id for i in ours if i.instance_id not in paired]
+    if left:
+        problems.add(
+            "flagged",
+            "crosswalk_no_vla3d_object",
+            f"instances {left[:20]}: no object-table row (VLA-3D drops objects with < 10 sampled points, a flat box "
+            "or points an earlier object took)",
+            len(left),
+        )
+    for k, row in enumerate(rows):
+        if row.object_id in pairs:
+            continue
+        if not same_label[k].any():
+            why = f"object {row.object_id} ({row.raw_label}): no instance of ours with that label"
+        elif not match[k].any():
+            why = f"object {row.object_id} ({row.raw_label}): no instance with that label within {CROSSWALK_CENTRE_M} m"
+        else:
+            why = f"object {row.object_id} ({row.raw_label}): its candidates pair with other rows in file order"
+        problems.add("skipped", "crosswalk_unmatched", why)
+    return pairs
+
+
+@dataclass
+class _SceneJoin:
+    """What the statements of one scene are checked against: id map, our instances' boxes and the object table."""
+
+    to_ours: dict[int, int] | None  # VLA-3D object id -> ours; None: the ids are ours (ScanNet)
+    instances: dict[int, Instance]
+    lo: dict[int, np.ndarray]
+    hi: dict[int, np.ndarray]
+    objects: dict[int, VlaObject]
+
+    def ours(self, object_id: int) -> int | None:
+        our_id = object_id if self.to_ours is None else self.to_ours.get(object_id)
+        return our_id if our_id in self.instances else None
+
+
+def _position(value: object) -> np.ndarray | None:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        return None
+    try:
+        out = np.array([float(v) for v in value])
+    except (TypeError, ValueError):
+        return None
+    return out if np.isfinite(out).all() else None
+
+
+def _check_object(join: _SceneJoin, object_id: int, our_id: int, entry_class: object, position: object) -> list:
+    """(reason, detail) of each cross-check one named object fails: its class through NYU40, its position."""
+    failed = []
+    obj, ours = join.objects.get(object_id), join.instances[our_id]
+    stated = _label(entry_class) if isinstance(entry_class, str) else ""
+    if obj is not None:
+        if stated and stated not in (_label(obj.nyu_label), _label(obj.raw_label)):
+            failed.append(("class_mismatch", f"class {stated!r} but the object table says {obj.nyu_label!r}"))
+        elif ours.nyu40_id and obj.nyu40_id and ours.nyu40_id != obj.nyu40_id:
+            failed.append(
+                ("class_mismatch", f"NYU40 {obj.nyu40_id} ({stated}) but instance {our_id} is {ours.nyu40_class}")
+            )
+    point = _position(position)
+    if point is None:
+        failed.append(("position_mismatch", "no usable position"))
+    elif our_id in join.lo:
+        outside = np.maximum(join.lo[our_id] - point, point - join.hi[our_id]).max()
+        if outside > POSITION_TOLERANCE_M:
+            failed.append(("position_mismatch", f"{outside:.2f} m outside instance {our_id}'s box"))
+    return failed
+
+
+def _ids(value: object) -> list[int] | None:
+    if not isinstance(value, (list, tuple)):
+        return None
+    ids = [parse_object_id(v) for v in value]
+    return None if None in ids else ids
+
+
+def _description(
+    scene_id: str, region: str, text: str, entries: list, join: _SceneJoin, problems: Problems
+) -> Description | None:
+    """The description of one statement text (its entries name one target; they may differ in anchors, the first
+    entry's kept), or None with the reason in ``problems``."""
+    where = f"region {region}: {text[:60]!r}"
+    usable = []
+    for entry in entries:
+        if not isinstance(entry, dict):
+            problems.add("skipped", "malformed_entry", f"{where}: an entry that is not an object")
+        elif "target_index" not in entry:
+            problems.add("skipped", "no_target_index", where)
+        elif parse_object_id(entry["target_index"]) is None:
+            problems.add("skipped", "malformed_entry", f"{where}: target_index {entry['target_index']!r}")
+        else:
+            usable.append(entry)
+    if not usable:
+        return None
+    targets = {parse_object_id(e["target_index"]) for e in usable}
+    if len(targets) > 1:
+        problems.add("skipped", "ambiguous_target", f"{where}: entries name targets {sorted(targets)}")
+        return None
+    entry = usable[0]
+    target = parse_object_id(entry["target_index"])
+    our_target = join.ours(target)
+    if our_target is None:
+        problems.add("skipped", "unknown_target", f"{where}: target {target}")
+        return None
+    checks = _check_object(join, target, our_target, entry.get("target_class"), entry.get("target_position"))
+    for reason, detail in checks:
+        problems.add("flagged", reason, f"{where}: target {target}: {detail}")
+    anchors = []
+    raw_anchors = entry.get("anchors") if isinstance(entry.get("anchors"), dict) else {}
+    for name in sorted(raw_anchors, key=lambda key: (len(key), key)):  # anchor_1, anchor_2, ... anchor_10
+        anchor = raw_anchors[name]
+        index = parse_object_id(anchor.get("index")) if isinstance(anchor, dict) else None
+        our_anchor = None if index is None else join.ours(index)
+        if our_anchor is None:
+            problems.add("flagged", "unknown_anchor", f"{where}: {name} {index} dropped, statement kept")
+            continue
+        for reason, detail in _check_object(join, index, our_anchor, anchor.get("class"), anchor.get("position")):
+            problems.add("flagged", reason, f"{where}: {name} {index}: {detail}")
+        anchors.append(our_anchor)
+    distractors: list[int] = []
+    for e in usable:
+        ids = _ids(e.get("distractor_ids", []))
+        if ids is None:
+            problems.add("flagged", "malformed_entry", f"{where}: distractor_ids {e.get('distractor_ids')!r} dropped")
+            continue
+        for distractor in ids:
+            our_id = join.ours(distractor)
+            if our_id is None:
+                problems.add("flagged", "unknown_distractor", f"{where}: distractor {distractor} dropped")
+            elif our_id not in distractors:
+                distractors.append(our_id)
+    relation, relation_type = entry.get("relation"), entry.get("relation_type")
+    target_class = entry.get("target_class")
+    digest = hashlib.sha1(text.encode("utf-8")).hexdigest()[:16]
+    return Description(
+        description_id=f"{SOURCE}:{scene_id}/{region}/{digest}",
+        text=text.strip(),
+        granularity="referral",
+        source=SOURCE,
+        instance_id=our_target,
+        anchor_instance_ids=anchors,
+        target_category=target_class.strip() if isinstance(target_class, str) else "",
+        relation=relation.strip() if isinstance(relation, str) and relation.strip() else None,
+        relation_type=relation_type.strip() if isinstance(relation_type, str) and relation_type.strip() else None,
+        distractor_instance_ids=distractors,
+    )
+
+
+def _scene_join(folder: StoragePath, scene: Scene, problems: Problems) -> _SceneJoin:
+    """Our instances' boxes, the scene's object table and (HM3D) the crosswalk; raises `InputError` when the
+    object table is needed (HM3D) and unusable."""
+    ids = np.array([i.instance_id for i in scene.instances], dtype=np.int32)
+    geometry = instance_geometry(scene.points.xyz, scene.points.instance_id, ids)
+    lo = np.stack([geometry[f"{a}min"] for a in "xyz"], axis=1).reshape(-1, 3)
+    hi = np.stack([geometry[f"{a}max"] for a in "xyz"], axis=1).reshape(-1, 3)
+    boxed = np.isfinite(lo).all(axis=1)
+    table = folder / scene.scene_id / f"{scene.scene_id}{OBJECTS_SUFFIX}"
+    try:
+        objects = read_object_table(table, problems)
+    except InputError as err:
+        if folder.name in CROSSWALK_FOLDERS:
+            raise
+        problems.add("flagged", "no_object_table", f"{err}; class checks against it skipped")
+        objects = {}
+    to_ours = None
+    if folder.name in CROSSWALK_FOLDERS:
+        to_ours = hm3d_crosswalk(objects, scene.instances, (lo + hi) / 2, problems)
+    return _SceneJoin(
+        to_ours,
+        {i.instance_id: i for i in scene.instances},
+        {int(k): lo[n] for n, k in enumerate(ids) if boxed[n]},
+        {int(k): hi[n] for n, k in enumerate(ids) if boxed[n]},
+        objects,
+    )
+
+
+def scene_descriptions(folder: StoragePath | str, scene: Scene, report: SceneReport) -> list[Description]:
+    """The VLA-3D descriptions of one scene from its folder under the release's source ``folder``, joined to the
+    scene's instances; every defect goes to ``report`` and costs only what it touches (a damaged file: the scene's
+    VLA-3D statements, nothing else of the scene)."""
+    folder = as_path(folder)
+    statements_file = folder / scene.scene_id / f"{scene.scene_id}{STATEMENTS_SUFFIX}"
+    if not statements_file.is_file():
+        report.flag("scene", "not_in_vla3d", statements_file, detail="VLA-3D has no statements for this scene")
+        return []
+    problems = Problems(statements_file)
+    table_problems = Problems(folder / scene.scene_id / f"{scene.scene_id}{OBJECTS_SUFFIX}")
+    try:
+        join = _scene_join(folder, scene, table_problems)
+        document = read_json(statements_file)
+        regions = document.get("regions") if isinstance(document, dict) else None
+        if not isinstance(regions, dict):
+            raise InputError(statements_file, 'no "regions" object', "the file is not a VLA-3D statements file")
+    except InputError as err:
+        table_problems.report_to(report)
+        report.skip("annotation", "damaged_file", statements_file, detail=f"{err}; this scene's VLA-3D statements lost")
+        return []
+    name = document.get("scene_name")
+    if name != scene.scene_id:
+        problems.add("flagged", "scene_name_mismatch", f"scene_name {name!r} in the file of {scene.scene_id}")
+    out = []
+    for region, statements in regions.items():
+        if not isinstance(statements, dict):
+            problems.add("skipped", "malformed_entry", f"region {region}: not an object")
+            continue
+        for text, entries in statements.items():
+            if text == REGION_NAME_KEY and isinstance(entries, str):
+                continue  # the region's name
+            if not isinstance(entries, list):
+                problems.add("skipped", "malformed_entry", f"region {region}: {text[:60]!r} is not a list of entries")
+                continue
+            description = _description(scene.scene_id, str(region), text, entries, join, problems)
+            if description is not None:
+                out.append(description)
+    table_problems.report_to(report)
+    problems.report_to(report)
+    return out

@@ -1,0 +1,236 @@
+"""VLA-3D statements joined to ScanNet and HM3D scans, on release files written in VLA-3D's own format."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from g3dlf_data.dataset.report import SceneReport
+from g3dlf_data.errors import DatasetError, InputError
+from g3dlf_data.scan.scene import Instance
+from g3dlf_data.synth.hm3d import write_hm3d
+from g3dlf_data.synth.scannet import write_scannet_release
+from g3dlf_data.synth.vla3d import hm3d_objects, scannet_objects, write_vla3d
+from pipelines.annotations.join import LanguageInputs, check_language_inputs
+from pipelines.annotations.vla3d import Problems, VlaObject, hm3d_crosswalk, source_folder
+from pipelines.ingest_driver import ingest
+from pipelines.sources import scan_source
+
+
+@pytest.fixture(scope="module")
+def scannet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vla3d-scannet")
+    release = write_scannet_release(
+        root / "raw", scenes=2, frames=8, color_size=(96, 72), depth_size=(64, 48), val_scenes=0, seed=5
+    )
+    vla = write_vla3d(
+        root / "VLA-3D", scannet=release.scenes, other_sources={"ARKitScenes": 3, "Unity": 2}, statements=400
+    )
+    return release, vla
+
+
+def descriptions(dataset, scene_id):
+    return pq.read_table(dataset / "descriptions" / scene_id).to_pylist()
+
+
+def entries(report, reason):
+    return [e for e in report.entries if e.reason == reason]
+
+
+def statements_file(vla, scene_id, folder="Scannet"):
+    return vla / folder / scene_id / f"{scene_id}_referential_statements.json"
+
+
+def test_scannet_statements_join_by_object_id(scannet, tmp_path):
+    release, vla = scannet
+    report = ingest("scannet", release.root, tmp_path / "ds", language=LanguageInputs(vla3d=vla), progress=False)
+
+    scene = release.scenes[0]
+    document = json.loads(statements_file(vla, scene.scene_id).read_text())
+    texts = {t: e for region in document["regions"].values() for t, e in region.items() if t != "region"}
+    rows = descriptions(tmp_path / "ds", scene.scene_id)
+    assert len(rows) == len(texts) > 50
+    by_text = {r["text"]: r for r in rows}
+    for text, (entry, *_) in texts.items():
+        row = by_text[text]
+        assert row["instance_id"] == int(entry["target_index"])  # ScanNet: object_id is the aggregation objectId
+        assert row["anchor_instance_ids"] == [int(entry["anchors"][k]["index"]) for k in sorted(entry["anchors"])]
+        assert row["distractor_instance_ids"] == [int(d) for d in entry["distractor_ids"]]
+        assert (row["relation"], row["relation_type"]) == (entry["relation"], entry["relation_type"])
+        assert (row["source"], row["granularity"]) == ("vla3d", "referral")
+        assert row["target_category"] == entry["target_class"]
+    assert {r["relation_type"] for r in rows} == {"binary", "ordered", "ternary"}
+    assert all(len(r["anchor_instance_ids"]) == 2 for r in rows if r["relation_type"] == "ternary")
+    assert any(r["distractor_instance_ids"] for r in rows)
+    # clean input: nothing disagrees, the other sources are counted by listing (their files are not even JSON)
+    assert not [e for e in report.entries if e.item == "annotation" and e.reason != "other_vla3d_source"]
+    counted = {e.file.rsplit("/", 1)[-1]: e.count for e in entries(report, "other_vla3d_source")}
+    assert counted == {"ARKitScenes": 3, "Unity": 2}
+
+    again = tmp_path / "again"
+    ingest("scannet", release.root, again, language=LanguageInputs(vla3d=vla / "Scannet"), progress=False)
+    assert [r["description_id"] for r in descriptions(again, scene.scene_id)] == [r["description_id"] for r in rows]
+    assert rows[0]["description_id"].startswith(f"vla3d:{scene.scene_id}/0/")
+
+
+def test_defects_cost_their_entry_only(scannet, tmp_path):
+    release, vla = scannet
+    vla = shutil.copytree(vla, tmp_path / "VLA-3D")
+    scene = release.scenes[0]
+    path = statements_file(vla, scene.scene_id)
+    document = json.loads(path.read_text())
+    region = document["regions"]["0"]
+    (twice,) = [t for t in region if t != "region" and len(region[t]) == 2]  # the second desk as anchor too
+    texts = [t for t in region if t != "region" and len(region[t]) == 1]
+    total = len(region) - 1
+    del region[texts[0]][0]["target_index"]
+    region[texts[1]][0]["target_index"] = "999"
+    region[texts[2]][0]["anchors"]["anchor_1"]["index"] = "998"
+    region[texts[3]][0]["target_class"] = "banana"
+    region[texts[4]][0]["target_position"] = [40.0, 40.0, 40.0]
+    region[texts[5]][0]["distractor_ids"] = ["997"]
+    second = json.loads(json.dumps(region[texts[6]][0]))
+    second["target_index"] = second["anchors"]["anchor_1"]["index"]
+    region[texts[6]].append(second)  # two entries naming two targets: the statement does not refer
+    path.write_text(json.dumps(document, indent=4))
+    statements_file(vla, release.scenes[1].scene_id).write_text('{"scene_name": "scene0001_00", "regions": {"0": {')
+
+    report = ingest("scannet", release.root, tmp_path / "ds", language=LanguageInputs(vla3d=vla), progress=False)
+
+    rows = {r["text"]: r for r in descriptions(tmp_path / "ds", scene.scene_id)}
+    assert len(rows) == total - 3
+    assert rows[twice]["anchor_instance_ids"] == [int(region[twice][0]["anchors"]["anchor_1"]["index"])]
+    assert texts[0] not in rows and texts[1] not in rows and texts[6] not in rows
+    assert rows[texts[2]]["anchor_instance_ids"] == []  # the unknown anchor dropped, the statement kept
+    assert rows[texts[3]]["target_category"] == "banana" and texts[4] in rows
+    assert rows[texts[5]]["distractor_instance_ids"] == []
+    expected = {
+        "no_target_index": ("skipped", 1),
+        "unknown_target": ("skipped", 1),
+        "ambiguous_target": ("skipped", 1),
+        "unknown_anchor": ("flagged", 1),
+        "unknown_distractor": ("flagged", 1),
+        "class_mismatch": ("flagged", 1),
+        "position_mismatch": ("flagged", 1),
+    }
+    for reason, (action, count) in expected.items():
+        (entry,) = entries(report, reason)
+        assert (entry.action, entry.count, entry.scene_id) == (action, count, scene.scene_id), reason
+        assert entry.file == str(path)
+    # the truncated file costs its scene's statements only: the scan is written, its report names the file
+    (damaged,) = entries(report, "damaged_file")
+    assert damaged.scene_id == release.scenes[1].scene_id and "malformed JSON" in damaged.detail
+    assert release.scenes[1].scene_id in report.scenes_written
+    assert descriptions(tmp_path / "ds", release.scenes[1].scene_id) == []
+
+
+def test_only_the_ingested_scenes_files_are_read(scannet, tmp_path):
+    release, vla = scannet
+    vla = shutil.copytree(vla, tmp_path / "VLA-3D")
+    statements_file(vla, release.scenes[1].scene_id).write_text("damaged, and never read")
+    (vla / "Scannet" / "scene0999_00").mkdir()
+
+    first = release.scenes[0].scene_id
+    report = ingest(
+        "scannet", release.root, tmp_path / "ds", language=LanguageInputs(vla3d=vla), scenes=[first], progress=False
+    )
+
+    assert not entries(report, "damaged_file") and descriptions(tmp_path / "ds", first)
+    (unknown,) = entries(report, "unknown_scene")
+    assert unknown.count == 1 and "scene0999_00" in unknown.detail
+
+
+def test_source_folder_accepts_the_root_or_the_folder(scannet):
+    _, vla = scannet
+    assert source_folder(vla, "Scannet") == vla / "Scannet" == source_folder(vla / "Scannet", "Scannet")
+    with pytest.raises(InputError, match="holds VLA-3D ARKitScenes scenes, not Scannet"):
+        source_folder(vla / "ARKitScenes", "Scannet")
+    with pytest.raises(InputError, match=r"no VLA-3D HM3D/ folder here \(found: Scannet, ARKitScenes, Unity\)"):
+        source_folder(vla, "HM3D")
+
+
+def test_structured3d_does_not_take_vla3d(tmp_path):
+    with pytest.raises(DatasetError, match="--vla3d annotates ScanNet / HM3D scenes only"):
+        check_language_inputs(scan_source("structured3d"), LanguageInputs(vla3d=tmp_path))
+
+
+def _instance(instance_id: int, label: str) -> Instance:
+    return Instance(instance_id, label, label)
+
+
+def _row(object_id: int, label: str, centre) -> VlaObject:
+    return VlaObject(object_id, 0, label, 0, label, tuple(float(c) for c in centre))
+
+
+def test_hm3d_crosswalk_keeps_file_order_and_says_why():
+    # ours: semantic ids 1..7; VLA-3D skipped id 2 (flat) and 5 (too few points) and numbered the rest 0..4
+    labels = ["wall", "floor", "wall", "chair", "chair", "bed", "lamp"]
+    instances = [_instance(i, label) for i, label in enumerate(labels, 1)]
+    centres = np.array([[0, 0, 1], [0, 0, 0], [3, 0, 1], [1, 1, 0.5], [2, 1, 0.5], [4, 4, 0.3], [9, 9, 9]], float)
+    rows = {
+        0: _row(0, "Wall", [0, 0, 1.02]),
+        1: _row(1, "wall", [3, 0.05, 1]),
+        2: _row(2, "chair", [1, 1, 0.5]),
+        3: _row(3, "bed", [4, 4, 0.3]),
+        4: _row(4, "sofa", [5, 5, 0.4]),  # no sofa of ours
+        5: _row(5, "lamp", [1, 1, 2]),  # our lamp is far away
+    }
+    problems = Problems("objects.csv")
+
+    pairs = hm3d_crosswalk(rows, instances, centres, problems)
+
+    assert pairs == {0: 1, 1: 3, 2: 4, 3: 6}  # the chair row pairs with the chair at its centre, not the other one
+    report = SceneReport("00800-abc")
+    problems.report_to(report)
+    by_reason = {e.reason: e for e in report.entries}
+    assert by_reason["crosswalk_matched"].count == 4
+    unmatched = by_reason["crosswalk_unmatched"]
+    assert unmatched.count == 2 and "no instance of ours with that label" in unmatched.detail
+    assert "within 0.5 m" in unmatched.detail
+    assert by_reason["crosswalk_no_vla3d_object"].count == 3
+
+
+def test_synthetic_hm3d_counter_skips_as_the_release_does(tmp_path):
+    synth = write_hm3d(tmp_path / "hm3d", scenes=1, seed=1)
+    objects = hm3d_objects(synth.scenes[0])
+    listed = [o for o in synth.scenes[0].objects if o.in_txt]
+    assert [o.object_id for o in objects] == list(range(len(objects))) and len(objects) < len(listed)
+    assert "floor" not in {o.raw_label for o in objects}  # flat: a zero-height box
+    assert "lamp" not in {o.raw_label for o in objects}  # no surface, no points
+
+
+def test_hm3d_statements_join_through_the_crosswalk(tmp_path):
+    synth = write_hm3d(tmp_path / "hm3d", scenes=1, seed=1)
+    vla = write_vla3d(tmp_path / "VLA-3D", hm3d=synth.scenes)
+    scene = synth.scenes[0]
+
+    options = scan_source("hm3d").reader.options(views_per_scene=1, width=32, height=24)
+    report = ingest("hm3d", synth.root, tmp_path / "ds", options, language=LanguageInputs(vla3d=vla), progress=False)
+
+    vla_to_semantic = {
+        row.object_id: obj.instance_id
+        for row in hm3d_objects(scene)
+        for obj in scene.objects
+        if obj.category == row.raw_label and np.allclose(obj.aabb_min, row.lo)
+    }
+    document = json.loads(statements_file(vla, scene.scene_id, "HM3D").read_text())
+    texts = {t: e[0] for region in document["regions"].values() for t, e in region.items() if t != "region"}
+    rows = descriptions(tmp_path / "ds", scene.scene_id)
+    assert len(rows) == len(texts) > 20
+    for row in rows:
+        entry = texts[row["text"]]
+        assert row["instance_id"] == vla_to_semantic[int(entry["target_index"])]
+        assert row["anchor_instance_ids"] == [vla_to_semantic[int(a["index"])] for a in entry["anchors"].values()]
+    (matched,) = entries(report, "crosswalk_matched")
+    assert matched.count == len(vla_to_semantic)
+    assert not entries(report, "crosswalk_unmatched") and not entries(report, "position_mismatch")
+
+
+def test_objects_of_the_synthetic_scannet_scene_are_the_aggregation_ids(scannet):
+    release, _ = scannet
+    objects = scannet_objects(release.scenes[0])
+    assert [o.object_id for o in objects] == [o.object_id for o in release.scenes[0].objects]
