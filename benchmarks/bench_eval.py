@@ -2,7 +2,7 @@
 
 A synthetic ScanNet release (native format) is ingested with its language and vocabulary, every scene in the val
 split; the tiny model (random weights and its random tiny CLIP: the figures do not depend on training) is evaluated
-as `g3dlf eval` does (`model.evaluate.Evaluator`, eval mode, no gradients):
+as `g3dlf eval` does (`model.evaluation.evaluate.Evaluator`, eval mode, no gradients):
 - episodes: segmentation of the target view's and the BEV map's rays, ScanNet-20, feature agreement;
 - descriptions: text localisation, the whole-scene BEV map rendered once per scene, then one dot product per text.
 Baseline, in the same run: localising each description as one `g3dlf query` of the whole scene does (the field
@@ -28,13 +28,13 @@ from bench_train import build_dataset  # noqa: E402  (this folder is on the path
 
 from g3dlf_data.dataset.reader import DatasetReader  # noqa: E402
 from g3dlf_data.training.vocab import load_vocab  # noqa: E402
-from model.clip import tiny_vocabulary_clip  # noqa: E402
-from model.config import get_config  # noqa: E402
-from model.evaluate import LOCALISED_GRANULARITIES, Evaluator  # noqa: E402
-from model.network import G3DLF  # noqa: E402
-from model.settings import preset  # noqa: E402
-from model.text_query import text_feature  # noqa: E402
-from model.train import TINY_CLIP_SEED  # noqa: E402
+from model.evaluation.evaluate import LOCALISED_GRANULARITIES, Evaluator  # noqa: E402
+from model.evaluation.text_query import text_feature  # noqa: E402
+from model.files.clip import tiny_vocabulary_clip  # noqa: E402
+from model.network.config import get_config  # noqa: E402
+from model.network.g3dlf import G3DLF  # noqa: E402
+from model.training.settings import preset  # noqa: E402
+from model.training.train import TINY_CLIP_SEED  # noqa: E402
 
 
 def per_text_baseline(evaluator: Evaluator, model: G3DLF, count: int) -> tuple[int, float]:

@@ -29,8 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.config import G3DLFConfig, get_config  # noqa: E402
-from model.network import G3DLF, panorama_inputs, view_inputs  # noqa: E402
+from model.network.config import G3DLFConfig, get_config  # noqa: E402
+from model.network.g3dlf import G3DLF, panorama_inputs, view_inputs  # noqa: E402
 
 ROOM = torch.tensor([6.0, 5.0, 3.0])
 CONTEXT_FRAMES = 29

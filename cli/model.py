@@ -1,10 +1,11 @@
 """`g3dlf`: the model side: pretrain g3D-LF from g3dlf-data shards (`train`), cache CLIP features (`embed`), evaluate
 on held-out scenes (`eval`), print a resolved config (`config show`).
 
-Thin on purpose: each command parses its arguments and calls one library function (`model.train`,
-`model.feature_cache`, `model.evaluate`, `model.settings`). Heavy libraries (torch, transformers) are imported
-inside the commands so that `g3dlf --help` starts fast. The export / reference-checkpoint commands live in
-`cli.model_export_commands` and are added through its ``register(app)`` when that module exists.
+Thin on purpose: each command parses its arguments and calls one library function (`model.training.train`,
+`model.training.feature_cache`, `model.evaluation.evaluate`, `model.training.settings`). Heavy libraries (torch,
+transformers) are imported inside the commands so that `g3dlf --help` starts fast. The export /
+reference-checkpoint commands live in `cli.model_export_commands` and are added through its ``register(app)``
+when that module exists.
 """
 
 from __future__ import annotations
@@ -113,8 +114,8 @@ def train(
     Multi-GPU / multi-node: launch with torchrun, e.g. `torchrun --nproc_per_node 2 -m cli.model train ...`
     (every process trains on its own episodes; rank 0 writes the run directory and validates).
     """
-    from model.settings import resolve_config
-    from model.train import train as run_training
+    from model.training.settings import resolve_config
+    from model.training.train import train as run_training
 
     options = {
         "eval.every": eval_every,
@@ -148,7 +149,7 @@ def config_show(
     sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
     """Print the resolved config as YAML (what `g3dlf train --config` reads back, and what run.json records)."""
-    from model.settings import config_yaml, resolve_config
+    from model.training.settings import config_yaml, resolve_config
 
     typer.echo(config_yaml(resolve_config(config, sets or [])), nl=False)
 
@@ -173,9 +174,9 @@ def evaluate(
     with its baseline."""
     import torch
 
-    from model.eval_report import text_table, write_report
-    from model.evaluate import evaluate as run_evaluation
-    from model.evaluate import load_evaluated_model
+    from model.evaluation.eval_report import text_table, write_report
+    from model.evaluation.evaluate import evaluate as run_evaluation
+    from model.evaluation.evaluate import load_evaluated_model
 
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")
     loaded = load_evaluated_model(model_dir, run=run, checkpoint=checkpoint, device=kind)
@@ -207,10 +208,10 @@ def embed(
         raise typer.BadParameter("give exactly one of --clip DIR or --tiny")
     import torch
 
-    from model.clip import load_clip, tiny_clip
-    from model.config import tiny as tiny_config
-    from model.feature_cache import embed_dataset
-    from model.train import TINY_CLIP_SEED
+    from model.files.clip import load_clip, tiny_clip
+    from model.network.config import tiny as tiny_config
+    from model.training.feature_cache import embed_dataset
+    from model.training.train import TINY_CLIP_SEED
 
     encoder = tiny_clip(tiny_config().clip, seed=TINY_CLIP_SEED) if tiny else load_clip(clip)
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")

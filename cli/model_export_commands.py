@@ -15,7 +15,7 @@ from typing import Optional, Tuple
 import typer
 
 from cli.options import existing_folder
-from model.config import CONFIGS
+from model.network.config import CONFIGS
 
 ConfigName = Enum("ConfigName", {name: name for name in CONFIGS}, type=str)
 
@@ -26,7 +26,7 @@ class TcnnDtype(str, Enum):
 
 
 def _config(name: Optional[Enum]):
-    from model.config import get_config
+    from model.network.config import get_config
 
     return None if name is None else get_config(name.value)
 
@@ -51,7 +51,7 @@ def export_command(
     ),
 ) -> None:
     """Write a trained model as safetensors weights + a JSON config (no optimizer state, no frozen CLIP)."""
-    from model.export import read_export_source, write_export
+    from model.files.export import read_export_source, write_export
 
     exported = read_export_source(source, expected=_config(config))
     path = write_export(exported, out, clip_dir=clip)
@@ -76,7 +76,7 @@ def export_reference_command(
     ObjectNav code."""
     import torch
 
-    from model.reference import export_reference
+    from model.files.reference import export_reference
 
     path = export_reference(model_dir, out, getattr(torch, tcnn_dtype.value))
     typer.echo(f"wrote {path}: load it with Feature_Fields(...).load_state_dict(torch.load(path), strict=True)")
@@ -95,8 +95,8 @@ def import_reference_command(
     ),
 ) -> None:
     """Convert a reference 3dff.pth into a model directory (checks every key and size against the config)."""
-    from model.config import get_config
-    from model.reference import import_reference
+    from model.files.reference import import_reference
+    from model.network.config import get_config
 
     path = import_reference(checkpoint, get_config(config.value), out, clip_dir=clip)
     typer.echo(f"wrote {path}: config {config.value!r} from {checkpoint.name}")
@@ -147,8 +147,8 @@ def query_command(
     heat-map PNG over the scene's top view (or the frame) + top cells and the instances under them as JSON."""
     if bev is not None and frame is not None:
         raise typer.BadParameter("give at most one of --bev X Y or --frame N (neither: the whole scene)")
-    from model.export import load_model, load_model_clip
-    from model.text_query import BEVWindow, run_query
+    from model.evaluation.text_query import BEVWindow, run_query
+    from model.files.export import load_model, load_model_clip
 
     model = load_model(model_dir, expected=_config(config), clip=load_model_clip(model_dir, clip), device=device)
     window = (

@@ -41,12 +41,12 @@ def run_demo(
     from g3dlf_data.training.episodes import color_min_side_for
     from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
     from g3dlf_data.training.vocab import build_vocab, save_vocab
-    from model.config import get_config
-    from model.export import load_model, load_model_clip, read_export_source, write_export
-    from model.run_log import METRICS_JSONL
-    from model.settings import preset
-    from model.text_query import run_query
-    from model.train import train
+    from model.evaluation.text_query import run_query
+    from model.files.export import load_model, load_model_clip, read_export_source, write_export
+    from model.network.config import get_config
+    from model.training.run_log import METRICS_JSONL
+    from model.training.settings import preset
+    from model.training.train import train
 
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

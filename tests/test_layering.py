@@ -2,7 +2,8 @@
 
 - the packages form one-way layers, ``schemas`` <- ``g3dlf_data`` <- ``pipelines`` <- ``model`` <- ``cli``: a module
   imports nothing of a layer above its own;
-- inside ``g3dlf_data`` the subpackages are layered the same way (`G3DLF_DATA_LAYERS`);
+- inside ``g3dlf_data`` the subpackages are layered the same way (`G3DLF_DATA_LAYERS`), and so are the
+  subpackages of ``model`` (`MODEL_LAYERS`);
 - no import circles between modules.
 
 Every import counts, wherever it stands (function-level and ``TYPE_CHECKING`` imports too), and so does
@@ -25,6 +26,22 @@ G3DLF_DATA_LAYERS = (  # lowest first; each may import those before it
     ("g3dlf_data.training",),
     ("g3dlf_data.inspection",),
 )
+MODEL_LAYERS = (  # lowest first; each may import those before it; a module sits in the first layer that names it
+    ("model.network.config", "model.training.presets"),  # the configs and the presets they are read from, as data
+    ("model.files.clip", "model.training.checkpoint"),  # the frozen CLIP the network wraps; a run's checkpoints
+    ("model.network",),
+    ("model.files",),  # exports (built from a network or a checkpoint) and the reference 3dff.pth
+    (  # what training is made of, which evaluation uses too
+        "model.training.batch",
+        "model.training.feature_cache",
+        "model.training.run_log",
+        "model.training.settings",
+    ),
+    ("model.evaluation",),
+    ("model.training",),  # the loop, which validates with the evaluator
+    ("model.model_demo",),
+)
+SUBLAYERS = {"g3dlf_data": G3DLF_DATA_LAYERS, "model": MODEL_LAYERS}
 
 
 def imported_modules(path: Path) -> list[tuple[int, str]]:
@@ -83,17 +100,19 @@ def import_graph(root: Path) -> tuple[dict[str, set[str]], dict[tuple[str, str],
 
 
 def rank(module: str) -> tuple[int, int]:
-    """(package layer, sublayer inside g3dlf_data); a package's own ``__init__`` ranks above its subpackages."""
+    """(package layer, sublayer inside g3dlf_data or model: the first that names it); a package's own
+    ``__init__`` ranks above its subpackages."""
     top = module.split(".")[0]
     layer = LAYERS.index(top)
-    if top != "g3dlf_data":
+    if top not in SUBLAYERS:
         return layer, 0
-    if module == "g3dlf_data":
-        return layer, len(G3DLF_DATA_LAYERS)
-    for sublayer, prefixes in enumerate(G3DLF_DATA_LAYERS):
+    sublayers = SUBLAYERS[top]
+    if module == top:
+        return layer, len(sublayers)
+    for sublayer, prefixes in enumerate(sublayers):
         if any(module == p or module.startswith(p + ".") for p in prefixes):
             return layer, sublayer
-    raise AssertionError(f"{module} is in no layer of G3DLF_DATA_LAYERS: add it there")
+    raise AssertionError(f"{module} is in no layer of the sublayers of {top}: add it there")
 
 
 def upward_imports(graph: dict[str, set[str]], lines: dict[tuple[str, str], int]) -> list[str]:
@@ -207,7 +226,7 @@ def test_the_scan_walks_the_whole_project():
     assert len(graph) > 70 and {
         "g3dlf_data.dataset.reader",
         "pipelines.sources.scannet",
-        "model.train",
+        "model.training.train",
         "cli.data",
     } <= set(graph)
 

@@ -15,7 +15,7 @@ import typer
 from typer.testing import CliRunner
 
 import cli.model
-from tests.model.test_train import write_dataset
+from tests.model.training.test_train import write_dataset
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[2]

@@ -1,6 +1,6 @@
 """`g3dlf train` validation, TensorBoard, resume rules and `--set`; `g3dlf config show`; `g3dlf eval`'s report,
 determinism and one-line failures. On a 2-scene dataset (one train, one val scene) and a few tiny-model steps: what
-is checked here is the plumbing; tests/model/test_learning.py checks the figures of a model that learned."""
+is checked here is the plumbing; tests/model/training/test_learning.py checks the figures of a model that learned."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from typer.testing import CliRunner
 import cli.model
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab
-from model.settings import EVAL_METRICS
-from tests.model.test_train import write_dataset
+from model.training.settings import EVAL_METRICS
+from tests.model.training.test_train import write_dataset
 
 runner = CliRunner()
 

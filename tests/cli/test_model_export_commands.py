@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 
 from cli.model_export_commands import register
 from g3dlf_data.errors import InputError
-from model.clip import tiny_clip, write_tiny_tokenizer
-from model.config import tiny
-from model.export import load_model, read_model_info, save_model
-from model.network import G3DLF
+from model.files.clip import tiny_clip, write_tiny_tokenizer
+from model.files.export import load_model, read_model_info, save_model
+from model.network.config import tiny
+from model.network.g3dlf import G3DLF
 from tests.synthetic import ingested_scannet
 
 runner = CliRunner()

@@ -1,0 +1,48 @@
+"""The named configurations (``g3dlf train --config NAME``), as data: nested dicts of the settings each preset
+changes from the defaults of `model.training.settings.TrainConfig` (whose ``model`` section is
+`model.network.config.G3DLFConfig`).
+
+In: nothing. Out: `PRESETS`, read by `model.network.config.get_config` (its ``model`` part) and
+`model.training.settings.preset` (all of it), through the same ``key=value`` mechanism as ``--set`` and config
+files. ``paper`` is the defaults
+(the paper's and the reference's numbers); ``tiny`` keeps the structure at toy sizes (32-d random CLIP with 4 x 4
+patches, 4 x 4 x 101 view rays, 42 x 42 BEV of 6 x 6 tokens; 2 episodes of 8 context views per step) for tests and
+demos.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "tiny": {
+        "model": {
+            "name": "tiny",
+            "clip": {
+                "image_size": 32,
+                "patch_size": 8,
+                "embed_dim": 32,
+                "vision_width": 32,
+                "vision_layers": 2,
+                "vision_heads": 2,
+                "text_width": 32,
+                "text_layers": 2,
+                "text_heads": 2,
+                "vocab_size": 1024,
+                "context_length": 16,
+            },
+            "view": {
+                "grid": 4,
+                "num_samples": 101,
+                "kept_samples": 8,
+                "mlp": {"encoder_layers": 2, "decoder_layers": 2},
+            },
+            "bev": {"grid": 42, "cell": 0.2, "mlp": {"encoder_layers": 1, "decoder_layers": 1}},
+            "transformer": {"layers": 2, "heads": 2, "ffn": 64},
+            "loss": {"bev_window": 3},
+        },
+        "batch_size": {"scannet": 2, "structured3d": 2, "hm3d": 2},
+        "context_frames": {"scannet": 8, "structured3d": 8, "hm3d": 8},
+    },
+}
