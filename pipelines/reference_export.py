@@ -37,6 +37,8 @@ Every source
   ``tag = "<granularity>/<source>"`` (e.g. ``"referral/scanrefer"``; split at the first "/"). Instance ids
   are ours: ScanNet aggregation objectIds (= SceneVerse ids), Structured3D bbox_3d IDs, HM3D semantic
   ids (the reference's HM3D file uses SceneVerse object ids; the crosswalk is not kept in a dataset).
+  VLA-3D descriptions go there too (tag ``referral/vla3d``), but their anchors, relation, relation type and
+  distractors have no place in this layout (reported per scene, ``relation_not_in_reference_layout``).
   Scene-level captions have no instance key in this layout and are skipped (reported); a scene without
   any instance description is left out of the file (the reference samples scenes from its keys).
 
@@ -429,7 +431,20 @@ def _export_scene(
             int(info["num_points"]),
             "the reference loads SceneVerse point clouds for ScanNet only",
         )
-    entries, scene_level = annotation_entries(reader.descriptions(scene_id))
+    descriptions = reader.descriptions(scene_id)
+    entries, scene_level = annotation_entries(descriptions)
+    structured = sum(
+        1 for d in descriptions if d["instance_id"] is not None and (d["relation"] or d["distractor_instance_ids"])
+    )
+    if structured:
+        report.flag(
+            "annotation",
+            "relation_not_in_reference_layout",
+            scene_id,
+            structured,
+            "VLA-3D-style descriptions written as [tag, text] under their target; their anchors, relation, "
+            "relation type and distractors have no place in 3dff_*_annotations.json",
+        )
     if scene_level:
         report.skip(
             "annotation",

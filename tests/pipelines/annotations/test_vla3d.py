@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -234,3 +235,82 @@ def test_objects_of_the_synthetic_scannet_scene_are_the_aggregation_ids(scannet)
     release, _ = scannet
     objects = scannet_objects(release.scenes[0])
     assert [o.object_id for o in objects] == [o.object_id for o in release.scenes[0].objects]
+
+
+def test_training_reads_vla3d_descriptions(tmp_path):
+    from g3dlf_data.training.episodes import EpisodeSampler
+    from g3dlf_data.training.loader import load_episode
+    from g3dlf_data.training.vocab import build_vocab, save_vocab
+    from model.training.settings import resolve_config
+    from model.training.train import train
+
+    release = write_scannet_release(
+        tmp_path / "raw", scenes=1, frames=8, color_size=(96, 72), depth_size=(64, 48), vla3d_statements=60
+    )
+    dataset = tmp_path / "ds"
+    ingest("scannet", release.root, dataset, language=LanguageInputs(vla3d=release.vla3d_root), progress=False)
+    save_vocab(dataset, build_vocab(dataset))
+    config = resolve_config("tiny", batch_size=1)
+    config = replace(config, split=None, context_frames=dict.fromkeys(config.context_frames, 3))
+
+    result = train(dataset, tmp_path / "run", config, steps=2, progress=False, echo=lambda message: None)
+    assert result.steps == 2
+
+    sampler = EpisodeSampler(dataset, result.episode_config)  # the episodes the trainer drew its texts from
+    texts = [t for k in range(4) for per in load_episode(sampler, k)["instance_texts"] for t in per]
+    assert texts and {t["source"] for t in texts} == {"vla3d"}
+
+
+def test_cli_ingest_query_export_and_reference_reingest(scannet, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+
+    release, vla = scannet
+    runner = CliRunner()
+    out, scene_id = tmp_path / "ds", release.scenes[0].scene_id
+    result = runner.invoke(
+        app, ["ingest", "scannet", str(release.root), "--out", str(out), "--vla3d", str(vla), "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "other_vla3d_source" in result.output
+    assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
+    box = ["--box", "-9", "-9", "-9", "9", "9", "9", "--format", "json"]
+    result = runner.invoke(app, ["query-region", str(out), "--scene", scene_id, *box, "--source", "vla3d"])
+    assert result.exit_code == 0, result.output
+    texts = [d for hit in json.loads(result.output)["instances"] for d in hit["descriptions"]]
+    assert texts and {d["source"] for d in texts} == {"vla3d"}
+    assert {d["relation_type"] for d in texts} == {"binary", "ordered", "ternary"}
+    assert any(d["distractor_instance_ids"] for d in texts)
+
+    data = tmp_path / "data"
+    result = runner.invoke(app, ["export-reference", str(out), str(data), "--scene", scene_id, "--every", "2"])
+    assert result.exit_code == 0, result.output
+    export_report = json.loads((data / "g3dlf-export.json").read_text())
+    assert "relation_not_in_reference_layout" in json.dumps(export_report)
+    annotations = json.loads((data / "SceneVerse/ScanNet/annotations/3dff_scannet_annotations.json").read_text())
+    tags = {tag for texts in annotations[scene_id].values() for tag, _ in texts}
+    assert tags == {"referral/vla3d"}
+
+    again = tmp_path / "ref"
+    args = ["ingest", "reference", str(data), "--out", str(again), "--labels", str(release.label_tsv)]
+    result = runner.invoke(app, [*args, "--vla3d", str(vla / "Scannet"), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    rows = descriptions(again, scene_id)
+    assert {r["source"] for r in rows} == {"vla3d"} and all(r["relation"] for r in rows)  # the files' records win
+    assert len(rows) == len(descriptions(out, scene_id))
+    assert "joined_once" in (again / "reports" / "ingest-reference.txt").read_text()
+
+
+def test_ingest_from_object_storage(scannet, s3_server, s3_bucket, tmp_path):
+    from tests.s3_fixtures import upload_tree
+
+    release, vla = scannet
+    scene_id = release.scenes[0].scene_id
+    remote = upload_tree(s3_server, vla, f"{s3_bucket}/VLA-3D")
+    ingest("scannet", release.root, f"{s3_bucket}/ds", language=LanguageInputs(vla3d=remote), progress=False)
+    ingest("scannet", release.root, tmp_path / "ds", language=LanguageInputs(vla3d=vla), progress=False)
+
+    from g3dlf_data.dataset.reader import DatasetReader
+
+    assert DatasetReader(f"{s3_bucket}/ds").descriptions(scene_id) == descriptions(tmp_path / "ds", scene_id)
