@@ -102,25 +102,16 @@ def tiny_dataset(tmp_path: Path) -> Path:
     return out
 
 
-from tests.ray_fixtures import ray_address, ray_auth_token  # noqa: E402,F401  (Ray's token and two-node cluster)
+from tests.ray_fixtures import (  # noqa: E402,F401  (Ray's token and two-node cluster; the ~/.ray check)
+    changed_entries,
+    folder_state,
+    ray_address,
+    ray_auth_token,
+)
 from tests.s3_fixtures import s3_bucket, s3_server, seaweedfs  # noqa: E402,F401  (the S3-API server fixtures)
 
 RAY_HOME = Path.home() / ".ray"
 _RAY_HOME_BEFORE = pytest.StashKey[dict]()
-
-
-def folder_state(folder: Path) -> dict[str, int]:
-    """Every entry under ``folder`` (itself as ".") with its modification time; empty when it does not exist."""
-    if not folder.is_dir():
-        return {}
-    return {".": folder.stat().st_mtime_ns} | {
-        p.relative_to(folder).as_posix(): p.lstat().st_mtime_ns for p in folder.rglob("*")
-    }
-
-
-def changed_entries(before: dict[str, int], after: dict[str, int]) -> list[str]:
-    """Entries of ``after`` that are new or modified since ``before``."""
-    return sorted(name for name, mtime in after.items() if before.get(name) != mtime)
 
 
 def pytest_sessionstart(session) -> None:

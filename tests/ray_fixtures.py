@@ -8,6 +8,7 @@
   free-picked (two nodes share this machine, and other Rays may run on it); both stopped at the end. Each node is
   stopped by signalling its own process group, not by ``ray stop``, which stops every Ray on the machine.
 - `stop_ray_node`: that stop, for tests that start their own nodes (the docs test).
+- `folder_state` / `changed_entries`: what conftest's end-of-session check compares in ``~/.ray``.
 """
 
 from __future__ import annotations
@@ -115,3 +116,17 @@ def ray_address(ray_auth_token) -> Iterator[str]:
         for group in reversed(groups):
             stop_ray_node(group)
         shutil.rmtree(temp, ignore_errors=True)
+
+
+def folder_state(folder: Path) -> dict[str, int]:
+    """Every entry under ``folder`` (itself as ".") with its modification time; empty when it does not exist."""
+    if not folder.is_dir():
+        return {}
+    return {".": folder.stat().st_mtime_ns} | {
+        p.relative_to(folder).as_posix(): p.lstat().st_mtime_ns for p in folder.rglob("*")
+    }
+
+
+def changed_entries(before: dict[str, int], after: dict[str, int]) -> list[str]:
+    """Entries of ``after`` that are new or modified since ``before``."""
+    return sorted(name for name, mtime in after.items() if before.get(name) != mtime)

@@ -25,7 +25,15 @@ from g3dlf_data.errors import G3dlfError
 from g3dlf_data.synth.scannet import write_scannet_release
 from g3dlf_data.training.training_frames import DIRECTORY, build_training_frames
 from pipelines.ingest_driver import ingest
-from tests.ray_fixtures import short_temp_dir
+from tests.ray_fixtures import (
+    NODE_OPTIONS,
+    changed_entries,
+    folder_state,
+    free_port,
+    short_temp_dir,
+    start_ray_node,
+    stop_ray_node,
+)
 
 ray = pytest.importorskip("ray")
 
@@ -255,3 +263,35 @@ def test_without_an_address_a_local_cluster_runs_in_either_mode_and_leaves_no_to
     assert on_ray.stdout == local.stdout
     assert not (tmp_path / "home" / ".ray").exists()
     shutil.rmtree(env["RAY_TMPDIR"], ignore_errors=True)
+
+
+def test_a_cluster_without_authentication_refuses_a_token_client_in_one_line(release, tmp_path):
+    """A head started with the documented opt-out (RAY_AUTH_MODE=disabled) and a client in token mode with a token:
+    one line saying the cluster runs without authentication and what to set; nothing written."""
+    port = free_port()
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_TMPDIR": str(short_temp_dir())}
+    head = start_ray_node(["--head", "--port", str(port), "--ray-client-server-port", str(free_port()),
+                           "--include-dashboard", "false", "--dashboard-agent-listen-port", str(free_port()),
+                           *NODE_OPTIONS], env)  # fmt: skip
+    try:
+        done = cli("ingest", "scannet", str(release.root), "--out", str(tmp_path / "ds"), "--engine", "ray",
+                   "--ray-address", f"127.0.0.1:{port}", "--no-progress")  # fmt: skip
+    finally:
+        stop_ray_node(head.pid)
+        shutil.rmtree(env["RAY_TMPDIR"], ignore_errors=True)
+    assert done.returncode == 2 and len(done.stderr.splitlines()) == 1, done.stderr
+    assert "runs without authentication (started with RAY_AUTH_MODE=disabled)" in done.stderr
+    assert "set RAY_AUTH_MODE=disabled here too" in done.stderr and not (tmp_path / "ds").exists()
+
+
+def test_the_session_check_sees_new_and_changed_entries(tmp_path):
+    folder = tmp_path / ".ray"
+    assert folder_state(folder) == {}
+    folder.mkdir()
+    (folder / "kept").write_text("a")
+    before = folder_state(folder)
+    assert changed_entries(before, folder_state(folder)) == []
+    (folder / "auth_token").write_text("t")
+    os.utime(folder / "kept", ns=(1, 1))
+    assert changed_entries(before, folder_state(folder)) == [".", "auth_token", "kept"]
+    assert changed_entries({}, before) == [".", "kept"]
