@@ -10,7 +10,10 @@ The corpus is built cheaply: ``--templates`` (4) synthetic ScanNet scenes are ge
 scene id (``scene{n:04d}_00``: the raw bytes are the template's, so the ingested shards are real-size, but
 nothing is rendered again). Its language replicates the template's records to ``--descriptions`` (200) a
 scene, the paper's density: half ScanRefer records, half SceneVerse referrals (``ssg_ref_rel2_template.json``,
-with each scene's SceneVerse point cloud and label map linked too, as ``--sceneverse`` reads them). One extra
+with each scene's SceneVerse point cloud and label map linked too, as ``--sceneverse`` reads them), plus
+``--vla3d-statements`` (1,000) VLA-3D statements a scene, VLA-3D's ScanNet density (~3,300 a scene on average
+in the release), in the release's own per-scene files (the template's object table linked, its statements file
+rewritten under the scene's name), ingested with ``--vla3d``. One extra
 5,500-frame scene (ScanNet's longest sequence, at a small image size) measures the frame-count dimension: its
 frames footer, sampler start-up and ``query-region --frame``.
 
@@ -24,8 +27,8 @@ its workers); ``--repeat`` runs of a one-scene command keep the best.
 The baseline is the smallest size of the same run: ratios, not absolute seconds, are the result. On a shared
 machine timings are noisy; work counts (files opened, in the tests) are the exact measure.
 
-    python benchmarks/bench_scale.py --scenes 100,1000,5000 [--bucket-scenes 1000] [--work /tmp/bench-scale] [--keep]
-        [--skip-model]
+    python benchmarks/bench_scale.py --scenes 100,1000,5000 [--vla3d-statements 1000] [--bucket-scenes 1000]
+        [--work /tmp/bench-scale] [--keep] [--skip-model]
 """
 
 from __future__ import annotations
@@ -61,16 +64,23 @@ class Run:
 
 
 # ---- corpus ---------------------------------------------------------------------------------------
-def make_templates(work: Path, templates: int, frames: int) -> Path:
-    """``templates`` generated ScanNet scenes (once per ``work``), the source every corpus scene links to."""
+def make_templates(work: Path, templates: int, frames: int, vla3d_statements: int) -> Path:
+    """``templates`` generated ScanNet scenes (once per ``work``), the source every corpus scene links to, with
+    their VLA-3D files (``vla3d_statements`` statements a scene)."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     raw, done = work / "templates", work / "templates.done"
-    wanted = f"{templates} {frames}"
+    wanted = f"{templates} {frames} {vla3d_statements}"
     if not (done.exists() and done.read_text() == wanted):
         shutil.rmtree(raw, ignore_errors=True)
         write_scannet_release(
-            raw, scenes=templates, frames=frames, color_size=(160, 120), depth_size=(80, 60), val_scenes=0
+            raw,
+            scenes=templates,
+            frames=frames,
+            color_size=(160, 120),
+            depth_size=(80, 60),
+            val_scenes=0,
+            vla3d_statements=vla3d_statements or None,
         )
         done.write_text(wanted)
     return raw
@@ -99,10 +109,25 @@ def _records_by_scene(path: Path, key: str) -> dict[str, list[dict]]:
     return by_scene
 
 
-def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, descriptions: int) -> None:
+def link_vla3d_scene(template_dir: Path, out: Path, scene_id: str) -> int:
+    """One corpus scene's VLA-3D folder under ``out`` (``VLA-3D/Scannet``): the template's object table linked, its
+    statements file written again under the scene's ``scene_name`` (VLA-3D's indented JSON, full size); returns
+    the scene's statement count."""
+    folder = out / scene_id
+    folder.mkdir(parents=True)
+    template = template_dir.name
+    os.link(template_dir / f"{template}_object_result.csv", folder / f"{scene_id}_object_result.csv")
+    text = (template_dir / f"{template}_referential_statements.json").read_text()
+    named = text.replace(f'"scene_name": "{template}"', f'"scene_name": "{scene_id}"', 1)
+    (folder / f"{scene_id}_referential_statements.json").write_text(named)
+    return sum(len(region) - 1 for region in json.loads(text)["regions"].values())
+
+
+def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, descriptions: int) -> int:
     """``scenes`` scenes hard-linked from the templates (plus the long one as ``scene9999_00``), with
     ``descriptions`` records a scene (half ScanRefer, half SceneVerse referrals), each scene's SceneVerse scan
-    files and the split list naming them all."""
+    files and VLA-3D folder (when the templates have one) and the split list naming them all. Returns the VLA-3D
+    statements of the corpus."""
     shutil.rmtree(out, ignore_errors=True)
     sources = sorted(p for p in (templates / "scans").iterdir() if p.is_dir())
     scanrefer = _records_by_scene(templates / "ScanRefer" / "ScanRefer_filtered.json", "scene_id")
@@ -114,6 +139,7 @@ def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, de
     ids = [f"scene{n:04d}_00" for n in range(scenes)] + ["scene9999_00"]
     scans = out / "scans"
     annotations, sceneverse_records = [], []
+    vla3d_in, vla3d_statements = templates / "VLA-3D" / "Scannet", 0
     for n, scene_id in enumerate(ids):
         source = (long_template / "scans" / "scene0000_00") if n == scenes else sources[n % len(sources)]
         folder = scans / scene_id
@@ -127,6 +153,8 @@ def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, de
                 sceneverse_in / "scan_data" / data / f"{source.name}.pth",
                 sceneverse / "scan_data" / data / f"{scene_id}.pth",
             )
+        if vla3d_in.is_dir():
+            vla3d_statements += link_vla3d_scene(vla3d_in / source.name, out / "VLA-3D" / "Scannet", scene_id)
         template, template_referrals = scanrefer[source.name], referrals[source.name]
         for i in range(descriptions // 2):
             annotations.append({**template[i % len(template)], "scene_id": scene_id, "ann_id": str(i)})
@@ -144,6 +172,7 @@ def link_corpus(templates: Path, long_template: Path, out: Path, scenes: int, de
         (split_dir / f"scannetv2_{split}.txt").write_text("")
     (out / "ScanRefer").mkdir()
     (out / "ScanRefer" / "ScanRefer_filtered.json").write_text(json.dumps(annotations))
+    return vla3d_statements
 
 
 # ---- running --------------------------------------------------------------------------------------
@@ -270,6 +299,8 @@ def measure(work: Path, raw: Path, scenes: int, repeat: int, skip_model: bool) -
     d = str(ds)
     sr = str(raw / "ScanRefer" / "ScanRefer_filtered.json")
     language = ("--scanrefer", sr, "--sceneverse", str(raw / "SceneVerse"))
+    if (raw / "VLA-3D").is_dir():
+        language += ("--vla3d", str(raw / "VLA-3D"))
     runs = [
         run(
             "ingest (2 workers)",
@@ -488,6 +519,12 @@ def main() -> None:
     parser.add_argument(
         "--descriptions", type=int, default=200, help="Descriptions a scene (half ScanRefer, half SceneVerse)."
     )
+    parser.add_argument(
+        "--vla3d-statements",
+        type=int,
+        default=1000,
+        help="VLA-3D statements a scene (ingested with --vla3d; 0: none), VLA-3D's ScanNet density.",
+    )
     parser.add_argument("--repeat", type=int, default=2, help="Runs of each one-scene command (the best counts).")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench-scale"), help="Working folder (deleted after).")
     parser.add_argument("--keep", action="store_true", help="Keep the working folder.")
@@ -502,14 +539,18 @@ def main() -> None:
     sizes = sorted(int(n) for n in args.scenes.split(","))
     args.work.mkdir(parents=True, exist_ok=True)
     try:
-        templates = make_templates(args.work, args.templates, args.frames)
+        templates = make_templates(args.work, args.templates, args.frames, args.vla3d_statements)
         long_template = make_long_template(args.work)
         results, bucket = {}, []
         for n in sizes:
             start = time.perf_counter()
             raw = args.work / "raw"
-            link_corpus(templates, long_template, raw, n, args.descriptions)
-            print(f"[{n} scenes] corpus linked in {time.perf_counter() - start:.1f} s", flush=True)
+            statements = link_corpus(templates, long_template, raw, n, args.descriptions)
+            print(
+                f"[{n} scenes] corpus linked in {time.perf_counter() - start:.1f} s: {n * args.descriptions:,} "
+                f"ScanRefer + SceneVerse descriptions, {statements:,} VLA-3D statements",
+                flush=True,
+            )
             results[n] = measure(args.work, raw, n, args.repeat, args.skip_model)
             print(f"[{n} scenes] measured in {time.perf_counter() - start:.0f} s", flush=True)
             for r in results[n]:

@@ -72,7 +72,7 @@ def synth_scannet(
         False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."
     ),
     vla3d_statements: int = typer.Option(
-        200, min=0, help="VLA-3D statements a scene (at least; written under OUT/VLA-3D/Scannet/); 0: no VLA-3D files."
+        200, min=0, help="VLA-3D statements a scene (at most; written under OUT/VLA-3D/Scannet/); 0: no VLA-3D files."
     ),
 ) -> None:
     """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D, SceneVerse

@@ -447,7 +447,7 @@ def write_scannet_release(
     vla3d_statements: int | None = None,
 ) -> SynthRelease:
     """Write a synthetic ScanNet v2 release with ScanRefer, Nr3D / Sr3D and SceneVerse annotations under ``out``
-    (and, when ``vla3d_statements`` is given, a VLA-3D release with at least that many statements a scene under
+    (and, when ``vla3d_statements`` is given, a VLA-3D release with up to that many statements a scene under
     ``out/VLA-3D``, `g3dlf_data.synth.vla3d`).
 
     ``scenes`` train+val scenes (the last ``val_scenes`` are val; default a fifth, at least one when

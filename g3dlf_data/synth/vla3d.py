@@ -16,8 +16,9 @@ Entries carry string ``target_index`` / anchor ``index`` / ``distractor_ids``, `
 (the same target, a second anchor of the same class), as in the release. ScanNet object ids are the aggregation
 objectIds; HM3D ones are VLA-3D's counter: the ``semantic.txt`` rows in order, skipping objects without surface
 and flat ones (a box side under 1e-5 m), with region ids renumbered over the set of the rows' regions.
-``statements`` sets how many statements a scene gets at least (more relations and paraphrases are enumerated,
-in a fixed order, until it is reached; None: every one the objects give).
+``statements`` caps the statements of each region (relations, paraphrases, ordinals and colour words are
+enumerated in a fixed order, the three relation families in turn, until it is reached or the objects run out;
+None: every one the objects give).
 """
 
 from __future__ import annotations
