@@ -185,7 +185,9 @@ def _stderr_held() -> Iterator[list[bool]]:
 
 def check_accepted(ray, address: str) -> None:
     """Ask the cluster's GCS at ``address`` ('auto' or HOST:PORT) whether it accepts this client, one quick request
-    (no driver is started); a refusal or no cluster found is one line."""
+    (no driver is started: 20-60 ms measured); a refusal or no cluster found is one line. Ray has no public call
+    for this: the two below are what ``ray.init`` itself uses, and pyproject.toml pins the Ray minor they were
+    tested on."""
     from ray._private.services import canonicalize_bootstrap_address_or_die
     from ray._raylet import GcsClient
 
