@@ -10,7 +10,8 @@ Per scene ``<folder>/<scene>/``:
 - ``<scene>_object_result.csv``: ``object_id, region_id, raw_label, nyu_id, nyu40_id, nyu_label, nyu40_label,
   object_bbox_c[xyz], ...`` (``_`` where a value is absent).
 Only the ingested source's folder is read, and in it only the scenes being ingested (`scene_descriptions`, called
-by each scene's task); the other sources' folders are counted by listing (`survey_release`), never parsed.
+by each scene's task, its file decoded a piece and a statement at a time by `StatementStream`); the other sources'
+folders are counted by listing (`survey_release`), never parsed.
 
 Ids and frames: ScanNet's ``object_id`` is the aggregation ``objectId``, our ``Instance.instance_id``, and its
 positions are in the axis-aligned frame, our world frame. HM3D's ``object_id`` is a counter over the
@@ -32,9 +33,11 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import json
 import math
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
@@ -43,7 +46,7 @@ from g3dlf_data.dataset.shards import instance_geometry
 from g3dlf_data.errors import InputError
 from g3dlf_data.scan.scene import Description, Instance, Scene
 from g3dlf_data.storage import StoragePath, as_path, list_files
-from pipelines.annotations.scanrefer import DETAIL_EXAMPLES, parse_object_id, read_json
+from pipelines.annotations.scanrefer import DETAIL_EXAMPLES, JSON_CHUNK_CHARS, parse_object_id
 
 SOURCE = "vla3d"
 RELEASE_FOLDERS = ("Scannet", "HM3D", "ARKitScenes", "3RScan", "Matterport", "Unity")
@@ -115,7 +118,8 @@ def release_files(folder: StoragePath) -> list[StoragePath]:
 
 
 def _scene_dirs(folder: StoragePath) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.is_dir())
+    """The scenes of a source folder: the folders holding a statements file (one listing, on object storage too)."""
+    return sorted(p.parent.name for p in folder.glob(f"*/*{STATEMENTS_SUFFIX}"))
 
 
 def survey_release(folder: StoragePath, found_scenes: list[str], report: SceneReport) -> None:
@@ -397,10 +401,118 @@ def _scene_join(folder: StoragePath, scene: Scene, problems: Problems) -> _Scene
     )
 
 
+class StatementStream:
+    """The statements of one ``<scene>_referential_statements.json``, decoded a `JSON_CHUNK_CHARS` piece of the
+    file and one statement at a time: iterating yields ``(region id, text, entries)`` (``text`` None when a
+    region is not an object: ``entries`` is then that value), and ``scene_name`` is set once read. Memory holds
+    one piece and one statement's entries, whatever the file's size. A file that is not such a document raises
+    `InputError` naming it and where it broke."""
+
+    def __init__(self, path: StoragePath) -> None:
+        self.path = path
+        self.scene_name: object = None
+        self._decoder = json.JSONDecoder()
+        self._buffer, self._position, self._at_end = "", 0, False
+        self._read = 0  # characters of the file before the buffer
+
+    def _broken(self, what: str) -> InputError:
+        where = self._read + self._position
+        return InputError(
+            self.path,
+            f"malformed JSON at character {where}: {what}",
+            "the file is damaged or truncated; re-download or re-extract it",
+        )
+
+    def _more(self, handle) -> bool:
+        try:
+            piece = handle.read(JSON_CHUNK_CHARS)
+        except UnicodeDecodeError:
+            raise self._broken("not UTF-8 text") from None
+        self._read += self._position
+        self._buffer, self._position = self._buffer[self._position :] + piece, 0
+        self._at_end = not piece
+        return bool(piece)
+
+    def _next_char(self, handle) -> str:
+        """The next character that is not white space, not consumed ("" at the end of the file)."""
+        while True:
+            while self._position < len(self._buffer) and self._buffer[self._position] in " \t\r\n":
+                self._position += 1
+            if self._position < len(self._buffer):
+                return self._buffer[self._position]
+            if not self._more(handle):
+                return ""
+
+    def _expect(self, handle, chars: str) -> str:
+        found = self._next_char(handle)
+        if not found or found not in chars:
+            raise self._broken(f"expected {' or '.join(repr(c) for c in chars)}, found {found or 'the end'!r}")
+        self._position += 1
+        return found
+
+    def _value(self, handle) -> object:
+        self._next_char(handle)
+        while True:
+            try:
+                value, end = self._decoder.raw_decode(self._buffer, self._position)
+            except json.JSONDecodeError:
+                end = None
+            if end is not None and (self._at_end or end < len(self._buffer)):  # a number may go on in the next piece
+                self._position = end
+                return value
+            if not self._more(handle):
+                if end is None:
+                    raise self._broken("an incomplete value")
+                self._position = end
+                return value
+
+    def _members(self, handle):
+        """The keys of the object that starts here, each yielded when the parser stands at its value."""
+        self._expect(handle, "{")
+        if self._next_char(handle) == "}":
+            self._position += 1
+            return
+        while True:
+            key = self._value(handle)
+            if not isinstance(key, str):
+                raise self._broken("an object key that is not a string")
+            self._expect(handle, ":")
+            yield key
+            if self._expect(handle, ",}") == "}":
+                return
+
+    def __iter__(self) -> Iterator[tuple[str, str | None, object]]:
+        try:
+            handle = self.path.open("r", encoding="utf-8-sig")
+        except OSError as err:
+            raise InputError(self.path, f"cannot read file ({err})", "check the path and its permissions") from None
+        with handle:
+            found_regions = False
+            for key in self._members(handle):
+                if key != "regions":
+                    value = self._value(handle)
+                    if key == "scene_name":
+                        self.scene_name = value
+                    continue
+                found_regions = True
+                if self._next_char(handle) != "{":
+                    raise self._broken('"regions" is not an object')
+                for region in self._members(handle):
+                    if self._next_char(handle) != "{":
+                        yield region, None, self._value(handle)
+                        continue
+                    for text in self._members(handle):
+                        yield region, text, self._value(handle)
+            if self._next_char(handle):
+                raise self._broken("text after the document")
+            if not found_regions:
+                raise InputError(self.path, 'no "regions" object', "the file is not a VLA-3D statements file")
+
+
 def scene_descriptions(folder: StoragePath | str, scene: Scene, report: SceneReport) -> list[Description]:
     """The VLA-3D descriptions of one scene from its folder under the release's source ``folder``, joined to the
-    scene's instances; every defect goes to ``report`` and costs only what it touches (a damaged file: the scene's
-    VLA-3D statements, nothing else of the scene)."""
+    scene's instances, its statements streamed (`StatementStream`); every defect goes to ``report`` and costs only
+    what it touches (a damaged file: the scene's VLA-3D statements, nothing else of the scene)."""
     folder = as_path(folder)
     statements_file = folder / scene.scene_id / f"{scene.scene_id}{STATEMENTS_SUFFIX}"
     if not statements_file.is_file():
@@ -408,33 +520,32 @@ def scene_descriptions(folder: StoragePath | str, scene: Scene, report: SceneRep
         return []
     problems = Problems(statements_file)
     table_problems = Problems(folder / scene.scene_id / f"{scene.scene_id}{OBJECTS_SUFFIX}")
+    out = []
+    stream = StatementStream(statements_file)
     try:
         join = _scene_join(folder, scene, table_problems)
-        document = read_json(statements_file)
-        regions = document.get("regions") if isinstance(document, dict) else None
-        if not isinstance(regions, dict):
-            raise InputError(statements_file, 'no "regions" object', "the file is not a VLA-3D statements file")
+        for region, text, entries in stream:
+            if text is None:
+                problems.add("skipped", "malformed_entry", f"region {region}: not an object")
+            elif text == REGION_NAME_KEY and isinstance(entries, str):
+                continue  # the region's name
+            elif not isinstance(entries, list):
+                problems.add("skipped", "malformed_entry", f"region {region}: {text[:60]!r} is not a list of entries")
+            elif (description := _description(scene.scene_id, region, text, entries, join, problems)) is not None:
+                out.append(description)
     except InputError as err:
         table_problems.report_to(report)
-        report.skip("annotation", "damaged_file", statements_file, detail=f"{err}; this scene's VLA-3D statements lost")
+        report.skip(
+            "annotation",
+            "damaged_file",
+            statements_file,
+            detail=f"{err}; this scene's VLA-3D statements lost ({len(out)} read before the damage)",
+        )
         return []
-    name = document.get("scene_name")
-    if name != scene.scene_id:
-        problems.add("flagged", "scene_name_mismatch", f"scene_name {name!r} in the file of {scene.scene_id}")
-    out = []
-    for region, statements in regions.items():
-        if not isinstance(statements, dict):
-            problems.add("skipped", "malformed_entry", f"region {region}: not an object")
-            continue
-        for text, entries in statements.items():
-            if text == REGION_NAME_KEY and isinstance(entries, str):
-                continue  # the region's name
-            if not isinstance(entries, list):
-                problems.add("skipped", "malformed_entry", f"region {region}: {text[:60]!r} is not a list of entries")
-                continue
-            description = _description(scene.scene_id, str(region), text, entries, join, problems)
-            if description is not None:
-                out.append(description)
+    if stream.scene_name != scene.scene_id:
+        problems.add(
+            "flagged", "scene_name_mismatch", f"scene_name {stream.scene_name!r} in the file of {scene.scene_id}"
+        )
     table_problems.report_to(report)
     problems.report_to(report)
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import replace
 
@@ -134,6 +135,7 @@ def test_only_the_ingested_scenes_files_are_read(scannet, tmp_path):
     vla = shutil.copytree(vla, tmp_path / "VLA-3D")
     statements_file(vla, release.scenes[1].scene_id).write_text("damaged, and never read")
     (vla / "Scannet" / "scene0999_00").mkdir()
+    statements_file(vla, "scene0999_00").write_text("not read either")
 
     first = release.scenes[0].scene_id
     report = ingest(
@@ -314,3 +316,55 @@ def test_ingest_from_object_storage(scannet, s3_server, s3_bucket, tmp_path):
     from g3dlf_data.dataset.reader import DatasetReader
 
     assert DatasetReader(f"{s3_bucket}/ds").descriptions(scene_id) == descriptions(tmp_path / "ds", scene_id)
+
+
+def test_statement_stream_decodes_piece_by_piece(scannet, monkeypatch):
+    from pipelines.annotations import vla3d
+
+    _, vla = scannet
+    path = statements_file(vla, "scene0000_00")
+    document = json.loads(path.read_text())
+    expected = [(r, t, e) for r, region in document["regions"].items() for t, e in region.items()]
+    for chunk in (5, 333, 1 << 20):  # pieces ending inside keys, strings and numbers
+        monkeypatch.setattr(vla3d, "JSON_CHUNK_CHARS", chunk)
+        stream = vla3d.StatementStream(path)
+        assert list(stream) == expected and stream.scene_name == "scene0000_00"
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ('{"scene_name": "s", "regions": {"0": {"the chair": [{"target_index": "1"}', "an incomplete value"),
+        ('{"scene_name": "s", "regions": {"0": {"a": [1,]}}}', "an incomplete value"),
+        ('[{"scene_name": "s"}]', "expected '{', found '['"),
+        ('{"scene_name": "s", "regions": {}} trailing', "text after the document"),
+        ('{"scene_name": "s"}', 'no "regions" object'),
+    ],
+)
+def test_statement_stream_names_the_file_and_the_break(tmp_path, text, problem):
+    from pipelines.annotations.vla3d import StatementStream
+
+    path = tmp_path / "s_referential_statements.json"
+    path.write_text(text)
+    with pytest.raises(InputError, match=re.escape(problem)) as err:
+        list(StatementStream(path))
+    assert str(err.value).startswith(str(path))
+
+
+def test_statement_stream_memory_does_not_grow_with_the_file(tmp_path):
+    import tracemalloc
+
+    from pipelines.annotations.vla3d import StatementStream
+
+    entry = {"target_index": "3", "target_class": "chair", "target_position": [1.0, 2.0, 0.5], "distractor_ids": []}
+    peaks = []
+    for statements in (20_000, 80_000):
+        path = tmp_path / f"{statements}.json"
+        regions = {"0": {f"the chair number {k} near the table": [entry] for k in range(statements)}}
+        path.write_text(json.dumps({"scene_name": "s", "regions": regions}, indent=4))
+        tracemalloc.start()
+        assert sum(1 for _ in StatementStream(path)) == statements
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        size = path.stat().st_size
+    assert size > 15e6 and peaks[1] < 1.3 * peaks[0] and peaks[1] < size / 2, (peaks, size)
