@@ -43,6 +43,11 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+class Scannet20Prompt(str, Enum):
+    training = "training"
+    openscene = "openscene"
+
+
 @app.command()
 def version() -> None:
     """Print the installed g3dlf-data version."""
@@ -167,20 +172,44 @@ def evaluate(
     seed: int = typer.Option(0, "--seed", min=0, help="Episode draws and random frames."),
     out: Path = typer.Option(Path("eval.json"), "--out", help="Report JSON; OUT.md and OUT.png are written beside it."),
     examples: int = typer.Option(3, "--examples", min=0, help="Held-out descriptions drawn in OUT.png."),
+    baselines: str = typer.Option(
+        "random,prior,lift",
+        "--baselines",
+        help="Comma-separated baselines beside the model: random (chance), prior (text-blind, the most frequent "
+        "category), lift (CLIP lifted to 3D without the field).",
+    ),
+    scannet20_prompt: Scannet20Prompt = typer.Option(
+        Scannet20Prompt.training,
+        "--scannet20-prompt",
+        help="ScanNet-20 prompts: the training template 'The {class}' or OpenScene's 'a {class} in a scene'.",
+    ),
+    bootstrap: int = typer.Option(1000, "--bootstrap", min=0, help="Resamples of the scenes for the 95% intervals."),
     device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
 ) -> None:
     """Evaluate a model on held-out scenes: segmentation of novel views and BEV maps (top-1, balanced accuracy, mIoU,
-    mAcc; ScanNet-20), text localisation (Acc@1 / Acc@5, unique / multiple) and novel-view feature agreement, each
-    with its baseline."""
+    mAcc, per category; ScanNet-20), text localisation (Acc@1, Acc@5 over distinct instances, Acc@0.5m / Acc@1.0m,
+    unique / multiple) and novel-view feature agreement, each with a bootstrap 95% interval over scenes beside its
+    chance baseline, the text-blind prior and the lifting baseline."""
     import torch
 
     from model.evaluation.eval_report import text_table, write_report
     from model.evaluation.evaluate import evaluate as run_evaluation
     from model.evaluation.evaluate import load_evaluated_model
 
+    chosen = [name.strip() for name in baselines.split(",") if name.strip()]
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")
     loaded = load_evaluated_model(model_dir, run=run, checkpoint=checkpoint, device=kind)
-    report, evaluator = run_evaluation(data, loaded, split=split, episodes=episodes, seed=seed, examples=examples)
+    report, evaluator = run_evaluation(
+        data,
+        loaded,
+        split=split,
+        episodes=episodes,
+        seed=seed,
+        examples=examples,
+        baselines=chosen,
+        scannet20_prompt=scannet20_prompt.value,
+        resamples=bootstrap,
+    )
     written = write_report(report, evaluator.last_examples, loaded.model.config.bev, out)
     typer.echo(text_table(report))
     typer.echo(f"wrote {', '.join(str(p) for p in written)}")

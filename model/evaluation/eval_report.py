@@ -3,9 +3,11 @@ picture.
 
 In: the report dict of `model.evaluation.evaluate.Evaluator.run` and its held-out examples
 (`model.evaluation.evaluate.Example`).
-Out: `tables` (title, header, rows per section: every figure per source with its count and baseline), `text_table`
-for the terminal, `markdown`, `examples_picture` (per example: the scene's top view with the ground-truth target in
-red beside the text's heat map over it, the peak cells numbered, as the paper's appendix figures) and
+Out: `tables` (title, header, rows per section: first the headline figures with their intervals against each
+baseline, then every figure per source with its count and baselines), `text_table` for the terminal, `markdown` (with
+the per-category table and the 5 best and worst categories), `examples_picture` (per example: the scene's top view
+with the ground-truth target in red beside the text's heat map over it, the peak cells numbered, as the paper's
+appendix figures) and
 `write_report` (``OUT.json``, ``OUT.md`` and ``OUT.png`` beside it).
 """
 
@@ -20,7 +22,7 @@ from PIL import Image
 
 from g3dlf_data.inspection.pictures import save_png, side_by_side, stacked, text_panel
 from g3dlf_data.storage import atomic_write_text
-from model.evaluation.evaluate import TOP_K, Example
+from model.evaluation.evaluate import LOCALISATION_FIGURES, MIN_RAYS, OVERALL, TOP_K, Example
 from model.evaluation.text_query import bev_background, cell_pixels, heat_picture, top_cells
 from model.network.config import BEVConfig
 
@@ -33,16 +35,31 @@ def _f(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
+def _ci(figures: dict[str, Any], name: str) -> str:
+    """A figure with its 95% interval: ``0.306 [0.251, 0.362]``."""
+    bounds = figures.get("intervals", {}).get(name)
+    return _f(figures.get(name)) + (f" [{_f(bounds[0])}, {_f(bounds[1])}]" if bounds else "")
+
+
+def _against(figures: dict[str, Any], figure: str, baseline: str | None) -> str:
+    """A baseline with its interval and whether the model's paired interval lies above it."""
+    if baseline is None or baseline not in figures:
+        return "-"
+    verdict = figures.get("versus", {}).get(figure, {}).get(baseline)
+    return _ci(figures, baseline) + (f" ({verdict})" if verdict else "")
+
+
 def _segmentation_rows(by_source: dict[str, dict[str, Any]]) -> list[list[str]]:
     return [
         [
             source,
             str(f["rays"]),
             str(f["no_feature_rays"]),
-            f"{_f(f['top1'])} ({_f(f['majority_rate'])})",
-            f"{_f(f['balanced_acc'])} ({_f(f['chance'])}, C={f['balanced_classes']})",
-            _f(f["miou"]),
-            _f(f["macc"]),
+            f"{_ci(f, 'top1')} ({_f(f['majority_rate'])})",
+            f"{_ci(f, 'balanced_acc')} ({_f(f['chance'])}, C={f['balanced_classes']})",
+            f"{_ci(f, 'miou')} ({_f(f['prior_miou'])})",
+            f"{_ci(f, 'macc')} ({_f(f['prior_macc'])})",
+            " / ".join(_f(f.get(f"lift_{n}")) for n in ("top1", "balanced_acc", "miou")),
         ]
         for source, f in by_source.items()
     ]
@@ -52,16 +69,63 @@ SEGMENTATION_HEADER = [
     "source",
     "rays",
     "no feature",
-    "top-1 (majority)",
+    "top-1 [95% CI] (majority)",
     "balanced acc (1/C)",
-    "mIoU",
-    "mAcc",
+    "mIoU (prior)",
+    "mAcc (prior)",
+    "lift: top-1 / bal. acc / mIoU",
 ]
+HEADLINE_HEADER = ["figure", "model [95% CI]", "chance", "text-blind prior", "lift (no field)"]
+SEGMENTATION_BASELINES = {  # figure -> (chance, prior, lift)
+    "top1": (None, "majority_rate", "lift_top1"),
+    "balanced_acc": ("chance", None, "lift_balanced_acc"),
+    "miou": (None, "prior_miou", "lift_miou"),
+    "macc": (None, "prior_macc", "lift_macc"),
+}
+LOCALISATION_NAMES = {"acc1": "Acc@1", "acc5": f"Acc@{TOP_K} (distinct instances)"}
+BEST_WORST = 5
+
+
+def _localisation_name(figure: str) -> str:
+    return LOCALISATION_NAMES.get(figure, figure.replace("acc_", "Acc@"))
+
+
+def headline_rows(report: dict[str, Any]) -> list[list[str]]:
+    """One row per overall figure: the model with its interval, then each baseline with its interval and whether
+    the model's paired interval lies above it ("above"), below it or overlaps it."""
+    rows = []
+
+    def add(label: str, figures: dict[str, Any], figure: str, baselines: tuple[str | None, ...]) -> None:
+        rows.append([label, _ci(figures, figure), *(_against(figures, figure, b) for b in baselines)])
+
+    for kind, title in (("view", "novel views"), ("bev", "BEV maps")):
+        overall = report["segmentation"][kind][OVERALL]
+        for figure, baselines in SEGMENTATION_BASELINES.items():
+            add(f"{title}: {figure}", overall, figure, baselines)
+    scannet20 = report.get("scannet20") or {}
+    for kind, title in (("view", "novel views"), ("bev", "BEV maps")):
+        if scannet20.get(kind):
+            add(
+                f"ScanNet-20 {title}: balanced_acc",
+                scannet20[kind],
+                "balanced_acc",
+                SEGMENTATION_BASELINES["balanced_acc"],
+            )
+    located = report["localisation"][OVERALL]["all"]
+    for figure in LOCALISATION_FIGURES:
+        add(
+            f"localisation: {_localisation_name(figure)}",
+            located,
+            figure,
+            (f"random_{figure}", f"prior_{figure}", f"lift_{figure}"),
+        )
+    add("agreement: cosine", report["agreement"][OVERALL], "cosine", ("random_frame_cosine", None, None))
+    return rows
 
 
 def tables(report: dict[str, Any]) -> list[Table]:
     """The report's sections as (title, header, rows)."""
-    out: list[Table] = []
+    out: list[Table] = [("headline figures (overall)", HEADLINE_HEADER, headline_rows(report))]
     for kind, title in (("view", "novel views"), ("bev", "BEV maps")):
         out.append(
             (
@@ -70,31 +134,31 @@ def tables(report: dict[str, Any]) -> list[Table]:
                 _segmentation_rows(report["segmentation"][kind]),
             )
         )
-    if report.get("scannet20"):
-        out.append(
-            (
-                "ScanNet-20 benchmark classes (ScanNet scenes)",
-                ["rays of", *SEGMENTATION_HEADER[1:]],
-                _segmentation_rows(
-                    {"novel views": report["scannet20"]["view"], "BEV maps": report["scannet20"]["bev"]}
-                ),
-            )
-        )
+    scannet20 = report.get("scannet20")
+    if scannet20:
+        title = f"ScanNet-20 benchmark classes (ScanNet scenes; {scannet20['prompt']} prompt '{scannet20['template']}')"
+        if scannet20.get("view"):
+            rows = _segmentation_rows({"novel views": scannet20["view"], "BEV maps": scannet20["bev"]})
+            out.append((title, ["rays of", *SEGMENTATION_HEADER[1:]], rows))
+        if not scannet20.get("view"):
+            out.append((title, ["note"], [[scannet20["note"]]]))
     rows = [
         [
             source,
             part,
             str(f["texts"]),
-            f"{_f(f['acc1'])} ({_f(f['random_acc1'])})",
-            f"{_f(f['acc5'])} ({_f(f['random_acc5'])})",
+            *(
+                f"{_ci(f, n)} ({_f(f.get(f'random_{n}'))} / {_f(f.get(f'prior_{n}'))} / {_f(f.get(f'lift_{n}'))})"
+                for n in ("acc1", "acc5", "acc_0.5m", "acc_1.0m")
+            ),
         ]
         for source, parts in report["localisation"].items()
         for part, f in parts.items()
     ]
     out.append(
         (
-            "text localisation on whole-scene BEV maps",
-            ["source", "targets", "texts", "Acc@1 (random cell)", f"Acc@{TOP_K} (random cells)"],
+            "text localisation on whole-scene BEV maps (baselines: random / text-blind prior / lift)",
+            ["source", "targets", "texts", "Acc@1", f"Acc@{TOP_K} (distinct instances)", "Acc@0.5m", "Acc@1.0m"],
             rows,
         )
     )
@@ -103,7 +167,7 @@ def tables(report: dict[str, Any]) -> list[Table]:
             "novel-view feature agreement with CLIP",
             ["source", "episodes", "cosine to the true image", "cosine to a random other frame"],
             [
-                [s, str(f["episodes"]), _f(f["cosine"]), _f(f["random_frame_cosine"])]
+                [s, str(f["episodes"]), _ci(f, "cosine"), _ci(f, "random_frame_cosine")]
                 for s, f in report["agreement"].items()
             ],
         )
@@ -111,12 +175,38 @@ def tables(report: dict[str, Any]) -> list[Table]:
     return out
 
 
+def category_rows(report: dict[str, Any], kind: str = "view") -> list[list[str]]:
+    """The per-category table of a segmentation (overall): rays, recall, IoU, by rays (most first)."""
+    per_class = report["segmentation"][kind][OVERALL]["per_class"]
+    ordered = sorted(per_class.items(), key=lambda item: (-item[1]["rays"], item[0]))
+    return [[name, str(f["rays"]), _f(f["recall"]), _f(f["iou"])] for name, f in ordered]
+
+
+def best_and_worst(report: dict[str, Any], kind: str = "view", count: int = BEST_WORST) -> tuple[list[str], list[str]]:
+    """The ``count`` categories with the highest and with the lowest recall, among those with enough rays to count
+    in balanced accuracy."""
+    per_class = report["segmentation"][kind][OVERALL]["per_class"]
+    counted = sorted(
+        ((f["recall"], name) for name, f in per_class.items() if f["rays"] >= MIN_RAYS and f["recall"] is not None),
+        key=lambda item: (-item[0], item[1]),
+    )
+    best = [f"{name} {recall:.3f}" for recall, name in counted[:count]]
+    worst = [f"{name} {recall:.3f}" for recall, name in counted[::-1][:count]]
+    return best, worst
+
+
+def _summary_line(report: dict[str, Any]) -> str:
+    boot = report.get("bootstrap", {})
+    return (
+        f"{report['config']} model on {report['dataset']} split {report['split']}: {report['episodes']} episode(s) "
+        f"over {report['scenes']} scene(s), seed {report['seed']}; descriptions: {report.get('descriptions', 'all')}; "
+        f"95% intervals from {boot.get('resamples', 0)} bootstrap resamples of the scenes"
+    )
+
+
 def text_table(report: dict[str, Any]) -> str:
     """The tables aligned for a terminal."""
-    lines = [
-        f"{report['config']} model on {report['dataset']} split {report['split']}: {report['episodes']} episode(s) "
-        f"over {report['scenes']} scene(s), seed {report['seed']}"
-    ]
+    lines = [_summary_line(report), *(f"note: {note}" for note in report.get("notes", []))]
     for title, header, rows in tables(report):
         widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
         lines += ["", title, "  ".join(h.ljust(w) for h, w in zip(header, widths))]
@@ -124,20 +214,41 @@ def text_table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
 def markdown(report: dict[str, Any], picture: str | None) -> str:
-    """The tables in Markdown, with the protocol in one paragraph and the picture linked."""
+    """The tables in Markdown, with the protocol in one paragraph, the per-category table and the picture linked."""
     lines = [
         f"# Evaluation of the {report['config']} model on split `{report['split']}`",
         "",
         f"Dataset `{report['dataset']}`; {report['episodes']} held-out episode(s) over {report['scenes']} scene(s), "
-        f"seed {report['seed']}; model `{report['model']['source']}` (vocabulary: {report['model']['vocabulary']}). "
-        "Baselines in brackets: the majority-class rate for top-1, 1 / C for balanced accuracy (C: classes with "
-        "enough rays), a uniformly random feature-bearing cell for localisation, a random other frame of the scene "
-        "for feature agreement. Rays that meet no feature point are counted apart, never scored.",
+        f"seed {report['seed']}; model `{report['model']['source']}` (vocabulary: {report['model']['vocabulary']}; "
+        f"CLIP: {report['model'].get('clip', 'unknown')}); descriptions: {report.get('descriptions', 'all')}. "
+        "Every figure carries a bootstrap 95% interval over scenes "
+        f"({report.get('bootstrap', {}).get('resamples', 0)} seeded resamples). Beside each baseline: whether the "
+        "paired interval of (model - baseline) lies above 0 (**above**: the interval excludes the baseline), below "
+        "it, or holds it (**overlaps**: not distinguishable on these scenes). Baselines: chance (1 / C for balanced "
+        "accuracy, a uniformly random feature-bearing cell for localisation, 5 distinct random instances drawn as the "
+        "cells are for Acc@5, a random other frame of the scene for feature agreement); the text-blind prior (the "
+        "most frequent class for every ray; the instances of the most frequent target category); lift (CLIP patch "
+        "features of the context frames that see each point, averaged, no learned field). Rays that meet no feature "
+        "point are counted apart, never scored.",
+        *(f"\n**Note.** {note}" for note in report.get("notes", [])),
     ]
     for title, header, rows in tables(report):
-        lines += ["", f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(row) + " |" for row in rows]
+        lines += ["", f"## {title}", "", *_markdown_table(header, rows)]
+    best, worst = best_and_worst(report)
+    lines += [
+        "",
+        "## novel views per category (overall, by rays)",
+        "",
+        f"Best {BEST_WORST} by recall (categories with >= {MIN_RAYS} rays): {', '.join(best) or '-'}.  ",
+        f"Worst {BEST_WORST}: {', '.join(worst) or '-'}.",
+        "",
+        *_markdown_table(["category", "rays", "recall", "IoU"], category_rows(report)),
+    ]
     if picture:
         lines += ["", f"![held-out examples]({picture})"]
     return "\n".join(lines) + "\n"

@@ -190,17 +190,22 @@ def decode_scene_views(
     return decode_views(frames, frame_indices.tolist(), payloads, color_min_side)
 
 
-def build_scene_field(model: G3DLF, views: Views) -> FeatureField:
-    """The feature field of one scene from decoded context views (CLIP patch features lifted with depth)."""
-    context = {
+def scene_context(views: Views) -> dict[str, torch.Tensor]:
+    """The network's context input of one scene (a batch of 1) from decoded views: images, depth in metres, poses
+    and the depth and image cameras."""
+    return {
         "images": torch.from_numpy(views.color).permute(0, 3, 1, 2).unsqueeze(0),
         "depth": torch.from_numpy(views.depth_m()).unsqueeze(0),
         "camera_to_world": torch.from_numpy(views.camera_to_world).float().unsqueeze(0),
         "depth_intrinsics": torch.tensor([[_camera_vector(k) for k in views.depth_intrinsics]]),
         "image_intrinsics": torch.tensor([[_camera_vector(k) for k in views.color_intrinsics]]),
     }
+
+
+def build_scene_field(model: G3DLF, views: Views) -> FeatureField:
+    """The feature field of one scene from decoded context views (CLIP patch features lifted with depth)."""
     with torch.no_grad():
-        return model.build_field(context)
+        return model.build_field(scene_context(views))
 
 
 def text_feature(model: G3DLF, text: str) -> torch.Tensor:

@@ -2,7 +2,8 @@
 
 In: rows of figures at an optimizer step: per training step (source, episodes, every loss term, the total, lr, the
 gradient norm before clipping, skipped steps, episodes/s) and per validation (the headline figures of
-`model.evaluation.evaluate`, `model.training.settings.EVAL_METRICS`); the run's `model.training.settings.LogSettings`
+`model.evaluation.evaluate`, `model.training.settings.EVAL_METRICS`, with their bootstrap 95% interval bounds,
+`EVAL_INTERVALS`); the run's `model.training.settings.LogSettings`
 and resolved config.
 Out, under the run directory:
 - ``metrics.jsonl`` + ``metrics.csv``: one row per step (``kind`` "train") and per validation (``kind`` "eval"); on
@@ -26,14 +27,14 @@ from typing import Any
 from g3dlf_data.errors import G3dlfError
 from g3dlf_data.storage import atomic_write_text
 from model.training.batch import LOSS_TERMS
-from model.training.settings import EVAL_METRICS, LogSettings
+from model.training.settings import EVAL_INTERVALS, EVAL_METRICS, LogSettings
 
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
 WANDB_DIR = "wandb"
 TRAIN_FIGURES = (*LOSS_TERMS, "total", "lr", "grad_norm", "skipped_steps", "episodes_per_s")
-METRIC_COLUMNS = ("step", "kind", "source", "episodes", *TRAIN_FIGURES, *EVAL_METRICS)
+METRIC_COLUMNS = ("step", "kind", "source", "episodes", *TRAIN_FIGURES, *EVAL_METRICS, *EVAL_INTERVALS)
 
 
 class LoggingError(G3dlfError):
@@ -101,7 +102,7 @@ class RunLog:
         figures = {
             f"{kind}/{name}": float(value)
             for name, value in row.items()
-            if name in (*TRAIN_FIGURES, *EVAL_METRICS) and value is not None
+            if name in (*TRAIN_FIGURES, *EVAL_METRICS, *EVAL_INTERVALS) and value is not None
         }
         if self.tensorboard is not None:
             for tag, value in figures.items():

@@ -31,8 +31,12 @@ EVAL_METRICS = (
     *(f"{kind}.{name}" for kind in ("view", "bev") for name in ("miou", "macc", "balanced_acc", "top1")),
     "localisation.acc1",
     "localisation.acc5",
+    "localisation.acc_0.5m",
+    "localisation.acc_1.0m",
     "agreement.cosine",
 )
+# Their bootstrap 95% intervals over scenes, logged beside them (not choosable as a best metric).
+EVAL_INTERVALS = tuple(f"{name}.{bound}" for name in EVAL_METRICS for bound in ("ci_low", "ci_high"))
 RESUMABLE_SECTIONS = ("eval", "log")  # what a resumed run may change (with --steps, which is no setting)
 
 
@@ -40,17 +44,22 @@ RESUMABLE_SECTIONS = ("eval", "log")  # what a resumed run may change (with --st
 class EvalSettings:
     """Validation during training: rank 0 evaluates ``episodes`` fixed held-out episodes of ``split`` (and the
     descriptions of their scenes) every ``every`` steps (0: never) and keeps ``checkpoints/best`` by
-    ``best_metric``."""
+    ``best_metric``; each figure is logged with its bootstrap 95% interval over ``bootstrap`` resamples of the
+    scenes (0: none)."""
 
     every: int = 0
     split: str = "val"
     episodes: int = 16
     best_metric: str = "view.miou"
     seed: int = 0
+    bootstrap: int = 1000
 
     def __post_init__(self) -> None:
-        if self.every < 0 or self.episodes < 1:
-            raise ValueError(f"eval.every must be >= 0 and eval.episodes >= 1, got {self.every} and {self.episodes}")
+        if self.every < 0 or self.episodes < 1 or self.bootstrap < 0:
+            raise ValueError(
+                f"eval.every and eval.bootstrap must be >= 0 and eval.episodes >= 1, got {self.every}, "
+                f"{self.bootstrap} and {self.episodes}"
+            )
         if self.best_metric not in EVAL_METRICS:
             raise ValueError(f"eval.best_metric {self.best_metric!r} is not one of {', '.join(EVAL_METRICS)}")
 

@@ -387,6 +387,9 @@ def train(
                 split=config.eval.split,
                 episodes=config.eval.episodes,
                 seed=config.eval.seed,
+                baselines=("random", "prior"),  # the lifting baseline does not change while the field trains
+                pretrained_clip=clip_record["kind"] == "directory",
+                resamples=config.eval.bootstrap,
             )
             if config.eval.every > 0
             else None

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 import cli.model
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.training.vocab import build_vocab, load_vocab, save_vocab
-from model.training.settings import EVAL_METRICS
+from model.training.settings import EVAL_INTERVALS, EVAL_METRICS
 from tests.model.training.test_train import write_dataset
 
 runner = CliRunner()
@@ -101,8 +101,8 @@ def test_tensorboard_events_read_back(validated):
         assert tag in tags
     assert {"train/skipped_steps", "train/episodes_per_s"} <= tags
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    computed = {m for r in rows if r["kind"] == "eval" for m in EVAL_METRICS if r[m] is not None}
-    assert {"view.miou", "bev.top1", "localisation.acc1", "agreement.cosine"} <= computed
+    computed = {m for r in rows if r["kind"] == "eval" for m in (*EVAL_METRICS, *EVAL_INTERVALS) if r[m] is not None}
+    assert {"view.miou", "bev.top1", "localisation.acc1", "agreement.cosine", "view.miou.ci_low"} <= computed
     assert {t for t in tags if t.startswith("eval/")} == {f"eval/{m}" for m in computed}
     assert [e.step for e in events.Scalars("train/total")] == [1, 2]
     assert [e.step for e in events.Scalars("eval/view.miou")] == [1, 2]
@@ -202,9 +202,36 @@ def test_eval_writes_report_and_is_deterministic(exported, validated, dataset, t
     assert loc["all"]["texts"] == loc["unique"]["texts"] + loc["multiple"]["texts"] > 0
     assert 0 < loc["all"]["random_acc1"] <= loc["all"]["random_acc5"] <= 1
     assert report["scannet20"]["view"]["rays"] > 0 and -1 <= report["agreement"]["overall"]["cosine"] <= 1
-    assert "novel-view feature agreement" in first.output and "Acc@1 (random cell)" in first.output
+    assert "novel-view feature agreement" in first.output and "headline figures (overall)" in first.output
+    assert loc["all"]["acc5"] >= loc["all"]["acc1"] and loc["all"]["acc_1.0m"] >= loc["all"]["acc_0.5m"]
+    for name in ("acc1", "acc5", "acc_0.5m", "acc_1.0m"):  # the model and its three baselines, each with an interval
+        for key in (name, f"random_{name}", f"prior_{name}", f"lift_{name}"):
+            low, high = loc["all"]["intervals"][key]
+            assert low <= loc["all"][key] <= high, key
+    assert view["lift_rays"] > 0 and set(view["versus"]["top1"]) == {"majority_rate", "lift_top1"}
+    assert report["headline"]["view.miou.ci_low"] <= report["headline"]["view.miou"]
+    # the exported tiny run's CLIP is its own random one: ScanNet-20 scores only the vocabulary's names, and says so
+    assert report["model"]["clip"] == "random (tiny)" and report["scannet20"]["template"] == "The {}"
+    assert "wall" in report["scannet20"]["classes"] and "sofa" not in report["scannet20"]["classes"]
+    assert "not in the vocabulary: " in report["scannet20"]["note"]
+    assert any(note.startswith("lift: the CLIP is random") for note in report["notes"])
     markdown = (tmp_path / "a" / "eval.md").read_text()
     assert "| overall |" in markdown and "![held-out examples](eval.png)" in markdown
+    assert "## novel views per category (overall, by rays)" in markdown and "Best 5 by recall" in markdown
+    assert ("(above)" in markdown or "(overlaps)" in markdown) and "**Note.** lift: the CLIP is random" in markdown
+    openscene = runner.invoke(
+        cli.model.app,
+        ["eval", str(exported), *args, "--scannet20-prompt", "openscene", "--baselines", "random", "--bootstrap", "50"]
+        + ["--out", str(tmp_path / "o.json")],
+    )
+    assert openscene.exit_code == 0, openscene.output
+    other = json.loads((tmp_path / "o.json").read_text())
+    assert other["scannet20"]["view"] is None and "bear no relation" in other["scannet20"]["note"]
+    assert "bear no relation" in openscene.output and other["baselines"] == ["random"]
+    assert (
+        "lift_top1" not in other["segmentation"]["view"]["overall"]
+        and "prior_acc1" not in other["localisation"]["overall"]["all"]
+    )
     from PIL import Image
 
     assert Image.open(tmp_path / "a" / "eval.png").size[0] > 200

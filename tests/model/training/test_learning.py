@@ -118,3 +118,13 @@ def test_tiny_model_learns_what_g3dlf_eval_measures(tmp_path, one_thread):
     assert view["balanced_acc"] >= 3 * view["chance"], summary
     assert located["texts"] >= 100 and located["acc1"] >= 2 * located["random_acc1"], summary
     assert agreement["cosine"] > agreement["random_frame_cosine"], summary
+    # every figure stands beside its baselines with a bootstrap interval over the 8 val rooms
+    assert view["versus"]["balanced_acc"]["chance"] == "above", summary
+    low, high = view["intervals"]["balanced_acc"]
+    assert low <= view["balanced_acc"] <= high and report["headline"]["view.balanced_acc.ci_low"] == low
+    assert located["acc5"] >= located["acc1"] and located["acc5"] > located["random_acc5"], summary
+    # ScanNet-20 under the training template: the classes in the vocabulary score as the vocabulary does
+    scannet20 = report["scannet20"]["view"]
+    assert report["scannet20"]["template"] == "The {}" and len(report["scannet20"]["classes"]) >= 8
+    assert 0.5 * view["balanced_acc"] <= scannet20["balanced_acc"] <= 2 * view["balanced_acc"], scannet20
+    assert scannet20["versus"]["balanced_acc"]["chance"] == "above", scannet20
