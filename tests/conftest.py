@@ -1,10 +1,19 @@
 """Shared fixtures: a small hand-built scene with known geometry, written through the shard writer; the S3-API
-servers (tests/s3_fixtures.py) and Ray (tests/ray_fixtures.py). At the end of the session, the run fails if anything
-in ``~/.ray`` was created or changed (the tests' Ray token lives in their temporary directory)."""
+servers (tests/s3_fixtures.py) and Ray (tests/ray_fixtures.py).
+
+The suite writes nothing into the user's home: before any test runs, the per-user cache and config folders
+(``XDG_CACHE_HOME``, ``XDG_CONFIG_HOME``, Weights & Biases', Matplotlib's and Hugging Face's) point into one temporary
+folder for this process and every subprocess it starts, and the tests' Ray token lives in their temporary directory.
+At the end of the session, the run fails if anything was created or changed in the folders those would write to
+without the redirect (``~/.ray``, ``~/.cache/g3dlf-data``, ``~/.cache/wandb``, ...)."""
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
 import sys
+import tempfile
 import zlib
 from pathlib import Path
 
@@ -14,6 +23,34 @@ import pytest
 from g3dlf_data.dataset.catalog import build_catalog
 from g3dlf_data.dataset.shards import write_scene
 from g3dlf_data.scan.scene import Description, Frame, Instance, Intrinsics, PointCloud, Scene
+
+USER_HOME = Path.home()
+# Where Ray, our cache, Weights & Biases, Matplotlib and Hugging Face write when nothing redirects them.
+WATCHED_HOME_FOLDERS = [
+    USER_HOME / folder
+    for folder in (
+        ".ray",
+        ".cache/g3dlf-data",
+        ".cache/wandb",
+        ".config/wandb",
+        ".cache/matplotlib",
+        ".config/matplotlib",
+        ".cache/huggingface",
+    )
+]
+_SESSION_USER_DIRS = Path(tempfile.mkdtemp(prefix="g3dlf-tests-user-dirs-"))
+atexit.register(shutil.rmtree, _SESSION_USER_DIRS, True)
+for _variable, _folder in {
+    "XDG_CACHE_HOME": "cache",
+    "XDG_CONFIG_HOME": "config",
+    "WANDB_DIR": "wandb",
+    "WANDB_CACHE_DIR": "cache/wandb",
+    "WANDB_CONFIG_DIR": "config/wandb",
+    "WANDB_DATA_DIR": "wandb-data",
+    "MPLCONFIGDIR": "config/matplotlib",
+    "HF_HOME": "cache/huggingface",
+}.items():
+    os.environ[_variable] = str(_SESSION_USER_DIRS / _folder)
 
 DEPTH_INTRINSICS = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
 
@@ -110,22 +147,26 @@ from tests.ray_fixtures import (  # noqa: E402,F401  (Ray's token and two-node c
 )
 from tests.s3_fixtures import s3_bucket, s3_server, seaweedfs  # noqa: E402,F401  (the S3-API server fixtures)
 
-RAY_HOME = Path.home() / ".ray"
-_RAY_HOME_BEFORE = pytest.StashKey[dict]()
+_HOME_BEFORE = pytest.StashKey[dict]()
 
 
 def pytest_sessionstart(session) -> None:
-    session.config.stash[_RAY_HOME_BEFORE] = folder_state(RAY_HOME)
+    session.config.stash[_HOME_BEFORE] = {folder: folder_state(folder) for folder in WATCHED_HOME_FOLDERS}
 
 
 def pytest_sessionfinish(session, exitstatus) -> None:
-    before = session.config.stash.get(_RAY_HOME_BEFORE, None)
+    before = session.config.stash.get(_HOME_BEFORE, None)
     if before is None:
         return
-    changed = changed_entries(before, folder_state(RAY_HOME))
+    changed = [
+        f"{folder / name}" for folder, state in before.items() for name in changed_entries(state, folder_state(folder))
+    ]
     if changed:
         reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-        message = f"the tests created or changed {', '.join(changed)} in {RAY_HOME}: Ray must use the session's token"
+        message = (
+            f"the tests created or changed {', '.join(changed[:10])}{' ...' if len(changed) > 10 else ''} in the "
+            "user's home: they must write only into temporary folders (Ray's token included)"
+        )
         if reporter is not None:
             reporter.write_line(f"ERROR: {message}", red=True)
         else:
