@@ -502,7 +502,7 @@ def test_benchmarks_doc_names_every_benchmark_script() -> None:
 
 
 def test_model_doc_names_every_reference_behaviour_flag() -> None:
-    from model import config
+    from model.network import config
 
     text = (REPO / DOCS / "g3dlf-model.md").read_text(encoding="utf-8")
     flags = {
