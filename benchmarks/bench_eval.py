@@ -3,8 +3,10 @@
 A synthetic ScanNet release (native format) is ingested with its language and vocabulary, every scene in the val
 split; the tiny model (random weights and its random tiny CLIP: the figures do not depend on training) is evaluated
 as `g3dlf eval` does (`model.evaluation.evaluate.Evaluator`, eval mode, no gradients):
-- episodes: segmentation of the target view's and the BEV map's rays, ScanNet-20, feature agreement;
-- descriptions: text localisation, the whole-scene BEV map rendered once per scene, then one dot product per text.
+- episodes: segmentation of the target view's and the BEV map's rays, ScanNet-20, feature agreement, with the lifting
+  baseline (CLIP patch features averaged over the frames that see each ray's point) and the bootstrap intervals;
+- descriptions: text localisation, the whole-scene BEV map (and the lifting baseline's map) rendered once per scene,
+  then per text a dot product, the distinct-instance top 5, distances and the three baselines.
 Baseline, in the same run: localising each description as one `g3dlf query` of the whole scene does (the field
 built and the map rendered for every text), timed on ``--baseline-texts`` descriptions. Printed: episodes/s,
 descriptions/s for both and their ratio, and the seconds per 1,000 held-out descriptions.
@@ -38,7 +40,8 @@ from model.training.train import TINY_CLIP_SEED  # noqa: E402
 
 
 def per_text_baseline(evaluator: Evaluator, model: G3DLF, count: int) -> tuple[int, float]:
-    """(texts, seconds) localising ``count`` descriptions one whole-scene query each (field + map per text)."""
+    """(texts, seconds) localising ``count`` descriptions one whole-scene query each (field + map per text);
+    ``evaluator`` is built without the lifting baseline, so its maps are what `g3dlf query` renders."""
     reader = evaluator.sampler.reader
     texts = [
         (scene_id, d["text"])
@@ -49,7 +52,7 @@ def per_text_baseline(evaluator: Evaluator, model: G3DLF, count: int) -> tuple[i
     start = time.perf_counter()
     with torch.no_grad():
         for scene_id, text in texts:
-            bev_map, _, _ = evaluator.scene_map(model, reader, scene_id)
+            bev_map, *_ = evaluator.scene_map(model, reader, scene_id)
             bev_map.heat(text_feature(model, text))
     return len(texts), time.perf_counter() - start
 
@@ -79,7 +82,8 @@ def main() -> None:
         evaluator.evaluate_texts(model)
         text_seconds = time.perf_counter() - start
         texts = evaluator.texts_scored
-        baseline_texts, baseline_seconds = per_text_baseline(evaluator, model, args.baseline_texts)
+        queries = Evaluator(dataset, model, preset("tiny").context_frames, episodes=1, baselines=("random",))
+        baseline_texts, baseline_seconds = per_text_baseline(queries, model, args.baseline_texts)
         scenes = len(DatasetReader(dataset).scene_ids(split="val"))
     rate, baseline_rate = texts / text_seconds, baseline_texts / baseline_seconds
     print(f"tiny config on CPU ({torch.get_num_threads()} thread(s)), {scenes} val scene(s)")

@@ -17,6 +17,7 @@ suppressing the cells of an instance already chosen; distinct random instances d
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -73,6 +74,14 @@ def distinct_top(scores: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
     return ranked[np.sort(first)][:k]
 
 
+@lru_cache(maxsize=1)
+def _quadrature() -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes on s = r^4 in (0, 1] and their weights (ds included), computed once."""
+    nodes, node_weights = np.polynomial.legendre.leggauss(QUADRATURE_NODES)
+    r = (nodes + 1) / 2
+    return r**4, 4 * r**3 * node_weights / 2
+
+
 def distinct_random_hit(weights: np.ndarray, target: int, k: int) -> float:
     """The chance that ``target`` is among ``k`` distinct labels drawn one after another, each draw a uniformly random
     remaining cell (so a label with w cells is drawn in proportion to w among those left).
@@ -91,9 +100,7 @@ def distinct_random_hit(weights: np.ndarray, target: int, k: int) -> float:
         return 1.0
     if k == 1:
         return w_target / (w_target + float(others.sum()))
-    nodes, node_weights = np.polynomial.legendre.leggauss(QUADRATURE_NODES)
-    r = (nodes + 1) / 2
-    s, ds = r**4, 4 * r**3 * node_weights / 2
+    s, ds = _quadrature()
     fewer = np.zeros((len(s), k))
     fewer[:, 0] = 1.0  # P(m other clocks so far), m < k
     for w in others:
