@@ -19,7 +19,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -475,5 +475,14 @@ class DatasetReader:
     def instances(self, scene_id: str) -> list[dict]:
         return self._read("instances", scene_id).to_pylist()
 
-    def descriptions(self, scene_id: str) -> list[dict]:
-        return self._read("descriptions", scene_id).to_pylist()
+    def descriptions_table(self, scene_id: str) -> pa.Table:
+        """The scene's descriptions table as stored (every column, part order)."""
+        return self._read("descriptions", scene_id)
+
+    def descriptions(self, scene_id: str, kept: Mapping[str, frozenset[str]] | None = None) -> list[dict]:
+        """The scene's descriptions; with ``kept`` (scene id -> description ids, a selection's) only those."""
+        rows = self._read("descriptions", scene_id).to_pylist()
+        if kept is None:
+            return rows
+        wanted = kept.get(scene_id, frozenset())
+        return [d for d in rows if d["description_id"] in wanted]

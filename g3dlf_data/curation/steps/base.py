@@ -1,0 +1,52 @@
+"""What every curation step is: a dataclass of its parameters (the recipe's mapping for it) with one method.
+
+`Step.drop(batch, rows)` gets one scene's `SceneBatch` and the rows still kept by the steps before it, and returns
+the rows it drops (a subset of ``rows``) with one reason each. Steps never see a row twice and never undo a drop,
+so every dropped description is dropped by exactly one step. `seeded_order` is the deterministic tie-break the
+steps that choose among equals share: a hash of the seed and the description id, the same on any engine and in
+any partition.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import ClassVar
+
+import numpy as np
+
+from g3dlf_data.curation.scene_batch import SceneBatch
+
+Drops = tuple[np.ndarray, list[str]]  # rows of the batch, one reason each
+
+
+class Step:
+    name: ClassVar[str]
+
+    def drop(self, batch: SceneBatch, rows: np.ndarray) -> Drops:
+        raise NotImplementedError
+
+    def check(self) -> None:
+        """Refuse parameter values that cannot mean anything (a `ValueError` naming the parameter)."""
+
+
+def seeded_order(description_ids: np.ndarray, seed: int) -> np.ndarray:
+    """Per description a 64-bit number from (seed, id): sorting by it is a seeded shuffle that any engine repeats."""
+    prefix = f"{seed}:".encode()
+    return np.fromiter(
+        (
+            int.from_bytes(hashlib.blake2b(prefix + d.encode(), digest_size=8).digest(), "little")
+            for d in description_ids
+        ),
+        dtype=np.uint64,
+        count=len(description_ids),
+    )
+
+
+def keys_to_groups(keys: list) -> np.ndarray:
+    """Equal keys -> equal group numbers (0, 1, ... in order of first appearance)."""
+    numbers: dict = {}
+    return np.fromiter((numbers.setdefault(k, len(numbers)) for k in keys), dtype=np.int64, count=len(keys))
+
+
+def no_drops() -> Drops:
+    return np.empty(0, dtype=np.int64), []

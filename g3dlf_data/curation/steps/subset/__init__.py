@@ -1,0 +1,1 @@
+"""Steps that choose by label: which sources and which granularities a selection holds."""

@@ -1,0 +1,1 @@
+"""Steps that look at the text alone: its length in words and its language."""

@@ -1,0 +1,64 @@
+"""Text keys the curation steps compare: the normalised text of exact duplicates and the word sets of near ones.
+
+In: an Arrow string array of description texts. Out: `normalised` (case folded, whitespace collapsed, one
+trailing full stop dropped) as an Arrow array, and `word_sets` (the lower-cased words of each text, each once,
+as CSR arrays of word ids: `WordSets`). Both are Arrow compute kernels end to end, with no Python per text.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+WORD_PATTERN = r"[^\w']+"  # words are runs of letters, digits, underscores and apostrophes
+
+
+def normalised(texts: pa.Array | pa.ChunkedArray) -> pa.Array:
+    """Case folded, runs of whitespace collapsed to one space, trimmed, one trailing full stop dropped."""
+    folded = pc.utf8_lower(texts)
+    collapsed = pc.utf8_trim_whitespace(pc.replace_substring_regex(folded, r"\s+", " "))
+    return pc.utf8_rtrim_whitespace(pc.replace_substring_regex(collapsed, r"\.$", ""))
+
+
+@dataclass(frozen=True)
+class WordSets:
+    """Each text's distinct words: text ``i`` holds word ids ``ids[indptr[i]:indptr[i + 1]]``, ascending."""
+
+    indptr: np.ndarray  # int64, len(texts) + 1
+    ids: np.ndarray  # int64 word ids, unique within a text
+
+    @property
+    def sizes(self) -> np.ndarray:
+        return np.diff(self.indptr)
+
+
+def word_sets(texts: pa.Array | pa.ChunkedArray) -> WordSets:
+    """The lower-cased word set of every text, by id (ids are shared by all texts of one call)."""
+    if isinstance(texts, pa.ChunkedArray):
+        texts = texts.combine_chunks()
+    words = pc.split_pattern_regex(pc.utf8_lower(texts), WORD_PATTERN)
+    lengths = pc.list_value_length(words).to_numpy(zero_copy_only=False).astype(np.int64)
+    flat = pc.list_flatten(words)
+    codes = pc.dictionary_encode(flat).indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    row = np.repeat(np.arange(len(texts), dtype=np.int64), lengths)
+    empty = pc.equal(flat, "").to_numpy(zero_copy_only=False)  # a leading or trailing separator splits off ""
+    row, codes = row[~empty], codes[~empty]
+    vocabulary = int(codes.max()) + 1 if len(codes) else 1
+    pairs = np.unique(row * vocabulary + codes)  # (text, word) once each, text-major, words ascending
+    rows, ids = pairs // vocabulary, pairs % vocabulary
+    indptr = np.zeros(len(texts) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=len(texts)), out=indptr[1:])
+    return WordSets(indptr, ids)
+
+
+def word_counts(texts: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """Words per text (every word, repeats counted), the unit of `text_words` and of the length statistics."""
+    words = pc.split_pattern_regex(pc.utf8_lower(texts), WORD_PATTERN)
+    lengths = pc.list_value_length(words).to_numpy(zero_copy_only=False).astype(np.int64)
+    flat = pc.list_flatten(words)
+    empty = pc.equal(flat, "").to_numpy(zero_copy_only=False).astype(np.int64)
+    row = np.repeat(np.arange(len(lengths)), lengths)
+    return lengths - np.bincount(row, weights=empty, minlength=len(lengths)).astype(np.int64)

@@ -1,0 +1,50 @@
+"""How many frames of a scene show each of its instances: the fact `target_visible` filters on and `stats` counts.
+
+In: a `DatasetReader` and a scene id. Out: instance id -> number of frames in which ``query-region --frame``
+reports it (`RegionQueries.in_view` with its defaults: a point projecting into the depth image and agreeing with
+the measured depth). Frames without a valid pose, and panorama or non-z-depth views (which ``--frame`` refuses),
+show nothing. The answer is computed once per scene and kept in the local cache under the sha256 of the scene's
+frames, points and instances parts, so a second recipe or `stats` reads it back instead of projecting again;
+`cached_frames_seen` only reads it.
+"""
+
+from __future__ import annotations
+
+import json
+
+from g3dlf_data.dataset.reader import DatasetReader
+from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.storage import find_cached, store_cached
+
+VISIBILITY_VERSION = 1  # bump when what counts as "seen" changes: older cache entries are then never read
+_CACHE_KIND = "visibility"
+
+
+def _cache_key(reader: DatasetReader, scene_id: str) -> str:
+    digests = [d for table in ("frames", "points", "instances") for d in reader.part_digests(table, scene_id)]
+    return f"v{VISIBILITY_VERSION}:{scene_id}:" + ",".join(digests)
+
+
+def cached_frames_seen(reader: DatasetReader, scene_id: str) -> dict[int, int] | None:
+    """The cached answer of `frames_seen`, or None when this scene's visibility was never computed."""
+    path, hit = find_cached(_CACHE_KIND, _cache_key(reader, scene_id), ".json")
+    return {int(k): v for k, v in json.loads(path.read_text()).items()} if hit else None
+
+
+def frames_seen(reader: DatasetReader, scene_id: str) -> dict[int, int]:
+    """instance id -> frames showing it (instances no frame shows are absent), cached per scene."""
+    path, hit = find_cached(_CACHE_KIND, _cache_key(reader, scene_id), ".json")
+    if hit:
+        return {int(k): v for k, v in json.loads(path.read_text()).items()}
+    frames = reader.frames(scene_id)
+    counts: dict[int, int] = {}
+    with RegionQueries(reader.dataset_dir, cache_scenes=1) as queries:
+        for row, frame_index in enumerate(frames.frame_index.tolist()):
+            if not frames.pose_valid[row] or frames.table["camera_model"][row].as_py() != "pinhole":
+                continue
+            if frames.table["depth_kind"][row].as_py() != "z":
+                continue
+            for hit_instance in queries.in_view(scene_id, int(frame_index)).instances:
+                counts[hit_instance.instance_id] = counts.get(hit_instance.instance_id, 0) + 1
+    store_cached(path, json.dumps({str(k): counts[k] for k in sorted(counts)}).encode())
+    return counts
