@@ -156,6 +156,12 @@ def info(
     for key, value in data["conventions"].items():
         typer.echo(f"  {key}: {value}")
     typer.echo(f"scenes: {', '.join(data['scenes'][:20])}{' ...' if len(data['scenes']) > 20 else ''}")
+    from g3dlf_data.curation.selection import describe_selections
+
+    selections = describe_selections(dataset)
+    typer.echo("selections:" + ("" if selections else " none (make one with `g3dlf-data curate`)"))
+    for line in selections:
+        typer.echo(f"  {line}")
 
 
 @app.command()
@@ -265,6 +271,7 @@ def demo(
 
 def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
+    from cli.curation_commands import register as register_curation
     from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
     from cli.ingest_commands import register as register_ingest
@@ -274,6 +281,7 @@ def _register_extensions() -> None:
     register_episodes(app)
     register_export(app)
     register_view(app)
+    register_curation(app)
 
 
 _register_extensions()

@@ -172,3 +172,20 @@ def remove_selection(dataset_dir: str | os.PathLike | S3Path, name: str) -> Stor
     folder = selection_dir(dataset_dir, name)
     remove_tree(folder)
     return folder
+
+
+def describe_selections(dataset_dir: str | os.PathLike | S3Path) -> list[str]:
+    """One line per selection: name, kept of total descriptions, recipe sha256, and "stale" when the dataset was
+    re-ingested since (a stale selection is refused by every ``--selection`` consumer)."""
+    dataset_dir = as_path(dataset_dir)
+    current = manifest_digest(dataset_dir)
+    lines = []
+    for name in list_selections(dataset_dir):
+        info, _ = read_selection_info(dataset_dir, name)
+        counts = info.get("counts", {})
+        stale = "" if info.get("dataset_version") == current else "  STALE (dataset changed since; curate again)"
+        lines.append(
+            f"{name}: {counts.get('kept')} of {counts.get('descriptions')} descriptions kept, "
+            f"recipe {str(info.get('recipe_sha256'))[:12]}{stale}"
+        )
+    return lines

@@ -216,8 +216,8 @@ def open_catalog(dataset_dir: str | os.PathLike | S3Path) -> duckdb.DuckDBPyConn
         _register_remote_views(con, dataset_dir, manifest["files"])
     else:
         con.execute(_search_path_sql(dataset_dir))
-    stored = con.execute("SELECT value FROM meta WHERE key = 'manifest_sha256'").fetchone()
-    if stored is None or stored[0] != digest:
+    stored = con.execute("SELECT value FROM meta WHERE key = 'manifest_sha256'").fetchall()  # all: no open result
+    if stored != [(digest,)]:
         con.close()
         if local != path:  # a cached copy of a stale catalog: fetch again after the rebuild
             local.unlink(missing_ok=True)
