@@ -6,7 +6,7 @@ with one summary per (description source, granularity, split) and one overall, e
 - ``scenes``, ``frames``, ``instances`` of the scenes the descriptions cover, and ``descriptions``;
 - ``per_instance``: descriptions per instance of those scenes (mean, median, p90, max, a histogram) and the share
   of instances with none;
-- ``top_categories``: the target categories most described;
+- ``top_categories``: the categories (the instances table's) of the targets most described;
 - ``words``: text length in words (mean, median, p90, max, a histogram);
 - ``referrals``: ``unique`` / ``multiple`` in ScanRefer's sense (the target is the only instance of its category
   in its scene, or one of several);
@@ -81,9 +81,9 @@ class _Corpus:
             table = con.sql(
                 "SELECT d.scene_id, d.description_id, coalesce(d.instance_id, -1) AS instance_id, "
                 "array_to_string(list_sort(d.anchor_instance_ids), ',') AS anchors, d.granularity, d.source, "
-                f"d.target_category, d.text, s.split, coalesce({relation}, '') AS relation, "
+                f"coalesce(i.category, '') AS target_category, d.text, s.split, coalesce({relation}, '') AS relation, "
                 "coalesce(i.same_category, 0) AS same_category "
-                "FROM descriptions d JOIN scenes s USING (scene_id) LEFT JOIN (SELECT scene_id, instance_id, "
+                "FROM descriptions d JOIN scenes s USING (scene_id) LEFT JOIN (SELECT scene_id, instance_id, category, "
                 "count(*) OVER (PARTITION BY scene_id, category) AS same_category FROM instances) i "
                 "USING (scene_id, instance_id) ORDER BY d.scene_id, d.description_id"
             ).to_arrow_table()

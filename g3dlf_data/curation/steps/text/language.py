@@ -28,9 +28,9 @@ def _detector():
 
 @cache
 def known_codes() -> frozenset[str]:
-    from lingua import IsoCode639_1
+    from lingua import Language as LinguaLanguage
 
-    return frozenset(code.name.lower() for code in IsoCode639_1) | {UNKNOWN}
+    return frozenset(language.iso_code_639_1.name.lower() for language in LinguaLanguage.all()) | {UNKNOWN}
 
 
 def detect_languages(texts: list[str]) -> list[str]:

@@ -1,0 +1,137 @@
+"""Recipes on real datasets: the selection files, their invariants, reruns, interruptions, stale selections."""
+
+from __future__ import annotations
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+
+from g3dlf_data.curation.curate import curate, curate_scene
+from g3dlf_data.curation.recipe import RecipeError, bundled_recipe, parse_recipe
+from g3dlf_data.curation.selection import (
+    DROPPED,
+    KEPT,
+    SELECTION_JSON,
+    list_selections,
+    load_selection,
+    remove_selection,
+    selection_dir,
+)
+from g3dlf_data.dataset.catalog import build_catalog
+from g3dlf_data.dataset.reader import DatasetReader, run_here
+from g3dlf_data.dataset.shards import write_scene
+from g3dlf_data.dataset.validate import validate_dataset
+from g3dlf_data.errors import DatasetError
+from tests.conftest import make_scene
+from tests.synthetic import ingested_scannet
+
+GROUNDING = parse_recipe("steps:\n  - target_visible: {min_frames: 1}\n  - target_points: {min: 1}\n")
+
+
+def selection_files(dataset, name) -> dict[str, bytes]:
+    folder = selection_dir(dataset, name)
+    return {f: (folder / f).read_bytes() for f in (KEPT, DROPPED, SELECTION_JSON)}
+
+
+def test_target_visible_keeps_what_query_region_frame_shows(tiny_dataset):
+    # make_scene's frames see the chair (3) and neither the box hidden behind it (5) nor the far table (7)
+    result = curate(tiny_dataset, GROUNDING, "grounded")
+    dropped = pq.read_table(selection_dir(tiny_dataset, "grounded") / DROPPED).to_pylist()
+    assert {(d["scene_id"], d["description_id"], d["step"]) for d in dropped} == {
+        (s, "scanrefer:c", "target_visible") for s in ("scene0000_00", "scene0001_00")
+    }
+    assert dropped[0]["reason"] == "target seen in 0 frame(s) (< 1)"
+    assert result.counts()["steps"] == [
+        {"step": "target_visible", "dropped": 2, "kept": 6},
+        {"step": "target_points", "dropped": 0, "kept": 6},
+    ]
+    kept = load_selection(tiny_dataset, "grounded").kept
+    assert kept["scene0000_00"] == {"scanrefer:a", "sceneverse/ssg_obj_caption_gpt:b", "sceneverse/scene_cap:d"}
+
+
+@pytest.fixture(scope="module")
+def ingested(tmp_path_factory):
+    return ingested_scannet(tmp_path_factory.mktemp("curate"), scenes=2)[1]
+
+
+def test_paper_recipe_selection_layout_and_invariants(ingested):
+    result = curate(ingested, bundled_recipe("paper"), "paper")
+    files = selection_files(ingested, "paper")
+    kept = pq.read_table(selection_dir(ingested, "paper") / KEPT)
+    dropped = pq.read_table(selection_dir(ingested, "paper") / DROPPED)
+    assert kept.column_names == ["scene_id", "description_id"]
+    assert dropped.column_names == ["scene_id", "description_id", "step", "reason"]
+    every = {
+        (s, d["description_id"])
+        for s in DatasetReader(ingested).scene_ids()
+        for d in DatasetReader(ingested).descriptions(s)
+    }
+    kept_ids = set(zip(kept["scene_id"].to_pylist(), kept["description_id"].to_pylist()))
+    dropped_ids = list(zip(dropped["scene_id"].to_pylist(), dropped["description_id"].to_pylist()))
+    assert len(dropped_ids) == len(set(dropped_ids))  # every dropped id exactly once
+    assert kept_ids | set(dropped_ids) == every and not kept_ids & set(dropped_ids)
+    info = json.loads(files[SELECTION_JSON])
+    assert info["recipe_sha256"] == bundled_recipe("paper").sha256 and info["counts"] == result.counts()
+    assert info["counts"]["kept"] == len(kept_ids) and info["counts"]["descriptions"] == len(every)
+    assert set(dropped["step"].to_pylist()) <= {"dedup_exact", "dedup_near", "target_visible", "text_words"}
+    # rerunning gives the same bytes, and the shards are untouched: validate still passes
+    curate(ingested, bundled_recipe("paper"), "paper")
+    assert selection_files(ingested, "paper") == files
+    assert validate_dataset(ingested, reprojection=False).ok
+
+
+def test_dry_run_writes_nothing_and_counts_the_same(ingested):
+    dry = curate(ingested, bundled_recipe("paper"), "dry", dry_run=True)
+    assert "dry" not in list_selections(ingested) and not selection_dir(ingested, "dry").exists()
+    assert dry.counts() == curate(ingested, bundled_recipe("paper"), "wet").counts()
+    remove_selection(ingested, "wet")
+    assert "wet" not in list_selections(ingested)
+
+
+def test_interrupted_curate_leaves_the_previous_selection_intact(ingested):
+    curate(ingested, GROUNDING, "stable")
+    before = selection_files(ingested, "stable")
+
+    def dies_after_one_scene(function, calls):
+        yield function(*calls[0])
+        raise KeyboardInterrupt  # e.g. Ctrl-C, or the driver killed, in the middle of the corpus
+
+    with pytest.raises(KeyboardInterrupt):
+        curate(ingested, bundled_recipe("paper"), "stable", mapper=dies_after_one_scene)
+    assert selection_files(ingested, "stable") == before
+    assert sorted(p.name for p in selection_dir(ingested, "stable").parent.iterdir()) == sorted(
+        list_selections(ingested)
+    )
+
+
+def test_a_selection_of_another_dataset_version_is_refused(tiny_dataset):
+    curate(tiny_dataset, GROUNDING, "old")
+    write_scene(tiny_dataset, make_scene("scene0002_00"), [])
+    build_catalog(tiny_dataset)
+    with pytest.raises(DatasetError, match="selection 'old' was made on another version of the dataset"):
+        load_selection(tiny_dataset, "old")
+    with pytest.raises(DatasetError, match="unknown selection 'olf'; near matches: old"):
+        load_selection(tiny_dataset, "olf")
+
+
+def test_unknown_steps_and_parameters_name_their_near_matches():
+    with pytest.raises(RecipeError, match=r"step 2: unknown step 'dedup_nera'; near matches: dedup_near"):
+        parse_recipe("steps:\n  - dedup_exact: {}\n  - dedup_nera: {}\n")
+    with pytest.raises(RecipeError, match=r"dedup_near has no parameter 'treshold'; near matches: threshold"):
+        parse_recipe("steps:\n  - dedup_near: {treshold: 0.5}\n")
+    with pytest.raises(RecipeError, match=r"cap_per_target: max must be at least 1"):
+        parse_recipe("steps:\n  - cap_per_target: {max: 0}\n")
+    a = parse_recipe("steps:\n  - dedup_near: {threshold: 0.6}\n")
+    b = parse_recipe("steps: [{dedup_near: {keep: 1, threshold: 0.6, seed: 0}}]")
+    assert a.sha256 == b.sha256  # defaults filled in, formatting ignored
+
+
+def test_one_scene_answer_depends_on_that_scene_alone(ingested):
+    reader = DatasetReader(ingested)
+    recipe = bundled_recipe("paper").canonical_json()
+    scene = reader.scene_ids()[0]
+    assert (
+        curate_scene(reader.for_scenes([scene]), scene, recipe).kept
+        == next(run_here(curate_scene, [(reader, scene, recipe)])).kept
+    )

@@ -1,0 +1,147 @@
+"""Each curation step on hand-made scene batches whose right answer is known row by row."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+import schemas
+from g3dlf_data.curation.scene_batch import SceneBatch
+from g3dlf_data.curation.steps import STEPS
+from g3dlf_data.curation.text import normalised, word_counts, word_sets
+
+
+def batch(rows: list[dict], relation: bool = False) -> SceneBatch:
+    """A scene's descriptions table from ``rows`` (id, text, target, anchors, granularity, source[, relation])."""
+    columns = {
+        "scene_id": ["scene0000_00"] * len(rows),
+        "description_id": [r["id"] for r in rows],
+        "instance_id": [r.get("target", 1) for r in rows],
+        "anchor_instance_ids": [r.get("anchors", []) for r in rows],
+        "granularity": [r.get("granularity", "referral") for r in rows],
+        "source": [r.get("source", "scanrefer") for r in rows],
+        "target_category": ["chair"] * len(rows),
+        "text": [r["text"] for r in rows],
+    }
+    table = pa.table(columns, schema=schemas.table_schema("descriptions"))
+    if relation:
+        table = table.append_column("relation", pa.array([r.get("relation") for r in rows], pa.string()))
+    return SceneBatch("scene0000_00", table)
+
+
+def dropped(step_name: str, b: SceneBatch, **params) -> dict[str, str]:
+    step = STEPS[step_name](**params)
+    step.check()
+    rows, reasons = step.drop(b, np.arange(len(b)))
+    return dict(zip(b.description_ids[rows].tolist(), reasons))
+
+
+def test_text_keys():
+    texts = pa.array(["The  Chair is here.", " near the bed ", "", "it's a chair, chair!"])
+    assert normalised(texts).to_pylist() == ["the chair is here", "near the bed", "", "it's a chair, chair!"]
+    sets = word_sets(texts)
+    assert sets.sizes.tolist() == [4, 3, 0, 3]
+    assert word_counts(texts).tolist() == [4, 3, 0, 4]
+
+
+def test_dedup_exact_keeps_the_human_copy_across_sources():
+    b = batch(
+        [
+            {"id": "a", "text": "The red chair.", "source": "sceneverse/ssg_ref_rel2_template"},
+            {"id": "b", "text": "the  red chair", "source": "scanrefer"},
+            {"id": "c", "text": "the red chair", "target": 2, "source": "sr3d"},  # another target: kept
+            {"id": "d", "text": "THE RED CHAIR", "source": "sr3d"},
+        ]
+    )
+    assert dropped("dedup_exact", b) == {"a": "same text as b", "d": "same text as b"}
+    # a recipe's own priority: templates first
+    assert dropped("dedup_exact", b, priority=["*template*", "*"]) == {"b": "same text as a", "d": "same text as a"}
+
+
+VLA = "vla3d"
+
+
+def test_dedup_near_collapses_synonyms_of_one_fact_only():
+    b = batch(
+        [
+            {"id": "v1", "text": "the chair closest to the bed", "anchors": [7], "relation": "closest", "source": VLA},
+            {"id": "v2", "text": "the chair nearest to the bed", "anchors": [7], "relation": "closest", "source": VLA},
+            {"id": "v3", "text": "the chair that is closest to the bed", "anchors": [7], "relation": "closest"},
+            # the same words about another relation, anchor or target are other facts
+            {"id": "r1", "text": "the chair on the bed", "anchors": [7], "relation": "above", "source": VLA},
+            {"id": "r2", "text": "the chair near the bed", "anchors": [7], "relation": "near", "source": VLA},
+            {"id": "a1", "text": "the chair closest to the bed", "anchors": [8], "relation": "closest", "source": VLA},
+            {"id": "t1", "text": "the chair closest to the bed", "target": 2, "anchors": [7], "relation": "closest"},
+        ],
+        relation=True,
+    )
+    out = dropped("dedup_near", b, threshold=0.6)
+    assert set(out) == {"v1", "v2"} or set(out) == {"v2", "v3"} or set(out) == {"v1", "v3"}
+    assert len(out) == 2 and all(r.startswith("near-duplicate (Jaccard >= 0.6) of v") for r in out.values())
+    assert dropped("dedup_near", b, threshold=0.6, keep=3) == {}
+
+
+def test_dedup_near_threshold_is_inclusive_and_anchor_order_free():
+    # {a, b, c, d} vs {a, b, c, e}: Jaccard 3/5 = 0.6 exactly
+    b = batch([{"id": "x", "text": "a b c d", "anchors": [3, 4]}, {"id": "y", "text": "a b c e", "anchors": [4, 3]}])
+    assert set(dropped("dedup_near", b, threshold=0.6)) <= {"x", "y"} and len(dropped("dedup_near", b)) == 1
+    assert dropped("dedup_near", b, threshold=0.61) == {}
+
+
+def test_dedup_near_without_a_relation_column_groups_by_target_and_anchors():
+    b = batch(
+        [
+            {"id": "1", "text": "a wooden chair by the window"},
+            {"id": "2", "text": "a wooden chair by a window"},
+            {"id": "3", "text": "a wooden chair by the window", "anchors": [5]},
+            {"id": "s1", "text": "a small office with desks", "target": None, "granularity": "scene_caption"},
+            {"id": "s2", "text": "a small office with two desks", "target": None, "granularity": "scene_caption"},
+        ]
+    )
+    out = dropped("dedup_near", b, threshold=0.6, seed=1)
+    assert len(out) == 2 and len(set(out) & {"1", "2"}) == 1 and len(set(out) & {"s1", "s2"}) == 1
+    # the keeper follows the seed, the same seed always the same one
+    assert dropped("dedup_near", b, threshold=0.6, seed=1) == out
+
+
+def test_cap_per_target_and_sample_are_seeded_and_partition_free():
+    rows = [{"id": f"d{n:03d}", "text": f"text {n}", "target": n % 2} for n in range(100)]
+    b = batch(rows)
+    capped = dropped("cap_per_target", b, max=20, seed=0)
+    assert len(capped) == 60
+    assert dropped("cap_per_target", b, max=20, seed=0) == capped != dropped("cap_per_target", b, max=20, seed=1)
+    sampled = dropped("sample", b, fraction={"scanrefer": 0.25}, seed=0)
+    assert 60 <= len(sampled) <= 90
+    halves = batch(rows[:50]), batch(rows[50:])
+    assert {**dropped("sample", halves[0], fraction=0.25), **dropped("sample", halves[1], fraction=0.25)} == sampled
+    assert dropped("sample", b, fraction={"sr3d": 0.0}) == {}
+
+
+def test_label_text_and_language_filters():
+    b = batch(
+        [
+            {"id": "en", "text": "the brown chair next to the big wooden table", "source": "scanrefer"},
+            {"id": "fr", "text": "la chaise marron à côté de la grande table en bois", "source": "nr3d"},
+            {"id": "de", "text": "der braune Stuhl neben dem großen Holztisch", "source": "sceneverse/x"},
+            {"id": "short", "text": "chair", "granularity": "object_caption", "source": "sceneverse/y"},
+        ]
+    )
+    languages = dropped("language", b, keep=["en"])
+    assert {k: languages[k] for k in ("fr", "de")} == {
+        "fr": "language fr",
+        "de": "language de",
+    } and "en" not in languages
+    assert "fr" not in dropped("language", b, keep=["en", "fr"])
+    assert dropped("text_words", b, min=2, max=9) == {"short": "1 word(s) (< 2)", "fr": "11 word(s) (> 9)"}
+    assert dropped("sources", b, include=["scanrefer", "sceneverse/*"]) == {"fr": "source nr3d not included"}
+    assert dropped("granularity", b, exclude=["object_caption"]) == {"short": "granularity object_caption excluded"}
+
+
+@pytest.mark.parametrize(
+    "name, params",
+    [("dedup_near", {"threshold": 0}), ("cap_per_target", {"max": 0}), ("sources", {}), ("language", {"keep": ["xx"]})],
+)
+def test_bad_parameter_values_are_refused(name, params):
+    with pytest.raises(ValueError):
+        STEPS[name](**params).check()
