@@ -23,6 +23,8 @@ from cli.options import (
     RegionRadius,
     RegionSize,
     RegionYaw,
+    SelectionName,
+    chosen_selection,
     existing_folder,
     parse_size,
     region_options_given,
@@ -226,6 +228,7 @@ def query_region(
     png: Optional[Path] = typer.Option(
         None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."
     ),
+    selection: SelectionName = None,
 ) -> None:
     """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about
     them."""
@@ -247,6 +250,7 @@ def query_region(
         granularity=granularity or None,
         source=source or None,
         min_points=min_points,
+        kept=None if (chosen := chosen_selection(dataset, selection)) is None else chosen.kept,
     )
     from g3dlf_data.regions.result_format import format_result
 

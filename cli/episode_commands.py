@@ -13,7 +13,7 @@ from typing import Optional
 import typer
 
 from cli.ingest_commands import RAY_ADDRESS_HELP, Engine
-from cli.options import existing_folder
+from cli.options import SelectionName, chosen_selection, existing_folder
 
 
 def vocab(
@@ -21,11 +21,12 @@ def vocab(
         ..., callback=existing_folder, help="Dataset directory or s3://bucket/prefix (ingested, with its catalog)."
     ),
     min_count: int = typer.Option(1, "--min-count", min=1, help="Instances a category needs to be kept."),
+    selection: SelectionName = None,
 ) -> None:
     """Build the object vocabulary (normalised category names, counts, stable ids) into DATASET/vocab.json."""
     from g3dlf_data.training.vocab import build_vocab, save_vocab
 
-    built = build_vocab(dataset, min_count=min_count)
+    built = build_vocab(dataset, min_count=min_count, selection=chosen_selection(dataset, selection))
     path = save_vocab(dataset, built)
     typer.echo(f"wrote {path}: {len(built)} categories (min count {min_count}; ids in sorted name order)")
     by_reason: dict[str, list[str]] = {}
@@ -90,6 +91,7 @@ def render_episode(
     context_frames: Optional[int] = typer.Option(
         None, min=1, help="Override K, the number of context views (all sources)."
     ),
+    selection: SelectionName = None,
 ) -> None:
     """Draw one training episode: target view + its 12x12 ray labels, the BEV window with a legend, and the texts."""
     from dataclasses import replace
@@ -103,7 +105,9 @@ def render_episode(
             config, sources={s: replace(v, context_frames=context_frames) for s, v in config.sources.items()}
         )
     config = replace(config, episodes_per_scene=index + 1)
-    episode = EpisodeSampler(dataset, config, seed=seed, scene_ids=[scene]).episode(index)
+    chosen = chosen_selection(dataset, selection)
+    kept = None if chosen is None else chosen.kept
+    episode = EpisodeSampler(dataset, config, seed=seed, scene_ids=[scene], kept=kept).episode(index)
     path = draw(episode, out)
     c = episode.counters
     typer.echo(

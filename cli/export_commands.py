@@ -12,7 +12,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import existing_folder, parse_size
+from cli.options import SelectionName, chosen_selection, existing_folder, parse_size
 
 
 def export_reference_command(
@@ -29,6 +29,7 @@ def export_reference_command(
         False, "--overwrite", help="Replace the reference-layout files already in OUT instead of refusing."
     ),
     progress: bool = typer.Option(True, help="Show a progress bar over frames."),
+    selection: SelectionName = None,
 ) -> None:
     """Write a DATASET as the reference trainer's data/ folder (not a model: see `g3dlf export-reference`).
 
@@ -43,7 +44,14 @@ def export_reference_command(
     from pipelines.reference_export import export_reference
 
     result = export_reference(
-        dataset, out, scenes=scene or None, every=every, size=parse_size(size), overwrite=overwrite, progress=progress
+        dataset,
+        out,
+        scenes=scene or None,
+        every=every,
+        size=parse_size(size),
+        overwrite=overwrite,
+        progress=progress,
+        selection=chosen_selection(dataset, selection),
     )
     typer.echo(result.summary())
 

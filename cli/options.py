@@ -107,12 +107,14 @@ def region_query(
     bev=None,
     size: float = 16.8,
     yaw: float = 0.0,
+    kept=None,
     **filters,
 ):
-    """Run the one region query the options name (``--point``/``--box``/``--frame``/``--bev``) on ``dataset``."""
+    """Run the one region query the options name (``--point``/``--box``/``--frame``/``--bev``) on ``dataset``
+    (showing only the descriptions ``kept`` names, a selection's, when given)."""
     from g3dlf_data.regions.queries import RegionQueries
 
-    with RegionQueries(dataset) as q:
+    with RegionQueries(dataset, kept=kept) as q:
         if point is not None:
             return q.near_point(scene, point, radius, **filters)
         if box is not None:
@@ -120,3 +122,21 @@ def region_query(
         if frame is not None:
             return q.in_view(scene, frame, **filters)
         return q.in_bev(scene, bev[0], bev[1], size=size, yaw=yaw, **filters)
+
+
+# `--selection NAME`, declared once for every command that reads descriptions
+SelectionName = Annotated[
+    Optional[str],
+    typer.Option(
+        "--selection", metavar="NAME", help="Read only the descriptions this selection kept (`g3dlf-data curate`)."
+    ),
+]
+
+
+def chosen_selection(dataset: str, name: str | None):
+    """The `Selection` named by ``--selection`` (None without one); one clear line when it is unknown or stale."""
+    if name is None:
+        return None
+    from g3dlf_data.curation.selection import load_selection
+
+    return load_selection(dataset, name)

@@ -65,6 +65,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from g3dlf_data.curation.selection import Selection
 from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.dataset.report import ReportEntry, SceneReport
 from g3dlf_data.errors import DatasetError
@@ -473,23 +474,28 @@ def export_reference(
     size: tuple[int, int] = (320, 240),
     overwrite: bool = False,
     progress: bool = True,
+    selection: Selection | None = None,
 ) -> ExportResult:
     """Write the reference trainer's layout for ``scenes`` (default: all) of ``dataset_dir`` under ``out``.
 
     Raises DatasetError for an unknown scene (with near matches), bad settings, or an ``out`` holding a
-    different export (unless ``overwrite``); see the module docstring for what is written and merged.
+    different export (unless ``overwrite``); see the module docstring for what is written and merged. With a
+    ``selection`` only its kept descriptions are written, and a scene exported with another selection (or none)
+    counts as exported from other data.
     """
     from tqdm import tqdm
 
     if every < 1 or size[0] < 1 or size[1] < 1:
         raise DatasetError(f"--every must be >= 1 and --size positive (got every={every}, size={size[0]}x{size[1]})")
-    reader = DatasetReader(dataset_dir)
+    reader = DatasetReader(dataset_dir, kept=None if selection is None else selection.kept)
     out = Path(out)
     if out.resolve() == reader.dataset_dir.resolve():
         raise DatasetError(f"{out}: OUT is the dataset folder itself; export into a folder of its own")
     settings = ExportSettings(every=every, width=int(size[0]), height=int(size[1]))
     selected = _selected_scenes(reader, scenes)
     fingerprints = {s: scene_fingerprint(reader, s) for s in selected}
+    if selection is not None:
+        fingerprints = {s: f"{f}+selection:{selection.sha256}" for s, f in fingerprints.items()}
     if overwrite:
         for path in (*LAYOUT_PATHS, RECORD_FILE):
             _remove(out / path)

@@ -266,8 +266,17 @@ def _entry_path(entry: dict) -> str:
 class DatasetReader:
     """Lazy, read-only access to one dataset directory."""
 
-    def __init__(self, dataset_dir: str | os.PathLike | S3Path, *, manifest: dict | None = None):
+    def __init__(
+        self,
+        dataset_dir: str | os.PathLike | S3Path,
+        *,
+        manifest: dict | None = None,
+        kept: Mapping[str, frozenset[str]] | None = None,
+    ):
+        """``kept``: scene id -> the description ids to read (a selection's, `g3dlf_data.curation.selection`);
+        `descriptions` then returns only those (`descriptions_table` still returns every row)."""
         self.dataset_dir = as_path(dataset_dir)
+        self.kept = kept
         # read once; fails early with a clear message (``manifest``: one already read, e.g. `for_scenes`'s subset)
         self.manifest = manifest if manifest is not None else load_manifest(self.dataset_dir)
         self._frame_part_cache: dict[str, list[FramePart]] = {}
@@ -281,7 +290,8 @@ class DatasetReader:
         for scene_id in scene_ids:
             self.check_scene(scene_id)
         files = sorted((f for s in set(scene_ids) for f in self._entries[s]), key=lambda f: f["path"])
-        return DatasetReader(self.dataset_dir, manifest={**self.manifest, "files": files})
+        kept = None if self.kept is None else {s: self.kept.get(s, frozenset()) for s in scene_ids}
+        return DatasetReader(self.dataset_dir, manifest={**self.manifest, "files": files}, kept=kept)
 
     @cached_property
     def _entries(self) -> dict[str, list[dict]]:
@@ -479,10 +489,10 @@ class DatasetReader:
         """The scene's descriptions table as stored (every column, part order)."""
         return self._read("descriptions", scene_id)
 
-    def descriptions(self, scene_id: str, kept: Mapping[str, frozenset[str]] | None = None) -> list[dict]:
-        """The scene's descriptions; with ``kept`` (scene id -> description ids, a selection's) only those."""
+    def descriptions(self, scene_id: str) -> list[dict]:
+        """The scene's descriptions (only those the reader's ``kept`` names, when it was given one)."""
         rows = self._read("descriptions", scene_id).to_pylist()
-        if kept is None:
+        if self.kept is None:
             return rows
-        wanted = kept.get(scene_id, frozenset())
+        wanted = self.kept.get(scene_id, frozenset())
         return [d for d in rows if d["description_id"] in wanted]

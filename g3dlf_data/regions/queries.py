@@ -17,7 +17,7 @@ import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -322,8 +322,16 @@ class _SceneCache:
 class RegionQueries:
     """Library API for region queries on one dataset (the CLI's ``query-region`` calls this)."""
 
-    def __init__(self, dataset_dir: str | os.PathLike | S3Path, cache_scenes: int = 8):
+    def __init__(
+        self,
+        dataset_dir: str | os.PathLike | S3Path,
+        cache_scenes: int = 8,
+        *,
+        kept: Mapping[str, frozenset[str]] | None = None,
+    ):
+        """``kept``: scene id -> the description ids results may show (a selection's); default all."""
         self.dataset_dir = as_path(dataset_dir)
+        self.kept = kept
         self.con = open_catalog(self.dataset_dir)
         self.reader = DatasetReader(self.dataset_dir)
         self._cache: OrderedDict[str, _SceneCache] = OrderedDict()
@@ -366,11 +374,14 @@ class RegionQueries:
         xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}
+        wanted = None if self.kept is None else self.kept.get(scene_id, frozenset())
         for r in self.con.execute(
             "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
             "FROM descriptions WHERE scene_id = ? ORDER BY description_id",
             [scene_id],
         ).fetchall():
+            if wanted is not None and r[1] not in wanted:
+                continue
             descriptions.setdefault(r[0], []).append(
                 {
                     "description_id": r[1],

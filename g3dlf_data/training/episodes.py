@@ -77,7 +77,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -740,7 +740,9 @@ class EpisodeSampler:
         *,
         scene_ids: Sequence[str] | None = None,
         cache_scenes: int = 2,
+        kept: Mapping[str, frozenset[str]] | None = None,
     ):
+        """``kept``: scene id -> the description ids episodes may draw (a selection's); default all."""
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.dataset_dir = as_path(dataset_dir)
@@ -763,6 +765,7 @@ class EpisodeSampler:
         chosen = [s for s in candidates if split is None or index[s][1] == split]
         rows = {s: {"source": index[s][0], "split": index[s][1]} for s in chosen}
         self._usable = {s: index[s][2] for s in chosen}  # pickled to the loader workers: none scans again
+        self._kept = None if kept is None else {s: kept.get(s, frozenset()) for s in chosen}
         self.skipped_scenes: dict[str, str] = {}
         self.scenes: list[tuple[str, str, str]] = []  # (scene_id, source, split)
         for scene_id in chosen:
@@ -809,7 +812,7 @@ class EpisodeSampler:
     @property
     def reader(self) -> DatasetReader:
         if self._reader is None:
-            self._reader = DatasetReader(self.dataset_dir)
+            self._reader = DatasetReader(self.dataset_dir, kept=self._kept)
         return self._reader
 
     def _scene(self, scene_id: str) -> _SceneState:

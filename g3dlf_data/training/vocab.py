@@ -8,7 +8,9 @@ Out: ``<dataset>/vocab.json`` (atomic write) and `Vocabulary` for lookups.
 Rules (documented in the file itself too):
 - Normalisation: ``_`` -> space, lowercase, strip, runs of whitespace collapsed to one space; two
   spellings that normalise alike are one category (the spellings are kept in the file).
-- Counts are instances (objects), not points. Names with fewer than ``min_count`` instances, empty
+- Counts are instances (objects), not points. Built for a selection (``--selection``), an instance counts only
+  when one of the selection's kept descriptions names it as its target, and the file records the selection.
+  Names with fewer than ``min_count`` instances, empty
   names and placeholders (``PLACEHOLDER_NAMES``: no real category) are excluded and listed with why.
 - Ids are ``0..C-1`` in sorted (Unicode code point) order of the normalised names that remain, so a
   rebuild of the same data with the same ``min_count`` gives the same ids. Ids belong to this dataset:
@@ -26,7 +28,9 @@ from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
+import pyarrow as pa
 
+from g3dlf_data.curation.selection import Selection
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, StoragePath, as_path, atomic_write_text
 
@@ -73,6 +77,7 @@ class Vocabulary:
     excluded: list[ExcludedCategory]
     min_count: int
     manifest_sha256: str = ""
+    selection: dict | None = None  # {"name", "sha256"} of the selection it was built for
     _ids: dict[str, int] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -105,6 +110,7 @@ class Vocabulary:
             "dataset_manifest_sha256": self.manifest_sha256,
             "categories": [asdict(c) for c in self.categories],
             "excluded": [asdict(e) for e in self.excluded],
+            **({"selection": self.selection} if self.selection is not None else {}),
         }
 
     @classmethod
@@ -114,11 +120,15 @@ class Vocabulary:
             [ExcludedCategory(**e) for e in data["excluded"]],
             int(data["min_count"]),
             data.get("dataset_manifest_sha256", ""),
+            data.get("selection"),
         )
 
 
-def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> Vocabulary:
-    """Count the dataset's instances per normalised category and assign ids (nothing is written)."""
+def build_vocab(
+    dataset_dir: str | os.PathLike | S3Path, min_count: int = 1, selection: Selection | None = None
+) -> Vocabulary:
+    """Count the dataset's instances per normalised category and assign ids (nothing is written); with a
+    ``selection``, only the instances its kept descriptions target."""
     from g3dlf_data.dataset.catalog import open_catalog
     from g3dlf_data.dataset.manifest import manifest_digest
 
@@ -126,10 +136,24 @@ def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> 
         raise DatasetError(f"--min-count must be at least 1, got {min_count}")
     dataset_dir = as_path(dataset_dir)
     con = open_catalog(dataset_dir)
+    targeted = ""
     try:
+        if selection is not None:
+            kept_rows = [(s, d) for s, ids in selection.kept.items() for d in ids]
+            con.register(
+                "_kept",
+                pa.table(
+                    {"scene_id": [r[0] for r in kept_rows], "description_id": [r[1] for r in kept_rows]},
+                    schema=pa.schema([("scene_id", pa.string()), ("description_id", pa.string())]),
+                ),
+            )
+            targeted = (
+                "WHERE (i.scene_id, i.instance_id) IN (SELECT (d.scene_id, d.instance_id) FROM descriptions d "
+                "JOIN _kept k USING (scene_id, description_id)) "
+            )
         rows = con.execute(
             "SELECT s.source, i.category, count(*) FROM instances i JOIN scenes s USING (scene_id) "
-            "GROUP BY ALL ORDER BY ALL"
+            f"{targeted}GROUP BY ALL ORDER BY ALL"
         ).fetchall()
     finally:
         con.close()
@@ -156,7 +180,8 @@ def build_vocab(dataset_dir: str | os.PathLike | S3Path, min_count: int = 1) -> 
             excluded.append(ExcludedCategory(name, total, per_source, sorted(spellings[name]), reason))
         else:
             kept.append(Category(len(kept), name, total, per_source, sorted(spellings[name])))
-    return Vocabulary(kept, excluded, min_count, manifest_digest(dataset_dir))
+    chosen = None if selection is None else {"name": selection.name, "sha256": selection.sha256}
+    return Vocabulary(kept, excluded, min_count, manifest_digest(dataset_dir), chosen)
 
 
 def save_vocab(dataset_dir: str | os.PathLike | S3Path, vocab: Vocabulary) -> StoragePath:
