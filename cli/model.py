@@ -18,7 +18,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import CACHE_HELP, existing_folder, run_app, use_cache_dir
+from cli.options import CACHE_HELP, SelectionName, existing_folder, run_app, use_cache_dir
 from model.model_demo import DEMO_SEED, DEMO_STEPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
@@ -108,6 +108,7 @@ def train(
     cache: Optional[Path] = typer.Option(None, "--cache", help="CLIP feature cache root (default DATASET/features)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Always run the frozen CLIP encoder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with losses and episodes/s."),
+    selection: SelectionName = None,
 ) -> None:
     """Pretrain g3D-LF on the dataset's training episodes, optionally validating on held-out scenes.
 
@@ -140,6 +141,7 @@ def train(
         use_cache=not no_cache,
         progress=progress,
         echo=typer.echo,
+        selection=selection,
     )
 
 
@@ -168,6 +170,7 @@ def evaluate(
     out: Path = typer.Option(Path("eval.json"), "--out", help="Report JSON; OUT.md and OUT.png are written beside it."),
     examples: int = typer.Option(3, "--examples", min=0, help="Held-out descriptions drawn in OUT.png."),
     device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
+    selection: SelectionName = None,
 ) -> None:
     """Evaluate a model on held-out scenes: segmentation of novel views and BEV maps (top-1, balanced accuracy, mIoU,
     mAcc; ScanNet-20), text localisation (Acc@1 / Acc@5, unique / multiple) and novel-view feature agreement, each
@@ -180,7 +183,9 @@ def evaluate(
 
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")
     loaded = load_evaluated_model(model_dir, run=run, checkpoint=checkpoint, device=kind)
-    report, evaluator = run_evaluation(data, loaded, split=split, episodes=episodes, seed=seed, examples=examples)
+    report, evaluator = run_evaluation(
+        data, loaded, split=split, episodes=episodes, seed=seed, examples=examples, selection=selection
+    )
     written = write_report(report, evaluator.last_examples, loaded.model.config.bev, out)
     typer.echo(text_table(report))
     typer.echo(f"wrote {', '.join(str(p) for p in written)}")

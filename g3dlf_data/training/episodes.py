@@ -782,6 +782,7 @@ class EpisodeSampler:
                 + (f" ({why})" if why else "")
             )
         self._scene_info = {scene_id: (source, split_name) for scene_id, source, split_name in self.scenes}
+        reader.kept = self._kept  # what it reads of descriptions from here on: the selection's
         self._reader: DatasetReader | None = reader  # this process's; a pickled copy (a worker) opens its own
         self._training: TrainingFrames | None = None
         self._cache: OrderedDict[str, _SceneState] = OrderedDict()

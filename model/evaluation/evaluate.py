@@ -40,11 +40,12 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from g3dlf_data.curation.selection import load_selection
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.errors import DatasetError, InputError
 from g3dlf_data.storage import StoragePath, as_path
@@ -223,7 +224,9 @@ class Evaluator:
         seed: int = 0,
         batch_size: int = 4,
         examples: int = 0,
+        kept: Mapping[str, frozenset[str]] | None = None,
     ) -> None:
+        """``kept``: scene id -> the description ids episodes and text localisation may use (a selection's)."""
         if model.clip is None:
             raise ValueError("the model has no CLIP encoder to embed the vocabulary with")
         if episodes < 1:
@@ -232,7 +235,12 @@ class Evaluator:
         self.vocab = load_vocab(self.dataset)
         self.config = model.config
         self.sampler = EpisodeSampler(
-            self.dataset, episode_config(model.config, context_frames, episodes), split, seed, cache_scenes=4
+            self.dataset,
+            episode_config(model.config, context_frames, episodes),
+            split,
+            seed,
+            cache_scenes=4,
+            kept=kept,
         )
         self.episodes, self.batch_size, self.examples = list(range(episodes)), batch_size, examples
         self.scenes = list(dict.fromkeys(self.sampler.plan(i).scene_id for i in self.episodes))
@@ -501,14 +509,25 @@ def evaluate(
     seed: int = 0,
     examples: int = 0,
     progress: Callable[[str], None] | None = None,
+    selection: str | None = None,
 ) -> tuple[dict[str, Any], Evaluator]:
     """The report of a loaded model on a dataset's split (the vocabulary checked first), and the evaluator (its
     examples and counts)."""
     vocab = load_vocab(dataset)
     note = check_vocabulary(loaded.vocabulary, vocab, loaded.source, str(dataset))
+    chosen = None if selection is None else load_selection(dataset, selection)
     evaluator = Evaluator(
-        dataset, loaded.model, loaded.context_frames, split=split, episodes=episodes, seed=seed, examples=examples
+        dataset,
+        loaded.model,
+        loaded.context_frames,
+        split=split,
+        episodes=episodes,
+        seed=seed,
+        examples=examples,
+        kept=None if chosen is None else chosen.kept,
     )
     report = evaluator.run(loaded.model, progress)
+    if chosen is not None:
+        report["selection"] = chosen.run_record()
     report["model"] = {"source": loaded.source, "vocabulary": note, "context_frames": loaded.context_frames}
     return report, evaluator

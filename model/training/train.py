@@ -4,7 +4,8 @@ In: a dataset directory (shards + manifest + ``vocab.json``; no raw file is read
 (model size, per-source mixing weights, batch sizes and context counts, optimiser), a seed, a
 frozen CLIP (a local Hugging Face directory, or for the ``tiny`` model the random tiny CLIP of
 `model.files.clip`) and optionally its feature cache (`model.training.feature_cache`).
-Out, under the run directory: ``run.json`` (the resolved config, ``config``; the run identity: the settings a
+Out, under the run directory: ``run.json`` (the resolved config, ``config``; the run identity: the selection of
+descriptions trained on, when one is given, and the settings a
 resume may not change, the model config, dataset manifest sha256, vocabulary, seed, CLIP hash, world size; and
 ``clip``, the CLIP it trains with: a directory's absolute path and weights hash, or ``clip/``, the run's own tiny
 CLIP written there in the Hugging Face layout, so exports and queries of the run find it), ``checkpoints/``
@@ -45,12 +46,13 @@ import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from g3dlf_data.curation.selection import Selection, load_selection
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.errors import DatasetError, G3dlfError, InputError
 from g3dlf_data.storage import StoragePath, as_path, atomic_write_text
@@ -280,11 +282,19 @@ def save_run_clip(run_dir: Path, clip: ClipEncoder, record: dict[str, Any]) -> N
 
 
 def run_identity(
-    config: TrainConfig, data_sha256: str, vocab: Vocabulary, seed: int, clip_hash: str, world_size: int
+    config: TrainConfig,
+    data_sha256: str,
+    vocab: Vocabulary,
+    seed: int,
+    clip_hash: str,
+    world_size: int,
+    selection: Selection | None = None,
 ) -> dict:
-    """What a resumed run must share with the run it continues: every setting but the eval and log sections."""
+    """What a resumed run must share with the run it continues: every setting but the eval and log sections, and
+    the selection of descriptions it trains on (name and sha256; absent when it trains on all)."""
     train_config = fixed_part(config)
     return {
+        **({"selection": selection.run_record()} if selection is not None else {}),
         "train_config": {k: v for k, v in train_config.items() if k != "model"},
         "model_config": train_config["model"],
         "data_manifest_sha256": data_sha256,
@@ -358,11 +368,13 @@ def train(
     scene_cache: int = 16,
     progress: bool = True,
     echo: Callable[[str], None] = print,
+    selection: str | None = None,
 ) -> TrainResult:
     """Train until ``steps`` optimizer steps (counting those of a resumed run) and return the model.
 
     ``scene_cache``: scenes each episode sampler keeps loaded per process (points, KD-tree, frame
-    table); speed only, the episodes do not depend on it."""
+    table); speed only, the episodes do not depend on it. ``selection``: train (and validate) only on the
+    descriptions that selection of the dataset kept (`g3dlf-data curate`)."""
     if steps < 1 or checkpoint_every < 1 or workers < 0:
         raise TrainingError("--steps and --checkpoint-every must be >= 1 and --workers >= 0")
     data, run_dir = as_path(data), Path(out)
@@ -371,10 +383,14 @@ def train(
     try:
         check_log_settings(config.log)
         vocab = load_vocab(data)
+        chosen = None if selection is None else load_selection(data, selection)
+        kept = None if chosen is None else chosen.kept
         model_config = config.model
         clip, clip_record = load_training_clip(model_config, vocab, clip_dir)
         clip.to(dist.device)
-        identity = run_identity(config, dataset_fingerprint(data), vocab, seed, clip.weights_hash, dist.world_size)
+        identity = run_identity(
+            config, dataset_fingerprint(data), vocab, seed, clip.weights_hash, dist.world_size, chosen
+        )
         stored = _check_run_dir(run_dir, identity, resume)
         checkpoint_path = latest_checkpoint(run_dir) if stored is not None else None
         torch.manual_seed(seed)  # the same initial weights on every rank
@@ -387,6 +403,7 @@ def train(
                 split=config.eval.split,
                 episodes=config.eval.episodes,
                 seed=config.eval.seed,
+                kept=kept,
             )
             if config.eval.every > 0
             else None
@@ -422,7 +439,7 @@ def train(
             model_config, clip, category_embeddings(clip, vocab.names).to(dist.device), cache, config.tasks()
         )
         samplers, schedule, episodes_config = _episode_sources(
-            data, config, model_config, seed, dist.world_size, scene_cache, say
+            data, config, model_config, seed, dist.world_size, scene_cache, say, kept
         )
 
         optimizer = torch.optim.AdamW(
@@ -513,6 +530,7 @@ def _episode_sources(
     world_size: int,
     scene_cache: int,
     say: Callable[[str], None],
+    kept: Mapping[str, frozenset[str]] | None = None,
 ) -> tuple[dict[str, EpisodeSampler], Schedule, EpisodeConfig]:
     """One `EpisodeSampler` per source that has scenes in the training split and a weight, and the schedule."""
     episodes_config = episode_config(model_config, config.context_frames, PASSES_PER_SCENE)
@@ -527,7 +545,7 @@ def _episode_sources(
             )
             continue
         sampler = EpisodeSampler(
-            data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache
+            data, episodes_config, config.split, seed, scene_ids=scene_ids, cache_scenes=scene_cache, kept=kept
         )
         samplers[source] = sampler
         reasons = "; ".join(f"{s}: {r}" for s, r in list(sampler.skipped_scenes.items())[:3])
