@@ -43,6 +43,7 @@ DOCS_PAGES = (
     "ray.md",
     "training-data.md",
     "viewer.md",
+    "curation.md",
     "g3dlf-model.md",
     "training.md",
     "benchmarks.md",

@@ -5,19 +5,28 @@ reports it (`RegionQueries.in_view` with its defaults: a point projecting into t
 the measured depth). Frames without a valid pose, and panorama or non-z-depth views (which ``--frame`` refuses),
 show nothing. The answer is computed once per scene and kept in the local cache under the sha256 of the scene's
 frames, points and instances parts, so a second recipe or `stats` reads it back instead of projecting again;
-`cached_frames_seen` only reads it.
+`cached_frames_seen` only reads it. One `RegionQueries` per dataset is kept open per process (its catalog
+connection), so a process curating many scenes opens the catalog once.
 """
 
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 
+from g3dlf_data.dataset.manifest import manifest_digest
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.storage import find_cached, store_cached
 
 VISIBILITY_VERSION = 1  # bump when what counts as "seen" changes: older cache entries are then never read
 _CACHE_KIND = "visibility"
+
+
+@lru_cache(maxsize=2)
+def _queries(dataset_dir: str, manifest_sha256: str) -> RegionQueries:
+    """The process's queries of one version of a dataset (a re-ingested dataset gets new ones)."""
+    return RegionQueries(dataset_dir, cache_scenes=1)
 
 
 def _cache_key(reader: DatasetReader, scene_id: str) -> str:
@@ -38,13 +47,12 @@ def frames_seen(reader: DatasetReader, scene_id: str) -> dict[int, int]:
         return {int(k): v for k, v in json.loads(path.read_text()).items()}
     frames = reader.frames(scene_id)
     counts: dict[int, int] = {}
-    with RegionQueries(reader.dataset_dir, cache_scenes=1) as queries:
-        for row, frame_index in enumerate(frames.frame_index.tolist()):
-            if not frames.pose_valid[row] or frames.table["camera_model"][row].as_py() != "pinhole":
-                continue
-            if frames.table["depth_kind"][row].as_py() != "z":
-                continue
-            for hit_instance in queries.in_view(scene_id, int(frame_index)).instances:
-                counts[hit_instance.instance_id] = counts.get(hit_instance.instance_id, 0) + 1
+    queries = _queries(str(reader.dataset_dir), manifest_digest(reader.dataset_dir))
+    models, kinds = frames.table["camera_model"].to_pylist(), frames.table["depth_kind"].to_pylist()
+    for row, frame_index in enumerate(frames.frame_index.tolist()):
+        if not frames.pose_valid[row] or models[row] != "pinhole" or kinds[row] != "z":
+            continue
+        for hit_instance in queries.in_view(scene_id, int(frame_index)).instances:
+            counts[hit_instance.instance_id] = counts.get(hit_instance.instance_id, 0) + 1
     store_cached(path, json.dumps({str(k): counts[k] for k in sorted(counts)}).encode())
     return counts
