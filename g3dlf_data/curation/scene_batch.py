@@ -68,12 +68,16 @@ class SceneBatch:
         return np.asarray(text.normalised(self.table["text"]).to_pylist(), dtype=object)
 
     @cached_property
+    def _words(self) -> text.Words:
+        return text.Words(self.table["text"])
+
+    @cached_property
     def word_sets(self) -> text.WordSets:
-        return text.word_sets(self.table["text"])
+        return self._words.sets()
 
     @cached_property
     def word_counts(self) -> np.ndarray:
-        return text.word_counts(self.table["text"])
+        return self._words.counts()
 
     def _reader(self) -> DatasetReader:
         if self.reader is None:

@@ -31,6 +31,7 @@ import pyarrow.compute as pc
 from g3dlf_data.curation import text
 from g3dlf_data.curation.selection import Selection
 from g3dlf_data.curation.steps.dedup.near import near_duplicate_labels
+from g3dlf_data.curation.text import sorted_distinct
 from g3dlf_data.curation.visibility import cached_frames_seen, frames_seen
 from g3dlf_data.dataset.catalog import open_catalog
 from g3dlf_data.dataset.reader import DatasetReader
@@ -61,13 +62,22 @@ def _distribution(values: np.ndarray, edges: list[int]) -> dict:
     }
 
 
-def _codes(*columns: pa.ChunkedArray | pa.Array) -> np.ndarray:
-    """One integer per row, equal exactly where all ``columns`` are equal (strings joined, then encoded)."""
-    joined = pc.binary_join_element_wise(*[pc.cast(c, pa.string()) for c in columns], "\x1f")
-    encoded = pc.dictionary_encode(joined)
+def _column_codes(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    encoded = pc.dictionary_encode(column)
     if isinstance(encoded, pa.ChunkedArray):
         encoded = encoded.combine_chunks()
     return encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+
+
+def _codes(*columns: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """One integer per row, equal exactly where all ``columns`` are equal: each column dictionary-encoded, the
+    codes combined column by column and made dense again after each (so the product never overflows)."""
+    codes = np.zeros(len(columns[0]), dtype=np.int64)
+    for column in columns:
+        column_codes = _column_codes(column)
+        combined = codes * (int(column_codes.max()) + 1 if len(column_codes) else 1) + column_codes
+        codes = np.searchsorted(sorted_distinct(combined), combined)
+    return codes
 
 
 class _Corpus:
@@ -105,17 +115,18 @@ class _Corpus:
         self.scene_frames = self.scenes["num_frames"].to_numpy().astype(np.int64)
         self.scene_instances = self.scenes["num_instances"].to_numpy().astype(np.int64)
         self.instance = table["instance_id"].to_numpy().astype(np.int64)
-        self.source = np.asarray(table["source"].to_pylist(), dtype=object)
-        self.granularity = np.asarray(table["granularity"].to_pylist(), dtype=object)
-        self.split = np.asarray(table["split"].to_pylist(), dtype=object)
-        self.category = np.asarray(table["target_category"].to_pylist(), dtype=object)
+        self.group = _codes(table["source"], table["granularity"], table["split"])
+        category = pc.dictionary_encode(table["target_category"]).combine_chunks()
+        self.category = category.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+        self.category_names = category.dictionary.to_pylist()
         self.same_category = table["same_category"].to_numpy().astype(np.int64)
-        self.words = text.word_counts(table["text"])
+        words = text.Words(table["text"])
+        self.words = words.counts()
         instance = pc.cast(table["instance_id"], pa.string())
         normalised = text.normalised(table["text"])
         self.exact = _codes(table["scene_id"], instance, normalised)
         self.exact_in_source = _codes(table["scene_id"], instance, normalised, table["source"])
-        word_sets = text.word_sets(table["text"])
+        word_sets = words.sets()
         every = np.arange(table.num_rows)
         fact = [table["scene_id"], instance, table["anchors"], table["relation"]]
         self.near = near_duplicate_labels(word_sets, every, _codes(*fact), NEAR_THRESHOLD)
@@ -140,17 +151,24 @@ class _Corpus:
         return seen, known
 
 
+def _distinct_counts(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct values, ascending, and how often each occurs (sort-based: see `text.sorted_distinct`)."""
+    ordered = np.sort(values)
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]]) if len(ordered) else np.empty(0, np.int64)
+    return ordered[starts], np.diff(np.r_[starts, len(ordered)])
+
+
 def _duplicates(codes: np.ndarray, codes_in_source: np.ndarray, rows: np.ndarray) -> dict:
     """Rows a keep-one dedup would drop: all of them, and those a per-source dedup alone would drop."""
-    total = len(rows) - len(np.unique(codes[rows]))
-    within = len(rows) - len(np.unique(codes_in_source[rows]))
+    total = len(rows) - len(sorted_distinct(codes[rows]))
+    within = len(rows) - len(sorted_distinct(codes_in_source[rows]))
     return {"total": int(total), "within_source": int(within), "across_sources": int(total - within)}
 
 
 def _summary(c: _Corpus, rows: np.ndarray) -> dict:
-    scenes = np.unique(c.scene[rows])
+    scenes = sorted_distinct(c.scene[rows])
     targeted = rows[c.instance[rows] >= 0]
-    described_keys, per_target = np.unique(c.scene[targeted] * (1 << 32) + c.instance[targeted], return_counts=True)
+    described_keys, per_target = _distinct_counts(c.scene[targeted] * (1 << 32) + c.instance[targeted])
     covered_instances = np.isin(c.instance_scene, scenes)
     instance_keys = c.instance_scene[covered_instances] * (1 << 32) + c.instance_ids[covered_instances]
     per_instance = np.zeros(len(instance_keys), dtype=np.int64)
@@ -158,13 +176,13 @@ def _summary(c: _Corpus, rows: np.ndarray) -> dict:
         position = np.minimum(np.searchsorted(described_keys, instance_keys), len(described_keys) - 1)
         found = described_keys[position] == instance_keys
         per_instance[found] = per_target[position[found]]
-    categories, category_counts = np.unique(c.category[targeted].astype(str), return_counts=True)
-    top = np.argsort(-category_counts, kind="stable")[:TOP_CATEGORIES]
+    category_counts = np.bincount(c.category[targeted], minlength=len(c.category_names))
+    top = [i for i in np.argsort(-category_counts, kind="stable")[:TOP_CATEGORIES] if category_counts[i]]
     referral = targeted[c.same_category[targeted] > 0]
     known = targeted[c.seen[targeted] >= 0]
     seen = c.seen[known]
-    target_keys = np.unique(c.scene[known] * (1 << 32) + c.instance[known])
-    unseen_keys = np.unique(c.scene[known[seen == 0]] * (1 << 32) + c.instance[known[seen == 0]])
+    target_keys = sorted_distinct(c.scene[known] * (1 << 32) + c.instance[known])
+    unseen_keys = sorted_distinct(c.scene[known[seen == 0]] * (1 << 32) + c.instance[known[seen == 0]])
     return {
         "scenes": int(len(scenes)),
         "frames": int(c.scene_frames[scenes].sum()),
@@ -174,7 +192,7 @@ def _summary(c: _Corpus, rows: np.ndarray) -> dict:
             **_distribution(per_instance, PER_INSTANCE_BINS),
             "share_without": round(float((per_instance == 0).mean()), 4) if len(per_instance) else 0.0,
         },
-        "top_categories": [{"category": categories[i], "descriptions": int(category_counts[i])} for i in top],
+        "top_categories": [{"category": c.category_names[i], "descriptions": int(category_counts[i])} for i in top],
         "words": _distribution(c.words[rows], WORD_BINS),
         "referrals": {
             "unique": int((c.same_category[referral] == 1).sum()),
@@ -196,19 +214,14 @@ def _summary(c: _Corpus, rows: np.ndarray) -> dict:
 
 
 def _summaries(c: _Corpus, rows: np.ndarray) -> dict:
-    groups = _codes(pa.array(c.source[rows]), pa.array(c.granularity[rows]), pa.array(c.split[rows]))
+    groups = c.group[rows]
+    order = np.argsort(groups, kind="stable")
+    codes, sizes = _distinct_counts(groups)
     per_group = []
-    for code in np.unique(groups):
-        group_rows = rows[groups == code]
-        first = group_rows[0]
-        per_group.append(
-            {
-                "source": c.source[first],
-                "granularity": c.granularity[first],
-                "split": c.split[first],
-                **_summary(c, group_rows),
-            }
-        )
+    for group_rows in np.split(rows[order], np.cumsum(sizes)[:-1]) if len(rows) else []:
+        first = int(group_rows[0])
+        labels = {k: c.table[k][first].as_py() for k in ("source", "granularity", "split")}
+        per_group.append({**labels, **_summary(c, group_rows)})
     per_group.sort(key=lambda g: (g["source"], g["granularity"], g["split"]))
     return {"overall": _summary(c, rows), "groups": per_group}
 

@@ -35,30 +35,48 @@ class WordSets:
         return np.diff(self.indptr)
 
 
+def sorted_distinct(values: np.ndarray) -> np.ndarray:
+    """The distinct values, ascending (a sort and a comparison of neighbours: faster than `np.unique`'s hashing
+    for the millions of integer keys the curation steps make)."""
+    ordered = np.sort(values)
+    if len(ordered) < 2:
+        return ordered
+    return ordered[np.r_[True, ordered[1:] != ordered[:-1]]]
+
+
+class Words:
+    """The lower-cased words of each text, split once (one Arrow regex split), for `sets` and `counts`."""
+
+    def __init__(self, texts: pa.Array | pa.ChunkedArray):
+        if isinstance(texts, pa.ChunkedArray):
+            texts = texts.combine_chunks()
+        words = pc.split_pattern_regex(pc.utf8_lower(texts), WORD_PATTERN)
+        lengths = pc.list_value_length(words).to_numpy(zero_copy_only=False).astype(np.int64)
+        flat = pc.list_flatten(words)
+        self.size = len(texts)
+        real = ~pc.equal(flat, "").to_numpy(zero_copy_only=False)  # a leading or trailing separator splits off ""
+        self.row = np.repeat(np.arange(len(texts), dtype=np.int64), lengths)[real]
+        self.codes = pc.dictionary_encode(flat).indices.to_numpy(zero_copy_only=False).astype(np.int64)[real]
+
+    def counts(self) -> np.ndarray:
+        """Words per text (every word, repeats counted): the unit of `text_words` and of the length statistics."""
+        return np.bincount(self.row, minlength=self.size).astype(np.int64)
+
+    def sets(self) -> WordSets:
+        """Each text's distinct words, by id (ids shared by all texts of one `Words`)."""
+        vocabulary = int(self.codes.max()) + 1 if len(self.codes) else 1
+        pairs = sorted_distinct(self.row * vocabulary + self.codes)  # (text, word) once each, text-major
+        rows, ids = pairs // vocabulary, pairs % vocabulary
+        indptr = np.zeros(self.size + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=self.size), out=indptr[1:])
+        return WordSets(indptr, ids)
+
+
 def word_sets(texts: pa.Array | pa.ChunkedArray) -> WordSets:
     """The lower-cased word set of every text, by id (ids are shared by all texts of one call)."""
-    if isinstance(texts, pa.ChunkedArray):
-        texts = texts.combine_chunks()
-    words = pc.split_pattern_regex(pc.utf8_lower(texts), WORD_PATTERN)
-    lengths = pc.list_value_length(words).to_numpy(zero_copy_only=False).astype(np.int64)
-    flat = pc.list_flatten(words)
-    codes = pc.dictionary_encode(flat).indices.to_numpy(zero_copy_only=False).astype(np.int64)
-    row = np.repeat(np.arange(len(texts), dtype=np.int64), lengths)
-    empty = pc.equal(flat, "").to_numpy(zero_copy_only=False)  # a leading or trailing separator splits off ""
-    row, codes = row[~empty], codes[~empty]
-    vocabulary = int(codes.max()) + 1 if len(codes) else 1
-    pairs = np.unique(row * vocabulary + codes)  # (text, word) once each, text-major, words ascending
-    rows, ids = pairs // vocabulary, pairs % vocabulary
-    indptr = np.zeros(len(texts) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=len(texts)), out=indptr[1:])
-    return WordSets(indptr, ids)
+    return Words(texts).sets()
 
 
 def word_counts(texts: pa.Array | pa.ChunkedArray) -> np.ndarray:
-    """Words per text (every word, repeats counted), the unit of `text_words` and of the length statistics."""
-    words = pc.split_pattern_regex(pc.utf8_lower(texts), WORD_PATTERN)
-    lengths = pc.list_value_length(words).to_numpy(zero_copy_only=False).astype(np.int64)
-    flat = pc.list_flatten(words)
-    empty = pc.equal(flat, "").to_numpy(zero_copy_only=False).astype(np.int64)
-    row = np.repeat(np.arange(len(lengths)), lengths)
-    return lengths - np.bincount(row, weights=empty, minlength=len(lengths)).astype(np.int64)
+    """Words per text (every word, repeats counted)."""
+    return Words(texts).counts()

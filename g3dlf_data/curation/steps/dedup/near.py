@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import connected_components
 from g3dlf_data.curation.scene_batch import SceneBatch
 from g3dlf_data.curation.steps.base import Drops, Step, keys_to_groups, no_drops, seeded_order
 from g3dlf_data.curation.steps.dedup.exact import SOURCE_PRIORITY, source_ranks
-from g3dlf_data.curation.text import WordSets
+from g3dlf_data.curation.text import WordSets, sorted_distinct
 
 PAIR_BLOCK = 1 << 20  # pairs whose intersections are computed in one sparse product
 
@@ -39,7 +39,7 @@ def group_pairs(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     keep = (sizes >= 2) & (sorted_groups[starts] >= 0)
     starts, sizes = starts[keep], sizes[keep]
     firsts, seconds = [], []
-    for size in np.unique(sizes).tolist():
+    for size in sorted_distinct(sizes).tolist():
         at = starts[sizes == size]
         a, b = np.triu_indices(size, 1)
         firsts.append((at[:, None] + a[None, :]).ravel())
