@@ -376,8 +376,9 @@ class RegionQueries:
         descriptions: dict = {}
         wanted = None if self.kept is None else self.kept.get(scene_id, frozenset())
         for r in self.con.execute(
-            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text "
-            "FROM descriptions WHERE scene_id = ? ORDER BY description_id",
+            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text, "
+            "relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
+            "ORDER BY description_id",
             [scene_id],
         ).fetchall():
             if wanted is not None and r[1] not in wanted:
@@ -390,6 +391,9 @@ class RegionQueries:
                     "target_category": r[4],
                     "anchor_instance_ids": list(r[5]),
                     "text": r[6],
+                    "relation": r[7],
+                    "relation_type": r[8],
+                    "distractor_instance_ids": list(r[9]),
                 }
             )
         rows = self.con.execute(
