@@ -13,7 +13,8 @@ from g3dlf_data.curation.text import normalised, word_counts, word_sets
 
 
 def batch(rows: list[dict], relation: bool = False) -> SceneBatch:
-    """A scene's descriptions table from ``rows`` (id, text, target, anchors, granularity, source[, relation])."""
+    """A scene's descriptions table from ``rows`` (id, text, target, anchors, granularity, source, relation when
+    ``relation``; otherwise every relation null, as ScanRefer's are)."""
     columns = {
         "scene_id": ["scene0000_00"] * len(rows),
         "description_id": [r["id"] for r in rows],
@@ -23,11 +24,11 @@ def batch(rows: list[dict], relation: bool = False) -> SceneBatch:
         "source": [r.get("source", "scanrefer") for r in rows],
         "target_category": ["chair"] * len(rows),
         "text": [r["text"] for r in rows],
+        "relation": [r.get("relation") if relation else None for r in rows],
+        "relation_type": [None] * len(rows),
+        "distractor_instance_ids": [[] for _ in rows],
     }
-    table = pa.table(columns, schema=schemas.table_schema("descriptions"))
-    if relation:
-        table = table.append_column("relation", pa.array([r.get("relation") for r in rows], pa.string()))
-    return SceneBatch("scene0000_00", table)
+    return SceneBatch("scene0000_00", pa.table(columns, schema=schemas.table_schema("descriptions")))
 
 
 def dropped(step_name: str, b: SceneBatch, **params) -> dict[str, str]:
