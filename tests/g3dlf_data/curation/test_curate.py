@@ -135,3 +135,20 @@ def test_one_scene_answer_depends_on_that_scene_alone(ingested):
         curate_scene(reader.for_scenes([scene]), scene, recipe).kept
         == next(run_here(curate_scene, [(reader, scene, recipe)])).kept
     )
+
+
+def test_a_bucket_dataset_gets_the_same_selection(tiny_dataset, s3_bucket, s3_server):
+    from tests.s3_fixtures import object_bytes, upload_tree
+
+    uri = upload_tree(s3_server, tiny_dataset, f"{s3_bucket}/ds")
+    curate(tiny_dataset, GROUNDING, "grounded")
+    curate(uri, GROUNDING, "grounded")
+    for file in (KEPT, DROPPED, SELECTION_JSON):
+        assert (
+            object_bytes(s3_server, f"{uri}/selections/grounded/{file}")
+            == (selection_dir(tiny_dataset, "grounded") / file).read_bytes()
+        )
+    assert list_selections(uri) == ["grounded"]
+    assert load_selection(uri, "grounded").kept == load_selection(tiny_dataset, "grounded").kept
+    remove_selection(uri, "grounded")
+    assert list_selections(uri) == []
