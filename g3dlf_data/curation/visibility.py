@@ -26,7 +26,7 @@ _CACHE_KIND = "visibility"
 @lru_cache(maxsize=2)
 def _queries(dataset_dir: str, manifest_sha256: str) -> RegionQueries:
     """The process's queries of one version of a dataset (a re-ingested dataset gets new ones)."""
-    return RegionQueries(dataset_dir, cache_scenes=1)
+    return RegionQueries(dataset_dir, cache_scenes=1, kept={})  # which instances a view shows: no texts needed
 
 
 def _cache_key(reader: DatasetReader, scene_id: str) -> str:

@@ -329,7 +329,8 @@ class RegionQueries:
         *,
         kept: Mapping[str, frozenset[str]] | None = None,
     ):
-        """``kept``: scene id -> the description ids results may show (a selection's); default all."""
+        """``kept``: scene id -> the description ids results may show (a selection's; ``{}``: none, when only
+        the geometry is wanted); default all."""
         self.dataset_dir = as_path(dataset_dir)
         self.kept = kept
         self.con = open_catalog(self.dataset_dir)
@@ -375,12 +376,17 @@ class RegionQueries:
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}
         wanted = None if self.kept is None else self.kept.get(scene_id, frozenset())
-        for r in self.con.execute(
-            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text, "
-            "relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
-            "ORDER BY description_id",
-            [scene_id],
-        ).fetchall():
+        rows = (
+            self.con.execute(
+                "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, "
+                "text, relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
+                "ORDER BY description_id",
+                [scene_id],
+            ).fetchall()
+            if wanted is None or wanted
+            else []  # none kept (e.g. `kept={}`: geometry only): nothing to read
+        )
+        for r in rows:
             if wanted is not None and r[1] not in wanted:
                 continue
             descriptions.setdefault(r[0], []).append(
