@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from cli.ingest_commands import RAY_ADDRESS_HELP, Engine
+from cli.ingest_commands import Engine
 from cli.options import existing_folder
 
 SELECTION_HELP = "Read only the descriptions this selection of the dataset kept (`g3dlf-data curate`)."
@@ -55,7 +55,9 @@ def curate(
     name: str = typer.Option(..., "--name", help="Selection name: written to DATASET/selections/NAME/."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the counts per step and write nothing."),
     engine: Engine = typer.Option(Engine.local, help="Where the scenes run: here, or one Ray task per scene."),
-    ray_address: Optional[str] = typer.Option(None, help=RAY_ADDRESS_HELP),
+    ray_address: Optional[str] = typer.Option(
+        None, help="Ray cluster for --engine ray: 'auto' or HOST:PORT; default: a new local one of all CPUs."
+    ),
 ) -> None:
     """Run a recipe's steps in order on every scene and write the kept and dropped descriptions as a selection (the
     shards are never touched; an old selection of that name stays until the new one is complete)."""
