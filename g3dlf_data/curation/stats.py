@@ -30,7 +30,7 @@ import pyarrow.compute as pc
 
 from g3dlf_data.curation import text
 from g3dlf_data.curation.selection import Selection
-from g3dlf_data.curation.steps.dedup.near import near_duplicate_labels
+from g3dlf_data.curation.steps.dedup.near import clusters, jaccard_pairs
 from g3dlf_data.curation.text import sorted_distinct
 from g3dlf_data.curation.visibility import cached_frames_seen, frames_seen
 from g3dlf_data.dataset.catalog import open_catalog
@@ -128,9 +128,12 @@ class _Corpus:
         self.exact_in_source = _codes(table["scene_id"], instance, normalised, table["source"])
         word_sets = words.sets()
         every = np.arange(table.num_rows)
-        fact = [table["scene_id"], instance, table["anchors"], table["relation"]]
-        self.near = near_duplicate_labels(word_sets, every, _codes(*fact), NEAR_THRESHOLD)
-        self.near_in_source = near_duplicate_labels(word_sets, every, _codes(*fact, table["source"]), NEAR_THRESHOLD)
+        fact = _codes(table["scene_id"], instance, table["anchors"], table["relation"])
+        first, second, _ = jaccard_pairs(word_sets, every, fact, NEAR_THRESHOLD)
+        self.near = clusters(first, second, table.num_rows)
+        source = _column_codes(table["source"])
+        same = source[first] == source[second]  # the pairs a per-source dedup would see too
+        self.near_in_source = clusters(first[same], second[same], table.num_rows)
         self.seen, self.visibility_known = self._visibility(dataset_dir, with_visibility)
 
     def _visibility(self, dataset_dir, compute: bool) -> tuple[np.ndarray, np.ndarray]:

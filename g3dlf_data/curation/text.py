@@ -18,9 +18,10 @@ WORD_PATTERN = r"[^\w']+"  # words are runs of letters, digits, underscores and 
 
 def normalised(texts: pa.Array | pa.ChunkedArray) -> pa.Array:
     """Case folded, runs of whitespace collapsed to one space, trimmed, one trailing full stop dropped."""
-    folded = pc.utf8_lower(texts)
-    collapsed = pc.utf8_trim_whitespace(pc.replace_substring_regex(folded, r"\s+", " "))
-    return pc.utf8_rtrim_whitespace(pc.replace_substring_regex(collapsed, r"\.$", ""))
+    trimmed = pc.utf8_trim_whitespace(pc.utf8_lower(texts))
+    collapsed = pc.binary_join(pc.utf8_split_whitespace(trimmed), " ")  # a run of whitespace becomes one space
+    stopped = pc.ends_with(collapsed, ".")
+    return pc.utf8_rtrim_whitespace(pc.if_else(stopped, pc.utf8_slice_codeunits(collapsed, 0, -1), collapsed))
 
 
 @dataclass(frozen=True)

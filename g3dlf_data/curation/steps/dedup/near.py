@@ -81,11 +81,16 @@ def jaccard_pairs(
     return np.concatenate(found_first), np.concatenate(found_second), np.concatenate(found_jaccard)
 
 
+def clusters(first: np.ndarray, second: np.ndarray, size: int) -> np.ndarray:
+    """Cluster number of each of ``size`` positions, linked by the pairs (``first[k]``, ``second[k]``)."""
+    graph = sp.coo_matrix((np.ones(len(first), dtype=np.int8), (first, second)), shape=(size, size))
+    return connected_components(graph, directed=False)[1]
+
+
 def near_duplicate_labels(words: WordSets, rows: np.ndarray, groups: np.ndarray, threshold: float) -> np.ndarray:
     """Cluster number of each position in ``rows``: positions linked by near-duplicate pairs share one."""
     first, second, _ = jaccard_pairs(words, rows, groups, threshold)
-    graph = sp.coo_matrix((np.ones(len(first), dtype=np.int8), (first, second)), shape=(len(rows), len(rows)))
-    return connected_components(graph, directed=False)[1]
+    return clusters(first, second, len(rows))
 
 
 def fact_keys(batch: SceneBatch, rows: np.ndarray) -> list:
