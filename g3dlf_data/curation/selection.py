@@ -67,6 +67,11 @@ class Selection:
     kept: dict[str, frozenset[str]]  # scene id -> kept description ids (a scene absent keeps none)
 
     @property
+    def description_ids(self) -> frozenset[str]:
+        """Every kept description id, of any scene (the evaluator's filter: ingest's ids name their scene)."""
+        return frozenset(d for ids in self.kept.values() for d in ids)
+
+    @property
     def recipe_sha256(self) -> str:
         return self.info["recipe_sha256"]
 

@@ -403,7 +403,10 @@ def train(
                 split=config.eval.split,
                 episodes=config.eval.episodes,
                 seed=config.eval.seed,
-                kept=kept,
+                baselines=("random", "prior"),  # the lifting baseline does not change while the field trains
+                pretrained_clip=clip_record["kind"] == "directory",
+                resamples=config.eval.bootstrap,
+                description_ids=None if chosen is None else chosen.description_ids,
             )
             if config.eval.every > 0
             else None
