@@ -546,9 +546,10 @@ RAY_STOP = ".venv/bin/ray stop"
 @pytest.mark.docs_sequence
 def test_ray_page_one_machine_sequence_runs_as_written_with_an_empty_home(tmp_path: Path) -> None:
     """Every line of docs/ray.md's "On one machine" block, as written, in a fresh folder with an empty home and none of
-    Ray's variables set (a fresh machine): the token is made, the head starts with it, ingest, training-frames and
-    validate run through --ray-address auto. The one stand-in is for `ray stop`, which stops every Ray process of the
-    machine (a user's own, other test runs'): the node this sequence started is stopped through its process group.
+    Ray's variables set (a fresh machine): the token is made, the head starts with it, ingest, training-frames,
+    validate and curate run through --ray-address auto. The one stand-in is for `ray stop`, which stops every Ray
+    process of the machine (a user's own, other test runs'): the node this sequence started is stopped through its
+    process group.
     Ray's session files go to a folder of the test's (RAY_TMPDIR), so 'auto' finds this cluster."""
     pytest.importorskip("ray")
     from tests.ray_fixtures import short_temp_dir, stop_ray_node
@@ -587,3 +588,4 @@ def test_ray_page_one_machine_sequence_runs_as_written_with_an_empty_home(tmp_pa
     assert len((home / ".ray" / "auth_token").read_text().strip()) >= 32  # the token the docs' second line made
     assert "2 scene(s) written" in outputs["ingest"] and "2 scene(s) built" in outputs["training-frames"]
     assert outputs["validate"].splitlines()[-1].startswith("OK: ")
+    assert outputs["curate"].splitlines()[-1].endswith("ray_dataset/selections/paper")
