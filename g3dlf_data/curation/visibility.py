@@ -16,7 +16,7 @@ from functools import lru_cache
 
 from g3dlf_data.dataset.manifest import manifest_digest
 from g3dlf_data.dataset.reader import DatasetReader
-from g3dlf_data.regions.queries import RegionQueries
+from g3dlf_data.regions.queries import DEPTH_FRAMES_CACHED, RegionQueries
 from g3dlf_data.storage import find_cached, store_cached
 
 VISIBILITY_VERSION = 1  # bump when what counts as "seen" changes: older cache entries are then never read
@@ -49,10 +49,16 @@ def frames_seen(reader: DatasetReader, scene_id: str) -> dict[int, int]:
     counts: dict[int, int] = {}
     queries = _queries(str(reader.dataset_dir), manifest_digest(reader.dataset_dir))
     models, kinds = frames.table["camera_model"].to_pylist(), frames.table["depth_kind"].to_pylist()
-    for row, frame_index in enumerate(frames.frame_index.tolist()):
-        if not frames.pose_valid[row] or models[row] != "pinhole" or kinds[row] != "z":
-            continue
-        for hit_instance in queries.in_view(scene_id, int(frame_index)).instances:
-            counts[hit_instance.instance_id] = counts.get(hit_instance.instance_id, 0) + 1
+    shown = [
+        int(frame_index)
+        for row, frame_index in enumerate(frames.frame_index.tolist())
+        if frames.pose_valid[row] and models[row] == "pinhole" and kinds[row] == "z"
+    ]
+    for start in range(0, len(shown), DEPTH_FRAMES_CACHED):  # a batch of frames read at once, then queried
+        batch = shown[start : start + DEPTH_FRAMES_CACHED]
+        queries.load_views(scene_id, batch)
+        for frame_index in batch:
+            for hit_instance in queries.in_view(scene_id, frame_index).instances:
+                counts[hit_instance.instance_id] = counts.get(hit_instance.instance_id, 0) + 1
     store_cached(path, json.dumps({str(k): counts[k] for k in sorted(counts)}).encode())
     return counts

@@ -635,6 +635,27 @@ class RegionQueries:
             convex=False,
         )
 
+    def load_views(self, scene_id: str, frame_indices: Sequence[int]) -> None:
+        """Read the metadata and depth of up to `DEPTH_FRAMES_CACHED` frames in one read of their row groups, into
+        the caches `in_view` reads (the same decode as one query at a time): a caller about to query many views of a
+        scene saves two reads per view."""
+        frame_indices = list(frame_indices)[:DEPTH_FRAMES_CACHED]
+        cache = self._scene(scene_id)
+        table = read_frame_rows(
+            self.reader.frame_parts(scene_id), frame_indices, (*FRAME_METADATA, "depth"), f"scene {scene_id}"
+        )
+        metadata = table.select(list(FRAME_METADATA))
+        for row, frame_index in enumerate(frame_indices):
+            view = cache.views[frame_index] = FrameTable(metadata.slice(row, 1))
+            intr = view.intrinsics(0, "depth")
+            units = decode_depth(
+                table["depth"][row].as_py(), view.table["depth_encoding"][0].as_py(), intr.width, intr.height
+            )
+            cache.depth_m[frame_index] = units / np.float32(view.table["depth_scale"][0].as_py())
+        for kept in (cache.views, cache.depth_m):
+            while len(kept) > DEPTH_FRAMES_CACHED:
+                kept.popitem(last=False)
+
     def _view(self, scene_id: str, cache: _SceneCache, frame_index: int) -> FrameTable:
         """One frame's metadata (a one-row `FrameTable`), read from the row group holding it alone (a scene of
         5,500 frames costs its footer, not a read of every frame's metadata); kept for the last

@@ -152,3 +152,20 @@ def test_a_bucket_dataset_gets_the_same_selection(tiny_dataset, s3_bucket, s3_se
     assert load_selection(uri, "grounded").kept == load_selection(tiny_dataset, "grounded").kept
     remove_selection(uri, "grounded")
     assert list_selections(uri) == []
+
+
+def test_visibility_is_what_query_region_frame_reports_frame_by_frame(ingested, tmp_path, monkeypatch):
+    from g3dlf_data.curation.visibility import frames_seen
+    from g3dlf_data.regions.queries import RegionQueries
+
+    monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / "cache"))  # computed here, not read back
+    reader = DatasetReader(ingested)
+    for scene_id in reader.scene_ids():
+        frames = reader.frames(scene_id)
+        expected: dict[int, int] = {}
+        with RegionQueries(ingested) as queries:  # one query per frame, as the CLI makes them
+            for row, frame_index in enumerate(frames.frame_index.tolist()):
+                if frames.pose_valid[row]:
+                    for hit in queries.in_view(scene_id, int(frame_index)).instances:
+                        expected[hit.instance_id] = expected.get(hit.instance_id, 0) + 1
+        assert expected and frames_seen(reader, scene_id) == expected
