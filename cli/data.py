@@ -23,6 +23,8 @@ from cli.options import (
     RegionRadius,
     RegionSize,
     RegionYaw,
+    SelectionName,
+    chosen_selection,
     existing_folder,
     parse_size,
     region_options_given,
@@ -169,6 +171,12 @@ def info(
     for key, value in data["conventions"].items():
         typer.echo(f"  {key}: {value}")
     typer.echo(f"scenes: {', '.join(data['scenes'][:20])}{' ...' if len(data['scenes']) > 20 else ''}")
+    from g3dlf_data.curation.selection import describe_selections
+
+    selections = describe_selections(dataset)
+    typer.echo("selections:" + ("" if selections else " none (make one with `g3dlf-data curate`)"))
+    for line in selections:
+        typer.echo(f"  {line}")
 
 
 @app.command()
@@ -233,6 +241,7 @@ def query_region(
     png: Optional[Path] = typer.Option(
         None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."
     ),
+    selection: SelectionName = None,
 ) -> None:
     """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about
     them."""
@@ -254,6 +263,7 @@ def query_region(
         granularity=granularity or None,
         source=source or None,
         min_points=min_points,
+        kept=None if (chosen := chosen_selection(dataset, selection)) is None else chosen.kept,
     )
     from g3dlf_data.regions.result_format import format_result
 
@@ -278,6 +288,7 @@ def demo(
 
 def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
+    from cli.curation_commands import register as register_curation
     from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
     from cli.ingest_commands import register as register_ingest
@@ -287,6 +298,7 @@ def _register_extensions() -> None:
     register_episodes(app)
     register_export(app)
     register_view(app)
+    register_curation(app)
 
 
 _register_extensions()

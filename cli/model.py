@@ -18,7 +18,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import CACHE_HELP, existing_folder, run_app, use_cache_dir
+from cli.options import CACHE_HELP, SelectionName, existing_folder, run_app, use_cache_dir
 from model.model_demo import DEMO_SEED, DEMO_STEPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
@@ -113,6 +113,7 @@ def train(
     cache: Optional[Path] = typer.Option(None, "--cache", help="CLIP feature cache root (default DATASET/features)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Always run the frozen CLIP encoder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with losses and episodes/s."),
+    selection: SelectionName = None,
 ) -> None:
     """Pretrain g3D-LF on the dataset's training episodes, optionally validating on held-out scenes.
 
@@ -145,6 +146,7 @@ def train(
         use_cache=not no_cache,
         progress=progress,
         echo=typer.echo,
+        selection=selection,
     )
 
 
@@ -185,6 +187,7 @@ def evaluate(
     ),
     bootstrap: int = typer.Option(1000, "--bootstrap", min=0, help="Resamples of the scenes for the 95% intervals."),
     device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
+    selection: SelectionName = None,
 ) -> None:
     """Evaluate a model on held-out scenes: segmentation of novel views and BEV maps (top-1, balanced accuracy, mIoU,
     mAcc, per category; ScanNet-20), text localisation (Acc@1, Acc@5 over distinct instances, Acc@0.5m / Acc@1.0m,
@@ -209,6 +212,7 @@ def evaluate(
         baselines=chosen,
         scannet20_prompt=scannet20_prompt.value,
         resamples=bootstrap,
+        selection=selection,
     )
     written = write_report(report, evaluator.last_examples, loaded.model.config.bev, out)
     typer.echo(text_table(report))

@@ -60,6 +60,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from g3dlf_data.curation.selection import load_selection
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.errors import DatasetError, InputError
 from g3dlf_data.storage import StoragePath, as_path
@@ -823,9 +824,15 @@ def evaluate(
     resamples: int = RESAMPLES,
     description_ids: Collection[str] | None = None,
     progress: Callable[[str], None] | None = None,
+    selection: str | None = None,
 ) -> tuple[dict[str, Any], Evaluator]:
     """The report of a loaded model on a dataset's split (the vocabulary checked first), and the evaluator (its
-    examples and counts). ``description_ids``: score only these descriptions (a curated selection)."""
+    examples and counts). ``description_ids``: score only these descriptions (a curated selection);
+    ``selection``: the kept descriptions of that selection of the dataset (`g3dlf-data curate`), named in the
+    report."""
+    chosen = None if selection is None else load_selection(dataset, selection)
+    if chosen is not None:
+        description_ids = chosen.description_ids
     vocab = load_vocab(dataset)
     note = check_vocabulary(loaded.vocabulary, vocab, loaded.source, str(dataset))
     evaluator = Evaluator(
@@ -849,4 +856,6 @@ def evaluate(
         "context_frames": loaded.context_frames,
         "clip": "pretrained" if loaded.pretrained_clip else "random (tiny)",
     }
+    if chosen is not None:
+        report["selection"] = chosen.run_record()
     return report, evaluator
