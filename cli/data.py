@@ -23,6 +23,8 @@ from cli.options import (
     RegionRadius,
     RegionSize,
     RegionYaw,
+    SelectionName,
+    chosen_selection,
     existing_folder,
     parse_size,
     region_options_given,
@@ -71,9 +73,12 @@ def synth_scannet(
     real_size: bool = typer.Option(
         False, "--real-size", help="What real scans weigh: ~120k-vertex, 64-instance rooms and ~660 KB noisy frames."
     ),
+    vla3d_statements: int = typer.Option(
+        200, min=0, help="VLA-3D statements a scene (at most; written under OUT/VLA-3D/Scannet/); 0: no VLA-3D files."
+    ),
 ) -> None:
-    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D and SceneVerse
-    files."""
+    """A ScanNet v2 release (.sens, meshes, segs, aggregation, TSV, splits) plus ScanRefer, Nr3D / Sr3D, SceneVerse
+    and VLA-3D files."""
     from g3dlf_data.synth.scannet import write_scannet_release
 
     release = write_scannet_release(
@@ -84,10 +89,13 @@ def synth_scannet(
         depth_size=depth_size and parse_size(depth_size),
         seed=seed,
         real_size=real_size,
+        vla3d_statements=vla3d_statements or None,
     )
     typer.echo(f"wrote {scenes} ScanNet scene(s) under {release.scans_dir}")
     typer.echo(f"  ScanRefer: {release.scanrefer_file}\n  SceneVerse: {release.sceneverse_root.parent}")
     typer.echo(f"  ReferIt3D (Nr3D, Sr3D): {', '.join(map(str, release.referit3d_files))}")
+    if release.vla3d_root is not None:
+        typer.echo(f"  VLA-3D: {release.vla3d_root}")
 
 
 @synth_app.command("structured3d")
@@ -113,12 +121,19 @@ def synth_hm3d(
     out: Path = typer.Argument(..., help="Folder to write the HM3D scene folders into."),
     scenes: int = typer.Option(1, min=1),
     seed: int = typer.Option(0),
+    vla3d: Optional[Path] = typer.Option(
+        None, "--vla3d", help="Also write a VLA-3D release for the scenes here (DIR/HM3D/<scene>/)."
+    ),
 ) -> None:
-    """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt."""
+    """HM3D-Semantics v0.2 scenes: <id>.glb, <id>.semantic.glb, <id>.semantic.txt (and VLA-3D's files of them)."""
     from g3dlf_data.synth.hm3d import write_hm3d
 
     release = write_hm3d(out, scenes=scenes, seed=seed)
     typer.echo(f"wrote {scenes} HM3D scene(s) under {release.root}")
+    if vla3d is not None:
+        from g3dlf_data.synth.vla3d import write_vla3d
+
+        typer.echo(f"  VLA-3D: {write_vla3d(vla3d, hm3d=release.scenes)}")
 
 
 # ---- catalog / info / validate --------------------------------------------------------------------
@@ -156,6 +171,12 @@ def info(
     for key, value in data["conventions"].items():
         typer.echo(f"  {key}: {value}")
     typer.echo(f"scenes: {', '.join(data['scenes'][:20])}{' ...' if len(data['scenes']) > 20 else ''}")
+    from g3dlf_data.curation.selection import describe_selections
+
+    selections = describe_selections(dataset)
+    typer.echo("selections:" + ("" if selections else " none (make one with `g3dlf-data curate`)"))
+    for line in selections:
+        typer.echo(f"  {line}")
 
 
 @app.command()
@@ -220,6 +241,7 @@ def query_region(
     png: Optional[Path] = typer.Option(
         None, "--png", dir_okay=False, help="Also draw the scene's BEV with the matched instances highlighted."
     ),
+    selection: SelectionName = None,
 ) -> None:
     """Which instances are near a point / inside a box / seen in a view / inside a BEV window, and what is said about
     them."""
@@ -241,6 +263,7 @@ def query_region(
         granularity=granularity or None,
         source=source or None,
         min_points=min_points,
+        kept=None if (chosen := chosen_selection(dataset, selection)) is None else chosen.kept,
     )
     from g3dlf_data.regions.result_format import format_result
 
@@ -265,6 +288,7 @@ def demo(
 
 def _register_extensions() -> None:
     """Commands that live beside their library modules' CLI glue (export, episodes)."""
+    from cli.curation_commands import register as register_curation
     from cli.episode_commands import register as register_episodes
     from cli.export_commands import register as register_export
     from cli.ingest_commands import register as register_ingest
@@ -274,6 +298,7 @@ def _register_extensions() -> None:
     register_episodes(app)
     register_export(app)
     register_view(app)
+    register_curation(app)
 
 
 _register_extensions()

@@ -1,10 +1,11 @@
 """`g3dlf`: the model side: pretrain g3D-LF from g3dlf-data shards (`train`), cache CLIP features (`embed`), evaluate
 on held-out scenes (`eval`), print a resolved config (`config show`).
 
-Thin on purpose: each command parses its arguments and calls one library function (`model.train`,
-`model.feature_cache`, `model.evaluate`, `model.settings`). Heavy libraries (torch, transformers) are imported
-inside the commands so that `g3dlf --help` starts fast. The export / reference-checkpoint commands live in
-`cli.model_export_commands` and are added through its ``register(app)`` when that module exists.
+Thin on purpose: each command parses its arguments and calls one library function (`model.training.train`,
+`model.training.feature_cache`, `model.evaluation.evaluate`, `model.training.settings`). Heavy libraries (torch,
+transformers) are imported inside the commands so that `g3dlf --help` starts fast. The export /
+reference-checkpoint commands live in `cli.model_export_commands` and are added through its ``register(app)``
+when that module exists.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.options import CACHE_HELP, existing_folder, run_app, use_cache_dir
+from cli.options import CACHE_HELP, SelectionName, existing_folder, run_app, use_cache_dir
 from model.model_demo import DEMO_SEED, DEMO_STEPS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split("\n")[0])
@@ -40,6 +41,11 @@ app.add_typer(config_app, name="config")
 class Device(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
+
+
+class Scannet20Prompt(str, Enum):
+    training = "training"
+    openscene = "openscene"
 
 
 @app.command()
@@ -107,14 +113,15 @@ def train(
     cache: Optional[Path] = typer.Option(None, "--cache", help="CLIP feature cache root (default DATASET/features)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Always run the frozen CLIP encoder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar with losses and episodes/s."),
+    selection: SelectionName = None,
 ) -> None:
     """Pretrain g3D-LF on the dataset's training episodes, optionally validating on held-out scenes.
 
     Multi-GPU / multi-node: launch with torchrun, e.g. `torchrun --nproc_per_node 2 -m cli.model train ...`
     (every process trains on its own episodes; rank 0 writes the run directory and validates).
     """
-    from model.settings import resolve_config
-    from model.train import train as run_training
+    from model.training.settings import resolve_config
+    from model.training.train import train as run_training
 
     options = {
         "eval.every": eval_every,
@@ -139,6 +146,7 @@ def train(
         use_cache=not no_cache,
         progress=progress,
         echo=typer.echo,
+        selection=selection,
     )
 
 
@@ -148,7 +156,7 @@ def config_show(
     sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
     """Print the resolved config as YAML (what `g3dlf train --config` reads back, and what run.json records)."""
-    from model.settings import config_yaml, resolve_config
+    from model.training.settings import config_yaml, resolve_config
 
     typer.echo(config_yaml(resolve_config(config, sets or [])), nl=False)
 
@@ -166,20 +174,46 @@ def evaluate(
     seed: int = typer.Option(0, "--seed", min=0, help="Episode draws and random frames."),
     out: Path = typer.Option(Path("eval.json"), "--out", help="Report JSON; OUT.md and OUT.png are written beside it."),
     examples: int = typer.Option(3, "--examples", min=0, help="Held-out descriptions drawn in OUT.png."),
+    baselines: str = typer.Option(
+        "random,prior,lift",
+        "--baselines",
+        help="Comma-separated baselines beside the model: random (chance), prior (text-blind, the most frequent "
+        "category), lift (CLIP lifted to 3D without the field).",
+    ),
+    scannet20_prompt: Scannet20Prompt = typer.Option(
+        Scannet20Prompt.training,
+        "--scannet20-prompt",
+        help="ScanNet-20 prompts: the training template 'The {class}' or OpenScene's 'a {class} in a scene'.",
+    ),
+    bootstrap: int = typer.Option(1000, "--bootstrap", min=0, help="Resamples of the scenes for the 95% intervals."),
     device: Optional[Device] = typer.Option(None, "--device", help="Default: cuda when available, else cpu."),
+    selection: SelectionName = None,
 ) -> None:
     """Evaluate a model on held-out scenes: segmentation of novel views and BEV maps (top-1, balanced accuracy, mIoU,
-    mAcc; ScanNet-20), text localisation (Acc@1 / Acc@5, unique / multiple) and novel-view feature agreement, each
-    with its baseline."""
+    mAcc, per category; ScanNet-20), text localisation (Acc@1, Acc@5 over distinct instances, Acc@0.5m / Acc@1.0m,
+    unique / multiple) and novel-view feature agreement, each with a bootstrap 95% interval over scenes beside its
+    chance baseline, the text-blind prior and the lifting baseline."""
     import torch
 
-    from model.eval_report import text_table, write_report
-    from model.evaluate import evaluate as run_evaluation
-    from model.evaluate import load_evaluated_model
+    from model.evaluation.eval_report import text_table, write_report
+    from model.evaluation.evaluate import evaluate as run_evaluation
+    from model.evaluation.evaluate import load_evaluated_model
 
+    chosen = [name.strip() for name in baselines.split(",") if name.strip()]
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")
     loaded = load_evaluated_model(model_dir, run=run, checkpoint=checkpoint, device=kind)
-    report, evaluator = run_evaluation(data, loaded, split=split, episodes=episodes, seed=seed, examples=examples)
+    report, evaluator = run_evaluation(
+        data,
+        loaded,
+        split=split,
+        episodes=episodes,
+        seed=seed,
+        examples=examples,
+        baselines=chosen,
+        scannet20_prompt=scannet20_prompt.value,
+        resamples=bootstrap,
+        selection=selection,
+    )
     written = write_report(report, evaluator.last_examples, loaded.model.config.bev, out)
     typer.echo(text_table(report))
     typer.echo(f"wrote {', '.join(str(p) for p in written)}")
@@ -207,10 +241,10 @@ def embed(
         raise typer.BadParameter("give exactly one of --clip DIR or --tiny")
     import torch
 
-    from model.clip import load_clip, tiny_clip
-    from model.config import tiny as tiny_config
-    from model.feature_cache import embed_dataset
-    from model.train import TINY_CLIP_SEED
+    from model.files.clip import load_clip, tiny_clip
+    from model.network.config import tiny as tiny_config
+    from model.training.feature_cache import embed_dataset
+    from model.training.train import TINY_CLIP_SEED
 
     encoder = tiny_clip(tiny_config().clip, seed=TINY_CLIP_SEED) if tiny else load_clip(clip)
     kind = device.value if device else ("cuda" if torch.cuda.is_available() else "cpu")

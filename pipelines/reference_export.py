@@ -37,6 +37,8 @@ Every source
   ``tag = "<granularity>/<source>"`` (e.g. ``"referral/scanrefer"``; split at the first "/"). Instance ids
   are ours: ScanNet aggregation objectIds (= SceneVerse ids), Structured3D bbox_3d IDs, HM3D semantic
   ids (the reference's HM3D file uses SceneVerse object ids; the crosswalk is not kept in a dataset).
+  VLA-3D descriptions go there too (tag ``referral/vla3d``), but their anchors, relation, relation type and
+  distractors have no place in this layout (reported per scene, ``relation_not_in_reference_layout``).
   Scene-level captions have no instance key in this layout and are skipped (reported); a scene without
   any instance description is left out of the file (the reference samples scenes from its keys).
 
@@ -65,6 +67,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from g3dlf_data.curation.selection import Selection
 from g3dlf_data.dataset.reader import DatasetReader, FrameTable
 from g3dlf_data.dataset.report import ReportEntry, SceneReport
 from g3dlf_data.errors import DatasetError
@@ -429,7 +432,20 @@ def _export_scene(
             int(info["num_points"]),
             "the reference loads SceneVerse point clouds for ScanNet only",
         )
-    entries, scene_level = annotation_entries(reader.descriptions(scene_id))
+    descriptions = reader.descriptions(scene_id)
+    entries, scene_level = annotation_entries(descriptions)
+    structured = sum(
+        1 for d in descriptions if d["instance_id"] is not None and (d["relation"] or d["distractor_instance_ids"])
+    )
+    if structured:
+        report.flag(
+            "annotation",
+            "relation_not_in_reference_layout",
+            scene_id,
+            structured,
+            "VLA-3D-style descriptions written as [tag, text] under their target; their anchors, relation, "
+            "relation type and distractors have no place in 3dff_*_annotations.json",
+        )
     if scene_level:
         report.skip(
             "annotation",
@@ -473,23 +489,28 @@ def export_reference(
     size: tuple[int, int] = (320, 240),
     overwrite: bool = False,
     progress: bool = True,
+    selection: Selection | None = None,
 ) -> ExportResult:
     """Write the reference trainer's layout for ``scenes`` (default: all) of ``dataset_dir`` under ``out``.
 
     Raises DatasetError for an unknown scene (with near matches), bad settings, or an ``out`` holding a
-    different export (unless ``overwrite``); see the module docstring for what is written and merged.
+    different export (unless ``overwrite``); see the module docstring for what is written and merged. With a
+    ``selection`` only its kept descriptions are written, and a scene exported with another selection (or none)
+    counts as exported from other data.
     """
     from tqdm import tqdm
 
     if every < 1 or size[0] < 1 or size[1] < 1:
         raise DatasetError(f"--every must be >= 1 and --size positive (got every={every}, size={size[0]}x{size[1]})")
-    reader = DatasetReader(dataset_dir)
+    reader = DatasetReader(dataset_dir, kept=None if selection is None else selection.kept)
     out = Path(out)
     if out.resolve() == reader.dataset_dir.resolve():
         raise DatasetError(f"{out}: OUT is the dataset folder itself; export into a folder of its own")
     settings = ExportSettings(every=every, width=int(size[0]), height=int(size[1]))
     selected = _selected_scenes(reader, scenes)
     fingerprints = {s: scene_fingerprint(reader, s) for s in selected}
+    if selection is not None:
+        fingerprints = {s: f"{f}+selection:{selection.sha256}" for s, f in fingerprints.items()}
     if overwrite:
         for path in (*LAYOUT_PATHS, RECORD_FILE):
             _remove(out / path)
