@@ -205,8 +205,11 @@ def hm3d_crosswalk(
     row_labels = np.array([_label(o.raw_label) for o in rows], dtype=object)
     row_centres = np.array([o.centre for o in rows], dtype=np.float64).reshape(-1, 3)
     same_label = row_labels[:, None] == our_labels[None, :]
-    close = np.linalg.norm(row_centres[:, None, :] - our_centres[None, :, :], axis=2) <= CROSSWALK_CENTRE_M
-    match = same_label & close
+    match = np.zeros_like(same_label)
+    for label in set(row_labels.tolist()) & set(our_labels.tolist()):  # distances within a label only
+        r, o = np.flatnonzero(row_labels == label), np.flatnonzero(our_labels == label)
+        gap = np.linalg.norm(row_centres[r][:, None, :] - our_centres[o][None, :, :], axis=2)
+        match[np.ix_(r, o)] = gap <= CROSSWALK_CENTRE_M
     # longest common subsequence over `match`, a row at a time: L[i, j] = max(L[i-1, j], L[i-1, j-1] + match)
     # then a running maximum along j (L[i, j-1])
     length = np.zeros((len(rows) + 1, len(ours) + 1), dtype=np.int32)
