@@ -214,9 +214,10 @@ def run_ingest(
     from pipelines.ingest_driver import LanguageInputs, ingest
     from pipelines.ingest_driver import dry_run as plan
 
+    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()), vla3d)
     if dry_run:
         total = 0
-        for item in plan(source, root, options, scenes=scene, split=split):
+        for item in plan(source, root, options, scenes=scene, split=split, language=language):
             typer.echo(f"{item.scene_id}  (estimated output {item.estimated_output_bytes / 1e6:.1f} MB)")
             for path, size in item.files:
                 typer.echo(f"  {'MISSING' if size < 0 else f'{size / 1e6:10.2f} MB'}  {path}")
@@ -225,7 +226,6 @@ def run_ingest(
         return
     if out is None:
         raise typer.BadParameter("--out DATASET is required (unless --dry-run)")
-    language = LanguageInputs(scanrefer, sceneverse, tuple(referit3d or ()), vla3d)
     report = ingest(
         source,
         root,

@@ -40,7 +40,7 @@ from g3dlf_data.errors import DatasetError
 from g3dlf_data.storage import S3Path, StoragePath, as_path, find_cached, list_files, relative_files, store_cached
 from pipelines.annotations.join import LanguageInputs, check_language_inputs, load_language
 from pipelines.annotations.scanrefer import SpilledDescriptions
-from pipelines.annotations.vla3d import release_files, survey_release
+from pipelines.annotations.vla3d import release_files, scene_files, survey_release
 from pipelines.scene_tasks import (
     DryRunScene,
     SceneOutcome,
@@ -122,12 +122,29 @@ def select_scenes(
 
 
 def dry_run(
-    source: str, root: str | Path | S3Path, options: Any, *, scenes: list[str] | None = None, split: str | None = None
+    source: str,
+    root: str | Path | S3Path,
+    options: Any,
+    *,
+    scenes: list[str] | None = None,
+    split: str | None = None,
+    language: LanguageInputs | None = None,
 ) -> list[DryRunScene]:
-    """Which raw files ingest would read per scene, and the estimated output size; writes nothing."""
-    return [
-        plan_scene(source, root, scene_id, options) for scene_id in select_scenes(source, root, options, scenes, split)
-    ]
+    """Which raw files ingest would read per scene (with ``language``'s VLA-3D release, the scene's files of it,
+    which each scene's task reads), and the estimated output size; writes nothing."""
+    registered = scan_source(source)
+    language = language or LanguageInputs()
+    check_language_inputs(registered, language)
+    language = language.for_source(registered)
+    plans = []
+    for scene_id in select_scenes(source, root, options, scenes, split):
+        plan = plan_scene(source, root, scene_id, options)
+        if language.vla3d is not None:
+            plan.files += [
+                (str(p), p.stat().st_size if p.exists() else -1) for p in scene_files(language.vla3d, scene_id)
+            ]
+        plans.append(plan)
+    return plans
 
 
 def ingest(

@@ -117,6 +117,11 @@ def release_files(folder: StoragePath) -> list[StoragePath]:
     return [p for p in list_files(folder) if p.name.endswith((STATEMENTS_SUFFIX, OBJECTS_SUFFIX))]
 
 
+def scene_files(folder: StoragePath, scene_id: str) -> list[StoragePath]:
+    """The files of one scene that its ingest reads: its statements and its object table."""
+    return [folder / scene_id / f"{scene_id}{suffix}" for suffix in (STATEMENTS_SUFFIX, OBJECTS_SUFFIX)]
+
+
 def _scene_dirs(folder: StoragePath) -> list[str]:
     """The scenes of a source folder: the folders holding a statements file (one listing, on object storage too)."""
     return sorted(p.parent.name for p in folder.glob(f"*/*{STATEMENTS_SUFFIX}"))

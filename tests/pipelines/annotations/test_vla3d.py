@@ -276,6 +276,11 @@ def test_cli_ingest_query_export_and_reference_reingest(scannet, tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert "other_vla3d_source" in result.output
+    plan = runner.invoke(app, ["ingest", "scannet", str(release.root), "--dry-run", "--vla3d", str(vla)])
+    assert plan.exit_code == 0, plan.output
+    statements = str(statements_file(vla, scene_id))
+    (line,) = [line for line in plan.output.splitlines() if line.endswith(statements)]
+    assert line.split()[1] == "MB" and float(line.split()[0]) > 0
     assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
     box = ["--box", "-9", "-9", "-9", "9", "9", "9", "--format", "json"]
     result = runner.invoke(app, ["query-region", str(out), "--scene", scene_id, *box, "--source", "vla3d"])
