@@ -373,3 +373,41 @@ def test_statement_stream_memory_does_not_grow_with_the_file(tmp_path):
         tracemalloc.stop()
         size = path.stat().st_size
     assert size > 15e6 and peaks[1] < 1.3 * peaks[0] and peaks[1] < size / 2, (peaks, size)
+
+
+def test_ray_engine_writes_the_local_engines_descriptions(scannet, ray_address, tmp_path):
+    release, vla = scannet
+    language = LanguageInputs(vla3d=vla)
+    local = ingest("scannet", release.root, tmp_path / "local", language=language, progress=False)
+    on_ray = ingest(
+        "scannet",
+        release.root,
+        tmp_path / "ray",
+        language=language,
+        engine="ray",
+        ray_address=ray_address,
+        progress=False,
+    )
+    assert sorted(on_ray.scenes_written) == sorted(local.scenes_written)
+    for scene in release.scenes:
+        assert descriptions(tmp_path / "ray", scene.scene_id) == descriptions(tmp_path / "local", scene.scene_id)
+    assert sorted(e.reason for e in on_ray.entries) == sorted(e.reason for e in local.entries)
+
+
+def test_rerun_resumes_and_another_release_rewrites(scannet, tmp_path):
+    release, vla = scannet
+    vla = shutil.copytree(vla, tmp_path / "VLA-3D")
+    language = LanguageInputs(vla3d=vla)
+    ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    again = ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    assert again.scenes_written == [] and len(again.scenes_resumed) == 2
+    assert [e.reason for e in again.entries].count("other_vla3d_source") == 2  # the listing's entries kept
+
+    path = statements_file(vla, release.scenes[0].scene_id)
+    document = json.loads(path.read_text())
+    region = document["regions"]["0"]
+    del region[next(t for t in region if t != "region")]
+    path.write_text(json.dumps(document, indent=4))
+    changed = ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    assert sorted(changed.scenes_written) == [s.scene_id for s in release.scenes]
+    assert len(descriptions(tmp_path / "ds", release.scenes[0].scene_id)) == len(region) - 1
