@@ -411,3 +411,21 @@ def test_rerun_resumes_and_another_release_rewrites(scannet, tmp_path):
     changed = ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
     assert sorted(changed.scenes_written) == [s.scene_id for s in release.scenes]
     assert len(descriptions(tmp_path / "ds", release.scenes[0].scene_id)) == len(region) - 1
+
+
+def test_cli_synth_and_ingest_hm3d_with_vla3d(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+
+    runner = CliRunner()
+    raw, vla, out = tmp_path / "hm3d", tmp_path / "VLA-3D", tmp_path / "ds"
+    result = runner.invoke(app, ["synth", "hm3d", str(raw), "--vla3d", str(vla)])
+    assert result.exit_code == 0, result.output
+    (scene_dir,) = (vla / "HM3D").iterdir()
+    args = ["ingest", "hm3d", str(raw), "--out", str(out), "--vla3d", str(vla / "HM3D"), "--no-progress"]
+    result = runner.invoke(app, [*args, "--views-per-scene", "1", "--size", "32x24"])
+    assert result.exit_code == 0, result.output
+    assert "crosswalk_matched" in result.output and "crosswalk_unmatched" not in result.output
+    rows = descriptions(out, scene_dir.name)
+    assert rows and {r["source"] for r in rows} == {"vla3d"}
