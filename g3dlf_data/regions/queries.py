@@ -17,7 +17,7 @@ import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -322,8 +322,17 @@ class _SceneCache:
 class RegionQueries:
     """Library API for region queries on one dataset (the CLI's ``query-region`` calls this)."""
 
-    def __init__(self, dataset_dir: str | os.PathLike | S3Path, cache_scenes: int = 8):
+    def __init__(
+        self,
+        dataset_dir: str | os.PathLike | S3Path,
+        cache_scenes: int = 8,
+        *,
+        kept: Mapping[str, frozenset[str]] | None = None,
+    ):
+        """``kept``: scene id -> the description ids results may show (a selection's; ``{}``: none, when only
+        the geometry is wanted); default all."""
         self.dataset_dir = as_path(dataset_dir)
+        self.kept = kept
         self.con = open_catalog(self.dataset_dir)
         self.reader = DatasetReader(self.dataset_dir)
         self._cache: OrderedDict[str, _SceneCache] = OrderedDict()
@@ -366,12 +375,20 @@ class RegionQueries:
         xyz = np.concatenate([np.stack([t["x"].to_numpy(), t["y"].to_numpy(), t["z"].to_numpy()], 1) for t in tables])
         ids = np.concatenate([t["instance_id"].to_numpy() for t in tables])
         descriptions: dict = {}
-        for r in self.con.execute(
-            "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, text, "
-            "relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
-            "ORDER BY description_id",
-            [scene_id],
-        ).fetchall():
+        wanted = None if self.kept is None else self.kept.get(scene_id, frozenset())
+        rows = (
+            self.con.execute(
+                "SELECT instance_id, description_id, granularity, source, target_category, anchor_instance_ids, "
+                "text, relation, relation_type, distractor_instance_ids FROM descriptions WHERE scene_id = ? "
+                "ORDER BY description_id",
+                [scene_id],
+            ).fetchall()
+            if wanted is None or wanted
+            else []  # none kept (e.g. `kept={}`: geometry only): nothing to read
+        )
+        for r in rows:
+            if wanted is not None and r[1] not in wanted:
+                continue
             descriptions.setdefault(r[0], []).append(
                 {
                     "description_id": r[1],
@@ -617,6 +634,27 @@ class RegionQueries:
             source,
             convex=False,
         )
+
+    def load_views(self, scene_id: str, frame_indices: Sequence[int]) -> None:
+        """Read the metadata and depth of up to `DEPTH_FRAMES_CACHED` frames in one read of their row groups, into
+        the caches `in_view` reads (the same decode as one query at a time): a caller about to query many views of a
+        scene saves two reads per view."""
+        frame_indices = list(frame_indices)[:DEPTH_FRAMES_CACHED]
+        cache = self._scene(scene_id)
+        table = read_frame_rows(
+            self.reader.frame_parts(scene_id), frame_indices, (*FRAME_METADATA, "depth"), f"scene {scene_id}"
+        )
+        metadata = table.select(list(FRAME_METADATA))
+        for row, frame_index in enumerate(frame_indices):
+            view = cache.views[frame_index] = FrameTable(metadata.slice(row, 1))
+            intr = view.intrinsics(0, "depth")
+            units = decode_depth(
+                table["depth"][row].as_py(), view.table["depth_encoding"][0].as_py(), intr.width, intr.height
+            )
+            cache.depth_m[frame_index] = units / np.float32(view.table["depth_scale"][0].as_py())
+        for kept in (cache.views, cache.depth_m):
+            while len(kept) > DEPTH_FRAMES_CACHED:
+                kept.popitem(last=False)
 
     def _view(self, scene_id: str, cache: _SceneCache, frame_index: int) -> FrameTable:
         """One frame's metadata (a one-row `FrameTable`), read from the row group holding it alone (a scene of
