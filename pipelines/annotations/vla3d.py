@@ -35,7 +35,7 @@ import hashlib
 import io
 import json
 import math
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -232,6 +232,19 @@ def hm3d_crosswalk(
             pairs[rows[i - 1].object_id] = ours[j - 1].instance_id
             i, j = i - 1, j - 1
     problems.add("flagged", "crosswalk_matched", f"{len(pairs)} of {len(rows)} object-table rows paired", len(pairs))
+    room_of = {i.instance_id: i.room_id for i in ours}
+    rooms_of_region: dict[int, Counter] = defaultdict(Counter)  # VLA-3D renumbers regions: ours should map 1:1
+    for row in rows:
+        if row.object_id in pairs:
+            rooms_of_region[row.region_id][room_of[pairs[row.object_id]]] += 1
+    for region, rooms in sorted(rooms_of_region.items()):
+        if len(rooms) > 1:
+            problems.add(
+                "flagged",
+                "crosswalk_region_split",
+                f"VLA-3D region {region} pairs with objects of our regions {dict(sorted(rooms.items()))}",
+                sum(rooms.values()) - max(rooms.values()),
+            )
     paired = set(pairs.values())
     left = [i.instance_id for i in ours if i.instance_id not in paired]
     if left:

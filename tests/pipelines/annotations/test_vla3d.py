@@ -195,6 +195,15 @@ def test_hm3d_crosswalk_keeps_file_order_and_says_why():
     assert unmatched.count == 2 and "no instance of ours with that label" in unmatched.detail
     assert "within 0.5 m" in unmatched.detail
     assert by_reason["crosswalk_no_vla3d_object"].count == 3
+    assert "crosswalk_region_split" not in by_reason  # every row in region 0, every instance in room -1
+
+    instances[5].room_id = 4  # the bed: a region of ours the other pairs of VLA-3D's region 0 are not in
+    problems = Problems("objects.csv")
+    hm3d_crosswalk(rows, instances, centres, problems)
+    report = SceneReport("00800-abc")
+    problems.report_to(report)
+    (split,) = [e for e in report.entries if e.reason == "crosswalk_region_split"]
+    assert split.count == 1 and "{-1: 3, 4: 1}" in split.detail
 
 
 def test_synthetic_hm3d_counter_skips_as_the_release_does(tmp_path):
