@@ -152,10 +152,12 @@ def info(
     dataset: str = typer.Argument(..., callback=existing_folder, help="Dataset folder or s3://bucket/prefix."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Counts, sizes, sources and conventions of a dataset."""
+    """Counts, sizes, sources and conventions of a dataset, and its selections."""
+    from g3dlf_data.curation.selection import describe_selections, list_selections
     from g3dlf_data.dataset.validate import dataset_info
 
     data = dataset_info(dataset)
+    data["selections"] = list_selections(dataset)
     if as_json:
         typer.echo(json.dumps(data, indent=1))
         return
@@ -171,8 +173,6 @@ def info(
     for key, value in data["conventions"].items():
         typer.echo(f"  {key}: {value}")
     typer.echo(f"scenes: {', '.join(data['scenes'][:20])}{' ...' if len(data['scenes']) > 20 else ''}")
-    from g3dlf_data.curation.selection import describe_selections
-
     selections = describe_selections(dataset)
     typer.echo("selections:" + ("" if selections else " none (make one with `g3dlf-data curate`)"))
     for line in selections:

@@ -44,6 +44,7 @@ def test_curate_dry_run_then_selection_in_info_and_stats(tiny_dataset, tmp_path)
     assert not (tiny_dataset / SELECTIONS).exists()
     assert "wrote" in invoke("curate", tiny_dataset, "--recipe", recipe, "--name", "grounded")
     assert "grounded: 6 of 8 descriptions kept" in invoke("info", tiny_dataset)
+    assert json.loads(invoke("info", tiny_dataset, "--json"))["selections"] == ["grounded"]
     stats = json.loads(invoke("stats", tiny_dataset, "--selection", "grounded", "--json", "--png", tmp_path / "s.png"))
     assert stats["whole"]["overall"]["descriptions"] == 8 and stats["selection"]["overall"]["descriptions"] == 6
     assert (tmp_path / "s.png").stat().st_size > 10_000
