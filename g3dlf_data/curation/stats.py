@@ -150,7 +150,10 @@ class _Corpus:
                 continue
             known[code] = True
             rows = order[bounds[code] : bounds[code + 1]]
-            seen[rows] = [counts.get(int(i), 0) for i in self.instance[rows]]
+            instance = self.instance[rows]
+            lookup = np.zeros(max(int(instance.max(initial=0)), max(counts, default=0)) + 2, dtype=np.int64)
+            lookup[list(counts)] = list(counts.values())
+            seen[rows] = np.where(instance >= 0, lookup[np.maximum(instance, 0)], 0)
         return seen, known
 
 
