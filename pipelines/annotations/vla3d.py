@@ -35,7 +35,7 @@ import hashlib
 import io
 import json
 import math
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -115,6 +115,11 @@ def source_folder(path: StoragePath | str, folder: str) -> StoragePath:
 def release_files(folder: StoragePath) -> list[StoragePath]:
     """The statements and object tables under one source folder (what a rerun's settings depend on)."""
     return [p for p in list_files(folder) if p.name.endswith((STATEMENTS_SUFFIX, OBJECTS_SUFFIX))]
+
+
+def scene_files(folder: StoragePath, scene_id: str) -> list[StoragePath]:
+    """The files of one scene that its ingest reads: its statements and its object table."""
+    return [folder / scene_id / f"{scene_id}{suffix}" for suffix in (STATEMENTS_SUFFIX, OBJECTS_SUFFIX)]
 
 
 def _scene_dirs(folder: StoragePath) -> list[str]:
@@ -205,8 +210,11 @@ def hm3d_crosswalk(
     row_labels = np.array([_label(o.raw_label) for o in rows], dtype=object)
     row_centres = np.array([o.centre for o in rows], dtype=np.float64).reshape(-1, 3)
     same_label = row_labels[:, None] == our_labels[None, :]
-    close = np.linalg.norm(row_centres[:, None, :] - our_centres[None, :, :], axis=2) <= CROSSWALK_CENTRE_M
-    match = same_label & close
+    match = np.zeros_like(same_label)
+    for label in set(row_labels.tolist()) & set(our_labels.tolist()):  # distances within a label only
+        r, o = np.flatnonzero(row_labels == label), np.flatnonzero(our_labels == label)
+        gap = np.linalg.norm(row_centres[r][:, None, :] - our_centres[o][None, :, :], axis=2)
+        match[np.ix_(r, o)] = gap <= CROSSWALK_CENTRE_M
     # longest common subsequence over `match`, a row at a time: L[i, j] = max(L[i-1, j], L[i-1, j-1] + match)
     # then a running maximum along j (L[i, j-1])
     length = np.zeros((len(rows) + 1, len(ours) + 1), dtype=np.int32)
@@ -224,6 +232,19 @@ def hm3d_crosswalk(
             pairs[rows[i - 1].object_id] = ours[j - 1].instance_id
             i, j = i - 1, j - 1
     problems.add("flagged", "crosswalk_matched", f"{len(pairs)} of {len(rows)} object-table rows paired", len(pairs))
+    room_of = {i.instance_id: i.room_id for i in ours}
+    rooms_of_region: dict[int, Counter] = defaultdict(Counter)  # VLA-3D renumbers regions: ours should map 1:1
+    for row in rows:
+        if row.object_id in pairs:
+            rooms_of_region[row.region_id][room_of[pairs[row.object_id]]] += 1
+    for region, rooms in sorted(rooms_of_region.items()):
+        if len(rooms) > 1:
+            problems.add(
+                "flagged",
+                "crosswalk_region_split",
+                f"VLA-3D region {region} pairs with objects of our regions {dict(sorted(rooms.items()))}",
+                sum(rooms.values()) - max(rooms.values()),
+            )
     paired = set(pairs.values())
     left = [i.instance_id for i in ours if i.instance_id not in paired]
     if left:

@@ -195,6 +195,15 @@ def test_hm3d_crosswalk_keeps_file_order_and_says_why():
     assert unmatched.count == 2 and "no instance of ours with that label" in unmatched.detail
     assert "within 0.5 m" in unmatched.detail
     assert by_reason["crosswalk_no_vla3d_object"].count == 3
+    assert "crosswalk_region_split" not in by_reason  # every row in region 0, every instance in room -1
+
+    instances[5].room_id = 4  # the bed: a region of ours the other pairs of VLA-3D's region 0 are not in
+    problems = Problems("objects.csv")
+    hm3d_crosswalk(rows, instances, centres, problems)
+    report = SceneReport("00800-abc")
+    problems.report_to(report)
+    (split,) = [e for e in report.entries if e.reason == "crosswalk_region_split"]
+    assert split.count == 1 and "{-1: 3, 4: 1}" in split.detail
 
 
 def test_synthetic_hm3d_counter_skips_as_the_release_does(tmp_path):
@@ -276,6 +285,11 @@ def test_cli_ingest_query_export_and_reference_reingest(scannet, tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert "other_vla3d_source" in result.output
+    plan = runner.invoke(app, ["ingest", "scannet", str(release.root), "--dry-run", "--vla3d", str(vla)])
+    assert plan.exit_code == 0, plan.output
+    statements = str(statements_file(vla, scene_id))
+    (line,) = [line for line in plan.output.splitlines() if line.endswith(statements)]
+    assert line.split()[1] == "MB" and float(line.split()[0]) > 0
     assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
     box = ["--box", "-9", "-9", "-9", "9", "9", "9", "--format", "json"]
     result = runner.invoke(app, ["query-region", str(out), "--scene", scene_id, *box, "--source", "vla3d"])
@@ -368,3 +382,59 @@ def test_statement_stream_memory_does_not_grow_with_the_file(tmp_path):
         tracemalloc.stop()
         size = path.stat().st_size
     assert size > 15e6 and peaks[1] < 1.3 * peaks[0] and peaks[1] < size / 2, (peaks, size)
+
+
+def test_ray_engine_writes_the_local_engines_descriptions(scannet, ray_address, tmp_path):
+    release, vla = scannet
+    language = LanguageInputs(vla3d=vla)
+    local = ingest("scannet", release.root, tmp_path / "local", language=language, progress=False)
+    on_ray = ingest(
+        "scannet",
+        release.root,
+        tmp_path / "ray",
+        language=language,
+        engine="ray",
+        ray_address=ray_address,
+        progress=False,
+    )
+    assert sorted(on_ray.scenes_written) == sorted(local.scenes_written)
+    for scene in release.scenes:
+        assert descriptions(tmp_path / "ray", scene.scene_id) == descriptions(tmp_path / "local", scene.scene_id)
+    assert sorted(e.reason for e in on_ray.entries) == sorted(e.reason for e in local.entries)
+
+
+def test_rerun_resumes_and_another_release_rewrites(scannet, tmp_path):
+    release, vla = scannet
+    vla = shutil.copytree(vla, tmp_path / "VLA-3D")
+    language = LanguageInputs(vla3d=vla)
+    ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    again = ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    assert again.scenes_written == [] and len(again.scenes_resumed) == 2
+    assert [e.reason for e in again.entries].count("other_vla3d_source") == 2  # the listing's entries kept
+
+    path = statements_file(vla, release.scenes[0].scene_id)
+    document = json.loads(path.read_text())
+    region = document["regions"]["0"]
+    del region[next(t for t in region if t != "region")]
+    path.write_text(json.dumps(document, indent=4))
+    changed = ingest("scannet", release.root, tmp_path / "ds", language=language, progress=False)
+    assert sorted(changed.scenes_written) == [s.scene_id for s in release.scenes]
+    assert len(descriptions(tmp_path / "ds", release.scenes[0].scene_id)) == len(region) - 1
+
+
+def test_cli_synth_and_ingest_hm3d_with_vla3d(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+
+    runner = CliRunner()
+    raw, vla, out = tmp_path / "hm3d", tmp_path / "VLA-3D", tmp_path / "ds"
+    result = runner.invoke(app, ["synth", "hm3d", str(raw), "--vla3d", str(vla)])
+    assert result.exit_code == 0, result.output
+    (scene_dir,) = (vla / "HM3D").iterdir()
+    args = ["ingest", "hm3d", str(raw), "--out", str(out), "--vla3d", str(vla / "HM3D"), "--no-progress"]
+    result = runner.invoke(app, [*args, "--views-per-scene", "1", "--size", "32x24"])
+    assert result.exit_code == 0, result.output
+    assert "crosswalk_matched" in result.output and "crosswalk_unmatched" not in result.output
+    rows = descriptions(out, scene_dir.name)
+    assert rows and {r["source"] for r in rows} == {"vla3d"}
