@@ -14,12 +14,14 @@ Evaluation: ``g3dlf eval --run RUN`` on `EPISODES` val episodes and every descri
 Why these baselines: walls are ~40% of the rays, so plain top-1 against 1 / C would be met by always answering
 "wall". Balanced accuracy (mean per-class recall over the classes with >= 20 held-out rays) has the honest chance
 1 / C: no predictor that ignores its input beats it. Localisation is judged against the rate at which a uniformly
-random feature-bearing cell lands on the target, agreement against CLIP's feature of a random other frame of the
-same room (frames of one room look alike to CLIP, so that cosine is high).
-Measured (1 torch thread on a shared 2-core AMD EPYC; the run is seeded, so it repeats): novel views balanced acc
-0.306 = 3.4x its 1 / C = 0.091 (C = 11), top-1 0.470 vs majority 0.359; localisation Acc@1 0.079 = 2.1x its
-random-cell 0.037 (328 texts; unique 0.105, multiple 0.0); agreement cosine 0.833 vs 0.767 for a random other frame.
-About 150 s. docs/training.md §6 has the table.
+random feature-bearing cell lands on the target (for Acc@5, 5 distinct instances drawn as the cells are), agreement
+against CLIP's feature of a random other frame of the same room (frames of one room look alike to CLIP, so that
+cosine is high). Every figure carries a bootstrap 95% interval over the 8 val rooms. ScanNet-20 is scored with the
+training template, on the classes whose names are in the vocabulary (the CLIP is random).
+Measured (1 torch thread on a shared 2-core AMD EPYC; the run is seeded): novel views balanced acc 0.303
+[0.238, 0.350] = 3.3x its 1 / C = 0.091 (C = 11), top-1 0.490 vs majority 0.359; ScanNet-20 (11 classes) 0.328 vs
+1 / C = 0.125; localisation Acc@1 0.082 = 2.2x its random-cell 0.037 (328 texts), Acc@5 over distinct instances
+0.308 vs 0.226; agreement cosine 0.824 vs 0.756 for a random other frame. docs/training.md §6 has the table.
 """
 
 from __future__ import annotations
