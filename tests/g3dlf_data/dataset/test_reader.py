@@ -164,7 +164,9 @@ def test_per_scene_units_keep_nothing_once_they_return(tmp_path):
     def counting(function, calls):
         for result in run_here(function, calls):
             gc.collect()
-            alive.append(sum(type(o) is FramePart for o in gc.get_objects()))
+            alive.append(  # this dataset's footers (a process may hold other datasets' open, e.g. curation's queries)
+                sum(type(o) is FramePart and o.path.is_relative_to(tmp_path) for o in gc.get_objects())
+            )
             yield result
 
     result = validate_dataset(tmp_path, sample_frames=2, mapper=counting)
