@@ -1,6 +1,6 @@
 """The bundled demo: synthesise native-format scans, ingest them with their language, validate, query.
 
-Out: ``out/raw`` (ScanNet v2 with ScanRefer, Nr3D, Sr3D and SceneVerse; Structured3D; HM3D-Semantics) and
+Out: ``out/raw`` (ScanNet v2 with ScanRefer, Nr3D, Sr3D, SceneVerse and VLA-3D; Structured3D; HM3D-Semantics) and
 ``out/dataset``, where ScanNet, Structured3D and HM3D each have a scene in the train split (what `g3dlf demo`
 trains on) and ScanNet one in val.
 
@@ -20,6 +20,7 @@ from g3dlf_data.regions.queries import RegionQueries
 from g3dlf_data.regions.result_format import format_result
 from pipelines.ingest_driver import LanguageInputs, ingest
 
+DEMO_VLA3D_STATEMENTS = 40  # VLA-3D statements a ScanNet scene (the release has thousands; a few show the join)
 DEMO_HM3D_NUMBER = 1  # HM3D scenes 0-799 are the train split: every source of the demo has a scene to train on
 
 
@@ -34,15 +35,17 @@ def run_demo(out: Path, *, workers: int = 2, frames: int = 40, echo: Callable[[s
     raw, dataset = out / "raw", out / "dataset"
     shutil.rmtree(out, ignore_errors=True)
     echo(
-        f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse), "
+        f"1/4 synthesising native-format scans under {raw}: ScanNet v2 (+ ScanRefer, Nr3D, Sr3D, SceneVerse, VLA-3D), "
         "Structured3D, "
         "HM3D-Semantics"
     )
-    release = write_scannet_release(raw / "scannet", scenes=2, frames=frames)
+    release = write_scannet_release(raw / "scannet", scenes=2, frames=frames, vla3d_statements=DEMO_VLA3D_STATEMENTS)
     structured3d = write_structured3d(raw / "structured3d", scenes=1)
     habitat = write_hm3d(raw / "hm3d", scenes=1, first_number=DEMO_HM3D_NUMBER)
     echo("2/4 ingesting all three sources into one dataset")
-    language = LanguageInputs(release.scanrefer_file, release.sceneverse_root.parent, release.referit3d_files)
+    language = LanguageInputs(
+        release.scanrefer_file, release.sceneverse_root.parent, release.referit3d_files, release.vla3d_root
+    )
     report = ingest("scannet", release.root, dataset, language=language, workers=workers)
     echo(report.summary())
     echo(ingest("structured3d", structured3d.root, dataset, workers=workers).summary())

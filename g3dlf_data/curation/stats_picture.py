@@ -46,6 +46,15 @@ def draw_stats(stats: dict, out: str | os.PathLike | S3Path) -> StoragePath:
     histogram(axes[0, 0], lambda s: s["per_instance"], "descriptions per instance")
     histogram(axes[0, 1], lambda s: s["words"], "text length (words)")
     histogram(axes[0, 2], lambda s: s["visibility"]["frames_per_target"], "frames showing the target")
+    if not series[0][1]["overall"]["visibility"]["scenes_known"]:
+        axes[0, 2].text(
+            0.5,
+            0.5,
+            "visibility unknown:\nrun `stats --visibility`, or a recipe\nwith target_visible",
+            transform=axes[0, 2].transAxes,
+            ha="center",
+            va="center",
+        )
     groups = sorted({(g["source"], g["granularity"]) for _, s in series for g in s["groups"]})
 
     def per_group(s):
