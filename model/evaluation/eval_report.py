@@ -23,7 +23,8 @@ from PIL import Image
 from g3dlf_data.inspection.pictures import save_png, side_by_side, stacked, text_panel
 from g3dlf_data.storage import atomic_write_text
 from model.evaluation.evaluate import LOCALISATION_FIGURES, MIN_RAYS, OVERALL, TOP_K, Example
-from model.evaluation.text_query import bev_background, cell_pixels, heat_picture, top_cells
+from model.evaluation.intervals import distinct_top_positions
+from model.evaluation.text_query import HeatMap, ScenePoints, bev_background, cell_pixels, cell_records, heat_picture
 from model.network.config import BEVConfig
 
 Table = tuple[str, list[str], list[list[str]]]
@@ -254,6 +255,14 @@ def markdown(report: dict[str, Any], picture: str | None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def distinct_peak_cells(heat: HeatMap, points: ScenePoints, count: int) -> list[dict[str, Any]]:
+    """The peak cell of each of the ``count`` best distinct instances, best first, as `top_cells` gives cells: the
+    candidates Acc@k counts (the cells on no instance are one candidate together, as there)."""
+    flat = np.flatnonzero(heat.has_features.reshape(-1))
+    labels = points.instances_at(heat.world.reshape(-1, 3)[flat])
+    return cell_records(heat, flat[distinct_top_positions(heat.scores.reshape(-1)[flat], labels, count)])
+
+
 def examples_picture(examples: Sequence[Example], bev: BEVConfig) -> Image.Image:
     """One row per example: the top view with the target in red | the heat map of the text, the best cells
     numbered; a caption with the text and whether the peak cell hit."""
@@ -272,11 +281,13 @@ def examples_picture(examples: Sequence[Example], bev: BEVConfig) -> Image.Image
         mask = np.zeros(shape, np.uint8)
         mask[row[inside], col[inside]] = 1
         truth[cv2.dilate(mask, np.ones((TARGET_DILATE_PX, TARGET_DILATE_PX), np.uint8)) > 0] = TARGET_RGB
-        maps = side_by_side([Image.fromarray(truth), heat_picture(heat, top_cells(heat, TOP_K), background)])
+        peaks = distinct_peak_cells(heat, example.points, TOP_K)
+        maps = side_by_side([Image.fromarray(truth), heat_picture(heat, peaks, background)])
         caption = text_panel(
             [
                 f'{example.scene_id}: "{example.text}"',
-                f"left: target instance {example.target} in red; right: score of every cell, best {TOP_K} numbered; "
+                f"left: target instance {example.target} in red; right: score of every cell, the peaks of the "
+                f"{TOP_K} best distinct instances numbered (what Acc@{TOP_K} counts); "
                 f"peak cell {'hits' if example.hit else 'misses'} the target",
             ],
             maps.width,

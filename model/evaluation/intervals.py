@@ -65,13 +65,18 @@ def versus(figure: np.ndarray, baseline: np.ndarray) -> str | None:
     return "above" if bounds[0] > 0 else "below" if bounds[1] < 0 else "overlaps"
 
 
-def distinct_top(scores: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
-    """The labels (instance ids; -1 = no instance, one candidate of its own) of the ``k`` best distinct candidates:
-    cells by descending score (stable), each label taken at its best cell, the cells of a chosen label suppressed."""
+def distinct_top_positions(scores: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    """Where (indices into ``scores``) the ``k`` best distinct candidates peak, best first: cells by descending score
+    (stable), each label (instance id; -1 = no instance, one candidate of its own) taken at its best cell, the cells
+    of a chosen label suppressed."""
     order = np.argsort(-np.asarray(scores), kind="stable")
-    ranked = np.asarray(labels)[order]
-    _, first = np.unique(ranked, return_index=True)
-    return ranked[np.sort(first)][:k]
+    _, first = np.unique(np.asarray(labels)[order], return_index=True)
+    return order[np.sort(first)][:k]
+
+
+def distinct_top(scores: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    """The labels of the ``k`` best distinct candidates (`distinct_top_positions`), best first."""
+    return np.asarray(labels)[distinct_top_positions(scores, labels, k)]
 
 
 @lru_cache(maxsize=1)

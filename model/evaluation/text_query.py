@@ -298,8 +298,12 @@ def view_heat(
 def top_cells(heat: HeatMap, count: int = DEFAULT_TOP_CELLS) -> list[dict[str, Any]]:
     """The ``count`` best-scoring cells (rays with features only), best first: rank, row, col, score, world xyz."""
     flat = np.where(heat.has_features, heat.scores, -np.inf).reshape(-1)
-    best = np.argsort(-flat, kind="stable")[: min(count, int(heat.has_features.sum()))]
-    rows, cols = np.unravel_index(best, heat.grid)
+    return cell_records(heat, np.argsort(-flat, kind="stable")[: min(count, int(heat.has_features.sum()))])
+
+
+def cell_records(heat: HeatMap, flat_indices: np.ndarray) -> list[dict[str, Any]]:
+    """The cells at ``flat_indices`` (into the flattened grid), in that order: rank, row, col, score, world xyz."""
+    rows, cols = np.unravel_index(flat_indices, heat.grid)
     return [
         {
             "rank": rank + 1,

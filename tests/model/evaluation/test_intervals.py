@@ -100,3 +100,23 @@ def test_the_text_blind_prior_ranks_by_category_frequency():
     assert ranked_prior_hit(ahead=0, tied=2, k=1) == 0.5  # one of the two most frequent category's instances
     assert ranked_prior_hit(ahead=3, tied=4, k=5) == 0.5  # 2 of the 5 guesses fall among its 4 instances
     assert ranked_prior_hit(ahead=5, tied=1, k=5) == 0.0
+
+
+def test_the_picture_numbers_the_peaks_of_distinct_instances():
+    """eval.png numbers what Acc@5 counts: on a map whose 8 best cells lie on one instance, the numbered cells are
+    that instance's peak and the peaks of the next instances, not 5 neighbours on one spot."""
+    from model.evaluation.eval_report import distinct_peak_cells
+    from model.evaluation.text_query import HeatMap, ScenePoints
+
+    # a 3x4 grid of cells one metre apart; instance 7 under the first two rows, instances 1, 2, 3 under the last row
+    rows, cols = np.meshgrid(np.arange(3), np.arange(4), indexing="ij")
+    world = np.stack([cols, rows, np.zeros_like(rows)], -1).astype(np.float64)
+    instance = np.array([[7, 7, 7, 7], [7, 7, 7, 7], [1, 2, 3, -1]])
+    points = ScenePoints(
+        world.reshape(-1, 3), instance.reshape(-1).astype(np.int32), {7: "bed", 1: "a", 2: "b", 3: "c"}
+    )
+    scores = np.array([[9, 8, 7, 6], [5, 4.5, 4.2, 4.1], [3, 2, 1, 0.5]], dtype=np.float32)
+    heat = HeatMap("bev", scores, world, np.ones((3, 4), bool))
+    peaks = distinct_peak_cells(heat, points, 5)
+    assert [(c["rank"], c["row"], c["col"]) for c in peaks] == [(1, 0, 0), (2, 2, 0), (3, 2, 1), (4, 2, 2), (5, 2, 3)]
+    assert [c["score"] for c in peaks] == [9.0, 3.0, 2.0, 1.0, 0.5]
