@@ -71,7 +71,27 @@ class ShardFile:
     sha256: str
 
 
-class _LocalPartFile:
+class _HashedPart:
+    """What both kinds of part file share: the sha256 of every byte written (``_hash``, fed by the subclass) and
+    a close that a thrown-away part may fail."""
+
+    _hash: hashlib._Hash
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def close_quietly(self) -> None:
+        """Close, ignoring write and close errors (the part is being thrown away)."""
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def hexdigest(self) -> str:
+        return self._hash.hexdigest()
+
+
+class _LocalPartFile(_HashedPart):
     """A local part's temporary file, written by Arrow straight to the disk, hashed (sha256) as it grows.
 
     The Parquet writer writes through `stream`, native all the way (a small buffer gathers page headers and
@@ -163,18 +183,8 @@ class _LocalPartFile:
         if self._error is not None:
             raise self._error
 
-    def close_quietly(self) -> None:
-        """Close, ignoring errors (the part is being thrown away)."""
-        try:
-            self.close()
-        except Exception:
-            pass
 
-    def hexdigest(self) -> str:
-        return self._hash.hexdigest()
-
-
-class _HashingSink:
+class _HashingSink(_HashedPart):
     """A write-only file object for an upload to object storage, whose bytes are hashed (sha256) and sent on a
     background thread.
 
@@ -252,16 +262,6 @@ class _HashingSink:
             except BaseException as err:
                 self._error = self._error or err
         self._raise_error()
-
-    def close_quietly(self) -> None:
-        """Close, ignoring write and close errors (the part is being thrown away)."""
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    def hexdigest(self) -> str:
-        return self._hash.hexdigest()
 
 
 @dataclass
