@@ -100,7 +100,7 @@ def curate(
     dataset_dir = as_path(dataset_dir)
     check_name(name)
     manifest, digest = load_manifest_and_digest(dataset_dir)
-    reader = DatasetReader(dataset_dir, manifest=manifest)
+    reader = DatasetReader(dataset_dir, manifest=manifest, manifest_sha256=digest)
     scene_ids = reader.scene_ids()
     result = CurationResult(name, recipe, digest, 0, [0] * len(recipe.steps), [0.0] * len(recipe.steps))
     recipe_json = recipe.canonical_json()

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 
-from g3dlf_data.dataset.manifest import manifest_digest
 from g3dlf_data.dataset.reader import DatasetReader
 from g3dlf_data.regions.queries import DEPTH_FRAMES_CACHED, RegionQueries
 from g3dlf_data.storage import find_cached, store_cached
@@ -47,7 +46,7 @@ def frames_seen(reader: DatasetReader, scene_id: str) -> dict[int, int]:
         return {int(k): v for k, v in json.loads(path.read_text()).items()}
     frames = reader.frames(scene_id)
     counts: dict[int, int] = {}
-    queries = _queries(str(reader.dataset_dir), manifest_digest(reader.dataset_dir))
+    queries = _queries(str(reader.dataset_dir), reader.manifest_sha256)
     models, kinds = frames.table["camera_model"].to_pylist(), frames.table["depth_kind"].to_pylist()
     shown = [
         int(frame_index)

@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 
 import schemas
 from g3dlf_data.dataset import arrow_columns
-from g3dlf_data.dataset.manifest import load_manifest
+from g3dlf_data.dataset.manifest import load_manifest, manifest_digest
 from g3dlf_data.errors import DatasetError
 from g3dlf_data.scan.scene import Intrinsics
 from g3dlf_data.storage import (
@@ -272,11 +272,15 @@ class DatasetReader:
         *,
         manifest: dict | None = None,
         kept: Mapping[str, frozenset[str]] | None = None,
+        manifest_sha256: str | None = None,
     ):
         """``kept``: scene id -> the description ids to read (a selection's, `g3dlf_data.curation.selection`);
-        `descriptions` then returns only those (`descriptions_table` still returns every row)."""
+        `descriptions` then returns only those (`descriptions_table` still returns every row).
+        ``manifest_sha256``: the manifest file's digest where the caller already has it (else read when asked)."""
         self.dataset_dir = as_path(dataset_dir)
         self.kept = kept
+        if manifest_sha256 is not None:
+            self.__dict__["manifest_sha256"] = manifest_sha256  # the cached_property's value
         # read once; fails early with a clear message (``manifest``: one already read, e.g. `for_scenes`'s subset)
         self.manifest = manifest if manifest is not None else load_manifest(self.dataset_dir)
         self._frame_part_cache: dict[str, list[FramePart]] = {}
@@ -291,7 +295,18 @@ class DatasetReader:
             self.check_scene(scene_id)
         files = sorted((f for s in set(scene_ids) for f in self._entries[s]), key=lambda f: f["path"])
         kept = None if self.kept is None else {s: self.kept.get(s, frozenset()) for s in scene_ids}
-        return DatasetReader(self.dataset_dir, manifest={**self.manifest, "files": files}, kept=kept)
+        return DatasetReader(
+            self.dataset_dir,
+            manifest={**self.manifest, "files": files},
+            kept=kept,
+            manifest_sha256=self.__dict__.get("manifest_sha256"),  # passed on when known, never read for it
+        )
+
+    @cached_property
+    def manifest_sha256(self) -> str:
+        """The sha256 of the dataset's manifest file: which version of the dataset this is (one read when the
+        reader was not given it)."""
+        return manifest_digest(self.dataset_dir)
 
     @cached_property
     def _entries(self) -> dict[str, list[dict]]:

@@ -169,3 +169,25 @@ def test_visibility_is_what_query_region_frame_reports_frame_by_frame(ingested, 
                     for hit in queries.in_view(scene_id, int(frame_index)).instances:
                         expected[hit.instance_id] = expected.get(hit.instance_id, 0) + 1
         assert expected and frames_seen(reader, scene_id) == expected
+
+
+def test_target_visible_reads_the_manifest_a_fixed_number_of_times_whatever_the_scenes(tmp_path, monkeypatch):
+    """Projecting every scene's frames (a cold visibility cache) does not read the manifest again per scene: the
+    dataset version the process's queries are kept for comes from the reader curate made, not from the file."""
+    import g3dlf_data.dataset.manifest as manifest_module
+
+    reads: list[str] = []
+    original = manifest_module.manifest_bytes
+    monkeypatch.setattr(manifest_module, "manifest_bytes", lambda d: reads.append(str(d)) or original(d))
+
+    def manifest_reads(scenes: int) -> int:
+        dataset = tmp_path / f"dataset-{scenes}"
+        for n in range(scenes):
+            write_scene(dataset, make_scene(f"scene{n:04d}_00"), [])
+        build_catalog(dataset)
+        monkeypatch.setenv("G3DLF_DATA_CACHE", str(tmp_path / f"cache-{scenes}"))  # every scene projected
+        reads.clear()
+        curate(dataset, GROUNDING, "grounded")
+        return len(reads)
+
+    assert manifest_reads(2) == manifest_reads(6)
